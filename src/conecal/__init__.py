@@ -1,0 +1,21 @@
+"""conecal: geometry calibration of cone-beam CT scanners.
+
+The analytic method of Tischenko, Saeid Nezhad and Hoeschen (2019), with the conventions of
+``docs/conventions.md``. The layout follows the data's way:
+geometry -> phantoms -> simulate -> solve -> quality -> formats -> cli.
+"""
+
+__version__ = "0.1.0"
+
+from .errors import ConecalError  # noqa: E402
+from .geometry import ScannerGeometry, ViewPose  # noqa: E402
+from .phantoms import Octahedron, PointPhantom, PointSet  # noqa: E402
+from .formats import Measurements, View, load_measurements, save_measurements, load_geometry, save_geometry  # noqa: E402
+from .simulate import simulate_markers, section7_geometry  # noqa: E402
+from .solve import calibrate, CalibrationResult  # noqa: E402
+
+__all__ = [
+    "__version__", "ConecalError", "ScannerGeometry", "ViewPose", "Octahedron", "PointPhantom", "PointSet",
+    "Measurements", "View", "load_measurements", "save_measurements", "load_geometry", "save_geometry",
+    "simulate_markers", "section7_geometry", "calibrate", "CalibrationResult",
+]

@@ -1,0 +1,21 @@
+"""Exceptions raised by conecal.
+
+Every error a user can cause carries a one-line message that names the problem and says what
+to do about it. The command line prints that line and exits non-zero, without a traceback.
+"""
+
+
+class ConecalError(Exception):
+    """Base class of every error conecal raises on bad input or untrustworthy data."""
+
+
+class FormatError(ConecalError):
+    """A file does not follow its documented format (see ``docs/formats.md``)."""
+
+
+class DegenerateConfigurationError(ConecalError):
+    """The data do not determine the geometry (markers on one ray, axis perpendicular, ...)."""
+
+
+class InconsistentDataError(ConecalError):
+    """The data contradict an assumption of the chosen method (declared angles, beta = 0, ...)."""

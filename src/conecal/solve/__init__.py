@@ -1,0 +1,321 @@
+"""The analytic calibration of the paper: pick the method from the phantom and the views.
+
+Methods
+-------
+``two-view``
+    Octahedron, two unshifted views pi apart (sections 3-4). With several pairs pi apart,
+    each pair is solved and the estimates are averaged; their spread is reported.
+``single-view``
+    Octahedron, one view: the pose of that view in the phantom frame (section 3, section 8).
+    Every view of a measurements file is solved on its own, with no rotation axis assumed.
+``beta-zero``
+    Point phantom, detector parallel to the axis (section 5): four views at pi/2 steps
+    (eqs. 38-45) or five and more views at known angles (eq. 46, least squares).
+
+Shifted views (``shift_mm`` != 0) of an octahedron give the shift direction once the
+geometry is known (eq. 25).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+import math
+
+import numpy as np
+
+from ..errors import ConecalError, DegenerateConfigurationError, InconsistentDataError
+from ..formats import GEOMETRY_FORMAT, Measurements, geometry_to_dict
+from ..geometry import ScannerGeometry, rot_z
+from ..phantoms import Octahedron, PointPhantom
+from ..quality import reprojection_residuals, summarize_residuals
+from .coefficients import Coefficients, octahedron_coefficients, linear_coefficients
+from .section3 import SingleViewPose, single_view_pose, two_view_geometry, shift_direction, center_from_view
+from .section5 import beta_zero_geometry, quarter_turn_coefficients, rational_fit_coefficients
+
+__all__ = ["CalibrationResult", "calibrate", "METHODS", "view_coefficients", "Coefficients", "single_view_pose",
+           "two_view_geometry", "octahedron_coefficients", "linear_coefficients", "beta_zero_geometry"]
+
+METHODS = ("auto", "two-view", "single-view", "beta-zero")
+
+#: Declared and measured rotation between two views may differ by this much before conecal
+#: refuses the data (noise gives a few hundredths of a degree).
+ANGLE_TOLERANCE_DEG = 3.0
+
+
+@dataclass(frozen=True)
+class CalibrationResult:
+    """What a calibration found and how well it explains the data.
+
+    Attributes
+    ----------
+    geometry : ScannerGeometry or None
+        None for the single-view method, which determines poses only.
+    method : str
+    phantom_center_mm : ndarray of shape (3,) or None
+        p0 at stage angle 0 and no shift (for the point phantom the circle's centre (0, 0, z0)).
+    R_phantom2scanner : ndarray of shape (3, 3) or None
+        Orientation A of the phantom frame at stage angle 0 (eq. 10).
+    points_mm : dict
+        The model's marker positions at stage angle 0 used for the residuals.
+    shift_direction : ndarray of shape (3,) or None
+    residuals : list of dict
+        Measured minus predicted (u, v) in mm, per view and marker.
+    rms_mm : float
+        Root mean square length of the 2D reprojection residuals.
+    spread : dict
+        The redundant estimates of each quantity (they agree without noise).
+    poses : list of SingleViewPose
+        The per-view poses (octahedron views).
+    warnings : list of str
+    """
+
+    geometry: ScannerGeometry | None
+    method: str
+    phantom_center_mm: np.ndarray | None
+    R_phantom2scanner: np.ndarray | None
+    points_mm: dict
+    shift_direction: np.ndarray | None
+    residuals: list
+    rms_mm: float
+    spread: dict = field(default_factory=dict)
+    poses: list = field(default_factory=list)
+    warnings: list = field(default_factory=list)
+    extra: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        """The ``conecal/geometry@1`` object (or ``conecal/poses@1`` for the single-view method)."""
+        summ = summarize_residuals(self.residuals)
+        if self.geometry is None:
+            d = {"format": "conecal/poses@1", "method": self.method}
+        else:
+            d = geometry_to_dict(self.geometry)
+            d["method"] = self.method
+            d["phantom_center_mm"] = [float(x) for x in self.phantom_center_mm]
+            if self.R_phantom2scanner is not None:
+                d["phantom_orientation"] = np.asarray(self.R_phantom2scanner).tolist()
+            if self.shift_direction is not None:
+                d["shift_direction"] = [float(x) for x in self.shift_direction]
+        d["rms_reprojection_mm"] = summ["rms_mm"]
+        d["max_reprojection_mm"] = summ.get("max_mm")
+        d["per_view_rms_mm"] = summ["per_view_rms_mm"]
+        d["per_marker_residuals_mm"] = summ["per_marker_residuals_mm"]
+        d["spread"] = _spread_summary(self.spread)
+        if self.poses:
+            d["per_view_poses"] = [_pose_dict(p) for p in self.poses]
+        if self.warnings:
+            d["warnings"] = list(self.warnings)
+        d.update(self.extra)
+        return d
+
+
+def _spread_summary(spread: dict) -> dict:
+    out = {}
+    for k, vals in spread.items():
+        a = np.asarray(vals, dtype=float)
+        out[k] = {"values": a.tolist(), "range": float(np.ptp(a)) if a.size else 0.0}
+    return out
+
+
+def _pose_dict(p) -> dict:
+    if p is None:
+        return None
+    vp = p.pose_in_phantom
+    return {
+        "sdd_mm": p.D_mm,
+        "sdd_values_mm": list(p.D_values_mm),
+        "principal_point_mm": [float(x) for x in p.principal_point_mm],
+        "tau0": p.tau0,
+        "Theta": p.Theta.tolist(),
+        "source_in_phantom_mm": vp.source_mm.tolist(),
+        "detector_ref_in_phantom_mm": vp.detector_origin_mm.tolist(),
+        "u_axis_in_phantom": vp.u_axis.tolist(),
+        "v_axis_in_phantom": vp.v_axis.tolist(),
+        "orthogonality_error": p.orthogonality_error,
+    }
+
+
+def view_coefficients(phantom, view) -> Coefficients:
+    """Coefficients a, b, c of eq. (11) for one view of an octahedron or point set."""
+    if isinstance(phantom, Octahedron):
+        return octahedron_coefficients(view.markers, phantom.delta_mm)
+    labels = [k for k in phantom.labels if k in view.markers]
+    off = np.array([phantom.points[k] for k in labels])
+    return linear_coefficients(off, view.uv(labels))
+
+
+def _angle_diff(a, b) -> float:
+    """Signed difference a - b wrapped to (-pi, pi]."""
+    d = (a - b) % (2 * math.pi)
+    return d - 2 * math.pi if d > math.pi else d
+
+
+def _pi_pairs(views) -> list[tuple[int, int]]:
+    idx = [i for i, v in enumerate(views) if v.shift_mm == 0]
+    pairs, used = [], set()
+    for i in idx:
+        if i in used:
+            continue
+        for j in idx:
+            if j != i and j not in used and abs(abs(_angle_diff(views[j].angle_rad, views[i].angle_rad)) - math.pi) < 1e-7:
+                pairs.append((i, j))
+                used.update((i, j))
+                break
+    return pairs
+
+
+def calibrate(meas: Measurements, method: str = "auto") -> CalibrationResult:
+    """Determine the scanner geometry from marker measurements by the paper's analytic method.
+
+    Parameters
+    ----------
+    meas : Measurements
+    method : {"auto", "two-view", "single-view", "beta-zero"}
+        ``auto`` picks ``beta-zero`` for a point phantom and ``two-view`` for an octahedron
+        with two unshifted views pi apart (``single-view`` with one view).
+
+    Returns
+    -------
+    CalibrationResult
+
+    Raises
+    ------
+    ConecalError
+        If the views do not fit the method or the data are degenerate.
+    """
+    if method not in METHODS:
+        raise ConecalError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
+    ph = meas.phantom
+    if method == "auto":
+        if isinstance(ph, PointPhantom):
+            method = "beta-zero"
+        elif isinstance(ph, Octahedron):
+            method = "two-view" if _pi_pairs(meas.views) else "single-view"
+        else:
+            raise ConecalError(
+                "a 'points' phantom needs the least-squares refinement, which the analytic methods do not cover; "
+                "use an octahedron or point phantom"
+            )
+    if method == "beta-zero":
+        if not isinstance(ph, PointPhantom):
+            raise ConecalError(f"the beta-zero method (section 5) needs a point phantom, got a {ph.kind} phantom")
+        return _calibrate_beta_zero(meas)
+    if not isinstance(ph, Octahedron):
+        raise ConecalError(f"the {method} method needs an octahedron phantom, got a {ph.kind} phantom")
+    if method == "single-view":
+        return _calibrate_single_view(meas)
+    return _calibrate_two_view(meas)
+
+
+def _calibrate_single_view(meas: Measurements) -> CalibrationResult:
+    poses = [single_view_pose(view_coefficients(meas.phantom, v)) for v in meas.views]
+    res = []
+    for p, v in zip(poses, meas.views):
+        off = meas.phantom.offsets_mm
+        pred = p.coefficients.predict(off)
+        res.append({k: np.asarray(v.markers[k]) - pred[i] for i, k in enumerate(meas.phantom.labels)})
+    spread = {"D_mm": [p.D_mm for p in poses]}
+    return CalibrationResult(geometry=None, method="single-view", phantom_center_mm=None, R_phantom2scanner=None,
+                             points_mm={}, shift_direction=None, residuals=res,
+                             rms_mm=summarize_residuals(res)["rms_mm"], spread=spread, poses=poses)
+
+
+def _calibrate_two_view(meas: Measurements) -> CalibrationResult:
+    views = meas.views
+    pairs = _pi_pairs(views)
+    if not pairs:
+        got = ", ".join(f"{v.angle_deg:g}" for v in views if v.shift_mm == 0) or "none"
+        raise DegenerateConfigurationError(
+            f"the two-view method needs two unshifted views 180 deg apart (unshifted views at: {got} deg); "
+            "add the view at the opposite angle"
+        )
+    ph: Octahedron = meas.phantom
+    coefs = [view_coefficients(ph, v) for v in views]
+    poses = [single_view_pose(c) for c in coefs]
+    sols, warns = [], []
+    for i, j in pairs:
+        s = two_view_geometry(poses[i], poses[j])
+        if abs(s.measured_rotation_deg - 180.0) > ANGLE_TOLERANCE_DEG:
+            raise InconsistentDataError(
+                f"views at {views[i].angle_deg:g} and {views[j].angle_deg:g} deg are declared 180 deg apart, but the "
+                f"phantom turned by {s.measured_rotation_deg:.2f} deg between them; check the stage angles and the labels"
+            )
+        sols.append((views[i].angle_rad, s))
+    omegas = np.array([s.geometry.omega for _, s in sols])
+    geometry = ScannerGeometry.from_omega_vector(omegas.mean(0))
+    centers = np.array([rot_z(-a) @ s.center_mm for a, s in sols])
+    center = centers.mean(0)
+    from .section3 import _orthonormalize
+
+    A = _orthonormalize(sum(rot_z(-a) @ s.R_phantom2scanner for a, s in sols))
+    spread = {}
+    for _, s in sols:
+        for k, val in s.spread.items():
+            spread.setdefault(k, []).extend(val)
+    if len(sols) > 1:
+        names = ("beta_deg", "gamma_deg", "Fx_mm", "Fy_mm", "D_pairs_mm", "Pu_pairs_mm", "Pv_pairs_mm")
+        for n, col in zip(names, omegas.T):
+            spread[n] = np.degrees(col).tolist() if n.endswith("_deg") else col.tolist()
+    alpha = min(abs(s.alpha_zh) for _, s in sols)
+    if alpha < 0.3:
+        warns.append(f"alpha_zh = {alpha:.2f}: the phantom's h axis is far from the rotation axis; beta and gamma are less precise")
+    e = None
+    extra = {"alpha_zh": float(alpha), "measured_rotation_deg": [s.measured_rotation_deg for _, s in sols],
+             "pairs": [[views[i].angle_deg, views[j].angle_deg] for i, j in pairs]}
+    shifted = [(v.angle_rad, v.shift_mm, coefs[k]) for k, v in enumerate(views) if v.shift_mm != 0]
+    if shifted:
+        sd = shift_direction(geometry, center, shifted)
+        e = sd["direction"]
+        extra["shift_scale"] = sd["scale"]
+        extra["shift_residual_mm"] = sd["residual_mm"].tolist()
+        if abs(sd["scale"] - 1) > 0.05:
+            warns.append(
+                f"the phantom moved {sd['scale']:.3f} times the declared shift_mm: check the shift values and their unit (mm)"
+            )
+    used = {i for p in pairs for i in p} | {k for k, v in enumerate(views) if v.shift_mm != 0}
+    ignored = [views[k].angle_deg for k in range(len(views)) if k not in used]
+    if ignored:
+        warns.append(f"views at {ignored} deg have no partner 180 deg apart and were not used by the two-view method")
+    points = ph.points_mm(center, A)
+    res = reprojection_residuals(geometry, points, views, e)
+    return CalibrationResult(geometry=geometry, method="two-view", phantom_center_mm=center, R_phantom2scanner=A,
+                             points_mm=points, shift_direction=e, residuals=res,
+                             rms_mm=summarize_residuals(res)["rms_mm"], spread=spread, poses=poses, warnings=warns,
+                             extra=extra)
+
+
+def _calibrate_beta_zero(meas: Measurements) -> CalibrationResult:
+    ph: PointPhantom = meas.phantom
+    views = meas.views
+    if any(v.shift_mm != 0 for v in views):
+        raise ConecalError("the beta-zero method (section 5) takes views without shift; remove the shifted views")
+    ang = np.array([v.angle_rad for v in views])
+    uv = np.array([v.markers["p"] for v in views])
+    if len(views) == 4:
+        try:
+            coef, ref = quarter_turn_coefficients(ang, uv, ph.radius_mm)
+            sub = "quarter-turn (eqs. 38-45)"
+        except DegenerateConfigurationError as exc:
+            if "pi/2 steps" not in str(exc):
+                raise
+            raise DegenerateConfigurationError(
+                "four views that are not at 90 deg steps: section 5 needs views at theta, theta+90, theta+180, "
+                "theta+270 deg, or five or more views at any known angles"
+            ) from None
+    elif len(views) >= 5:
+        coef, ref = rational_fit_coefficients(ang, uv, ph.radius_mm)
+        sub = "rational fit (eq. 46)"
+    else:
+        raise DegenerateConfigurationError(
+            f"{len(views)} views of the point: section 5 needs four views at 90 deg steps or five or more views"
+        )
+    sol = beta_zero_geometry(coef, ph.radius_mm, ref)
+    points = {"p": sol.point_mm}
+    res = reprojection_residuals(sol.geometry, points, views)
+    warns = ["section 5 assumes beta = 0 exactly; one circle of one point cannot confirm it (beta = 0.1 deg biases Pv by "
+             "about 0.26 mm on a typical micro-CT); use an octahedron if the detector tilt is unknown"]
+    if abs(sol.point_mm[2]) < 0.05 * ph.radius_mm:
+        warns.append(f"z0 = {sol.point_mm[2]:.3f} mm is small: the point is close to the central plane and the result is unstable")
+    return CalibrationResult(geometry=sol.geometry, method=f"beta-zero: {sub}", phantom_center_mm=sol.center_mm,
+                             R_phantom2scanner=None, points_mm=points, shift_direction=None, residuals=res,
+                             rms_mm=summarize_residuals(res)["rms_mm"], spread={}, warnings=warns,
+                             extra={"point_mm": sol.point_mm.tolist(), **sol.diagnostics})
