@@ -30,8 +30,8 @@ Examples
 >>> from conecal.geometry import ScannerGeometry
 >>> g = ScannerGeometry.from_deg(beta_deg=-5, gamma_deg=4, source_mm=(101, 1),
 ...                              detector_ref_mm=(-50, 0, 0))
->>> round(g.D_mm, 3), round(g.Pu_mm, 3), round(g.Pv_mm, 3)
-(150.425, 0.079, -13.198)
+>>> print(f"D = {g.D_mm:.3f}, Pu = {g.Pu_mm:.4f}, Pv = {g.Pv_mm:.3f}")
+D = 150.425, Pu = 0.0795, Pv = -13.198
 >>> uv = g.project([[0.0, 0.0, 0.0]])
 >>> uv.shape
 (1, 2)

@@ -1,0 +1,333 @@
+"""The ``conecal`` command line: a thin layer over the library.
+
+Run ``conecal --help`` or ``conecal COMMAND --help``. Every error caused by the input prints
+one line ``conecal: error: ...`` and exits with status 2; nothing is written half.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+
+import numpy as np
+
+from . import __version__
+from .errors import ConecalError
+
+EPILOG = """\
+typical session:
+  conecal demo                                   # the paper's section 7, simulated end to end
+  conecal simulate-markers -o meas.json --noise-mm 0.01 --seed 1
+  conecal calibrate meas.json -o geometry.json   # analytic calibration, summary printed
+  conecal project geometry.json --points 0,0,0 --angles-deg 0:360:90
+
+conventions (docs/conventions.md): z is the rotation axis, the stage angle is an active
+right-handed rotation of the object about +z; (u, v) in mm with origin at the detector
+reference point, u along the rows and v along the columns, u right and v up seen from the source.
+"""
+
+
+def _floats(text: str, n: int | None = None, what: str = "value") -> list[float]:
+    try:
+        vals = [float(x) for x in text.replace(";", ",").split(",") if x.strip()]
+    except ValueError:
+        raise ConecalError(f"cannot read {what} {text!r}: give comma-separated numbers") from None
+    if n is not None and len(vals) != n:
+        raise ConecalError(f"{what} needs {n} comma-separated numbers, got {text!r}")
+    if not all(math.isfinite(v) for v in vals):
+        raise ConecalError(f"{what} must be finite numbers, got {text!r}")
+    return vals
+
+
+def parse_angles(text: str) -> np.ndarray:
+    """Angles in degrees: a comma list ``0,90,180`` or ``start:stop:step`` (stop excluded)."""
+    if ":" in text:
+        parts = text.split(":")
+        if len(parts) != 3:
+            raise ConecalError(f"cannot read angles {text!r}: use start:stop:step, e.g. 0:360:10")
+        a, b, s = _floats(",".join(parts), 3, "angles")
+        if s == 0 or (b - a) / s <= 0:
+            raise ConecalError(f"angles {text!r} give no views: the step must go from start towards stop")
+        return np.arange(a, b - 1e-9 * s, s)
+    vals = np.array(_floats(text, None, "angles"))
+    if vals.size == 0:
+        raise ConecalError("no angles given")
+    return vals
+
+
+def _add_geometry_options(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("scanner geometry (default: the paper's section 7 setup)")
+    g.add_argument("--geometry", metavar="FILE", help="a conecal/geometry@1 file; overrides the options below")
+    g.add_argument("--beta-deg", type=float, default=-5.0, help="detector tilt about y (default -5)")
+    g.add_argument("--gamma-deg", type=float, default=4.0, help="detector rotation about its normal (default 4)")
+    g.add_argument("--source-mm", default="101,1", metavar="FX,FY", help="source (Fx, Fy), Fz = 0 (default 101,1)")
+    g.add_argument("--detector-ref-mm", default="-50,0,0", metavar="RX,RY,RZ",
+                   help="detector reference point in Oxyz (default -50,0,0)")
+
+
+def _geometry_from_args(args):
+    from .formats import load_geometry
+    from .geometry import ScannerGeometry
+
+    if args.geometry:
+        return load_geometry(args.geometry)[0]
+    return ScannerGeometry.from_deg(beta_deg=args.beta_deg, gamma_deg=args.gamma_deg,
+                                    source_mm=_floats(args.source_mm, 2, "--source-mm"),
+                                    detector_ref_mm=_floats(args.detector_ref_mm, 3, "--detector-ref-mm"))
+
+
+# -- commands -------------------------------------------------------------------------------------
+def cmd_simulate_markers(args) -> int:
+    from .formats import save_measurements, save_geometry
+    from .phantoms import Octahedron, PointPhantom, rotation_h_then_t
+    from .simulate import simulate_markers
+
+    g = _geometry_from_args(args)
+    angles = parse_angles(args.angles_deg) if args.angles_deg else None
+    if args.phantom == "octahedron":
+        if args.delta_mm <= 0:
+            raise ConecalError("--delta-mm must be positive")
+        ph = Octahedron(args.delta_mm)
+        a1, a2 = _floats(args.orientation_deg, 2, "--orientation-deg")
+        A = rotation_h_then_t(math.radians(a1), math.radians(a2))
+        center = _floats(args.center_mm, 3, "--center-mm")
+        pts = ph.points_mm(center, A)
+        angles = np.array([0.0, 180.0]) if angles is None else angles
+        truth_extra = {"phantom_center_mm": center, "phantom_orientation": A.tolist()}
+    else:
+        if args.radius_mm <= 0:
+            raise ConecalError("--radius-mm must be positive")
+        ph = PointPhantom(args.radius_mm)
+        pts = ph.points_mm(args.z_mm, math.radians(args.angle0_deg))
+        angles = np.array([0.0, 90.0, 180.0, 270.0]) if angles is None else angles
+        truth_extra = {"phantom_center_mm": [0.0, 0.0, args.z_mm], "point_mm": pts["p"].tolist()}
+    shifts = None
+    e = None
+    if args.shifts_mm:
+        shifts = np.array(_floats(args.shifts_mm, None, "--shifts-mm"))
+        if shifts.size != angles.size:
+            raise ConecalError(f"--shifts-mm has {shifts.size} values for {angles.size} angles; give one per view")
+        e = np.array(_floats(args.shift_direction, 3, "--shift-direction"))
+        if np.linalg.norm(e) == 0:
+            raise ConecalError("--shift-direction must not be zero")
+        e = e / np.linalg.norm(e)
+        truth_extra["shift_direction"] = e.tolist()
+    if args.noise_mm < 0:
+        raise ConecalError("--noise-mm must not be negative")
+    m = simulate_markers(g, ph, pts, angles, shifts_mm=shifts, shift_direction=e, noise_mm=args.noise_mm, rng=args.seed)
+    save_measurements(args.output, m)
+    print(f"wrote {args.output}: {len(m.views)} views of a {ph.kind} phantom, noise {args.noise_mm:g} mm")
+    if args.truth:
+        save_geometry(args.truth, g, {"method": "truth (simulation)", **truth_extra})
+        print(f"wrote {args.truth}: the true geometry")
+    return 0
+
+
+def _print_summary(r, out=sys.stdout) -> None:
+    print(f"method: {r.method}", file=out)
+    if r.geometry is not None:
+        g = r.geometry
+        F, R = g.source, g.detector_ref
+        print(f"  beta  = {g.beta_deg:10.5f} deg     gamma = {g.gamma_deg:10.5f} deg", file=out)
+        print(f"  D     = {g.D_mm:10.4f} mm      P     = ({g.Pu_mm:.4f}, {g.Pv_mm:.4f}) mm", file=out)
+        print(f"  F     = ({F[0]:.4f}, {F[1]:.4f}, 0) mm", file=out)
+        print(f"  R     = ({R[0]:.4f}, {R[1]:.4f}, {R[2]:.4f}) mm", file=out)
+        c = r.phantom_center_mm
+        print(f"  phantom centre p0 = ({c[0]:.4f}, {c[1]:.4f}, {c[2]:.4f}) mm", file=out)
+        if r.shift_direction is not None:
+            e = r.shift_direction
+            print(f"  shift direction e = ({e[0]:.5f}, {e[1]:.5f}, {e[2]:.5f})", file=out)
+    else:
+        for k, p in enumerate(r.poses):
+            print(f"  view {k}: D = {p.D_mm:.4f} mm, P = ({p.principal_point_mm[0]:.4f}, {p.principal_point_mm[1]:.4f}) mm,"
+                  f" tau0 = {p.tau0:.4f}", file=out)
+    print(f"quality: RMS reprojection error {r.rms_mm:.5f} mm over {sum(len(v) for v in r.residuals)} markers", file=out)
+    for name, vals in r.spread.items():
+        a = np.asarray(vals, dtype=float)
+        if a.size > 1:
+            print(f"  redundant estimates of {name}: spread {np.ptp(a):.5f}", file=out)
+    for w in r.warnings:
+        print(f"warning: {w}", file=out)
+
+
+def cmd_calibrate(args) -> int:
+    from .formats import load_measurements, write_json_atomic
+    from .solve import calibrate
+
+    m = load_measurements(args.measurements)
+    r = calibrate(m, args.method)
+    d = r.to_dict()
+    d["source_measurements"] = str(args.measurements)
+    if args.output:
+        write_json_atomic(args.output, d)
+    _print_summary(r)
+    if args.output:
+        print(f"wrote {args.output}")
+    return 0
+
+
+def cmd_project(args) -> int:
+    from .formats import load_geometry, write_json_atomic
+
+    g = load_geometry(args.geometry)[0]
+    if args.points_file:
+        pts = np.loadtxt(args.points_file, delimiter=",", ndmin=2)
+    elif args.points:
+        pts = np.array([_floats(p, 3, "a point") for p in args.points.split(";") if p.strip()])
+    else:
+        raise ConecalError("give the points with --points x,y,z[;x,y,z...] or --points-file FILE.csv")
+    if pts.ndim != 2 or pts.shape[1] != 3 or not np.all(np.isfinite(pts)):
+        raise ConecalError("points must be rows of three finite numbers x, y, z in mm")
+    angles = parse_angles(args.angles_deg)
+    uv = g.project(pts, np.radians(angles))
+    rows = []
+    print(f"{'angle_deg':>10s} {'point':>6s} {'x':>10s} {'y':>10s} {'z':>10s} {'u_mm':>12s} {'v_mm':>12s}")
+    for k, a in enumerate(angles):
+        for i, p in enumerate(pts):
+            print(f"{a:10.3f} {i:6d} {p[0]:10.4f} {p[1]:10.4f} {p[2]:10.4f} {uv[k, i, 0]:12.6f} {uv[k, i, 1]:12.6f}")
+            rows.append({"angle_deg": float(a), "point": i, "xyz_mm": p.tolist(), "uv_mm": uv[k, i].tolist()})
+    if args.output:
+        write_json_atomic(args.output, {"format": "conecal/projections@1", "projections": rows})
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from .phantoms import Octahedron
+    from .report import parameter_table
+    from .simulate import section7_geometry, section7_octahedron_pose, simulate_markers
+    from .solve import calibrate
+
+    g = section7_geometry()
+    c, A = section7_octahedron_pose()
+    ph = Octahedron(40.0)
+    print("conecal demo: the paper's section 7 scanner, simulated end to end")
+    print(f"  truth: F = (101, 1, 0) mm, R = (-50, 0, 0) mm, beta = -5 deg, gamma = 4 deg, D = {g.D_mm:.3f} mm")
+    print(f"  phantom: octahedron, Delta = 40 mm, centre {tuple(c.tolist())} mm, rotated 30 deg about h then 20 deg about t")
+    print(f"  markers: views at 0 and 180 deg, Gaussian noise {args.noise_mm:g} mm (= {args.noise_mm / 0.1:g} px of 0.1 mm),"
+          f" seed {args.seed}")
+    m = simulate_markers(g, ph, ph.points_mm(c, A), [0.0, 180.0], noise_mm=args.noise_mm, rng=args.seed)
+    r = calibrate(m)
+    print()
+    print(parameter_table(g, r.geometry, extra_rows={
+        "x0_mm": (c[0], r.phantom_center_mm[0]), "y0_mm": (c[1], r.phantom_center_mm[1]),
+        "z0_mm": (c[2], r.phantom_center_mm[2])}))
+    print()
+    _print_summary(r)
+    print("\nThe paper's residuals come from one noisy run; expect residuals of the same size, not the same values.")
+    return 0
+
+
+def cmd_montecarlo(args) -> int:
+    from .montecarlo import two_view_noise_study
+
+    noise = _floats(args.noise_mm, None, "--noise-mm")
+    if args.trials < 2:
+        raise ConecalError("--trials must be at least 2")
+    st = two_view_noise_study(noise, trials=args.trials, seed=args.seed, progress=not args.quiet)
+    print(f"two-view method, section 7 setup, {args.trials} trials per noise level: RMS error (deg or mm)")
+    print(st.table())
+    return 0
+
+
+def cmd_conventions_figure(args) -> int:
+    from .report import conventions_figure
+
+    conventions_figure(args.output)
+    print(f"wrote {args.output}")
+    return 0
+
+
+# -- parser -----------------------------------------------------------------------------------------
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="conecal",
+        description="Determine the geometry of a cone-beam CT scanner from projections of a calibration phantom "
+                    "(Tischenko, Saeid Nezhad and Hoeschen 2019).",
+        epilog=EPILOG, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--version", action="version", version=f"conecal {__version__}")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+
+    s = sub.add_parser("demo", help="the paper's section 7 setup end to end on simulated markers (no files needed)",
+                       description="Simulate the paper's section 7 scanner and octahedron, calibrate, and print true value, "
+                                   "estimate and residual for every parameter beside the paper's Tables 1-3.")
+    s.add_argument("--noise-mm", type=float, default=0.01, help="marker noise, standard deviation in mm (default 0.01 = 0.1 px)")
+    s.add_argument("--seed", type=int, default=2019, help="random seed (default 2019)")
+    s.set_defaults(func=cmd_demo)
+
+    s = sub.add_parser("simulate-markers", help="project a phantom through a geometry to a measurements file",
+                       description="Write a conecal/measurements@1 file of simulated marker positions.",
+                       epilog="example: conecal simulate-markers --angles-deg 0,180 --noise-mm 0.01 --seed 3 -o meas.json")
+    _add_geometry_options(s)
+    ph = s.add_argument_group("phantom")
+    ph.add_argument("--phantom", choices=("octahedron", "point"), default="octahedron")
+    ph.add_argument("--delta-mm", type=float, default=40.0, help="octahedron: half the distance between opposite vertices")
+    ph.add_argument("--center-mm", default="1,-2,3", metavar="X,Y,Z", help="octahedron centre at stage angle 0")
+    ph.add_argument("--orientation-deg", default="30,20", metavar="A1,A2",
+                    help="octahedron orientation: rotation about h by A1, then about t by A2 (section 7)")
+    ph.add_argument("--radius-mm", type=float, default=40.0, help="point phantom: distance from the rotation axis")
+    ph.add_argument("--z-mm", type=float, default=10.0, help="point phantom: height above the central plane")
+    ph.add_argument("--angle0-deg", type=float, default=0.0, help="point phantom: azimuth at stage angle 0")
+    s.add_argument("--angles-deg", help="stage angles: 0,180 or start:stop:step (default 0,180; point: 0,90,180,270)")
+    s.add_argument("--shifts-mm", help="shift of the phantom per view along --shift-direction (comma list)")
+    s.add_argument("--shift-direction", default="0,0,1", metavar="EX,EY,EZ", help="direction of the shift (default 0,0,1)")
+    s.add_argument("--noise-mm", type=float, default=0.0, help="Gaussian noise on u and v, standard deviation in mm")
+    s.add_argument("--seed", type=int, default=None, help="random seed")
+    s.add_argument("-o", "--output", required=True, help="measurements file to write")
+    s.add_argument("--truth", help="also write the true geometry to this file")
+    s.set_defaults(func=cmd_simulate_markers)
+
+    s = sub.add_parser("calibrate", help="determine the geometry from a measurements file",
+                       description="Calibrate from a conecal/measurements@1 file. The method follows from the phantom and "
+                                   "the views: two-view (octahedron, views 180 deg apart), single-view (octahedron, per-view "
+                                   "poses), beta-zero (point phantom, section 5).")
+    s.add_argument("measurements", help="conecal/measurements@1 file")
+    s.add_argument("-o", "--output", help="geometry file to write (conecal/geometry@1)")
+    s.add_argument("--method", default="auto", choices=("auto", "two-view", "single-view", "beta-zero"))
+    s.set_defaults(func=cmd_calibrate)
+
+    s = sub.add_parser("project", help="project 3D points through a geometry",
+                       description="Print (u, v) in mm of object points (Oxyz at stage angle 0) at the given stage angles.")
+    s.add_argument("geometry", help="conecal/geometry@1 file")
+    s.add_argument("--points", help="points x,y,z in mm separated by ';', e.g. '0,0,0;10,0,5'")
+    s.add_argument("--points-file", help="CSV file with one point x,y,z per line")
+    s.add_argument("--angles-deg", default="0", help="stage angles: comma list or start:stop:step (default 0)")
+    s.add_argument("-o", "--output", help="also write the projections as JSON")
+    s.set_defaults(func=cmd_project)
+
+    s = sub.add_parser("montecarlo", help="how marker noise propagates into every parameter (two-view method)",
+                       description="Monte Carlo of the two-view method on the section 7 setup.")
+    s.add_argument("--noise-mm", default="0.005,0.01,0.02,0.05", help="noise levels (comma list, mm)")
+    s.add_argument("--trials", type=int, default=200)
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.set_defaults(func=cmd_montecarlo)
+
+    s = sub.add_parser("conventions-figure", help="draw the frames and angles of the conventions to a PNG")
+    s.add_argument("-o", "--output", default="conventions.png")
+    s.set_defaults(func=cmd_conventions_figure)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 0
+    try:
+        return int(args.func(args) or 0)
+    except ConecalError as exc:
+        print(f"conecal: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:
+        print(f"conecal: error: {exc.strerror or exc}: {getattr(exc, 'filename', '') or ''}".rstrip(": "), file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("conecal: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

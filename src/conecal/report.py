@@ -1,0 +1,105 @@
+"""Figures and printed tables: the conventions figure, the demo table, residual plots."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .geometry import ScannerGeometry
+
+__all__ = ["conventions_figure", "parameter_table", "PAPER_RESIDUALS"]
+
+#: The paper's Tables 1-3 (residuum = estimate - truth, single noisy run from GEANT4 images).
+PAPER_RESIDUALS = {
+    "D_mm": -0.003, "Pu_mm": 0.016, "Pv_mm": 0.106, "Fx_mm": 0.013, "Fy_mm": 7.0e-4,
+    "beta_deg": 0.005, "gamma_deg": 0.008, "Rx_mm": 0.003, "Ry_mm": 0.004, "Rz_mm": 0.113,
+}
+
+
+def _rows(g: ScannerGeometry) -> dict:
+    R = g.detector_ref
+    return {"D_mm": g.D_mm, "Pu_mm": g.Pu_mm, "Pv_mm": g.Pv_mm, "Fx_mm": g.source_mm[0], "Fy_mm": g.source_mm[1],
+            "beta_deg": g.beta_deg, "gamma_deg": g.gamma_deg, "Rx_mm": R[0], "Ry_mm": R[1], "Rz_mm": R[2]}
+
+
+def parameter_table(truth: ScannerGeometry, estimate: ScannerGeometry, std: dict | None = None,
+                    paper: dict | None = PAPER_RESIDUALS, extra_rows: dict | None = None) -> str:
+    """Text table in the manner of the paper's Tables 1-3: truth, estimate, residual (and paper's)."""
+    t, e = _rows(truth), _rows(estimate)
+    cols = ["parameter", "true", "estimate", "residual"]
+    if std:
+        cols.append("std")
+    if paper:
+        cols.append("paper residual")
+    lines = ["  ".join(f"{c:>14s}" for c in cols)]
+    items = [(k, t[k], e[k]) for k in t]
+    for k, (tv, ev) in (extra_rows or {}).items():
+        items.append((k, tv, ev))
+    for k, tv, ev in items:
+        row = [f"{k:>14s}", f"{tv:14.4f}", f"{ev:14.4f}", f"{ev - tv:14.5f}"]
+        if std:
+            row.append(f"{std[k]:14.5f}" if k in std else f"{'':14s}")
+        if paper:
+            row.append(f"{paper[k]:14.4g}" if k in paper else f"{'':14s}")
+        lines.append("  ".join(row))
+    return "\n".join(lines)
+
+
+def conventions_figure(path=None, geometry: ScannerGeometry | None = None):
+    """Draw the scanner frame, detector frame and observation frame of ``docs/conventions.md``.
+
+    The geometry is exaggerated (beta = -15, gamma = 10 deg) unless one is given, so that the
+    angles are visible. Returns the matplotlib figure; saves it when ``path`` is given.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    g = geometry or ScannerGeometry.from_deg(beta_deg=-15, gamma_deg=10, source_mm=(100, 8), detector_ref_mm=(-60, -5, 10))
+    M = g.R_scanner2det
+    xi, eu, ev = M
+    F, R = g.source, g.detector_ref
+    fig = plt.figure(figsize=(9, 7))
+    ax = fig.add_subplot(projection="3d")
+    half = 45.0
+    corners = np.array([R + su * half * eu + sv * half * ev for su, sv in ((-1, -1), (1, -1), (1, 1), (-1, 1), (-1, -1))])
+    ax.plot(*corners.T, color="k")
+    from mpl_toolkits.mplot3d.art3d import Poly3DCollection
+
+    ax.add_collection3d(Poly3DCollection([corners[:4]], alpha=0.15, facecolor="tab:blue"))
+    ax.plot([0, 0], [0, 0], [-60, 60], color="tab:green", lw=2)
+    ax.text(0, 0, 64, "z (rotation axis)", color="tab:green")
+    for vec, name, col in (((1, 0, 0), "x", "tab:red"), ((0, 1, 0), "y", "tab:orange")):
+        ax.quiver(0, 0, 0, *(30 * np.array(vec)), color=col, arrow_length_ratio=0.15)
+        ax.text(*(34 * np.array(vec)), name, color=col)
+    ax.scatter(*F, color="tab:red", s=40)
+    ax.text(*(F + [0, 0, 5]), "source F = (Fx, Fy, 0)")
+    ax.scatter(*R, color="k", s=20)
+    ax.text(*(R + [0, 0, -8]), "R (u = v = 0)")
+    for vec, name, col in ((eu, "u (eta)", "tab:purple"), (ev, "v (zeta)", "tab:brown"), (xi, "xi", "tab:gray")):
+        ax.quiver(*R, *(25 * vec), color=col, arrow_length_ratio=0.15)
+        ax.text(*(R + 28 * vec), name, color=col)
+    P = F - g.D_mm * xi  # orthogonal projection of the source on the detector
+    ax.plot(*np.stack([F, P]).T, "--", color="tab:red", lw=1)
+    ax.text(*P, "P", color="tab:red")
+    # line l: detector plane meets the central plane z = 0
+    t = np.linspace(-50, 50, 2)
+    x_l = (xi @ R) / xi[0]  # xi_y = 0 in the paper frame
+    ax.plot([x_l, x_l], t, [0, 0], ":", color="tab:blue")
+    ax.text(x_l, 50, 0, "l", color="tab:blue")
+    th = np.linspace(0, 1.5 * np.pi, 40)
+    ax.plot(12 * np.cos(th), 12 * np.sin(th), 45 + 0 * th, color="tab:green")
+    ax.text(12, 0, 48, "stage angle (right-handed)", color="tab:green", fontsize=8)
+    ax.set_xlabel("x (mm)")
+    ax.set_ylabel("y (mm)")
+    ax.set_zlabel("z (mm)")
+    ax.set_title(f"conecal conventions: Oxyz, detector frame GB, (u, v) at R\n"
+                 f"(beta = {g.beta_deg:.0f} deg, gamma = {g.gamma_deg:.0f} deg, exaggerated)")
+    ax.view_init(elev=18, azim=-60)
+    ax.set_box_aspect((1, 1, 0.8))
+    if path is not None:
+        fig.savefig(path, dpi=110, bbox_inches="tight")
+        plt.close(fig)
+    return fig
