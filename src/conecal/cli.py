@@ -125,7 +125,8 @@ def cmd_simulate_markers(args) -> int:
     return 0
 
 
-def _print_summary(r, out=sys.stdout) -> None:
+def _print_summary(r, out=None) -> None:
+    out = out or sys.stdout
     print(f"method: {r.method}", file=out)
     if r.geometry is not None:
         g = r.geometry

@@ -61,8 +61,8 @@ def conventions_figure(path=None, geometry: ScannerGeometry | None = None):
     M = g.R_scanner2det
     xi, eu, ev = M
     F, R = g.source, g.detector_ref
-    fig = plt.figure(figsize=(9, 7))
-    ax = fig.add_subplot(projection="3d")
+    fig = plt.figure(figsize=(15, 7))
+    ax = fig.add_subplot(1, 2, 1, projection="3d")
     half = 45.0
     corners = np.array([R + su * half * eu + sv * half * ev for su, sv in ((-1, -1), (1, -1), (1, 1), (-1, 1), (-1, -1))])
     ax.plot(*corners.T, color="k")
@@ -99,7 +99,32 @@ def conventions_figure(path=None, geometry: ScannerGeometry | None = None):
                  f"(beta = {g.beta_deg:.0f} deg, gamma = {g.gamma_deg:.0f} deg, exaggerated)")
     ax.view_init(elev=18, azim=-60)
     ax.set_box_aspect((1, 1, 0.8))
+    _detector_panel(fig.add_subplot(1, 2, 2), g)
     if path is not None:
         fig.savefig(path, dpi=110, bbox_inches="tight")
         plt.close(fig)
     return fig
+
+
+def _detector_panel(ax, g: ScannerGeometry) -> None:
+    """The detector as stored and as seen from the source: rows down, u right, v up."""
+    n_rows, n_cols, pitch = 8, 10, 1.0
+    r_ref, c_ref = 5.0, 3.0
+    for r in range(n_rows + 1):
+        ax.plot([-0.5, n_cols - 0.5], [r - 0.5, r - 0.5], color="0.85", lw=0.8)
+    for c in range(n_cols + 1):
+        ax.plot([c - 0.5, c - 0.5], [-0.5, n_rows - 0.5], color="0.85", lw=0.8)
+    ax.set_xlim(-1, n_cols)
+    ax.set_ylim(n_rows, -1)  # row 0 on top, as an image is stored and shown
+    ax.set_aspect("equal")
+    ax.plot(c_ref, r_ref, "ko")
+    ax.annotate("R: reference_px = (r_ref, c_ref)\n(u, v) = (0, 0)", (c_ref, r_ref), (c_ref + 0.3, r_ref + 1.6), fontsize=9)
+    ax.annotate("", (c_ref + 3, r_ref), (c_ref, r_ref), arrowprops=dict(arrowstyle="->", color="tab:purple", lw=2))
+    ax.text(c_ref + 3.1, r_ref + 0.1, "u (along the rows)", color="tab:purple")
+    ax.annotate("", (c_ref, r_ref - 3), (c_ref, r_ref), arrowprops=dict(arrowstyle="->", color="tab:brown", lw=2))
+    ax.text(c_ref + 0.1, r_ref - 3.2, "v (along the columns)", color="tab:brown")
+    ax.plot(0, 0, "s", color="tab:blue")
+    ax.text(0.2, -0.6, "pixel (row 0, col 0), centre at integer indices", color="tab:blue", fontsize=8)
+    ax.set_xlabel("column index c  ->  u = (c - c_ref) * pitch_col")
+    ax.set_ylabel("row index r  ->  v = (r_ref - r) * pitch_row")
+    ax.set_title("the detector as seen from the source (the image as stored):\nu right, v up, xi = u x v towards the source")

@@ -170,8 +170,8 @@ def calibrate(meas: Measurements, method: str = "auto") -> CalibrationResult:
     ----------
     meas : Measurements
     method : {"auto", "two-view", "single-view", "beta-zero"}
-        ``auto`` picks ``beta-zero`` for a point phantom and ``two-view`` for an octahedron
-        with two unshifted views pi apart (``single-view`` with one view).
+        ``auto`` picks ``beta-zero`` for a point phantom, ``single-view`` for one view of an
+        octahedron and ``two-view`` for several.
 
     Returns
     -------
@@ -189,7 +189,7 @@ def calibrate(meas: Measurements, method: str = "auto") -> CalibrationResult:
         if isinstance(ph, PointPhantom):
             method = "beta-zero"
         elif isinstance(ph, Octahedron):
-            method = "two-view" if _pi_pairs(meas.views) else "single-view"
+            method = "single-view" if len(meas.views) == 1 else "two-view"
         else:
             raise ConecalError(
                 "a 'points' phantom needs the least-squares refinement, which the analytic methods do not cover; "
@@ -226,7 +226,7 @@ def _calibrate_two_view(meas: Measurements) -> CalibrationResult:
         got = ", ".join(f"{v.angle_deg:g}" for v in views if v.shift_mm == 0) or "none"
         raise DegenerateConfigurationError(
             f"the two-view method needs two unshifted views 180 deg apart (unshifted views at: {got} deg); "
-            "add the view at the opposite angle"
+            "add the view at the opposite angle, or use --method single-view for the pose of each view"
         )
     ph: Octahedron = meas.phantom
     coefs = [view_coefficients(ph, v) for v in views]

@@ -1,0 +1,204 @@
+"""File formats, the command line and every class of bad input."""
+
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from conecal.cli import main
+from conecal.formats import load_geometry, load_measurements, save_geometry, save_measurements
+from conecal.phantoms import Octahedron
+from conecal.simulate import section7_geometry, section7_octahedron_pose, simulate_markers
+
+
+def run(argv, capsys):
+    code = main(argv)
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+@pytest.fixture
+def meas_file(tmp_path):
+    g = section7_geometry()
+    c, A = section7_octahedron_pose()
+    ph = Octahedron(40.0)
+    m = simulate_markers(g, ph, ph.points_mm(c, A), [0, 180], noise_mm=0.005, rng=1)
+    p = tmp_path / "meas.json"
+    save_measurements(p, m)
+    return p
+
+
+def test_measurements_round_trip(meas_file):
+    m = load_measurements(meas_file)
+    d = json.loads(meas_file.read_text())
+    assert d["format"] == "conecal/measurements@1"
+    assert d["phantom"] == {"kind": "octahedron", "delta_mm": 40.0}
+    assert set(d["views"][0]["markers"]) == {"+t", "-t", "+s", "-s", "+h", "-h"}
+    assert m.to_dict() == d
+
+
+def test_geometry_round_trip(tmp_path):
+    g = section7_geometry()
+    save_geometry(tmp_path / "g.json", g, {"note": "x"})
+    h, obj = load_geometry(tmp_path / "g.json")
+    assert h.isclose(g, atol_mm=1e-12)
+    assert obj["sdd_mm"] == pytest.approx(g.D_mm)
+    assert obj["source_mm"] == [101.0, 1.0, 0.0]
+
+
+def test_calibrate_writes_geometry_file(meas_file, tmp_path, capsys):
+    out = tmp_path / "geom.json"
+    code, text, _ = run(["calibrate", str(meas_file), "-o", str(out)], capsys)
+    assert code == 0
+    assert "two-view" in text and "RMS reprojection error" in text
+    d = json.loads(out.read_text())
+    for key in ("beta_deg", "gamma_deg", "source_mm", "detector_ref_mm", "sdd_mm", "principal_point_mm",
+                "phantom_center_mm", "rms_reprojection_mm", "per_view_rms_mm", "per_marker_residuals_mm", "spread"):
+        assert key in d
+    assert d["format"] == "conecal/geometry@1"
+    g = section7_geometry()
+    assert abs(d["sdd_mm"] - g.D_mm) < 0.2
+    assert len(d["per_marker_residuals_mm"]) == 2 and len(d["per_marker_residuals_mm"][0]) == 6
+    h, _ = load_geometry(out)  # what calibrate writes, project reads
+    code, text, _ = run(["project", str(out), "--points", "0,0,0;1,2,3", "--angles-deg", "0:360:90"], capsys)
+    assert code == 0 and len(text.strip().splitlines()) == 1 + 8
+
+
+def test_simulate_calibrate_with_shift(tmp_path, capsys):
+    m, t, g = tmp_path / "m.json", tmp_path / "t.json", tmp_path / "g.json"
+    code, _, _ = run(["simulate-markers", "-o", str(m), "--truth", str(t), "--angles-deg", "0,180,0",
+                      "--shifts-mm", "0,0,12", "--shift-direction", "0.05,0,1"], capsys)
+    assert code == 0
+    code, text, _ = run(["calibrate", str(m), "-o", str(g)], capsys)
+    assert code == 0 and "shift direction" in text
+    d, truth = json.loads(g.read_text()), json.loads(t.read_text())
+    np.testing.assert_allclose(d["shift_direction"], truth["shift_direction"], atol=1e-9)
+    np.testing.assert_allclose(d["phantom_center_mm"], truth["phantom_center_mm"], atol=1e-9)
+
+
+def test_point_phantom_cli(tmp_path, capsys):
+    m = tmp_path / "p.json"
+    assert run(["simulate-markers", "--phantom", "point", "--beta-deg", "0", "--angles-deg", "0:360:10", "-o", str(m)], capsys)[0] == 0
+    code, text, _ = run(["calibrate", str(m)], capsys)
+    assert code == 0 and "rational fit" in text
+
+
+def test_demo_runs(capsys):
+    code, text, _ = run(["demo"], capsys)
+    assert code == 0
+    for name in ("D_mm", "Pu_mm", "Pv_mm", "Fx_mm", "Fy_mm", "beta_deg", "gamma_deg", "Rx_mm", "Ry_mm", "Rz_mm"):
+        assert name in text
+    assert "paper residual" in text
+
+
+def test_help_and_version(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["--version"])
+    assert exc.value.code == 0
+    assert "conecal" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        main(["calibrate", "--help"])
+    assert "measurements" in capsys.readouterr().out
+
+
+def test_installed_command():
+    exe = shutil.which("conecal") or os.path.join(os.path.dirname(sys.executable), "conecal")
+    r = subprocess.run([exe, "--version"], capture_output=True, text=True)
+    assert r.returncode == 0 and "conecal" in r.stdout
+
+
+# -- bad input: one line, non-zero exit, nothing written ----------------------------------------------
+def good():
+    g = section7_geometry()
+    c, A = section7_octahedron_pose()
+    ph = Octahedron(40.0)
+    return simulate_markers(g, ph, ph.points_mm(c, A), [0, 180]).to_dict()
+
+
+def _mut(fn):
+    d = good()
+    fn(d)
+    return json.dumps(d)
+
+
+BAD = {
+    "malformed": ("{not json", "not valid JSON"),
+    "no format": (_mut(lambda d: d.pop("format")), "no 'format'"),
+    "unknown format": (_mut(lambda d: d.update(format="other/thing@1")), "other/thing@1"),
+    "version": (_mut(lambda d: d.update(format="conecal/measurements@7")), "not supported"),
+    "phantom kind": (_mut(lambda d: d["phantom"].update(kind="cube")), "unknown phantom kind"),
+    "delta": (_mut(lambda d: d["phantom"].update(delta_mm=-4)), "must be positive"),
+    "delta zero": (_mut(lambda d: d["phantom"].update(delta_mm=0)), "must be positive"),
+    "missing label": (_mut(lambda d: d["views"][0]["markers"].pop("+h")), "missing marker"),
+    "unknown label": (_mut(lambda d: d["views"][0]["markers"].update(q=[1, 2])), "unknown marker label"),
+    "null": (_mut(lambda d: d["views"][0]["markers"].update({"+t": [None, 1.0]})), "null coordinate"),
+    "nan": ('{"format": "conecal/measurements@1", "phantom": {"kind": "octahedron", "delta_mm": 40}, '
+            '"views": [{"angle_deg": 0, "markers": {"+t": [NaN, 1]}}]}', "NaN"),
+    "no views": (_mut(lambda d: d.update(views=[])), "no views"),
+    "one ray": (_mut(lambda d: d["views"][0]["markers"].update({"-t": d["views"][0]["markers"]["+t"]})), "one ray"),
+    "not pi apart": (_mut(lambda d: d["views"][1].update(angle_deg=90.0)), "180 deg apart"),
+    "bad coordinate": (_mut(lambda d: d["views"][0]["markers"].update({"+t": [1.0]})), "must be [u_mm, v_mm]"),
+    "angle string": (_mut(lambda d: d["views"][0].update(angle_deg="zero")), "must be a number"),
+    "top level": ("[1, 2]", "JSON object"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD))
+def test_bad_measurements(tmp_path, capsys, case):
+    text, msg = BAD[case]
+    p = tmp_path / "bad.json"
+    p.write_text(text)
+    out = tmp_path / "geom.json"
+    code, _, err = run(["calibrate", str(p), "-o", str(out)], capsys)
+    assert code == 2
+    assert err.startswith("conecal: error:") and msg in err
+    assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
+    assert not out.exists()
+    assert not [f for f in os.listdir(tmp_path) if f.endswith(".tmp")]
+
+
+def test_missing_file_and_directory(tmp_path, capsys):
+    code, _, err = run(["calibrate", str(tmp_path / "nope.json")], capsys)
+    assert code == 2 and "no such" in err
+    code, _, err = run(["calibrate", str(tmp_path)], capsys)
+    assert code == 2 and "directory" in err
+
+
+def test_bad_cli_values(tmp_path, capsys):
+    o = str(tmp_path / "m.json")
+    for argv, msg in (
+        (["simulate-markers", "-o", o, "--delta-mm", "-1"], "positive"),
+        (["simulate-markers", "-o", o, "--source-mm", "1,2,3"], "needs 2"),
+        (["simulate-markers", "-o", o, "--angles-deg", "0:360:-10"], "no views"),
+        (["simulate-markers", "-o", o, "--beta-deg", "100"], "90 deg"),
+        (["simulate-markers", "-o", str(tmp_path / "nodir" / "m.json")], "does not exist"),
+        (["simulate-markers", "-o", o, "--angles-deg", "0,180", "--shifts-mm", "1"], "one per view"),
+    ):
+        code, _, err = run(argv, capsys)
+        assert code == 2 and msg in err, (argv, err)
+    assert not os.path.exists(o)
+
+
+def test_bad_geometry_file(tmp_path, capsys):
+    p = tmp_path / "g.json"
+    p.write_text(json.dumps({"format": "conecal/geometry@1", "beta_deg": -5, "gamma_deg": 4, "source_mm": [101, 1, 0]}))
+    code, _, err = run(["project", str(p), "--points", "0,0,0"], capsys)
+    assert code == 2 and "detector_ref_mm" in err
+    p.write_text(json.dumps({"format": "conecal/geometry@1", "beta_deg": -5, "gamma_deg": 4, "source_mm": [101, 1, 0],
+                             "detector_ref_mm": [-50, 0, 0], "sdd_mm": 99.0}))
+    code, _, err = run(["project", str(p), "--points", "0,0,0"], capsys)
+    assert code == 2 and "contradicts" in err
+
+
+def test_refuses_to_write_nan(tmp_path):
+    from conecal.errors import ConecalError
+    from conecal.formats import write_json_atomic
+
+    with pytest.raises(ConecalError, match="non-finite"):
+        write_json_atomic(tmp_path / "x.json", {"a": [1.0, math.nan]})
+    assert not list(tmp_path.iterdir())
