@@ -202,6 +202,17 @@ def test_beta_zero_wrong_rotation_sense():
         calibrate(neg)
 
 
+def test_beta_zero_declared_angles_contradicted():
+    g = ScannerGeometry.from_deg(beta_deg=0, gamma_deg=2, source_mm=(100, 0), detector_ref_mm=(-50, 0, 0))
+    ph = PointPhantom(30.0)
+    angles = np.arange(0, 360, 20.0)
+    m = simulate_markers(g, ph, ph.points_mm(10.0, 0.2), angles, noise_mm=0.002, rng=4)
+    assert calibrate(m).rms_mm < 0.005  # the right angles pass with noise
+    wrong = Measurements(ph, [View(angle_deg=1.1 * v.angle_deg, markers=v.markers) for v in m.views])
+    with pytest.raises(InconsistentDataError, match="declared stage angles"):
+        calibrate(wrong)
+
+
 def test_beta_zero_view_counts():
     g = ScannerGeometry.from_deg(beta_deg=0, gamma_deg=2, source_mm=(100, 0), detector_ref_mm=(-50, 0, 0))
     ph = PointPhantom(30.0)

@@ -116,9 +116,33 @@ def rational_fit_coefficients(angles_rad, uv, radius_mm: float) -> tuple[Coeffic
                         c=np.array([c1 / r, c2 / r, 0.0]), u0=float(a3), v0=float(b3))
     pred = coef.predict(np.stack([r * ca, r * sa, z], 1))
     res = uv - pred
-    return Coefficients(a=coef.a, b=coef.b, c=coef.c, u0=coef.u0, v0=coef.v0,
-                        diagnostics={"fit_rms_mm": float(np.sqrt((res**2).sum(1).mean())),
-                                     "condition": float(sv[0] / sv[-1])}), 0.0
+    fit_rms = float(np.sqrt((res**2).sum(1).mean()))
+    diag = {"fit_rms_mm": fit_rms, "condition": float(sv[0] / sv[-1])}
+    if al.size >= 10:  # with fewer views the two residuals scatter too much to compare
+        # The projected circle is an ellipse whatever the angles; eq. (46) also needs the angles.
+        # If a free ellipse fits far better than (46) with the declared angles, they are wrong.
+        conic_rms = _ellipse_rms(uv)
+        diag["ellipse_rms_mm"] = conic_rms
+        if fit_rms > 1e-6 * max(1.0, float(np.abs(uv).max())) and fit_rms > 4 * math.sqrt(2) * conic_rms:
+            raise InconsistentDataError(
+                f"the declared stage angles do not fit the point's track: the projections lie on an ellipse to "
+                f"{conic_rms:.2g} mm, but eq. (46) with the declared angles leaves {fit_rms:.2g} mm; check the angles "
+                "(degrees, right-handed about +z) and their order"
+            )
+    return Coefficients(a=coef.a, b=coef.b, c=coef.c, u0=coef.u0, v0=coef.v0, diagnostics=diag), 0.0
+
+
+def _ellipse_rms(uv: np.ndarray) -> float:
+    """RMS Sampson distance (mm) of the points from their best-fitting conic."""
+    c = uv.mean(0)
+    s = max(float(np.abs(uv - c).max()), 1e-12)
+    x, y = ((uv - c) / s).T
+    M = np.stack([x * x, x * y, y * y, x, y, np.ones_like(x)], 1)
+    _, _, Vt = np.linalg.svd(M)
+    A, B, C, Dq, E, _ = Vt[-1]
+    alg = M @ Vt[-1]
+    grad = np.hypot(2 * A * x + B * y + Dq, B * x + 2 * C * y + E)
+    return float(np.sqrt(np.mean((alg / np.maximum(grad, 1e-15)) ** 2)) * s)
 
 
 def beta_zero_geometry(coef: Coefficients, radius_mm: float, angle_ref_rad: float = 0.0) -> BetaZeroSolution:
