@@ -141,7 +141,7 @@ BAD = {
             '"views": [{"angle_deg": 0, "markers": {"+t": [NaN, 1]}}]}', "NaN"),
     "no views": (_mut(lambda d: d.update(views=[])), "no views"),
     "one ray": (_mut(lambda d: d["views"][0]["markers"].update({"-t": d["views"][0]["markers"]["+t"]})), "one ray"),
-    "not pi apart": (_mut(lambda d: d["views"][1].update(angle_deg=90.0)), "180 deg apart"),
+    "not pi apart": (_mut(lambda d: d["views"][1].update(angle_deg=90.0)), "turned by 180.00 deg"),
     "bad coordinate": (_mut(lambda d: d["views"][0]["markers"].update({"+t": [1.0]})), "must be [u_mm, v_mm]"),
     "angle string": (_mut(lambda d: d["views"][0].update(angle_deg="zero")), "must be a number"),
     "top level": ("[1, 2]", "JSON object"),
@@ -160,6 +160,13 @@ def test_bad_measurements(tmp_path, capsys, case):
     assert len(err.strip().splitlines()) == 1 and "Traceback" not in err
     assert not out.exists()
     assert not [f for f in os.listdir(tmp_path) if f.endswith(".tmp")]
+
+
+def test_two_view_needs_pi_pair(tmp_path, capsys):
+    p = tmp_path / "m.json"
+    p.write_text(_mut(lambda d: d["views"][1].update(angle_deg=90.0)))
+    code, _, err = run(["calibrate", str(p), "--method", "two-view"], capsys)
+    assert code == 2 and "180 deg apart" in err
 
 
 def test_missing_file_and_directory(tmp_path, capsys):

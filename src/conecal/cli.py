@@ -118,7 +118,7 @@ def cmd_simulate_markers(args) -> int:
         raise ConecalError("--noise-mm must not be negative")
     m = simulate_markers(g, ph, pts, angles, shifts_mm=shifts, shift_direction=e, noise_mm=args.noise_mm, rng=args.seed)
     save_measurements(args.output, m)
-    print(f"wrote {args.output}: {len(m.views)} views of a {ph.kind} phantom, noise {args.noise_mm:g} mm")
+    print(f"wrote {args.output}: {len(m.views)} views of the {ph.kind} phantom, noise {args.noise_mm:g} mm")
     if args.truth:
         save_geometry(args.truth, g, {"method": "truth (simulation)", **truth_extra})
         print(f"wrote {args.truth}: the true geometry")
@@ -128,13 +128,25 @@ def cmd_simulate_markers(args) -> int:
 def _print_summary(r, out=None) -> None:
     out = out or sys.stdout
     print(f"method: {r.method}", file=out)
+    std = getattr(r, "std", None)
+
+    def pm(key, i=None):
+        if not std:
+            return ""
+        v = std[key] if i is None else std[key][i]
+        return f" +/- {v:.4f}"
+
     if r.geometry is not None:
         g = r.geometry
         F, R = g.source, g.detector_ref
-        print(f"  beta  = {g.beta_deg:10.5f} deg     gamma = {g.gamma_deg:10.5f} deg", file=out)
-        print(f"  D     = {g.D_mm:10.4f} mm      P     = ({g.Pu_mm:.4f}, {g.Pv_mm:.4f}) mm", file=out)
-        print(f"  F     = ({F[0]:.4f}, {F[1]:.4f}, 0) mm", file=out)
-        print(f"  R     = ({R[0]:.4f}, {R[1]:.4f}, {R[2]:.4f}) mm", file=out)
+        print(f"  beta  = {g.beta_deg:10.5f}{pm('beta_deg')} deg", file=out)
+        print(f"  gamma = {g.gamma_deg:10.5f}{pm('gamma_deg')} deg", file=out)
+        print(f"  D     = {g.D_mm:10.4f}{pm('sdd_mm')} mm", file=out)
+        print(f"  Pu    = {g.Pu_mm:10.4f}{pm('principal_point_mm', 0)} mm   Pv = {g.Pv_mm:10.4f}{pm('principal_point_mm', 1)} mm",
+              file=out)
+        print(f"  F     = ({F[0]:.4f}{pm('source_mm', 0)}, {F[1]:.4f}{pm('source_mm', 1)}, 0) mm", file=out)
+        print(f"  R     = ({R[0]:.4f}{pm('detector_ref_mm', 0)}, {R[1]:.4f}{pm('detector_ref_mm', 1)}, "
+              f"{R[2]:.4f}{pm('detector_ref_mm', 2)}) mm", file=out)
         c = r.phantom_center_mm
         print(f"  phantom centre p0 = ({c[0]:.4f}, {c[1]:.4f}, {c[2]:.4f}) mm", file=out)
         if r.shift_direction is not None:
@@ -145,7 +157,14 @@ def _print_summary(r, out=None) -> None:
             print(f"  view {k}: D = {p.D_mm:.4f} mm, P = ({p.principal_point_mm[0]:.4f}, {p.principal_point_mm[1]:.4f}) mm,"
                   f" tau0 = {p.tau0:.4f}", file=out)
     print(f"quality: RMS reprojection error {r.rms_mm:.5f} mm over {sum(len(v) for v in r.residuals)} markers", file=out)
-    for name, vals in r.spread.items():
+    if std:
+        print(f"  noise estimated from the residuals: {r.sigma_mm:.5f} mm per coordinate ({r.dof} degrees of freedom);"
+              " +/- is one standard deviation", file=out)
+        if r.outliers:
+            print(f"  outliers left out: " + ", ".join(f"view {o['view']} {o['label']} ({o['residual_mm']:.3f} mm)"
+                                                     for o in r.outliers[:10]) + (" ..." if len(r.outliers) > 10 else ""),
+                  file=out)
+    for name, vals in getattr(r, "spread", {}).items():
         a = np.asarray(vals, dtype=float)
         if a.size > 1:
             print(f"  redundant estimates of {name}: spread {np.ptp(a):.5f}", file=out)
@@ -155,16 +174,35 @@ def _print_summary(r, out=None) -> None:
 
 def cmd_calibrate(args) -> int:
     from .formats import load_measurements, write_json_atomic
-    from .solve import calibrate
+    from .solve import calibrate_best
 
     m = load_measurements(args.measurements)
-    r = calibrate(m, args.method)
-    d = r.to_dict()
+    opts = {}
+    if args.fix:
+        opts["fixed"] = tuple(x.strip() for x in args.fix.split(",") if x.strip())
+    if args.no_robust:
+        opts["robust"] = False
+    if args.bundle:
+        opts["bundle"] = True
+        if args.known_distance:
+            parts = args.known_distance.split(",")
+            if len(parts) != 3:
+                raise ConecalError("--known-distance needs LABEL_A,LABEL_B,DISTANCE_MM, e.g. +t,-t,80")
+            opts["known_distance"] = (parts[0], parts[1], _floats(parts[2], 1, "--known-distance")[0])
+    if opts and args.method not in ("auto", "refine"):
+        raise ConecalError("--fix, --no-robust and --bundle apply to the refinement; drop --method or use --method refine")
+    r = calibrate_best(m, args.method, **opts)
+    if isinstance(r, list):  # per-view poses
+        d = {"format": "conecal/poses@1", "method": "per-view refined poses", "per_view_poses": r}
+        for k, p in enumerate(r):
+            print(f"view {k} ({p['angle_deg']:g} deg): D = {p['sdd_mm']:.4f} +/- {p['std']['sdd_mm']:.4f} mm, "
+                  f"P = ({p['principal_point_mm'][0]:.4f}, {p['principal_point_mm'][1]:.4f}) mm, RMS {p['rms_mm']:.5f} mm")
+    else:
+        d = r.to_dict()
+        _print_summary(r)
     d["source_measurements"] = str(args.measurements)
     if args.output:
         write_json_atomic(args.output, d)
-    _print_summary(r)
-    if args.output:
         print(f"wrote {args.output}")
     return 0
 
@@ -280,12 +318,24 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=cmd_simulate_markers)
 
     s = sub.add_parser("calibrate", help="determine the geometry from a measurements file",
-                       description="Calibrate from a conecal/measurements@1 file. The method follows from the phantom and "
-                                   "the views: two-view (octahedron, views 180 deg apart), single-view (octahedron, per-view "
-                                   "poses), beta-zero (point phantom, section 5).")
+                       formatter_class=argparse.RawDescriptionHelpFormatter,
+                       description="Calibrate from a conecal/measurements@1 file.\n\n"
+                                   "By default (--method auto) the paper's analytic solution is refined by least squares\n"
+                                   "over every marker of every view, with outlier markers found and left out, and every\n"
+                                   "parameter gets a standard deviation. The analytic start follows from the phantom and\n"
+                                   "views: two-view (octahedron, views 180 deg apart), per-view poses (octahedron or point\n"
+                                   "set at any angles), beta-zero (point phantom, section 5; beta held at 0).\n"
+                                   "--method two-view|single-view|beta-zero gives the paper's formulas alone;\n"
+                                   "--method per-view refines the pose of each view on its own (section 8).")
     s.add_argument("measurements", help="conecal/measurements@1 file")
     s.add_argument("-o", "--output", help="geometry file to write (conecal/geometry@1)")
-    s.add_argument("--method", default="auto", choices=("auto", "two-view", "single-view", "beta-zero"))
+    s.add_argument("--method", default="auto", choices=("auto", "refine", "two-view", "single-view", "beta-zero", "per-view"))
+    s.add_argument("--fix", metavar="NAMES", help="parameters held at their analytic value, e.g. beta_rad or "
+                   "beta_rad,gamma_rad (names: beta_rad gamma_rad Fx_mm Fy_mm D_mm Pu_mm Pv_mm x0_mm y0_mm z0_mm)")
+    s.add_argument("--no-robust", action="store_true", help="plain least squares, no outlier rejection")
+    s.add_argument("--bundle", action="store_true", help="also fit the phantom's own point coordinates (bundle adjustment)")
+    s.add_argument("--known-distance", metavar="A,B,MM", help="with --bundle: the distance that fixes the scale "
+                   "(default: the nominal distance of the phantom's first two points)")
     s.set_defaults(func=cmd_calibrate)
 
     s = sub.add_parser("project", help="project 3D points through a geometry",

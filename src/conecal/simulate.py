@@ -56,16 +56,17 @@ def simulate_markers(geometry: ScannerGeometry, phantom, points_mm: dict, angles
     shifts = np.zeros_like(angles_deg) if shifts_mm is None else np.broadcast_to(np.asarray(shifts_mm, dtype=float), angles_deg.shape)
     labels = list(points_mm)
     P = np.array([points_mm[k] for k in labels])
+    n = len(labels)
+    # draw all the noise first, then the outliers: the same seed gives the same noise with and without outliers
+    noise = rng.normal(0.0, noise_mm, (angles_deg.size, n, 2)) if noise_mm > 0 else np.zeros((angles_deg.size, n, 2))
+    if outliers is not None:
+        frac, lo, hi = outliers
+        hit = rng.random((angles_deg.size, n)) < frac
+        ang = rng.uniform(0, 2 * np.pi, (angles_deg.size, n))
+        mag = rng.uniform(lo, hi, (angles_deg.size, n))
+        noise = noise + (hit * mag)[..., None] * np.stack([np.cos(ang), np.sin(ang)], -1)
     views = []
-    for a, s in zip(angles_deg, shifts):
-        uv = geometry.project(P, math.radians(a), s, shift_direction)
-        if noise_mm > 0:
-            uv = uv + rng.normal(0.0, noise_mm, uv.shape)
-        if outliers is not None:
-            frac, lo, hi = outliers
-            hit = rng.random(len(labels)) < frac
-            ang = rng.uniform(0, 2 * np.pi, len(labels))
-            mag = rng.uniform(lo, hi, len(labels))
-            uv = uv + hit[:, None] * mag[:, None] * np.stack([np.cos(ang), np.sin(ang)], 1)
-        views.append(View(angle_deg=float(a), shift_mm=float(s), markers={k: uv[i] for i, k in enumerate(labels)}))
+    for k, (a, s) in enumerate(zip(angles_deg, shifts)):
+        uv = geometry.project(P, math.radians(a), s, shift_direction) + noise[k]
+        views.append(View(angle_deg=float(a), shift_mm=float(s), markers={lab: uv[i] for i, lab in enumerate(labels)}))
     return Measurements(phantom=phantom, views=tuple(views))

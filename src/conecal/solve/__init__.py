@@ -32,10 +32,11 @@ from .coefficients import Coefficients, octahedron_coefficients, linear_coeffici
 from .section3 import SingleViewPose, single_view_pose, two_view_geometry, shift_direction, center_from_view
 from .section5 import beta_zero_geometry, quarter_turn_coefficients, rational_fit_coefficients
 
-__all__ = ["CalibrationResult", "calibrate", "METHODS", "view_coefficients", "Coefficients", "single_view_pose",
+__all__ = ["CalibrationResult", "calibrate", "calibrate_best", "METHODS", "view_coefficients", "Coefficients", "single_view_pose",
            "two_view_geometry", "octahedron_coefficients", "linear_coefficients", "beta_zero_geometry"]
 
-METHODS = ("auto", "two-view", "single-view", "beta-zero")
+METHODS = ("auto", "two-view", "single-view", "beta-zero", "refine", "per-view")
+ANALYTIC_METHODS = ("two-view", "single-view", "beta-zero")
 
 #: Declared and measured rotation between two views may differ by this much before conecal
 #: refuses the data (noise gives a few hundredths of a degree).
@@ -163,6 +164,37 @@ def _pi_pairs(views) -> list[tuple[int, int]]:
     return pairs
 
 
+def calibrate_best(meas: Measurements, method: str = "auto", **refine_options):
+    """The analytic solution, refined by least squares over all views when the data allow it.
+
+    Parameters
+    ----------
+    meas : Measurements
+    method : {"auto", "refine", "two-view", "single-view", "beta-zero", "per-view"}
+        ``auto``: one view -> the single-view pose; otherwise the analytic method for the
+        phantom (or per-view poses at any angles) as the start of :func:`conecal.refine.refine`.
+        ``refine`` forces the refinement; the analytic names return the paper's formulas alone;
+        ``per-view`` refines each view's pose on its own (section 8).
+    **refine_options
+        Passed to :func:`conecal.refine.refine` (``fixed``, ``robust``, ``bundle``, ...).
+
+    Returns
+    -------
+    CalibrationResult, RefinementResult, or a list of per-view pose dicts for ``per-view``.
+    """
+    from ..refine import refine, refine_per_view
+
+    if method not in METHODS:
+        raise ConecalError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
+    if method in ANALYTIC_METHODS:
+        return calibrate(meas, method)
+    if method == "per-view":
+        return refine_per_view(meas)
+    if method == "auto" and isinstance(meas.phantom, Octahedron) and len(meas.views) == 1:
+        return calibrate(meas, "single-view")
+    return refine(meas, **refine_options)
+
+
 def calibrate(meas: Measurements, method: str = "auto") -> CalibrationResult:
     """Determine the scanner geometry from marker measurements by the paper's analytic method.
 
@@ -182,8 +214,8 @@ def calibrate(meas: Measurements, method: str = "auto") -> CalibrationResult:
     ConecalError
         If the views do not fit the method or the data are degenerate.
     """
-    if method not in METHODS:
-        raise ConecalError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
+    if method not in ("auto",) + ANALYTIC_METHODS:
+        raise ConecalError(f"unknown analytic method {method!r}; choose one of auto, {', '.join(ANALYTIC_METHODS)}")
     ph = meas.phantom
     if method == "auto":
         if isinstance(ph, PointPhantom):
@@ -192,8 +224,8 @@ def calibrate(meas: Measurements, method: str = "auto") -> CalibrationResult:
             method = "single-view" if len(meas.views) == 1 else "two-view"
         else:
             raise ConecalError(
-                "a 'points' phantom needs the least-squares refinement, which the analytic methods do not cover; "
-                "use an octahedron or point phantom"
+                "a 'points' phantom has no closed-form two-view solution in the paper; use the refinement "
+                "(conecal calibrate without --method, or conecal.refine.refine)"
             )
     if method == "beta-zero":
         if not isinstance(ph, PointPhantom):
@@ -229,21 +261,44 @@ def _calibrate_two_view(meas: Measurements) -> CalibrationResult:
             "add the view at the opposite angle, or use --method single-view for the pose of each view"
         )
     ph: Octahedron = meas.phantom
-    coefs = [view_coefficients(ph, v) for v in views]
-    poses = [single_view_pose(c) for c in coefs]
-    sols, warns = [], []
+    coefs, poses, view_errors = [], [], {}
+    for k, v in enumerate(views):
+        try:
+            coefs.append(view_coefficients(ph, v))
+            poses.append(single_view_pose(coefs[-1]))
+        except ConecalError as exc:  # a degenerate view; fatal only if it leaves too few pairs
+            coefs.append(None)
+            poses.append(None)
+            view_errors[k] = exc
+    sols, warns, failures = [], [], []
     for i, j in pairs:
-        s = two_view_geometry(poses[i], poses[j])
-        if abs(s.measured_rotation_deg - 180.0) > ANGLE_TOLERANCE_DEG:
-            raise InconsistentDataError(
-                f"views at {views[i].angle_deg:g} and {views[j].angle_deg:g} deg are declared 180 deg apart, but the "
-                f"phantom turned by {s.measured_rotation_deg:.2f} deg between them; check the stage angles and the labels"
-            )
+        try:
+            for k in (i, j):
+                if k in view_errors:
+                    raise view_errors[k]
+            s = two_view_geometry(poses[i], poses[j])
+            if abs(s.measured_rotation_deg - 180.0) > ANGLE_TOLERANCE_DEG:
+                raise InconsistentDataError(
+                    f"views at {views[i].angle_deg:g} and {views[j].angle_deg:g} deg are declared 180 deg apart, but the "
+                    f"phantom turned by {s.measured_rotation_deg:.2f} deg between them; check the stage angles and the labels"
+                )
+        except ConecalError as exc:
+            failures.append(((i, j), exc))
+            continue
         sols.append((views[i].angle_rad, s))
+    # with many pairs a few may fail (outlier markers); most must agree
+    if failures and (len(pairs) < 3 or len(failures) > len(pairs) // 2):
+        raise failures[0][1]
+    if failures:
+        warns.append(f"{len(failures)} of {len(pairs)} pairs of views were inconsistent and left out: "
+                     + "; ".join(f"{views[i].angle_deg:g}/{views[j].angle_deg:g} deg" for (i, j), _ in failures[:5]))
+        pairs = [p for p in pairs if p not in {f[0] for f in failures}]
     omegas = np.array([s.geometry.omega for _, s in sols])
-    geometry = ScannerGeometry.from_omega_vector(omegas.mean(0))
     centers = np.array([rot_z(-a) @ s.center_mm for a, s in sols])
-    center = centers.mean(0)
+    # one pair: the paper's formulas; several: the median over pairs, robust to a bad pair
+    combine = (lambda x: np.median(x, axis=0)) if len(sols) >= 3 else (lambda x: x.mean(0))
+    geometry = ScannerGeometry.from_omega_vector(combine(omegas))
+    center = combine(centers)
     from .section3 import _orthonormalize
 
     A = _orthonormalize(sum(rot_z(-a) @ s.R_phantom2scanner for a, s in sols))
@@ -261,7 +316,9 @@ def _calibrate_two_view(meas: Measurements) -> CalibrationResult:
     e = None
     extra = {"alpha_zh": float(alpha), "measured_rotation_deg": [s.measured_rotation_deg for _, s in sols],
              "pairs": [[views[i].angle_deg, views[j].angle_deg] for i, j in pairs]}
-    shifted = [(v.angle_rad, v.shift_mm, coefs[k]) for k, v in enumerate(views) if v.shift_mm != 0]
+    shifted = [(v.angle_rad, v.shift_mm, coefs[k]) for k, v in enumerate(views) if v.shift_mm != 0 and coefs[k] is not None]
+    if any(v.shift_mm != 0 for v in views) and not shifted:
+        raise next(iter(view_errors.values()))
     if shifted:
         sd = shift_direction(geometry, center, shifted)
         e = sd["direction"]
@@ -279,7 +336,8 @@ def _calibrate_two_view(meas: Measurements) -> CalibrationResult:
     res = reprojection_residuals(geometry, points, views, e)
     return CalibrationResult(geometry=geometry, method="two-view", phantom_center_mm=center, R_phantom2scanner=A,
                              points_mm=points, shift_direction=e, residuals=res,
-                             rms_mm=summarize_residuals(res)["rms_mm"], spread=spread, poses=poses, warnings=warns,
+                             rms_mm=summarize_residuals(res)["rms_mm"], spread=spread,
+                             poses=[p for p in poses if p is not None], warnings=warns,
                              extra=extra)
 
 

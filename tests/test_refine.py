@@ -1,0 +1,170 @@
+"""The least-squares refinement: exact without noise, efficient, honest and robust with noise."""
+
+import math
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from conecal.errors import ConecalError
+from conecal.formats import Measurements, View
+from conecal.geometry import ScannerGeometry
+from conecal.phantoms import Octahedron, PointPhantom, PointSet
+from conecal.refine import crlb, refine, refine_per_view
+from conecal.simulate import section7_geometry, section7_octahedron_pose, simulate_markers
+from conecal.solve import calibrate_best
+
+from conftest import random_geometry, random_octahedron_pose
+
+KEYS = ("beta_deg", "gamma_deg", "source_mm", "detector_ref_mm", "sdd_mm", "principal_point_mm", "phantom_center_mm")
+
+
+def values(r):
+    g = r.geometry
+    return np.concatenate([[g.beta_deg, g.gamma_deg], g.source[:2], g.detector_ref, [g.D_mm], g.principal_point_mm,
+                           r.phantom_center_mm])
+
+
+def truth_values(g, c):
+    return np.concatenate([[g.beta_deg, g.gamma_deg], g.source[:2], g.detector_ref, [g.D_mm], g.principal_point_mm, c])
+
+
+def stds(r):
+    s = r.std
+    return np.concatenate([[s["beta_deg"], s["gamma_deg"]], s["source_mm"][:2], s["detector_ref_mm"], [s["sdd_mm"]],
+                           s["principal_point_mm"], s["phantom_center_mm"]])
+
+
+def test_noiseless_any_angles(rng):
+    for _ in range(30):
+        g = random_geometry(rng)
+        ph, c, A = random_octahedron_pose(rng, g)
+        angles = np.sort(rng.uniform(0, 360, rng.integers(3, 12)))
+        r = refine(simulate_markers(g, ph, ph.points_mm(c, A), angles))
+        np.testing.assert_allclose(values(r), truth_values(g, c), atol=1e-7 * g.D_mm)
+        assert r.rms_mm < 1e-8 and not r.outliers
+
+
+def test_noiseless_shift_and_point_set_and_point(rng):
+    g = section7_geometry()
+    c, A = section7_octahedron_pose()
+    ph = Octahedron(40.0)
+    e = np.array([0.02, -0.03, 1.0]) / np.linalg.norm([0.02, -0.03, 1.0])
+    m = simulate_markers(g, ph, ph.points_mm(c, A), [0, 60, 130, 200, 0, 90], shifts_mm=[0, 0, 0, 0, 10, -15],
+                         shift_direction=e)
+    r = refine(m)
+    np.testing.assert_allclose(r.shift_direction, e, atol=1e-9)
+    assert "shift_direction" in r.std
+    # a helix of 10 balls, any angles, start from DLT poses (eq. 31)
+    t = np.linspace(0, 2 * np.pi, 10)
+    helix = PointSet({f"b{i}": [15 * math.cos(a), 15 * math.sin(a), -20 + 4 * a] for i, a in enumerate(t)})
+    pts = helix.points_mm([2.0, 1.0, 0.0], Rotation.from_rotvec([0.1, 0.2, 0.3]).as_matrix())
+    r = calibrate_best(simulate_markers(g, helix, pts, np.arange(0, 360, 20.0)))
+    assert r.geometry.isclose(g, atol_mm=1e-7, atol_rad=1e-9)
+    # the point phantom of section 5, beta held at 0
+    g0 = ScannerGeometry.from_deg(beta_deg=0, gamma_deg=3, source_mm=(101, 2), detector_ref_mm=(-50, 1, -3))
+    pp = PointPhantom(30.0)
+    r = refine(simulate_markers(g0, pp, pp.points_mm(12.0, 0.4), np.arange(0, 360, 30.0)))
+    assert r.geometry.isclose(g0, atol_mm=1e-7, atol_rad=1e-9) and "beta_rad" in r.fixed
+
+
+def test_per_view_refinement_noiseless():
+    g = section7_geometry()
+    c, A = section7_octahedron_pose()
+    ph = Octahedron(40.0)
+    out = refine_per_view(simulate_markers(g, ph, ph.points_mm(c, A), [0, 33]))
+    for p, ang in zip(out, (0, 33)):
+        assert p["sdd_mm"] == pytest.approx(g.D_mm, rel=1e-9)
+        truth = g.pose(math.radians(ang)).transformed(A.T, -A.T @ c)
+        np.testing.assert_allclose(p["source_in_phantom_mm"], truth.source_mm, atol=1e-7)
+
+
+def test_crlb_efficiency_and_coverage_small_monte_carlo():
+    """36 views, 0.01 mm noise: the refined fit reaches the Cramer-Rao bound, its 95 % intervals hold."""
+    g = section7_geometry()
+    c, A = section7_octahedron_pose()
+    ph = Octahedron(40.0)
+    angles = np.arange(0, 360, 10.0)
+    bound = crlb(g, ph, angles_deg=angles, noise_mm=0.01, center_mm=c, R_phantom2scanner=A)["std"]
+    b = np.concatenate([[bound["beta_deg"], bound["gamma_deg"]], bound["source_mm"][:2], bound["detector_ref_mm"],
+                        [bound["sdd_mm"]], bound["principal_point_mm"], bound["phantom_center_mm"]])
+    rng = np.random.default_rng(7)
+    truth = truth_values(g, c)
+    errs, inside = [], []
+    for _ in range(120):
+        r = refine(simulate_markers(g, ph, ph.points_mm(c, A), angles, noise_mm=0.01, rng=rng))
+        err = values(r) - truth
+        errs.append(err)
+        inside.append(np.abs(err) <= r.t95 * stds(r))
+    errs = np.array(errs)
+    ratio = errs.std(0) / b
+    assert np.all((ratio > 0.8) & (ratio < 1.2)), ratio  # sampling spread of 120 trials: about 6 %
+    cover = np.mean(inside)
+    assert 0.92 <= cover <= 0.98, cover
+
+
+def test_outliers_are_flagged_and_harmless():
+    g = section7_geometry()
+    c, A = section7_octahedron_pose()
+    ph = Octahedron(40.0)
+    angles = np.arange(0, 360, 10.0)
+    rng = np.random.default_rng(11)
+    clean, dirty, flagged = [], [], []
+    for _ in range(8):
+        seed = int(rng.integers(1 << 30))
+        m0 = simulate_markers(g, ph, ph.points_mm(c, A), angles, noise_mm=0.01, rng=seed)
+        m1 = simulate_markers(g, ph, ph.points_mm(c, A), angles, noise_mm=0.01, rng=seed, outliers=(0.05, 1.0, 5.0))
+        r0, r1 = refine(m0), refine(m1)
+        clean.append(values(r0) - truth_values(g, c))
+        dirty.append(values(r1) - truth_values(g, c))
+        moved = {(k, lab) for k, (v0, v1) in enumerate(zip(m0.views, m1.views)) for lab in v0.markers
+                 if np.linalg.norm(v0.markers[lab] - v1.markers[lab]) > 0.5}
+        got = {(o["view"], o["label"]) for o in r1.outliers}
+        assert moved <= got and len(got - moved) <= 2
+        flagged.append(len(moved))
+    assert sum(flagged) > 40
+    rc, rd = np.sqrt(np.mean(np.square(clean), 0)), np.sqrt(np.mean(np.square(dirty), 0))
+    assert np.all(rd <= 1.5 * rc + 1e-4), rd / rc
+
+
+def test_fixed_parameters():
+    g = ScannerGeometry.from_deg(beta_deg=0, gamma_deg=4, source_mm=(101, 1), detector_ref_mm=(-50, 0, 0))
+    c, A = section7_octahedron_pose()
+    ph = Octahedron(40.0)
+    m = simulate_markers(g, ph, ph.points_mm(c, A), np.arange(0, 360, 45.0), noise_mm=0.01, rng=2)
+    r = refine(m, fixed=("beta_rad",), fixed_values={"beta_rad": 0.0})
+    assert r.geometry.beta_rad == 0.0 and r.std["beta_deg"] == 0.0
+    free = refine(m)
+    assert r.std["sdd_mm"] / r.sigma_mm <= free.std["sdd_mm"] / free.sigma_mm * 1.0001  # a constraint only helps
+    with pytest.raises(ConecalError, match="cannot hold"):
+        refine(m, fixed=("nonsense",))
+
+
+def test_bundle_adjustment_recovers_phantom_errors():
+    """A phantom made to a tolerance: 0.05 mm errors in its vertices, found by bundle adjustment."""
+    g = section7_geometry()
+    c, A = section7_octahedron_pose()
+    ph = Octahedron(40.0)
+    rng = np.random.default_rng(5)
+    err = rng.normal(0, 0.05, (6, 3))
+    err[0] = 0  # keep the known distance +t/-t exact
+    err[1] = 0
+    true_q = ph.offsets_mm + err
+    pts = {lab: c + A @ q for lab, q in zip(ph.labels, true_q)}
+    m = simulate_markers(g, ph, pts, np.arange(0, 360, 5.0), noise_mm=0.005, rng=rng)
+    plain = refine(m)
+    ba = refine(m, bundle=True, known_distance=("+t", "-t", 80.0))
+    assert ba.phantom_deviation_mm["rms_mm"] == pytest.approx(np.sqrt((err**2).sum(1).mean()), rel=0.35)
+    e_plain = abs(plain.geometry.D_mm - g.D_mm) + abs(plain.geometry.Pv_mm - g.Pv_mm)
+    e_ba = abs(ba.geometry.D_mm - g.D_mm) + abs(ba.geometry.Pv_mm - g.Pv_mm)
+    assert e_ba < e_plain
+    assert ba.rms_mm < 0.5 * plain.rms_mm
+
+
+def test_too_few_observations():
+    g = section7_geometry()
+    ph = PointPhantom(30.0)
+    g0 = ScannerGeometry.from_deg(beta_deg=0, gamma_deg=3, source_mm=(101, 2), detector_ref_mm=(-50, 1, -3))
+    m = simulate_markers(g0, ph, ph.points_mm(12.0, 0.4), [0, 90, 180, 270])
+    with pytest.raises(ConecalError, match="free parameters"):
+        refine(m, robust=False)
