@@ -270,6 +270,54 @@ def cmd_montecarlo(args) -> int:
     return 0
 
 
+def cmd_plan(args) -> int:
+    from .phantoms import Octahedron, rotation_h_then_t
+    from .plan import format_plan, predict_accuracy, suggest_placement
+
+    g = _geometry_from_args(args)
+    if args.delta_mm <= 0 or args.noise_mm <= 0:
+        raise ConecalError("--delta-mm and --noise-mm must be positive")
+    angles = parse_angles(args.angles_deg) if args.angles_deg else np.arange(args.views) * 360.0 / args.views
+    a1, a2 = _floats(args.orientation_deg, 2, "--orientation-deg")
+    A = rotation_h_then_t(math.radians(a1), math.radians(a2))
+    c = np.array(_floats(args.center_mm, 3, "--center-mm"))
+    pred = predict_accuracy(g, args.delta_mm, c, A, args.noise_mm, angles)
+    print(f"planned setup: octahedron Delta = {args.delta_mm:g} mm at {tuple(c.tolist())} mm, orientation "
+          f"({a1:g}, {a2:g}) deg, marker noise {args.noise_mm:g} mm, {angles.size} views")
+    print(f"  |p0| = {pred['center_norm_mm']:.1f} mm, distance of p0 from the line FP = {pred['distance_to_FP_mm']:.1f} mm")
+    print("predicted accuracy (one standard deviation; paper bound for a maximal marker error of 3 sigma):")
+    print(format_plan(pred))
+    if not args.no_search:
+        half = args.detector_half_size_mm
+        if half is None:
+            P = np.array(list(Octahedron(args.delta_mm).points_mm(c, A).values()))
+            half = 1.1 * float(np.abs(g.project(P, np.radians(angles))).max())
+            print(f"\n(no --detector-half-size-mm: the search keeps every vertex within |u|, |v| <= {half:.1f} mm, "
+                  "10 % more than this placement uses)")
+        ranked = suggest_placement(g, args.delta_mm, args.noise_mm, angles, detector_half_size_mm=half)
+        if not ranked:
+            print("no placement in the search grid keeps the phantom in the field of view; try a smaller --delta-mm")
+            return 0
+        from .plan import _score
+
+        mine = _score(pred["crlb_all_views"], g.D_mm)
+        best = ranked[0]
+        print(f"\nplacement search ({len(ranked)} placements; score = RMS of the CRLB of Fx, Fy, D, Pu, Pv and of "
+              "beta, gamma times D, in mm):")
+        print(f"  this placement: score {mine:.5f} mm")
+        for r in ranked[:5]:
+            cc = ", ".join(f"{x:.1f}" for x in r["center_mm"])
+            print(f"  centre ({cc}) mm, orientation ({r['alpha1_deg']:g}, {r['alpha2_deg']:g}) deg: score "
+                  f"{r['score_mm']:.5f} mm, |p0| {r['center_norm_mm']:.1f} mm, {r['distance_to_FP_mm']:.1f} mm from FP")
+        if best["score_mm"] < 0.9 * mine:
+            print(f"suggestion: move the phantom centre to ({', '.join(f'{x:.1f}' for x in best['center_mm'])}) mm with "
+                  f"orientation ({best['alpha1_deg']:g}, {best['alpha2_deg']:g}) deg: predicted errors "
+                  f"{mine / best['score_mm']:.2f} times smaller")
+        else:
+            print("suggestion: this placement is within 10 % of the best one found")
+    return 0
+
+
 def cmd_conventions_figure(args) -> int:
     from .report import conventions_figure
 
@@ -354,6 +402,21 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=0)
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_montecarlo)
+
+    s = sub.add_parser("plan", help="predict the accuracy of a planned calibration and suggest a better placement",
+                       description="Predict every parameter's accuracy for a planned octahedron calibration: the paper's "
+                                   "two-view formulas (first order), the paper's bounds (47)-(57), and the Cramer-Rao bound "
+                                   "for two and for all views; then search for a better phantom placement.")
+    _add_geometry_options(s)
+    s.add_argument("--delta-mm", type=float, default=40.0, help="octahedron half-diagonal (default 40)")
+    s.add_argument("--center-mm", default="1,-2,3", metavar="X,Y,Z", help="planned centre at stage angle 0")
+    s.add_argument("--orientation-deg", default="30,20", metavar="A1,A2", help="rotation about h, then about t")
+    s.add_argument("--noise-mm", type=float, default=0.01, help="marker noise, standard deviation (default 0.01)")
+    s.add_argument("--views", type=int, default=360, help="number of views over a full turn (default 360)")
+    s.add_argument("--angles-deg", help="explicit stage angles instead of --views")
+    s.add_argument("--detector-half-size-mm", type=float, help="keep every vertex within this |u|, |v| of R")
+    s.add_argument("--no-search", action="store_true", help="skip the placement search")
+    s.set_defaults(func=cmd_plan)
 
     s = sub.add_parser("conventions-figure", help="draw the frames and angles of the conventions to a PNG")
     s.add_argument("-o", "--output", default="conventions.png")
