@@ -11,8 +11,9 @@ view at any stage angles, by maximum likelihood under Gaussian marker noise
     \min \sum_{k, j} \| (u, v)_{kj} - \pi_\Omega(R_z(\theta_k)(p_0 + \mathcal{A} q_j) + s_k \mathbf{e}) \|^2 .
 
 Robustness: a first pass with a soft-L1 loss at the robust noise scale finds markers whose
-residual exceeds ``outlier_sigma`` robust standard deviations; they are reported and left out
-of the final, plain least-squares pass, whose estimate is efficient and whose covariance
+leverage-standardised residual exceeds ``outlier_sigma`` robust standard deviations (the
+robust sigma is the MAD of the standardised residuals; 4.3 sigma is the 1e-4 tail of a
+2-D Gaussian); they are reported and left out of the final, plain least-squares pass, whose estimate is efficient and whose covariance
 :math:`\hat\sigma^2 (J^T J)^{-1}` uses the noise level estimated from the residuals.
 
 :func:`crlb` gives the Cramer-Rao bound of the same model for a planned setup and noise level.
@@ -431,19 +432,49 @@ def refine(meas: Measurements, *, init: dict | None = None, fixed=(), fixed_valu
                             max_nfev=max_nfev, method="trf")
         x = sol.x
         r = (model.predict(model.full(x)) - model.obs)
-        s_rob = max(1.4826 * float(np.median(np.abs(r))), 1e-9)
+        # standardise by the leverage: with few views the fit absorbs much of each residual
+        Jn = _numeric_jacobian(lambda z: model.residuals(z), x)
+        try:
+            lev = np.einsum("ij,ji->i", Jn, np.linalg.solve(Jn.T @ Jn, Jn.T))[: r.size].reshape(r.shape)
+        except np.linalg.LinAlgError:
+            lev = np.zeros_like(r)
+        rs = r / np.sqrt(np.clip(1.0 - lev, 1e-3, None))
+        s_rob = max(1.4826 * float(np.median(np.abs(rs))), 1e-9)
         norm = np.linalg.norm(r, axis=1)
-        mask = norm <= outlier_sigma * s_rob
+        mask = np.linalg.norm(rs, axis=1) <= outlier_sigma * s_rob
         if mask.sum() < len(mask):
             for i in np.flatnonzero(~mask):
                 k = int(model.vk[i])
                 outliers.append({"view": k, "angle_deg": float(meas.views[k].angle_deg), "label": model.labels[model.pj[i]],
-                                 "residual_mm": float(norm[i]), "residual_sigma": float(norm[i] / s_rob)})
+                                 "residual_mm": float(norm[i]),
+                                 "residual_sigma": float(np.linalg.norm(rs[i]) / s_rob)})
         if model.obs[mask].size <= n_par:
             raise DegenerateConfigurationError("too many markers look like outliers; check the labels and the angles")
-    sol = least_squares(lambda z: model.residuals(z, mask), x, x_scale="jac", max_nfev=max_nfev, method="trf",
-                        xtol=1e-12, ftol=1e-12, gtol=1e-12)
-    x = sol.x
+    for _ in range(3):
+        sol = least_squares(lambda z: model.residuals(z, mask), x, x_scale="jac", max_nfev=max_nfev, method="trf",
+                            xtol=1e-12, ftol=1e-12, gtol=1e-12)
+        x = sol.x
+        if mask.all():
+            break
+        # re-admit markers that the plain fit of the others explains (the robust pass, with few
+        # views, can leave a good marker with a large residual)
+        r_all = model.predict(model.full(x)) - model.obs
+        r_in = r_all[mask]
+        s_hat = math.sqrt((r_in**2).sum() / max(r_in.size - n_par, 1))
+        # prediction residual of a left-out marker: variance s^2 (1 + j^T (J^T J)^-1 j)
+        Jall = _numeric_jacobian(lambda z: model.residuals(z), x)
+        Jin = sol.jac
+        Nin = np.linalg.pinv(Jin.T @ Jin)
+        Jout = Jall[: r_all.size].reshape(len(r_all), 2, -1)
+        h_out = np.einsum("mcp,pq,mcq->mc", Jout, Nin, Jout)
+        z = r_all / (s_hat * np.sqrt(1.0 + h_out))
+        back = (~mask) & (np.linalg.norm(z, axis=1) <= outlier_sigma)
+        if not back.any():
+            break
+        mask = mask | back
+    if outliers:
+        kept = {(int(model.vk[i]), model.labels[model.pj[i]]) for i in np.flatnonzero(~mask)}
+        outliers = [o for o in outliers if (o["view"], o["label"]) in kept]
     rfull = model.predict(model.full(x)) - model.obs
     rin = rfull[mask]
     dof = int(rin.size - n_par)
