@@ -1,0 +1,319 @@
+"""Hand a geometry to the reconstruction toolkits: RTK, ASTRA, TIGRE, CIL, plain matrices.
+
+Every export is for the projection images as stored: row 0 first, the column index along the
+toolkit's detector u (horizontal) axis and the row index along its v (vertical) axis, so that
+the TIFF stack goes to the toolkit unflipped. The per-view poses come from
+:meth:`conecal.geometry.ScannerGeometry.pose` (object frame = Oxyz at stage angle 0).
+
+Frames of the toolkits (see docs/interop.md):
+
+* ASTRA (``cone_vec``), CIL (``create_Cone3D_Flex``), TIGRE and the matrices use conecal's
+  object frame: x, y, z with z the rotation axis.
+* RTK's fixed frame has its rotation axis along y; conecal maps (x, y, z) -> RTK (X, Y, Z) =
+  (y, z, x), a proper rotation, so that the source at stage angle 0 lies on +Z.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+
+from ._itk import load_itk_rtk
+from .detector import DetectorGrid
+from .errors import ConecalError
+from .formats import write_json_atomic
+from .geometry import ScannerGeometry, ViewPose
+
+__all__ = ["TARGETS", "R_conecal2rtk", "pixel_matrices", "pose_from_pixel_matrix", "astra_vectors", "cil_vectors",
+           "tigre_parameters", "rtk_geometry", "export", "read_rtk_xml", "geometry_from_poses_fixed_axis",
+           "import_rtk", "import_astra"]
+
+TARGETS = ("rtk", "astra", "tigre", "cil", "matrices")
+
+#: conecal object frame (x, y, z) -> RTK fixed frame (X, Y, Z) = (y, z, x): RTK's axis is Y.
+R_conecal2rtk = np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 0.0, 0.0]])
+
+
+def _poses(g: ScannerGeometry, angles_deg) -> list[ViewPose]:
+    return [g.pose(math.radians(a)) for a in np.atleast_1d(np.asarray(angles_deg, dtype=float))]
+
+
+def _K_px(det: DetectorGrid) -> np.ndarray:
+    """(u, v, 1) in mm -> (column, row, 1) in pixels."""
+    r_ref, c_ref = det.reference_px
+    return np.array([[1 / det.pitch_col, 0.0, c_ref], [0.0, -1 / det.pitch_row, r_ref], [0.0, 0.0, 1.0]])
+
+
+def pixel_matrices(g: ScannerGeometry, det: DetectorGrid, angles_deg) -> np.ndarray:
+    """Per-view 3x4 matrices: homogeneous object points (mm) -> homogeneous (column, row) pixels.
+
+    Shape (n_views, 3, 4); the third coordinate is the depth along the viewing direction.
+    """
+    K = _K_px(det)
+    return np.stack([K @ p.projection_matrix() for p in _poses(g, angles_deg)])
+
+
+def pose_from_pixel_matrix(P, det: DetectorGrid) -> ViewPose:
+    """Decompose a (column, row) pixel projection matrix back to the source and detector pose."""
+    return ViewPose.from_projection_matrix(np.linalg.inv(_K_px(det)) @ np.asarray(P, dtype=float))
+
+
+def astra_vectors(g: ScannerGeometry, det: DetectorGrid, angles_deg) -> np.ndarray:
+    """ASTRA ``cone_vec`` rows: (src, d, u, v), 12 numbers per view.
+
+    d is the centre of the detector, u the vector from pixel (0, 0) to (0, 1) (along a row,
+    ASTRA's detector column direction) and v from (0, 0) to (1, 0) (down the image), so that
+    ASTRA's projection data ``(det_row, angle, det_col)`` is the TIFF stack as stored.
+    """
+    rows = []
+    cr, cc = det.center_px
+    for p in _poses(g, angles_deg):
+        rows.append(np.concatenate([p.source_mm, det.pixel_position(p, cr, cc), det.column_step(p), det.row_step(p)]))
+    return np.array(rows)
+
+
+def cil_vectors(g: ScannerGeometry, det: DetectorGrid, angles_deg) -> dict:
+    """Source, detector centre and direction sets for CIL's ``AcquisitionGeometry.create_Cone3D_Flex``.
+
+    Use with ``.set_panel(num_pixels=[n_cols, n_rows], pixel_size=[pitch_col, pitch_row],
+    origin='top-left')``: detector_direction_x is u (along the rows), detector_direction_y is
+    v (up), and the vertical index counts downwards from the top, as the images are stored.
+    """
+    cr, cc = det.center_px
+    ps = _poses(g, angles_deg)
+    return {
+        "source_position_set": np.array([p.source_mm for p in ps]),
+        "detector_position_set": np.array([det.pixel_position(p, cr, cc) for p in ps]),
+        "detector_direction_x_set": np.array([p.u_axis for p in ps]),
+        "detector_direction_y_set": np.array([p.v_axis for p in ps]),
+        "panel": {"num_pixels": [det.shape[1], det.shape[0]], "pixel_size": [det.pitch_col, det.pitch_row],
+                  "origin": "top-left"},
+    }
+
+
+def tigre_parameters(g: ScannerGeometry, det: DetectorGrid, angles_deg) -> dict:
+    """TIGRE's geometry: DSD, DSO, nDetector, dDetector, offOrigin, offDetector, rotDetector, angles.
+
+    TIGRE puts the source at (DSO, 0, 0) rotated by each angle about z, the detector centre at
+    (DSO - DSD, offDetector[1], offDetector[0]) before that rotation, its u axis along +y and v
+    along +z (row 0 at the top), tilted by rotDetector = (roll, pitch, yaw) as
+    Rz(roll) Ry(pitch) Rx(yaw). The object frame is conecal's (the axis through the origin,
+    offOrigin = 0); the stage angle theta becomes TIGRE's angle phi0 - theta, phi0 the source's
+    azimuth in Oxyz.
+    """
+    from scipy.spatial.transform import Rotation
+
+    F = g.source
+    DSO = float(np.hypot(F[0], F[1]))
+    phi0 = math.atan2(F[1], F[0])
+    p0 = g.pose(0.0)
+    Rm = np.array([[math.cos(-phi0), -math.sin(-phi0), 0], [math.sin(-phi0), math.cos(-phi0), 0], [0, 0, 1]])
+    cr, cc = det.center_px
+    C = Rm @ det.pixel_position(p0, cr, cc)
+    Rdet = np.stack([Rm @ p0.normal, Rm @ p0.u_axis, Rm @ p0.v_axis], 1)  # columns: x, y, z of the tilted detector
+    roll, pitch, yaw = Rotation.from_matrix(Rdet).as_euler("ZYX")
+    angles = phi0 - np.radians(np.atleast_1d(np.asarray(angles_deg, dtype=float)))
+    return {
+        "DSD": DSO - C[0], "DSO": DSO,
+        "nDetector": [det.shape[0], det.shape[1]], "dDetector": [det.pitch_row, det.pitch_col],
+        "sDetector": [det.shape[0] * det.pitch_row, det.shape[1] * det.pitch_col],
+        "offOrigin": [0.0, 0.0, 0.0], "offDetector": [float(C[2]), float(C[1])],
+        "rotDetector": [float(roll), float(pitch), float(yaw)], "COR": 0.0,
+        "angles": angles.tolist(), "mode": "cone",
+        "_order": "nDetector, dDetector, sDetector and offDetector are [V, U] (rows, columns); angles and rotDetector in "
+                  "radians; lengths in mm",
+    }
+
+
+def rtk_geometry(g: ScannerGeometry, det: DetectorGrid, angles_deg):
+    """An ``rtk.ThreeDCircularProjectionGeometry`` for the projections as stored.
+
+    The projections' physical coordinates are x = (c - (n_cols - 1) / 2) * pitch_col,
+    y = (r - (n_rows - 1) / 2) * pitch_row: origin at the centre, identity direction (RTK's
+    default when reading a TIFF stack with the spacing set and the origin centred). Because the
+    row index runs down the image, RTK describes the detector with negative source distances.
+    """
+    itk, rtk = load_itk_rtk()
+    geo = rtk.ThreeDCircularProjectionGeometry.New()
+    T = R_conecal2rtk
+    cr, cc = det.center_px
+    for p in _poses(g, angles_deg):
+        src = T @ p.source_mm
+        d0 = T @ det.pixel_position(p, cr, cc)
+        rv = T @ p.u_axis
+        cv = T @ (-p.v_axis)
+        ok = geo.AddProjection(itk.Point[itk.D, 3](src.tolist()), itk.Point[itk.D, 3](d0.tolist()),
+                               itk.Vector[itk.D, 3](rv.tolist()), itk.Vector[itk.D, 3](cv.tolist()))
+        if not ok:
+            raise ConecalError("RTK refused a projection of this geometry")
+    return geo
+
+
+def rtk_projection_frame(det: DetectorGrid) -> dict:
+    """Origin and spacing of the projection images that go with :func:`rtk_geometry`."""
+    cr, cc = det.center_px
+    return {"origin": [-cc * det.pitch_col, -cr * det.pitch_row, 0.0], "spacing": [det.pitch_col, det.pitch_row, 1.0],
+            "direction": "identity", "size": [det.shape[1], det.shape[0]]}
+
+
+def export(g: ScannerGeometry, det: DetectorGrid, angles_deg, target: str, out) -> list[Path]:
+    """Write the geometry for a toolkit. Returns the files written.
+
+    ``out`` is a file name whose suffix is replaced per file (``.xml`` for RTK, ``.npy`` and
+    ``.txt`` for ASTRA vectors, ``.json`` for TIGRE and CIL, ``.npy`` for matrices); a JSON
+    sidecar ``<out>.conecal.json`` records the detector, the angles and the conventions.
+    """
+    if target not in TARGETS:
+        raise ConecalError(f"unknown export target {target!r}; choose one of {', '.join(TARGETS)}")
+    angles = np.atleast_1d(np.asarray(angles_deg, dtype=float))
+    if angles.size == 0:
+        raise ConecalError("no stage angles to export; give --angles-deg or a scan")
+    out = Path(out)
+    if not out.parent.is_dir():
+        raise ConecalError(f"cannot write {out}: the folder {out.parent} does not exist")
+    base = out.with_suffix("") if out.suffix else out
+    written = []
+    side = {"format": "conecal/export@1", "target": target, "detector": det.to_spec(), "angles_deg": angles.tolist(),
+            "frame": "conecal object frame (Oxyz at stage angle 0, z = rotation axis)"}
+    if target == "matrices":
+        M = pixel_matrices(g, det, angles)
+        path = base.with_suffix(".npy")
+        _save_npy(path, M)
+        written.append(path)
+        side["maps"] = "homogeneous object points (mm) -> homogeneous (column, row) pixels of the stored images"
+    elif target == "astra":
+        V = astra_vectors(g, det, angles)
+        for path in (base.with_suffix(".npy"), base.with_suffix(".txt")):
+            _save_npy(path, V) if path.suffix == ".npy" else _save_txt(path, V)
+            written.append(path)
+        side["astra"] = {"geometry": "cone_vec", "det_row_count": det.shape[0], "det_col_count": det.shape[1],
+                         "projection_data_order": "(det_row, angle, det_col)",
+                         "columns": "srcX srcY srcZ dX dY dZ uX uY uZ vX vY vZ"}
+    elif target == "tigre":
+        path = base.with_suffix(".json")
+        write_json_atomic(path, {"format": "conecal/tigre@1", **tigre_parameters(g, det, angles)})
+        written.append(path)
+    elif target == "cil":
+        cv = cil_vectors(g, det, angles)
+        path = base.with_suffix(".json")
+        write_json_atomic(path, {"format": "conecal/cil@1", **{k: (v.tolist() if isinstance(v, np.ndarray) else v)
+                                                               for k, v in cv.items()}})
+        written.append(path)
+    else:
+        _, rtk = load_itk_rtk()
+        geo = rtk_geometry(g, det, angles)
+        path = base.with_suffix(".xml")
+        tmp = path.with_name(f".{path.name}.tmp")
+        w = rtk.ThreeDCircularProjectionGeometryXMLFileWriter.New()
+        w.SetFilename(str(tmp))
+        w.SetObject(geo)
+        w.WriteFile()
+        tmp.replace(path)
+        written.append(path)
+        side["rtk"] = {"projections": rtk_projection_frame(det),
+                       "frame": "RTK (X, Y, Z) = conecal (y, z, x); rotation axis along Y"}
+    sidecar = base.with_name(base.name + ".conecal.json")
+    write_json_atomic(sidecar, side)
+    written.append(sidecar)
+    return written
+
+
+def _save_npy(path: Path, arr: np.ndarray) -> None:
+    if not np.all(np.isfinite(arr)):
+        raise ConecalError("refusing to write non-finite numbers")
+    tmp = path.with_name(f".{path.name}.tmp.npy")
+    np.save(tmp, arr)
+    tmp.replace(path)
+
+
+def _save_txt(path: Path, arr: np.ndarray) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    np.savetxt(tmp, arr, fmt="%.12g")
+    tmp.replace(path)
+
+
+# -- import -----------------------------------------------------------------------------------
+def read_rtk_xml(path):
+    """Read an RTK geometry XML file with itk-rtk."""
+    _, rtk = load_itk_rtk()
+
+    p = Path(path)
+    if not p.is_file():
+        raise ConecalError(f"{p}: no such RTK geometry file")
+    r = rtk.ThreeDCircularProjectionGeometryXMLFileReader.New()
+    r.SetFilename(str(p))
+    try:
+        r.GenerateOutputInformation()
+    except RuntimeError as exc:
+        raise ConecalError(f"{p}: not a readable RTK geometry ({str(exc).splitlines()[-1][:120]})") from None
+    return r.GetOutputObject()
+
+
+def geometry_from_poses_fixed_axis(poses: list[ViewPose]) -> tuple[ScannerGeometry, np.ndarray, dict]:
+    """A circular geometry from per-view poses in a frame whose rotation axis is z.
+
+    Each pose is turned about z into the paper's frame (x perpendicular to l); the turn is the
+    view's stage angle. Returns the mean geometry, the stage angles (deg, the first one 0) and
+    the spread of each parameter over the views (a measure of how circular the scan is).
+    """
+    gs, angles, heights = [], [], []
+    for p in poses:
+        gk, frame = ScannerGeometry.from_pose(p)
+        gs.append(gk)
+        R = frame.R_user2paper
+        angles.append(math.degrees(math.atan2(R[1, 0], R[0, 0])))  # R = Rz(theta)
+        heights.append(-frame.t_mm[2])  # the source's height in the given frame
+    om = np.array([g.omega for g in gs])
+    a = np.unwrap(np.radians(angles))
+    a = np.degrees(a - a[0])
+    mean = ScannerGeometry.from_omega_vector(om.mean(0))
+    names = ("beta_rad", "gamma_rad", "Fx_mm", "Fy_mm", "D_mm", "Pu_mm", "Pv_mm")
+    spread = {n: float(np.ptp(om[:, i])) for i, n in enumerate(names)}
+    spread["source_height_mm"] = float(np.ptp(heights))
+    return mean, a, spread
+
+
+def import_rtk(path, det: DetectorGrid):
+    """Read an RTK XML geometry into conecal's model (for the projections' frame of :func:`rtk_projection_frame`)."""
+    geo = read_rtk_xml(path)
+    n = len(geo.GetGantryAngles())
+    if n == 0:
+        raise ConecalError(f"{path}: the RTK geometry has no projections")
+    itk, _ = load_itk_rtk()
+    cr, cc = det.center_px
+    # RTK physical (x, y) -> pixel (col, row) with the centred origin
+    K = np.array([[1 / det.pitch_col, 0, cc], [0, 1 / det.pitch_row, cr], [0, 0, 1.0]])
+    T = np.eye(4)
+    T[:3, :3] = R_conecal2rtk
+    poses = []
+    for i in range(n):
+        M = np.array(itk.array_from_matrix(geo.GetMatrix(i)))
+        P_px = K @ M @ T  # conecal object point -> pixel
+        poses.append(pose_from_pixel_matrix(P_px, det))
+    return geometry_from_poses_fixed_axis(poses)
+
+
+def import_astra(vectors, det: DetectorGrid):
+    """Read ASTRA ``cone_vec`` rows (array of shape (n, 12) or a .npy/.txt file) into conecal's model."""
+    V = vectors
+    if isinstance(vectors, (str, Path)):
+        p = Path(vectors)
+        if not p.is_file():
+            raise ConecalError(f"{p}: no such file of ASTRA vectors")
+        V = np.load(p) if p.suffix == ".npy" else np.loadtxt(p, ndmin=2)
+    V = np.atleast_2d(np.asarray(V, dtype=float))
+    if V.shape[1] != 12:
+        raise ConecalError(f"ASTRA cone_vec rows have 12 numbers, got {V.shape[1]}")
+    cr, cc = det.center_px
+    poses = []
+    for row in V:
+        src, d, u, v = row[:3], row[3:6], row[6:9], row[9:12]
+        u_axis = u / np.linalg.norm(u)
+        v_axis = -v / np.linalg.norm(v)
+        r_ref, c_ref = det.reference_px
+        R = d + (c_ref - cc) * u + (r_ref - cr) * v
+        poses.append(ViewPose(source_mm=src, detector_origin_mm=R, u_axis=u_axis, v_axis=v_axis))
+    return geometry_from_poses_fixed_axis(poses)
