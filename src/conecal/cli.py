@@ -318,6 +318,114 @@ def cmd_plan(args) -> int:
     return 0
 
 
+def _detector_from_args(args, required=True):
+    from .detector import DetectorGrid
+    from .formats import load_scan_header
+
+    if getattr(args, "scan", None):
+        return load_scan_header(args.scan)["detector"]
+    if args.shape:
+        shape = [int(x) for x in _floats(args.shape, 2, "--shape")]
+        pitch = _floats(args.pixel_pitch_mm, None, "--pixel-pitch-mm")
+        if args.reference_px:
+            ref = _floats(args.reference_px, 2, "--reference-px")
+            return DetectorGrid(shape=tuple(shape), pixel_pitch_mm=tuple(pitch), reference_px=tuple(ref))
+        return DetectorGrid.centred(tuple(shape), tuple(pitch))
+    if required:
+        raise ConecalError("give the detector with --scan SCAN.json, or --shape ROWS,COLS --pixel-pitch-mm P "
+                           "[--reference-px R,C] (default: the reference point at the centre)")
+    return None
+
+
+def _add_detector_options(s):
+    d = s.add_argument_group("detector (from a scan manifest or options)")
+    d.add_argument("--scan", help="a conecal/scan@1 manifest: detector and stage angles")
+    d.add_argument("--shape", help="detector shape ROWS,COLS")
+    d.add_argument("--pixel-pitch-mm", default="0.1", help="pixel pitch, or PITCH_ROW,PITCH_COL (default 0.1)")
+    d.add_argument("--reference-px", help="pixel position ROW,COL of the detector reference point (default: centre)")
+
+
+def _load_any_geometry(path, det):
+    """A conecal geometry file, an RTK XML file or ASTRA vectors (.npy / .txt)."""
+    from pathlib import Path
+
+    from .export import import_astra, import_rtk
+    from .formats import load_geometry
+
+    p = Path(path)
+    if p.suffix.lower() == ".xml":
+        if det is None:
+            raise ConecalError(f"{p}: reading an RTK geometry needs the detector (--scan or --shape)")
+        g, angles, spread = import_rtk(p, det)
+        return g, f"RTK XML, {len(angles)} views, non-circularity {max(spread.values()):.2g}"
+    if p.suffix.lower() in (".npy", ".txt"):
+        if det is None:
+            raise ConecalError(f"{p}: reading ASTRA vectors needs the detector (--scan or --shape)")
+        g, angles, spread = import_astra(p, det)
+        return g, f"ASTRA vectors, {len(angles)} views"
+    return load_geometry(p)[0], "conecal geometry"
+
+
+def cmd_export(args) -> int:
+    from .export import export
+    from .formats import load_geometry, load_scan_header
+
+    g = load_geometry(args.geometry)[0]
+    det = _detector_from_args(args)
+    if args.angles_deg:
+        angles = parse_angles(args.angles_deg)
+    elif args.scan:
+        angles = np.array(load_scan_header(args.scan)["angles_deg"])
+    else:
+        raise ConecalError("give the stage angles with --angles-deg (e.g. 0:360:1) or --scan")
+    files = export(g, det, angles, args.to, args.output)
+    for f in files:
+        print(f"wrote {f}")
+    return 0
+
+
+def cmd_compare(args) -> int:
+    from .adjust import compare_geometries
+
+    det = _detector_from_args(args, required=False)
+    a, da = _load_any_geometry(args.a, det)
+    b, db = _load_any_geometry(args.b, det)
+    if det is None:
+        from .detector import DetectorGrid
+
+        det = DetectorGrid.centred((1536, 1536), 0.1)
+        print("(no detector given: effects in pixels are for a 1536 x 1536 detector of 0.1 mm pixels)")
+    c = compare_geometries(a, b, det)
+    print(f"A: {args.a} ({da})\nB: {args.b} ({db})")
+    print(f"{'parameter':>10s} {'A':>12s} {'B':>12s} {'B - A':>12s} {'effect (px)':>12s}")
+    eff = {"beta_deg": "beta_rad", "gamma_deg": "gamma_rad"}
+    for k, d in c["difference"].items():
+        e = c["effect_of_each_px"].get(eff.get(k, k))
+        print(f"{k:>10s} {c['a'][k]:12.5f} {c['b'][k]:12.5f} {d:12.5f} {(f'{e:12.3f}' if e is not None else '')}")
+    t = c["total"]
+    print(f"together: points at the detector edge move by up to {t['max_px']:.3f} px (RMS {t['rms_px']:.3f} px) "
+          "between A and B over a full turn")
+    return 0
+
+
+def cmd_adjust(args) -> int:
+    from .adjust import adjustment_plan, format_adjustment
+    from .formats import load_geometry
+
+    g, obj = load_geometry(args.geometry)
+    det = _detector_from_args(args, required=False)
+    if det is None:
+        from .detector import DetectorGrid
+
+        det = DetectorGrid.centred((1536, 1536), 0.1)
+        print("(no detector given: a 1536 x 1536 detector of 0.1 mm pixels, reference point at its centre)")
+    steps = adjustment_plan(g, det, args.tolerance_px, obj.get("std"))
+    print(f"to align the scanner of {args.geometry} (ideal: beta = gamma = 0, source on the line through the axis "
+          "perpendicular to the detector, that line through the detector centre):")
+    print(format_adjustment(steps, args.tolerance_px))
+    return 0
+
+
 def cmd_conventions_figure(args) -> int:
     from .report import conventions_figure
 
@@ -417,6 +525,34 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--detector-half-size-mm", type=float, help="keep every vertex within this |u|, |v| of R")
     s.add_argument("--no-search", action="store_true", help="skip the placement search")
     s.set_defaults(func=cmd_plan)
+
+    s = sub.add_parser("export", help="write a geometry for RTK, ASTRA, TIGRE, CIL or as projection matrices",
+                       description="Export a conecal geometry for a reconstruction toolkit, for the projection images as "
+                                   "stored (row 0 first; no flipping needed). See docs/interop.md.",
+                       epilog="example: conecal export geometry.json --to rtk --scan scan.json -o geometry.xml")
+    s.add_argument("geometry", help="conecal/geometry@1 file")
+    s.add_argument("--to", required=True, choices=("rtk", "astra", "tigre", "cil", "matrices"))
+    s.add_argument("-o", "--output", required=True, help="output file (its suffix is set per toolkit)")
+    s.add_argument("--angles-deg", help="stage angles: comma list or start:stop:step (default: the scan's)")
+    _add_detector_options(s)
+    s.set_defaults(func=cmd_export)
+
+    s = sub.add_parser("compare", help="compare two geometries (conecal JSON, RTK XML or ASTRA vectors)",
+                       description="Print the parameter differences of two geometries and what they mean in pixels at "
+                                   "the detector edge.")
+    s.add_argument("a")
+    s.add_argument("b")
+    _add_detector_options(s)
+    s.set_defaults(func=cmd_compare)
+
+    s = sub.add_parser("adjust", help="what to move on the scanner to reach the ideal alignment",
+                       description="Turn a calibrated geometry into adjustment steps for a technician, with the effect of "
+                                   "each residual misalignment in detector pixels.")
+    s.add_argument("geometry")
+    s.add_argument("--tolerance-px", type=float, default=0.25,
+                   help="misalignments whose effect at the detector edge is below this are left (default 0.25 px)")
+    _add_detector_options(s)
+    s.set_defaults(func=cmd_adjust)
 
     s = sub.add_parser("conventions-figure", help="draw the frames and angles of the conventions to a PNG")
     s.add_argument("-o", "--output", default="conventions.png")

@@ -274,6 +274,51 @@ def save_measurements(path, meas: Measurements) -> Path:
     return write_json_atomic(path, meas.to_dict())
 
 
+# -- scan manifest (the detector and the images) ---------------------------------------------------
+SCAN_FORMAT = "conecal/scan@1"
+
+
+def detector_from_spec(spec, src: str = "scan"):
+    """The ``detector`` block of a ``conecal/scan@1`` manifest as a DetectorGrid."""
+    from .detector import DetectorGrid
+
+    if not isinstance(spec, dict):
+        raise FormatError(f"{src}: 'detector' must be an object with shape, pixel_pitch_mm and reference_px")
+    try:
+        shape, pitch, ref = spec["shape"], spec["pixel_pitch_mm"], spec["reference_px"]
+    except KeyError as exc:
+        raise FormatError(f"{src}: the detector needs {exc.args[0]!r} (shape, pixel_pitch_mm, reference_px)") from None
+    if not (isinstance(shape, list) and len(shape) == 2 and all(isinstance(x, int) and not isinstance(x, bool) and x > 0
+                                                                for x in shape)):
+        raise FormatError(f"{src}: detector.shape must be [n_rows, n_cols] of positive integers, got {json.dumps(shape)}")
+    pitch_list = pitch if isinstance(pitch, list) else [pitch]
+    if len(pitch_list) not in (1, 2):
+        raise FormatError(f"{src}: detector.pixel_pitch_mm must be a number or [pitch_row, pitch_col]")
+    pitch_v = [_number(x, "detector.pixel_pitch_mm", src, positive=True) for x in pitch_list]
+    if not (isinstance(ref, list) and len(ref) == 2):
+        raise FormatError(f"{src}: detector.reference_px must be [r_ref, c_ref]")
+    ref_v = [_number(x, "detector.reference_px", src) for x in ref]
+    return DetectorGrid(shape=tuple(shape), pixel_pitch_mm=tuple(pitch_v), reference_px=tuple(ref_v))
+
+
+def load_scan_header(path) -> dict:
+    """Read the parts of a ``conecal/scan@1`` manifest that describe the detector and the angles."""
+    obj = read_json(path, "scan manifest")
+    _check_format(obj, SCAN_FORMAT, str(path))
+    det = detector_from_spec(obj.get("detector"), str(path))
+    images = obj.get("images")
+    if not isinstance(images, list) or not images:
+        raise FormatError(f"{path}: the manifest lists no images; 'images' must be a non-empty list")
+    angles = []
+    for i, im in enumerate(images):
+        if not isinstance(im, dict) or "angle_deg" not in im:
+            raise FormatError(f"{path}: image {i} needs 'angle_deg'")
+        a = _number(im["angle_deg"], "angle_deg", f"{path}: image {i}")
+        if a not in angles:
+            angles.append(a)
+    return {"object": obj, "detector": det, "angles_deg": angles}
+
+
 # -- geometry ---------------------------------------------------------------------------------------
 def geometry_to_dict(geometry: ScannerGeometry) -> dict:
     """The required keys of ``conecal/geometry@1`` for a scanner geometry."""
