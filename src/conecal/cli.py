@@ -426,6 +426,39 @@ def cmd_adjust(args) -> int:
     return 0
 
 
+def cmd_reconstruct(args) -> int:
+    from .detector import DetectorGrid
+    from .phantoms import Octahedron
+    from .reconstruct import reconstruction_check, save_slices
+    from .refine import refine
+    from .simulate import section7_geometry, section7_octahedron_pose, simulate_markers
+
+    if args.size < 8 or args.views < 8 or args.detector_pixels < 8:
+        raise ConecalError("--size, --views and --detector-pixels must be at least 8")
+    g = _geometry_from_args(args)
+    c, A = section7_octahedron_pose()
+    ph = Octahedron(40.0)
+    m = simulate_markers(g, ph, ph.points_mm(c, A), np.arange(args.calibration_views) * 360.0 / args.calibration_views,
+                         noise_mm=args.noise_mm, rng=args.seed)
+    cal = refine(m)
+    print(f"calibrated from {args.calibration_views} simulated octahedron views with {args.noise_mm:g} mm marker noise: "
+          f"RMS residual {cal.rms_mm:.4f} mm")
+    det = DetectorGrid.centred((args.detector_pixels, args.detector_pixels), args.detector_size_mm / args.detector_pixels)
+    angles = np.arange(args.views) * 360.0 / args.views
+    print(f"reconstructing {args.size}^3 voxels from {args.views} projections of {args.detector_pixels}^2 pixels "
+          "(RTK: analytic Shepp-Logan projector, CPU FDK) ...", flush=True)
+    chk = reconstruction_check(g, det, angles, size=args.size, calibrated=cal.geometry,
+                               progress=lambda n: print(f"  FDK with the {n} geometry", flush=True))
+    print(f"{'geometry':>12s} {'RMSE':>10s} {'vs perfect':>11s}")
+    for k, v in chk.rmse.items():
+        print(f"{k:>12s} {v:10.5f} {v / chk.rmse['perfect']:10.3f}x")
+    print("times (s): " + ", ".join(f"{k} {v:.2f}" for k, v in chk.seconds.items()))
+    if args.output:
+        save_slices(chk, args.output)
+        print(f"wrote {args.output}")
+    return 0
+
+
 def cmd_conventions_figure(args) -> int:
     from .report import conventions_figure
 
@@ -553,6 +586,21 @@ def build_parser() -> argparse.ArgumentParser:
                    help="misalignments whose effect at the detector edge is below this are left (default 0.25 px)")
     _add_detector_options(s)
     s.set_defaults(func=cmd_adjust)
+
+    s = sub.add_parser("reconstruct", help="show what calibration does to an FDK reconstruction (paper's figs. 2-3)",
+                       description="Simulate Shepp-Logan projections through the misaligned scanner (RTK), calibrate the "
+                                   "scanner from simulated marker views, and reconstruct with FDK using the perfect, the "
+                                   "nominal and the calibrated geometry; print the RMSE of each and save central slices.")
+    _add_geometry_options(s)
+    s.add_argument("--size", type=int, default=64, help="volume size in voxels per side (default 64)")
+    s.add_argument("--views", type=int, default=180, help="projections over a full turn (default 180)")
+    s.add_argument("--detector-pixels", type=int, default=96, help="detector pixels per side (default 96)")
+    s.add_argument("--detector-size-mm", type=float, default=153.6, help="detector side length (default 153.6)")
+    s.add_argument("--calibration-views", type=int, default=36, help="octahedron views for the calibration")
+    s.add_argument("--noise-mm", type=float, default=0.01, help="marker noise of the calibration (default 0.01)")
+    s.add_argument("--seed", type=int, default=1)
+    s.add_argument("-o", "--output", default="reconstruction.png", help="PNG of the central slices")
+    s.set_defaults(func=cmd_reconstruct)
 
     s = sub.add_parser("conventions-figure", help="draw the frames and angles of the conventions to a PNG")
     s.add_argument("-o", "--output", default="conventions.png")
