@@ -1,0 +1,397 @@
+r"""Find, localise and label markers in X-ray images with subpixel accuracy.
+
+Localisers (each returns the position in pixels, an uncertainty and quality flags):
+
+* balls: :func:`ball_centroid` (attenuation-weighted centroid; biased by perspective up to
+  0.1 px far from the principal point) and :func:`fit_marker` (the exact cone-beam shadow model
+  of :mod:`conecal.images`, fitted to the grey values; it needs D and P, which a first
+  calibration pass from centroids supplies);
+* cones: :func:`cone_line_fit`, the paper's method (edge points on both sides of the shadow,
+  straight lines by eqs. (58)-(59), their intersection); biased 0.3-0.75 px along the axis on
+  blurred images because the pixel box and the blur round the narrow tip; and
+  :func:`fit_marker`, the default, which fits the cone shadow convolved with pixel and blur to
+  the whole shadow.
+
+Model fits minimise Pearson residuals (I - model) / sqrt(model), Poisson maximum likelihood to
+first order; their covariance is the inverse Fisher information at the fit, scaled by the
+reduced chi-square. :func:`marker_crlb` gives the Cramer-Rao bound of the same image model.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+import itertools
+import math
+
+import numpy as np
+from scipy import ndimage
+from scipy.optimize import least_squares
+
+from .detector import DetectorGrid
+from .errors import ConecalError
+from .geometry import ViewPose
+from .images import Marker, render_patch
+
+__all__ = ["Localisation", "attenuation", "find_blobs", "ball_centroid", "cone_line_fit", "fit_marker",
+           "marker_crlb", "pair_and_label", "label_views"]
+
+
+@dataclass
+class Localisation:
+    """A marker's position (row, col in pixels), its standard deviation (px) and quality flags."""
+
+    row: float
+    col: float
+    std_px: tuple = (float("nan"), float("nan"))
+    flags: list = field(default_factory=list)
+    method: str = ""
+    info: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return {"position_px": [float(self.row), float(self.col)],
+                "std_px": [float(x) if math.isfinite(x) else None for x in self.std_px],
+                "flags": list(self.flags), "method": self.method}
+
+
+def attenuation(image, I0=None, flat=None, dark=None) -> tuple[np.ndarray, float]:
+    """-log(I / I0) of an image, with flat and dark fields when given; returns (p, I0)."""
+    img = np.asarray(image, dtype=float)
+    if dark is not None:
+        img = img - dark
+    if flat is not None:
+        f = np.asarray(flat, dtype=float) - (dark if dark is not None else 0.0)
+        I0v = float(np.median(f))
+        ratio = img / np.maximum(f, 1e-9)
+    else:
+        I0v = float(np.median(img)) if I0 is None else float(I0)
+        ratio = img / max(I0v, 1e-9)
+    return -np.log(np.clip(ratio, 1e-6, None)), I0v
+
+
+def find_blobs(p: np.ndarray, I0: float, min_pixels: int = 6) -> list[dict]:
+    """Connected shadows in an attenuation image: bounding box, area, peak, centroid."""
+    noise = 1.0 / math.sqrt(max(I0, 1.0))
+    sm = ndimage.gaussian_filter(p, 1.0)
+    thr = max(6 * noise / 2.0, 0.15 * float(sm.max())) if sm.max() > 0 else np.inf
+    lab, n = ndimage.label(sm > thr)
+    blobs = []
+    for k, sl in enumerate(ndimage.find_objects(lab), 1):
+        if sl is None:
+            continue
+        m = lab[sl] == k
+        if m.sum() < min_pixels:
+            continue
+        rows, cols = np.nonzero(m)
+        w = p[sl][m]
+        blobs.append({"box": (sl[0].start, sl[0].stop - 1, sl[1].start, sl[1].stop - 1), "area": int(m.sum()),
+                      "peak": float(w.max()), "centroid": (float(sl[0].start + (rows * w).sum() / w.sum()),
+                                                            float(sl[1].start + (cols * w).sum() / w.sum()))})
+    blobs.sort(key=lambda b: -b["area"] * b["peak"])
+    return blobs
+
+
+def _flags_for_box(box, shape, pad=2):
+    r0, r1, c0, c1 = box
+    nr, nc = shape
+    return ["partly off the detector"] if (r0 <= pad or c0 <= pad or r1 >= nr - 1 - pad or c1 >= nc - 1 - pad) else []
+
+
+def ball_centroid(p: np.ndarray, blob: dict, grow: int = 3) -> Localisation:
+    """Attenuation-weighted centroid of a ball's shadow (the baseline)."""
+    r0, r1, c0, c1 = blob["box"]
+    r0, c0 = max(r0 - grow, 0), max(c0 - grow, 0)
+    r1, c1 = min(r1 + grow, p.shape[0] - 1), min(c1 + grow, p.shape[1] - 1)
+    w = np.clip(p[r0:r1 + 1, c0:c1 + 1], 0, None)
+    rr, cc = np.mgrid[r0:r1 + 1, c0:c1 + 1]
+    s = w.sum()
+    if s <= 0:
+        raise ConecalError("an empty shadow: nothing to localise")
+    return Localisation(row=float((rr * w).sum() / s), col=float((cc * w).sum() / s), method="centroid",
+                        flags=_flags_for_box(blob["box"], p.shape))
+
+
+def cone_line_fit(p: np.ndarray, blob: dict, frac=(0.15, 0.75)) -> Localisation:
+    """The paper's cone localiser: two straight edges (eqs. 58-59) and their intersection.
+
+    Edge points are the half-maximum crossings, to subpixel precision, on each image row across
+    the shadow (the cone's axis runs roughly along the columns), taken between ``frac`` of the
+    shadow's length from the apex (the narrow tip and the base are left out). Each edge's line
+    u cos(phi) + v sin(phi) = t is the orthogonal-regression line of its points (58)-(59).
+    """
+    r0, r1, c0, c1 = blob["box"]
+    sub = p[r0:r1 + 1, c0:c1 + 1]
+    prof = sub.max(1)
+    on = np.nonzero(prof > 0.1 * prof.max())[0]
+    if on.size < 5:
+        raise ConecalError("the cone shadow is too short to fit its edges")
+    top, bot = on[0], on[-1]
+    # the apex is the narrow end: compare the widths near both ends
+    widths = (sub > 0.5 * prof[:, None]).sum(1)
+    n = bot - top + 1
+    apex_top = widths[top:top + n // 3].mean() < widths[bot - n // 3 + 1:bot + 1].mean()
+    pts_l, pts_r = [], []
+    for i in range(top, bot + 1):
+        d = (i - top) / n if apex_top else (bot - i) / n
+        if not (frac[0] <= d <= frac[1]):
+            continue
+        row = sub[i]
+        half = 0.5 * row.max()
+        k = int(np.argmax(row))
+        left = np.nonzero(row[:k] < half)[0]
+        right = np.nonzero(row[k:] < half)[0]
+        if left.size == 0 or right.size == 0:
+            continue
+        a = left[-1]
+        cl = a + (half - row[a]) / (row[a + 1] - row[a])
+        b = k + right[0]
+        cr = b - 1 + (half - row[b - 1]) / (row[b] - row[b - 1])
+        pts_l.append((i + r0, cl + c0))
+        pts_r.append((i + r0, cr + c0))
+    if len(pts_l) < 4:
+        raise ConecalError("too few edge points on the cone shadow")
+    lines = []
+    for pts in (np.array(pts_l), np.array(pts_r)):
+        # eqs. (58)-(59): the line through the mean along the principal direction of the points
+        m = pts.mean(0)
+        _, _, Vt = np.linalg.svd(pts - m)
+        n_vec = Vt[1]  # normal of the line
+        lines.append((n_vec, n_vec @ m))
+    N = np.array([lines[0][0], lines[1][0]])
+    t = np.array([lines[0][1], lines[1][1]])
+    rc = np.linalg.solve(N, t)
+    return Localisation(row=float(rc[0]), col=float(rc[1]), method="paper line fit (58)-(59)",
+                        flags=_flags_for_box(blob["box"], p.shape), info={"apex_on_top": bool(apex_top)})
+
+
+def _point_from_uv(pose: ViewPose, det: DetectorGrid, rc, s):
+    Q = det.pixel_position(pose, rc[0], rc[1])
+    return pose.source_mm + s * (Q - pose.source_mm)
+
+
+def fit_marker(image: np.ndarray, I0: float, pose: ViewPose, det: DetectorGrid, marker: Marker, start_rc,
+               depth_fraction: float, *, blur_px: float | None = 0.5, supersample: int = 4, pad: int = 6,
+               fit_depth: bool = True, others=()) -> Localisation:
+    """Fit the exact shadow model of a marker to the grey values around it.
+
+    Parameters
+    ----------
+    image : ndarray
+        Raw intensities (dark subtracted; flat-normalised images times I0 are fine).
+    I0 : float
+        Unattenuated intensity (fitted as well, starting here).
+    pose : ViewPose
+        The view's source and detector (from a first calibration), in any frame in which the
+        cone's axis is +z.
+    start_rc : (row, col)
+        Starting position of the calibration point's projection.
+    depth_fraction : float
+        Starting value of s in point = F + s (Q - F) (1 / magnification).
+    blur_px : float or None
+        Detector blur (Gaussian sigma, px); None fits it.
+    others : list of (Marker, point_mm)
+        Neighbouring markers whose shadows reach into the window (modelled, not fitted).
+    """
+    from .images import shadow_box
+
+    p0 = _point_from_uv(pose, det, start_rc, depth_fraction)
+    box = shadow_box(pose, det, marker, p0, pad_px=pad)
+    if box is None:
+        raise ConecalError("the marker's shadow is off the detector")
+    r0, r1, c0, c1 = box
+    obs = np.asarray(image, dtype=float)[r0:r1 + 1, c0:c1 + 1]
+    rows, cols = np.arange(r0, r1 + 1), np.arange(c0, c1 + 1)
+    mu = marker.mu_per_mm
+    x0 = [start_rc[0], start_rc[1], depth_fraction, 1.0, float(I0)] + ([] if blur_px is not None else [0.5])
+    idx_depth = 2
+
+    def model(x):
+        rc = (x[0], x[1])
+        s = x[2] if fit_depth else depth_fraction
+        mk = Marker(marker.kind, marker.radius_mm, marker.height_mm, mu * x[3])
+        b = blur_px if blur_px is not None else abs(x[5])
+        pt = _point_from_uv(pose, det, rc, s)
+        return render_patch(pose, det, [(mk, pt), *others], rows, cols, I0=x[4], supersample=supersample, blur_px=b,
+                            margin=int(math.ceil(4 * b)) + 1 if b > 0 else 0)
+
+    def resid(x):
+        m = model(x)
+        return ((obs - m) / np.sqrt(np.maximum(m, 1.0))).ravel()
+
+    x0 = np.array(x0, dtype=float)
+    free = np.ones(x0.size, dtype=bool)
+    if not fit_depth:
+        free[idx_depth] = False
+
+    def rfree(z):
+        x = x0.copy()
+        x[free] = z
+        return resid(x)
+
+    sol = least_squares(rfree, x0[free], x_scale="jac", diff_step=1e-6, method="trf")
+    x = x0.copy()
+    x[free] = sol.x
+    dof = max(sol.fun.size - free.sum(), 1)
+    chi2 = float((sol.fun**2).sum() / dof)
+    try:
+        cov = np.linalg.inv(sol.jac.T @ sol.jac) * max(chi2, 1.0)
+        std = (math.sqrt(cov[0, 0]), math.sqrt(cov[1, 1]))
+    except np.linalg.LinAlgError:
+        std = (float("nan"), float("nan"))
+    flags = _flags_for_box(box, image.shape)
+    if chi2 > 2.0:
+        flags.append(f"poor fit (reduced chi-square {chi2:.1f})")
+    if abs(x[0] - start_rc[0]) > 5 or abs(x[1] - start_rc[1]) > 5:
+        flags.append("the fit moved far from its start")
+    return Localisation(row=float(x[0]), col=float(x[1]), std_px=std, flags=flags, method=f"{marker.kind} model fit",
+                        info={"chi2_reduced": chi2, "depth_fraction": float(x[2]), "mu_scale": float(x[3]),
+                              "I0": float(x[4]), "nfev": int(sol.nfev)})
+
+
+def marker_crlb(pose: ViewPose, det: DetectorGrid, marker: Marker, point_mm, I0: float, *, blur_px: float = 0.5,
+                supersample: int = 4, pad: int = 6) -> dict:
+    """Cramer-Rao bound (px) of the projected marker position under Poisson noise.
+
+    Nuisance parameters (depth, attenuation scale, I0) are estimated jointly, as in
+    :func:`fit_marker`. Returns ``{"row_px", "col_px", "radial_px"}`` standard deviations.
+    """
+    from .images import shadow_box
+
+    pt = np.asarray(point_mm, dtype=float)
+    box = shadow_box(pose, det, marker, pt, pad_px=pad)
+    r0, r1, c0, c1 = box
+    rows, cols = np.arange(r0, r1 + 1), np.arange(c0, c1 + 1)
+    rc = det.uv_to_px(pose.project(pt[None])[0])
+    F = pose.source_mm
+    Q = det.pixel_position(pose, rc[0], rc[1])
+    s = float(np.linalg.norm(pt - F) / np.linalg.norm(Q - F))
+    x = np.array([rc[0], rc[1], s, 1.0, I0])
+
+    def lam(x):
+        mk = Marker(marker.kind, marker.radius_mm, marker.height_mm, marker.mu_per_mm * x[3])
+        p = _point_from_uv(pose, det, (x[0], x[1]), x[2])
+        return render_patch(pose, det, [(mk, p)], rows, cols, I0=x[4], supersample=supersample, blur_px=blur_px,
+                            margin=int(math.ceil(4 * blur_px)) + 1).ravel()
+
+    l0 = lam(x)
+    J = np.empty((l0.size, x.size))
+    steps = [1e-3, 1e-3, 1e-6, 1e-5, 1e-3 * I0]
+    for i, h in enumerate(steps):
+        xp, xm = x.copy(), x.copy()
+        xp[i] += h
+        xm[i] -= h
+        J[:, i] = (lam(xp) - lam(xm)) / (2 * h)
+    Fi = (J / l0[:, None]).T @ J
+    C = np.linalg.inv(Fi)
+    return {"row_px": float(math.sqrt(C[0, 0])), "col_px": float(math.sqrt(C[1, 1])),
+            "radial_px": float(math.sqrt(C[0, 0] + C[1, 1]))}
+
+
+# -- labelling ------------------------------------------------------------------------------------
+_AXES = ("t", "s", "h")
+
+
+def _pairings(n=6):
+    """All ways to split 6 points into 3 unordered pairs (15)."""
+    idx = list(range(n))
+    out = []
+
+    def rec(rest, acc):
+        if not rest:
+            out.append(list(acc))
+            return
+        a = rest[0]
+        for b in rest[1:]:
+            rec([x for x in rest if x not in (a, b)], acc + [(a, b)])
+
+    rec(idx, [])
+    return out
+
+
+def _concurrency(uv, pairing):
+    from .solve.coefficients import lines_intersection
+
+    pa = np.array([uv[a] for a, _ in pairing])
+    pb = np.array([uv[b] for _, b in pairing])
+    try:
+        x, d = lines_intersection(pa, pb)
+    except ConecalError:
+        return np.inf, None
+    # the centre must lie between the two vertices of every pair
+    for (a, b) in pairing:
+        t = (x - uv[b]) @ (uv[a] - uv[b]) / ((uv[a] - uv[b]) @ (uv[a] - uv[b]))
+        if not 0.0 < t < 1.0:
+            return np.inf, None
+    return float(np.sqrt(np.mean(d**2))), x
+
+
+def pair_and_label(uv: np.ndarray, delta_mm: float):
+    """All right-handed labellings of six projected octahedron vertices.
+
+    The three lines through the projections of opposite vertices meet at the projected centre
+    (a projective property), which fixes the pairing; the 24 proper assignments of the pairs
+    to t, s, h with signs are returned with their single-view poses, best concurrency first.
+    Returns (concurrency_rms_mm, [(labels -> index dict, SingleViewPose), ...]).
+    """
+    from .solve.coefficients import octahedron_coefficients
+    from .solve.section3 import single_view_pose
+
+    scored = sorted((_concurrency(uv, pr)[0], k, pr) for k, pr in enumerate(_pairings(len(uv))))
+    conc, _, pairing = scored[0]
+    if not np.isfinite(conc):
+        raise ConecalError("the six shadows cannot be paired into opposite vertices of an octahedron")
+    out = []
+    for perm in itertools.permutations(range(3)):
+        for signs in itertools.product((0, 1), repeat=3):
+            lab = {}
+            for ax, pi, sg in zip(_AXES, perm, signs):
+                a, b = pairing[pi]
+                if sg:
+                    a, b = b, a
+                lab["+" + ax], lab["-" + ax] = a, b
+            try:
+                pose = single_view_pose(octahedron_coefficients({k: uv[i] for k, i in lab.items()}, delta_mm))
+            except ConecalError:
+                continue
+            out.append((lab, pose))
+    return conc, out
+
+
+def label_views(uv_views: list[np.ndarray], angles_rad, delta_mm: float) -> list[dict]:
+    """Consistent labels for the six vertex shadows of every view.
+
+    View 0: h is the pair closest to the image's vertical (the rotation axis), +h the upper
+    vertex, t and s right-handed. Every other view: the labelling whose pose, relative to view
+    0, is a rotation by the declared stage angle about an axis that view 0 sees close to its
+    v axis (the rotation axis), as the geometry implies. Returns one dict label -> index per view.
+    """
+    conc0, cands0 = pair_and_label(uv_views[0], delta_mm)
+    uv0 = uv_views[0]
+
+    def score0(lab):
+        d = uv0[lab["+h"]] - uv0[lab["-h"]]
+        return -d[1] / (np.linalg.norm(d) + 1e-12)  # +h up and the h pair vertical: most negative is best
+
+    lab0, pose0 = min(cands0, key=lambda c: score0(c[0]))
+    labels = [lab0]
+    T0 = pose0.Theta
+    for uv, a in zip(uv_views[1:], np.asarray(angles_rad)[1:]):
+        _, cands = pair_and_label(uv, delta_mm)
+        want = abs((a - angles_rad[0] + math.pi) % (2 * math.pi) - math.pi)
+        best, best_s = None, np.inf
+        for lab, pose in cands:
+            Q = T0.T @ pose.Theta
+            ang = math.acos(np.clip((np.trace(Q) - 1) / 2, -1, 1))
+            s = abs(ang - want)
+            if want > 0.05:
+                w = np.array([Q[2, 1] - Q[1, 2], Q[0, 2] - Q[2, 0], Q[1, 0] - Q[0, 1]])
+                if np.linalg.norm(w) < 1e-9:  # a half turn: the axis from Q + I
+                    Sm = Q + np.eye(3)
+                    w = Sm[:, int(np.argmax(np.linalg.norm(Sm, axis=0)))]
+                axis_det = T0 @ (w / np.linalg.norm(w))  # the rotation axis seen in view 0's detector frame
+                s += 1.0 - abs(axis_det[2])  # it must be close to v (beta, gamma small)
+            if s < best_s:
+                best, best_s = lab, s
+        if best is None:
+            raise ConecalError("a view's six shadows cannot be labelled consistently with the first view")
+        labels.append(best)
+    return labels
