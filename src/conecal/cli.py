@@ -172,11 +172,36 @@ def _print_summary(r, out=None) -> None:
         print(f"warning: {w}", file=out)
 
 
+def _measurements_or_scan(path, progress=True):
+    """A measurements file, or a scan manifest (or its folder) whose markers are detected first."""
+    from pathlib import Path
+
+    from .formats import load_measurements, read_json
+
+    p = Path(path)
+    fmt = None
+    if p.is_dir() and (p / "scan.json").is_file():
+        fmt = "conecal/scan@1"
+    elif p.is_file() and p.suffix == ".json":
+        try:
+            fmt = read_json(p).get("format")
+        except ConecalError:
+            fmt = None
+    if fmt == "conecal/scan@1":
+        from .scan import detect_scan
+
+        res = detect_scan(p, progress=progress)
+        for w in res.warnings:
+            print(f"warning: {w}", file=sys.stderr)
+        return res.measurements
+    return load_measurements(p)
+
+
 def cmd_calibrate(args) -> int:
     from .formats import load_measurements, write_json_atomic
     from .solve import calibrate_best
 
-    m = load_measurements(args.measurements)
+    m = _measurements_or_scan(args.measurements, progress=not getattr(args, "quiet", False))
     opts = {}
     if args.fix:
         opts["fixed"] = tuple(x.strip() for x in args.fix.split(",") if x.strip())
@@ -459,6 +484,68 @@ def cmd_reconstruct(args) -> int:
     return 0
 
 
+def cmd_simulate_scan(args) -> int:
+    from pathlib import Path
+
+    from .detector import DetectorGrid
+    from .formats import save_geometry
+    from .images import ImageSettings, Marker
+    from .phantoms import rotation_h_then_t
+    from .scan import simulate_scan
+
+    g = _geometry_from_args(args)
+    shape = [int(x) for x in _floats(args.shape, 2, "--shape")]
+    det = DetectorGrid.centred(tuple(shape), tuple(_floats(args.pixel_pitch_mm, None, "--pixel-pitch-mm")))
+    if args.marker == "cone":
+        mk = Marker("cone", args.marker_radius_mm or 2.0, args.marker_height_mm, args.mu_per_mm)
+    else:
+        mk = Marker("ball", args.marker_radius_mm or 1.0, 8.0, args.mu_per_mm)
+    if args.i0 <= 0 or args.blur_px < 0 or args.supersample < 1:
+        raise ConecalError("--i0 must be positive, --blur-px not negative, --supersample at least 1")
+    a1, a2 = _floats(args.orientation_deg, 2, "--orientation-deg")
+    A = rotation_h_then_t(math.radians(a1), math.radians(a2))
+    c = _floats(args.center_mm, 3, "--center-mm")
+    angles = parse_angles(args.angles_deg)
+    out = Path(args.output)
+    if out.exists() and any(out.iterdir()):
+        raise ConecalError(f"{out} exists and is not empty; give a new folder")
+    settings = ImageSettings(I0=args.i0, blur_px=args.blur_px, supersample=args.supersample,
+                             focal_spot_mm=args.focal_spot_mm)
+    truth = simulate_scan(out, g, det, args.delta_mm, mk, c, A, angles, settings=settings, flat=args.flat,
+                          one_marker_per_image=None if args.layout == "auto" else args.layout == "one-per-image",
+                          seed=args.seed, progress=not args.quiet)
+    print(f"wrote {truth['manifest']} and {len(list(out.glob('*.tif')))} TIFF images")
+    if args.truth:
+        save_geometry(args.truth, g, {"method": "truth (simulation)", "phantom_center_mm": c,
+                                      "phantom_orientation": A.tolist(), "points_mm": truth["points_mm"]})
+        print(f"wrote {args.truth}: the true geometry")
+    return 0
+
+
+def cmd_detect(args) -> int:
+    from .formats import save_measurements
+    from .scan import detect_scan
+
+    res = detect_scan(args.scan, progress=not args.quiet, passes=1 if args.localiser == "baseline" else 2)
+    for w in res.warnings:
+        print(f"warning: {w}", file=sys.stderr)
+    m = res.measurements
+    save_measurements(args.output, m)
+    n = sum(len(v.markers) for v in m.views)
+    flagged = [(k, lab, q["flags"]) for k, v in enumerate(m.views) for lab, q in v.extra.get("quality", {}).items()
+               if q.get("flags")]
+    stds = [q["std_px"] for v in m.views for q in v.extra.get("quality", {}).values() if q.get("std_px")
+            and q["std_px"][0] is not None]
+    print(f"wrote {args.output}: {n} markers in {len(m.views)} views")
+    if stds:
+        s = np.array(stds, dtype=float)
+        print(f"  localisation precision (model fit): median {np.median(s[:, 0]):.3f} px (rows), "
+              f"{np.median(s[:, 1]):.3f} px (columns)")
+    for k, lab, fl in flagged[:20]:
+        print(f"  view {k} {lab}: {'; '.join(fl)}")
+    return 0
+
+
 def cmd_conventions_figure(args) -> int:
     from .report import conventions_figure
 
@@ -516,8 +603,10 @@ def build_parser() -> argparse.ArgumentParser:
                                    "set at any angles), beta-zero (point phantom, section 5; beta held at 0).\n"
                                    "--method two-view|single-view|beta-zero gives the paper's formulas alone;\n"
                                    "--method per-view refines the pose of each view on its own (section 8).")
-    s.add_argument("measurements", help="conecal/measurements@1 file")
+    s.add_argument("measurements", help="conecal/measurements@1 file, or a conecal/scan@1 manifest (or its folder): "
+                   "the markers are then detected in the images first")
     s.add_argument("-o", "--output", help="geometry file to write (conecal/geometry@1)")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.add_argument("--method", default="auto", choices=("auto", "refine", "two-view", "single-view", "beta-zero", "per-view"))
     s.add_argument("--fix", metavar="NAMES", help="parameters held at their analytic value, e.g. beta_rad or "
                    "beta_rad,gamma_rad (names: beta_rad gamma_rad Fx_mm Fy_mm D_mm Pu_mm Pv_mm x0_mm y0_mm z0_mm)")
@@ -601,6 +690,46 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--seed", type=int, default=1)
     s.add_argument("-o", "--output", default="reconstruction.png", help="PNG of the central slices")
     s.set_defaults(func=cmd_reconstruct)
+
+    s = sub.add_parser("simulate-scan", help="simulate X-ray images of a marker phantom: a scan folder",
+                       description="Write a conecal/scan@1 folder (TIFF projections + scan.json) of an octahedron of cones "
+                                   "(one cone per image, as with the paper's translation stage) or balls (all six in each "
+                                   "image): Beer-Lambert through exact chord lengths, supersampled pixels, Gaussian blur, "
+                                   "Poisson noise. The truth goes to a separate file (--truth).")
+    _add_geometry_options(s)
+    s.add_argument("-o", "--output", required=True, help="folder to create")
+    s.add_argument("--truth", help="write the true geometry and phantom here")
+    s.add_argument("--marker", choices=("cone", "ball"), default="cone")
+    s.add_argument("--layout", choices=("auto", "one-per-image", "all-in-one"), default="auto",
+                   help="auto: one cone per image, all balls in one image")
+    s.add_argument("--marker-radius-mm", type=float, help="cone base radius (2) or ball radius (1)")
+    s.add_argument("--marker-height-mm", type=float, default=8.0, help="cone height (default 8)")
+    s.add_argument("--mu-per-mm", type=float, default=0.2, help="marker attenuation (default 0.2 /mm)")
+    s.add_argument("--delta-mm", type=float, default=40.0)
+    s.add_argument("--center-mm", default="1,-2,3", metavar="X,Y,Z")
+    s.add_argument("--orientation-deg", default="30,20", metavar="A1,A2")
+    s.add_argument("--angles-deg", default="0,180")
+    s.add_argument("--shape", default="1536,1536", help="detector ROWS,COLS (default 1536,1536)")
+    s.add_argument("--pixel-pitch-mm", default="0.1")
+    s.add_argument("--i0", type=float, default=1e4, help="photons per unattenuated pixel (default 1e4)")
+    s.add_argument("--blur-px", type=float, default=0.5, help="Gaussian detector blur sigma in pixels (default 0.5)")
+    s.add_argument("--supersample", type=int, default=4, help="sub-pixel rays per pixel side (default 4)")
+    s.add_argument("--focal-spot-mm", type=float, default=0.0, help="Gaussian focal spot FWHM (default 0)")
+    s.add_argument("--flat", action="store_true", help="also write an open-beam image")
+    s.add_argument("--seed", type=int, default=None)
+    s.add_argument("--quiet", action="store_true")
+    s.set_defaults(func=cmd_simulate_scan)
+
+    s = sub.add_parser("detect", help="find, localise and label the markers of a scan: a measurements file",
+                       description="Detect the markers in a conecal/scan@1 scan: geometry-free localisers (centroids, the "
+                                   "paper's cone line fit) and a first calibration, then the model fit of every shadow. "
+                                   "Writes conecal/measurements@1 with per-marker precision and quality flags.")
+    s.add_argument("scan", help="scan manifest or its folder")
+    s.add_argument("-o", "--output", required=True)
+    s.add_argument("--localiser", choices=("model", "baseline"), default="model",
+                   help="model (default): two passes with the model fit; baseline: centroids / line fits only")
+    s.add_argument("--quiet", action="store_true")
+    s.set_defaults(func=cmd_detect)
 
     s = sub.add_parser("conventions-figure", help="draw the frames and angles of the conventions to a PNG")
     s.add_argument("-o", "--output", default="conventions.png")
