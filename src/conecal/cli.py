@@ -258,28 +258,57 @@ def cmd_project(args) -> int:
 
 
 def cmd_demo(args) -> int:
+    import tempfile
+
+    from .detector import DetectorGrid
+    from .images import ImageSettings, Marker
     from .phantoms import Octahedron
+    from .refine import refine
     from .report import parameter_table
+    from .scan import detect_scan, simulate_scan
     from .simulate import section7_geometry, section7_octahedron_pose, simulate_markers
     from .solve import calibrate
 
     g = section7_geometry()
     c, A = section7_octahedron_pose()
     ph = Octahedron(40.0)
+    extra = lambda r: {"x0_mm": (c[0], r.phantom_center_mm[0]), "y0_mm": (c[1], r.phantom_center_mm[1]),  # noqa: E731
+                       "z0_mm": (c[2], r.phantom_center_mm[2])}
     print("conecal demo: the paper's section 7 scanner, simulated end to end")
     print(f"  truth: F = (101, 1, 0) mm, R = (-50, 0, 0) mm, beta = -5 deg, gamma = 4 deg, D = {g.D_mm:.3f} mm")
     print(f"  phantom: octahedron, Delta = 40 mm, centre {tuple(c.tolist())} mm, rotated 30 deg about h then 20 deg about t")
-    print(f"  markers: views at 0 and 180 deg, Gaussian noise {args.noise_mm:g} mm (= {args.noise_mm / 0.1:g} px of 0.1 mm),"
-          f" seed {args.seed}")
-    m = simulate_markers(g, ph, ph.points_mm(c, A), [0.0, 180.0], noise_mm=args.noise_mm, rng=args.seed)
-    r = calibrate(m)
+    if args.markers_only:
+        print(f"  markers: views at 0 and 180 deg, Gaussian noise {args.noise_mm:g} mm (= {args.noise_mm / 0.1:g} px), "
+              f"seed {args.seed}")
+        m = simulate_markers(g, ph, ph.points_mm(c, A), [0.0, 180.0], noise_mm=args.noise_mm, rng=args.seed)
+    else:
+        det = DetectorGrid.centred((1536, 1536), 0.1)
+        mk = Marker("cone", 2.0, 8.0, 0.2)
+        print(f"  images, as the paper: a cone (8 mm high, 2 mm base radius) at each vertex, views at 0 and 180 deg, "
+              f"1536 x 1536 pixels of 0.1 mm, I0 = {args.i0:g} photons, blur 0.5 px, Poisson noise, seed {args.seed}")
+        with tempfile.TemporaryDirectory(prefix="conecal-demo-") as tmp:
+            simulate_scan(tmp, g, det, 40.0, mk, c, A, [0.0, 180.0], settings=ImageSettings(I0=args.i0, blur_px=0.5),
+                          seed=args.seed, progress=not args.quiet)
+            res = detect_scan(tmp, progress=not args.quiet)
+        m = res.measurements
+        line = calibrate(res.first_pass, "two-view")
+        print("\n1. the paper's way: cone apex from two straight edges (eqs. 58-59), the two-view formulas:\n")
+        print(parameter_table(g, line.geometry, extra_rows=extra(line)))
+        print("\n2. conecal's default localiser (model fit of the whole cone shadow), the two-view formulas:\n")
+    r = calibrate(m, "two-view")
+    print(parameter_table(g, r.geometry, extra_rows=extra(r)))
+    ref = refine(m)
+    print("\n" + ("3" if not args.markers_only else "2") + ". the same markers, refined by least squares, with one standard "
+          "deviation:\n")
+    std = {"D_mm": ref.std["sdd_mm"], "Pu_mm": ref.std["principal_point_mm"][0], "Pv_mm": ref.std["principal_point_mm"][1],
+           "Fx_mm": ref.std["source_mm"][0], "Fy_mm": ref.std["source_mm"][1], "beta_deg": ref.std["beta_deg"],
+           "gamma_deg": ref.std["gamma_deg"], "Rx_mm": ref.std["detector_ref_mm"][0], "Ry_mm": ref.std["detector_ref_mm"][1],
+           "Rz_mm": ref.std["detector_ref_mm"][2]}
+    print(parameter_table(g, ref.geometry, std=std, extra_rows=extra(ref)))
     print()
-    print(parameter_table(g, r.geometry, extra_rows={
-        "x0_mm": (c[0], r.phantom_center_mm[0]), "y0_mm": (c[1], r.phantom_center_mm[1]),
-        "z0_mm": (c[2], r.phantom_center_mm[2])}))
-    print()
-    _print_summary(r)
-    print("\nThe paper's residuals come from one noisy run; expect residuals of the same size, not the same values.")
+    _print_summary(ref)
+    print("\nThe paper's residuals come from one noisy run; expect residuals of the same size or smaller, not the same "
+          "values. More views shrink every error: conecal calibrate refines over all of them.")
     return 0
 
 
@@ -564,11 +593,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--version", action="version", version=f"conecal {__version__}")
     sub = p.add_subparsers(dest="command", metavar="COMMAND")
 
-    s = sub.add_parser("demo", help="the paper's section 7 setup end to end on simulated markers (no files needed)",
-                       description="Simulate the paper's section 7 scanner and octahedron, calibrate, and print true value, "
-                                   "estimate and residual for every parameter beside the paper's Tables 1-3.")
-    s.add_argument("--noise-mm", type=float, default=0.01, help="marker noise, standard deviation in mm (default 0.01 = 0.1 px)")
+    s = sub.add_parser("demo", help="the paper's section 7 setup end to end on simulated images (no files needed)",
+                       description="Simulate the paper's section 7 scanner and cone images at the octahedron's vertices, "
+                                   "detect the apexes (the paper's line fit and conecal's model fit), calibrate, and print "
+                                   "true value, estimate and residual for every parameter beside the paper's Tables 1-3.")
+    s.add_argument("--markers-only", action="store_true",
+                   help="skip the images: simulate marker positions with Gaussian noise (fast)")
+    s.add_argument("--noise-mm", type=float, default=0.01, help="with --markers-only: marker noise in mm (default 0.01)")
+    s.add_argument("--i0", type=float, default=1e4, help="photons per unattenuated pixel (default 1e4)")
     s.add_argument("--seed", type=int, default=2019, help="random seed (default 2019)")
+    s.add_argument("--quiet", action="store_true", help="no progress bars")
     s.set_defaults(func=cmd_demo)
 
     s = sub.add_parser("simulate-markers", help="project a phantom through a geometry to a measurements file",
