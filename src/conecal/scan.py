@@ -252,8 +252,13 @@ def detect_scan(path, *, passes: int = 2, progress: bool = False, localiser: str
         blobs = find_blobs(p, I0)
         if im.marker is not None:
             if not blobs:
-                raise ConecalError(f"{im.file.name}: no marker shadow found; check the image and the flat field")
-            loc = base(p, blobs[0])
+                warnings.append(f"{im.file.name}: no marker shadow found (off the detector?); marker left out")
+                continue
+            try:
+                loc = base(p, blobs[0])
+            except ConecalError as exc:
+                warnings.append(f"{im.file.name}: {exc}; marker left out")
+                continue
             if len(blobs) > 1:
                 loc.flags.append(f"{len(blobs) - 1} other shadow(s) in the image")
             entries.append([im.angle_deg, im.shift_mm, im.marker, loc, I0, im])
@@ -276,10 +281,19 @@ def detect_scan(path, *, passes: int = 2, progress: bool = False, localiser: str
                 entries.append([im.angle_deg, im.shift_mm, name, locs[idx], I0, im])
     if not entries:
         raise ConecalError("no marker could be localised in the scan")
+    warnings = list(dict.fromkeys(warnings))
 
     def to_meas(ents):
-        return _group_views([(a, s, lab, det.px_to_uv(l.row, l.col),
-                              {**l.to_dict(), "std_mm": _std_mm(l, det)}) for a, s, lab, l, _, _ in ents], ph)
+        m = _group_views([(a, s, lab, det.px_to_uv(l.row, l.col),
+                           {**l.to_dict(), "std_mm": _std_mm(l, det)}) for a, s, lab, l, _, _ in ents], ph)
+        full = [v for v in m.views if len(v.markers) == len(ph.labels)]
+        for v in m.views:
+            if len(v.markers) < len(ph.labels):
+                warnings.append(f"view at {v.angle_deg:g} deg (shift {v.shift_mm:g} mm): "
+                                f"{len(ph.labels) - len(v.markers)} marker(s) missing; view left out")
+        if not full:
+            raise ConecalError("no view has all the phantom's markers; check the scan (markers off the detector?)")
+        return Measurements(phantom=ph, views=tuple(full))
 
     first = to_meas(entries)
     if passes < 2 or localiser == "baseline":
