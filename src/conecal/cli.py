@@ -67,6 +67,14 @@ def _add_geometry_options(p: argparse.ArgumentParser) -> None:
                    help="detector reference point in Oxyz (default -50,0,0)")
 
 
+def _add_placement_options(p, group=None) -> None:
+    g = group or p
+    g.add_argument("--delta-mm", type=float, default=40.0, help="octahedron: half the distance between opposite vertices")
+    g.add_argument("--center-mm", default="1,-2,3", metavar="X,Y,Z", help="octahedron centre at stage angle 0")
+    g.add_argument("--orientation-deg", default="30,20", metavar="A1,A2",
+                   help="octahedron orientation: rotation about h by A1, then about t by A2 (section 7)")
+
+
 def _geometry_from_args(args):
     from .formats import load_geometry
     from .geometry import ScannerGeometry
@@ -611,10 +619,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_geometry_options(s)
     ph = s.add_argument_group("phantom")
     ph.add_argument("--phantom", choices=("octahedron", "point"), default="octahedron")
-    ph.add_argument("--delta-mm", type=float, default=40.0, help="octahedron: half the distance between opposite vertices")
-    ph.add_argument("--center-mm", default="1,-2,3", metavar="X,Y,Z", help="octahedron centre at stage angle 0")
-    ph.add_argument("--orientation-deg", default="30,20", metavar="A1,A2",
-                    help="octahedron orientation: rotation about h by A1, then about t by A2 (section 7)")
+    _add_placement_options(s, ph)
     ph.add_argument("--radius-mm", type=float, default=40.0, help="point phantom: distance from the rotation axis")
     ph.add_argument("--z-mm", type=float, default=10.0, help="point phantom: height above the central plane")
     ph.add_argument("--angle0-deg", type=float, default=0.0, help="point phantom: azimuth at stage angle 0")
@@ -672,9 +677,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "two-view formulas (first order), the paper's bounds (47)-(57), and the Cramer-Rao bound "
                                    "for two and for all views; then search for a better phantom placement.")
     _add_geometry_options(s)
-    s.add_argument("--delta-mm", type=float, default=40.0, help="octahedron half-diagonal (default 40)")
-    s.add_argument("--center-mm", default="1,-2,3", metavar="X,Y,Z", help="planned centre at stage angle 0")
-    s.add_argument("--orientation-deg", default="30,20", metavar="A1,A2", help="rotation about h, then about t")
+    _add_placement_options(s)
     s.add_argument("--noise-mm", type=float, default=0.01, help="marker noise, standard deviation (default 0.01)")
     s.add_argument("--views", type=int, default=360, help="number of views over a full turn (default 360)")
     s.add_argument("--angles-deg", help="explicit stage angles instead of --views")
@@ -739,9 +742,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--marker-radius-mm", type=float, help="cone base radius (2) or ball radius (1)")
     s.add_argument("--marker-height-mm", type=float, default=8.0, help="cone height (default 8)")
     s.add_argument("--mu-per-mm", type=float, default=0.2, help="marker attenuation (default 0.2 /mm)")
-    s.add_argument("--delta-mm", type=float, default=40.0)
-    s.add_argument("--center-mm", default="1,-2,3", metavar="X,Y,Z")
-    s.add_argument("--orientation-deg", default="30,20", metavar="A1,A2")
+    _add_placement_options(s)
     s.add_argument("--angles-deg", default="0,180")
     s.add_argument("--shape", default="1536,1536", help="detector ROWS,COLS (default 1536,1536)")
     s.add_argument("--pixel-pitch-mm", default="0.1")

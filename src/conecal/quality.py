@@ -8,7 +8,7 @@ import numpy as np
 
 from .geometry import ScannerGeometry
 
-__all__ = ["predict_views", "reprojection_residuals", "summarize_residuals"]
+__all__ = ["predict_views", "reprojection_residuals", "summarize_residuals", "result_dict"]
 
 
 def predict_views(geometry: ScannerGeometry, points_mm: dict, views, shift_direction=None) -> list[dict]:
@@ -51,3 +51,25 @@ def summarize_residuals(residuals: list[dict]) -> dict:
         "per_view_rms_mm": per_view,
         "per_marker_residuals_mm": [{k: [float(x) for x in r] for k, r in view.items()} for view in residuals],
     }
+
+
+def result_dict(geometry, method, center_mm, R_phantom2scanner, shift_direction, residuals) -> dict:
+    """The keys every calibration result writes: the geometry (or poses only), the phantom pose, quality."""
+    from .formats import geometry_to_dict
+
+    summ = summarize_residuals(residuals)
+    if geometry is None:
+        d = {"format": "conecal/poses@1", "method": method}
+    else:
+        d = geometry_to_dict(geometry)
+        d["method"] = method
+        d["phantom_center_mm"] = [float(x) for x in center_mm]
+        if R_phantom2scanner is not None:
+            d["phantom_orientation"] = np.asarray(R_phantom2scanner).tolist()
+        if shift_direction is not None:
+            d["shift_direction"] = [float(x) for x in shift_direction]
+    d["rms_reprojection_mm"] = summ["rms_mm"]
+    d["max_reprojection_mm"] = summ.get("max_mm")
+    d["per_view_rms_mm"] = summ["per_view_rms_mm"]
+    d["per_marker_residuals_mm"] = summ["per_marker_residuals_mm"]
+    return d

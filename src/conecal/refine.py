@@ -262,16 +262,10 @@ class RefinementResult:
         return v - h, v + h
 
     def to_dict(self) -> dict:
-        from .quality import summarize_residuals
+        from .quality import result_dict
 
-        summ = summarize_residuals(self.residuals)
-        d = geometry_to_dict(self.geometry)
-        d["method"] = self.method
-        d["phantom_center_mm"] = [float(x) for x in self.phantom_center_mm]
-        if self.R_phantom2scanner is not None:
-            d["phantom_orientation"] = np.asarray(self.R_phantom2scanner).tolist()
-        if self.shift_direction is not None:
-            d["shift_direction"] = [float(x) for x in self.shift_direction]
+        d = result_dict(self.geometry, self.method, self.phantom_center_mm, self.R_phantom2scanner,
+                        self.shift_direction, self.residuals)
         if self.point_mm is not None:
             d["point_mm"] = [float(x) for x in self.point_mm]
         d["std"] = {k: v for k, v in self.std.items()}
@@ -280,10 +274,6 @@ class RefinementResult:
         d["covariance_order"] = list(self.covariance_order)
         d["noise_sigma_mm"] = self.sigma_mm
         d["degrees_of_freedom"] = self.dof
-        d["rms_reprojection_mm"] = summ["rms_mm"]
-        d["max_reprojection_mm"] = summ.get("max_mm")
-        d["per_view_rms_mm"] = summ["per_view_rms_mm"]
-        d["per_marker_residuals_mm"] = summ["per_marker_residuals_mm"]
         d["outliers"] = self.outliers
         d["fixed_parameters"] = list(self.fixed)
         d["converged"] = self.converged
@@ -316,15 +306,7 @@ def _std_dict(values_std: np.ndarray, with_shift: bool) -> dict:
 
 
 def _output_jacobian(model: _Model, x_free: np.ndarray) -> np.ndarray:
-    f0 = model.outputs(model.full(x_free))
-    G = np.empty((f0.size, x_free.size))
-    for i in range(x_free.size):
-        h = 1e-6 * max(1.0, abs(x_free[i]))
-        xp, xm = x_free.copy(), x_free.copy()
-        xp[i] += h
-        xm[i] -= h
-        G[:, i] = (model.outputs(model.full(xp)) - model.outputs(model.full(xm))) / (2 * h)
-    return G
+    return _numeric_jacobian(lambda z: model.outputs(model.full(z)), x_free)
 
 
 def _covariances(model: _Model, x_free, J, sigma):

@@ -24,7 +24,7 @@ import math
 import numpy as np
 
 from ..errors import ConecalError, DegenerateConfigurationError, InconsistentDataError
-from ..formats import GEOMETRY_FORMAT, Measurements, geometry_to_dict
+from ..formats import Measurements
 from ..geometry import ScannerGeometry, rot_z
 from ..phantoms import Octahedron, PointPhantom
 from ..quality import reprojection_residuals, summarize_residuals
@@ -85,21 +85,10 @@ class CalibrationResult:
 
     def to_dict(self) -> dict:
         """The ``conecal/geometry@1`` object (or ``conecal/poses@1`` for the single-view method)."""
-        summ = summarize_residuals(self.residuals)
-        if self.geometry is None:
-            d = {"format": "conecal/poses@1", "method": self.method}
-        else:
-            d = geometry_to_dict(self.geometry)
-            d["method"] = self.method
-            d["phantom_center_mm"] = [float(x) for x in self.phantom_center_mm]
-            if self.R_phantom2scanner is not None:
-                d["phantom_orientation"] = np.asarray(self.R_phantom2scanner).tolist()
-            if self.shift_direction is not None:
-                d["shift_direction"] = [float(x) for x in self.shift_direction]
-        d["rms_reprojection_mm"] = summ["rms_mm"]
-        d["max_reprojection_mm"] = summ.get("max_mm")
-        d["per_view_rms_mm"] = summ["per_view_rms_mm"]
-        d["per_marker_residuals_mm"] = summ["per_marker_residuals_mm"]
+        from ..quality import result_dict
+
+        d = result_dict(self.geometry, self.method, self.phantom_center_mm, self.R_phantom2scanner,
+                        self.shift_direction, self.residuals)
         d["spread"] = _spread_summary(self.spread)
         if self.poses:
             d["per_view_poses"] = [_pose_dict(p) for p in self.poses]
