@@ -110,16 +110,19 @@ def ball_centroid(p: np.ndarray, blob: dict, grow: int = 3) -> Localisation:
                         flags=_flags_for_box(blob["box"], p.shape))
 
 
-def cone_line_fit(p: np.ndarray, blob: dict, frac=(0.15, 0.75)) -> Localisation:
+def cone_line_fit(p: np.ndarray, blob: dict, frac=(0.15, 0.75), smooth_px: float = 1.0) -> Localisation:
     """The paper's cone localiser: two straight edges (eqs. 58-59) and their intersection.
 
     Edge points are the half-maximum crossings, to subpixel precision, on each image row across
     the shadow (the cone's axis runs roughly along the columns), taken between ``frac`` of the
-    shadow's length from the apex (the narrow tip and the base are left out). Each edge's line
+    shadow's length from the apex (the narrow tip and the base are left out); the half-maximum
+    level comes from the row smoothed by ``smooth_px`` (the raw noisy maximum is biased up). Each edge's line
     u cos(phi) + v sin(phi) = t is the orthogonal-regression line of its points (58)-(59).
     """
     r0, r1, c0, c1 = blob["box"]
     sub = p[r0:r1 + 1, c0:c1 + 1]
+    # the half-maximum level from a lightly smoothed row: the noisy maximum would pull it up
+    level = (ndimage.gaussian_filter1d(sub, smooth_px, axis=1) if smooth_px > 0 else sub).max(1)
     prof = sub.max(1)
     on = np.nonzero(prof > 0.1 * prof.max())[0]
     if on.size < 5:
@@ -135,7 +138,7 @@ def cone_line_fit(p: np.ndarray, blob: dict, frac=(0.15, 0.75)) -> Localisation:
         if not (frac[0] <= d <= frac[1]):
             continue
         row = sub[i]
-        half = 0.5 * row.max()
+        half = 0.5 * level[i]
         k = int(np.argmax(row))
         left = np.nonzero(row[:k] < half)[0]
         right = np.nonzero(row[k:] < half)[0]
