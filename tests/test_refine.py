@@ -96,6 +96,8 @@ def test_crlb_efficiency_and_coverage_small_monte_carlo():
         err = values(r) - truth
         errs.append(err)
         inside.append(np.abs(err) <= r.t95 * stds(r))
+        lo, hi = r.interval95("sdd_mm")
+        assert lo < r.geometry.D_mm < hi
     errs = np.array(errs)
     ratio = errs.std(0) / b
     assert np.all((ratio > 0.8) & (ratio < 1.2)), ratio  # sampling spread of 120 trials: about 6 %

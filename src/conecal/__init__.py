@@ -2,7 +2,7 @@
 
 The analytic method of Tischenko, Saeid Nezhad and Hoeschen (2019), with the conventions of
 ``docs/conventions.md``. The layout follows the data's way:
-geometry -> phantoms -> simulate -> solve -> quality -> formats -> cli.
+geometry -> phantoms -> simulate/images -> detect/scan -> solve -> refine -> export/reconstruct -> report/cli.
 """
 
 __version__ = "0.1.0"
@@ -12,10 +12,12 @@ from .geometry import ScannerGeometry, ViewPose  # noqa: E402
 from .phantoms import Octahedron, PointPhantom, PointSet  # noqa: E402
 from .formats import Measurements, View, load_measurements, save_measurements, load_geometry, save_geometry  # noqa: E402
 from .simulate import simulate_markers, section7_geometry  # noqa: E402
-from .solve import calibrate, CalibrationResult  # noqa: E402
+from .solve import calibrate, calibrate_best, CalibrationResult  # noqa: E402
+from .refine import refine, crlb, RefinementResult  # noqa: E402
 
 __all__ = [
     "__version__", "ConecalError", "ScannerGeometry", "ViewPose", "Octahedron", "PointPhantom", "PointSet",
     "Measurements", "View", "load_measurements", "save_measurements", "load_geometry", "save_geometry",
-    "simulate_markers", "section7_geometry", "calibrate", "CalibrationResult",
+    "simulate_markers", "section7_geometry", "calibrate", "calibrate_best", "CalibrationResult", "refine", "crlb",
+    "RefinementResult",
 ]

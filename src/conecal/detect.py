@@ -173,7 +173,7 @@ def _point_from_uv(pose: ViewPose, det: DetectorGrid, rc, s):
 
 def fit_marker(image: np.ndarray, I0: float, pose: ViewPose, det: DetectorGrid, marker: Marker, start_rc,
                depth_fraction: float, *, blur_px: float | None = 0.5, supersample: int = 4, pad: int = 6,
-               fit_depth: bool = True, others=()) -> Localisation:
+               fit_depth: bool = True, fit_size: bool = False, others=()) -> Localisation:
     """Fit the exact shadow model of a marker to the grey values around it.
 
     Parameters
@@ -191,28 +191,45 @@ def fit_marker(image: np.ndarray, I0: float, pose: ViewPose, det: DetectorGrid, 
         Starting value of s in point = F + s (Q - F) (1 / magnification).
     blur_px : float or None
         Detector blur (Gaussian sigma, px); None fits it.
+    fit_size : bool
+        Marker size unknown: fit the ball radius (cone base radius and height) and hold the
+        depth at ``depth_fraction`` (size and depth are nearly interchangeable in a shadow).
     others : list of (Marker, point_mm)
         Neighbouring markers whose shadows reach into the window (modelled, not fitted).
+
+    The free parameters are the position, the depth (unless ``fit_size``), the attenuation
+    scale, I0, and optionally the blur and the size.
     """
     from .images import shadow_box
 
     p0 = _point_from_uv(pose, det, start_rc, depth_fraction)
-    box = shadow_box(pose, det, marker, p0, pad_px=pad)
+    grow = 1.5 if fit_size else 1.0
+    big = Marker(marker.kind, marker.radius_mm * grow, marker.height_mm * grow, marker.mu_per_mm)
+    box = shadow_box(pose, det, big, p0, pad_px=pad)
     if box is None:
         raise ConecalError("the marker's shadow is off the detector")
     r0, r1, c0, c1 = box
     obs = np.asarray(image, dtype=float)[r0:r1 + 1, c0:c1 + 1]
     rows, cols = np.arange(r0, r1 + 1), np.arange(c0, c1 + 1)
-    mu = marker.mu_per_mm
-    x0 = [start_rc[0], start_rc[1], depth_fraction, 1.0, float(I0)] + ([] if blur_px is not None else [0.5])
-    idx_depth = 2
+    names = ["row", "col", "depth", "mu_scale", "I0"]
+    x0 = [start_rc[0], start_rc[1], depth_fraction, 1.0, float(I0)]
+    if blur_px is None:
+        names.append("blur")
+        x0.append(0.5)
+    if fit_size:
+        names.append("radius_scale")
+        x0.append(1.0)
+        if marker.kind == "cone":
+            names.append("height_scale")
+            x0.append(1.0)
+    ix = {n: i for i, n in enumerate(names)}
 
     def model(x):
-        rc = (x[0], x[1])
-        s = x[2] if fit_depth else depth_fraction
-        mk = Marker(marker.kind, marker.radius_mm, marker.height_mm, mu * x[3])
-        b = blur_px if blur_px is not None else abs(x[5])
-        pt = _point_from_uv(pose, det, rc, s)
+        rs = x[ix["radius_scale"]] if fit_size else 1.0
+        hs = x[ix["height_scale"]] if "height_scale" in ix else rs if marker.kind == "ball" else 1.0
+        mk = Marker(marker.kind, marker.radius_mm * abs(rs), marker.height_mm * abs(hs), marker.mu_per_mm * abs(x[3]))
+        b = blur_px if blur_px is not None else abs(x[ix["blur"]])
+        pt = _point_from_uv(pose, det, (x[0], x[1]), x[2])
         return render_patch(pose, det, [(mk, pt), *others], rows, cols, I0=x[4], supersample=supersample, blur_px=b,
                             margin=int(math.ceil(4 * b)) + 1 if b > 0 else 0)
 
@@ -222,8 +239,8 @@ def fit_marker(image: np.ndarray, I0: float, pose: ViewPose, det: DetectorGrid, 
 
     x0 = np.array(x0, dtype=float)
     free = np.ones(x0.size, dtype=bool)
-    if not fit_depth:
-        free[idx_depth] = False
+    if not fit_depth or fit_size:
+        free[ix["depth"]] = False
 
     def rfree(z):
         x = x0.copy()
@@ -245,9 +262,10 @@ def fit_marker(image: np.ndarray, I0: float, pose: ViewPose, det: DetectorGrid, 
         flags.append(f"poor fit (reduced chi-square {chi2:.1f})")
     if abs(x[0] - start_rc[0]) > 5 or abs(x[1] - start_rc[1]) > 5:
         flags.append("the fit moved far from its start")
+    info = {n: float(x[i]) for n, i in ix.items() if n not in ("row", "col")}
+    info.update(chi2_reduced=chi2, nfev=int(sol.nfev))
     return Localisation(row=float(x[0]), col=float(x[1]), std_px=std, flags=flags, method=f"{marker.kind} model fit",
-                        info={"chi2_reduced": chi2, "depth_fraction": float(x[2]), "mu_scale": float(x[3]),
-                              "I0": float(x[4]), "nfev": int(sol.nfev)})
+                        info=info)
 
 
 def marker_crlb(pose: ViewPose, det: DetectorGrid, marker: Marker, point_mm, I0: float, *, blur_px: float = 0.5,

@@ -12,9 +12,8 @@ import math
 import numpy as np
 
 from .errors import ConecalError
-from .geometry import rot_z
 
-__all__ = ["OCTAHEDRON_LABELS", "Octahedron", "PointPhantom", "PointSet", "rotation_h_then_t", "phantom_from_spec"]
+__all__ = ["OCTAHEDRON_LABELS", "Octahedron", "PointPhantom", "PointSet", "rotation_h_then_t"]
 
 #: Vertex labels of the octahedron: +t, +s, +h form a right-handed frame (eq. 30).
 OCTAHEDRON_LABELS = ("+t", "-t", "+s", "-s", "+h", "-h")
@@ -128,16 +127,3 @@ class PointSet:
 
     def to_spec(self) -> dict:
         return {"kind": "points", "points_mm": {k: [float(x) for x in v] for k, v in self.points.items()}}
-
-
-def phantom_from_spec(spec: dict):
-    """Build a phantom from the ``"phantom"`` block of a measurements or scan file."""
-    from .formats import parse_phantom
-
-    return parse_phantom(spec)
-
-
-def rotated_points(points: dict, angle_rad: float) -> dict:
-    """Points after a stage rotation by angle_rad about +z."""
-    R = rot_z(angle_rad)
-    return {k: R @ v for k, v in points.items()}

@@ -44,6 +44,7 @@ class Scan:
     flat: Path | None = None
     dark: Path | None = None
     blur_px: float | None = None
+    marker_size_known: bool = True
     raw: dict = field(default_factory=dict)
 
 
@@ -91,8 +92,9 @@ def load_scan(path) -> Scan:
             raise FormatError(f"{src}: flat/dark image {f} is missing")
     acq = obj.get("acquisition", {}) if isinstance(obj.get("acquisition"), dict) else {}
     blur = acq.get("blur_px")
+    size_known = "marker_radius_mm" in ph_spec and (kind == "ball" or "marker_height_mm" in ph_spec)
     return Scan(path=p, detector=det, phantom=phantom, marker=marker, images=tuple(out), flat=flat, dark=dark,
-                blur_px=float(blur) if isinstance(blur, (int, float)) else None, raw=obj)
+                blur_px=float(blur) if isinstance(blur, (int, float)) else None, marker_size_known=size_known, raw=obj)
 
 
 def _write_tiff(path: Path, img: np.ndarray) -> str:
@@ -313,7 +315,7 @@ def detect_scan(path, *, passes: int = 2, progress: bool = False, localiser: str
         others = [] if im.marker is not None else [(mk, pts[o]) for o in ph.labels if o != lab]
         try:
             f = fit_marker(images[im.file], I0, pose, det, mk, (loc.row, loc.col), depth, blur_px=scan.blur_px,
-                           others=others)
+                           others=others, fit_size=not scan.marker_size_known)
             f.flags = sorted(set(f.flags) | set(loc.flags))
             new.append([a, s, lab, f, I0, im])
         except ConecalError as exc:
