@@ -81,8 +81,9 @@ def section7_from_images(seeds):
             r = calibrate(m, "two-view")
             err[name].append(parameter_vector(r.geometry, r.phantom_center_mm) - truth)
         prec += [q["std_px"] for v in res.measurements.views for q in v.extra["quality"].values()]
-    sig_mm = float(np.sqrt(np.mean(np.square(np.array(prec, dtype=float))))) * 0.1  # per coordinate
-    pred = two_view_std(g, Octahedron(40.0), c, A, sig_mm)
+    sp = np.sqrt(np.mean(np.square(np.array(prec, dtype=float)), 0))  # RMS reported std: rows, columns (px)
+    sig_uv = (float(sp[1]) * 0.1, float(sp[0]) * 0.1)  # u along the columns, v along the rows (mm)
+    pred = two_view_std(g, Octahedron(40.0), c, A, sig_uv)
     print(f"\nsection 7 from cone images (I0 = 1e4, 0.1 mm pixels, blur 0.5 px), two-view formulas, {seeds} seeds:")
     print(f"{'':>22s} " + " ".join(f"{p:>9s}" for p in PARAMETERS))
     for name, e in err.items():
@@ -90,8 +91,8 @@ def section7_from_images(seeds):
     print(f"{'implied by precision':>22s} " + " ".join(f"{x:9.4f}" for x in pred))
     print(f"{'paper (one run)':>22s}      0.005     0.008     0.013    0.0007     0.003     0.016     0.106"
           "     0.003     0.004     0.113")
-    print(f"measured localisation precision of the model fit: {sig_mm / 0.1:.4f} px per coordinate "
-          f"({sig_mm:.5f} mm); detection time {np.mean(times):.2f} s per image (both passes)")
+    print(f"reported localisation precision of the model fit: {sp[1]:.4f} px across the cone axis (u), "
+          f"{sp[0]:.4f} px along it (v); detection time {np.mean(times):.2f} s per image (both passes)")
 
 
 def main():
@@ -99,7 +100,8 @@ def main():
     ap.add_argument("--trials", type=int, default=30)
     ap.add_argument("--seeds", type=int, default=10)
     a = ap.parse_args()
-    localiser_table(a.trials)
+    if a.trials > 0:
+        localiser_table(a.trials)
     section7_from_images(a.seeds)
 
 

@@ -43,7 +43,10 @@ def _crlb_vector(res: dict) -> np.ndarray:
 
 def two_view_std(geometry: ScannerGeometry, phantom: Octahedron, center_mm, R_phantom2scanner, noise_mm: float,
                  angles_deg=(0.0, 180.0)) -> np.ndarray:
-    """Standard deviation of the two-view formulas, to first order in the marker noise."""
+    """Standard deviation of the two-view formulas, to first order in the marker noise.
+
+    ``noise_mm`` is one standard deviation for u and v, or a pair (sigma_u, sigma_v).
+    """
     from .solve import calibrate
 
     pts = phantom.points_mm(center_mm, R_phantom2scanner)
@@ -65,7 +68,9 @@ def two_view_std(geometry: ScannerGeometry, phantom: Octahedron, center_mm, R_ph
         up[i] += h
         dn[i] -= h
         J[:, i] = (params(up.reshape(uv0.shape)) - params(dn.reshape(uv0.shape))) / (2 * h)
-    return noise_mm * np.sqrt((J**2).sum(1))
+    sig = np.broadcast_to(np.asarray(noise_mm, dtype=float), (2,))  # (sigma_u, sigma_v) or one for both
+    w = np.tile(sig, flat.size // 2)
+    return np.sqrt(((J * w) ** 2).sum(1))
 
 
 def predict_accuracy(geometry: ScannerGeometry, delta_mm: float, center_mm, R_phantom2scanner, noise_mm: float,
