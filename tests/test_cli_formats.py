@@ -88,6 +88,13 @@ def test_point_phantom_cli(tmp_path, capsys):
     assert code == 0 and "rational fit" in text
 
 
+def test_point_phantom_four_views_falls_back_to_analytic(tmp_path, capsys):
+    m = tmp_path / "p4.json"
+    assert run(["simulate-markers", "--phantom", "point", "--beta-deg", "0", "-o", str(m)], capsys)[0] == 0
+    code, text, _ = run(["calibrate", str(m), "-o", str(tmp_path / "g.json")], capsys)
+    assert code == 0 and "quarter-turn" in text and "no redundancy" in text
+
+
 def test_demo_runs(capsys):
     code, text, _ = run(["demo"], capsys)
     assert code == 0

@@ -181,7 +181,21 @@ def calibrate_best(meas: Measurements, method: str = "auto", **refine_options):
         return refine_per_view(meas)
     if method == "auto" and isinstance(meas.phantom, Octahedron) and len(meas.views) == 1:
         return calibrate(meas, "single-view")
+    if method == "auto" and _too_few_for_refinement(meas, refine_options):
+        r = calibrate(meas)
+        r.warnings.append("no redundancy for a least-squares refinement (as many marker coordinates as unknowns): "
+                          "the analytic solution is exact for these data but has no uncertainty; add views")
+        return r
     return refine(meas, **refine_options)
+
+
+def _too_few_for_refinement(meas: Measurements, opts: dict) -> bool:
+    n_obs = 2 * sum(len(v.markers) for v in meas.views)
+    if isinstance(meas.phantom, PointPhantom):
+        n_par = 6 + 2  # Omega without beta, the point's azimuth and height
+    else:
+        n_par = 13 + (2 if any(v.shift_mm != 0 for v in meas.views) else 0)
+    return n_obs <= n_par - len(opts.get("fixed", ()))
 
 
 def calibrate(meas: Measurements, method: str = "auto") -> CalibrationResult:
