@@ -70,9 +70,14 @@ def attenuation(image, I0=None, flat=None, dark=None) -> tuple[np.ndarray, float
 
 def find_blobs(p: np.ndarray, I0: float, min_pixels: int = 6) -> list[dict]:
     """Connected shadows in an attenuation image: bounding box, area, peak, centroid."""
-    noise = 1.0 / math.sqrt(max(I0, 1.0))
+    # the noise of the attenuation image from the data (images may be counts or normalised)
+    step = max(1, p.size // 250_000)
+    sample = p.ravel()[::step]
+    noise = 1.4826 * float(np.median(np.abs(sample - np.median(sample))))
+    if noise == 0:
+        noise = 1.0 / math.sqrt(max(I0, 1.0))
     sm = ndimage.gaussian_filter(p, 1.0)
-    thr = max(6 * noise / 2.0, 0.15 * float(sm.max())) if sm.max() > 0 else np.inf
+    thr = max(3 * noise, 0.15 * float(sm.max())) if sm.max() > 0 else np.inf
     lab, n = ndimage.label(sm > thr)
     blobs = []
     for k, sl in enumerate(ndimage.find_objects(lab), 1):
@@ -252,13 +257,14 @@ def fit_marker(image: np.ndarray, I0: float, pose: ViewPose, det: DetectorGrid, 
     x[free] = sol.x
     dof = max(sol.fun.size - free.sum(), 1)
     chi2 = float((sol.fun**2).sum() / dof)
+    counts = x[ix["I0"]] >= 50  # Poisson counts: chi-square about 1 for a good fit
     try:
-        cov = np.linalg.inv(sol.jac.T @ sol.jac) * max(chi2, 1.0)
+        cov = np.linalg.inv(sol.jac.T @ sol.jac) * (max(chi2, 1.0) if counts else chi2)
         std = (math.sqrt(cov[0, 0]), math.sqrt(cov[1, 1]))
     except np.linalg.LinAlgError:
         std = (float("nan"), float("nan"))
     flags = _flags_for_box(box, image.shape)
-    if chi2 > 2.0:
+    if counts and chi2 > 2.0:
         flags.append(f"poor fit (reduced chi-square {chi2:.1f})")
     if abs(x[0] - start_rc[0]) > 5 or abs(x[1] - start_rc[1]) > 5:
         flags.append("the fit moved far from its start")
