@@ -563,7 +563,7 @@ def cmd_detect(args) -> int:
     from .formats import save_measurements
     from .scan import detect_scan
 
-    res = detect_scan(args.scan, progress=not args.quiet, passes=1 if args.localiser == "baseline" else 2)
+    res = detect_scan(args.scan, progress=not args.quiet, passes=1 if args.localiser == "baseline" else None)
     for w in res.warnings:
         print(f"warning: {w}", file=sys.stderr)
     m = res.measurements

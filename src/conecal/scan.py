@@ -209,19 +209,21 @@ def _group_views(entries, phantom) -> Measurements:
     return Measurements(phantom=phantom, views=tuple(out))
 
 
-def detect_scan(path, *, passes: int = 2, progress: bool = False, localiser: str = "auto") -> DetectionResult:
+def detect_scan(path, *, passes: int | None = None, progress: bool = False, localiser: str = "auto") -> DetectionResult:
     """Find, localise and label the markers of a scan; two passes (geometry-free, then model fit).
 
     Parameters
     ----------
     path : str or Path
         The scan manifest (or its folder).
-    passes : {1, 2}
-        1: centroids / line fits only; 2: then the model fit with the first-pass geometry.
+    passes : int, optional
+        1: centroids / line fits only; 2: then the model fit with the first-pass geometry; 3: one
+        more model fit with the second pass's geometry. Default: 3 for cones (the line fit's
+        first geometry is rougher), 2 for balls.
     localiser : {"auto", "baseline", "model"}
         ``baseline`` stops after the first pass.
     """
-    from .detect import attenuation, ball_centroid, cone_line_fit, find_blobs, fit_marker, label_views
+    from .detect import attenuation, ball_centroid, cone_line_fit, find_blobs, label_views
     from .refine import refine
 
     scan = load_scan(path)
@@ -236,7 +238,8 @@ def detect_scan(path, *, passes: int = 2, progress: bool = False, localiser: str
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=len(it) * (2 if passes > 1 and localiser != "baseline" else 1), desc="detecting", unit="image")
+        n_pass = 1 if localiser == "baseline" else (passes or (3 if mk.kind == "cone" else 2))
+        bar = tqdm(total=len(it) * n_pass, desc="detecting", unit="image")
     loaded = []
     for im in it:
         img = read_image(im.file, det.shape)
@@ -298,17 +301,33 @@ def detect_scan(path, *, passes: int = 2, progress: bool = False, localiser: str
         return Measurements(phantom=ph, views=tuple(full))
 
     first = to_meas(entries)
-    if passes < 2 or localiser == "baseline":
+    if (passes is not None and passes < 2) or localiser == "baseline":
         if bar:
             bar.close()
         return DetectionResult(measurements=first, first_pass=first, warnings=warnings, geometry_first_pass=None)
-    r1 = refine(first)
-    g1 = r1.geometry
-    pts = ph.points_mm(r1.phantom_center_mm, r1.R_phantom2scanner)
     images = {im.file: raw for im, _, _, raw in loaded}
+    if passes is None:
+        passes = 3 if mk.kind == "cone" else 2  # the line fit's geometry is rougher: one more round for cones
+    meas, current, g1 = first, entries, None
+    for _ in range(passes - 1):
+        r = refine(meas)
+        g1 = g1 or r.geometry
+        current = _model_pass(current, r, ph, mk, det, images, scan, bar)
+        meas = to_meas(current)
+    if bar:
+        bar.close()
+    return DetectionResult(measurements=meas, first_pass=first, warnings=warnings, geometry_first_pass=g1)
+
+
+def _model_pass(entries, r, ph, mk, det, images, scan, bar):
+    """Fit every shadow's model with the geometry and phantom pose of the previous pass."""
+    from .detect import fit_marker
+
+    g = r.geometry
+    pts = ph.points_mm(r.phantom_center_mm, r.R_phantom2scanner)
     new = []
     for a, s, lab, loc, I0, im in entries:
-        pose = g1.pose(math.radians(a), s, r1.shift_direction if s else None)
+        pose = g.pose(math.radians(a), s, r.shift_direction if s else None)
         P = pts[lab]
         Q = det.pixel_position(pose, loc.row, loc.col)
         depth = float(np.linalg.norm(P - pose.source_mm) / np.linalg.norm(Q - pose.source_mm))
@@ -316,16 +335,14 @@ def detect_scan(path, *, passes: int = 2, progress: bool = False, localiser: str
         try:
             f = fit_marker(images[im.file], I0, pose, det, mk, (loc.row, loc.col), depth, blur_px=scan.blur_px,
                            others=others, fit_size=not scan.marker_size_known)
-            f.flags = sorted(set(f.flags) | set(loc.flags))
+            f.flags = sorted(set(f.flags) | {x for x in loc.flags if not x.startswith(("poor fit", "the fit moved"))})
             new.append([a, s, lab, f, I0, im])
         except ConecalError as exc:
             loc.flags.append(f"model fit failed: {exc}")
             new.append([a, s, lab, loc, I0, im])
         if bar:
             bar.update()
-    if bar:
-        bar.close()
-    return DetectionResult(measurements=to_meas(new), first_pass=first, warnings=warnings, geometry_first_pass=g1)
+    return new
 
 
 def _std_mm(loc, det: DetectorGrid):
