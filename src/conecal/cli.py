@@ -19,9 +19,14 @@ from .errors import ConecalError
 EPILOG = """\
 typical session:
   conecal demo                                   # the paper's section 7, simulated end to end
-  conecal simulate-markers -o meas.json --noise-mm 0.01 --seed 1
-  conecal calibrate meas.json -o geometry.json   # analytic calibration, summary printed
-  conecal project geometry.json --points 0,0,0 --angles-deg 0:360:90
+  conecal detect SCAN -o meas.json               # markers from a folder of TIFFs + scan.json
+  conecal calibrate meas.json -o geometry.json   # analytic start, least-squares refinement, std
+  conecal export geometry.json --to rtk --scan SCAN -o geometry.xml
+  conecal adjust geometry.json --scan SCAN       # what to move on the scanner
+
+without a scanner at hand:
+  conecal simulate-scan -o scan --truth truth.json
+  conecal simulate-markers -o meas.json --angles-deg 0:360:10 --noise-mm 0.01 --seed 1
 
 conventions (docs/conventions.md): z is the rotation axis, the stage angle is an active
 right-handed rotation of the object about +z; (u, v) in mm with origin at the detector
@@ -632,7 +637,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--truth", help="also write the true geometry to this file")
     s.set_defaults(func=cmd_simulate_markers)
 
-    s = sub.add_parser("calibrate", help="determine the geometry from a measurements file",
+    s = sub.add_parser("calibrate", help="determine the geometry from a measurements file or a scan",
                        formatter_class=argparse.RawDescriptionHelpFormatter,
                        description="Calibrate from a conecal/measurements@1 file.\n\n"
                                    "By default (--method auto) the paper's analytic solution is refined by least squares\n"
