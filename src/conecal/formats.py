@@ -303,6 +303,8 @@ def detector_from_spec(spec, src: str = "scan"):
 
 def load_scan_header(path) -> dict:
     """Read the parts of a ``conecal/scan@1`` manifest that describe the detector and the angles."""
+    if Path(path).is_dir():
+        path = Path(path) / "scan.json"
     obj = read_json(path, "scan manifest")
     _check_format(obj, SCAN_FORMAT, str(path))
     det = detector_from_spec(obj.get("detector"), str(path))
