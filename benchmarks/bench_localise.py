@@ -92,7 +92,7 @@ def section7_from_images(seeds):
     print(f"{'paper (one run)':>22s}      0.005     0.008     0.013    0.0007     0.003     0.016     0.106"
           "     0.003     0.004     0.113")
     print(f"reported localisation precision of the model fit: {sp[1]:.4f} px across the cone axis (u), "
-          f"{sp[0]:.4f} px along it (v); detection time {np.mean(times):.2f} s per image (both passes)")
+          f"{sp[0]:.4f} px along it (v); detection time {np.mean(times):.2f} s per image (all passes)")
 
 
 def main():
