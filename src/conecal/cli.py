@@ -290,6 +290,8 @@ def cmd_demo(args) -> int:
     print("conecal demo: the paper's section 7 scanner, simulated end to end")
     print(f"  truth: F = (101, 1, 0) mm, R = (-50, 0, 0) mm, beta = -5 deg, gamma = 4 deg, D = {g.D_mm:.3f} mm")
     print(f"  phantom: octahedron, Delta = 40 mm, centre {tuple(c.tolist())} mm, rotated 30 deg about h then 20 deg about t")
+    if args.seeds > 1:
+        return _demo_many_seeds(args, g, c, A)
     if args.markers_only:
         print(f"  markers: views at 0 and 180 deg, Gaussian noise {args.noise_mm:g} mm (= {args.noise_mm / 0.1:g} px), "
               f"seed {args.seed}")
@@ -322,6 +324,42 @@ def cmd_demo(args) -> int:
     _print_summary(ref)
     print("\nThe paper's residuals come from one noisy run; expect residuals of the same size or smaller, not the same "
           "values. More views shrink every error: conecal calibrate refines over all of them.")
+    return 0
+
+
+def _demo_many_seeds(args, g, c, A) -> int:
+    """The section 7 setup from cone images over several seeds: RMS residuals beside the paper's."""
+    import tempfile
+
+    from .detector import DetectorGrid
+    from .images import ImageSettings, Marker
+    from .report import PAPER_RESIDUALS, _rows
+    from .scan import detect_scan, simulate_scan
+    from .solve import calibrate
+
+    det = DetectorGrid.centred((1536, 1536), 0.1)
+    truth = _rows(g)
+    res = {"paper line fit": [], "conecal model fit": []}
+    print(f"  cone images at I0 = {args.i0:g}, blur 0.5 px, views at 0 and 180 deg; {args.seeds} seeds "
+          f"(from {args.seed}), the two-view formulas")
+    seeds = range(args.seed, args.seed + args.seeds)
+    if not args.quiet:
+        from tqdm import tqdm
+
+        seeds = tqdm(seeds, desc="seeds", unit="seed")
+    for seed in seeds:
+        with tempfile.TemporaryDirectory(prefix="conecal-demo-") as tmp:
+            simulate_scan(tmp, g, det, 40.0, Marker("cone", 2.0, 8.0, 0.2), c, A, [0.0, 180.0],
+                          settings=ImageSettings(I0=args.i0, blur_px=0.5), seed=seed)
+            d = detect_scan(tmp)
+        for name, m in (("paper line fit", d.first_pass), ("conecal model fit", d.measurements)):
+            est = _rows(calibrate(m, "two-view").geometry)
+            res[name].append([est[k] - truth[k] for k in truth])
+    print(f"\nRMS residual over {args.seeds} seeds (mm, deg):\n")
+    print(f"{'':>20s} " + " ".join(f"{k:>10s}" for k in truth))
+    for name, e in res.items():
+        print(f"{name:>20s} " + " ".join(f"{x:10.4f}" for x in np.sqrt(np.mean(np.square(e), 0))))
+    print(f"{'paper (one run)':>20s} " + " ".join(f"{abs(PAPER_RESIDUALS[k]):10.4f}" for k in truth))
     return 0
 
 
@@ -615,6 +653,8 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--noise-mm", type=float, default=0.01, help="with --markers-only: marker noise in mm (default 0.01)")
     s.add_argument("--i0", type=float, default=1e4, help="photons per unattenuated pixel (default 1e4)")
     s.add_argument("--seed", type=int, default=2019, help="random seed (default 2019)")
+    s.add_argument("--seeds", type=int, default=1,
+                   help="run this many seeds and print the RMS residuals beside the paper's (10 take about 7 min)")
     s.add_argument("--quiet", action="store_true", help="no progress bars")
     s.set_defaults(func=cmd_demo)
 
