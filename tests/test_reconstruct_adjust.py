@@ -1,11 +1,9 @@
 """Reconstruction check (RTK FDK), comparison of geometries and the adjustment guide."""
 
-import json
-
 import numpy as np
 import pytest
 
-from conecal.adjust import adjustment_plan, compare_geometries, edge_displacement_px
+from conecal.adjust import adjustment_plan, edge_displacement_px
 from conecal.cli import main
 from conecal.detector import DetectorGrid
 from conecal.formats import save_geometry

@@ -7,7 +7,6 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from conecal.errors import ConecalError
-from conecal.formats import Measurements, View
 from conecal.geometry import ScannerGeometry
 from conecal.phantoms import Octahedron, PointPhantom, PointSet
 from conecal.refine import crlb, refine, refine_per_view
@@ -164,7 +163,6 @@ def test_bundle_adjustment_recovers_phantom_errors():
 
 
 def test_too_few_observations():
-    g = section7_geometry()
     ph = PointPhantom(30.0)
     g0 = ScannerGeometry.from_deg(beta_deg=0, gamma_deg=3, source_mm=(101, 2), detector_ref_mm=(-50, 1, -3))
     m = simulate_markers(g0, ph, ph.points_mm(12.0, 0.4), [0, 90, 180, 270])

@@ -4,11 +4,9 @@ import json
 import math
 
 import numpy as np
-import pytest
 
 from conecal.cli import main
 from conecal.detector import DetectorGrid
-from conecal.errors import ConecalError
 from conecal.images import ImageSettings, Marker
 from conecal.scan import detect_scan, load_scan, simulate_scan
 from conecal.simulate import section7_geometry, section7_octahedron_pose

@@ -7,7 +7,6 @@ one line ``conecal: error: ...`` and exits with status 2; nothing is written hal
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 
@@ -174,7 +173,7 @@ def _print_summary(r, out=None) -> None:
         print(f"  noise estimated from the residuals: {r.sigma_mm:.5f} mm per coordinate ({r.dof} degrees of freedom);"
               " +/- is one standard deviation", file=out)
         if r.outliers:
-            print(f"  outliers left out: " + ", ".join(f"view {o['view']} {o['label']} ({o['residual_mm']:.3f} mm)"
+            print("  outliers left out: " + ", ".join(f"view {o['view']} {o['label']} ({o['residual_mm']:.3f} mm)"
                                                      for o in r.outliers[:10]) + (" ..." if len(r.outliers) > 10 else ""),
                   file=out)
     for name, vals in getattr(r, "spread", {}).items():
@@ -211,7 +210,7 @@ def _measurements_or_scan(path, progress=True):
 
 
 def cmd_calibrate(args) -> int:
-    from .formats import load_measurements, write_json_atomic
+    from .formats import write_json_atomic
     from .solve import calibrate_best
 
     m = _measurements_or_scan(args.measurements, progress=not getattr(args, "quiet", False))
@@ -536,7 +535,7 @@ def cmd_reconstruct(args) -> int:
     from .phantoms import Octahedron
     from .reconstruct import reconstruction_check, save_slices
     from .refine import refine
-    from .simulate import section7_geometry, section7_octahedron_pose, simulate_markers
+    from .simulate import section7_octahedron_pose, simulate_markers
 
     if args.size < 8 or args.views < 8 or args.detector_pixels < 8:
         raise ConecalError("--size, --views and --detector-pixels must be at least 8")

@@ -15,7 +15,6 @@ Frames of the toolkits (see docs/interop.md):
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 

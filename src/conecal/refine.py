@@ -31,7 +31,7 @@ from scipy.spatial.transform import Rotation
 from .errors import ConecalError, DegenerateConfigurationError
 from .formats import Measurements, geometry_to_dict
 from .geometry import R_scanner2det, ScannerGeometry
-from .phantoms import Octahedron, PointPhantom, PointSet
+from .phantoms import Octahedron, PointPhantom
 
 __all__ = ["OUTPUT_KEYS", "RefinementResult", "refine", "crlb", "refine_per_view", "output_names"]
 

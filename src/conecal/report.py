@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
 from .geometry import ScannerGeometry
@@ -108,7 +106,7 @@ def conventions_figure(path=None, geometry: ScannerGeometry | None = None):
 
 def _detector_panel(ax, g: ScannerGeometry) -> None:
     """The detector as stored and as seen from the source: rows down, u right, v up."""
-    n_rows, n_cols, pitch = 8, 10, 1.0
+    n_rows, n_cols = 8, 10
     r_ref, c_ref = 5.0, 3.0
     for r in range(n_rows + 1):
         ax.plot([-0.5, n_cols - 0.5], [r - 0.5, r - 0.5], color="0.85", lw=0.8)

@@ -29,7 +29,7 @@ from ..geometry import ScannerGeometry, rot_z
 from ..phantoms import Octahedron, PointPhantom
 from ..quality import reprojection_residuals, summarize_residuals
 from .coefficients import Coefficients, octahedron_coefficients, linear_coefficients
-from .section3 import SingleViewPose, single_view_pose, two_view_geometry, shift_direction, center_from_view
+from .section3 import single_view_pose, two_view_geometry, shift_direction
 from .section5 import beta_zero_geometry, quarter_turn_coefficients, rational_fit_coefficients
 
 __all__ = ["CalibrationResult", "calibrate", "calibrate_best", "METHODS", "view_coefficients", "Coefficients", "single_view_pose",
