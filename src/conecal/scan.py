@@ -240,20 +240,24 @@ def detect_scan(path, *, passes: int | None = None, progress: bool = False, loca
 
         n_pass = 1 if localiser == "baseline" else (passes or (3 if mk.kind == "cone" else 2))
         bar = tqdm(total=len(it) * n_pass, desc="detecting", unit="image")
-    loaded = []
-    for im in it:
+    def load(im):
+        """(attenuation, I0, intensities with the flat field divided out) of one image; read again when
+        needed, so that a long scan is never held in memory at once."""
         img = read_image(im.file, det.shape)
-        if np.any(img >= 65535) and img.max() == 65535:
-            warnings.append(f"{im.file.name}: saturated pixels (65535)")
         p, I0 = attenuation(img, flat=flat, dark=dark)
         raw = img - (dark if dark is not None else 0.0)
         if flat is not None:
             raw = raw / np.maximum(flat - (dark if dark is not None else 0.0), 1e-9) * I0
-        loaded.append((im, p, I0, raw))
+        return img, p, I0, raw
+
     # pass 1: geometry-free localisers
     entries, multi = [], []
     base = ball_centroid if mk.kind == "ball" else cone_line_fit
-    for im, p, I0, raw in loaded:
+    for im in it:
+        img, p, I0, _ = load(im)
+        if img.max() >= 65535:
+            warnings.append(f"{im.file.name}: saturated pixels (65535): the shadows' model fit may be biased")
+        del img
         blobs = find_blobs(p, I0)
         if im.marker is not None:
             if not blobs:
@@ -305,43 +309,46 @@ def detect_scan(path, *, passes: int | None = None, progress: bool = False, loca
         if bar:
             bar.close()
         return DetectionResult(measurements=first, first_pass=first, warnings=warnings, geometry_first_pass=None)
-    images = {im.file: raw for im, _, _, raw in loaded}
     if passes is None:
         passes = 3 if mk.kind == "cone" else 2  # the line fit's geometry is rougher: one more round for cones
     meas, current, g1 = first, entries, None
     for _ in range(passes - 1):
         r = refine(meas)
         g1 = g1 or r.geometry
-        current = _model_pass(current, r, ph, mk, det, images, scan, bar)
+        current = _model_pass(current, r, ph, mk, det, load, scan, bar)
         meas = to_meas(current)
     if bar:
         bar.close()
-    return DetectionResult(measurements=meas, first_pass=first, warnings=warnings, geometry_first_pass=g1)
+    return DetectionResult(measurements=meas, first_pass=first, warnings=list(dict.fromkeys(warnings)),
+                           geometry_first_pass=g1)
 
 
-def _model_pass(entries, r, ph, mk, det, images, scan, bar):
+def _model_pass(entries, r, ph, mk, det, load, scan, bar):
     """Fit every shadow's model with the geometry and phantom pose of the previous pass."""
     from .detect import fit_marker
 
     g = r.geometry
     pts = ph.points_mm(r.phantom_center_mm, r.R_phantom2scanner)
     new = []
-    for a, s, lab, loc, I0, im in entries:
+    raw, current_file = None, None
+    for a, s, lab, loc, I0, im in sorted(entries, key=lambda e: str(e[5].file)):
+        if im.file != current_file:  # each image read once per pass
+            raw, current_file = load(im)[3], im.file
+            if bar:
+                bar.update()
         pose = g.pose(math.radians(a), s, r.shift_direction if s else None)
         P = pts[lab]
         Q = det.pixel_position(pose, loc.row, loc.col)
         depth = float(np.linalg.norm(P - pose.source_mm) / np.linalg.norm(Q - pose.source_mm))
         others = [] if im.marker is not None else [(mk, pts[o]) for o in ph.labels if o != lab]
         try:
-            f = fit_marker(images[im.file], I0, pose, det, mk, (loc.row, loc.col), depth, blur_px=scan.blur_px,
+            f = fit_marker(raw, I0, pose, det, mk, (loc.row, loc.col), depth, blur_px=scan.blur_px,
                            others=others, fit_size=not scan.marker_size_known)
             f.flags = sorted(set(f.flags) | {x for x in loc.flags if not x.startswith(("poor fit", "the fit moved"))})
             new.append([a, s, lab, f, I0, im])
         except ConecalError as exc:
             loc.flags.append(f"model fit failed: {exc}")
             new.append([a, s, lab, loc, I0, im])
-        if bar:
-            bar.update()
     return new
 
 
