@@ -69,6 +69,14 @@ def test_calibrate_writes_geometry_file(meas_file, tmp_path, capsys):
     assert code == 0 and len(text.strip().splitlines()) == 1 + 8
 
 
+def test_calibration_report(tmp_path, capsys):
+    m = tmp_path / "m.json"
+    assert run(["simulate-markers", "-o", str(m), "--angles-deg", "0:360:30", "--noise-mm", "0.01", "--seed", "2"],
+               capsys)[0] == 0
+    code, text, _ = run(["calibrate", str(m), "--report", str(tmp_path / "r.png")], capsys)
+    assert code == 0 and (tmp_path / "r.png").stat().st_size > 20_000
+
+
 def test_simulate_calibrate_with_shift(tmp_path, capsys):
     m, t, g = tmp_path / "m.json", tmp_path / "t.json", tmp_path / "g.json"
     code, _, _ = run(["simulate-markers", "-o", str(m), "--truth", str(t), "--angles-deg", "0,180,0",

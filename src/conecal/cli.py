@@ -241,7 +241,24 @@ def cmd_calibrate(args) -> int:
     if args.output:
         write_json_atomic(args.output, d)
         print(f"wrote {args.output}")
+    if args.report:
+        if isinstance(r, list):
+            raise ConecalError("--report draws a calibrated geometry; the per-view method has none")
+        from .report import calibration_report
+
+        calibration_report(r, m, args.report, _detector_of(args.measurements))
+        print(f"wrote {args.report}")
     return 0
+
+
+def _detector_of(path):
+    """The detector of a scan manifest, or None for a measurements file."""
+    from .formats import load_scan_header
+
+    try:
+        return load_scan_header(path)["detector"]
+    except ConecalError:
+        return None
 
 
 def cmd_project(args) -> int:
@@ -690,6 +707,8 @@ def build_parser() -> argparse.ArgumentParser:
                    "the markers are then detected in the images first")
     s.add_argument("-o", "--output", help="geometry file to write (conecal/geometry@1)")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.add_argument("--report", metavar="PNG", help="also draw a one-page report: residuals on the detector and per "
+                   "view, parameters with their uncertainty")
     s.add_argument("--method", default="auto", choices=("auto", "refine", "two-view", "single-view", "beta-zero", "per-view"))
     s.add_argument("--fix", metavar="NAMES", help="parameters held at their analytic value, e.g. beta_rad or "
                    "beta_rad,gamma_rad (names: beta_rad gamma_rad Fx_mm Fy_mm D_mm Pu_mm Pv_mm x0_mm y0_mm z0_mm)")

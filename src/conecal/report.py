@@ -126,3 +126,92 @@ def _detector_panel(ax, g: ScannerGeometry) -> None:
     ax.set_xlabel("column index c  ->  u = (c - c_ref) * pitch_col")
     ax.set_ylabel("row index r  ->  v = (r_ref - r) * pitch_row")
     ax.set_title("the detector as seen from the source (the image as stored):\nu right, v up, xi = u x v towards the source")
+
+
+def calibration_report(result, meas, path, detector=None) -> None:
+    """A one-page figure of a calibration: residuals on the detector, per view, and the parameters.
+
+    Parameters
+    ----------
+    result : CalibrationResult or RefinementResult
+    meas : Measurements
+        The measurements the result was computed from.
+    path : str or Path
+        PNG (or PDF, SVG) file to write.
+    detector : DetectorGrid, optional
+        Draws the detector outline and gives the residuals in pixels.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    fig = plt.figure(figsize=(14, 8.5))
+    gs = fig.add_gridspec(2, 3, width_ratios=[1.25, 1.0, 0.9])
+    ax = fig.add_subplot(gs[:, 0])
+    uv, res, ang = [], [], []
+    for v, r in zip(meas.views, result.residuals):
+        for lab, d in r.items():
+            uv.append(v.markers[lab])
+            res.append(d)
+            ang.append(v.angle_deg)
+    uv, res = np.array(uv), np.array(res)
+    norm = np.linalg.norm(res, axis=1)
+    scale = 0.25 * np.ptp(uv, axis=0).max() / max(norm.max(), 1e-12)
+    q = ax.quiver(uv[:, 0], uv[:, 1], res[:, 0] * scale, res[:, 1] * scale, ang, angles="xy", scale_units="xy", scale=1,
+                  cmap="viridis", width=0.004)
+    fig.colorbar(q, ax=ax, label="stage angle (deg)", shrink=0.6)
+    if detector is not None:
+        nr, nc = detector.shape
+        corners = detector.px_to_uv(np.array([0, 0, nr - 1, nr - 1, 0]), np.array([0, nc - 1, nc - 1, 0, 0]))
+        ax.plot(corners[:, 0], corners[:, 1], "k-", lw=0.8)
+    g = result.geometry
+    if g is not None:
+        ax.plot(*g.principal_point_mm, "r+", ms=12, label="principal point P")
+        ax.legend(loc="lower right", fontsize=8)
+    ax.set_aspect("equal")
+    ax.set_xlabel("u (mm)")
+    ax.set_ylabel("v (mm)")
+    ax.set_title(f"residuals, measured - predicted\n(arrows x{scale:.0f}; RMS {result.rms_mm * 1e3:.2f} um, "
+                 f"max {norm.max() * 1e3:.2f} um)", fontsize=10)
+    ax2 = fig.add_subplot(gs[0, 1])
+    per_view = [float(np.sqrt(np.mean([d @ d for d in r.values()]))) if r else np.nan for r in result.residuals]
+    ax2.plot([v.angle_deg for v in meas.views], np.array(per_view) * 1e3, "o-", ms=3)
+    out = getattr(result, "outliers", [])
+    if out:
+        ax2.plot([o["angle_deg"] for o in out], [o["residual_mm"] * 1e3 for o in out], "rx", label="outliers (left out)")
+        ax2.legend(fontsize=8)
+    ax2.set_xlabel("stage angle (deg)")
+    ax2.set_ylabel("RMS residual (um)")
+    ax2.set_title("per view")
+    ax3 = fig.add_subplot(gs[1, 1])
+    ax3.hist(norm * 1e3, bins=min(40, max(5, norm.size // 5)), color="tab:blue")
+    ax3.set_xlabel("residual length (um)")
+    ax3.set_ylabel("markers")
+    ax4 = fig.add_subplot(gs[:, 2])
+    ax4.axis("off")
+    lines = [f"method: {result.method}", ""]
+    if g is not None:
+        std = getattr(result, "std", None) or {}
+
+        def pm(k, i=None):
+            if k not in std:
+                return ""
+            v = std[k] if i is None else std[k][i]
+            return f" +/- {v:.4f}"
+
+        F, R = g.source, g.detector_ref
+        lines += [f"beta   {g.beta_deg:10.4f}{pm('beta_deg')} deg", f"gamma  {g.gamma_deg:10.4f}{pm('gamma_deg')} deg",
+                  f"D      {g.D_mm:10.4f}{pm('sdd_mm')} mm", f"Pu     {g.Pu_mm:10.4f}{pm('principal_point_mm', 0)} mm",
+                  f"Pv     {g.Pv_mm:10.4f}{pm('principal_point_mm', 1)} mm", f"Fx     {F[0]:10.4f}{pm('source_mm', 0)} mm",
+                  f"Fy     {F[1]:10.4f}{pm('source_mm', 1)} mm", f"Rx     {R[0]:10.4f}{pm('detector_ref_mm', 0)} mm",
+                  f"Ry     {R[1]:10.4f}{pm('detector_ref_mm', 1)} mm", f"Rz     {R[2]:10.4f}{pm('detector_ref_mm', 2)} mm"]
+        if getattr(result, "sigma_mm", None):
+            lines += ["", f"noise from residuals: {result.sigma_mm * 1e3:.2f} um", f"outliers left out: {len(out)}"]
+    for w in getattr(result, "warnings", [])[:4]:
+        lines += ["", "warning: " + w[:60] + ("..." if len(w) > 60 else "")]
+    ax4.text(0.0, 1.0, "\n".join(lines), va="top", family="monospace", fontsize=9)
+    fig.suptitle(f"conecal calibration: {len(meas.views)} views, {norm.size} markers")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
