@@ -30,7 +30,7 @@ from scipy.optimize import least_squares
 from .detector import DetectorGrid
 from .errors import ConecalError
 from .geometry import ViewPose
-from .images import Marker, render_patch
+from .images import Marker, patch_rays, render_rays
 
 __all__ = ["Localisation", "attenuation", "find_blobs", "ball_centroid", "cone_line_fit", "fit_marker",
            "marker_crlb", "pair_and_label", "label_views"]
@@ -228,15 +228,16 @@ def fit_marker(image: np.ndarray, I0: float, pose: ViewPose, det: DetectorGrid, 
             names.append("height_scale")
             x0.append(1.0)
     ix = {n: i for i, n in enumerate(names)}
+    margin = int(math.ceil(4 * blur_px)) + 1 if blur_px is not None else 9  # a fitted blur up to 2 px
+    rays = patch_rays(pose, det, rows, cols, supersample=supersample, margin=margin)  # fixed: computed once
 
     def model(x):
         rs = x[ix["radius_scale"]] if fit_size else 1.0
         hs = x[ix["height_scale"]] if "height_scale" in ix else rs if marker.kind == "ball" else 1.0
         mk = Marker(marker.kind, marker.radius_mm * abs(rs), marker.height_mm * abs(hs), marker.mu_per_mm * abs(x[3]))
-        b = blur_px if blur_px is not None else abs(x[ix["blur"]])
+        b = blur_px if blur_px is not None else min(abs(x[ix["blur"]]), 2.0)
         pt = _point_from_uv(pose, det, (x[0], x[1]), x[2])
-        return render_patch(pose, det, [(mk, pt), *others], rows, cols, I0=x[4], supersample=supersample, blur_px=b,
-                            margin=int(math.ceil(4 * b)) + 1 if b > 0 else 0)
+        return render_rays(rays, [(mk, pt), *others], I0=x[4], blur_px=b)
 
     def resid(x):
         m = model(x)
@@ -293,11 +294,12 @@ def marker_crlb(pose: ViewPose, det: DetectorGrid, marker: Marker, point_mm, I0:
     s = float(np.linalg.norm(pt - F) / np.linalg.norm(Q - F))
     x = np.array([rc[0], rc[1], s, 1.0, I0])
 
+    rays = patch_rays(pose, det, rows, cols, supersample=supersample, margin=int(math.ceil(4 * blur_px)) + 1)
+
     def lam(x):
         mk = Marker(marker.kind, marker.radius_mm, marker.height_mm, marker.mu_per_mm * x[3])
         p = _point_from_uv(pose, det, (x[0], x[1]), x[2])
-        return render_patch(pose, det, [(mk, p)], rows, cols, I0=x[4], supersample=supersample, blur_px=blur_px,
-                            margin=int(math.ceil(4 * blur_px)) + 1).ravel()
+        return render_rays(rays, [(mk, p)], I0=x[4], blur_px=blur_px).ravel()
 
     l0 = lam(x)
     J = np.empty((l0.size, x.size))

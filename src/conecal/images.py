@@ -27,7 +27,8 @@ from .detector import DetectorGrid
 from .errors import ConecalError
 from .geometry import ScannerGeometry, ViewPose
 
-__all__ = ["Marker", "chord_sphere", "chord_cone", "render_patch", "shadow_box", "simulate_image", "ImageSettings"]
+__all__ = ["Marker", "chord_sphere", "chord_cone", "patch_rays", "render_rays", "render_patch", "shadow_box",
+           "simulate_image", "ImageSettings"]
 
 
 @dataclass(frozen=True)
@@ -155,12 +156,11 @@ def _spot_offsets(pose: ViewPose, focal_spot_mm: float):
     return pts, ws
 
 
-def render_patch(pose: ViewPose, det: DetectorGrid, markers, rows, cols, *, I0=1.0, supersample=4, blur_px=0.0,
-                 focal_spot_mm=0.0, margin=0) -> np.ndarray:
-    """Noise-free intensity of a patch of pixels (rows x cols index arrays) with the given markers.
+def patch_rays(pose: ViewPose, det: DetectorGrid, rows, cols, *, supersample=4, focal_spot_mm=0.0, margin=0):
+    """The rays of a pixel patch (with ``margin`` extra pixels around it), to render it many times.
 
-    ``markers`` is a list of (Marker, point_mm) in the same frame as ``pose`` (the object frame).
-    Blur is applied on the patch with ``margin`` extra pixels computed around it.
+    Returns a dict with the patch shape, the margin and a list of (source point, unit
+    directions of shape (N, 3), weight) for the focal spot's points.
     """
     rows = np.asarray(rows, dtype=float)
     cols = np.asarray(cols, dtype=float)
@@ -168,25 +168,43 @@ def render_patch(pose: ViewPose, det: DetectorGrid, markers, rows, cols, *, I0=1
         rows = np.arange(rows[0] - margin, rows[-1] + margin + 1)
         cols = np.arange(cols[0] - margin, cols[-1] + margin + 1)
     Q = _rays(pose, det, rows, cols, supersample).reshape(-1, 3)
-    total = np.zeros(len(Q))
-    spots, weights = _spot_offsets(pose, focal_spot_mm)
-    for off, wt in zip(spots, weights):
+    spots = []
+    for off, wt in zip(*_spot_offsets(pose, focal_spot_mm)):
         F = pose.source_mm + off
         d = Q - F
         d /= np.linalg.norm(d, axis=1, keepdims=True)
-        att = np.zeros(len(Q))
+        spots.append((F, d, wt))
+    return {"shape": (len(rows), len(cols)), "margin": int(margin), "spots": spots}
+
+
+def render_rays(rays: dict, markers, *, I0=1.0, blur_px=0.0) -> np.ndarray:
+    """Intensity of a patch from :func:`patch_rays` with the given (Marker, point_mm) markers."""
+    total = 0.0
+    for F, d, wt in rays["spots"]:
+        att = np.zeros(len(d))
         for mk, p in markers:
             if mk.kind == "ball":
                 att += mk.mu_per_mm * chord_sphere(F, d, p, mk.radius_mm)
             else:
                 att += mk.mu_per_mm * chord_cone(F, d, p, mk.radius_mm, mk.height_mm)
-        total += wt * np.exp(-att)
-    img = I0 * total.reshape(len(rows), len(cols), -1).mean(-1)
+        total = total + wt * np.exp(-att)
+    nr, nc = rays["shape"]
+    img = I0 * np.asarray(total).reshape(nr, nc, -1).mean(-1)
     if blur_px > 0:
         img = gaussian_filter(img, blur_px, mode="nearest")
-    if margin:
-        img = img[margin:-margin, margin:-margin]
-    return img
+    m = rays["margin"]
+    return img[m:-m, m:-m] if m else img
+
+
+def render_patch(pose: ViewPose, det: DetectorGrid, markers, rows, cols, *, I0=1.0, supersample=4, blur_px=0.0,
+                 focal_spot_mm=0.0, margin=0) -> np.ndarray:
+    """Noise-free intensity of a patch of pixels (rows x cols index arrays) with the given markers.
+
+    ``markers`` is a list of (Marker, point_mm) in the same frame as ``pose`` (the object frame).
+    Blur is applied on the patch with ``margin`` extra pixels computed around it.
+    """
+    rays = patch_rays(pose, det, rows, cols, supersample=supersample, focal_spot_mm=focal_spot_mm, margin=margin)
+    return render_rays(rays, markers, I0=I0, blur_px=blur_px)
 
 
 def shadow_box(pose: ViewPose, det: DetectorGrid, marker: Marker, point_mm, pad_px: int = 4):
