@@ -67,6 +67,24 @@ def test_noiseless_shift_and_point_set_and_point(rng):
     assert r.geometry.isclose(g0, atol_mm=1e-7, atol_rad=1e-9) and "beta_rad" in r.fixed
 
 
+def test_two_balls_at_different_heights_noiseless(rng):
+    """Noo et al. (2000): two balls; the start assumes beta = 0, the refinement frees it."""
+    ph = PointSet({"a": [0.0, 0.0, -12.0], "b": [0.0, 0.0, 12.0]})
+    for _ in range(5):
+        g = random_geometry(rng, max_angle_deg=8.0)
+        A = Rotation.from_rotvec(rng.normal(0, 0.1, 3)).as_matrix()
+        c = rng.uniform(-0.15, 0.15, 3) * g.source_mm[0]
+        pts = ph.points_mm(c, A)
+        r = refine(simulate_markers(g, ph, pts, np.arange(0, 360, 10.0)))
+        assert r.geometry.isclose(g, atol_mm=1e-6 * g.D_mm, atol_rad=1e-8), (r.geometry, g)
+        assert "rot_z" in r.fixed  # the turn about the line through two points is not seen
+    # with noise the uncertainty is honest (beta is weakly determined by two balls)
+    g = section7_geometry()
+    pts = ph.points_mm([20.0, 10.0, 1.0], np.eye(3))
+    r = refine(simulate_markers(g, ph, pts, np.arange(0, 360, 10.0), noise_mm=0.01, rng=4))
+    assert abs(r.geometry.beta_deg - g.beta_deg) < 4 * r.std["beta_deg"]
+
+
 def test_per_view_refinement_noiseless():
     g = section7_geometry()
     c, A = section7_octahedron_pose()

@@ -31,7 +31,7 @@ from scipy.spatial.transform import Rotation
 from .errors import ConecalError, DegenerateConfigurationError
 from .formats import Measurements, geometry_to_dict
 from .geometry import R_scanner2det, ScannerGeometry
-from .phantoms import Octahedron, PointPhantom
+from .phantoms import Octahedron, PointPhantom, PointSet
 
 __all__ = ["OUTPUT_KEYS", "RefinementResult", "refine", "crlb", "refine_per_view", "output_names"]
 
@@ -104,6 +104,16 @@ class _Model:
         self.bundle = bool(bundle) and not self.is_point
         if self.bundle:
             names += [f"q[{lab}][{c}]" for lab in self.labels for c in "tsh"]
+        # rotations are parametrised in a basis; for points on one line the turn about it is not seen
+        self.Bmat = np.eye(3)
+        if not self.is_point:
+            A0 = np.asarray(init["R_phantom2scanner"], dtype=float)
+            sv, vt = np.linalg.svd(self.q0 - self.q0.mean(0))[1:]
+            if len(self.q0) < 3 or sv[1] < 1e-9 * max(sv[0], 1e-12):
+                line = A0 @ vt[0]
+                _, n1, n2 = _tangent_basis(line)
+                self.Bmat = np.stack([n1, n2, line], 1)
+                fixed = tuple(fixed) + (("rot_z",) if "rot_z" not in fixed else ())
         bad = [f for f in fixed if f not in names]
         if bad:
             raise ConecalError(f"cannot hold {bad} fixed; parameters are {', '.join(names)}")
@@ -154,7 +164,7 @@ class _Model:
             off = 9
         else:
             c = x[7:10]
-            A = Rotation.from_rotvec(x[10:13]).as_matrix() @ self.A0
+            A = Rotation.from_rotvec(self.Bmat @ x[10:13]).as_matrix() @ self.A0
             off = 13
             e = None
             q = self.q0
@@ -336,6 +346,8 @@ def _start(meas: Measurements) -> tuple[dict, str]:
         r = calibrate(meas, "two-view")
         return {"geometry": r.geometry, "center_mm": r.phantom_center_mm, "R_phantom2scanner": r.R_phantom2scanner,
                 "shift_direction": r.shift_direction, "spread": r.spread, "warnings": r.warnings}, "two-view"
+    if isinstance(ph, PointSet) and len(ph.labels) < 6:
+        return _start_few_points(meas), "section 5 per point, scale from the phantom's known distances"
     views, poses, errors = [], [], []
     for v in meas.views:
         if v.shift_mm != 0:
@@ -355,6 +367,50 @@ def _start(meas: Measurements) -> tuple[dict, str]:
         sh = [(v.angle_rad, v.shift_mm, view_coefficients(ph, v)) for v in meas.views if v.shift_mm != 0]
         init["shift_direction"] = shift_direction(g, c, sh)["direction"]
     return init, "per-view poses"
+
+
+def _start_few_points(meas: Measurements) -> dict:
+    """A start for a phantom of a few points (e.g. two balls at different heights, Noo et al. 2000).
+
+    Each point's track is a circle: the fit of eq. (46) with a unit radius gives D, P and gamma
+    (they do not depend on the radius) and, with beta = 0 assumed for the start, the source and
+    the point up to the point's unknown radius (the scene scales with it). One Fx for all points
+    fixes the ratios of the radii; the phantom's known distances fix the scale. The refinement
+    then frees beta.
+    """
+    from .solve.section5 import beta_zero_geometry, rational_fit_coefficients
+
+    ph = meas.phantom
+    sols = {}
+    for lab in ph.labels:
+        vs = [v for v in meas.views if lab in v.markers and v.shift_mm == 0]
+        if len(vs) < 5:
+            raise DegenerateConfigurationError(
+                f"point {lab!r} is seen in {len(vs)} unshifted views; a phantom of fewer than six points needs each "
+                "point in five or more views at known angles"
+            )
+        coef, _ = rational_fit_coefficients([v.angle_rad for v in vs], np.array([v.markers[lab] for v in vs]), 1.0)
+        sols[lab] = beta_zero_geometry(coef, 1.0)
+    labs = list(sols)
+    unit = {k: sols[k].point_mm / sols[k].geometry.source_mm[0] for k in labs}  # point / Fx: the same for every point
+    q = np.array([ph.points[k] for k in labs])
+    pairs = [(i, j) for i in range(len(labs)) for j in range(i + 1, len(labs))]
+    num = sum(np.linalg.norm(q[i] - q[j]) for i, j in pairs)
+    den = sum(np.linalg.norm(unit[labs[i]] - unit[labs[j]]) for i, j in pairs)
+    if not pairs or den == 0:
+        raise DegenerateConfigurationError("the phantom's points must be at least two, at distinct places")
+    Fx = num / den
+    om = np.mean([s.geometry.omega for s in sols.values()], axis=0)
+    om[0] = 0.0
+    om[2] = Fx
+    om[3] = float(np.mean([s.geometry.source_mm[1] / s.geometry.source_mm[0] for s in sols.values()])) * Fx
+    P = np.array([unit[k] * Fx for k in labs])
+    # the phantom's pose: the rigid motion taking its coordinates onto the points (Kabsch)
+    qc, Pc = q.mean(0), P.mean(0)
+    U, _, Vt = np.linalg.svd((P - Pc).T @ (q - qc))
+    d = np.sign(np.linalg.det(U @ Vt)) or 1.0
+    A = U @ np.diag([1.0, 1.0, d]) @ Vt
+    return {"geometry": ScannerGeometry.from_omega_vector(om), "center_mm": Pc - A @ qc, "R_phantom2scanner": A}
 
 
 def refine(meas: Measurements, *, init: dict | None = None, fixed=(), fixed_values: dict | None = None,
