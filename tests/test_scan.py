@@ -35,6 +35,20 @@ def test_balls_all_in_one_image_labelled_and_localised(tmp_path):
     assert abs(r.geometry.D_mm - G.D_mm) < 0.05
 
 
+def test_flat_dark_and_gain(tmp_path):
+    """A detector with 5 % pixel gains and a dark level: the flat and dark fields correct them."""
+    c, A = section7_octahedron_pose()
+    truth = simulate_scan(tmp_path / "s", G, DET, 40.0, Marker("ball", 1.0), c, A, [0, 180], seed=3, flat=True,
+                          settings=ImageSettings(I0=1e4, dark=100.0, gain_sigma=0.05))
+    d = json.loads((tmp_path / "s" / "scan.json").read_text())
+    assert d["flat"] == "flat.tif" and d["dark"] == "dark.tif"
+    res = detect_scan(tmp_path / "s")
+    pts = {k: np.array(v) for k, v in truth["points_mm"].items()}
+    err = [min(np.linalg.norm(G.project(p, math.radians(v.angle_deg))[0] - uv) for p in pts.values()) / 0.1
+           for v in res.measurements.views for uv in v.markers.values()]
+    assert np.sqrt(np.mean(np.square(err))) < 0.03
+
+
 def test_cone_scan_to_geometry(tmp_path):
     """The section 7 setup from cone images: the model fit removes the line fit's bias in Pv and Rz."""
     c, A = section7_octahedron_pose()

@@ -605,9 +605,12 @@ def cmd_simulate_scan(args) -> int:
     out = Path(args.output)
     if out.exists() and any(out.iterdir()):
         raise ConecalError(f"{out} exists and is not empty; give a new folder")
+    if args.dark < 0 or args.gain_sigma < 0:
+        raise ConecalError("--dark and --gain-sigma must not be negative")
     settings = ImageSettings(I0=args.i0, blur_px=args.blur_px, supersample=args.supersample,
-                             focal_spot_mm=args.focal_spot_mm)
-    truth = simulate_scan(out, g, det, args.delta_mm, mk, c, A, angles, settings=settings, flat=args.flat,
+                             focal_spot_mm=args.focal_spot_mm, dark=args.dark, gain_sigma=args.gain_sigma)
+    truth = simulate_scan(out, g, det, args.delta_mm, mk, c, A, angles, settings=settings,
+                          flat=args.flat or args.dark > 0 or args.gain_sigma > 0,
                           one_marker_per_image=None if args.layout == "auto" else args.layout == "one-per-image",
                           seed=args.seed, progress=not args.quiet)
     print(f"wrote {truth['manifest']} and {len(list(out.glob('*.tif')))} TIFF images")
@@ -814,6 +817,9 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--supersample", type=int, default=4, help="sub-pixel rays per pixel side (default 4)")
     s.add_argument("--focal-spot-mm", type=float, default=0.0, help="Gaussian focal spot FWHM (default 0)")
     s.add_argument("--flat", action="store_true", help="also write an open-beam image")
+    s.add_argument("--dark", type=float, default=0.0, help="dark level added to every pixel; writes dark.tif")
+    s.add_argument("--gain-sigma", type=float, default=0.0,
+                   help="relative pixel gain variation (e.g. 0.05); the flat field records it")
     s.add_argument("--seed", type=int, default=None)
     s.add_argument("--quiet", action="store_true")
     s.set_defaults(func=cmd_simulate_scan)

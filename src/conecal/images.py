@@ -28,7 +28,7 @@ from .errors import ConecalError
 from .geometry import ScannerGeometry, ViewPose
 
 __all__ = ["Marker", "chord_sphere", "chord_cone", "patch_rays", "render_rays", "render_patch", "shadow_box",
-           "simulate_image", "ImageSettings"]
+           "simulate_image", "gain_map", "ImageSettings"]
 
 
 @dataclass(frozen=True)
@@ -221,12 +221,23 @@ def shadow_box(pose: ViewPose, det: DetectorGrid, marker: Marker, point_mm, pad_
     return box
 
 
+def gain_map(det: DetectorGrid, settings: ImageSettings, seed=None) -> np.ndarray:
+    """Pixel gains of the detector: 1 + gain_sigma * smooth Gaussian noise (ones when gain_sigma = 0)."""
+    if settings.gain_sigma <= 0:
+        return np.ones(det.shape)
+    n = np.random.default_rng(seed).standard_normal(det.shape)
+    n = gaussian_filter(n, 2.0)
+    return 1.0 + settings.gain_sigma * n / n.std()
+
+
 def simulate_image(geometry: ScannerGeometry, det: DetectorGrid, markers, angle_rad: float = 0.0, *, shift_mm=0.0,
-                   shift_direction=None, settings: ImageSettings = ImageSettings(), rng=None, noise: bool = True):
+                   shift_direction=None, settings: ImageSettings = ImageSettings(), rng=None, noise: bool = True,
+                   gain=None):
     """One projection image (float64 intensities, shape det.shape) of markers at object points.
 
     ``markers``: list of (Marker, point_mm) with points in the object frame (stage angle 0). The
-    markers move with the stage: a cone's axis stays along +z.
+    markers move with the stage: a cone's axis stays along +z. ``gain`` (a :func:`gain_map`)
+    multiplies the expected counts before the Poisson noise; ``settings.dark`` is added after.
     """
     rng = np.random.default_rng(rng)
     pose = geometry.pose(angle_rad, shift_mm, shift_direction)
@@ -240,6 +251,8 @@ def simulate_image(geometry: ScannerGeometry, det: DetectorGrid, markers, angle_
                                                   I0=settings.I0, supersample=settings.supersample,
                                                   blur_px=settings.blur_px, focal_spot_mm=settings.focal_spot_mm,
                                                   margin=m)
+    if gain is not None:
+        img = img * gain
     if noise:
         img = rng.poisson(img).astype(float)
     if settings.dark:

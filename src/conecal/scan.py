@@ -20,7 +20,7 @@ from .errors import ConecalError, FormatError
 from .formats import (SCAN_FORMAT, Measurements, View, _check_format, _number, detector_from_spec, parse_phantom,
                       read_json, write_json_atomic)
 from .geometry import ScannerGeometry
-from .images import ImageSettings, Marker, simulate_image
+from .images import ImageSettings, Marker, gain_map, simulate_image
 from .phantoms import Octahedron
 
 __all__ = ["Scan", "ScanImage", "load_scan", "simulate_scan", "detect_scan"]
@@ -110,8 +110,9 @@ def _write_tiff(path: Path, img: np.ndarray) -> str:
     return path.name
 
 
-def read_image(path: Path, shape) -> np.ndarray:
-    """Read one TIFF projection and check it: readable, the manifest's shape, finite, not constant."""
+def read_image(path: Path, shape, allow_constant: bool = False) -> np.ndarray:
+    """Read one TIFF projection and check it: readable, the manifest's shape, finite, not constant
+    (``allow_constant`` for flat and dark fields)."""
     import tifffile
 
     try:
@@ -125,7 +126,7 @@ def read_image(path: Path, shape) -> np.ndarray:
     a = img.astype(float)
     if not np.all(np.isfinite(a)):
         raise ConecalError(f"{path}: the image holds NaN or infinite values")
-    if float(a.max()) == float(a.min()):
+    if not allow_constant and float(a.max()) == float(a.min()):
         raise ConecalError(f"{path}: the image is constant ({a.max():g}): no markers to find")
     return a
 
@@ -142,6 +143,9 @@ def simulate_scan(out_dir, geometry: ScannerGeometry, det: DetectorGrid, delta_m
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(seed)
+    gain = gain_map(det, settings, rng.integers(1 << 31)) if settings.gain_sigma > 0 else None
+    if (settings.gain_sigma > 0 or settings.dark) and not flat:
+        raise ConecalError("a detector gain or dark level needs the flat (and dark) images: simulate with flat=True")
     ph = Octahedron(delta_mm)
     pts = ph.points_mm(center_mm, R_phantom2scanner)
     single = (marker.kind == "cone") if one_marker_per_image is None else bool(one_marker_per_image)
@@ -162,23 +166,28 @@ def simulate_scan(out_dir, geometry: ScannerGeometry, det: DetectorGrid, delta_m
     for k, a, s, lab in it:
         mks = [(marker, pts[lab])] if lab else [(marker, p) for p in pts.values()]
         img = simulate_image(geometry, det, mks, math.radians(a), shift_mm=s, shift_direction=shift_direction,
-                             settings=settings, rng=rng)
+                             settings=settings, rng=rng, gain=gain)
         name = f"v{k:03d}" + (f"_{lab}" if lab else "") + ".tif"
         _write_tiff(out / name, img)
         entry = {"file": name, "angle_deg": float(a), "shift_mm": float(s)}
         if lab:
             entry["marker"] = lab
         images.append(entry)
-    flat_name = None
+    flat_name = dark_name = None
     if flat:
-        f = rng.poisson(np.full(det.shape, settings.I0)).astype(float) + settings.dark
+        # the flat is the mean of 16 open-beam frames, so that its own noise matters little
+        expect = np.full(det.shape, float(settings.I0)) * (gain if gain is not None else 1.0)
+        f = rng.poisson(16 * expect).astype(float) / 16 + settings.dark
         flat_name = _write_tiff(out / "flat.tif", f)
+        if settings.dark:
+            dark_name = _write_tiff(out / "dark.tif", np.full(det.shape, float(settings.dark)))
     manifest = {
         "format": SCAN_FORMAT, "detector": det.to_spec(),
         "phantom": {"kind": "octahedron", "delta_mm": float(delta_mm), **marker.to_spec()},
         "acquisition": {"I0": settings.I0, "blur_px": settings.blur_px, "supersample": settings.supersample,
-                        "focal_spot_mm": settings.focal_spot_mm, "simulated": True},
-        "flat": flat_name, "images": images,
+                        "focal_spot_mm": settings.focal_spot_mm, "gain_sigma": settings.gain_sigma,
+                        "dark": settings.dark, "simulated": True},
+        "flat": flat_name, "dark": dark_name, "images": images,
     }
     path = write_json_atomic(out / "scan.json", manifest)
     truth_pts = {lab: p.tolist() for lab, p in pts.items()}
@@ -230,8 +239,8 @@ def detect_scan(path, *, passes: int | None = None, progress: bool = False, loca
     det, ph, mk = scan.detector, scan.phantom, scan.marker
     if not isinstance(ph, Octahedron):
         raise ConecalError("detection supports octahedron phantoms; give marker positions in a measurements file for others")
-    flat = read_image(scan.flat, det.shape) if scan.flat else None
-    dark = read_image(scan.dark, det.shape) if scan.dark else None
+    flat = read_image(scan.flat, det.shape, allow_constant=True) if scan.flat else None
+    dark = read_image(scan.dark, det.shape, allow_constant=True) if scan.dark else None
     warnings = []
     it = list(scan.images)
     bar = None
