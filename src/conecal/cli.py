@@ -673,7 +673,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--i0", type=float, default=1e4, help="photons per unattenuated pixel (default 1e4)")
     s.add_argument("--seed", type=int, default=2019, help="random seed (default 2019)")
     s.add_argument("--seeds", type=int, default=1,
-                   help="run this many seeds and print the RMS residuals beside the paper's (10 take about 7 min)")
+                   help="run this many seeds and print the RMS residuals beside the paper's (10 take a few minutes)")
     s.add_argument("--quiet", action="store_true", help="no progress bars")
     s.set_defaults(func=cmd_demo)
 
