@@ -35,6 +35,9 @@ from .phantoms import Octahedron, PointPhantom, PointSet
 
 __all__ = ["OUTPUT_KEYS", "RefinementResult", "refine", "crlb", "refine_per_view", "output_names"]
 
+#: Residuals below this (0.1 nm) are rounding, not noise: no marker is called an outlier for less.
+NOISE_FLOOR_MM = 1e-7
+
 SCANNER_PARAMS = ("beta_rad", "gamma_rad", "Fx_mm", "Fy_mm", "D_mm", "Pu_mm", "Pv_mm")
 
 #: The geometry file's keys that get a standard deviation, with their shapes.
@@ -477,7 +480,7 @@ def refine(meas: Measurements, *, init: dict | None = None, fixed=(), fixed_valu
         except np.linalg.LinAlgError:
             lev = np.zeros_like(r)
         rs = r / np.sqrt(np.clip(1.0 - lev, 1e-3, None))
-        s_rob = max(1.4826 * float(np.median(np.abs(rs))), 1e-9)
+        s_rob = max(1.4826 * float(np.median(np.abs(rs))), NOISE_FLOOR_MM)  # noiseless data: no false outliers
         norm = np.linalg.norm(r, axis=1)
         mask = np.linalg.norm(rs, axis=1) <= outlier_sigma * s_rob
         if mask.sum() < len(mask):
@@ -498,7 +501,7 @@ def refine(meas: Measurements, *, init: dict | None = None, fixed=(), fixed_valu
         # views, can leave a good marker with a large residual)
         r_all = model.predict(model.full(x)) - model.obs
         r_in = r_all[mask]
-        s_hat = math.sqrt((r_in**2).sum() / max(r_in.size - n_par, 1))
+        s_hat = max(math.sqrt((r_in**2).sum() / max(r_in.size - n_par, 1)), NOISE_FLOOR_MM)
         # prediction residual of a left-out marker: variance s^2 (1 + j^T (J^T J)^-1 j)
         Jall = _numeric_jacobian(lambda z: model.residuals(z), x)
         Jin = sol.jac
