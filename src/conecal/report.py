@@ -149,18 +149,27 @@ def calibration_report(result, meas, path, detector=None) -> None:
     fig = plt.figure(figsize=(14, 8.5))
     gs = fig.add_gridspec(2, 3, width_ratios=[1.25, 1.0, 0.9])
     ax = fig.add_subplot(gs[:, 0])
-    uv, res, ang = [], [], []
-    for v, r in zip(meas.views, result.residuals):
+    out = getattr(result, "outliers", [])
+    bad = {(o["view"], o["label"]) for o in out}
+    uv, res, ang, uv_out = [], [], [], []
+    for k, (v, r) in enumerate(zip(meas.views, result.residuals)):
         for lab, d in r.items():
+            if (k, lab) in bad:
+                uv_out.append(v.markers[lab])
+                continue
             uv.append(v.markers[lab])
             res.append(d)
             ang.append(v.angle_deg)
     uv, res = np.array(uv), np.array(res)
     norm = np.linalg.norm(res, axis=1)
-    scale = 0.25 * np.ptp(uv, axis=0).max() / max(norm.max(), 1e-12)
+    level = max(float(np.percentile(norm, 99)), 1e-12)
+    scale = 0.25 * np.ptp(uv, axis=0).max() / level / 4
     q = ax.quiver(uv[:, 0], uv[:, 1], res[:, 0] * scale, res[:, 1] * scale, ang, angles="xy", scale_units="xy", scale=1,
                   cmap="viridis", width=0.004)
     fig.colorbar(q, ax=ax, label="stage angle (deg)", shrink=0.6)
+    if uv_out:
+        uo = np.array(uv_out)
+        ax.plot(uo[:, 0], uo[:, 1], "rx", ms=9, mew=2, label=f"outliers left out ({len(uv_out)})")
     if detector is not None:
         nr, nc = detector.shape
         corners = detector.px_to_uv(np.array([0, 0, nr - 1, nr - 1, 0]), np.array([0, nc - 1, nc - 1, 0, 0]))
@@ -168,22 +177,21 @@ def calibration_report(result, meas, path, detector=None) -> None:
     g = result.geometry
     if g is not None:
         ax.plot(*g.principal_point_mm, "r+", ms=12, label="principal point P")
-        ax.legend(loc="lower right", fontsize=8)
+    ax.legend(loc="lower right", fontsize=8)
     ax.set_aspect("equal")
     ax.set_xlabel("u (mm)")
     ax.set_ylabel("v (mm)")
     ax.set_title(f"residuals, measured - predicted\n(arrows x{scale:.0f}; RMS {result.rms_mm * 1e3:.2f} um, "
                  f"max {norm.max() * 1e3:.2f} um)", fontsize=10)
     ax2 = fig.add_subplot(gs[0, 1])
-    per_view = [float(np.sqrt(np.mean([d @ d for d in r.values()]))) if r else np.nan for r in result.residuals]
+    per_view = []
+    for k, r in enumerate(result.residuals):
+        d = [x @ x for lab, x in r.items() if (k, lab) not in bad]
+        per_view.append(float(np.sqrt(np.mean(d))) if d else np.nan)
     ax2.plot([v.angle_deg for v in meas.views], np.array(per_view) * 1e3, "o-", ms=3)
-    out = getattr(result, "outliers", [])
-    if out:
-        ax2.plot([o["angle_deg"] for o in out], [o["residual_mm"] * 1e3 for o in out], "rx", label="outliers (left out)")
-        ax2.legend(fontsize=8)
+    ax2.set_title("per view (outliers left out)")
     ax2.set_xlabel("stage angle (deg)")
     ax2.set_ylabel("RMS residual (um)")
-    ax2.set_title("per view")
     ax3 = fig.add_subplot(gs[1, 1])
     ax3.hist(norm * 1e3, bins=min(40, max(5, norm.size // 5)), color="tab:blue")
     ax3.set_xlabel("residual length (um)")
@@ -208,10 +216,13 @@ def calibration_report(result, meas, path, detector=None) -> None:
                   f"Ry     {R[1]:10.4f}{pm('detector_ref_mm', 1)} mm", f"Rz     {R[2]:10.4f}{pm('detector_ref_mm', 2)} mm"]
         if getattr(result, "sigma_mm", None):
             lines += ["", f"noise from residuals: {result.sigma_mm * 1e3:.2f} um", f"outliers left out: {len(out)}"]
+    import textwrap
+
     for w in getattr(result, "warnings", [])[:4]:
-        lines += ["", "warning: " + w[:60] + ("..." if len(w) > 60 else "")]
+        lines += [""] + textwrap.wrap("warning: " + w, 48)
     ax4.text(0.0, 1.0, "\n".join(lines), va="top", family="monospace", fontsize=9)
-    fig.suptitle(f"conecal calibration: {len(meas.views)} views, {norm.size} markers")
+    fig.suptitle(f"conecal calibration: {len(meas.views)} views, {norm.size + len(uv_out)} markers"
+                 + (f", {len(uv_out)} left out as outliers" if uv_out else ""))
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
