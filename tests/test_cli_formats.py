@@ -75,6 +75,11 @@ def test_calibration_report(tmp_path, capsys):
                capsys)[0] == 0
     code, text, _ = run(["calibrate", str(m), "--report", str(tmp_path / "r.png")], capsys)
     assert code == 0 and (tmp_path / "r.png").stat().st_size > 20_000
+    d = json.loads(m.read_text())
+    d["views"][3]["markers"]["+s"][0] += 2.0  # a gross outlier: found, left out, drawn apart
+    m.write_text(json.dumps(d))
+    code, text, _ = run(["calibrate", str(m), "--report", str(tmp_path / "r2.png")], capsys)
+    assert code == 0 and "view 3 +s" in text and (tmp_path / "r2.png").exists()
 
 
 def test_simulate_calibrate_with_shift(tmp_path, capsys):
