@@ -17,9 +17,8 @@ from tqdm import tqdm
 
 from conecal.bounds import paper_bounds
 from conecal.errors import ConecalError
-from conecal.montecarlo import PARAMETERS, parameter_vector
+from conecal.montecarlo import PARAMETERS, parameter_vector, std_vector
 from conecal.phantoms import Octahedron
-from conecal.plan import _crlb_vector
 from conecal.refine import crlb, refine
 from conecal.simulate import section7_geometry, section7_octahedron_pose, simulate_markers
 from conecal.solve import calibrate
@@ -37,16 +36,6 @@ def dlt_baseline(meas, ph):
         return s.geometry, rot_z(-meas.views[0].angle_rad) @ s.center_mm
     g, c, _ = geometry_from_poses(poses, meas.angles_rad)
     return g, c
-
-
-def refined_std_vector(r):
-    s = r.std
-    keys = {"beta_deg": ("beta_deg", None), "gamma_deg": ("gamma_deg", None), "Fx_mm": ("source_mm", 0),
-            "Fy_mm": ("source_mm", 1), "D_mm": ("sdd_mm", None), "Pu_mm": ("principal_point_mm", 0),
-            "Pv_mm": ("principal_point_mm", 1), "Rx_mm": ("detector_ref_mm", 0), "Ry_mm": ("detector_ref_mm", 1),
-            "Rz_mm": ("detector_ref_mm", 2), "x0_mm": ("phantom_center_mm", 0), "y0_mm": ("phantom_center_mm", 1),
-            "z0_mm": ("phantom_center_mm", 2)}
-    return np.array([s[k] if i is None else s[k][i] for k, i in (keys[p] for p in PARAMETERS)])
 
 
 def main():
@@ -68,7 +57,7 @@ def main():
     for nv in views:
         angles = np.arange(nv) * 360.0 / nv
         for sig in noises:
-            bound = _crlb_vector(crlb(g, ph, angles_deg=angles, noise_mm=sig, center_mm=c, R_phantom2scanner=A))
+            bound = std_vector(crlb(g, ph, angles_deg=angles, noise_mm=sig, center_mm=c, R_phantom2scanner=A)["std"])
             err = {m: [] for m in ("two-view", "refined", "DLT")}
             cover, bound_ok, fails = [], [], {m: 0 for m in err}
             rng = np.random.default_rng(1000 * nv + int(sig * 1e4))
@@ -83,7 +72,7 @@ def main():
                     r = refine(m)
                     e = parameter_vector(r.geometry, r.phantom_center_mm) - truth
                     err["refined"].append(e)
-                    cover.append(np.abs(e) <= r.t95 * refined_std_vector(r))
+                    cover.append(np.abs(e) <= r.t95 * std_vector(r.std))
                 except ConecalError:
                     fails["refined"] += 1
                 try:

@@ -46,15 +46,9 @@ def edge_displacement_px(a: ScannerGeometry, b: ScannerGeometry, det: DetectorGr
     return {"max_px": float(d.max()), "rms_px": float(np.sqrt((d**2).mean())), "per_point_max_px": d.max(0).tolist()}
 
 
-def _row(g: ScannerGeometry) -> dict:
-    R = g.detector_ref
-    return {"beta_deg": g.beta_deg, "gamma_deg": g.gamma_deg, "Fx_mm": g.source_mm[0], "Fy_mm": g.source_mm[1],
-            "D_mm": g.D_mm, "Pu_mm": g.Pu_mm, "Pv_mm": g.Pv_mm, "Rx_mm": R[0], "Ry_mm": R[1], "Rz_mm": R[2]}
-
-
 def compare_geometries(a: ScannerGeometry, b: ScannerGeometry, det: DetectorGrid, angles_deg=None) -> dict:
     """Parameter differences (b - a) and their effect in pixels at the detector edge."""
-    ra, rb = _row(a), _row(b)
+    ra, rb = a.parameters(), b.parameters()
     diff = {k: rb[k] - ra[k] for k in ra}
     effect = {}
     om = a.omega

@@ -293,6 +293,7 @@ def cmd_demo(args) -> int:
     from .images import ImageSettings, Marker
     from .phantoms import Octahedron
     from .refine import refine
+    from .montecarlo import std_by_parameter
     from .report import parameter_table
     from .scan import detect_scan, simulate_scan
     from .simulate import section7_geometry, section7_octahedron_pose, simulate_markers
@@ -331,10 +332,7 @@ def cmd_demo(args) -> int:
     ref = refine(m)
     print("\n" + ("3" if not args.markers_only else "2") + ". the same markers, refined by least squares, with one standard "
           "deviation:\n")
-    std = {"D_mm": ref.std["sdd_mm"], "Pu_mm": ref.std["principal_point_mm"][0], "Pv_mm": ref.std["principal_point_mm"][1],
-           "Fx_mm": ref.std["source_mm"][0], "Fy_mm": ref.std["source_mm"][1], "beta_deg": ref.std["beta_deg"],
-           "gamma_deg": ref.std["gamma_deg"], "Rx_mm": ref.std["detector_ref_mm"][0], "Ry_mm": ref.std["detector_ref_mm"][1],
-           "Rz_mm": ref.std["detector_ref_mm"][2]}
+    std = std_by_parameter(ref.std)
     print(parameter_table(g, ref.geometry, std=std, extra_rows=extra(ref)))
     print()
     _print_summary(ref)
@@ -349,12 +347,12 @@ def _demo_many_seeds(args, g, c, A) -> int:
 
     from .detector import DetectorGrid
     from .images import ImageSettings, Marker
-    from .report import PAPER_RESIDUALS, _rows
+    from .report import PAPER_RESIDUALS
     from .scan import detect_scan, simulate_scan
     from .solve import calibrate
 
     det = DetectorGrid.centred((1536, 1536), 0.1)
-    truth = _rows(g)
+    truth = g.parameters()
     res = {"paper line fit": [], "conecal model fit": []}
     print(f"  cone images at I0 = {args.i0:g}, blur 0.5 px, views at 0 and 180 deg; {args.seeds} seeds "
           f"(from {args.seed}), the two-view formulas")
@@ -369,7 +367,7 @@ def _demo_many_seeds(args, g, c, A) -> int:
                           settings=ImageSettings(I0=args.i0, blur_px=0.5), seed=seed)
             d = detect_scan(tmp)
         for name, m in (("paper line fit", d.first_pass), ("conecal model fit", d.measurements)):
-            est = _rows(calibrate(m, "two-view").geometry)
+            est = calibrate(m, "two-view").geometry.parameters()
             res[name].append([est[k] - truth[k] for k in truth])
     print(f"\nRMS residual over {args.seeds} seeds (mm, deg):\n")
     print(f"{'':>20s} " + " ".join(f"{k:>10s}" for k in truth))

@@ -51,6 +51,7 @@ __all__ = [
     "rot_G",
     "rot_z",
     "R_scanner2det",
+    "project_omega",
     "ScannerGeometry",
     "ViewPose",
     "FrameChange",
@@ -394,6 +395,13 @@ class ScannerGeometry:
     def principal_point_mm(self) -> np.ndarray:
         return self._FR_det[1:].copy()
 
+    def parameters(self) -> dict:
+        """The geometry as named numbers: beta_deg, gamma_deg, Fx_mm, Fy_mm, D_mm, Pu_mm, Pv_mm, Rx_mm, Ry_mm, Rz_mm."""
+        R = self.detector_ref
+        return {"beta_deg": self.beta_deg, "gamma_deg": self.gamma_deg, "Fx_mm": self.source_mm[0],
+                "Fy_mm": self.source_mm[1], "D_mm": self.D_mm, "Pu_mm": self.Pu_mm, "Pv_mm": self.Pv_mm,
+                "Rx_mm": float(R[0]), "Ry_mm": float(R[1]), "Rz_mm": float(R[2])}
+
     @property
     def omega(self) -> np.ndarray:
         """Omega of eq. (7): (beta_rad, gamma_rad, Fx, Fy, D, Pu, Pv)."""
@@ -451,18 +459,12 @@ class ScannerGeometry:
         scalar = angles.ndim == 0
         angles = np.atleast_1d(angles)
         shifts = np.broadcast_to(np.asarray(shift_mm, dtype=float), angles.shape)
-        M = self.R_scanner2det
-        F_det = M @ self.source
-        D, Pu, Pv = self._FR_det
         out = np.empty((angles.size, p.shape[0], 2))
         for k, (a, s) in enumerate(zip(angles, shifts)):
             x = p @ rot_z(a).T + _shift_vector(s, shift_direction)
-            q = x @ M.T  # eq. (2)
-            tau = D / (F_det[0] - q[:, 0])  # eq. (6)
+            out[k], tau = project_omega(self.omega, x)
             if np.any(tau <= 0):
                 raise ConecalError("a point lies behind the source or in the source plane: it has no projection")
-            out[k, :, 0] = Pu + (q[:, 1] - F_det[1]) * tau  # eq. (5)
-            out[k, :, 1] = Pv + (q[:, 2] - F_det[2]) * tau
         return out[0] if scalar else out
 
     # -- comparison and serialisation -----------------------------------------------------------
@@ -486,6 +488,20 @@ class ScannerGeometry:
             f"ScannerGeometry(beta_rad={self.beta_rad!r}, gamma_rad={self.gamma_rad!r}, "
             f"source_mm={self.source_mm!r}, detector_ref_mm={self.detector_ref_mm!r})"
         )
+
+
+def project_omega(omega, X):
+    """Eqs. (2)-(6) for points X of shape (M, 3) in Oxyz and Omega = (beta, gamma, Fx, Fy, D, Pu, Pv).
+
+    Returns (u, v) of shape (M, 2) and tau of shape (M,) (tau <= 0: no projection). The fast
+    path of :meth:`ScannerGeometry.project`, also used by the refinement.
+    """
+    beta, gamma, Fx, Fy, D, Pu, Pv = omega
+    M = R_scanner2det(beta, gamma)
+    q = np.asarray(X, dtype=float) @ M.T  # eq. (2)
+    Fd = M @ np.array([Fx, Fy, 0.0])
+    tau = D / (Fd[0] - q[:, 0])  # eq. (6)
+    return np.stack([Pu + (q[:, 1] - Fd[1]) * tau, Pv + (q[:, 2] - Fd[2]) * tau], 1), tau  # eq. (5)
 
 
 def _shift_vector(shift_mm, shift_direction) -> np.ndarray:

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-import math
-
 import numpy as np
 
 from .geometry import ScannerGeometry
@@ -12,17 +10,35 @@ from .phantoms import Octahedron
 from .simulate import section7_geometry, section7_octahedron_pose, simulate_markers
 from .solve import calibrate
 
-__all__ = ["PARAMETERS", "parameter_vector", "NoiseStudy", "two_view_noise_study"]
+__all__ = ["PARAMETERS", "parameter_vector", "std_by_parameter", "std_vector", "NoiseStudy", "two_view_noise_study"]
 
 #: Reported parameters, in the order of :func:`parameter_vector`.
 PARAMETERS = ("beta_deg", "gamma_deg", "Fx_mm", "Fy_mm", "D_mm", "Pu_mm", "Pv_mm", "Rx_mm", "Ry_mm", "Rz_mm",
               "x0_mm", "y0_mm", "z0_mm")
 
 
+#: Where each parameter's standard deviation sits in a geometry file's ``std`` block: (key, index).
+_STD_KEYS = {"beta_deg": ("beta_deg", None), "gamma_deg": ("gamma_deg", None), "Fx_mm": ("source_mm", 0),
+             "Fy_mm": ("source_mm", 1), "D_mm": ("sdd_mm", None), "Pu_mm": ("principal_point_mm", 0),
+             "Pv_mm": ("principal_point_mm", 1), "Rx_mm": ("detector_ref_mm", 0), "Ry_mm": ("detector_ref_mm", 1),
+             "Rz_mm": ("detector_ref_mm", 2), "x0_mm": ("phantom_center_mm", 0), "y0_mm": ("phantom_center_mm", 1),
+             "z0_mm": ("phantom_center_mm", 2)}
+
+
 def parameter_vector(g: ScannerGeometry, center_mm) -> np.ndarray:
-    """Omega with angles in degrees, then R and the phantom centre: see :data:`PARAMETERS`."""
-    om = g.omega
-    return np.concatenate([[math.degrees(om[0]), math.degrees(om[1])], om[2:], g.detector_ref, np.asarray(center_mm)])
+    """The geometry's parameters (:meth:`ScannerGeometry.parameters`), then the phantom centre: see :data:`PARAMETERS`."""
+    return np.concatenate([list(g.parameters().values()), np.asarray(center_mm, dtype=float)])
+
+
+def std_by_parameter(std: dict) -> dict:
+    """A ``std`` block (geometry file keys, as from refine or crlb) by parameter name of :data:`PARAMETERS`."""
+    return {p: float(std[k] if i is None else std[k][i]) for p, (k, i) in _STD_KEYS.items()}
+
+
+def std_vector(std: dict) -> np.ndarray:
+    """:func:`std_by_parameter` as an array in the order of :data:`PARAMETERS`."""
+    d = std_by_parameter(std)
+    return np.array([d[p] for p in PARAMETERS])
 
 
 @dataclass(frozen=True)

@@ -20,25 +20,16 @@ import math
 import numpy as np
 
 from .bounds import paper_bounds
+from .errors import ConecalError
 from .formats import Measurements, View
 from .geometry import ScannerGeometry
-from .montecarlo import PARAMETERS, parameter_vector
+from .montecarlo import PARAMETERS, parameter_vector, std_vector
 from .phantoms import Octahedron, rotation_h_then_t
 from .refine import crlb
 
 __all__ = ["predict_accuracy", "suggest_placement", "format_plan"]
 
-_CRLB_KEYS = {"beta_deg": ("beta_deg", None), "gamma_deg": ("gamma_deg", None), "Fx_mm": ("source_mm", 0),
-              "Fy_mm": ("source_mm", 1), "D_mm": ("sdd_mm", None), "Pu_mm": ("principal_point_mm", 0),
-              "Pv_mm": ("principal_point_mm", 1), "Rx_mm": ("detector_ref_mm", 0), "Ry_mm": ("detector_ref_mm", 1),
-              "Rz_mm": ("detector_ref_mm", 2), "x0_mm": ("phantom_center_mm", 0), "y0_mm": ("phantom_center_mm", 1),
-              "z0_mm": ("phantom_center_mm", 2)}
 _BOUND_KEYS = {"D_mm": "sdd_mm", "Pu_mm": "Pu_mm", "Pv_mm": "Pv_mm", "beta_deg": "beta_deg", "gamma_deg": "gamma_deg"}
-
-
-def _crlb_vector(res: dict) -> np.ndarray:
-    s = res["std"]
-    return np.array([s[k] if i is None else s[k][i] for k, i in (_CRLB_KEYS[p] for p in PARAMETERS)])
 
 
 def two_view_std(geometry: ScannerGeometry, phantom: Octahedron, center_mm, R_phantom2scanner, noise_mm: float,
@@ -87,8 +78,8 @@ def predict_accuracy(geometry: ScannerGeometry, delta_mm: float, center_mm, R_ph
     tv = two_view_std(geometry, ph, c, A, noise_mm)
     b = paper_bounds(geometry, ph, c, A, 3 * noise_mm)
     bound = np.array([b[_BOUND_KEYS[p]] if p in _BOUND_KEYS else np.nan for p in PARAMETERS])
-    c2 = _crlb_vector(crlb(geometry, ph, angles_deg=[0.0, 180.0], noise_mm=noise_mm, center_mm=c, R_phantom2scanner=A))
-    cn = _crlb_vector(crlb(geometry, ph, angles_deg=angles, noise_mm=noise_mm, center_mm=c, R_phantom2scanner=A))
+    c2 = std_vector(crlb(geometry, ph, angles_deg=[0.0, 180.0], noise_mm=noise_mm, center_mm=c, R_phantom2scanner=A)["std"])
+    cn = std_vector(crlb(geometry, ph, angles_deg=angles, noise_mm=noise_mm, center_mm=c, R_phantom2scanner=A)["std"])
     return {"parameters": PARAMETERS, "two_view_std": tv, "paper_bound": bound, "crlb_two_views": c2,
             "crlb_all_views": cn, "n_views": int(angles.size), "noise_mm": float(noise_mm),
             "distance_to_FP_mm": _distance_to_FP(geometry, c), "center_norm_mm": float(np.linalg.norm(c))}
@@ -139,14 +130,14 @@ def suggest_placement(geometry: ScannerGeometry, delta_mm: float, noise_mm: floa
                             continue
                         try:
                             uv = g.project(pts, np.radians(sub))
-                        except Exception:  # noqa: BLE001 - a vertex behind the source
+                        except ConecalError:  # a vertex behind the source
                             continue
                         if detector_half_size_mm is not None and np.abs(uv).max() > detector_half_size_mm:
                             continue
                         try:
-                            v = _crlb_vector(crlb(g, ph, angles_deg=sub, noise_mm=noise_mm, center_mm=c,
-                                                  R_phantom2scanner=A))
-                        except Exception:  # noqa: BLE001 - a degenerate placement
+                            v = std_vector(crlb(g, ph, angles_deg=sub, noise_mm=noise_mm, center_mm=c,
+                                                R_phantom2scanner=A)["std"])
+                        except (ConecalError, np.linalg.LinAlgError):  # a degenerate placement
                             continue
                         # scale to the full number of views (the CRLB falls as 1 / sqrt(n))
                         v = v * math.sqrt(sub.size / ang.size)

@@ -30,7 +30,7 @@ from scipy.spatial.transform import Rotation
 
 from .errors import ConecalError, DegenerateConfigurationError
 from .formats import Measurements, geometry_to_dict
-from .geometry import R_scanner2det, ScannerGeometry
+from .geometry import ScannerGeometry, project_omega
 from .phantoms import Octahedron, PointPhantom, PointSet
 
 __all__ = ["OUTPUT_KEYS", "RefinementResult", "refine", "crlb", "refine_per_view", "output_names"]
@@ -51,16 +51,6 @@ def output_names(with_shift: bool = False) -> list[str]:
     for k, n in OUTPUT_KEYS + ((("shift_direction", 3),) if with_shift else ()):
         names += [k] if n == 1 else [f"{k}[{i}]" for i in range(n)]
     return names
-
-
-def _project(omega, X):
-    """Eqs. (2)-(6) vectorised: points X (M, 3) in Oxyz -> (M, 2)."""
-    beta, gamma, Fx, Fy, D, Pu, Pv = omega
-    M = R_scanner2det(beta, gamma)
-    q = X @ M.T
-    Fd = M @ np.array([Fx, Fy, 0.0])
-    tau = D / (Fd[0] - q[:, 0])  # eq. (6)
-    return np.stack([Pu + (q[:, 1] - Fd[1]) * tau, Pv + (q[:, 2] - Fd[2]) * tau], 1)  # eq. (5)
 
 
 def _tangent_basis(e):
@@ -169,7 +159,6 @@ class _Model:
             c = x[7:10]
             A = Rotation.from_rotvec(self.Bmat @ x[10:13]).as_matrix() @ self.A0
             off = 13
-            e = None
             q = self.q0
             if self.bundle:
                 nb = 3 * len(self.labels)
@@ -189,7 +178,7 @@ class _Model:
         Xr = np.stack([ct * X[:, 0] - st * X[:, 1], st * X[:, 0] + ct * X[:, 1], X[:, 2]], 1)
         if e is not None:
             Xr = Xr + self.shift[self.vk][:, None] * e
-        return _project(om, Xr)
+        return project_omega(om, Xr)[0]
 
     def gauge_rows(self, x):
         """Bundle adjustment: fix translation, rotation and scale of the phantom's own points."""
@@ -541,7 +530,7 @@ def refine(meas: Measurements, *, init: dict | None = None, fixed=(), fixed_valu
         dev = _deviation_from_drawing(model.q0, q, model.labels)
     if outliers:
         warnings.append(f"{len(outliers)} marker(s) left out as outliers (residual > {outlier_sigma:g} robust sigmas)")
-    if sigma > 0 and rms > 0 and not sol.success:
+    if not sol.success:
         warnings.append(f"the optimiser stopped early: {sol.message}")
     method = "refined least squares" + (" with bundle adjustment" if model.bundle else "")
     return RefinementResult(

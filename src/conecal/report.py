@@ -15,23 +15,21 @@ PAPER_RESIDUALS = {
 }
 
 
-def _rows(g: ScannerGeometry) -> dict:
-    R = g.detector_ref
-    return {"D_mm": g.D_mm, "Pu_mm": g.Pu_mm, "Pv_mm": g.Pv_mm, "Fx_mm": g.source_mm[0], "Fy_mm": g.source_mm[1],
-            "beta_deg": g.beta_deg, "gamma_deg": g.gamma_deg, "Rx_mm": R[0], "Ry_mm": R[1], "Rz_mm": R[2]}
+#: The order of the paper's Tables 1-3.
+PAPER_ORDER = ("D_mm", "Pu_mm", "Pv_mm", "Fx_mm", "Fy_mm", "beta_deg", "gamma_deg", "Rx_mm", "Ry_mm", "Rz_mm")
 
 
 def parameter_table(truth: ScannerGeometry, estimate: ScannerGeometry, std: dict | None = None,
                     paper: dict | None = PAPER_RESIDUALS, extra_rows: dict | None = None) -> str:
     """Text table in the manner of the paper's Tables 1-3: truth, estimate, residual (and paper's)."""
-    t, e = _rows(truth), _rows(estimate)
+    t, e = truth.parameters(), estimate.parameters()
     cols = ["parameter", "true", "estimate", "residual"]
     if std:
         cols.append("std")
     if paper:
         cols.append("paper residual")
     lines = ["  ".join(f"{c:>14s}" for c in cols)]
-    items = [(k, t[k], e[k]) for k in t]
+    items = [(k, t[k], e[k]) for k in PAPER_ORDER]
     for k, (tv, ev) in (extra_rows or {}).items():
         items.append((k, tv, ev))
     for k, tv, ev in items:
