@@ -17,5 +17,9 @@ class DegenerateConfigurationError(ConecalError):
     """The data do not determine the geometry (markers on one ray, axis perpendicular, ...)."""
 
 
+class NoRedundancyError(DegenerateConfigurationError):
+    """As many measured coordinates as unknowns: a fit is exact and says nothing about the noise."""
+
+
 class InconsistentDataError(ConecalError):
     """The data contradict an assumption of the chosen method (declared angles, beta = 0, ...)."""

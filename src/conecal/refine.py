@@ -28,7 +28,7 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from .errors import ConecalError, DegenerateConfigurationError
+from .errors import ConecalError, DegenerateConfigurationError, NoRedundancyError
 from .formats import Measurements, geometry_to_dict
 from .geometry import ScannerGeometry, project_omega
 from .phantoms import Octahedron, PointPhantom, PointSet
@@ -447,7 +447,7 @@ def refine(meas: Measurements, *, init: dict | None = None, fixed=(), fixed_valu
     n_obs = model.obs.size
     n_par = x0.size - (7 if model.bundle else 0)
     if n_obs <= n_par:
-        raise DegenerateConfigurationError(
+        raise NoRedundancyError(
             f"{n_obs} marker coordinates for {n_par} free parameters: add views or hold parameters fixed"
         )
     mask = np.ones(len(model.obs), dtype=bool)

@@ -4,7 +4,8 @@ Methods
 -------
 ``two-view``
     Octahedron, two unshifted views pi apart (sections 3-4). With several pairs pi apart,
-    each pair is solved and the estimates are averaged; their spread is reported.
+    each pair is solved and the median over pairs is taken (the mean for two pairs); their
+    spread is reported. Pairs that fail are left out (with a warning) if most pairs succeed.
 ``single-view``
     Octahedron, one view: the pose of that view in the phantom frame (section 3, section 8).
     Every view of a measurements file is solved on its own, with no rotation axis assumed.
@@ -23,13 +24,13 @@ import math
 
 import numpy as np
 
-from ..errors import ConecalError, DegenerateConfigurationError, InconsistentDataError
+from ..errors import ConecalError, DegenerateConfigurationError, InconsistentDataError, NoRedundancyError
 from ..formats import Measurements
 from ..geometry import ScannerGeometry, rot_z
 from ..phantoms import Octahedron, PointPhantom
 from ..quality import reprojection_residuals, summarize_residuals
 from .coefficients import Coefficients, octahedron_coefficients, linear_coefficients
-from .section3 import single_view_pose, two_view_geometry, shift_direction
+from .section3 import ANGLE_TOLERANCE_DEG, _orthonormalize, single_view_pose, two_view_geometry, shift_direction
 from .section5 import beta_zero_geometry, quarter_turn_coefficients, rational_fit_coefficients
 
 __all__ = ["CalibrationResult", "calibrate", "calibrate_best", "METHODS", "view_coefficients", "Coefficients", "single_view_pose",
@@ -38,9 +39,6 @@ __all__ = ["CalibrationResult", "calibrate", "calibrate_best", "METHODS", "view_
 METHODS = ("auto", "two-view", "single-view", "beta-zero", "refine", "per-view")
 ANALYTIC_METHODS = ("two-view", "single-view", "beta-zero")
 
-#: Declared and measured rotation between two views may differ by this much before conecal
-#: refuses the data (noise gives a few hundredths of a degree).
-ANGLE_TOLERANCE_DEG = 3.0
 
 
 @dataclass(frozen=True)
@@ -107,8 +105,6 @@ def _spread_summary(spread: dict) -> dict:
 
 
 def _pose_dict(p) -> dict:
-    if p is None:
-        return None
     vp = p.pose_in_phantom
     return {
         "sdd_mm": p.D_mm,
@@ -181,21 +177,15 @@ def calibrate_best(meas: Measurements, method: str = "auto", **refine_options):
         return refine_per_view(meas)
     if method == "auto" and isinstance(meas.phantom, Octahedron) and len(meas.views) == 1:
         return calibrate(meas, "single-view")
-    if method == "auto" and _too_few_for_refinement(meas, refine_options):
-        r = calibrate(meas)
-        r.warnings.append("no redundancy for a least-squares refinement (as many marker coordinates as unknowns): "
-                          "the analytic solution is exact for these data but has no uncertainty; add views")
-        return r
-    return refine(meas, **refine_options)
-
-
-def _too_few_for_refinement(meas: Measurements, opts: dict) -> bool:
-    n_obs = 2 * sum(len(v.markers) for v in meas.views)
-    if isinstance(meas.phantom, PointPhantom):
-        n_par = 6 + 2  # Omega without beta, the point's azimuth and height
-    else:
-        n_par = 13 + (2 if any(v.shift_mm != 0 for v in meas.views) else 0)
-    return n_obs <= n_par - len(opts.get("fixed", ()))
+    try:
+        return refine(meas, **refine_options)
+    except NoRedundancyError:
+        if method != "auto":
+            raise
+    r = calibrate(meas)
+    r.warnings.append("no redundancy for a least-squares refinement (as many marker coordinates as unknowns): "
+                      "the analytic solution is exact for these data but has no uncertainty; add views")
+    return r
 
 
 def calibrate(meas: Measurements, method: str = "auto") -> CalibrationResult:
@@ -302,8 +292,6 @@ def _calibrate_two_view(meas: Measurements) -> CalibrationResult:
     combine = (lambda x: np.median(x, axis=0)) if len(sols) >= 3 else (lambda x: x.mean(0))
     geometry = ScannerGeometry.from_omega_vector(combine(omegas))
     center = combine(centers)
-    from .section3 import _orthonormalize
-
     A = _orthonormalize(sum(rot_z(-a) @ s.R_phantom2scanner for a, s in sols))
     spread = {}
     for _, s in sols:
@@ -372,8 +360,8 @@ def _calibrate_beta_zero(meas: Measurements) -> CalibrationResult:
     sol = beta_zero_geometry(coef, ph.radius_mm, ref)
     points = {"p": sol.point_mm}
     res = reprojection_residuals(sol.geometry, points, views)
-    warns = ["section 5 assumes beta = 0 exactly; one circle of one point cannot confirm it (beta = 0.1 deg biases Pv by "
-             "about 0.26 mm on a typical micro-CT); use an octahedron if the detector tilt is unknown"]
+    warns = ["section 5 assumes beta = 0 exactly; one circle of one point cannot confirm it (on the paper's section 7 "
+             "scanner beta = 0.1 deg biases Pv by -0.26 mm); use an octahedron if the detector tilt is unknown"]
     if abs(sol.point_mm[2]) < 0.05 * ph.radius_mm:
         warns.append(f"z0 = {sol.point_mm[2]:.3f} mm is small: the point is close to the central plane and the result is unstable")
     return CalibrationResult(geometry=sol.geometry, method=f"beta-zero: {sub}", phantom_center_mm=sol.center_mm,

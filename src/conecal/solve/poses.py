@@ -23,7 +23,7 @@ import numpy as np
 
 from ..errors import DegenerateConfigurationError, InconsistentDataError
 from ..geometry import ScannerGeometry, rot_z
-from .section3 import SingleViewPose, _orthonormalize
+from .section3 import ANGLE_TOLERANCE_DEG, SingleViewPose, _orthonormalize
 
 __all__ = ["geometry_from_poses"]
 
@@ -48,7 +48,7 @@ def geometry_from_poses(poses: list[SingleViewPose], angles_rad) -> tuple[Scanne
         Q = T0.T @ T.Theta
         ang = math.acos(np.clip((np.trace(Q) - 1) / 2, -1, 1))
         d = abs((a - th[0] + math.pi) % (2 * math.pi) - math.pi)
-        if abs(ang - d) > math.radians(3.0):
+        if abs(ang - d) > math.radians(ANGLE_TOLERANCE_DEG):
             raise InconsistentDataError(
                 f"views at {math.degrees(th[0]):g} and {math.degrees(a):g} deg: the phantom turned by "
                 f"{math.degrees(ang):.2f} deg between them; check the stage angles"

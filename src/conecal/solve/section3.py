@@ -28,6 +28,10 @@ __all__ = ["SingleViewPose", "single_view_pose", "TwoViewSolution", "two_view_ge
 #: |alpha_{z,h}| below this makes (23)-(24) unstable: the h axis is nearly perpendicular to z.
 MIN_ALPHA_ZH = 0.1
 
+#: Declared and measured rotation between two views may differ by this much before conecal
+#: refuses the data (noise gives a few hundredths of a degree).
+ANGLE_TOLERANCE_DEG = 3.0
+
 
 def _orthonormalize(T: np.ndarray) -> np.ndarray:
     """Nearest orthogonal matrix (polar decomposition), keeping the sign of the determinant."""
