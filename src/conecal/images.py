@@ -17,7 +17,7 @@ The same forward model (:func:`render_patch`) is what the model-fit localisers o
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 import math
 
 import numpy as np
@@ -75,7 +75,6 @@ class ImageSettings:
     focal_spot_mm: float = 0.0
     dark: float = 0.0
     gain_sigma: float = 0.0
-    extra: dict = field(default_factory=dict)
 
 
 def chord_sphere(F, d, center, radius) -> np.ndarray:
