@@ -1,0 +1,794 @@
+"""Link marker shadows over the views of a rotation into tracks, and triangulate the tracks.
+
+Method
+------
+Over a rotation each marker turns on a circle about the axis, so its shadow moves on a smooth
+track. For any pinhole geometry (any detector tilt) the projection of a circle about z is the
+*circular-orbit model*
+
+    u(theta) = (a1 cos theta + a2 sin theta + a3) / (1 + c1 cos theta + c2 sin theta)
+    v(theta) = (b1 cos theta + b2 sin theta + b3) / (1 + c1 cos theta + c2 sin theta)
+
+eight numbers per marker, linear in them once multiplied out (the projection matrix applied to
+``Rz(theta) p``). :func:`link_tracks` works in four steps:
+
+1. **Order.** Views are visited by stage angle (mod 360), starting after the largest angular
+   gap, so unsorted views, partial scans and any step are handled alike.
+2. **Online linking.** Every live track predicts its shadow at the next view from a
+   least-squares fit of its last points: constant (one point), linear (two), then the harmonic
+   basis ``1, sin, 1 - cos`` of the angle from the last point (locally a parabola; exact for a
+   parallel beam), with the second harmonic added when the recent arc exceeds 100 deg (large
+   steps). Detections are assigned per view by a gated global assignment
+   (:func:`scipy.optimize.linear_sum_assignment`), established tracks first, then young ones, so
+   that a young track never steals an established track's shadow. Gates follow each track's own
+   prediction errors. A detection that falls in the gates of two established tracks while only
+   one of them is served (two shadows merged into one blob that the detector did not flag) is
+   left unassigned (``"ambiguous"``) rather than given to either. Flagged detections
+   (``"merged"``, ``"edge"``, ...) are never linked. A track missing a view coasts on its
+   prediction for a few views, then ends.
+3. **Joining.** Each piece is fitted with the circular-orbit model; pieces without a common view
+   whose joint fit stays at the noise level are merged, best pair first (markers leaving the
+   detector and returning, the 360 -> 0 wrap, tracks broken at a merge).
+4. **Gap filling.** Loose detections (from pieces too short to be fitted) are given to a track
+   when the track's orbit model predicts them within a few noise levels and no other track is
+   close; pieces still shorter than ``min_length`` are dissolved and reported.
+
+:func:`track_points` triangulates each track with a nominal ideal geometry (no tilts): it gives
+the labelling its 3D points, and an unknown-coordinate phantom its starting coordinates.
+
+Only numpy and scipy are used.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+import math
+
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+
+__all__ = ["Tracks", "link_tracks", "track_points", "fit_orbit_model", "track_reprojection_rms"]
+
+_BIG = 1e12
+
+
+@dataclass(frozen=True, eq=False)
+class Tracks:
+    """Marker tracks over the views of a scan.
+
+    Attributes
+    ----------
+    uv_mm : ndarray, shape (n_tracks, n_views, 2)
+        Shadow centre ``(u, v)`` of each track in each view (mm, u right, v up), NaN where the
+        track has no detection. Views are in the order given to :func:`link_tracks`.
+    detection_index : ndarray of int, shape (n_tracks, n_views)
+        Index of the detection in its view's array, -1 where absent.
+    unassigned : list of (int, int, str)
+        Detections that belong to no track: ``(view, detection index, reason)``. Reasons are the
+        detection's own flag (``"merged"``, ``"edge"``, ...), ``"ambiguous"`` (in the gates of
+        two tracks, only one served: probably a merged blob), ``"short track"`` (a piece too
+        short to be trusted), ``"non-finite"``.
+    angles_deg : ndarray, shape (n_views,)
+        Stage angle of each view, as given.
+    rms_mm : ndarray, shape (n_tracks,)
+        Root mean square residual of each track's circular-orbit model fit (NaN if too short).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> t = Tracks(uv_mm=np.zeros((1, 2, 2)), detection_index=np.zeros((1, 2), int),
+    ...            unassigned=[], angles_deg=np.array([0.0, 1.0]), rms_mm=np.zeros(1))
+    >>> t.n_tracks, t.n_views, t.lengths.tolist()
+    (1, 2, [2])
+    """
+
+    uv_mm: np.ndarray
+    detection_index: np.ndarray
+    unassigned: list = field(default_factory=list)
+    angles_deg: np.ndarray | None = None
+    rms_mm: np.ndarray | None = None
+
+    @property
+    def n_tracks(self) -> int:
+        """Number of tracks."""
+        return int(self.detection_index.shape[0])
+
+    @property
+    def n_views(self) -> int:
+        """Number of views."""
+        return int(self.detection_index.shape[1])
+
+    @property
+    def lengths(self) -> np.ndarray:
+        """Number of views in which each track has a detection."""
+        return (self.detection_index >= 0).sum(axis=1)
+
+
+# ----------------------------------------------------------------------------- orbit model
+
+
+def _orbit_design(t, u, v):
+    c, s = np.cos(t), np.sin(t)
+    n = t.size
+    M = np.zeros((2 * n, 8))
+    M[:n, 0], M[:n, 1], M[:n, 2] = c, s, 1.0
+    M[n:, 3], M[n:, 4], M[n:, 5] = c, s, 1.0
+    M[:n, 6], M[:n, 7] = -u * c, -u * s
+    M[n:, 6], M[n:, 7] = -v * c, -v * s
+    return M, np.concatenate([u, v])
+
+
+def _orbit_eval(params, t):
+    a1, a2, a3, b1, b2, b3, c1, c2 = params
+    c, s = np.cos(t), np.sin(t)
+    den = 1.0 + c1 * c + c2 * s
+    return np.stack([(a1 * c + a2 * s + a3) / den, (b1 * c + b2 * s + b3) / den], axis=-1)
+
+
+def fit_orbit_model(angles_rad, uv_mm, iterations: int = 3):
+    """Fit the circular-orbit model to one marker's shadow positions.
+
+    The model ``u = (a1 cos t + a2 sin t + a3) / (1 + c1 cos t + c2 sin t)``, ``v`` likewise with
+    ``b1, b2, b3`` and the same denominator, is the projection of a circle about the rotation
+    axis by any pinhole geometry. It is solved as a linear least-squares problem, reweighted by
+    the denominator so that the residual is the distance on the detector.
+
+    Parameters
+    ----------
+    angles_rad : array_like, shape (n,)
+        Stage angles of the observations (radians).
+    uv_mm : array_like, shape (n, 2)
+        Shadow positions (mm). At least four observations are needed.
+    iterations : int
+        Reweighting iterations.
+
+    Returns
+    -------
+    params : ndarray, shape (8,)
+        ``(a1, a2, a3, b1, b2, b3, c1, c2)``.
+    residual_mm : ndarray, shape (n, 2)
+        Measured minus modelled positions.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> t = np.radians(np.arange(0, 360, 10.0))
+    >>> den = 1 - 0.2 * np.cos(t + 0.3)
+    >>> uv = np.stack([60 * np.sin(t + 0.3) / den, 10 / den], axis=1)
+    >>> p, r = fit_orbit_model(t, uv)
+    >>> bool(np.abs(r).max() < 1e-9)
+    True
+    """
+    t = np.asarray(angles_rad, dtype=float)
+    uv = np.asarray(uv_mm, dtype=float)
+    if t.size < 4:
+        raise ValueError("the circular-orbit model needs at least four observations")
+    M, rhs = _orbit_design(t, uv[:, 0], uv[:, 1])
+    w = np.ones(t.size)
+    params = None
+    for _ in range(max(1, iterations)):
+        ww = np.concatenate([w, w])
+        params = np.linalg.lstsq(M * ww[:, None], rhs * ww, rcond=None)[0]
+        den = 1.0 + params[6] * np.cos(t) + params[7] * np.sin(t)
+        if np.any(den <= 0.05):
+            break
+        w = 1.0 / den
+    return params, uv - _orbit_eval(params, t)
+
+
+# ----------------------------------------------------------------------------- prediction
+
+
+def _predict_established(tracks, t_new, h, depth: int = 8):
+    """Predicted positions at t_new of tracks with three points or more, shape (T, 2).
+
+    Weighted least squares on each track's last ``depth`` points, batched: the basis
+    ``1, sin d, 1 - cos d`` of the angle d from the last point (scaled by the step h), or with
+    the second harmonic when the recent arc exceeds 100 deg.
+    """
+    T = len(tracks)
+    ts = np.zeros((T, depth))
+    Y = np.zeros((T, depth, 2))
+    W = np.zeros((T, depth))
+    n = np.empty(T, dtype=int)
+    for i, tr in enumerate(tracks):
+        m = min(len(tr.t), depth)
+        n[i] = m
+        ts[i, :m] = tr.t[-m:]
+        Y[i, :m] = tr.uv[-m:]
+        W[i, :m] = 1.0
+    last = ts[np.arange(T), n - 1]
+    d = np.where(W > 0, ts - last[:, None], 0.0)
+    x = (t_new - last)[:, None]
+    arc = last - ts[:, 0]
+    second = (n >= 6) & (arc > math.radians(100.0))
+    out = np.empty((T, 2))
+    for grp in (second, ~second):
+        if not np.any(grp):
+            continue
+        dg, xg = d[grp], x[grp]
+        if grp is second:
+            basis = lambda q: np.stack([np.ones_like(q), np.sin(q), 1 - np.cos(q),
+                                        np.sin(2 * q), 1 - np.cos(2 * q)], axis=-1)
+        else:
+            basis = lambda q: np.stack([np.ones_like(q), np.sin(q) / h, (1 - np.cos(q)) / h ** 2], axis=-1)
+        B = basis(dg) * W[grp][..., None]
+        N = np.einsum("tki,tkj->tij", B, B)
+        N = N + 1e-10 * np.trace(N, axis1=1, axis2=2)[:, None, None] * np.eye(N.shape[1])
+        r = np.einsum("tki,tkc->tic", B, Y[grp])
+        coef = np.linalg.solve(N, r)
+        out[grp] = np.einsum("ti,tic->tc", basis(xg)[:, 0, :], coef)
+    return out
+
+
+class _Track:
+    __slots__ = ("views", "t", "uv", "det", "e2", "n_innov", "missed")
+
+    def __init__(self, view, t, uv, det):
+        self.views, self.t, self.uv, self.det = [view], [t], [uv], [det]
+        self.e2 = np.zeros(2)
+        self.n_innov = 0
+        self.missed = 0
+
+    def __len__(self):
+        return len(self.views)
+
+
+def _view_order(angles_deg):
+    """Visiting order and unwrapped angles (rad): by angle mod 360, after the largest gap."""
+    a = np.mod(np.asarray(angles_deg, dtype=float), 360.0)
+    order = np.argsort(a, kind="stable")
+    s = a[order]
+    if s.size > 1:
+        gaps = np.diff(s)
+        wrap = s[0] + 360.0 - s[-1]
+        k = int(np.argmax(gaps))
+        if gaps[k] > wrap + 1e-9:
+            order = np.concatenate([order[k + 1:], order[:k + 1]])
+    t = np.radians(np.mod(np.asarray(angles_deg, dtype=float), 360.0)[order])
+    t = t[0] + np.mod(t - t[0], 2 * np.pi)
+    # keep it non-decreasing (duplicates of the first angle at the end stay at + 2 pi)
+    for i in range(1, t.size):
+        if t[i] < t[i - 1] - 1e-12:
+            t[i] += 2 * np.pi
+    return order, t
+
+
+# ----------------------------------------------------------------------------- linking
+
+
+def link_tracks(detections, angles_deg, *, flags=None, max_missed: int = 3, max_coast_deg: float = 12.0,
+                min_length: int = 3,
+                noise_mm: float = 0.005, gate_sigmas: float = 6.0, join: bool = True,
+                speed_mm_per_rad=None) -> Tracks:
+    """Link shadow detections over the views into marker tracks.
+
+    Parameters
+    ----------
+    detections : sequence of array_like, each of shape (n_i, 2)
+        Shadow centres ``(u, v)`` in mm (u right, v up seen from the source), one array per view.
+    angles_deg : array_like, shape (n_views,)
+        Stage angle of each view (any order, any step, any coverage).
+    flags : sequence of sequences of str or None, optional
+        Per view, per detection: a falsy value for a good detection, otherwise a flag
+        (``"merged"``, ``"edge"``, ...). Flagged detections are never linked; they are reported
+        in :attr:`Tracks.unassigned` with their flag as the reason.
+    max_missed : int
+        Views an established track may miss in a row (merges, gaps) before it ends; the pieces
+        are joined afterwards.
+    max_coast_deg : float
+        Largest angle a track may coast on its prediction without a detection; beyond it the
+        track ends (with 10 deg steps or more, a track that misses a view ends at once).
+    min_length : int
+        Tracks with fewer detections are dissolved (reason ``"short track"``).
+    noise_mm : float
+        Expected detection noise per coordinate (mm); the floor of every gate and of the
+        joining tolerance. The noise actually found is used when larger.
+    gate_sigmas : float
+        Gate half-width in units of a track's prediction error.
+    join : bool
+        Join pieces with the circular-orbit model, and fill gaps.
+    speed_mm_per_rad : (float, float), optional
+        Largest shadow speed in u and v (mm per radian of stage angle), for the gates of tracks
+        with one or two points. Default: from the spread of all detections (the half range of
+        u, and of v about its median); give it when the markers' orbits are wider than the
+        detector.
+
+    Returns
+    -------
+    Tracks
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> th = np.radians(np.arange(0, 360, 5.0))
+    >>> dets = [np.array([[40 * np.sin(a), 5.0], [40 * np.sin(a + 2.0), -5.0]]) for a in th]
+    >>> tr = link_tracks(dets, np.degrees(th))
+    >>> tr.n_tracks, tr.lengths.tolist()
+    (2, [72, 72])
+    """
+    angles_deg = np.asarray(angles_deg, dtype=float).ravel()
+    n_views = angles_deg.size
+    if len(detections) != n_views:
+        raise ValueError(f"{len(detections)} detection arrays for {n_views} angles")
+    if not np.all(np.isfinite(angles_deg)):
+        raise ValueError("stage angles must be finite")
+    dets = []
+    for d in detections:
+        d = np.asarray(d, dtype=float)
+        if d.size == 0:
+            d = d.reshape(0, 2)
+        if d.ndim != 2 or d.shape[1] != 2:
+            raise ValueError("each view's detections must be an array of shape (n, 2)")
+        dets.append(d)
+    if flags is not None and len(flags) != n_views:
+        raise ValueError(f"{len(flags)} flag lists for {n_views} views")
+
+    unassigned = []
+    usable = []
+    for k, d in enumerate(dets):
+        ok = np.all(np.isfinite(d), axis=1)
+        f = None if flags is None else flags[k]
+        if f is not None and len(f) != d.shape[0]:
+            raise ValueError(f"view {k}: {len(f)} flags for {d.shape[0]} detections")
+        for j in range(d.shape[0]):
+            if not ok[j]:
+                unassigned.append((k, j, "non-finite"))
+                ok[j] = False
+            elif f is not None and f[j]:
+                unassigned.append((k, j, str(f[j])))
+                ok[j] = False
+        usable.append(np.flatnonzero(ok))
+
+    order, tun = _view_order(angles_deg)
+    steps = np.diff(tun)
+    typical = float(np.median(steps[steps > 1e-9])) if np.any(steps > 1e-9) else math.radians(1.0)
+
+    allpts = np.concatenate([dets[k][usable[k]] for k in range(n_views)] + [np.zeros((0, 2))])
+    if speed_mm_per_rad is None:
+        if allpts.shape[0]:
+            lo, hi = np.percentile(allpts[:, 0], [0.5, 99.5])
+            su = 0.5 * (hi - lo)
+            sv = np.percentile(np.abs(allpts[:, 1] - np.median(allpts[:, 1])), 99.5)
+        else:
+            su = sv = 1.0
+        speed = np.array([1.3 * su + 1.0, 0.6 * sv + 0.5])
+    else:
+        speed = np.array([float(speed_mm_per_rad[0]), float(speed_mm_per_rad[1])])
+
+    opts = dict(max_missed=max_missed, max_coast=math.radians(max_coast_deg), noise=noise_mm,
+                gate_sigmas=gate_sigmas, typical=typical)
+    tracks, ambiguous = _online(dets, usable, order, tun, speed, **opts)
+    if speed_mm_per_rad is None:
+        # the shadows may move faster than the detector's extent suggests (orbits wider than
+        # the detector): measure the speed on the tracks found and link again if needed
+        measured = _measured_speed(tracks, typical)
+        if measured is not None and np.any(1.2 * measured > speed):
+            speed = np.maximum(speed, 1.4 * measured)
+            tracks, ambiguous = _online(dets, usable, order, tun, speed, **opts)
+
+    pieces = [(np.array(tr.views), np.array(tr.t), np.array(tr.uv), np.array(tr.det)) for tr in tracks]
+    for (k, j) in sorted(ambiguous):
+        unassigned.append((k, j, "ambiguous"))
+
+    view_t = np.empty(n_views)
+    view_t[order] = tun
+    if join:
+        pieces = _join_pieces(pieces, noise_mm)
+        pieces, loose_used = _fill_gaps(pieces, dets, usable, view_t, typical, noise_mm, gate_sigmas)
+    final, short = [], []
+    for p in pieces:
+        (final if p[0].size >= min_length else short).append(p)
+    for p in short:
+        for k, j in zip(p[0], p[3]):
+            unassigned.append((int(k), int(j), "short track"))
+    # order: by mean v, then first view
+    final.sort(key=lambda p: (-float(np.mean(p[2][:, 1])), int(p[0].min())))
+    n_tr = len(final)
+    uv = np.full((n_tr, n_views, 2), np.nan)
+    di = np.full((n_tr, n_views), -1, dtype=int)
+    rms = np.full(n_tr, np.nan)
+    for i, (vw, t, puv, pdet) in enumerate(final):
+        uv[i, vw] = puv
+        di[i, vw] = pdet
+        if vw.size >= 6:
+            _, r = fit_orbit_model(t, puv)
+            rms[i] = float(np.sqrt(np.mean(r ** 2)))
+    # remove duplicates from the unassigned list (a detection reported once)
+    in_track = {(int(k), int(j)) for i in range(n_tr) for k, j in zip(np.flatnonzero(di[i] >= 0), di[i][di[i] >= 0])}
+    seen, un = set(), []
+    for k, j, why in unassigned:
+        if (k, j) in in_track or (k, j) in seen:
+            continue
+        seen.add((k, j))
+        un.append((k, j, why))
+    un.sort()
+    return Tracks(uv_mm=uv, detection_index=di, unassigned=un, angles_deg=angles_deg.copy(), rms_mm=rms)
+
+
+def _measured_speed(tracks, typical):
+    """Largest shadow speed (u, v) in mm/rad along tracks of four points or more, or None."""
+    v = []
+    for tr in tracks:
+        if len(tr) < 4:
+            continue
+        t = np.asarray(tr.t)
+        uv = np.asarray(tr.uv)
+        dt = np.diff(t)
+        ok = (dt > 1e-9) & (dt <= 1.5 * typical)
+        if np.any(ok):
+            v.append(np.abs(np.diff(uv, axis=0)[ok]) / dt[ok, None])
+    if not v:
+        return None
+    return np.max(np.concatenate(v), axis=0)
+
+
+def _online(dets, usable, order, tun, speed, *, max_missed, max_coast, noise, gate_sigmas, typical):
+    """One pass of prediction and gated global assignment over the views, in angle order."""
+    tracks: list[_Track] = []
+    live: list[_Track] = []
+    ambiguous = set()
+    floor = gate_sigmas * noise
+    for pos, k in enumerate(order):
+        t_k = tun[pos]
+        cand = usable[k]
+        pts = dets[k][cand]
+        free = np.ones(cand.size, bool)
+        served = set()
+        # tiers: established (>= 3 points), then two points, then one point
+        tiers = [[tr for tr in live if len(tr) >= 3], [tr for tr in live if len(tr) == 2],
+                 [tr for tr in live if len(tr) == 1]]
+        for tier_no, tier in enumerate(tiers):
+            if not tier or not np.any(free):
+                continue
+            fidx = np.flatnonzero(free)
+            P = pts[fidx]
+            last_t = np.array([tr.t[-1] for tr in tier])
+            dt_last = np.maximum(t_k - last_t, 0.0)
+            if tier_no == 0:
+                preds = _predict_established(tier, t_k, typical)
+                e2 = np.array([tr.e2 for tr in tier])
+                fresh = np.array([tr.n_innov < 3 for tr in tier])
+                base = gate_sigmas * np.sqrt(noise ** 2 + e2)
+                # not yet measured: the extrapolation error of the harmonic basis, at most
+                base = base + fresh[:, None] * (speed[None, :] * dt_last[:, None] ** 3 + 4 * floor)
+                growth = np.maximum(1.0, dt_last / typical) ** 2
+                gates = base * growth[:, None]
+            elif tier_no == 1:
+                u1 = np.array([tr.uv[-1] for tr in tier])
+                u0 = np.array([tr.uv[-2] for tr in tier])
+                dt12 = np.array([tr.t[-1] - tr.t[-2] for tr in tier])
+                ratio = np.where(dt12 > 1e-12, dt_last / np.maximum(dt12, 1e-12), 0.0)
+                preds = u1 + (u1 - u0) * ratio[:, None]
+                gates = speed[None, :] * (dt_last * (dt_last + dt12))[:, None] + 3 * floor
+            else:
+                preds = np.array([tr.uv[-1] for tr in tier])
+                gates = speed[None, :] * np.maximum(dt_last, 1e-6)[:, None] + 3 * floor
+            dd = (P[None, :, :] - preds[:, None, :]) / gates[:, None, :]
+            cost = np.sum(dd * dd, axis=2)
+            inside = cost <= 1.0
+            if not inside.any():
+                continue
+            rows, cols = linear_sum_assignment(np.where(inside, cost, _BIG))
+            assigned = {int(r): int(cc) for r, cc in zip(rows, cols) if inside[r, cc]}
+            # a merged blob the detector did not flag: one detection in the gates of two
+            # established tracks, only one of them served
+            bad = set()
+            if tier_no == 0:
+                for r, cc in assigned.items():
+                    for r2 in np.flatnonzero(inside[:, cc]):
+                        if r2 != r and int(r2) not in assigned:
+                            bad.add(cc)
+            for r, cc in assigned.items():
+                if cc in bad:
+                    continue
+                j = fidx[cc]
+                tr = tier[r]
+                if tier_no == 0:
+                    innov2 = (pts[j] - preds[r]) ** 2
+                    tr.e2 = innov2 if tr.n_innov == 0 else np.maximum(0.85 * tr.e2, innov2)
+                    tr.n_innov += 1
+                tr.views.append(int(k))
+                tr.t.append(float(t_k))
+                tr.uv.append(pts[j].copy())
+                tr.det.append(int(cand[j]))
+                tr.missed = 0
+                served.add(id(tr))
+                free[j] = False
+            for cc in bad:
+                j = fidx[cc]
+                free[j] = False
+                ambiguous.add((int(k), int(cand[j])))
+        # unserved tracks coast, or end
+        nxt = tun[pos + 1] if pos + 1 < tun.size else np.inf
+        still = []
+        for tr in live:
+            if id(tr) not in served:
+                tr.missed += 1
+                limit = max_missed if len(tr) >= 3 else 1
+                if tr.missed > limit or nxt - tr.t[-1] > max_coast + 1e-9:
+                    continue
+            still.append(tr)
+        live = still
+        for j in np.flatnonzero(free):
+            tr = _Track(int(k), float(t_k), pts[j].copy(), int(cand[j]))
+            tracks.append(tr)
+            live.append(tr)
+    return tracks, ambiguous
+
+
+def _piece_fit(t, uv):
+    if t.size < 4:
+        return None, np.inf
+    p, r = fit_orbit_model(t, uv)
+    return p, float(np.sqrt(np.mean(r ** 2)))
+
+
+def _join_pieces(pieces, noise_mm, min_points: int = 4):
+    """Greedy merging of pieces whose joint circular-orbit fit stays at the noise level."""
+    long_ = [p for p in pieces if p[0].size >= min_points]
+    rest = [p for p in pieces if p[0].size < min_points]
+    if len(long_) < 2:
+        return long_ + rest
+    rms = [(_piece_fit(p[1], p[2])[1]) for p in long_]
+    good = [r for p, r in zip(long_, rms) if p[0].size >= 10 and np.isfinite(r)]
+    sigma = max(noise_mm, float(np.median(good)) if good else noise_mm)
+
+    def sub(p, m=60):
+        if p[0].size <= m:
+            return p[1], p[2]
+        i = np.linspace(0, p[0].size - 1, m).round().astype(int)
+        return p[1][i], p[2][i]
+
+    def joint_cost(a, b):
+        if a[0].size + b[0].size < 8 or not set(a[0].tolist()).isdisjoint(b[0].tolist()):
+            return np.inf
+        ta, uva = sub(a)
+        tb, uvb = sub(b)
+        p, r = fit_orbit_model(np.concatenate([ta, tb]), np.concatenate([uva, uvb]))
+        if abs(complex(p[6], p[7])) > 0.9:
+            return np.inf
+        rr = np.sqrt(np.mean(r ** 2))
+        mx = np.abs(r).max()
+        if rr > 3.0 * sigma or mx > 10.0 * sigma:
+            return np.inf
+        return rr / sigma
+
+    alive = list(long_)
+    C = np.full((len(alive), len(alive)), np.inf)
+    for i in range(len(alive)):
+        for j in range(i + 1, len(alive)):
+            C[i, j] = joint_cost(alive[i], alive[j])
+    while len(alive) > 1 and np.isfinite(C).any():
+        i, j = np.unravel_index(np.argmin(C), C.shape)
+        a, b = alive[i], alive[j]
+        merged = tuple(np.concatenate([a[q], b[q]]) for q in range(4))
+        o = np.argsort(merged[1], kind="stable")
+        merged = tuple(m[o] for m in merged)
+        keep = [q for q in range(len(alive)) if q not in (i, j)]
+        alive = [alive[q] for q in keep] + [merged]
+        C = C[np.ix_(keep, keep)]
+        C = np.pad(C, ((0, 1), (0, 1)), constant_values=np.inf)
+        n = len(alive) - 1
+        for q in range(n):
+            C[q, n] = joint_cost(alive[q], alive[n])
+    return alive + rest
+
+
+def _fill_gaps(pieces, dets, usable, view_t, step, noise_mm, gate_sigmas):
+    """Give loose detections (short pieces) to a fitted track that predicts them, if unambiguous."""
+    fitted = [p for p in pieces if p[0].size >= 6]
+    loose = [p for p in pieces if p[0].size < 6]
+    if not fitted or not loose:
+        return pieces, 0
+    models = []
+    for p in fitted:
+        par, r = fit_orbit_model(p[1], p[2])
+        rr = max(float(np.sqrt(np.mean(r ** 2))), noise_mm)
+        models.append((par, rr))
+    n_views = view_t.size
+    # prediction of every fitted track in every view, and whether the view is near its arc
+    pred = np.stack([_orbit_eval(par, view_t) for par, _ in models])  # (T, V, 2)
+    near = np.zeros((len(fitted), n_views), bool)
+    for i, p in enumerate(fitted):
+        ang = np.mod(view_t[:, None] - p[1][None, :] + np.pi, 2 * np.pi) - np.pi
+        near[i] = np.min(np.abs(ang), axis=1) <= 3.5 * step + 1e-9
+        near[i, p[0]] = False  # a view it already has
+    claims = {}
+    for lp in loose:
+        for idx in range(lp[0].size):
+            k, j = int(lp[0][idx]), int(lp[3][idx])
+            x = lp[2][idx]
+            d = np.linalg.norm(pred[:, k, :] - x[None, :], axis=1)
+            tol = np.array([gate_sigmas * m[1] for m in models])
+            hit = np.flatnonzero((d <= tol) & near[:, k])
+            close = np.flatnonzero((d <= 10 * tol) & near[:, k])
+            if hit.size == 1 and close.size == 1:
+                claims.setdefault((int(hit[0]), k), []).append((j, x, lp, idx))
+    used = set()
+    add = {i: [] for i in range(len(fitted))}
+    for (i, k), lst in claims.items():
+        if len(lst) != 1:
+            continue
+        j, x, lp, idx = lst[0]
+        add[i].append((k, view_t[k], x, j))
+        used.add((id(lp), idx))
+    new_fitted = []
+    for i, p in enumerate(fitted):
+        if add[i]:
+            vw = np.concatenate([p[0], [a[0] for a in add[i]]])
+            t = np.concatenate([p[1], [a[1] for a in add[i]]])
+            uv = np.concatenate([p[2], np.array([a[2] for a in add[i]])])
+            de = np.concatenate([p[3], [a[3] for a in add[i]]])
+            o = np.argsort(t, kind="stable")
+            p = (vw[o], t[o], uv[o], de[o])
+        new_fitted.append(p)
+    new_loose = []
+    for lp in loose:
+        keep = [idx for idx in range(lp[0].size) if (id(lp), idx) not in used]
+        if keep:
+            new_loose.append(tuple(a[keep] for a in lp))
+    return new_fitted + new_loose, len(used)
+
+
+# ----------------------------------------------------------------------------- triangulation
+
+
+def _rays(tracks_uv, angles_deg, sod_mm, sdd_mm, principal_point_mm):
+    """Source points and unit ray directions in the object frame, shape (V, 3) and (T, V, 3)."""
+    th = np.radians(np.asarray(angles_deg, dtype=float))
+    c, s = np.cos(th), np.sin(th)
+    pu, pv = principal_point_mm
+    # in the scanner frame of a view: F = (sod, 0, 0); detector point (sod - sdd, u - Pu, v - Pv)
+    dx = np.full(tracks_uv.shape[:2], -float(sdd_mm))
+    dy = tracks_uv[..., 0] - pu
+    dz = tracks_uv[..., 1] - pv
+    # object frame = Rz(-theta) applied to scanner-frame vectors
+    ox = c * dx + s * dy
+    oy = -s * dx + c * dy
+    d = np.stack([ox, oy, dz], axis=-1)
+    d /= np.linalg.norm(d, axis=-1, keepdims=True)
+    F = np.stack([c * sod_mm, -s * sod_mm, np.zeros_like(c)], axis=-1)
+    return F, d
+
+
+def _project(points, angles_deg, sod_mm, sdd_mm, principal_point_mm):
+    th = np.radians(np.asarray(angles_deg, dtype=float))
+    c, s = np.cos(th), np.sin(th)
+    x, y, z = points[:, 0:1], points[:, 1:2], points[:, 2:3]
+    qx = c * x - s * y
+    qy = s * x + c * y
+    m = sdd_mm / (sod_mm - qx)
+    return np.stack([principal_point_mm[0] + m * qy, principal_point_mm[1] + m * z], axis=-1)
+
+
+def _as_uv(tracks):
+    return np.asarray(tracks.uv_mm if isinstance(tracks, Tracks) else tracks, dtype=float)
+
+
+def track_points(tracks, angles_deg, *, sod_mm: float, sdd_mm: float, principal_point_mm=(0.0, 0.0),
+                 refine: bool = True) -> np.ndarray:
+    """Triangulate each track's marker in the object frame, with a nominal ideal geometry.
+
+    Conventions (docs/conventions.md, with beta = gamma = 0): z is the rotation axis, the
+    stage angle theta rotates the object actively about +z (``p -> Rz(theta) p``), the source is
+    at ``F = (sod, 0, 0)``, the detector plane is ``x = sod - sdd`` with u along +y and v along +z
+    (u right, v up seen from the source) and the source projects to ``(u, v) = principal_point``.
+    A point ``q = Rz(theta) p`` projects to ``u = Pu + sdd q_y / (sod - q_x)``,
+    ``v = Pv + sdd q_z / (sod - q_x)``. The returned points ``p`` are in the object frame
+    (Oxyz at stage angle 0).
+
+    The point closest to all rays (linear least squares) is refined by a few Gauss-Newton steps
+    on the reprojection error.
+
+    Parameters
+    ----------
+    tracks : Tracks or array_like, shape (n_tracks, n_views, 2)
+        Tracks, or their ``uv_mm`` (NaN where absent).
+    angles_deg : array_like, shape (n_views,)
+        Stage angles.
+    sod_mm, sdd_mm : float
+        Nominal source-to-axis and source-to-detector distances.
+    principal_point_mm : (float, float)
+        Nominal ``(Pu, Pv)``.
+    refine : bool
+        Gauss-Newton refinement of the reprojection error after the linear solution.
+
+    Returns
+    -------
+    ndarray, shape (n_tracks, 3)
+        Points in mm; NaN for tracks seen in fewer than two views.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> ang = np.arange(0, 360, 30.0)
+    >>> p = np.array([[10.0, -5.0, 3.0]])
+    >>> uv = _project(p, ang, 100.0, 300.0, (0.0, 0.0))
+    >>> np.round(track_points(uv, ang, sod_mm=100.0, sdd_mm=300.0), 6).tolist()
+    [[10.0, -5.0, 3.0]]
+    """
+    uv = _as_uv(tracks)
+    angles_deg = np.asarray(angles_deg, dtype=float)
+    pp = (float(principal_point_mm[0]), float(principal_point_mm[1]))
+    F, d = _rays(uv, angles_deg, sod_mm, sdd_mm, pp)
+    ok = np.all(np.isfinite(d), axis=-1)  # (T, V)
+    d = np.where(ok[..., None], d, 0.0)
+    eye = np.eye(3)
+    Pm = eye[None, None] - d[..., :, None] * d[..., None, :]  # (T, V, 3, 3)
+    Pm = Pm * ok[..., None, None]
+    A = Pm.sum(axis=1)
+    b = np.einsum("tvij,vj->ti", Pm, F)
+    out = np.full((uv.shape[0], 3), np.nan)
+    good = ok.sum(axis=1) >= 2
+    if np.any(good):
+        out[good] = np.linalg.solve(A[good], b[good][..., None])[..., 0]
+    if refine and np.any(good):
+        out[good] = _gauss_newton(out[good], uv[good], angles_deg, sod_mm, sdd_mm, pp)
+    return out
+
+
+def _gauss_newton(p, uv, angles_deg, sod, sdd, pp, iterations: int = 3):
+    th = np.radians(angles_deg)
+    c, s = np.cos(th), np.sin(th)
+    ok = np.all(np.isfinite(uv), axis=-1)
+    for _ in range(iterations):
+        x, y, z = p[:, 0:1], p[:, 1:2], p[:, 2:3]
+        qx = c * x - s * y
+        qy = s * x + c * y
+        den = sod - qx
+        m = sdd / den
+        ru = np.where(ok, uv[..., 0] - (pp[0] + m * qy), 0.0)
+        rv = np.where(ok, uv[..., 1] - (pp[1] + m * z), 0.0)
+        # derivatives of u, v with respect to x, y, z
+        dm_dqx = sdd / den ** 2
+        du_dx = dm_dqx * c * qy + m * s
+        du_dy = -dm_dqx * s * qy + m * c
+        dv_dx = dm_dqx * c * z
+        dv_dy = -dm_dqx * s * z
+        dv_dz = m
+        J = np.zeros(ok.shape + (2, 3))
+        J[..., 0, 0], J[..., 0, 1] = du_dx, du_dy
+        J[..., 1, 0], J[..., 1, 1], J[..., 1, 2] = dv_dx, dv_dy, dv_dz
+        J = J * ok[..., None, None]
+        r = np.stack([ru, rv], axis=-1)
+        JTJ = np.einsum("tvki,tvkj->tij", J, J)
+        JTr = np.einsum("tvki,tvk->ti", J, r)
+        step = np.linalg.solve(JTJ + 1e-12 * np.eye(3), JTr[..., None])[..., 0]
+        p = p + step
+    return p
+
+
+def track_reprojection_rms(tracks, points_mm, angles_deg, *, sod_mm: float, sdd_mm: float,
+                           principal_point_mm=(0.0, 0.0)) -> np.ndarray:
+    """Root mean square reprojection residual of each track's triangulated point (mm).
+
+    Parameters
+    ----------
+    tracks : Tracks or array_like, shape (n_tracks, n_views, 2)
+    points_mm : array_like, shape (n_tracks, 3)
+        From :func:`track_points`.
+    angles_deg : array_like, shape (n_views,)
+    sod_mm, sdd_mm : float
+    principal_point_mm : (float, float)
+
+    Returns
+    -------
+    ndarray, shape (n_tracks,)
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> ang = np.arange(0, 360, 30.0)
+    >>> uv = _project(np.array([[10.0, -5.0, 3.0]]), ang, 100.0, 300.0, (0.0, 0.0))
+    >>> p = track_points(uv, ang, sod_mm=100.0, sdd_mm=300.0)
+    >>> bool(track_reprojection_rms(uv, p, ang, sod_mm=100.0, sdd_mm=300.0)[0] < 1e-9)
+    True
+    """
+    uv = _as_uv(tracks)
+    pp = (float(principal_point_mm[0]), float(principal_point_mm[1]))
+    pred = _project(np.asarray(points_mm, float), angles_deg, sod_mm, sdd_mm, pp)
+    r2 = np.sum((uv - pred) ** 2, axis=-1)
+    n = np.sum(np.isfinite(r2), axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(n > 0, np.sqrt(np.nansum(r2, axis=1) / np.maximum(n, 1)), np.nan)
