@@ -15,17 +15,17 @@ import time
 import numpy as np
 from tqdm import tqdm
 
-from conecal.bounds import paper_bounds
+from conecal.uncertainty.bounds import paper_bounds
 from conecal.errors import ConecalError
-from conecal.montecarlo import PARAMETERS, parameter_vector, std_vector
-from conecal.phantoms import Octahedron
-from conecal.refine import crlb, refine
-from conecal.simulate import section7_geometry, section7_octahedron_pose, simulate_markers
-from conecal.solve import calibrate
-from conecal.solve.coefficients import linear_coefficients
-from conecal.solve.poses import geometry_from_poses
-from conecal.solve.section3 import single_view_pose, two_view_geometry
-from conecal.geometry import rot_z
+from conecal.uncertainty.montecarlo import PARAMETERS, parameter_vector, std_vector
+from conecal.model.phantoms import Octahedron
+from conecal.calibrate.refine.fit import crlb, refine
+from conecal.measurements import section7_geometry, section7_octahedron_pose, simulate_markers
+from conecal.calibrate.analytic import calibrate
+from conecal.calibrate.coefficients import linear_coefficients
+from conecal.calibrate.poses import geometry_from_poses
+from conecal.calibrate.section3 import single_view_pose, two_view_geometry
+from conecal.model.geometry import rot_z
 
 
 def dlt_baseline(meas, ph):

@@ -11,15 +11,15 @@ import time
 
 import numpy as np
 
-from conecal.detect import attenuation, ball_centroid, cone_line_fit, find_blobs, fit_marker, marker_crlb
-from conecal.detector import DetectorGrid
-from conecal.images import ImageSettings, Marker, simulate_image
-from conecal.montecarlo import PARAMETERS, parameter_vector
-from conecal.plan import two_view_std
-from conecal.phantoms import Octahedron
-from conecal.scan import detect_scan, simulate_scan
-from conecal.simulate import section7_geometry, section7_octahedron_pose
-from conecal.solve import calibrate
+from conecal.imaging.localise import attenuation, ball_centroid, cone_line_fit, find_blobs, fit_marker, marker_crlb
+from conecal.model.detector import DetectorGrid
+from conecal.imaging.render import ImageSettings, Marker, simulate_image
+from conecal.uncertainty.montecarlo import PARAMETERS, parameter_vector
+from conecal.uncertainty.plan import two_view_std
+from conecal.model.phantoms import Octahedron
+from conecal.imaging.scan import detect_scan, simulate_scan
+from conecal.measurements import section7_geometry, section7_octahedron_pose
+from conecal.calibrate.analytic import calibrate
 
 
 def localiser_table(trials):

@@ -12,13 +12,13 @@ import sys
 CHILD = r"""
 import json, resource, sys, time
 import numpy as np
-from conecal.detector import DetectorGrid
-from conecal.reconstruct import reconstruction_check
-from conecal.simulate import section7_geometry
+from conecal.model.detector import DetectorGrid
+from conecal.toolkits.reconstruct import reconstruction_check
+from conecal.measurements import section7_geometry
 n = int(sys.argv[1])
 det = DetectorGrid.centred((int(1.5 * n), int(1.5 * n)), 153.6 / int(1.5 * n))
 angles = np.arange(0, 360, 360.0 / max(180, n))
-from conecal._itk import load_itk_rtk
+from conecal.toolkits._itk import load_itk_rtk
 load_itk_rtk()
 reconstruction_check(section7_geometry(), DetectorGrid.centred((16, 16), 9.6), angles[:4], size=8)  # warm-up: lazy loading
 t = time.perf_counter()

@@ -7,10 +7,10 @@ import time
 
 import numpy as np
 
-from conecal.phantoms import Octahedron, PointPhantom
-from conecal.geometry import ScannerGeometry
-from conecal.simulate import section7_geometry, section7_octahedron_pose, simulate_markers
-from conecal.solve import calibrate, single_view_pose, view_coefficients
+from conecal.model.phantoms import Octahedron, PointPhantom
+from conecal.model.geometry import ScannerGeometry
+from conecal.measurements import section7_geometry, section7_octahedron_pose, simulate_markers
+from conecal.calibrate.analytic import calibrate, single_view_pose, view_coefficients
 
 
 def best_time(fn, repeat=5, number=200):

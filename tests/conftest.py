@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from conecal.geometry import ScannerGeometry
-from conecal.phantoms import Octahedron
+from conecal.model.geometry import ScannerGeometry
+from conecal.model.phantoms import Octahedron
 
 
 def random_geometry(rng, beta_zero=False, max_angle_deg=20.0):

@@ -3,13 +3,13 @@
 import numpy as np
 import pytest
 
-from conecal.bounds import paper_bounds
+from conecal.uncertainty.bounds import paper_bounds
 from conecal.cli import main
-from conecal.montecarlo import PARAMETERS, parameter_vector
-from conecal.phantoms import Octahedron
-from conecal.plan import predict_accuracy, suggest_placement
-from conecal.simulate import section7_geometry, section7_octahedron_pose, simulate_markers
-from conecal.solve import calibrate
+from conecal.uncertainty.montecarlo import PARAMETERS, parameter_vector
+from conecal.model.phantoms import Octahedron
+from conecal.uncertainty.plan import predict_accuracy, suggest_placement
+from conecal.measurements import section7_geometry, section7_octahedron_pose, simulate_markers
+from conecal.calibrate.analytic import calibrate
 
 from conftest import random_geometry, random_octahedron_pose
 
@@ -70,7 +70,7 @@ def test_placement_search_respects_the_detector():
     assert ranked and all(a["score_mm"] <= b["score_mm"] for a, b in zip(ranked, ranked[1:]))
     ph = Octahedron(30.0)
     for r in ranked[:5]:
-        from conecal.phantoms import rotation_h_then_t
+        from conecal.model.phantoms import rotation_h_then_t
         import math
 
         A = rotation_h_then_t(math.radians(r["alpha1_deg"]), math.radians(r["alpha2_deg"]))

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from conecal.cli import main
-from conecal.formats import load_geometry, load_measurements, save_geometry, save_measurements
-from conecal.phantoms import Octahedron
-from conecal.simulate import section7_geometry, section7_octahedron_pose, simulate_markers
+from conecal.io.formats import load_geometry, load_measurements, save_geometry, save_measurements
+from conecal.model.phantoms import Octahedron
+from conecal.measurements import section7_geometry, section7_octahedron_pose, simulate_markers
 
 
 def run(argv, capsys):
@@ -224,7 +224,7 @@ def test_bad_geometry_file(tmp_path, capsys):
 
 def test_refuses_to_write_nan(tmp_path):
     from conecal.errors import ConecalError
-    from conecal.formats import write_json_atomic
+    from conecal.io.formats import write_json_atomic
 
     with pytest.raises(ConecalError, match="non-finite"):
         write_json_atomic(tmp_path / "x.json", {"a": [1.0, math.nan]})

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from conecal.detector import DetectorGrid
-from conecal.export import (astra_vectors, cil_vectors, export, import_astra, import_rtk, pixel_matrices,
+from conecal.model.detector import DetectorGrid
+from conecal.toolkits.export import (astra_vectors, cil_vectors, export, import_astra, import_rtk, pixel_matrices,
                             pose_from_pixel_matrix, tigre_parameters, R_conecal2rtk)
-from conecal.simulate import section7_geometry
+from conecal.measurements import section7_geometry
 
 from conftest import random_geometry
 
@@ -136,7 +136,7 @@ def test_tigre_documented_formula(rng, pts):
 
 
 def test_rtk_through_itk(tmp_path, rng, pts):
-    from conecal._itk import load_itk_rtk
+    from conecal.toolkits._itk import load_itk_rtk
 
     itk, rtk = load_itk_rtk()
 

@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-import conecal.geometry
+import conecal.model.geometry
 from conecal.errors import ConecalError
-from conecal.geometry import ScannerGeometry, ViewPose, R_scanner2det, rot_z
-from conecal.simulate import section7_geometry
+from conecal.model.geometry import ScannerGeometry, ViewPose, R_scanner2det, rot_z
+from conecal.measurements import section7_geometry
 
 from conftest import random_geometry
 
@@ -25,7 +25,7 @@ def ray_plane_uv(F, R, eu, ev, p):
 
 
 def test_doctests():
-    assert doctest.testmod(conecal.geometry).failed == 0
+    assert doctest.testmod(conecal.model.geometry).failed == 0
 
 
 def test_detector_axes_as_in_notes():

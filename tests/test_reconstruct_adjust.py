@@ -3,15 +3,15 @@
 import numpy as np
 import pytest
 
-from conecal.adjust import adjustment_plan, edge_displacement_px
+from conecal.report.adjust import adjustment_plan, edge_displacement_px
 from conecal.cli import main
-from conecal.detector import DetectorGrid
-from conecal.formats import save_geometry
-from conecal.geometry import ScannerGeometry
-from conecal.phantoms import Octahedron
-from conecal.reconstruct import nominal_geometry, reconstruction_check, save_slices
-from conecal.refine import refine
-from conecal.simulate import section7_geometry, section7_octahedron_pose, simulate_markers
+from conecal.model.detector import DetectorGrid
+from conecal.io.formats import save_geometry
+from conecal.model.geometry import ScannerGeometry
+from conecal.model.phantoms import Octahedron
+from conecal.toolkits.reconstruct import nominal_geometry, reconstruction_check, save_slices
+from conecal.calibrate.refine.fit import refine
+from conecal.measurements import section7_geometry, section7_octahedron_pose, simulate_markers
 
 
 def test_reconstruction_calibrated_matches_perfect(tmp_path):

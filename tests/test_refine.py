@@ -7,11 +7,11 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from conecal.errors import ConecalError
-from conecal.geometry import ScannerGeometry
-from conecal.phantoms import Octahedron, PointPhantom, PointSet
-from conecal.refine import crlb, refine, refine_per_view
-from conecal.simulate import section7_geometry, section7_octahedron_pose, simulate_markers
-from conecal.solve import calibrate_best
+from conecal.model.geometry import ScannerGeometry
+from conecal.model.phantoms import Octahedron, PointPhantom, PointSet
+from conecal.calibrate.refine.fit import crlb, refine, refine_per_view
+from conecal.measurements import section7_geometry, section7_octahedron_pose, simulate_markers
+from conecal.calibrate.analytic import calibrate_best
 
 from conftest import random_geometry, random_octahedron_pose
 

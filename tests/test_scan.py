@@ -6,11 +6,11 @@ import math
 import numpy as np
 
 from conecal.cli import main
-from conecal.detector import DetectorGrid
-from conecal.images import ImageSettings, Marker
-from conecal.scan import detect_scan, load_scan, simulate_scan
-from conecal.simulate import section7_geometry, section7_octahedron_pose
-from conecal.solve import calibrate
+from conecal.model.detector import DetectorGrid
+from conecal.imaging.render import ImageSettings, Marker
+from conecal.imaging.scan import detect_scan, load_scan, simulate_scan
+from conecal.measurements import section7_geometry, section7_octahedron_pose
+from conecal.calibrate.analytic import calibrate
 
 G = section7_geometry()
 DET = DetectorGrid.centred((1536, 1536), 0.1)
@@ -123,7 +123,7 @@ def test_marker_partly_off_the_detector_is_flagged(tmp_path):
     # crop the detector: the images keep rows 0-1259 and a ball near the bottom edge is cut
     import tifffile
 
-    from conecal.scan import _write_tiff
+    from conecal.imaging.scan import _write_tiff
 
     d = json.loads((tmp_path / "s" / "scan.json").read_text())
     for im in d["images"]:

@@ -7,13 +7,13 @@ geometry -> phantoms -> simulate/images -> detect/scan -> solve -> refine -> exp
 
 __version__ = "0.1.0"
 
-from .errors import ConecalError  # noqa: E402
-from .geometry import ScannerGeometry, ViewPose  # noqa: E402
-from .phantoms import Octahedron, PointPhantom, PointSet  # noqa: E402
-from .formats import Measurements, View, load_measurements, save_measurements, load_geometry, save_geometry  # noqa: E402
-from .simulate import simulate_markers, section7_geometry  # noqa: E402
-from .solve import calibrate, calibrate_best, CalibrationResult  # noqa: E402
-from .refine import refine, crlb, RefinementResult  # noqa: E402
+from conecal.errors import ConecalError  # noqa: E402
+from conecal.model.geometry import ScannerGeometry, ViewPose  # noqa: E402
+from conecal.model.phantoms import Octahedron, PointPhantom, PointSet  # noqa: E402
+from conecal.io.formats import Measurements, View, load_measurements, save_measurements, load_geometry, save_geometry  # noqa: E402
+from conecal.measurements import simulate_markers, section7_geometry  # noqa: E402
+from conecal.calibrate.analytic import calibrate, calibrate_best, CalibrationResult  # noqa: E402
+from conecal.calibrate.refine.fit import refine, crlb, RefinementResult  # noqa: E402
 
 __all__ = [
     "__version__", "ConecalError", "ScannerGeometry", "ViewPose", "Octahedron", "PointPhantom", "PointSet",

@@ -13,8 +13,8 @@ import math
 
 import numpy as np
 
-from .errors import ConecalError
-from .geometry import ViewPose
+from conecal.errors import ConecalError
+from conecal.model.geometry import ViewPose
 
 __all__ = ["DetectorGrid"]
 

@@ -12,8 +12,8 @@ import math
 
 import numpy as np
 
-from .detector import DetectorGrid
-from .geometry import ScannerGeometry
+from conecal.model.detector import DetectorGrid
+from conecal.model.geometry import ScannerGeometry
 
 __all__ = ["edge_displacement_px", "compare_geometries", "adjustment_plan", "format_adjustment"]
 

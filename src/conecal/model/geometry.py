@@ -27,7 +27,7 @@ right-handed rotation of the object about :math:`+z`; a shift :math:`s` translat
 Examples
 --------
 >>> import numpy as np
->>> from conecal.geometry import ScannerGeometry
+>>> from conecal.model.geometry import ScannerGeometry
 >>> g = ScannerGeometry.from_deg(beta_deg=-5, gamma_deg=4, source_mm=(101, 1),
 ...                              detector_ref_mm=(-50, 0, 0))
 >>> print(f"D = {g.D_mm:.3f}, Pu = {g.Pu_mm:.4f}, Pv = {g.Pv_mm:.3f}")
@@ -44,7 +44,7 @@ import math
 
 import numpy as np
 
-from .errors import ConecalError
+from conecal.errors import ConecalError
 
 __all__ = [
     "rot_B",

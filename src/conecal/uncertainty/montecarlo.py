@@ -5,10 +5,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 import numpy as np
 
-from .geometry import ScannerGeometry
-from .phantoms import Octahedron
-from .simulate import section7_geometry, section7_octahedron_pose, simulate_markers
-from .solve import calibrate
+from conecal.model.geometry import ScannerGeometry
+from conecal.model.phantoms import Octahedron
+from conecal.measurements import section7_geometry, section7_octahedron_pose, simulate_markers
+from conecal.calibrate.analytic import calibrate
 
 __all__ = ["PARAMETERS", "parameter_vector", "std_by_parameter", "std_vector", "NoiseStudy", "two_view_noise_study"]
 

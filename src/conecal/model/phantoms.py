@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 
-from .errors import ConecalError
+from conecal.errors import ConecalError
 
 __all__ = ["OCTAHEDRON_LABELS", "Octahedron", "PointPhantom", "PointSet", "rotation_h_then_t"]
 

@@ -12,7 +12,7 @@ photons per unattenuated pixel. Only a box around each shadow is computed (the r
 image is I0), so a 1536 x 1536 image takes a fraction of a second.
 
 The same forward model (:func:`render_patch`) is what the model-fit localisers of
-:mod:`conecal.detect` fit to the grey values.
+:mod:`conecal.imaging.localise` fit to the grey values.
 """
 
 from __future__ import annotations
@@ -23,9 +23,9 @@ import math
 import numpy as np
 from scipy.ndimage import gaussian_filter
 
-from .detector import DetectorGrid
-from .errors import ConecalError
-from .geometry import ScannerGeometry, ViewPose
+from conecal.model.detector import DetectorGrid
+from conecal.errors import ConecalError
+from conecal.model.geometry import ScannerGeometry, ViewPose
 
 __all__ = ["Marker", "chord_sphere", "chord_cone", "patch_rays", "render_rays", "render_patch", "shadow_box",
            "simulate_image", "gain_map", "ImageSettings"]

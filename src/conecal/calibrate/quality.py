@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from .geometry import ScannerGeometry
+from conecal.model.geometry import ScannerGeometry
 
 __all__ = ["predict_views", "reprojection_residuals", "summarize_residuals", "result_dict"]
 
@@ -55,7 +55,7 @@ def summarize_residuals(residuals: list[dict]) -> dict:
 
 def result_dict(geometry, method, center_mm, R_phantom2scanner, shift_direction, residuals) -> dict:
     """The keys every calibration result writes: the geometry (or poses only), the phantom pose, quality."""
-    from .formats import geometry_to_dict
+    from conecal.io.formats import geometry_to_dict
 
     summ = summarize_residuals(residuals)
     if geometry is None:

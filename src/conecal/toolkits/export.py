@@ -3,7 +3,7 @@
 Every export is for the projection images as stored: row 0 first, the column index along the
 toolkit's detector u (horizontal) axis and the row index along its v (vertical) axis, so that
 the TIFF stack goes to the toolkit unflipped. The per-view poses come from
-:meth:`conecal.geometry.ScannerGeometry.pose` (object frame = Oxyz at stage angle 0).
+:meth:`conecal.model.geometry.ScannerGeometry.pose` (object frame = Oxyz at stage angle 0).
 
 Frames of the toolkits (see docs/interop.md):
 
@@ -20,11 +20,11 @@ from pathlib import Path
 
 import numpy as np
 
-from ._itk import load_itk_rtk
-from .detector import DetectorGrid
-from .errors import ConecalError
-from .formats import write_json_atomic
-from .geometry import ScannerGeometry, ViewPose
+from conecal.toolkits._itk import load_itk_rtk
+from conecal.model.detector import DetectorGrid
+from conecal.errors import ConecalError
+from conecal.io.formats import write_json_atomic
+from conecal.model.geometry import ScannerGeometry, ViewPose
 
 __all__ = ["TARGETS", "R_conecal2rtk", "pixel_matrices", "pose_from_pixel_matrix", "astra_vectors", "cil_vectors",
            "tigre_parameters", "rtk_geometry", "export", "read_rtk_xml", "geometry_from_poses_fixed_axis",

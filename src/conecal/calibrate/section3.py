@@ -18,9 +18,9 @@ import math
 
 import numpy as np
 
-from ..errors import DegenerateConfigurationError, InconsistentDataError
-from ..geometry import R_scanner2det, ScannerGeometry, ViewPose, rot_z
-from .coefficients import Coefficients
+from conecal.errors import DegenerateConfigurationError, InconsistentDataError
+from conecal.model.geometry import R_scanner2det, ScannerGeometry, ViewPose, rot_z
+from conecal.calibrate.coefficients import Coefficients
 
 __all__ = ["SingleViewPose", "single_view_pose", "TwoViewSolution", "two_view_geometry", "shift_direction",
            "MIN_ALPHA_ZH"]

@@ -15,13 +15,13 @@ from pathlib import Path
 
 import numpy as np
 
-from .detector import DetectorGrid
-from .errors import ConecalError, FormatError
-from .formats import (SCAN_FORMAT, Measurements, View, _check_format, _number, detector_from_spec, parse_phantom,
+from conecal.model.detector import DetectorGrid
+from conecal.errors import ConecalError, FormatError
+from conecal.io.formats import (SCAN_FORMAT, Measurements, View, _check_format, _number, detector_from_spec, parse_phantom,
                       read_json, write_json_atomic)
-from .geometry import ScannerGeometry
-from .images import ImageSettings, Marker, gain_map, simulate_image
-from .phantoms import Octahedron
+from conecal.model.geometry import ScannerGeometry
+from conecal.imaging.render import ImageSettings, Marker, gain_map, simulate_image
+from conecal.model.phantoms import Octahedron
 
 __all__ = ["Scan", "ScanImage", "load_scan", "simulate_scan", "detect_scan"]
 
@@ -232,8 +232,8 @@ def detect_scan(path, *, passes: int | None = None, progress: bool = False, loca
     localiser : {"auto", "baseline", "model"}
         ``baseline`` stops after the first pass.
     """
-    from .detect import attenuation, ball_centroid, cone_line_fit, find_blobs, label_views
-    from .refine import refine
+    from conecal.imaging.localise import attenuation, ball_centroid, cone_line_fit, find_blobs, label_views
+    from conecal.calibrate.refine.fit import refine
 
     scan = load_scan(path)
     det, ph, mk = scan.detector, scan.phantom, scan.marker
@@ -334,7 +334,7 @@ def detect_scan(path, *, passes: int | None = None, progress: bool = False, loca
 
 def _model_pass(entries, r, ph, mk, det, load, scan, bar):
     """Fit every shadow's model with the geometry and phantom pose of the previous pass."""
-    from .detect import fit_marker
+    from conecal.imaging.localise import fit_marker
 
     g = r.geometry
     pts = ph.points_mm(r.phantom_center_mm, r.R_phantom2scanner)

@@ -6,8 +6,8 @@ import math
 
 import numpy as np
 
-from .formats import Measurements, View
-from .geometry import ScannerGeometry
+from conecal.io.formats import Measurements, View
+from conecal.model.geometry import ScannerGeometry
 
 __all__ = ["simulate_markers", "section7_geometry", "section7_octahedron_pose"]
 
@@ -26,7 +26,7 @@ def section7_octahedron_pose():
     The paper rotates Otsh by alpha1 about h, then alpha2 about t without giving the angles;
     conecal's demo uses alpha1 = 30 deg, alpha2 = 20 deg and the centre (1, -2, 3) mm.
     """
-    from .phantoms import rotation_h_then_t
+    from conecal.model.phantoms import rotation_h_then_t
 
     return np.array([1.0, -2.0, 3.0]), rotation_h_then_t(math.radians(30.0), math.radians(20.0))
 

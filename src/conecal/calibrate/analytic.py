@@ -24,14 +24,14 @@ import math
 
 import numpy as np
 
-from ..errors import ConecalError, DegenerateConfigurationError, InconsistentDataError, NoRedundancyError
-from ..formats import Measurements
-from ..geometry import ScannerGeometry, rot_z
-from ..phantoms import Octahedron, PointPhantom
-from ..quality import reprojection_residuals, summarize_residuals
-from .coefficients import Coefficients, octahedron_coefficients, linear_coefficients
-from .section3 import ANGLE_TOLERANCE_DEG, _orthonormalize, single_view_pose, two_view_geometry, shift_direction
-from .section5 import beta_zero_geometry, quarter_turn_coefficients, rational_fit_coefficients
+from conecal.errors import ConecalError, DegenerateConfigurationError, InconsistentDataError, NoRedundancyError
+from conecal.io.formats import Measurements
+from conecal.model.geometry import ScannerGeometry, rot_z
+from conecal.model.phantoms import Octahedron, PointPhantom
+from conecal.calibrate.quality import reprojection_residuals, summarize_residuals
+from conecal.calibrate.coefficients import Coefficients, octahedron_coefficients, linear_coefficients
+from conecal.calibrate.section3 import ANGLE_TOLERANCE_DEG, _orthonormalize, single_view_pose, two_view_geometry, shift_direction
+from conecal.calibrate.section5 import beta_zero_geometry, quarter_turn_coefficients, rational_fit_coefficients
 
 __all__ = ["CalibrationResult", "calibrate", "calibrate_best", "METHODS", "view_coefficients", "Coefficients", "single_view_pose",
            "two_view_geometry", "octahedron_coefficients", "linear_coefficients", "beta_zero_geometry"]
@@ -83,7 +83,7 @@ class CalibrationResult:
 
     def to_dict(self) -> dict:
         """The ``conecal/geometry@1`` object (or ``conecal/poses@1`` for the single-view method)."""
-        from ..quality import result_dict
+        from conecal.calibrate.quality import result_dict
 
         d = result_dict(self.geometry, self.method, self.phantom_center_mm, self.R_phantom2scanner,
                         self.shift_direction, self.residuals)
@@ -157,17 +157,17 @@ def calibrate_best(meas: Measurements, method: str = "auto", **refine_options):
     meas : Measurements
     method : {"auto", "refine", "two-view", "single-view", "beta-zero", "per-view"}
         ``auto``: one view -> the single-view pose; otherwise the analytic method for the
-        phantom (or per-view poses at any angles) as the start of :func:`conecal.refine.refine`.
+        phantom (or per-view poses at any angles) as the start of :func:`conecal.calibrate.refine.fit.refine`.
         ``refine`` forces the refinement; the analytic names return the paper's formulas alone;
         ``per-view`` refines each view's pose on its own (section 8).
     **refine_options
-        Passed to :func:`conecal.refine.refine` (``fixed``, ``robust``, ``bundle``, ...).
+        Passed to :func:`conecal.calibrate.refine.fit.refine` (``fixed``, ``robust``, ``bundle``, ...).
 
     Returns
     -------
     CalibrationResult, RefinementResult, or a list of per-view pose dicts for ``per-view``.
     """
-    from ..refine import refine, refine_per_view
+    from conecal.calibrate.refine.fit import refine, refine_per_view
 
     if method not in METHODS:
         raise ConecalError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
@@ -218,7 +218,7 @@ def calibrate(meas: Measurements, method: str = "auto") -> CalibrationResult:
         else:
             raise ConecalError(
                 "a 'points' phantom has no closed-form two-view solution in the paper; use the refinement "
-                "(conecal calibrate without --method, or conecal.refine.refine)"
+                "(conecal calibrate without --method, or conecal.calibrate.refine.fit.refine)"
             )
     if method == "beta-zero":
         if not isinstance(ph, PointPhantom):

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .geometry import ScannerGeometry
+from conecal.model.geometry import ScannerGeometry
 
 __all__ = ["conventions_figure", "parameter_table", "PAPER_RESIDUALS"]
 

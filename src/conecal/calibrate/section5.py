@@ -29,9 +29,9 @@ import math
 
 import numpy as np
 
-from ..errors import DegenerateConfigurationError, InconsistentDataError
-from ..geometry import ScannerGeometry
-from .coefficients import Coefficients, octahedron_coefficients
+from conecal.errors import DegenerateConfigurationError, InconsistentDataError
+from conecal.model.geometry import ScannerGeometry
+from conecal.calibrate.coefficients import Coefficients, octahedron_coefficients
 
 __all__ = ["BetaZeroSolution", "quarter_turn_coefficients", "rational_fit_coefficients", "beta_zero_geometry"]
 

@@ -21,9 +21,9 @@ import math
 
 import numpy as np
 
-from ..errors import DegenerateConfigurationError, InconsistentDataError
-from ..geometry import ScannerGeometry, rot_z
-from .section3 import ANGLE_TOLERANCE_DEG, SingleViewPose, _orthonormalize
+from conecal.errors import DegenerateConfigurationError, InconsistentDataError
+from conecal.model.geometry import ScannerGeometry, rot_z
+from conecal.calibrate.section3 import ANGLE_TOLERANCE_DEG, SingleViewPose, _orthonormalize
 
 __all__ = ["geometry_from_poses"]
 

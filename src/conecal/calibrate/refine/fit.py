@@ -28,10 +28,10 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from .errors import ConecalError, DegenerateConfigurationError, NoRedundancyError
-from .formats import Measurements, geometry_to_dict
-from .geometry import ScannerGeometry, project_omega
-from .phantoms import Octahedron, PointPhantom, PointSet
+from conecal.errors import ConecalError, DegenerateConfigurationError, NoRedundancyError
+from conecal.io.formats import Measurements, geometry_to_dict
+from conecal.model.geometry import ScannerGeometry, project_omega
+from conecal.model.phantoms import Octahedron, PointPhantom, PointSet
 
 __all__ = ["OUTPUT_KEYS", "RefinementResult", "refine", "crlb", "refine_per_view", "output_names"]
 
@@ -264,7 +264,7 @@ class RefinementResult:
         return v - h, v + h
 
     def to_dict(self) -> dict:
-        from .quality import result_dict
+        from conecal.calibrate.quality import result_dict
 
         d = result_dict(self.geometry, self.method, self.phantom_center_mm, self.R_phantom2scanner,
                         self.shift_direction, self.residuals)
@@ -285,7 +285,7 @@ class RefinementResult:
         if self.warnings:
             d["warnings"] = list(self.warnings)
         if self.start:
-            from .solve import _spread_summary
+            from conecal.calibrate.analytic import _spread_summary
 
             d["start"] = {k: v for k, v in self.start.items() if k != "spread"}
             d["spread"] = _spread_summary(self.start.get("spread", {}))
@@ -325,10 +325,10 @@ def _covariances(model: _Model, x_free, J, sigma):
 
 def _start(meas: Measurements) -> tuple[dict, str]:
     """Analytic starting point: two-view pairs, or per-view poses at any angles, or section 5."""
-    from .solve import calibrate, view_coefficients
-    from .solve.section3 import single_view_pose
-    from .solve.poses import geometry_from_poses
-    from .solve import _pi_pairs
+    from conecal.calibrate.analytic import calibrate, view_coefficients
+    from conecal.calibrate.section3 import single_view_pose
+    from conecal.calibrate.poses import geometry_from_poses
+    from conecal.calibrate.analytic import _pi_pairs
 
     ph = meas.phantom
     if isinstance(ph, PointPhantom):
@@ -354,7 +354,7 @@ def _start(meas: Measurements) -> tuple[dict, str]:
     g, c, A = geometry_from_poses(poses, [v.angle_rad for v in views])
     init = {"geometry": g, "center_mm": c, "R_phantom2scanner": A}
     if any(v.shift_mm != 0 for v in meas.views):
-        from .solve.section3 import shift_direction
+        from conecal.calibrate.section3 import shift_direction
 
         sh = [(v.angle_rad, v.shift_mm, view_coefficients(ph, v)) for v in meas.views if v.shift_mm != 0]
         init["shift_direction"] = shift_direction(g, c, sh)["direction"]
@@ -370,7 +370,7 @@ def _start_few_points(meas: Measurements) -> dict:
     fixes the ratios of the radii; the phantom's known distances fix the scale. The refinement
     then frees beta.
     """
-    from .solve.section5 import beta_zero_geometry, rational_fit_coefficients
+    from conecal.calibrate.section5 import beta_zero_geometry, rational_fit_coefficients
 
     ph = meas.phantom
     sols = {}
@@ -563,7 +563,7 @@ def crlb(geometry: ScannerGeometry, phantom, *, angles_deg, noise_mm: float, cen
     Gaussian noise of standard deviation ``noise_mm`` on u and v of every marker. Returns
     ``{"std": {key: ...}, "covariance": ..., "covariance_order": [...]}``.
     """
-    from .formats import View
+    from conecal.io.formats import View
 
     ang = np.atleast_1d(np.asarray(angles_deg, dtype=float))
     shifts = np.zeros_like(ang) if shifts_mm is None else np.broadcast_to(np.asarray(shifts_mm, float), ang.shape)
@@ -610,8 +610,8 @@ def refine_per_view(meas: Measurements) -> list[dict]:
     Pv) are fitted to its markers, starting from the analytic single-view pose.
     Returns one dict per view with the pose, its standard deviations and the RMS residual.
     """
-    from .solve import view_coefficients
-    from .solve.section3 import single_view_pose
+    from conecal.calibrate.analytic import view_coefficients
+    from conecal.calibrate.section3 import single_view_pose
 
     ph = meas.phantom
     if isinstance(ph, PointPhantom):

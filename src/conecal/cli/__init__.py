@@ -12,8 +12,8 @@ import sys
 
 import numpy as np
 
-from . import __version__
-from .errors import ConecalError
+from conecal import __version__
+from conecal.errors import ConecalError
 
 EPILOG = """\
 typical session:
@@ -80,8 +80,8 @@ def _add_placement_options(p, group=None) -> None:
 
 
 def _geometry_from_args(args):
-    from .formats import load_geometry
-    from .geometry import ScannerGeometry
+    from conecal.io.formats import load_geometry
+    from conecal.model.geometry import ScannerGeometry
 
     if args.geometry:
         return load_geometry(args.geometry)[0]
@@ -92,9 +92,9 @@ def _geometry_from_args(args):
 
 # -- commands -------------------------------------------------------------------------------------
 def cmd_simulate_markers(args) -> int:
-    from .formats import save_measurements, save_geometry
-    from .phantoms import Octahedron, PointPhantom, rotation_h_then_t
-    from .simulate import simulate_markers
+    from conecal.io.formats import save_measurements, save_geometry
+    from conecal.model.phantoms import Octahedron, PointPhantom, rotation_h_then_t
+    from conecal.measurements import simulate_markers
 
     g = _geometry_from_args(args)
     angles = parse_angles(args.angles_deg) if args.angles_deg else None
@@ -188,7 +188,7 @@ def _measurements_or_scan(path, progress=True):
     """A measurements file, or a scan manifest (or its folder) whose markers are detected first."""
     from pathlib import Path
 
-    from .formats import load_measurements, read_json
+    from conecal.io.formats import load_measurements, read_json
 
     p = Path(path)
     fmt = None
@@ -200,7 +200,7 @@ def _measurements_or_scan(path, progress=True):
         except ConecalError:
             fmt = None
     if fmt == "conecal/scan@1":
-        from .scan import detect_scan
+        from conecal.imaging.scan import detect_scan
 
         res = detect_scan(p, progress=progress)
         for w in res.warnings:
@@ -210,8 +210,8 @@ def _measurements_or_scan(path, progress=True):
 
 
 def cmd_calibrate(args) -> int:
-    from .formats import write_json_atomic
-    from .solve import calibrate_best
+    from conecal.io.formats import write_json_atomic
+    from conecal.calibrate.analytic import calibrate_best
 
     m = _measurements_or_scan(args.measurements, progress=not getattr(args, "quiet", False))
     opts = {}
@@ -244,7 +244,7 @@ def cmd_calibrate(args) -> int:
     if args.report:
         if isinstance(r, list):
             raise ConecalError("--report draws a calibrated geometry; the per-view method has none")
-        from .report import calibration_report
+        from conecal.report.figures import calibration_report
 
         calibration_report(r, m, args.report, _detector_of(args.measurements))
         print(f"wrote {args.report}")
@@ -253,7 +253,7 @@ def cmd_calibrate(args) -> int:
 
 def _detector_of(path):
     """The detector of a scan manifest, or None for a measurements file."""
-    from .formats import load_scan_header
+    from conecal.io.formats import load_scan_header
 
     try:
         return load_scan_header(path)["detector"]
@@ -262,7 +262,7 @@ def _detector_of(path):
 
 
 def cmd_project(args) -> int:
-    from .formats import load_geometry, write_json_atomic
+    from conecal.io.formats import load_geometry, write_json_atomic
 
     g = load_geometry(args.geometry)[0]
     if args.points_file:
@@ -289,15 +289,15 @@ def cmd_project(args) -> int:
 def cmd_demo(args) -> int:
     import tempfile
 
-    from .detector import DetectorGrid
-    from .images import ImageSettings, Marker
-    from .phantoms import Octahedron
-    from .refine import refine
-    from .montecarlo import std_by_parameter
-    from .report import parameter_table
-    from .scan import detect_scan, simulate_scan
-    from .simulate import section7_geometry, section7_octahedron_pose, simulate_markers
-    from .solve import calibrate
+    from conecal.model.detector import DetectorGrid
+    from conecal.imaging.render import ImageSettings, Marker
+    from conecal.model.phantoms import Octahedron
+    from conecal.calibrate.refine.fit import refine
+    from conecal.uncertainty.montecarlo import std_by_parameter
+    from conecal.report.figures import parameter_table
+    from conecal.imaging.scan import detect_scan, simulate_scan
+    from conecal.measurements import section7_geometry, section7_octahedron_pose, simulate_markers
+    from conecal.calibrate.analytic import calibrate
 
     g = section7_geometry()
     c, A = section7_octahedron_pose()
@@ -345,11 +345,11 @@ def _demo_many_seeds(args, g, c, A) -> int:
     """The section 7 setup from cone images over several seeds: RMS residuals beside the paper's."""
     import tempfile
 
-    from .detector import DetectorGrid
-    from .images import ImageSettings, Marker
-    from .report import PAPER_RESIDUALS
-    from .scan import detect_scan, simulate_scan
-    from .solve import calibrate
+    from conecal.model.detector import DetectorGrid
+    from conecal.imaging.render import ImageSettings, Marker
+    from conecal.report.figures import PAPER_RESIDUALS
+    from conecal.imaging.scan import detect_scan, simulate_scan
+    from conecal.calibrate.analytic import calibrate
 
     det = DetectorGrid.centred((1536, 1536), 0.1)
     truth = g.parameters()
@@ -378,7 +378,7 @@ def _demo_many_seeds(args, g, c, A) -> int:
 
 
 def cmd_montecarlo(args) -> int:
-    from .montecarlo import two_view_noise_study
+    from conecal.uncertainty.montecarlo import two_view_noise_study
 
     noise = _floats(args.noise_mm, None, "--noise-mm")
     if args.trials < 2:
@@ -390,8 +390,8 @@ def cmd_montecarlo(args) -> int:
 
 
 def cmd_plan(args) -> int:
-    from .phantoms import Octahedron, rotation_h_then_t
-    from .plan import format_plan, predict_accuracy, suggest_placement
+    from conecal.model.phantoms import Octahedron, rotation_h_then_t
+    from conecal.uncertainty.plan import format_plan, predict_accuracy, suggest_placement
 
     g = _geometry_from_args(args)
     if args.delta_mm <= 0 or args.noise_mm <= 0:
@@ -417,7 +417,7 @@ def cmd_plan(args) -> int:
         if not ranked:
             print("no placement in the search grid keeps the phantom in the field of view; try a smaller --delta-mm")
             return 0
-        from .plan import _score
+        from conecal.uncertainty.plan import _score
 
         mine = _score(pred["crlb_all_views"], g.D_mm)
         best = ranked[0]
@@ -438,8 +438,8 @@ def cmd_plan(args) -> int:
 
 
 def _detector_from_args(args, required=True):
-    from .detector import DetectorGrid
-    from .formats import load_scan_header
+    from conecal.model.detector import DetectorGrid
+    from conecal.io.formats import load_scan_header
 
     if getattr(args, "scan", None):
         return load_scan_header(args.scan)["detector"]
@@ -468,8 +468,8 @@ def _load_any_geometry(path, det):
     """A conecal geometry file, an RTK XML file or ASTRA vectors (.npy / .txt)."""
     from pathlib import Path
 
-    from .export import import_astra, import_rtk
-    from .formats import load_geometry
+    from conecal.toolkits.export import import_astra, import_rtk
+    from conecal.io.formats import load_geometry
 
     p = Path(path)
     if p.suffix.lower() == ".xml":
@@ -486,8 +486,8 @@ def _load_any_geometry(path, det):
 
 
 def cmd_export(args) -> int:
-    from .export import export
-    from .formats import load_geometry, load_scan_header
+    from conecal.toolkits.export import export
+    from conecal.io.formats import load_geometry, load_scan_header
 
     g = load_geometry(args.geometry)[0]
     det = _detector_from_args(args)
@@ -504,13 +504,13 @@ def cmd_export(args) -> int:
 
 
 def cmd_compare(args) -> int:
-    from .adjust import compare_geometries
+    from conecal.report.adjust import compare_geometries
 
     det = _detector_from_args(args, required=False)
     a, da = _load_any_geometry(args.a, det)
     b, db = _load_any_geometry(args.b, det)
     if det is None:
-        from .detector import DetectorGrid
+        from conecal.model.detector import DetectorGrid
 
         det = DetectorGrid.centred((1536, 1536), 0.1)
         print("(no detector given: effects in pixels are for a 1536 x 1536 detector of 0.1 mm pixels)")
@@ -528,13 +528,13 @@ def cmd_compare(args) -> int:
 
 
 def cmd_adjust(args) -> int:
-    from .adjust import adjustment_plan, format_adjustment
-    from .formats import load_geometry
+    from conecal.report.adjust import adjustment_plan, format_adjustment
+    from conecal.io.formats import load_geometry
 
     g, obj = load_geometry(args.geometry)
     det = _detector_from_args(args, required=False)
     if det is None:
-        from .detector import DetectorGrid
+        from conecal.model.detector import DetectorGrid
 
         det = DetectorGrid.centred((1536, 1536), 0.1)
         print("(no detector given: a 1536 x 1536 detector of 0.1 mm pixels, reference point at its centre)")
@@ -546,11 +546,11 @@ def cmd_adjust(args) -> int:
 
 
 def cmd_reconstruct(args) -> int:
-    from .detector import DetectorGrid
-    from .phantoms import Octahedron
-    from .reconstruct import reconstruction_check, save_slices
-    from .refine import refine
-    from .simulate import section7_octahedron_pose, simulate_markers
+    from conecal.model.detector import DetectorGrid
+    from conecal.model.phantoms import Octahedron
+    from conecal.toolkits.reconstruct import reconstruction_check, save_slices
+    from conecal.calibrate.refine.fit import refine
+    from conecal.measurements import section7_octahedron_pose, simulate_markers
 
     if args.size < 8 or args.views < 8 or args.detector_pixels < 8:
         raise ConecalError("--size, --views and --detector-pixels must be at least 8")
@@ -581,11 +581,11 @@ def cmd_reconstruct(args) -> int:
 def cmd_simulate_scan(args) -> int:
     from pathlib import Path
 
-    from .detector import DetectorGrid
-    from .formats import save_geometry
-    from .images import ImageSettings, Marker
-    from .phantoms import rotation_h_then_t
-    from .scan import simulate_scan
+    from conecal.model.detector import DetectorGrid
+    from conecal.io.formats import save_geometry
+    from conecal.imaging.render import ImageSettings, Marker
+    from conecal.model.phantoms import rotation_h_then_t
+    from conecal.imaging.scan import simulate_scan
 
     g = _geometry_from_args(args)
     shape = [int(x) for x in _floats(args.shape, 2, "--shape")]
@@ -620,8 +620,8 @@ def cmd_simulate_scan(args) -> int:
 
 
 def cmd_detect(args) -> int:
-    from .formats import save_measurements
-    from .scan import detect_scan
+    from conecal.io.formats import save_measurements
+    from conecal.imaging.scan import detect_scan
 
     res = detect_scan(args.scan, progress=not args.quiet, passes=1 if args.localiser == "baseline" else None)
     for w in res.warnings:
@@ -644,7 +644,7 @@ def cmd_detect(args) -> int:
 
 
 def cmd_conventions_figure(args) -> int:
-    from .report import conventions_figure
+    from conecal.report.figures import conventions_figure
 
     conventions_figure(args.output)
     print(f"wrote {args.output}")

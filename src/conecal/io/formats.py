@@ -16,9 +16,9 @@ import tempfile
 
 import numpy as np
 
-from .errors import ConecalError, FormatError
-from .geometry import ScannerGeometry
-from .phantoms import Octahedron, PointPhantom, PointSet
+from conecal.errors import ConecalError, FormatError
+from conecal.model.geometry import ScannerGeometry
+from conecal.model.phantoms import Octahedron, PointPhantom, PointSet
 
 __all__ = [
     "MEASUREMENTS_FORMAT",
@@ -280,7 +280,7 @@ SCAN_FORMAT = "conecal/scan@1"
 
 def detector_from_spec(spec, src: str = "scan"):
     """The ``detector`` block of a ``conecal/scan@1`` manifest as a DetectorGrid."""
-    from .detector import DetectorGrid
+    from conecal.model.detector import DetectorGrid
 
     if not isinstance(spec, dict):
         raise FormatError(f"{src}: 'detector' must be an object with shape, pixel_pitch_mm and reference_px")

@@ -31,8 +31,8 @@ import math
 
 import numpy as np
 
-from .geometry import ScannerGeometry, rot_z
-from .phantoms import Octahedron
+from conecal.model.geometry import ScannerGeometry, rot_z
+from conecal.model.phantoms import Octahedron
 
 __all__ = ["paper_bounds"]
 

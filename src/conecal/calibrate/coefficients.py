@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ..errors import DegenerateConfigurationError
+from conecal.errors import DegenerateConfigurationError
 
 __all__ = ["Coefficients", "octahedron_coefficients", "linear_coefficients", "lines_intersection"]
 

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import warnings
 
-from .errors import ConecalError
+from conecal.errors import ConecalError
 
 
 def load_itk_rtk():

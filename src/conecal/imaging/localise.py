@@ -4,7 +4,7 @@ Localisers (each returns the position in pixels, an uncertainty and quality flag
 
 * balls: :func:`ball_centroid` (attenuation-weighted centroid; biased by perspective up to
   0.1 px far from the principal point) and :func:`fit_marker` (the exact cone-beam shadow model
-  of :mod:`conecal.images`, fitted to the grey values; it needs D and P, which a first
+  of :mod:`conecal.imaging.render`, fitted to the grey values; it needs D and P, which a first
   calibration pass from centroids supplies);
 * cones: :func:`cone_line_fit`, the paper's method (edge points on both sides of the shadow,
   straight lines by eqs. (58)-(59), their intersection); biased 0.3-0.75 px along the axis on
@@ -27,10 +27,10 @@ import numpy as np
 from scipy import ndimage
 from scipy.optimize import least_squares
 
-from .detector import DetectorGrid
-from .errors import ConecalError
-from .geometry import ViewPose
-from .images import Marker, patch_rays, render_rays
+from conecal.model.detector import DetectorGrid
+from conecal.errors import ConecalError
+from conecal.model.geometry import ViewPose
+from conecal.imaging.render import Marker, patch_rays, render_rays
 
 __all__ = ["Localisation", "attenuation", "find_blobs", "ball_centroid", "cone_line_fit", "fit_marker",
            "marker_crlb", "pair_and_label", "label_views"]
@@ -205,7 +205,7 @@ def fit_marker(image: np.ndarray, I0: float, pose: ViewPose, det: DetectorGrid, 
     The free parameters are the position, the depth (unless ``fit_size``), the attenuation
     scale, I0, and optionally the blur and the size.
     """
-    from .images import shadow_box
+    from conecal.imaging.render import shadow_box
 
     p0 = _point_from_uv(pose, det, start_rc, depth_fraction)
     grow = 1.5 if fit_size else 1.0
@@ -282,7 +282,7 @@ def marker_crlb(pose: ViewPose, det: DetectorGrid, marker: Marker, point_mm, I0:
     Nuisance parameters (depth, attenuation scale, I0) are estimated jointly, as in
     :func:`fit_marker`. Returns ``{"row_px", "col_px", "radial_px"}`` standard deviations.
     """
-    from .images import shadow_box
+    from conecal.imaging.render import shadow_box
 
     pt = np.asarray(point_mm, dtype=float)
     box = shadow_box(pose, det, marker, pt, pad_px=pad)
@@ -337,7 +337,7 @@ def _pairings(n=6):
 
 
 def _concurrency(uv, pairing):
-    from .solve.coefficients import lines_intersection
+    from conecal.calibrate.coefficients import lines_intersection
 
     pa = np.array([uv[a] for a, _ in pairing])
     pb = np.array([uv[b] for _, b in pairing])
@@ -361,8 +361,8 @@ def pair_and_label(uv: np.ndarray, delta_mm: float):
     to t, s, h with signs are returned with their single-view poses, best concurrency first.
     Returns (concurrency_rms_mm, [(labels -> index dict, SingleViewPose), ...]).
     """
-    from .solve.coefficients import octahedron_coefficients
-    from .solve.section3 import single_view_pose
+    from conecal.calibrate.coefficients import octahedron_coefficients
+    from conecal.calibrate.section3 import single_view_pose
 
     scored = sorted((_concurrency(uv, pr)[0], k, pr) for k, pr in enumerate(_pairings(len(uv))))
     conc, _, pairing = scored[0]
