@@ -1,0 +1,207 @@
+"""Bruker SkyScan scans: the acquisition ``.log`` file and its projection TIFFs.
+
+Keys read (case- and space-insensitive; section ``[System]`` or ``[Acquisition]``):
+``Number Of Files``, ``Number Of Rows``, ``Number Of Columns``, ``Camera Pixel Size (um)``,
+``Camera X/Y Ratio`` (or ``CameraXYRatio``), ``Camera binning``, ``Image Pixel Size (um)``,
+``Object to Source (mm)``, ``Camera to Source (mm)``, ``Optical Axis (line)``,
+``Rotation Step (deg)``, ``Rotation Direction`` (``CC`` or ``CW``), ``Scanning Start Angle``,
+``Filename Prefix``, ``Filename Index Length``, ``Image Format``, ``Reference Intensity``,
+``Flat Field Correction``.
+
+Frame: the images are taken as the view from the source (row 0 on top), and ``Rotation
+Direction=CC`` as an anticlockwise turn of the object seen from above, so that conecal's
+``angle_deg = Scanning Start Angle + k Rotation Step`` (negated for ``CW``). Neither is stated
+by a public Bruker document; see docs/vendors.md.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+
+from . import VendorFormatError, _check_views, _int, _manifest, _num, _rel, _tiff_shape, MAX_VIEWS
+from ._frames import geometry_from_vectors
+from ._ini import IniFile
+
+__all__ = ["scan_from_bruker"]
+
+
+def _get(ini: IniFile, *keys):
+    for k in keys:
+        v = ini.get(k)
+        if v is not None and v != "":
+            return k, v
+    return keys[0], None
+
+
+def _req(ini, *keys, **kw) -> float:
+    k, v = _get(ini, *keys)
+    if v is None:
+        raise VendorFormatError(f"{ini.path}: key '{keys[0]}' is missing; add it to the [Acquisition] section")
+    return _num(v, k, ini.path, **kw)
+
+
+def _opt(ini, *keys, default=None, **kw):
+    k, v = _get(ini, *keys)
+    return default if v is None else _num(v, k, ini.path, **kw)
+
+
+def _binning(text, src) -> tuple[int, int]:
+    if text is None:
+        return 1, 1
+    m = re.fullmatch(r"\s*(\d+)\s*[xX*]\s*(\d+)\s*", text)
+    if not m:
+        raise VendorFormatError(f"{src}: Camera binning = {text!r}; expected 'NxM' (e.g. 2x2)")
+    bx, by = int(m.group(1)), int(m.group(2))
+    if bx < 1 or by < 1:
+        raise VendorFormatError(f"{src}: Camera binning = {text!r} must be at least 1x1")
+    return bx, by
+
+
+def _find_files(folder: Path, prefix: str, digits: int, n: int, ext: str, src) -> list[Path]:
+    for e in (ext, ".tif", ".tiff"):
+        expected = [folder / f"{prefix}{k:0{digits}d}{e}" for k in range(n)]
+        if all(p.is_file() for p in expected):
+            return expected
+    pat = re.compile(rf"^{re.escape(prefix)}(\d+)\.tiff?$", re.IGNORECASE)
+    found = sorted((int(m.group(1)), q) for q in folder.iterdir() if (m := pat.match(q.name)) and q.is_file())
+    if len(found) != n:
+        raise VendorFormatError(f"{src}: Number Of Files = {n} but {len(found)} files '{prefix}NNNN.tif' are in "
+                                f"{folder}; fix Number Of Files or Filename Prefix")
+    return [q for _, q in found]
+
+
+def scan_from_bruker(path, *, phantom=None, manifest_dir=None) -> dict:
+    """A ``conecal/scan@1`` manifest dict for a Bruker SkyScan scan (its acquisition ``.log`` file).
+
+    Parameters
+    ----------
+    path : str or path
+        The ``.log`` file; the projections ``<Filename Prefix><index>.tif`` (index from 0, ``Filename
+        Index Length`` digits, default 4) lie beside it.
+    phantom : dict, optional
+        The phantom description to put in the manifest.
+    manifest_dir : str or path, optional
+        Where the manifest will be written (image paths are relative to it); default the folder of
+        ``path``.
+
+    Returns
+    -------
+    dict
+        The manifest: detector (``Number Of Rows/Columns``; pitch ``Camera Pixel Size`` x binning,
+        the columns' pitch times ``Camera X/Y Ratio``; reference pixel the centre), the images and
+        their stage angles, ``acquisition.I0`` = ``Reference Intensity`` when given, the nominal
+        geometry (source on the central ray through the axis, principal point on the centre column
+        and on the row ``Optical Axis (line)``) and a ``vendor`` block.
+
+    Raises
+    ------
+    VendorFormatError
+        A needed key is missing, a value is not a finite (positive) number, or values contradict
+        (file count, TIFF size, ``Object to Source`` >= ``Camera to Source``).
+    """
+    p = Path(path)
+    ini = IniFile(p)
+    src = p
+    if not ini.has_section("acquisition"):
+        raise VendorFormatError(f"{src}: no [Acquisition] section; is this a SkyScan .log file?")
+    n_files = _int(_req(ini, "Number Of Files"), "Number Of Files", src, hi=MAX_VIEWS)
+    _check_views(n_files, src, "Number Of Files")
+    n_rows = _int(_req(ini, "Number Of Rows"), "Number Of Rows", src, hi=1 << 20)
+    n_cols = _int(_req(ini, "Number Of Columns"), "Number Of Columns", src, hi=1 << 20)
+    sod = _req(ini, "Object to Source (mm)", positive=True)
+    sdd = _req(ini, "Camera to Source (mm)", positive=True)
+    if not sod < sdd:
+        raise VendorFormatError(f"{src}: Object to Source = {sod:g} mm is not less than Camera to Source = {sdd:g} "
+                                "mm; fix the keys")
+    notes = []
+    bx, by = _binning(_get(ini, "Camera binning")[1], src)
+    ratio = _opt(ini, "Camera X/Y Ratio", "CameraXYRatio", default=1.0, positive=True)
+    cam_um = _opt(ini, "Camera Pixel Size (um)", default=None, positive=True)
+    img_um = _opt(ini, "Image Pixel Size (um)", default=None, positive=True)
+    if cam_um is not None:
+        pr = cam_um * by / 1000.0
+        pc = cam_um * ratio * bx / 1000.0
+        if img_um is not None:
+            implied = img_um * sdd / sod / 1000.0
+            if abs(implied - pr) > 0.25 * pr:
+                notes.append(f"Image Pixel Size x magnification = {implied:.6g} mm differs from the detector pitch "
+                             f"{pr:.6g} mm by more than 25 %: check Camera binning and the distances")
+    elif img_um is not None:
+        pr = img_um * sdd / sod / 1000.0
+        pc = pr * ratio
+        notes.append("no Camera Pixel Size: pitch = Image Pixel Size x Camera to Source / Object to Source")
+    else:
+        raise VendorFormatError(f"{src}: key 'Camera Pixel Size (um)' (or 'Image Pixel Size (um)') is missing; "
+                                "add it")
+    step = _req(ini, "Rotation Step (deg)")
+    if step == 0:
+        raise VendorFormatError(f"{src}: Rotation Step (deg) is 0; fix the key")
+    start = _opt(ini, "Scanning Start Angle", default=0.0)
+    direction = (_get(ini, "Rotation Direction")[1] or "").strip().upper()
+    if direction in ("CC", "CCW"):
+        sign = 1.0
+    elif direction == "CW":
+        sign = -1.0
+    elif direction == "":
+        sign = 1.0
+        notes.append("no Rotation Direction: CC (anticlockwise seen from above) assumed")
+    else:
+        raise VendorFormatError(f"{src}: Rotation Direction = {direction!r}; expected CC or CW")
+    prefix = _get(ini, "Filename Prefix")[1]
+    if not prefix:
+        raise VendorFormatError(f"{src}: key 'Filename Prefix' is missing; add it (the projections' name before "
+                                "the index)")
+    prefix = prefix.replace("\\", "/").split("/")[-1]
+    digits = _int(_opt(ini, "Filename Index Length", default=4), "Filename Index Length", src, hi=12)
+    fmt = (_get(ini, "Image Format")[1] or "TIFF").strip().upper()
+    if fmt not in ("TIFF", "TIF"):
+        raise VendorFormatError(f"{src}: Image Format = {fmt!r}; conecal reads TIFF projections only")
+    files = _find_files(p.parent, prefix, digits, n_files, ".tif", src)
+    shape = _tiff_shape(files[0], src)
+    if shape != (n_rows, n_cols):
+        raise VendorFormatError(f"{src}: Number Of Rows x Columns = {n_rows} x {n_cols} but {files[0].name} is "
+                                f"{' x '.join(map(str, shape))}; fix the keys")
+    axis_row = _opt(ini, "Optical Axis (line)", default=None)
+    ref = ((n_rows - 1) / 2, (n_cols - 1) / 2)
+    if axis_row is None:
+        axis_row = ref[0]
+        notes.append("no Optical Axis (line): the central ray meets the detector at its centre row")
+    elif not (0 <= axis_row <= n_rows - 1):
+        raise VendorFormatError(f"{src}: Optical Axis (line) = {axis_row:g} is outside the {n_rows} rows; fix it")
+    image_rotation = _opt(ini, "Image Rotation", default=0.0)
+    if image_rotation:
+        notes.append(f"Image Rotation = {image_rotation:g} deg (an in-plane detector rotation) is not in the nominal "
+                     "geometry: its sign convention is not documented; calibrate gamma instead")
+    # nominal: source at the origin, beam along +Z, Y up, u = +X (to the right seen from the source
+    # with a right-handed frame X = Y x Z ... see docs): u = (-1,0,0), v = (0,1,0), xi = (0,0,-1)
+    u = np.array([-1.0, 0.0, 0.0])
+    v = np.array([0.0, 1.0, 0.0])
+    # the principal point (on the central ray, X = Y = 0) is at the centre column, row axis_row
+    pp = np.array([0.0, 0.0, sdd])
+    R = pp + (ref[1] - ref[1]) * pc * u + (axis_row - ref[0]) * pr * v
+    nominal = geometry_from_vectors(np.zeros(3), R, u, v, np.array([0.0, 0.0, sod]), v,
+                                    method="nominal (Bruker SkyScan .log)")
+    mdir = Path(manifest_dir) if manifest_dir is not None else p.parent
+    angles = [sign * (start + k * step) for k in range(n_files)]
+    images = [{"file": _rel(f, mdir), "angle_deg": float(a), "shift_mm": 0.0} for f, a in zip(files, angles)]
+    acq = {}
+    i0 = _opt(ini, "Reference Intensity", default=None, positive=True)
+    if i0 is not None:
+        acq["I0"] = i0
+    ffc = (_get(ini, "Flat Field Correction")[1] or "").strip().upper()
+    if ffc.startswith("ON"):
+        notes.append("Flat Field Correction=ON: the projections are flat-field corrected by the scanner; no flat "
+                     "image is referenced")
+    vendor = {"kind": "bruker", "file": _rel(p, mdir), "mirrored": False,
+              "angle_rule": f"angle_deg = {'+' if sign > 0 else '-'}(Scanning Start Angle + k Rotation Step), "
+                            f"Rotation Direction = {direction or 'CC (assumed)'}",
+              "frame": "images taken as the view from the source, row 0 on top (assumed; see docs/vendors.md)",
+              "values": {"Object to Source (mm)": sod, "Camera to Source (mm)": sdd, "Optical Axis (line)": axis_row,
+                         "Rotation Step (deg)": step, "Camera binning": [bx, by], "Camera X/Y Ratio": ratio,
+                         "Image Rotation": image_rotation},
+              "notes": notes}
+    return _manifest(shape=(n_rows, n_cols), pitch_rc=(pr, pc), reference_px=ref, images=images, phantom=phantom,
+                     nominal=nominal, vendor=vendor, acquisition=acq)
