@@ -203,14 +203,24 @@ def field_edge_points(g: dict, shape, reference_px, pitch_rc) -> np.ndarray:
 def edge_displacement_px(g_true: dict, g_held: dict, shape, reference_px, pitch_rc, *, n_angles: int = 36) -> float:
     """Largest pixel distance, over a full turn, between where two geometries project the field's edge.
 
-    The points are ``field_edge_points(g_true, ...)``; each is projected at ``n_angles`` stage angles
-    evenly spaced over 360 deg by both geometries (same detector grid), and the largest distance
-    between the two pixel positions is returned.
+    The points are ``field_edge_points(g_true, ...)``. They are placed at the same physical position
+    at stage angle 0 in both scanners, the source and the detector's axes being the common frame:
+    a point p of ``g_true``'s Oxyz has source-frame coordinates ``w = B_t^T (p - F_t)`` (``B`` the
+    columns xi, u, v) and is ``F_h + B_h w`` in ``g_held``'s Oxyz. Each geometry then turns it about
+    its own axis, ``Rz(theta)``, for ``n_angles`` angles over 360 deg, and projects it on the same
+    pixel grid; the largest distance between the two pixel positions is returned. A rotation axis
+    displaced by d (at the axis) thus costs up to ``2 d M / pitch`` pixels (M the magnification),
+    reached half a turn from angle 0.
     """
     pts = field_edge_points(g_true, shape, reference_px, pitch_rc)
+    vt, vh = vectors_from_geometry(g_true), vectors_from_geometry(g_held)
+    Bt = np.column_stack([vt["xi"], vt["u"], vt["v"]])
+    Bh = np.column_stack([vh["xi"], vh["u"], vh["v"]])
+    w = (pts - vt["source"]) @ Bt
+    pts_h = vh["source"] + w @ Bh.T
     worst = 0.0
     for k in range(n_angles):
         a = 360.0 * k / n_angles
-        d = project_px(g_true, pts, a, reference_px, pitch_rc) - project_px(g_held, pts, a, reference_px, pitch_rc)
+        d = project_px(g_true, pts, a, reference_px, pitch_rc) - project_px(g_held, pts_h, a, reference_px, pitch_rc)
         worst = max(worst, float(np.max(np.hypot(d[:, 0], d[:, 1]))))
     return worst

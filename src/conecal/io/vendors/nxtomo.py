@@ -166,8 +166,13 @@ def scan_from_nxtomo(path, *, entry: str | None = None, phantom=None, manifest_d
     from nxtomo.utils.transformation import get_lr_flip, get_ud_flip  # noqa: PLC0415
 
     tr = tuple(det.transformations.transformations) if det.transformations is not None else ()
-    lr = any(abs(float(t.transformation_values) % 360 - 180) < 1e-6 for t in get_lr_flip(tr))
-    ud = any(abs(float(t.transformation_values) % 360 - 180) < 1e-6 for t in get_ud_flip(tr))
+    def _deg(t) -> float:
+        val = t.transformation_values
+        val = val.to("degree").magnitude if hasattr(val, "to") else val
+        return float(np.asarray(val, dtype=float).ravel()[0])
+
+    lr = any(abs(_deg(t) % 360 - 180) < 1e-6 for t in get_lr_flip(tr))
+    ud = any(abs(_deg(t) % 360 - 180) < 1e-6 for t in get_ud_flip(tr))
     # a left-right flip mirrors the world in a plane holding the axis: the angle changes sign;
     # an up-down flip mirrors it in a plane across the axis: the angle keeps its sign, but the
     # v axis runs down the stored image, which conecal cannot express without flipping: refuse.

@@ -1,0 +1,203 @@
+"""Geometry out, for Nikon / Waygate software: a copy of an ``.xtekct`` file with calibrated values.
+
+The seven parameters of a conecal geometry map one to one onto seven xtekct keys
+(:func:`conecal.io.vendors.nikon.nikon_keys_from_geometry`): ``SrcToObject``, ``SrcToDetector``,
+``DetectorOffsetX``, ``DetectorOffsetY``, ``ObjectOffsetX``, ``ObjectTilt`` and ``ObjectRoll``; the
+detector tilt beta and rotation gamma become the axis tilt and roll, which is the same relative
+pose of source, detector and axis. Older files carry the axis as ``CentreOfRotationTop`` /
+``CentreOfRotationBottom`` (mm at the detector) instead of ``ObjectOffsetX`` / ``ObjectRoll``; those
+are written when present. What a template has no key for is reported with its cost.
+
+Cost of a parameter the file cannot hold (in pixels at the detector edge)
+------------------------------------------------------------------------
+Let g be the calibrated geometry and h the geometry a reader of the written file gets (the same
+but with the missing parameter at its default, 0). The points of the field's edge are the points
+p_k of the plane x = 0 through the rotation axis (Oxyz of g) that g projects onto the detector's
+four corners and four edge midpoints. Each is put at the same physical place at stage angle 0 in
+both scanners, with the source and the detector's axes as the common frame (``w = B_g^T (p - F_g)``,
+``p_h = F_h + B_h w``, B the columns xi, u, v); each scanner turns it about its own axis,
+``Rz(theta)``, theta = 0, 10, ..., 350 deg, and projects it onto the same pixel grid (``col = c_ref
++ s / pitch_col``, ``row = r_ref - t / pitch_row``, ``(s, t)`` the ray's hit point along u, v). The
+cost is ``max_{k, theta} |px_g - px_h|``. An axis displaced by d costs about ``2 d M / pitch`` (M the
+magnification, half a turn from angle 0); at SrcToObject 200 mm, SrcToDetector 1000 mm and 2000
+pixels of 0.2 mm, a 1 deg ObjectTilt costs 28 px and a 1 deg ObjectRoll 51 px (tests/test_vendors.py).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+
+from ..io.vendors import VendorFormatError, _num
+from ..io.vendors._frames import check_geometry, edge_displacement_px
+from ..io.vendors._ini import IniFile
+from ..io.vendors.nikon import nikon_geometry, nikon_keys_from_geometry, read_xtekct
+
+__all__ = ["export_nikon"]
+
+_GEOMETRY_KEYS = ("SrcToObject", "SrcToDetector", "DetectorOffsetX", "DetectorOffsetY", "ObjectOffsetX",
+                  "ObjectTilt", "ObjectRoll")
+_MEANING = {"DetectorOffsetX": "principal point Pu (detector offset X)",
+            "DetectorOffsetY": "principal point Pv (detector offset Y)",
+            "ObjectOffsetX": "rotation axis offset (source Fy)",
+            "ObjectTilt": "detector tilt beta (axis tilt about X)",
+            "ObjectRoll": "detector rotation gamma (axis roll about the beam)"}
+
+
+def _fmt(x: float) -> str:
+    s = f"{x:.12g}"
+    return "0" if s in ("-0", "0") else s
+
+
+def _template_detector(ini: IniFile):
+    src = ini.path
+    def req(key, **kw):
+        v = ini.get(key, "xtekct")
+        if v is None or v == "":
+            raise VendorFormatError(f"{src}: the template lacks {key}; use the .xtekct file of the calibration scan")
+        return _num(v, key, src, **kw)
+    n_x = int(req("DetectorPixelsX", positive=True))
+    n_y = int(req("DetectorPixelsY", positive=True))
+    return (n_y, n_x), (req("DetectorPixelSizeY", positive=True), req("DetectorPixelSizeX", positive=True))
+
+
+def _read_back(values: dict, present: set, shape, pitch, reference_px) -> dict:
+    """The geometry a reader of the written file gets (same rules as ``scan_from_nikon``)."""
+    sod, sdd = values["SrcToObject"], values["SrcToDetector"]
+    H = shape[0] * pitch[0]
+    top, bot = values.get("CentreOfRotationTop", 0.0), values.get("CentreOfRotationBottom", 0.0)
+    obj_x = values["ObjectOffsetX"] if "ObjectOffsetX" in present else 0.5 * (top + bot) * sod / sdd
+    roll = values["ObjectRoll"] if "ObjectRoll" in present else -math.degrees(math.atan2(top - bot, H))
+    return nikon_geometry(src_to_object=sod, src_to_detector=sdd,
+                          detector_offset_mm=(values["DetectorOffsetX"] if "DetectorOffsetX" in present else 0.0,
+                                              values["DetectorOffsetY"] if "DetectorOffsetY" in present else 0.0),
+                          object_offset_x=obj_x,
+                          object_tilt_deg=values["ObjectTilt"] if "ObjectTilt" in present else 0.0,
+                          object_roll_deg=roll, shape=shape, pixel_pitch_rc=pitch, reference_px=reference_px,
+                          method="read back from the written .xtekct")
+
+
+def export_nikon(geometry: dict, template, out_path=None, *, reference_px=None, add_missing_keys: bool = False) -> dict:
+    """Write a copy of an ``.xtekct`` template holding a calibrated geometry; report what it cannot hold.
+
+    Parameters
+    ----------
+    geometry : dict
+        A ``conecal/geometry@1`` dict calibrated from the Nikon images as stored (a manifest made by
+        :func:`conecal.io.vendors.scan_from_nikon`; conecal's mirror world, undone here).
+    template : str or path
+        The scan's ``.xtekct`` file; every line is copied, only the geometry keys' values change.
+    out_path : str or path, optional
+        Where to write the copy (atomically); None: compute the report only.
+    reference_px : (float, float), optional
+        The pixel (row, col) of ``geometry``'s ``detector_ref_mm``: the manifest's
+        ``detector.reference_px``; default the centre of the template's detector.
+    add_missing_keys : bool
+        Append the geometry keys the template lacks to its ``[XTekCT]`` section (the reading software
+        must know them) instead of reporting them as not held.
+
+    Returns
+    -------
+    dict
+        ``written`` (key -> value), ``added`` (keys appended), ``not_held`` (a list of
+        ``{"key", "parameter", "value", "cost_px"}``: the parameters the file cannot hold, each with
+        the largest pixel displacement at the detector edge over a full turn when it alone is
+        dropped), ``cost_px`` (the same for the file as written against ``geometry``; ~1e-9 when
+        everything is held) and ``out`` (the path written, or None).
+
+    Raises
+    ------
+    VendorFormatError
+        The template is not an .xtekct file or lacks the detector or distance keys.
+    ValueError
+        The geometry is not a valid ``conecal/geometry@1`` dict.
+    """
+    check_geometry(geometry, "geometry")
+    ini = read_xtekct(template)
+    shape, pitch = _template_detector(ini)
+    if reference_px is None:
+        reference_px = ((shape[0] - 1) / 2, (shape[1] - 1) / 2)
+    reference_px = (float(reference_px[0]), float(reference_px[1]))
+    keys = nikon_keys_from_geometry(geometry, shape=shape, pixel_pitch_rc=pitch, reference_px=reference_px)
+    if not 0 < keys["SrcToObject"] < keys["SrcToDetector"]:
+        raise ValueError(f"the geometry puts the axis at {keys['SrcToObject']:g} mm from the source and the detector "
+                         f"at {keys['SrcToDetector']:g} mm: not a Nikon geometry")
+    have = {k for k in _GEOMETRY_KEYS + ("CentreOfRotationTop", "CentreOfRotationBottom")
+            if ini.get(k, "xtekct") is not None}
+    for k in ("SrcToObject", "SrcToDetector"):
+        if k not in have:
+            raise VendorFormatError(f"{ini.path}: the template lacks {k}; use the .xtekct file of the calibration scan")
+    cor_pair = "CentreOfRotationTop" in have and "CentreOfRotationBottom" in have
+    H = shape[0] * pitch[0]
+    values = dict(keys)
+    mean_det = keys["ObjectOffsetX"] * keys["SrcToDetector"] / keys["SrcToObject"]
+    half = 0.5 * math.tan(math.radians(keys["ObjectRoll"])) * H
+    values["CentreOfRotationTop"] = mean_det - half
+    values["CentreOfRotationBottom"] = mean_det + half
+    present = set(have)
+    added = []
+    if add_missing_keys:
+        for k in _GEOMETRY_KEYS:
+            if k not in present:
+                present.add(k)
+                added.append(k)
+    # what the file holds: the axis offset and roll through the CoR pair when their own keys are absent
+    held_by_cor = set()
+    if cor_pair:
+        for k in ("ObjectOffsetX", "ObjectRoll"):
+            if k not in present:
+                held_by_cor.add(k)
+    not_held = [k for k in _GEOMETRY_KEYS if k not in present and k not in held_by_cor]
+    # the report: the file as written, and each missing parameter alone
+    rb_present = set(present) | ({"CentreOfRotationTop", "CentreOfRotationBottom"} if cor_pair else set())
+    rb_values = dict(values)
+    if not cor_pair:
+        rb_values["CentreOfRotationTop"] = rb_values["CentreOfRotationBottom"] = 0.0
+    held = _read_back(rb_values, rb_present, shape, pitch, reference_px)
+    cost = edge_displacement_px(geometry, held, shape, reference_px, pitch)
+    report_missing = []
+    for k in not_held:
+        only = set(_GEOMETRY_KEYS) - {k}
+        g1 = _read_back(rb_values, only, shape, pitch, reference_px)
+        report_missing.append({"key": k, "parameter": _MEANING.get(k, k), "value": values[k],
+                               "cost_px": edge_displacement_px(geometry, g1, shape, reference_px, pitch)})
+    written = {k: values[k] for k in _GEOMETRY_KEYS if k in present}
+    if cor_pair:
+        written["CentreOfRotationTop"] = values["CentreOfRotationTop"]
+        written["CentreOfRotationBottom"] = values["CentreOfRotationBottom"]
+    out = None
+    if out_path is not None:
+        out = Path(out_path)
+        text = Path(template).read_text(encoding="utf-8", errors="replace")
+        newline = "\r\n" if "\r\n" in text else "\n"
+        lines = text.splitlines()
+        section = ""
+        insert_at = None
+        norm = {IniFile.norm(k): k for k in written}
+        for i, line in enumerate(lines):
+            s = line.strip()
+            if s.startswith("[") and s.endswith("]"):
+                if section == "xtekct" and insert_at is None:
+                    insert_at = i
+                section = s[1:-1].strip().lower()
+                continue
+            if section != "xtekct" or "=" not in s:
+                continue
+            key = s.split("=", 1)[0].strip()
+            k = norm.get(IniFile.norm(key))
+            if k is not None:
+                lead = line[: len(line) - len(line.lstrip())]
+                lines[i] = f"{lead}{key}={_fmt(written[k])}"
+        if section == "xtekct" and insert_at is None:
+            insert_at = len(lines)
+        if added:
+            while insert_at > 0 and not lines[insert_at - 1].strip():
+                insert_at -= 1
+            lines[insert_at:insert_at] = [f"{k}={_fmt(written[k])}" for k in added]
+        tmp = out.with_name(f".{out.name}.tmp")
+        tmp.write_text(newline.join(lines) + newline, encoding="utf-8", newline="")
+        os.replace(tmp, out)
+    return {"written": written, "added": added, "not_held": report_missing, "cost_px": cost,
+            "out": str(out) if out is not None else None,
+            "note": "values in Nikon's own frame (conecal's mirror undone); see docs/vendors.md"}

@@ -1,0 +1,432 @@
+"""Scanner files in and out: Nikon .xtekct, Bruker SkyScan .log, NXtomo, TIFF folders (tests/fixtures built here).
+
+The fixture files follow the formats' public descriptions (CIL's NikonDataReader and TIGRE's
+loaders for .xtekct, _ctdata.txt and .ang; SkyScan .log files as posted by users; the nxtomo
+package for NXtomo). The angle direction and the mirror of the Nikon mapping are checked against
+CIL's own geometry model, written out independently below.
+"""
+
+import json
+import math
+
+import numpy as np
+import pytest
+import tifffile
+from hypothesis import given, settings, strategies as st
+
+from conecal.io.vendors import VendorFormatError, scan_from, scan_from_bruker, scan_from_nikon, scan_from_tiffs
+from conecal.io.vendors._frames import edge_displacement_px, project_px
+from conecal.io.vendors.nikon import nikon_geometry, nikon_keys_from_geometry
+from conecal.io.vendors.tiffs import parse_angles
+from conecal.toolkits.nikon import export_nikon
+
+ROWS, COLS = 6, 8
+
+
+def _tifs(folder, names, shape=(ROWS, COLS)):
+    for i, n in enumerate(names):
+        tifffile.imwrite(folder / n, np.full(shape, 1000 + i, np.uint16))
+
+
+XTEKCT = """[XTekCT]
+Name=part
+VoxelsX=8
+VoxelSizeX=0.05
+SrcToObject={sod}
+SrcToDetector={sdd}
+MaskRadius=10
+DetectorPixelsX={cols}
+DetectorPixelsY={rows}
+DetectorPixelSizeX={pc}
+DetectorPixelSizeY={pr}
+DetectorOffsetX={dx}
+DetectorOffsetY={dy}
+CentreOfRotationTop=0
+CentreOfRotationBottom=0
+WhiteLevel=60000
+Projections={n}
+InitialAngle={init}
+AngularStep={step}
+ObjectOffsetX={ox}
+ObjectTilt={tilt}
+ObjectRoll={roll}
+InputSeparator=_
+InputDigits=4
+InputFolderName=
+Units=mm
+
+[Xrays]
+XraykV=120
+"""
+
+
+def nikon_scan(folder, *, n=4, sod=100.0, sdd=800.0, dx=0.0, dy=0.0, ox=0.0, tilt=0.0, roll=0.0, init=0.0,
+               step=90.0, pr=0.2, pc=0.2, text=None):
+    folder.mkdir(exist_ok=True)
+    p = folder / "part.xtekct"
+    p.write_text(text or XTEKCT.format(sod=sod, sdd=sdd, cols=COLS, rows=ROWS, pc=pc, pr=pr, dx=dx, dy=dy, n=n,
+                                       init=init, step=step, ox=ox, tilt=tilt, roll=roll))
+    _tifs(folder, [f"part_{k:04d}.tif" for k in range(1, n + 1)])
+    return p
+
+
+# --------------------------------------------------------------------------------------------- Nikon
+
+
+def test_nikon_manifest(tmp_path):
+    p = nikon_scan(tmp_path / "scan", init=10.0, step=90.0)
+    m = scan_from_nikon(p, manifest_dir=tmp_path)
+    json.dumps(m, allow_nan=False)
+    assert m["format"] == "conecal/scan@1"
+    assert m["detector"] == {"shape": [ROWS, COLS], "pixel_pitch_mm": [0.2, 0.2],
+                             "reference_px": [(ROWS - 1) / 2, (COLS - 1) / 2]}
+    assert [im["file"] for im in m["images"]] == [f"scan/part_{k:04d}.tif" for k in range(1, 5)]
+    # conecal's angle is the Nikon angle itself (in conecal's mirror world)
+    assert [im["angle_deg"] for im in m["images"]] == [10.0, 100.0, 190.0, 280.0]
+    assert m["acquisition"]["I0"] == 60000 and m["flat"] is None and m["vendor"]["mirrored"] is True
+    g = m["nominal"]
+    assert g["format"] == "conecal/geometry@1"
+    assert g["beta_deg"] == pytest.approx(0) and g["gamma_deg"] == pytest.approx(0)
+    assert g["source_mm"] == pytest.approx([100.0, 0.0, 0.0])
+    assert g["detector_ref_mm"] == pytest.approx([-700.0, 0.0, 0.0])
+    assert g["sdd_mm"] == pytest.approx(800.0) and g["principal_point_mm"] == pytest.approx([0.0, 0.0])
+
+
+def test_nikon_offsets_signs(tmp_path):
+    """DetectorOffsetX moves the detector along the columns: the principal point moves to lower columns."""
+    m = scan_from_nikon(nikon_scan(tmp_path, dx=1.0, dy=0.5, ox=0.3))
+    g = m["nominal"]
+    assert g["principal_point_mm"] == pytest.approx([-1.0, -0.5])
+    # the axis lies ObjectOffsetX along the columns from the source's central ray: Fy = -ObjectOffsetX
+    assert g["source_mm"][1] == pytest.approx(-0.3)
+
+
+def _cil_pixel(keys, shape, pitch, w0, theta_n):
+    """CIL's model of a Nikon scan (NikonDataReader), independent of conecal's mapping.
+
+    CIL frame: source (0, -SOD, 0), beam +y, z up; axis through (-ObjectOffsetX, 0, 0) along
+    R_x(-tilt) R_y(roll) z; detector centre (-DetectorOffsetX, SDD - SOD, DetectorOffsetY), panel
+    directions x and z, origin top-right; CIL angle 180 - theta_n, anticlockwise about the axis.
+    """
+    sod, sdd = keys["SrcToObject"], keys["SrcToDetector"]
+    t, r = math.radians(-keys["ObjectTilt"]), math.radians(keys["ObjectRoll"])
+    tilt_m = np.array([[1, 0, 0], [0, math.cos(t), -math.sin(t)], [0, math.sin(t), math.cos(t)]])
+    roll_m = np.array([[math.cos(r), 0, math.sin(r)], [0, 1, 0], [-math.sin(r), 0, math.cos(r)]])
+    a = tilt_m @ roll_m @ np.array([0.0, 0.0, 1.0])
+    A = np.array([-keys["ObjectOffsetX"], 0.0, 0.0])
+    S = np.array([0.0, -sod, 0.0])
+    ang = math.radians(-theta_n)  # CIL angle (180 - theta_n) relative to theta_n = 0
+    K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    Rot = np.eye(3) + math.sin(ang) * K + (1 - math.cos(ang)) * K @ K
+    w = A + Rot @ (w0 - A)
+    d = w - S
+    lam = (sdd - 0.0) / d[1]
+    hit = S + lam * d
+    cx, cz = -keys["DetectorOffsetX"], keys["DetectorOffsetY"]
+    n_r, n_c = shape
+    col = (n_c - 1) / 2 - (hit[0] - cx) / pitch[1]
+    row = (n_r - 1) / 2 - (hit[2] - cz) / pitch[0]
+    return np.array([row, col]), S, A, a
+
+
+@pytest.mark.parametrize("tilt,roll", [(0.0, 0.0), (2.0, -3.0)])
+def test_nikon_angle_direction_and_mirror_match_cil(tmp_path, tilt, roll):
+    """A point near the source, tracked over a turn: CIL's pixels == conecal's (nominal geometry)."""
+    keys = {"SrcToObject": 120.0, "SrcToDetector": 700.0, "DetectorOffsetX": 2.5, "DetectorOffsetY": -1.5,
+            "ObjectOffsetX": 0.8, "ObjectTilt": tilt, "ObjectRoll": roll}
+    shape, pitch = (600, 800), (0.2, 0.25)
+    m = scan_from_nikon(nikon_scan(tmp_path, sod=120.0, sdd=700.0, dx=2.5, dy=-1.5, ox=0.8, tilt=tilt, roll=roll,
+                                   pr=0.2, pc=0.25, text=XTEKCT.format(
+                                       sod=120.0, sdd=700.0, cols=800, rows=600, pc=0.25, pr=0.2, dx=2.5, dy=-1.5,
+                                       n=4, init=0, step=90, ox=0.8, tilt=tilt, roll=roll).replace(
+                                       "DetectorPixelsX=800", "DetectorPixelsX=8").replace(
+                                       "DetectorPixelsY=600", "DetectorPixelsY=6")))
+    g = nikon_geometry(src_to_object=120.0, src_to_detector=700.0, detector_offset_mm=(2.5, -1.5),
+                       object_offset_x=0.8, object_tilt_deg=tilt, object_roll_deg=roll, shape=shape,
+                       pixel_pitch_rc=pitch)
+    assert m["vendor"]["values"]["ObjectTilt"] == tilt
+    _, S, A, a = _cil_pixel(keys, shape, pitch, np.zeros(3), 0.0)
+    O = A + ((S - A) @ a) * a  # foot of the source on the axis
+    toward = (S - O) / np.linalg.norm(S - O)
+    r = 30.0
+    w0 = O + r * toward + 5.0 * a  # 30 mm from the axis toward the source, 5 mm up the axis
+    F = np.array(g["source_mm"])
+    p = r * np.array([F[0], F[1], 0.0]) / math.hypot(F[0], F[1]) + np.array([0.0, 0.0, 5.0])
+    ref = ((shape[0] - 1) / 2, (shape[1] - 1) / 2)
+    for theta in (0.0, 30.0, 90.0, 200.0):
+        cil = _cil_pixel(keys, shape, pitch, w0, theta)[0]
+        ours = project_px(g, [p], theta, ref, pitch)[0]
+        np.testing.assert_allclose(ours, cil, atol=1e-7)
+    # and the point moves towards higher columns as the Nikon angle grows (CIL: clockwise from above)
+    assert _cil_pixel(keys, shape, pitch, w0, 5.0)[0][1] > _cil_pixel(keys, shape, pitch, w0, 0.0)[0][1]
+
+
+def test_nikon_ctdata_and_ang_files(tmp_path):
+    p = nikon_scan(tmp_path / "a", step=90.0)
+    (tmp_path / "a" / "_ctdata.txt").write_text("Projection\tAngle\tTime\nheader\n\n1\t0.0\t1\n2\t90.1\t2\n3\t180.0\t3\n"
+                                                "4\t269.9\t4\n")
+    m = scan_from_nikon(p)
+    assert [im["angle_deg"] for im in m["images"]] == [0.0, 90.1, 180.0, 269.9]
+    assert m["vendor"]["angle_source"] == "_ctdata.txt"
+    # an .ang file counting the other way round (as TIGRE's and CIL's readers expect) is negated
+    p = nikon_scan(tmp_path / "b", step=90.0)
+    (tmp_path / "b" / "part.ang").write_text("Proj\tAngle(deg)\n1:\t000.000\n2:\t-090.000\n3:\t-180.000\n4:\t-270.000\n")
+    m = scan_from_nikon(p)
+    assert [im["angle_deg"] for im in m["images"]] == [0.0, 90.0, 180.0, 270.0]
+    # a file that contradicts AngularStep is refused, naming both
+    p = nikon_scan(tmp_path / "c", step=45.0)
+    (tmp_path / "c" / "part.ang").write_text("Angles\n1: 0.0\n2: 90.0\n3: 180.0\n4: 270.0\n")
+    with pytest.raises(VendorFormatError, match="AngularStep"):
+        scan_from_nikon(p)
+    # wrong count
+    p = nikon_scan(tmp_path / "d")
+    (tmp_path / "d" / "_ctdata.txt").write_text("h\nh\nh\n1\t0\n2\t90\n")
+    with pytest.raises(VendorFormatError, match="Projections"):
+        scan_from_nikon(p)
+
+
+@pytest.mark.parametrize("edit,key", [
+    (lambda t: t.replace("SrcToObject=100.0\n", ""), "SrcToObject"),
+    (lambda t: t.replace("DetectorPixelSizeX=0.2", "DetectorPixelSizeX=-0.2"), "DetectorPixelSizeX"),
+    (lambda t: t.replace("SrcToDetector=800.0", "SrcToDetector=nan"), "SrcToDetector"),
+    (lambda t: t.replace("SrcToDetector=800.0", "SrcToDetector=50"), "SrcToObject"),
+    (lambda t: t.replace("Projections=4", "Projections=5"), "Projections"),
+    (lambda t: t.replace("Projections=4", "Projections=200000"), "Projections"),
+    (lambda t: t.replace("DetectorPixelsX=8", "DetectorPixelsX=9"), "DetectorPixels"),
+    (lambda t: t.replace("AngularStep=90.0\n", ""), "AngularStep"),
+    (lambda t: t + "[XTekCT]\nSrcToObject=99\n", "SrcToObject"),
+    (lambda t: t.replace("[XTekCT]", "[Other]"), "XTekCT"),
+])
+def test_nikon_errors_name_the_key(tmp_path, edit, key):
+    text = XTEKCT.format(sod=100.0, sdd=800.0, cols=COLS, rows=ROWS, pc=0.2, pr=0.2, dx=0, dy=0, n=4, init=0.0,
+                         step=90.0, ox=0, tilt=0, roll=0)
+    p = nikon_scan(tmp_path, text=edit(text))
+    with pytest.raises(VendorFormatError, match=key) as exc:
+        scan_from_nikon(p)
+    assert "\n" not in str(exc.value)
+
+
+def _random_nikon_keys(rng):
+    sod = rng.uniform(30, 400)
+    return {"SrcToObject": sod, "SrcToDetector": sod * rng.uniform(1.5, 8), "DetectorOffsetX": rng.uniform(-20, 20),
+            "DetectorOffsetY": rng.uniform(-20, 20), "ObjectOffsetX": rng.uniform(-3, 3),
+            "ObjectTilt": rng.uniform(-5, 5), "ObjectRoll": rng.uniform(-5, 5)}
+
+
+def _geometry_of(keys, shape=(ROWS, COLS), pitch=(0.2, 0.2), reference_px=None):
+    return nikon_geometry(src_to_object=keys["SrcToObject"], src_to_detector=keys["SrcToDetector"],
+                          detector_offset_mm=(keys["DetectorOffsetX"], keys["DetectorOffsetY"]),
+                          object_offset_x=keys["ObjectOffsetX"], object_tilt_deg=keys["ObjectTilt"],
+                          object_roll_deg=keys["ObjectRoll"], shape=shape, pixel_pitch_rc=pitch,
+                          reference_px=reference_px)
+
+
+@settings(max_examples=60, deadline=None)
+@given(seed=st.integers(0, 2**31), r=st.floats(-50, 50), c=st.floats(-50, 50))
+def test_nikon_keys_hold_every_parameter(seed, r, c):
+    """xtekct keys <-> conecal geometry is one to one (any reference pixel)."""
+    keys = _random_nikon_keys(np.random.default_rng(seed))
+    g = _geometry_of(keys, reference_px=(r, c))
+    back = nikon_keys_from_geometry(g, shape=(ROWS, COLS), pixel_pitch_rc=(0.2, 0.2), reference_px=(r, c))
+    for k, v in keys.items():
+        assert back[k] == pytest.approx(v, abs=1e-9), k
+
+
+def test_nikon_export_round_trip(tmp_path):
+    """Write the calibrated values into the template, read the copy back: the same geometry."""
+    rng = np.random.default_rng(3)
+    p = nikon_scan(tmp_path / "scan")
+    truth = _geometry_of(_random_nikon_keys(rng))
+    out = tmp_path / "scan" / "corrected.xtekct"
+    rep = export_nikon(truth, p, out)
+    assert rep["not_held"] == [] and rep["cost_px"] < 1e-6
+    text = out.read_text()
+    assert "[Xrays]\nXraykV=120" in text and "MaskRadius=10" in text  # the rest copied unchanged
+    back = scan_from_nikon(out)["nominal"]
+    for k in ("beta_deg", "gamma_deg", "sdd_mm"):
+        assert back[k] == pytest.approx(truth[k], abs=1e-8)
+    for k in ("source_mm", "detector_ref_mm", "principal_point_mm"):
+        np.testing.assert_allclose(back[k], truth[k], atol=1e-7)
+
+
+def test_nikon_export_reports_what_the_template_cannot_hold(tmp_path):
+    """An old-style template (no ObjectOffsetX/Tilt/Roll): offset and roll go to CentreOfRotationTop/Bottom,
+    the tilt is reported with its cost at the detector edge."""
+    text = XTEKCT.format(sod=100.0, sdd=800.0, cols=COLS, rows=ROWS, pc=0.2, pr=0.2, dx=0, dy=0, n=4, init=0.0,
+                         step=90.0, ox=0, tilt=0, roll=0)
+    for k in ("ObjectOffsetX", "ObjectTilt", "ObjectRoll"):
+        text = text.replace(f"{k}=0\n", "")
+    p = nikon_scan(tmp_path / "scan", text=text)
+    keys = {"SrcToObject": 100.0, "SrcToDetector": 800.0, "DetectorOffsetX": 0.4, "DetectorOffsetY": -0.2,
+            "ObjectOffsetX": 0.3, "ObjectTilt": 1.0, "ObjectRoll": 0.5}
+    truth = _geometry_of(keys)
+    rep = export_nikon(truth, p, tmp_path / "out.xtekct")
+    assert [x["key"] for x in rep["not_held"]] == ["ObjectTilt"]
+    back = scan_from_nikon(nikon_scan(tmp_path / "scan2", text=(tmp_path / "out.xtekct").read_text()))["nominal"]
+    assert back["gamma_deg"] == pytest.approx(truth["gamma_deg"], abs=0.02)  # roll held by the CoR pair
+    assert back["beta_deg"] == pytest.approx(0.0, abs=1e-9)
+    # the reported cost is the edge displacement of the geometry read back
+    cost = edge_displacement_px(truth, back, (ROWS, COLS), ((ROWS - 1) / 2, (COLS - 1) / 2), (0.2, 0.2))
+    assert rep["cost_px"] == pytest.approx(cost, rel=1e-6) and cost > 0
+    assert rep["not_held"][0]["cost_px"] == pytest.approx(cost, rel=1e-3)
+    # with add_missing_keys the three keys are appended and everything is held
+    rep2 = export_nikon(truth, p, tmp_path / "out2.xtekct", add_missing_keys=True)
+    assert rep2["not_held"] == [] and rep2["cost_px"] < 1e-6 and set(rep2["added"]) == {"ObjectOffsetX",
+                                                                                           "ObjectTilt", "ObjectRoll"}
+
+
+def test_edge_cost_matches_hand_estimates():
+    """Costs at the detector edge: an axis offset d costs 2 d M / pitch (half a turn), a detector offset
+    of one pixel one pixel, a 1 deg axis tilt (the field's top edge 40 mm up the axis swinging
+    2 x 40 sin(1 deg) mm along and across the beam) about 25-30 px at magnification 5."""
+    base = {"SrcToObject": 200.0, "SrcToDetector": 1000.0, "DetectorOffsetX": 0.0, "DetectorOffsetY": 0.0,
+            "ObjectOffsetX": 0.0, "ObjectTilt": 0.0, "ObjectRoll": 0.0}
+    shape, pitch = (2000, 2000), (0.2, 0.2)
+    ref = ((shape[0] - 1) / 2, (shape[1] - 1) / 2)
+    h = _geometry_of(base, shape, pitch)
+
+    def cost(**kw):
+        return edge_displacement_px(_geometry_of(dict(base, **kw), shape, pitch), h, shape, ref, pitch)
+
+    assert cost(DetectorOffsetX=0.2) == pytest.approx(1.0, rel=1e-6)
+    assert cost(ObjectOffsetX=0.1) == pytest.approx(2 * 0.1 * 5 / 0.2, rel=0.1)
+    assert 20 < cost(ObjectTilt=1.0) < 35
+
+
+# --------------------------------------------------------------------------------------------- Bruker
+
+LOG = """[System]
+Scanner=SkyScan1275
+Camera Pixel Size (um)=75.0
+Camera X/Y Ratio=1.0000
+[Acquisition]
+Data Directory=D:\\Results\\x
+Filename Prefix=grain
+Number Of Files=  {n}
+Number Of Rows= {rows}
+Number Of Columns= {cols}
+Filename Index Length=4
+Camera binning={binning}
+Image Rotation=0.0000
+Optical Axis (line)=  {axis}
+Object to Source (mm)=50.0
+Camera to Source (mm)=250.0
+Image Pixel Size (um)=30.000
+Image Format=TIFF
+Depth (bits)=16
+Reference Intensity=58000
+Rotation Step (deg)=0.600
+Use 360 Rotation=YES
+Flat Field Correction=ON
+Rotation Direction={direction}
+"""
+
+
+def bruker_scan(folder, *, n=3, direction="CC", binning="2x2", axis=2):
+    folder.mkdir(exist_ok=True)
+    p = folder / "grain.log"
+    p.write_text(LOG.format(n=n, rows=ROWS, cols=COLS, binning=binning, axis=axis, direction=direction))
+    _tifs(folder, [f"grain{k:04d}.tif" for k in range(n)])
+    return p
+
+
+def test_bruker_manifest(tmp_path):
+    m = scan_from_bruker(bruker_scan(tmp_path))
+    assert m["detector"]["pixel_pitch_mm"] == pytest.approx([0.15, 0.15])  # 75 um x binning 2
+    assert [im["file"] for im in m["images"]] == ["grain0000.tif", "grain0001.tif", "grain0002.tif"]
+    assert [im["angle_deg"] for im in m["images"]] == pytest.approx([0.0, 0.6, 1.2])
+    assert m["acquisition"]["I0"] == 58000
+    g = m["nominal"]
+    assert g["sdd_mm"] == pytest.approx(250.0) and g["source_mm"] == pytest.approx([50.0, 0.0, 0.0])
+    # the central ray meets row 2 (Optical Axis); the reference (centre) row is 2.5: Pv = +0.5 pitch
+    assert g["principal_point_mm"] == pytest.approx([0.0, 0.5 * 0.15])
+    cw = scan_from_bruker(bruker_scan(tmp_path / "cw", direction="CW"))
+    assert [im["angle_deg"] for im in cw["images"]] == pytest.approx([0.0, -0.6, -1.2])
+
+
+@pytest.mark.parametrize("edit,key", [
+    (lambda t: t.replace("Object to Source (mm)=50.0\n", ""), "Object to Source"),
+    (lambda t: t.replace("Number Of Files=  3", "Number Of Files=  4"), "Number Of Files"),
+    (lambda t: t.replace("Rotation Direction=CC", "Rotation Direction=UP"), "Rotation Direction"),
+    (lambda t: t.replace("Camera binning=2x2", "Camera binning=two"), "Camera binning"),
+    (lambda t: t.replace("Optical Axis (line)=  2", "Optical Axis (line)=  60"), "Optical Axis"),
+])
+def test_bruker_errors_name_the_key(tmp_path, edit, key):
+    p = bruker_scan(tmp_path)
+    p.write_text(edit(p.read_text()))
+    with pytest.raises(VendorFormatError, match=key.replace("(", r"\(")):
+        scan_from_bruker(p)
+
+
+# --------------------------------------------------------------------------------------------- NXtomo
+
+
+def nxtomo_scan(path, *, lr=False):
+    pint = pytest.importorskip("pint")
+    nxtomo = pytest.importorskip("nxtomo.application.nxtomo")
+    ureg = pint.get_application_registry()
+    nx = nxtomo.NXtomo()
+    keys = [2, 1, 0, 0, 0, 0, 1]
+    nx.instrument.detector.data = np.arange(len(keys) * ROWS * COLS, dtype=np.uint16).reshape(len(keys), ROWS, COLS)
+    nx.instrument.detector.image_key_control = keys
+    nx.instrument.detector.x_pixel_size = nx.instrument.detector.y_pixel_size = 1e-4 * ureg.meter
+    nx.instrument.detector.distance = 0.4 * ureg.meter
+    nx.instrument.source.distance = 0.1 * ureg.meter
+    nx.instrument.detector.x_rotation_axis_pixel_position = 1.5
+    if lr:
+        nx.instrument.detector.set_transformation_from_lr_flipped(True)
+    nx.sample.rotation_angle = np.array([0, 0, 0, 90, 180, 270, 270.0]) * ureg.degree
+    nx.save(file_path=str(path), data_path="entry0000")
+    return path
+
+
+def test_nxtomo_manifest(tmp_path):
+    from conecal.io.vendors import scan_from_nxtomo
+
+    p = nxtomo_scan(tmp_path / "scan.nx")
+    m = scan_from(p)
+    assert m["vendor"]["kind"] == "nxtomo"
+    assert [im["frame"] for im in m["images"]] == [2, 3, 4, 5]
+    assert [im["angle_deg"] for im in m["images"]] == [0, 90, 180, 270]
+    assert m["images"][0]["file"] == "scan.nx" and m["images"][0]["dataset"] == "/entry0000/instrument/detector/data"
+    assert m["flat"]["frames"] == [1, 6] and m["dark"]["frames"] == [0]
+    assert m["detector"]["pixel_pitch_mm"] == pytest.approx([0.1, 0.1])
+    g = m["nominal"]
+    assert g["sdd_mm"] == pytest.approx(500.0)
+    # the axis projects 1.5 px right of the centre: F lies -1.5 px x (100/500) x 0.1 mm along u
+    assert g["source_mm"] == pytest.approx([100.0, -1.5 * 0.1 * 100 / 500, 0.0])
+    m2 = scan_from_nxtomo(nxtomo_scan(tmp_path / "lr.nx", lr=True))
+    assert [im["angle_deg"] for im in m2["images"]] == [0, -90, -180, -270] and m2["vendor"]["mirrored"]
+
+
+# --------------------------------------------------------------------------------------------- TIFFs
+
+
+def test_tiff_folder_and_stack(tmp_path):
+    _tifs(tmp_path, ["p1.tif", "p10.tif", "p2.tif", "flat.tif"])
+    m = scan_from(tmp_path, angles_deg="0:360:120", pixel_pitch_mm=0.1, manifest_dir=tmp_path.parent)
+    assert [im["file"] for im in m["images"]] == [f"{tmp_path.name}/p{k}.tif" for k in (1, 2, 10)]
+    assert [im["angle_deg"] for im in m["images"]] == [0, 120, 240]
+    assert m["flat"] == f"{tmp_path.name}/flat.tif" and m["nominal"] is None
+    stack = tmp_path / "stack" / "all.tif"
+    stack.parent.mkdir()
+    tifffile.imwrite(stack, np.zeros((3, ROWS, COLS), np.float32), photometric="minisblack")
+    m = scan_from_tiffs(stack, angles_deg=[0, 1, 2], pixel_pitch_mm=[0.1, 0.2], reference_px="2,3")
+    assert [im["page"] for im in m["images"]] == [0, 1, 2] and m["detector"]["reference_px"] == [2.0, 3.0]
+    with pytest.raises(VendorFormatError, match="angles"):
+        scan_from_tiffs(stack, angles_deg=[0, 1], pixel_pitch_mm=0.1)
+    with pytest.raises(VendorFormatError, match="pixel_pitch_mm"):
+        scan_from_tiffs(stack, angles_deg=[0, 1, 2], pixel_pitch_mm=0)
+    with pytest.raises(VendorFormatError, match="TIFF sources only"):
+        scan_from(nikon_scan(tmp_path / "nk"), angles_deg=[0])
+
+
+@given(st.lists(st.floats(-1e6, 1e6), min_size=1, max_size=50))
+def test_parse_angles_lists(values):
+    assert parse_angles(",".join(repr(v) for v in values)) == pytest.approx(values)
+
+
+@given(st.sampled_from(["nan", "inf", "1e999", "abc", ""]))
+def test_parse_angles_refuses_non_numbers(bad):
+    with pytest.raises(VendorFormatError):
+        parse_angles(f"1,{bad},2" if bad else "1,,2" + "x")
