@@ -204,7 +204,8 @@ def label_tracks(tracks, angles_deg, points_mm, *, sod_mm: float, sdd_mm: float,
         ``0.5 * rms_best + 2 % of the smallest design spacing``.
     max_track_rms_mm : float, optional
         Tracks whose reprojection residual exceeds this are not labelled. Default: five times
-        the median over tracks plus 0.05 mm.
+        the median over tracks plus 0.05 mm, at most 2 mm (a track of one marker reprojects
+        within the nominal geometry's error; a track that mixes markers does not).
     n_base : int
         Number of base triples of tracks tried.
 
@@ -239,7 +240,7 @@ def label_tracks(tracks, angles_deg, points_mm, *, sod_mm: float, sdd_mm: float,
     ok = (nv >= min_views) & np.all(np.isfinite(X), axis=1)
     if np.any(ok):
         lim = (max_track_rms_mm if max_track_rms_mm is not None
-               else 5.0 * float(np.median(rms[ok])) + 0.05)
+               else min(5.0 * float(np.median(rms[ok])) + 0.05, 2.0))
         bad = ok & ~(rms <= lim)
         if np.any(bad):
             notes.append(f"tracks {np.flatnonzero(bad).tolist()} left out: reprojection residual above "
@@ -399,30 +400,40 @@ def label_tracks(tracks, angles_deg, points_mm, *, sod_mm: float, sdd_mm: float,
         tol = (equivalent_tol_mm if equivalent_tol_mm is not None
                else 0.5 * max(best_rms, 0.0) + 0.02 * s * dmin)
     eq = [(k, v) for k, v in ranked if len(k) == len(best_key) and v[0] <= best_rms + tol]
-    as_dict = lambda key: {int(use[c]): labels[a] for c, a in key}
-    label_of_track = as_dict(best_key)
+    lab_index = {lab: a for a, lab in enumerate(labels)}
+
+    def as_dict(key, s_, R_, t_, note=False):
+        """Labelling of a candidate, with the second pieces of split tracks."""
+        out = {int(use[c]): labels[a] for c, a in key}
+        if len(key) < 3:
+            return out
+        Q_ = s_ * D @ R_.T + t_
+        res_ = [float(np.linalg.norm(Q_[a] - P[c])) for c, a in key]
+        lim = max(3.0 * max(res_), 0.01 * s_ * dmin)
+        for c in range(m):
+            i = int(use[c])
+            if i in out:
+                continue
+            d = np.linalg.norm(Q_ - P[c], axis=1)
+            a = int(np.argmin(d))
+            holders = [tt for tt, lab in out.items() if lab_index[lab] == a]
+            # a marker split into two tracks that were not joined: same point, disjoint views
+            if d[a] <= lim and all(views_of[i].isdisjoint(views_of[h]) for h in holders):
+                out[i] = labels[a]
+                if note:
+                    notes.append(f"track {i} is a second piece of label {labels[a]!r} (same point, "
+                                 f"disjoint views): labelled too")
+        return dict(sorted(out.items()))
+
+    label_of_track = as_dict(best_key, s, R, t, note=True)
     Q = s * D @ R.T + t
-    residual = {int(use[c]): float(np.linalg.norm(Q[a] - P[c])) for c, a in best_key}
-    rms_best = float(np.sqrt(np.mean(np.square(list(residual.values()))))) if n > 1 and len(best_key) > 2 else 0.0
+    residual = {i: float(np.linalg.norm(Q[lab_index[lb]] - X[i])) for i, lb in label_of_track.items()}
+    rms_best = (float(np.sqrt(np.mean([residual[int(use[c])] ** 2 for c, _ in best_key])))
+                if n > 1 and len(best_key) > 2 else 0.0)
     if len(best_key) <= 2 and n > 1:
         notes.append("only two points matched: any similarity fits them exactly; the scale closest "
                      "to 1 ranks the labellings")
-    # a marker split into two tracks that were not joined: same point, disjoint views
-    matched_tracks = set(label_of_track)
-    lab_index = {lab: a for a, lab in enumerate(labels)}
-    for c in range(m):
-        i = int(use[c])
-        if i in matched_tracks or len(best_key) < 3:
-            continue
-        d = np.linalg.norm(Q - P[c], axis=1)
-        a = int(np.argmin(d))
-        lim = max(3.0 * max(residual.values()), 0.01 * s * dmin)
-        holders = [tt for tt, lab in label_of_track.items() if lab_index[lab] == a]
-        if d[a] <= lim and all(views_of[i].isdisjoint(views_of[h]) for h in holders):
-            label_of_track[i] = labels[a]
-            residual[i] = float(d[a])
-            notes.append(f"track {i} is a second piece of label {labels[a]!r} (same point, "
-                         f"disjoint views): labelled too")
+    equivalent = [label_of_track] + [as_dict(k, v[1], v[2], v[3]) for k, v in eq[1:]]
     if len(eq) > 1:
         notes.append(f"{len(eq)} equivalent labellings (the design is symmetric for these data, "
                      f"residuals within {tol:.3g} mm of the best); picked the one with the smallest "
@@ -436,8 +447,8 @@ def label_tracks(tracks, angles_deg, points_mm, *, sod_mm: float, sdd_mm: float,
     if missing:
         notes.append(f"labels without a track: {missing}")
     return Labelling(
-        label_of_track=dict(sorted(label_of_track.items())), unlabelled_tracks=unl,
-        equivalent=[as_dict(k) for k, _ in eq], equivalent_rms_mm=[float(v[0]) for _, v in eq],
+        label_of_track=label_of_track, unlabelled_tracks=unl,
+        equivalent=equivalent, equivalent_rms_mm=[float(v[0]) for _, v in eq],
         rms_mm=rms_best, scale=float(s), rotation=R, translation_mm=np.asarray(t, float),
         points_mm=X, residual_mm=residual, notes=notes)
 

@@ -26,7 +26,8 @@ eight numbers per marker, linear in them once multiplied out (the projection mat
    left unassigned (``"ambiguous"``) rather than given to either. Flagged detections
    (``"merged"``, ``"edge"``, ...) are never linked. A track missing a view coasts on its
    prediction for a few views, then ends.
-3. **Joining.** Each piece is fitted with the circular-orbit model; pieces without a common view
+3. **Cleaning and joining.** Points far (10 noise levels) from their piece's circular-orbit
+   fit are removed (a merged blob linked in); a piece that loses too many is dissolved. Each piece is fitted with the circular-orbit model; pieces without a common view
    whose joint fit stays at the noise level are merged, best pair first (markers leaving the
    detector and returning, the 360 -> 0 wrap, tracks broken at a merge).
 4. **Gap filling.** Loose detections (from pieces too short to be fitted) are given to a track
@@ -66,8 +67,10 @@ class Tracks:
     unassigned : list of (int, int, str)
         Detections that belong to no track: ``(view, detection index, reason)``. Reasons are the
         detection's own flag (``"merged"``, ``"edge"``, ...), ``"ambiguous"`` (in the gates of
-        two tracks, only one served: probably a merged blob), ``"short track"`` (a piece too
-        short to be trusted), ``"non-finite"``.
+        two tracks, only one served: probably a merged blob), ``"off track"`` (far from the
+        orbit model fitted to the rest of its track), ``"inconsistent track"`` (a piece that
+        is not one marker's orbit), ``"short track"`` (a piece too short to be trusted),
+        ``"non-finite"``.
     angles_deg : ndarray, shape (n_views,)
         Stage angle of each view, as given.
     rms_mm : ndarray, shape (n_tracks,)
@@ -374,8 +377,11 @@ def link_tracks(detections, angles_deg, *, flags=None, max_missed: int = 3, max_
     view_t = np.empty(n_views)
     view_t[order] = tun
     if join:
-        pieces = _join_pieces(pieces, noise_mm)
-        pieces, loose_used = _fill_gaps(pieces, dets, usable, view_t, typical, noise_mm, gate_sigmas)
+        sigma = _noise_level(pieces, noise_mm)
+        pieces = _clean_pieces(pieces, sigma, unassigned)
+        pieces = _join_pieces(pieces, sigma)
+        pieces, _ = _fill_gaps(pieces, dets, usable, view_t, typical, sigma, gate_sigmas)
+        pieces = _clean_pieces(pieces, sigma, unassigned)
     final, short = [], []
     for p in pieces:
         (final if p[0].size >= min_length else short).append(p)
@@ -517,22 +523,60 @@ def _online(dets, usable, order, tun, speed, *, max_missed, max_coast, noise, ga
     return tracks, ambiguous
 
 
-def _piece_fit(t, uv):
-    if t.size < 4:
-        return None, np.inf
-    p, r = fit_orbit_model(t, uv)
-    return p, float(np.sqrt(np.mean(r ** 2)))
+def _noise_level(pieces, noise_mm):
+    """Detection noise per coordinate: the median orbit-fit residual of the longer pieces."""
+    r = []
+    for p in pieces:
+        if p[0].size >= 12:
+            _, res = fit_orbit_model(p[1], p[2])
+            r.append(float(np.sqrt(np.mean(res ** 2))))
+    return max(noise_mm, float(np.median(r)) if r else noise_mm)
+
+
+def _clean_pieces(pieces, sigma, unassigned, min_points: int = 8, keep_fraction: float = 0.6):
+    """Remove points off a piece's orbit model (a merged blob linked in, a wrong link).
+
+    Points whose residual exceeds ``10 sigma`` are removed, the worst first, and the model is
+    refitted; a piece that loses more than ``1 - keep_fraction`` of its points is not one
+    marker's track and is dissolved. Pieces too short to be checked are kept as they are.
+    """
+    out = []
+    thr = 10.0 * sigma
+    for p in pieces:
+        n0 = p[0].size
+        if n0 < min_points:
+            out.append(p)
+            continue
+        keep = np.ones(n0, bool)
+        ok = False
+        for _ in range(40):
+            if keep.sum() < max(min_points, keep_fraction * n0):
+                break
+            _, r = fit_orbit_model(p[1][keep], p[2][keep])
+            d = np.linalg.norm(r, axis=1)
+            if d.max() <= thr:
+                ok = True
+                break
+            idx = np.flatnonzero(keep)
+            keep[idx[d > max(thr, 0.5 * d.max())]] = False
+        if not ok:
+            for k, j in zip(p[0], p[3]):
+                unassigned.append((int(k), int(j), "inconsistent track"))
+            continue
+        for k, j in zip(p[0][~keep], p[3][~keep]):
+            unassigned.append((int(k), int(j), "off track"))
+        out.append(tuple(a[keep] for a in p))
+    return out
 
 
 def _join_pieces(pieces, noise_mm, min_points: int = 4):
+    # noise_mm: the noise level found (see _noise_level)
     """Greedy merging of pieces whose joint circular-orbit fit stays at the noise level."""
     long_ = [p for p in pieces if p[0].size >= min_points]
     rest = [p for p in pieces if p[0].size < min_points]
     if len(long_) < 2:
         return long_ + rest
-    rms = [(_piece_fit(p[1], p[2])[1]) for p in long_]
-    good = [r for p, r in zip(long_, rms) if p[0].size >= 10 and np.isfinite(r)]
-    sigma = max(noise_mm, float(np.median(good)) if good else noise_mm)
+    sigma = noise_mm
 
     def sub(p, m=60):
         if p[0].size <= m:
