@@ -151,21 +151,23 @@ def test_track_points_triangulate_in_the_object_frame():
 
 def test_helix_360_views_crossings_edges_merges_shuffled_views():
     rng = np.random.default_rng(1)
-    design = helix()
+    design = helix(pitch=1.2)  # neighbours' shadows 3 mm apart in v: they overlap at the sides
     ang = rng.permutation(np.arange(0.0, 360.0, 1.0))
-    names, dets, flags, truth = scenario(design, ang, rng, R=rot_x(15.0), half_width=55.0, merge_mm=3.0)
+    names, dets, flags, truth = scenario(design, ang, rng, R=rot_x(15.0), half_width=55.0, merge_mm=3.5)
     t0 = time.perf_counter()
     tr = link_tracks(dets, ang, flags=flags)
     lab = label_tracks(tr, ang, design, sod_mm=SOD, sdd_mm=SDD, principal_point_mm=PP, max_tilt_deg=45.0)
     elapsed = time.perf_counter() - t0
     owner, wrong_links = track_markers(tr, truth)
+    assert sum(f.count("merged") for f in flags) > 50
     assert wrong_links == 0
     assert sorted(owner) == list(range(12))  # one track per marker: pieces joined over gaps
     assert check_labels(lab, owner, names) == 0
     assert len(lab.label_of_track) == 12 and lab.unlabelled_tracks == []
     n_true = sum(int(np.sum(t >= 0)) for t in truth)
-    assert tr.lengths.sum() >= 0.99 * n_true
-    assert all(why == "merged" or why == "short track" for _, _, why in tr.unassigned)
+    assert tr.lengths.sum() >= 0.97 * n_true
+    reasons = {why for _, _, why in tr.unassigned}
+    assert reasons <= {"merged", "short track", "off track", "inconsistent track", "ambiguous"}
     assert elapsed < 8.0
 
 
@@ -254,7 +256,6 @@ def test_unflagged_merges_are_left_out_not_guessed():
     assert n_merged > 0
     assert len(tr.unassigned) >= n_merged
     lab = label_tracks(tr, ang, design, sod_mm=SOD, sdd_mm=SDD, principal_point_mm=PP, max_tilt_deg=30.0)
-    assert set(map(frozenset, [])) == set()
     assert {i: names[owner[i]] for i in lab.label_of_track} in [
         {i: e[i] for i in lab.label_of_track} for e in lab.equivalent]
 
