@@ -316,3 +316,15 @@ def test_input_errors():
         link_tracks([np.zeros((2, 3))], [0.0])
     tr = link_tracks([np.zeros((0, 2))] * 3, [0.0, 1.0, 2.0])
     assert isinstance(tr, Tracks) and tr.n_tracks == 0
+
+
+def test_one_ball_four_views_at_any_angles():
+    rng = np.random.default_rng(10)
+    one = {"p": np.zeros(3)}
+    for ang in (np.array([0.0, 90.0, 180.0, 270.0]), np.array([300.0, 0.0, 240.0, 120.0])):
+        names, dets, flags, truth = scenario(one, ang, rng, center=(30.0, 0.0, 10.0))
+        tr = link_tracks(dets, ang, flags=flags)
+        assert tr.n_tracks == 1 and tr.lengths.tolist() == [4] and tr.unassigned == []
+        lab = label_tracks(tr, ang, one, sod_mm=SOD, sdd_mm=SDD, principal_point_mm=PP)
+        assert lab.label_of_track == {0: "p"}
+        assert np.allclose(lab.points_mm[0], [30.0, 0.0, 10.0], atol=0.01)

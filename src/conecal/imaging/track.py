@@ -294,7 +294,7 @@ def link_tracks(detections, angles_deg, *, flags=None, max_missed: int = 3, max_
     speed_mm_per_rad : (float, float), optional
         Largest shadow speed in u and v (mm per radian of stage angle), for the gates of tracks
         with one or two points. Default: from the spread of all detections (the half range of
-        u, and of v about its median); give it when the markers' orbits are wider than the
+        u; for v, from its spread about the median and a quarter of its largest size); give it when the markers' orbits are wider than the
         detector.
 
     Returns
@@ -355,7 +355,9 @@ def link_tracks(detections, angles_deg, *, flags=None, max_missed: int = 3, max_
             sv = np.percentile(np.abs(allpts[:, 1] - np.median(allpts[:, 1])), 99.5)
         else:
             su = sv = 1.0
-        speed = np.array([1.3 * su + 1.0, 0.6 * sv + 0.5])
+        # v: the magnification modulation, up to about a quarter of |v| per radian
+        vmax = float(np.percentile(np.abs(allpts[:, 1]), 99.5)) if allpts.shape[0] else 1.0
+        speed = np.array([1.3 * su + 1.0, 0.6 * sv + 0.25 * vmax + 0.5])
     else:
         speed = np.array([float(speed_mm_per_rad[0]), float(speed_mm_per_rad[1])])
 
