@@ -17,10 +17,12 @@ from tqdm import tqdm
 
 from conecal.uncertainty.bounds import paper_bounds
 from conecal.errors import ConecalError
-from conecal.uncertainty.montecarlo import PARAMETERS, parameter_vector, std_vector
+from conecal.model.parameters import PARAMETERS, parameter_vector, std_vector
 from conecal.model.phantoms import Octahedron
-from conecal.calibrate.refine.fit import crlb, refine
-from conecal.measurements import section7_geometry, section7_octahedron_pose, simulate_markers
+from conecal.calibrate.refine.fit import refine
+from conecal.uncertainty.crlb import crlb
+from conecal.measurements import simulate_markers
+from conecal.model.section7 import section7_geometry, section7_octahedron_pose
 from conecal.calibrate.analytic import calibrate
 from conecal.calibrate.coefficients import linear_coefficients
 from conecal.calibrate.poses import geometry_from_poses

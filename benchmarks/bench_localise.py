@@ -13,12 +13,14 @@ import numpy as np
 
 from conecal.imaging.localise import attenuation, ball_centroid, cone_line_fit, find_blobs, fit_marker, marker_crlb
 from conecal.model.detector import DetectorGrid
-from conecal.imaging.render import ImageSettings, Marker, simulate_image
-from conecal.uncertainty.montecarlo import PARAMETERS, parameter_vector
+from conecal.imaging.render import simulate_image
+from conecal.model.markers import ImageSettings, Marker
+from conecal.model.parameters import PARAMETERS, parameter_vector
 from conecal.uncertainty.plan import two_view_std
 from conecal.model.phantoms import Octahedron
-from conecal.imaging.scan import detect_scan, simulate_scan
-from conecal.measurements import section7_geometry, section7_octahedron_pose
+from conecal.calibrate.from_images import detect_scan
+from conecal.imaging.simulate import simulate_scan
+from conecal.model.section7 import section7_geometry, section7_octahedron_pose
 from conecal.calibrate.analytic import calibrate
 
 

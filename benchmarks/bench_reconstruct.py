@@ -14,7 +14,7 @@ import json, resource, sys, time
 import numpy as np
 from conecal.model.detector import DetectorGrid
 from conecal.toolkits.reconstruct import reconstruction_check
-from conecal.measurements import section7_geometry
+from conecal.model.section7 import section7_geometry
 n = int(sys.argv[1])
 det = DetectorGrid.centred((int(1.5 * n), int(1.5 * n)), 153.6 / int(1.5 * n))
 angles = np.arange(0, 360, 360.0 / max(180, n))

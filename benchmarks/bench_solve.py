@@ -9,7 +9,8 @@ import numpy as np
 
 from conecal.model.phantoms import Octahedron, PointPhantom
 from conecal.model.geometry import ScannerGeometry
-from conecal.measurements import section7_geometry, section7_octahedron_pose, simulate_markers
+from conecal.measurements import simulate_markers
+from conecal.model.section7 import section7_geometry, section7_octahedron_pose
 from conecal.calibrate.analytic import calibrate, single_view_pose, view_coefficients
 
 

@@ -5,10 +5,11 @@ import pytest
 
 from conecal.uncertainty.bounds import paper_bounds
 from conecal.cli import main
-from conecal.uncertainty.montecarlo import PARAMETERS, parameter_vector
+from conecal.model.parameters import PARAMETERS, parameter_vector
 from conecal.model.phantoms import Octahedron
 from conecal.uncertainty.plan import predict_accuracy, suggest_placement
-from conecal.measurements import section7_geometry, section7_octahedron_pose, simulate_markers
+from conecal.measurements import simulate_markers
+from conecal.model.section7 import section7_geometry, section7_octahedron_pose
 from conecal.calibrate.analytic import calibrate
 
 from conftest import random_geometry, random_octahedron_pose

@@ -13,7 +13,8 @@ import pytest
 from conecal.cli import main
 from conecal.io.formats import load_geometry, load_measurements, save_geometry, save_measurements
 from conecal.model.phantoms import Octahedron
-from conecal.measurements import section7_geometry, section7_octahedron_pose, simulate_markers
+from conecal.measurements import simulate_markers
+from conecal.model.section7 import section7_geometry, section7_octahedron_pose
 
 
 def run(argv, capsys):
@@ -224,7 +225,7 @@ def test_bad_geometry_file(tmp_path, capsys):
 
 def test_refuses_to_write_nan(tmp_path):
     from conecal.errors import ConecalError
-    from conecal.io.formats import write_json_atomic
+    from conecal.io.jsonfile import write_json_atomic
 
     with pytest.raises(ConecalError, match="non-finite"):
         write_json_atomic(tmp_path / "x.json", {"a": [1.0, math.nan]})

@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation
 from conecal.model.detector import DetectorGrid
 from conecal.toolkits.export import (astra_vectors, cil_vectors, export, import_astra, import_rtk, pixel_matrices,
                             pose_from_pixel_matrix, tigre_parameters, R_conecal2rtk)
-from conecal.measurements import section7_geometry
+from conecal.model.section7 import section7_geometry
 
 from conftest import random_geometry
 

@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation
 import conecal.model.geometry
 from conecal.errors import ConecalError
 from conecal.model.geometry import ScannerGeometry, ViewPose, R_scanner2det, rot_z
-from conecal.measurements import section7_geometry
+from conecal.model.section7 import section7_geometry
 
 from conftest import random_geometry
 

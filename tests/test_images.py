@@ -5,11 +5,12 @@ import math
 import numpy as np
 import pytest
 
-from conecal.imaging.localise import (attenuation, ball_centroid, cone_line_fit, find_blobs, fit_marker, label_views,
-                            marker_crlb)
+from conecal.imaging.localise import attenuation, ball_centroid, cone_line_fit, find_blobs, fit_marker, marker_crlb
+from conecal.calibrate.labelling import label_views
 from conecal.model.detector import DetectorGrid
-from conecal.imaging.render import ImageSettings, Marker, chord_cone, chord_sphere, simulate_image
-from conecal.measurements import section7_geometry
+from conecal.imaging.render import chord_cone, chord_sphere, simulate_image
+from conecal.model.markers import ImageSettings, Marker
+from conecal.model.section7 import section7_geometry
 
 G = section7_geometry()
 DET = DetectorGrid.centred((1536, 1536), 0.1)
@@ -91,7 +92,7 @@ def test_cone_localisers(I0):
 
 def test_labelling_is_consistent_across_views():
     from conecal.model.phantoms import Octahedron
-    from conecal.measurements import section7_octahedron_pose
+    from conecal.model.section7 import section7_octahedron_pose
 
     c, A = section7_octahedron_pose()
     ph = Octahedron(40.0)

@@ -11,7 +11,8 @@ from conecal.model.geometry import ScannerGeometry
 from conecal.model.phantoms import Octahedron
 from conecal.toolkits.reconstruct import nominal_geometry, reconstruction_check, save_slices
 from conecal.calibrate.refine.fit import refine
-from conecal.measurements import section7_geometry, section7_octahedron_pose, simulate_markers
+from conecal.measurements import simulate_markers
+from conecal.model.section7 import section7_geometry, section7_octahedron_pose
 
 
 def test_reconstruction_calibrated_matches_perfect(tmp_path):

@@ -7,9 +7,11 @@ import numpy as np
 
 from conecal.cli import main
 from conecal.model.detector import DetectorGrid
-from conecal.imaging.render import ImageSettings, Marker
-from conecal.imaging.scan import detect_scan, load_scan, simulate_scan
-from conecal.measurements import section7_geometry, section7_octahedron_pose
+from conecal.model.markers import ImageSettings, Marker
+from conecal.io.scan import load_scan
+from conecal.calibrate.from_images import detect_scan
+from conecal.imaging.simulate import simulate_scan
+from conecal.model.section7 import section7_geometry, section7_octahedron_pose
 from conecal.calibrate.analytic import calibrate
 
 G = section7_geometry()
@@ -123,7 +125,7 @@ def test_marker_partly_off_the_detector_is_flagged(tmp_path):
     # crop the detector: the images keep rows 0-1259 and a ball near the bottom edge is cut
     import tifffile
 
-    from conecal.imaging.scan import _write_tiff
+    from conecal.io.scan import write_tiff as _write_tiff
 
     d = json.loads((tmp_path / "s" / "scan.json").read_text())
     for im in d["images"]:

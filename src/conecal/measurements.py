@@ -1,34 +1,129 @@
-"""Simulated marker measurements: project known points through a known geometry, add noise."""
+"""Marker measurements: the domain objects (no file I/O) and their simulation from a known geometry.
+
+:class:`View` and :class:`Measurements` are what every solver takes; ``conecal.io.formats``
+reads and writes them as ``conecal/measurements@1``. :func:`simulate_markers` projects known
+points through a known geometry and adds noise.
+"""
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
 import math
 
 import numpy as np
 
-from conecal.io.formats import Measurements, View
+from conecal.errors import ConecalError
 from conecal.model.geometry import ScannerGeometry
 
-__all__ = ["simulate_markers", "section7_geometry", "section7_octahedron_pose"]
+__all__ = ["MEASUREMENTS_FORMAT", "View", "Measurements", "simulate_markers"]
+
+MEASUREMENTS_FORMAT = "conecal/measurements@1"
 
 
-def section7_geometry() -> ScannerGeometry:
-    """The paper's section 7 scanner: F = (101, 1, 0) mm, R = (-50, 0, 0) mm, beta = -5, gamma = 4 deg.
+@dataclass(frozen=True)
+class View:
+    """One projection: stage angle, shift, and the observed (u, v) in mm of each marker.
 
-    R = (-50, 0, 0) reproduces Table 1's D, Pu, Pv (see the paper notes); Table 3 prints Ry = 1.
+    Parameters
+    ----------
+    angle_deg : float
+        Stage angle, an active right-handed rotation of the object about +z.
+    markers : dict
+        Label -> (u, v) in mm on the detector (finite numbers).
+    shift_mm : float
+        Translation of the phantom along the shift direction e after the rotation.
+    extra : dict
+        Other keys of the view (e.g. ``quality``), kept as they are.
+
+    Raises
+    ------
+    ConecalError
+        For a non-finite angle, shift or coordinate, or a marker that is not a pair of numbers.
+
+    Examples
+    --------
+    >>> from conecal.measurements import View
+    >>> View(angle_deg=90.0, markers={"p": (1.0, 2.0)}).uv(["p"])
+    array([[1., 2.]])
     """
-    return ScannerGeometry.from_deg(beta_deg=-5.0, gamma_deg=4.0, source_mm=(101.0, 1.0), detector_ref_mm=(-50.0, 0.0, 0.0))
+
+    angle_deg: float
+    markers: dict
+    shift_mm: float = 0.0
+    extra: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        for name in ("angle_deg", "shift_mm"):
+            x = getattr(self, name)
+            if isinstance(x, bool) or not isinstance(x, (int, float, np.integer, np.floating)) or not math.isfinite(x):
+                raise ConecalError(f"a view's {name} must be a finite number, not {x!r}")
+            object.__setattr__(self, name, float(x))
+        if not isinstance(self.markers, dict):
+            raise ConecalError("a view's markers must be a dict label -> (u, v)")
+        markers = {}
+        for k, uv in self.markers.items():
+            a = np.asarray(uv, dtype=float) if not isinstance(uv, (str, bytes)) else np.array([])
+            if a.shape != (2,) or not np.all(np.isfinite(a)):
+                raise ConecalError(f"marker {k!r} at {self.angle_deg:g} deg: (u, v) must be two finite numbers")
+            markers[k] = a
+        object.__setattr__(self, "markers", markers)
+
+    @property
+    def angle_rad(self) -> float:
+        return math.radians(self.angle_deg)
+
+    def uv(self, labels) -> np.ndarray:
+        """The (u, v) of the given labels, shape (len(labels), 2)."""
+        return np.array([self.markers[k] for k in labels], dtype=float)
 
 
-def section7_octahedron_pose():
-    """Placement of the octahedron used by ``conecal demo``: centre and orientation A (eq. 10).
+@dataclass(frozen=True)
+class Measurements:
+    """Marker observations of a phantom in several views (``conecal/measurements@1``).
 
-    The paper rotates Otsh by alpha1 about h, then alpha2 about t without giving the angles;
-    conecal's demo uses alpha1 = 30 deg, alpha2 = 20 deg and the centre (1, -2, 3) mm.
+    Parameters
+    ----------
+    phantom : Octahedron, PointPhantom or PointSet
+    views : sequence of View
+    extra : dict
+        Other top-level keys, kept as they are.
+
+    Examples
+    --------
+    >>> from conecal.measurements import Measurements, View
+    >>> from conecal.model.phantoms import PointPhantom
+    >>> m = Measurements(phantom=PointPhantom(radius_mm=10.0), views=[View(angle_deg=0.0, markers={"p": (1, 2)})])
+    >>> m.angles_rad
+    array([0.])
     """
-    from conecal.model.phantoms import rotation_h_then_t
 
-    return np.array([1.0, -2.0, 3.0]), rotation_h_then_t(math.radians(30.0), math.radians(20.0))
+    phantom: object
+    views: tuple
+    extra: dict = field(default_factory=dict)
+
+    def __post_init__(self):
+        object.__setattr__(self, "views", tuple(self.views))
+
+    @property
+    def angles_rad(self) -> np.ndarray:
+        return np.array([v.angle_rad for v in self.views])
+
+    @property
+    def shifts_mm(self) -> np.ndarray:
+        return np.array([v.shift_mm for v in self.views])
+
+    def to_dict(self) -> dict:
+        views = []
+        for v in self.views:
+            d = {"angle_deg": float(v.angle_deg), "shift_mm": float(v.shift_mm),
+                 "markers": {k: [float(x) for x in uv] for k, uv in v.markers.items()}}
+            d.update(v.extra)
+            views.append(d)
+        out = {"format": MEASUREMENTS_FORMAT, "phantom": self.phantom.to_spec(), "views": views}
+        out.update(self.extra)
+        return out
+
+
 
 
 def simulate_markers(geometry: ScannerGeometry, phantom, points_mm: dict, angles_deg, *, shifts_mm=None,
@@ -51,6 +146,8 @@ def simulate_markers(geometry: ScannerGeometry, phantom, points_mm: dict, angles
     outliers : tuple (fraction, min_mm, max_mm), optional
         Displace this fraction of the markers by a random amount in [min_mm, max_mm].
     """
+    if not (isinstance(noise_mm, (int, float)) and math.isfinite(noise_mm) and noise_mm >= 0):
+        raise ConecalError(f"noise_mm must be a finite number >= 0, not {noise_mm!r}")
     rng = np.random.default_rng(rng)
     angles_deg = np.atleast_1d(np.asarray(angles_deg, dtype=float))
     shifts = np.zeros_like(angles_deg) if shifts_mm is None else np.broadcast_to(np.asarray(shifts_mm, dtype=float), angles_deg.shape)

@@ -24,21 +24,19 @@ import math
 
 import numpy as np
 
-from conecal.errors import ConecalError, DegenerateConfigurationError, InconsistentDataError, NoRedundancyError
-from conecal.io.formats import Measurements
+from conecal.errors import ConecalError, DegenerateConfigurationError, InconsistentDataError
+from conecal.measurements import Measurements
 from conecal.model.geometry import ScannerGeometry, rot_z
 from conecal.model.phantoms import Octahedron, PointPhantom
-from conecal.calibrate.quality import reprojection_residuals, summarize_residuals
+from conecal.calibrate.quality import reprojection_residuals, result_dict, spread_summary, summarize_residuals
 from conecal.calibrate.coefficients import Coefficients, octahedron_coefficients, linear_coefficients
 from conecal.calibrate.section3 import ANGLE_TOLERANCE_DEG, _orthonormalize, single_view_pose, two_view_geometry, shift_direction
 from conecal.calibrate.section5 import beta_zero_geometry, quarter_turn_coefficients, rational_fit_coefficients
 
-__all__ = ["CalibrationResult", "calibrate", "calibrate_best", "METHODS", "view_coefficients", "Coefficients", "single_view_pose",
+__all__ = ["CalibrationResult", "calibrate", "ANALYTIC_METHODS", "pi_pairs", "view_coefficients", "Coefficients", "single_view_pose",
            "two_view_geometry", "octahedron_coefficients", "linear_coefficients", "beta_zero_geometry"]
 
-METHODS = ("auto", "two-view", "single-view", "beta-zero", "refine", "per-view")
 ANALYTIC_METHODS = ("two-view", "single-view", "beta-zero")
-
 
 
 @dataclass(frozen=True)
@@ -83,25 +81,15 @@ class CalibrationResult:
 
     def to_dict(self) -> dict:
         """The ``conecal/geometry@1`` object (or ``conecal/poses@1`` for the single-view method)."""
-        from conecal.calibrate.quality import result_dict
-
         d = result_dict(self.geometry, self.method, self.phantom_center_mm, self.R_phantom2scanner,
                         self.shift_direction, self.residuals)
-        d["spread"] = _spread_summary(self.spread)
+        d["spread"] = spread_summary(self.spread)
         if self.poses:
             d["per_view_poses"] = [_pose_dict(p) for p in self.poses]
         if self.warnings:
             d["warnings"] = list(self.warnings)
         d.update(self.extra)
         return d
-
-
-def _spread_summary(spread: dict) -> dict:
-    out = {}
-    for k, vals in spread.items():
-        a = np.asarray(vals, dtype=float)
-        out[k] = {"values": a.tolist(), "range": float(np.ptp(a)) if a.size else 0.0}
-    return out
 
 
 def _pose_dict(p) -> dict:
@@ -135,7 +123,8 @@ def _angle_diff(a, b) -> float:
     return d - 2 * math.pi if d > math.pi else d
 
 
-def _pi_pairs(views) -> list[tuple[int, int]]:
+def pi_pairs(views) -> list[tuple[int, int]]:
+    """Pairs of unshifted views whose stage angles differ by pi (the two-view method's input)."""
     idx = [i for i, v in enumerate(views) if v.shift_mm == 0]
     pairs, used = [], set()
     for i in idx:
@@ -147,45 +136,6 @@ def _pi_pairs(views) -> list[tuple[int, int]]:
                 used.update((i, j))
                 break
     return pairs
-
-
-def calibrate_best(meas: Measurements, method: str = "auto", **refine_options):
-    """The analytic solution, refined by least squares over all views when the data allow it.
-
-    Parameters
-    ----------
-    meas : Measurements
-    method : {"auto", "refine", "two-view", "single-view", "beta-zero", "per-view"}
-        ``auto``: one view -> the single-view pose; otherwise the analytic method for the
-        phantom (or per-view poses at any angles) as the start of :func:`conecal.calibrate.refine.fit.refine`.
-        ``refine`` forces the refinement; the analytic names return the paper's formulas alone;
-        ``per-view`` refines each view's pose on its own (section 8).
-    **refine_options
-        Passed to :func:`conecal.calibrate.refine.fit.refine` (``fixed``, ``robust``, ``bundle``, ...).
-
-    Returns
-    -------
-    CalibrationResult, RefinementResult, or a list of per-view pose dicts for ``per-view``.
-    """
-    from conecal.calibrate.refine.fit import refine, refine_per_view
-
-    if method not in METHODS:
-        raise ConecalError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
-    if method in ANALYTIC_METHODS:
-        return calibrate(meas, method)
-    if method == "per-view":
-        return refine_per_view(meas)
-    if method == "auto" and isinstance(meas.phantom, Octahedron) and len(meas.views) == 1:
-        return calibrate(meas, "single-view")
-    try:
-        return refine(meas, **refine_options)
-    except NoRedundancyError:
-        if method != "auto":
-            raise
-    r = calibrate(meas)
-    r.warnings.append("no redundancy for a least-squares refinement (as many marker coordinates as unknowns): "
-                      "the analytic solution is exact for these data but has no uncertainty; add views")
-    return r
 
 
 def calibrate(meas: Measurements, method: str = "auto") -> CalibrationResult:
@@ -246,7 +196,7 @@ def _calibrate_single_view(meas: Measurements) -> CalibrationResult:
 
 def _calibrate_two_view(meas: Measurements) -> CalibrationResult:
     views = meas.views
-    pairs = _pi_pairs(views)
+    pairs = pi_pairs(views)
     if not pairs:
         got = ", ".join(f"{v.angle_deg:g}" for v in views if v.shift_mm == 0) or "none"
         raise DegenerateConfigurationError(

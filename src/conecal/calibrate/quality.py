@@ -6,6 +6,7 @@ import math
 
 import numpy as np
 
+from conecal.io.formats import geometry_to_dict
 from conecal.model.geometry import ScannerGeometry
 
 __all__ = ["predict_views", "reprojection_residuals", "summarize_residuals", "result_dict"]
@@ -55,8 +56,6 @@ def summarize_residuals(residuals: list[dict]) -> dict:
 
 def result_dict(geometry, method, center_mm, R_phantom2scanner, shift_direction, residuals) -> dict:
     """The keys every calibration result writes: the geometry (or poses only), the phantom pose, quality."""
-    from conecal.io.formats import geometry_to_dict
-
     summ = summarize_residuals(residuals)
     if geometry is None:
         d = {"format": "conecal/poses@1", "method": method}
@@ -73,3 +72,12 @@ def result_dict(geometry, method, center_mm, R_phantom2scanner, shift_direction,
     d["per_view_rms_mm"] = summ["per_view_rms_mm"]
     d["per_marker_residuals_mm"] = summ["per_marker_residuals_mm"]
     return d
+
+
+def spread_summary(spread: dict) -> dict:
+    """The redundant estimates of each quantity as ``{name: {"values": [...], "range": r}}``."""
+    out = {}
+    for k, vals in spread.items():
+        a = np.asarray(vals, dtype=float)
+        out[k] = {"values": a.tolist(), "range": float(np.ptp(a)) if a.size else 0.0}
+    return out

@@ -188,7 +188,8 @@ def _measurements_or_scan(path, progress=True):
     """A measurements file, or a scan manifest (or its folder) whose markers are detected first."""
     from pathlib import Path
 
-    from conecal.io.formats import load_measurements, read_json
+    from conecal.io.formats import load_measurements
+    from conecal.io.jsonfile import read_json
 
     p = Path(path)
     fmt = None
@@ -200,7 +201,7 @@ def _measurements_or_scan(path, progress=True):
         except ConecalError:
             fmt = None
     if fmt == "conecal/scan@1":
-        from conecal.imaging.scan import detect_scan
+        from conecal.calibrate.from_images import detect_scan
 
         res = detect_scan(p, progress=progress)
         for w in res.warnings:
@@ -210,8 +211,8 @@ def _measurements_or_scan(path, progress=True):
 
 
 def cmd_calibrate(args) -> int:
-    from conecal.io.formats import write_json_atomic
-    from conecal.calibrate.analytic import calibrate_best
+    from conecal.io.jsonfile import write_json_atomic
+    from conecal.calibrate.pipeline import calibrate_best
 
     m = _measurements_or_scan(args.measurements, progress=not getattr(args, "quiet", False))
     opts = {}
@@ -253,7 +254,7 @@ def cmd_calibrate(args) -> int:
 
 def _detector_of(path):
     """The detector of a scan manifest, or None for a measurements file."""
-    from conecal.io.formats import load_scan_header
+    from conecal.io.scan import load_scan_header
 
     try:
         return load_scan_header(path)["detector"]
@@ -262,7 +263,8 @@ def _detector_of(path):
 
 
 def cmd_project(args) -> int:
-    from conecal.io.formats import load_geometry, write_json_atomic
+    from conecal.io.formats import load_geometry
+    from conecal.io.jsonfile import write_json_atomic
 
     g = load_geometry(args.geometry)[0]
     if args.points_file:
@@ -290,13 +292,15 @@ def cmd_demo(args) -> int:
     import tempfile
 
     from conecal.model.detector import DetectorGrid
-    from conecal.imaging.render import ImageSettings, Marker
+    from conecal.model.markers import ImageSettings, Marker
     from conecal.model.phantoms import Octahedron
     from conecal.calibrate.refine.fit import refine
-    from conecal.uncertainty.montecarlo import std_by_parameter
+    from conecal.model.parameters import std_by_parameter
     from conecal.report.figures import parameter_table
-    from conecal.imaging.scan import detect_scan, simulate_scan
-    from conecal.measurements import section7_geometry, section7_octahedron_pose, simulate_markers
+    from conecal.calibrate.from_images import detect_scan
+    from conecal.imaging.simulate import simulate_scan
+    from conecal.measurements import simulate_markers
+    from conecal.model.section7 import section7_geometry, section7_octahedron_pose
     from conecal.calibrate.analytic import calibrate
 
     g = section7_geometry()
@@ -346,9 +350,10 @@ def _demo_many_seeds(args, g, c, A) -> int:
     import tempfile
 
     from conecal.model.detector import DetectorGrid
-    from conecal.imaging.render import ImageSettings, Marker
+    from conecal.model.markers import ImageSettings, Marker
     from conecal.report.figures import PAPER_RESIDUALS
-    from conecal.imaging.scan import detect_scan, simulate_scan
+    from conecal.calibrate.from_images import detect_scan
+    from conecal.imaging.simulate import simulate_scan
     from conecal.calibrate.analytic import calibrate
 
     det = DetectorGrid.centred((1536, 1536), 0.1)
@@ -439,7 +444,7 @@ def cmd_plan(args) -> int:
 
 def _detector_from_args(args, required=True):
     from conecal.model.detector import DetectorGrid
-    from conecal.io.formats import load_scan_header
+    from conecal.io.scan import load_scan_header
 
     if getattr(args, "scan", None):
         return load_scan_header(args.scan)["detector"]
@@ -487,7 +492,8 @@ def _load_any_geometry(path, det):
 
 def cmd_export(args) -> int:
     from conecal.toolkits.export import export
-    from conecal.io.formats import load_geometry, load_scan_header
+    from conecal.io.formats import load_geometry
+    from conecal.io.scan import load_scan_header
 
     g = load_geometry(args.geometry)[0]
     det = _detector_from_args(args)
@@ -550,7 +556,8 @@ def cmd_reconstruct(args) -> int:
     from conecal.model.phantoms import Octahedron
     from conecal.toolkits.reconstruct import reconstruction_check, save_slices
     from conecal.calibrate.refine.fit import refine
-    from conecal.measurements import section7_octahedron_pose, simulate_markers
+    from conecal.measurements import simulate_markers
+    from conecal.model.section7 import section7_octahedron_pose
 
     if args.size < 8 or args.views < 8 or args.detector_pixels < 8:
         raise ConecalError("--size, --views and --detector-pixels must be at least 8")
@@ -583,9 +590,9 @@ def cmd_simulate_scan(args) -> int:
 
     from conecal.model.detector import DetectorGrid
     from conecal.io.formats import save_geometry
-    from conecal.imaging.render import ImageSettings, Marker
+    from conecal.model.markers import ImageSettings, Marker
     from conecal.model.phantoms import rotation_h_then_t
-    from conecal.imaging.scan import simulate_scan
+    from conecal.imaging.simulate import simulate_scan
 
     g = _geometry_from_args(args)
     shape = [int(x) for x in _floats(args.shape, 2, "--shape")]
@@ -621,7 +628,7 @@ def cmd_simulate_scan(args) -> int:
 
 def cmd_detect(args) -> int:
     from conecal.io.formats import save_measurements
-    from conecal.imaging.scan import detect_scan
+    from conecal.calibrate.from_images import detect_scan
 
     res = detect_scan(args.scan, progress=not args.quiet, passes=1 if args.localiser == "baseline" else None)
     for w in res.warnings:

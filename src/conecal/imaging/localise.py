@@ -20,7 +20,6 @@ reduced chi-square. :func:`marker_crlb` gives the Cramer-Rao bound of the same i
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-import itertools
 import math
 
 import numpy as np
@@ -30,10 +29,11 @@ from scipy.optimize import least_squares
 from conecal.model.detector import DetectorGrid
 from conecal.errors import ConecalError
 from conecal.model.geometry import ViewPose
-from conecal.imaging.render import Marker, patch_rays, render_rays
+from conecal.imaging.render import patch_rays, render_rays, shadow_box
+from conecal.model.markers import Marker
 
 __all__ = ["Localisation", "attenuation", "find_blobs", "ball_centroid", "cone_line_fit", "fit_marker",
-           "marker_crlb", "pair_and_label", "label_views"]
+           "marker_crlb"]
 
 
 @dataclass
@@ -205,8 +205,6 @@ def fit_marker(image: np.ndarray, I0: float, pose: ViewPose, det: DetectorGrid, 
     The free parameters are the position, the depth (unless ``fit_size``), the attenuation
     scale, I0, and optionally the blur and the size.
     """
-    from conecal.imaging.render import shadow_box
-
     p0 = _point_from_uv(pose, det, start_rc, depth_fraction)
     grow = 1.5 if fit_size else 1.0
     big = Marker(marker.kind, marker.radius_mm * grow, marker.height_mm * grow, marker.mu_per_mm)
@@ -282,8 +280,6 @@ def marker_crlb(pose: ViewPose, det: DetectorGrid, marker: Marker, point_mm, I0:
     Nuisance parameters (depth, attenuation scale, I0) are estimated jointly, as in
     :func:`fit_marker`. Returns ``{"row_px", "col_px", "radial_px"}`` standard deviations.
     """
-    from conecal.imaging.render import shadow_box
-
     pt = np.asarray(point_mm, dtype=float)
     box = shadow_box(pose, det, marker, pt, pad_px=pad)
     r0, r1, c0, c1 = box
@@ -316,111 +312,3 @@ def marker_crlb(pose: ViewPose, det: DetectorGrid, marker: Marker, point_mm, I0:
 
 
 # -- labelling ------------------------------------------------------------------------------------
-_AXES = ("t", "s", "h")
-
-
-def _pairings(n=6):
-    """All ways to split 6 points into 3 unordered pairs (15)."""
-    idx = list(range(n))
-    out = []
-
-    def rec(rest, acc):
-        if not rest:
-            out.append(list(acc))
-            return
-        a = rest[0]
-        for b in rest[1:]:
-            rec([x for x in rest if x not in (a, b)], acc + [(a, b)])
-
-    rec(idx, [])
-    return out
-
-
-def _concurrency(uv, pairing):
-    from conecal.calibrate.coefficients import lines_intersection
-
-    pa = np.array([uv[a] for a, _ in pairing])
-    pb = np.array([uv[b] for _, b in pairing])
-    try:
-        x, d = lines_intersection(pa, pb)
-    except ConecalError:
-        return np.inf, None
-    # the centre must lie between the two vertices of every pair
-    for (a, b) in pairing:
-        t = (x - uv[b]) @ (uv[a] - uv[b]) / ((uv[a] - uv[b]) @ (uv[a] - uv[b]))
-        if not 0.0 < t < 1.0:
-            return np.inf, None
-    return float(np.sqrt(np.mean(d**2))), x
-
-
-def pair_and_label(uv: np.ndarray, delta_mm: float):
-    """All right-handed labellings of six projected octahedron vertices.
-
-    The three lines through the projections of opposite vertices meet at the projected centre
-    (a projective property), which fixes the pairing; the 24 proper assignments of the pairs
-    to t, s, h with signs are returned with their single-view poses, best concurrency first.
-    Returns (concurrency_rms_mm, [(labels -> index dict, SingleViewPose), ...]).
-    """
-    from conecal.calibrate.coefficients import octahedron_coefficients
-    from conecal.calibrate.section3 import single_view_pose
-
-    scored = sorted((_concurrency(uv, pr)[0], k, pr) for k, pr in enumerate(_pairings(len(uv))))
-    conc, _, pairing = scored[0]
-    if not np.isfinite(conc):
-        raise ConecalError("the six shadows cannot be paired into opposite vertices of an octahedron")
-    out = []
-    for perm in itertools.permutations(range(3)):
-        for signs in itertools.product((0, 1), repeat=3):
-            lab = {}
-            for ax, pi, sg in zip(_AXES, perm, signs):
-                a, b = pairing[pi]
-                if sg:
-                    a, b = b, a
-                lab["+" + ax], lab["-" + ax] = a, b
-            try:
-                pose = single_view_pose(octahedron_coefficients({k: uv[i] for k, i in lab.items()}, delta_mm))
-            except ConecalError:
-                continue
-            out.append((lab, pose))
-    return conc, out
-
-
-def label_views(uv_views: list[np.ndarray], angles_rad, delta_mm: float) -> list[dict]:
-    """Consistent labels for the six vertex shadows of every view.
-
-    View 0: h is the pair closest to the image's vertical (the rotation axis), +h the upper
-    vertex, t and s right-handed. Every other view: the labelling whose pose, relative to view
-    0, is a rotation by the declared stage angle about an axis that view 0 sees close to its
-    v axis (the rotation axis), as the geometry implies. Returns one dict label -> index per view.
-    """
-    conc0, cands0 = pair_and_label(uv_views[0], delta_mm)
-    uv0 = uv_views[0]
-
-    def score0(lab):
-        d = uv0[lab["+h"]] - uv0[lab["-h"]]
-        return -d[1] / (np.linalg.norm(d) + 1e-12)  # +h up and the h pair vertical: most negative is best
-
-    lab0, pose0 = min(cands0, key=lambda c: score0(c[0]))
-    labels = [lab0]
-    T0 = pose0.Theta
-    for uv, a in zip(uv_views[1:], np.asarray(angles_rad)[1:]):
-        _, cands = pair_and_label(uv, delta_mm)
-        want = abs((a - angles_rad[0] + math.pi) % (2 * math.pi) - math.pi)
-        best, best_s = None, np.inf
-        for lab, pose in cands:
-            Q = T0.T @ pose.Theta
-            ang = math.acos(np.clip((np.trace(Q) - 1) / 2, -1, 1))
-            s = abs(ang - want)
-            if want > 0.05:
-                w = np.array([Q[2, 1] - Q[1, 2], Q[0, 2] - Q[2, 0], Q[1, 0] - Q[0, 1]])
-                if np.linalg.norm(w) < 1e-9:  # a half turn: the axis from Q + I
-                    Sm = Q + np.eye(3)
-                    w = Sm[:, int(np.argmax(np.linalg.norm(Sm, axis=0)))]
-                axis_det = T0 @ (w / np.linalg.norm(w))  # the rotation axis seen in view 0's detector frame
-                s += 1.0 - abs(axis_det[2])  # it must be close to v (beta, gamma small)
-            if s < best_s:
-                best, best_s = lab, s
-        if best is None:
-            raise ConecalError("a view's six shadows cannot be labelled consistently with the first view")
-        labels.append(best)
-    return labels

@@ -23,7 +23,7 @@ import numpy as np
 from conecal.toolkits._itk import load_itk_rtk
 from conecal.model.detector import DetectorGrid
 from conecal.errors import ConecalError
-from conecal.io.formats import write_json_atomic
+from conecal.io.jsonfile import write_json_atomic
 from conecal.model.geometry import ScannerGeometry, ViewPose
 
 __all__ = ["TARGETS", "R_conecal2rtk", "pixel_matrices", "pose_from_pixel_matrix", "astra_vectors", "cil_vectors",

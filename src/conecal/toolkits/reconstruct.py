@@ -18,7 +18,7 @@ import numpy as np
 
 from conecal.toolkits._itk import load_itk_rtk
 from conecal.model.detector import DetectorGrid
-from conecal.toolkits.export import rtk_geometry, rtk_projection_frame
+from conecal.toolkits.export import R_conecal2rtk, rtk_geometry, rtk_projection_frame
 from conecal.model.geometry import ScannerGeometry
 
 __all__ = ["nominal_geometry", "ReconstructionCheck", "reconstruction_check", "save_slices"]
@@ -129,7 +129,6 @@ def reconstruction_check(true_geometry: ScannerGeometry, det: DetectorGrid, angl
 
 def _seen_by_all_views(g: ScannerGeometry, det: DetectorGrid, angles, size, sp) -> np.ndarray:
     """Voxels (RTK array order Z, Y, X) that project inside the detector in every view."""
-    from conecal.toolkits.export import R_conecal2rtk
 
     c = (np.arange(size) - (size - 1) / 2) * sp
     Z, Y, X = np.meshgrid(c, c, c, indexing="ij")

@@ -7,38 +7,12 @@ import numpy as np
 
 from conecal.model.geometry import ScannerGeometry
 from conecal.model.phantoms import Octahedron
-from conecal.measurements import section7_geometry, section7_octahedron_pose, simulate_markers
+from conecal.measurements import simulate_markers
+from conecal.model.section7 import section7_geometry, section7_octahedron_pose
 from conecal.calibrate.analytic import calibrate
+from conecal.model.parameters import PARAMETERS, parameter_vector
 
-__all__ = ["PARAMETERS", "parameter_vector", "std_by_parameter", "std_vector", "NoiseStudy", "two_view_noise_study"]
-
-#: Reported parameters, in the order of :func:`parameter_vector`.
-PARAMETERS = ("beta_deg", "gamma_deg", "Fx_mm", "Fy_mm", "D_mm", "Pu_mm", "Pv_mm", "Rx_mm", "Ry_mm", "Rz_mm",
-              "x0_mm", "y0_mm", "z0_mm")
-
-
-#: Where each parameter's standard deviation sits in a geometry file's ``std`` block: (key, index).
-_STD_KEYS = {"beta_deg": ("beta_deg", None), "gamma_deg": ("gamma_deg", None), "Fx_mm": ("source_mm", 0),
-             "Fy_mm": ("source_mm", 1), "D_mm": ("sdd_mm", None), "Pu_mm": ("principal_point_mm", 0),
-             "Pv_mm": ("principal_point_mm", 1), "Rx_mm": ("detector_ref_mm", 0), "Ry_mm": ("detector_ref_mm", 1),
-             "Rz_mm": ("detector_ref_mm", 2), "x0_mm": ("phantom_center_mm", 0), "y0_mm": ("phantom_center_mm", 1),
-             "z0_mm": ("phantom_center_mm", 2)}
-
-
-def parameter_vector(g: ScannerGeometry, center_mm) -> np.ndarray:
-    """The geometry's parameters (:meth:`ScannerGeometry.parameters`), then the phantom centre: see :data:`PARAMETERS`."""
-    return np.concatenate([list(g.parameters().values()), np.asarray(center_mm, dtype=float)])
-
-
-def std_by_parameter(std: dict) -> dict:
-    """A ``std`` block (geometry file keys, as from refine or crlb) by parameter name of :data:`PARAMETERS`."""
-    return {p: float(std[k] if i is None else std[k][i]) for p, (k, i) in _STD_KEYS.items()}
-
-
-def std_vector(std: dict) -> np.ndarray:
-    """:func:`std_by_parameter` as an array in the order of :data:`PARAMETERS`."""
-    d = std_by_parameter(std)
-    return np.array([d[p] for p in PARAMETERS])
+__all__ = ["NoiseStudy", "two_view_noise_study"]
 
 
 @dataclass(frozen=True)

@@ -19,13 +19,14 @@ import math
 
 import numpy as np
 
+from conecal.calibrate.analytic import calibrate
 from conecal.uncertainty.bounds import paper_bounds
 from conecal.errors import ConecalError
-from conecal.io.formats import Measurements, View
+from conecal.measurements import Measurements, View
 from conecal.model.geometry import ScannerGeometry
-from conecal.uncertainty.montecarlo import PARAMETERS, parameter_vector, std_vector
+from conecal.model.parameters import PARAMETERS, parameter_vector, std_vector
 from conecal.model.phantoms import Octahedron, rotation_h_then_t
-from conecal.calibrate.refine.fit import crlb
+from conecal.uncertainty.crlb import crlb
 
 __all__ = ["predict_accuracy", "suggest_placement", "format_plan"]
 
@@ -38,8 +39,6 @@ def two_view_std(geometry: ScannerGeometry, phantom: Octahedron, center_mm, R_ph
 
     ``noise_mm`` is one standard deviation for u and v, or a pair (sigma_u, sigma_v).
     """
-    from conecal.calibrate.analytic import calibrate
-
     pts = phantom.points_mm(center_mm, R_phantom2scanner)
     labels = list(pts)
     P = np.array([pts[k] for k in labels])

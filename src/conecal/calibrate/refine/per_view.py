@@ -1,0 +1,60 @@
+"""Section 8: the pose of every view on its own, refined by least squares (no rotation axis assumed)."""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
+
+from conecal.calibrate.analytic import view_coefficients
+from conecal.calibrate.section3 import single_view_pose
+from conecal.errors import ConecalError, DegenerateConfigurationError
+from conecal.measurements import Measurements
+from conecal.model.phantoms import Octahedron, PointPhantom
+
+__all__ = ["refine_per_view"]
+
+
+def refine_per_view(meas: Measurements) -> list[dict]:
+    """Section 8: refine the pose of every view on its own (no rotation axis assumed).
+
+    Each view's nine pose parameters (source in the phantom frame, detector orientation, D, Pu,
+    Pv) are fitted to its markers, starting from the analytic single-view pose.
+    Returns one dict per view with the pose, its standard deviations and the RMS residual.
+    """
+    ph = meas.phantom
+    if isinstance(ph, PointPhantom):
+        raise ConecalError("the per-view pose needs a phantom with six or more points (octahedron or point set)")
+    out = []
+    for v in meas.views:
+        labels = [k for k in ph.labels if k in v.markers]
+        if isinstance(ph, Octahedron):
+            q = ph.offsets_mm
+        else:
+            q = np.array([ph.points[k] for k in labels])
+        obs = v.uv(labels)
+        if obs.size <= 9:
+            raise DegenerateConfigurationError(f"view at {v.angle_deg:g} deg: {obs.size} coordinates for 9 pose parameters")
+        p = single_view_pose(view_coefficients(ph, v))
+        T0 = p.Theta
+        s0 = p.pose_in_phantom.source_mm
+
+        def resid(z):
+            T = Rotation.from_rotvec(z[3:6]).as_matrix() @ T0
+            y = (q - z[:3]) @ T.T  # q - F in the detector frame
+            tau = z[6] / (-y[:, 0])
+            return (np.stack([z[7] + y[:, 1] * tau, z[8] + y[:, 2] * tau], 1) - obs).ravel()
+
+        z0 = np.concatenate([s0, np.zeros(3), [p.D_mm], p.principal_point_mm])
+        sol = least_squares(resid, z0, x_scale="jac", xtol=1e-12, ftol=1e-12, gtol=1e-12)
+        dof = obs.size - 9
+        sig = float(np.sqrt((sol.fun**2).sum() / dof))
+        cov = sig**2 * np.linalg.pinv(sol.jac.T @ sol.jac)
+        sd = np.sqrt(np.clip(np.diag(cov), 0, None))
+        T = Rotation.from_rotvec(sol.x[3:6]).as_matrix() @ T0
+        out.append({"angle_deg": v.angle_deg, "source_in_phantom_mm": sol.x[:3].tolist(), "Theta": T.tolist(),
+                    "sdd_mm": float(sol.x[6]), "principal_point_mm": sol.x[7:9].tolist(),
+                    "std": {"source_in_phantom_mm": sd[:3].tolist(), "orientation_rad": sd[3:6].tolist(),
+                            "sdd_mm": float(sd[6]), "principal_point_mm": sd[7:9].tolist()},
+                    "rms_mm": float(np.sqrt((sol.fun**2).reshape(-1, 2).sum(1).mean()))})
+    return out

@@ -1,0 +1,100 @@
+"""The result of the refinement: the geometry, the phantom pose, and their uncertainty."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.stats import t as student_t
+
+from conecal.calibrate.quality import result_dict, spread_summary
+from conecal.model.geometry import ScannerGeometry
+
+__all__ = ["RefinementResult"]
+
+
+@dataclass(frozen=True)
+class RefinementResult:
+    """The refined geometry with its uncertainty.
+
+    Attributes
+    ----------
+    geometry : ScannerGeometry
+    phantom_center_mm, R_phantom2scanner, shift_direction, point_mm
+        The fitted phantom pose (at stage angle 0, no shift).
+    sigma_mm : float
+        Marker noise (standard deviation per coordinate) estimated from the residuals.
+    std : dict
+        One standard deviation for each key of :data:`OUTPUT_KEYS` (same shapes and units).
+    covariance : ndarray
+        Covariance of the reported values in the order of :attr:`covariance_order`.
+    outliers : list of dict
+        Markers left out as outliers: view index, angle, label, residual (mm).
+    phantom_points_mm : dict or None
+        Bundle adjustment: the fitted point coordinates in the phantom frame.
+    """
+
+    geometry: ScannerGeometry
+    method: str
+    phantom_center_mm: np.ndarray
+    R_phantom2scanner: np.ndarray | None
+    shift_direction: np.ndarray | None
+    point_mm: np.ndarray | None
+    residuals: list
+    rms_mm: float
+    sigma_mm: float
+    std: dict
+    covariance: np.ndarray
+    covariance_order: list
+    parameter_std: dict
+    outliers: list
+    converged: bool
+    message: str
+    dof: int
+    fixed: tuple = ()
+    phantom_points_mm: dict | None = None
+    phantom_deviation_mm: dict | None = None
+    warnings: list = field(default_factory=list)
+    start: dict = field(default_factory=dict)
+
+    @property
+    def t95(self) -> float:
+        """Two-sided 95 % quantile of Student's t with the fit's degrees of freedom."""
+        return float(student_t.ppf(0.975, max(self.dof, 1)))
+
+    def interval95(self, key: str):
+        """(low, high) of the 95 % confidence interval of a reported key."""
+        v = np.asarray(_value_of(self, key), dtype=float)
+        h = self.t95 * np.asarray(self.std[key], dtype=float)
+        return v - h, v + h
+
+    def to_dict(self) -> dict:
+        d = result_dict(self.geometry, self.method, self.phantom_center_mm, self.R_phantom2scanner,
+                        self.shift_direction, self.residuals)
+        if self.point_mm is not None:
+            d["point_mm"] = [float(x) for x in self.point_mm]
+        d["std"] = {k: v for k, v in self.std.items()}
+        d["ci95_halfwidth"] = {k: (np.asarray(v) * self.t95).tolist() for k, v in self.std.items()}
+        d["covariance"] = self.covariance.tolist()
+        d["covariance_order"] = list(self.covariance_order)
+        d["noise_sigma_mm"] = self.sigma_mm
+        d["degrees_of_freedom"] = self.dof
+        d["outliers"] = self.outliers
+        d["fixed_parameters"] = list(self.fixed)
+        d["converged"] = self.converged
+        if self.phantom_points_mm is not None:
+            d["phantom_points_mm"] = {k: [float(x) for x in v] for k, v in self.phantom_points_mm.items()}
+            d["phantom_deviation_mm"] = self.phantom_deviation_mm
+        if self.warnings:
+            d["warnings"] = list(self.warnings)
+        if self.start:
+            d["start"] = {k: v for k, v in self.start.items() if k != "spread"}
+            d["spread"] = spread_summary(self.start.get("spread", {}))
+        return d
+
+
+def _value_of(res, key: str):
+    g = res.geometry
+    return {"beta_deg": g.beta_deg, "gamma_deg": g.gamma_deg, "source_mm": g.source, "detector_ref_mm": g.detector_ref,
+            "sdd_mm": g.D_mm, "principal_point_mm": g.principal_point_mm, "phantom_center_mm": res.phantom_center_mm,
+            "shift_direction": res.shift_direction}[key]

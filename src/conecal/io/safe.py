@@ -1,0 +1,204 @@
+"""Safe output files: written completely or not at all, never through a symlink, never over an input.
+
+* :func:`write_atomic` writes through a temporary file with a unique name in the target's
+  folder (``O_EXCL``: never a file that someone else made, never a symlink followed), with the
+  mode the umask gives, then renames it over the target, which must be a regular file or
+  absent (a folder, a device node or a symlink at the target is refused).
+* :class:`OutputSet` collects all the outputs of one command and puts them in place only when
+  every one of them is written, so that an error or Ctrl-C leaves none of them on disk.
+* :func:`check_outputs` refuses outputs that would overwrite an input or each other.
+
+Examples
+--------
+>>> import tempfile, pathlib
+>>> from conecal.io.safe import write_text_atomic
+>>> d = pathlib.Path(tempfile.mkdtemp())
+>>> write_text_atomic(d / "a.txt", "hello").read_text()
+'hello'
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from pathlib import Path
+import secrets
+import stat
+
+from conecal.errors import ConecalError
+
+__all__ = ["write_atomic", "write_text_atomic", "write_bytes_atomic", "check_outputs", "OutputSet",
+           "check_target"]
+
+
+def _umask_mode() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o666 & ~mask
+
+
+def check_target(path) -> Path:
+    """Check that ``path`` can take an output file: its folder exists, and it is absent or a regular file.
+
+    Raises
+    ------
+    ConecalError
+        For a missing folder, or a target that is a folder, a symlink, a device or another special file.
+    """
+    p = Path(path)
+    directory = p.parent if str(p.parent) else Path(".")
+    if not directory.is_dir():
+        raise ConecalError(f"cannot write {p}: the folder {directory} does not exist; create it first")
+    try:
+        st = os.lstat(p)
+    except FileNotFoundError:
+        return p
+    if stat.S_ISLNK(st.st_mode):
+        raise ConecalError(f"cannot write {p}: it is a symbolic link; remove it or choose another name")
+    if not stat.S_ISREG(st.st_mode):
+        raise ConecalError(f"cannot write {p}: it exists and is not a regular file; choose another name")
+    return p
+
+
+def _temp_path(p: Path) -> Path:
+    return p.with_name(f".{p.name}.{secrets.token_hex(6)}.tmp")
+
+
+@contextlib.contextmanager
+def _temporary(p: Path):
+    """Create a new temporary file next to ``p`` (exclusively, no symlink followed); yield its path."""
+    for _ in range(16):
+        tmp = _temp_path(p)
+        try:
+            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_NOFOLLOW", 0), _umask_mode())
+            break
+        except FileExistsError:
+            continue
+    else:  # pragma: no cover - 16 collisions of 48 random bits
+        raise ConecalError(f"cannot create a temporary file next to {p}")
+    os.close(fd)
+    try:
+        yield tmp
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise
+
+
+def _commit(tmp: Path, p: Path) -> None:
+    st = os.lstat(tmp)
+    if not stat.S_ISREG(st.st_mode):  # a writer replaced our file by something else
+        raise ConecalError(f"cannot write {p}: the temporary output is not a regular file")
+    check_target(p)
+    os.replace(tmp, p)
+
+
+def write_atomic(path, writer) -> Path:
+    """Write a file atomically: ``writer(tmp_path)`` writes the content to a temporary path.
+
+    Parameters
+    ----------
+    path : str or Path
+        The target.
+    writer : callable
+        Called with the temporary path (a new, empty regular file); must write the content there.
+
+    Returns
+    -------
+    Path
+        The target.
+
+    Raises
+    ------
+    ConecalError
+        See :func:`check_target`; nothing is left on disk when the writer fails.
+    """
+    p = check_target(path)
+    with _temporary(p) as tmp:
+        writer(tmp)
+        _commit(tmp, p)
+    return p
+
+
+def write_bytes_atomic(path, data: bytes) -> Path:
+    """Write bytes atomically (see :func:`write_atomic`)."""
+    return write_atomic(path, lambda tmp: Path(tmp).write_bytes(data))
+
+
+def write_text_atomic(path, text: str) -> Path:
+    """Write UTF-8 text atomically (see :func:`write_atomic`)."""
+    return write_atomic(path, lambda tmp: Path(tmp).write_text(text, encoding="utf-8"))
+
+
+def _same(a: Path, b: Path) -> bool:
+    try:
+        return os.path.samefile(a, b)
+    except OSError:
+        return os.path.abspath(a) == os.path.abspath(b)
+
+
+def check_outputs(outputs, inputs=()) -> None:
+    """Refuse outputs that would overwrite an input, or that name the same file twice.
+
+    Parameters
+    ----------
+    outputs, inputs : iterable of path or None
+        None entries are ignored. A folder among the inputs protects every file in it.
+
+    Raises
+    ------
+    ConecalError
+    """
+    outs = [Path(o) for o in outputs if o is not None]
+    ins = [Path(i) for i in inputs if i is not None]
+    for k, o in enumerate(outs):
+        for i in ins:
+            if _same(o, i) or (i.is_dir() and os.path.abspath(o).startswith(os.path.abspath(i) + os.sep)
+                               and o.name == "scan.json"):
+                raise ConecalError(f"the output {o} would overwrite the input {i}; choose another output name")
+        for o2 in outs[k + 1:]:
+            if _same(o, o2):
+                raise ConecalError(f"two outputs are the same file {o}; give them different names")
+
+
+class OutputSet:
+    """All the outputs of one command, put in place only when every one is written.
+
+    Examples
+    --------
+    >>> import tempfile, pathlib
+    >>> from conecal.io.safe import OutputSet
+    >>> d = pathlib.Path(tempfile.mkdtemp())
+    >>> with OutputSet() as outs:
+    ...     _ = outs.add(d / "a.txt", lambda tmp: pathlib.Path(tmp).write_text("a"))
+    ...     _ = outs.add(d / "b.txt", lambda tmp: pathlib.Path(tmp).write_text("b"))
+    >>> sorted(p.name for p in d.iterdir())
+    ['a.txt', 'b.txt']
+    """
+
+    def __init__(self):
+        self._staged: list[tuple[Path, Path]] = []
+        self._stack = contextlib.ExitStack()
+
+    def __enter__(self):
+        return self
+
+    def add(self, path, writer) -> Path:
+        """Write one output to a temporary file now; it is renamed into place when the set closes."""
+        p = check_target(path)
+        tmp = self._stack.enter_context(_temporary(p))
+        writer(tmp)
+        self._staged.append((tmp, p))
+        return p
+
+    def __exit__(self, exc_type, exc, tb):
+        if exc_type is None:
+            try:
+                for tmp, p in self._staged:
+                    _commit(tmp, p)
+            except BaseException as err:
+                self._stack.__exit__(type(err), err, err.__traceback__)
+                raise
+            self._stack.close()
+            return False
+        return self._stack.__exit__(exc_type, exc, tb)

@@ -1,0 +1,50 @@
+"""The Cramer-Rao bound of the refinement's model for a planned setup and marker noise."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from conecal.calibrate.refine.model import JointModel, covariances
+from conecal.measurements import Measurements, View
+from conecal.model.geometry import ScannerGeometry
+from conecal.model.parameters import output_names, std_dict
+from conecal.model.phantoms import PointPhantom
+from conecal.numerics import numeric_jacobian
+
+__all__ = ["crlb"]
+
+
+def crlb(geometry: ScannerGeometry, phantom, *, angles_deg, noise_mm: float, center_mm=None, R_phantom2scanner=None,
+         point_mm=None, shifts_mm=None, shift_direction=None, fixed=(), bundle: bool = False) -> dict:
+    """Cramer-Rao bound of every reported parameter for a planned setup and marker noise.
+
+    Gaussian noise of standard deviation ``noise_mm`` on u and v of every marker. Returns
+    ``{"std": {key: ...}, "covariance": ..., "covariance_order": [...]}``.
+    """
+
+    ang = np.atleast_1d(np.asarray(angles_deg, dtype=float))
+    shifts = np.zeros_like(ang) if shifts_mm is None else np.broadcast_to(np.asarray(shifts_mm, float), ang.shape)
+    if isinstance(phantom, PointPhantom):
+        pts = {"p": np.asarray(point_mm, dtype=float)}
+        init = {"geometry": geometry, "point_mm": pts["p"]}
+        if "beta_rad" not in fixed:
+            fixed = tuple(fixed) + ("beta_rad",)
+    else:
+        pts = phantom.points_mm(center_mm, R_phantom2scanner)
+        init = {"geometry": geometry, "center_mm": np.asarray(center_mm, float), "R_phantom2scanner": R_phantom2scanner,
+                "shift_direction": shift_direction}
+    P = np.array([pts[k] for k in pts])
+    views = []
+    for a, s in zip(ang, shifts):
+        uv = geometry.project(P, math.radians(a), s, shift_direction if s != 0 else None)
+        views.append(View(angle_deg=float(a), shift_mm=float(s), markers={k: uv[i] for i, k in enumerate(pts)}))
+    meas = Measurements(phantom=phantom, views=views)
+    model = JointModel(meas, init, tuple(fixed), bundle)
+    x = model.x_all0[model.idx_free]
+    J = numeric_jacobian(lambda z: model.residuals(z), x)
+    _, cov_out, _ = covariances(model, x, J, noise_mm)
+    e = shift_direction is not None and np.any(shifts != 0)
+    return {"std": std_dict(np.sqrt(np.clip(np.diag(cov_out), 0, None)), bool(e)), "covariance": cov_out,
+            "covariance_order": output_names(bool(e))}
