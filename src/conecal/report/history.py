@@ -1,0 +1,427 @@
+"""A scanner's calibration history in one SQLite file: record, list, and flag the drift.
+
+A lab recalibrates every week and wants to see the scanner drift before it blurs a scan.
+:func:`record` appends one calibration (all ten scanner parameters, their standard deviations,
+the reprojection RMS, the inputs' SHA-256, the time in UTC, the detector when known and the
+whole ``conecal/geometry@1`` object) to a database made with the standard library's
+:mod:`sqlite3`; :func:`list_calibrations` reads them back, :func:`drift_flags` compares each
+calibration with the one before it at the detector edge, and
+:func:`conecal.report.figures.history_figure` draws every parameter over time.
+
+Safety: the database is in WAL mode, every write is one ``BEGIN IMMEDIATE`` transaction with a
+busy timeout, so two processes may record at once (one waits for the other), and a process
+killed in the middle of a record leaves the database as it was before that record (SQLite's
+journal rolls the unfinished transaction back): never half a row. The schema carries its version
+in the ``meta`` table; a database written by a newer schema is refused with a message.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import hashlib
+import json
+import math
+import sqlite3
+from pathlib import Path
+
+from conecal.errors import ConecalError
+from conecal.model.parameters import STD_KEYS
+
+__all__ = ["SCHEMA_VERSION", "HISTORY_PARAMETERS", "record", "list_calibrations", "drift_flags", "format_history",
+           "file_sha256", "hash_inputs", "connect"]
+
+#: Version of the database layout, stored in ``meta`` under ``schema_version``.
+SCHEMA_VERSION = 1
+
+#: The scanner parameters kept per calibration (:meth:`ScannerGeometry.parameters`).
+HISTORY_PARAMETERS = ("beta_deg", "gamma_deg", "Fx_mm", "Fy_mm", "D_mm", "Pu_mm", "Pv_mm", "Rx_mm", "Ry_mm", "Rz_mm")
+
+_BUSY_TIMEOUT_S = 60.0
+
+_SCHEMA = [
+    "CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL)",
+    "CREATE TABLE IF NOT EXISTS calibrations ("
+    " id INTEGER PRIMARY KEY AUTOINCREMENT,"
+    " scanner TEXT NOT NULL,"
+    " time_utc TEXT NOT NULL,"
+    + "".join(f" {p} REAL NOT NULL," for p in HISTORY_PARAMETERS)
+    + "".join(f" std_{p} REAL," for p in HISTORY_PARAMETERS)
+    + " rms_mm REAL, max_mm REAL, rms_px REAL, n_outliers INTEGER,"
+    " detector_json TEXT, inputs_json TEXT NOT NULL, command TEXT, conecal_version TEXT,"
+    " geometry_json TEXT NOT NULL)",
+    "CREATE INDEX IF NOT EXISTS calibrations_scanner_time ON calibrations (scanner, time_utc, id)",
+]
+
+
+def file_sha256(path) -> str:
+    """SHA-256 of a file's bytes, read in blocks (hex digest).
+
+    Examples
+    --------
+    >>> import tempfile, os
+    >>> p = os.path.join(tempfile.mkdtemp(), "x.txt"); _ = open(p, "w").write("abc")
+    >>> file_sha256(p)[:16]
+    'ba7816bf8f01cfea'
+    """
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def hash_inputs(inputs) -> list[dict]:
+    """``[{"path", "sha256", "bytes"}]`` for input files; a dict entry already hashed is kept as is.
+
+    A path that is a folder holding ``scan.json`` (a scan) is hashed through that manifest; a
+    missing file gets ``sha256: null`` and ``missing: true`` (the record still says what was used).
+    """
+    out = []
+    for item in inputs or ():
+        if isinstance(item, dict):
+            out.append(dict(item))
+            continue
+        p = Path(item)
+        if p.is_dir() and (p / "scan.json").is_file():
+            p = p / "scan.json"
+        if p.is_file():
+            out.append({"path": str(item), "sha256": file_sha256(p), "bytes": p.stat().st_size})
+        else:
+            out.append({"path": str(item), "sha256": None, "missing": True})
+    return out
+
+
+def connect(db_path, *, create: bool = True) -> sqlite3.Connection:
+    """Open (and create, or check) a history database: WAL mode, busy timeout, autocommit off.
+
+    The returned connection runs in autocommit mode (``isolation_level=None``): each write below
+    opens its own ``BEGIN IMMEDIATE`` transaction.
+
+    Examples
+    --------
+    >>> import tempfile, os
+    >>> con = connect(os.path.join(tempfile.mkdtemp(), "h.sqlite"))
+    >>> con.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()[0]
+    '1'
+    >>> con.close()
+    """
+    p = Path(db_path)
+    if not create and not p.is_file():
+        raise ConecalError(f"{p}: no such history database; `conecal calibrate ... --history {p} --scanner NAME` "
+                           "creates it")
+    try:
+        con = sqlite3.connect(str(p), timeout=_BUSY_TIMEOUT_S, isolation_level=None)
+    except sqlite3.Error as exc:
+        raise ConecalError(f"{p}: cannot open the history database ({exc})") from None
+    try:
+        con.execute(f"PRAGMA busy_timeout = {int(_BUSY_TIMEOUT_S * 1000)}")
+        mode = con.execute("PRAGMA journal_mode = WAL").fetchone()[0]
+        if str(mode).lower() != "wal":  # e.g. a file system without shared memory: still atomic, with a rollback journal
+            con.execute("PRAGMA journal_mode = DELETE")
+        con.execute("PRAGMA synchronous = FULL")
+        _ensure_schema(con, p)
+    except sqlite3.DatabaseError as exc:
+        con.close()
+        raise ConecalError(f"{p}: not a conecal history database, or damaged ({exc})") from None
+    except Exception:
+        con.close()
+        raise
+    return con
+
+
+def _ensure_schema(con: sqlite3.Connection, p: Path) -> None:
+    has_meta = con.execute("SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = 'meta'").fetchone()
+    if has_meta:
+        row = con.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()
+        if row is not None:
+            _check_version(row[0], p)
+            return
+    con.execute("BEGIN IMMEDIATE")
+    try:
+        for stmt in _SCHEMA:
+            con.execute(stmt)
+        row = con.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()
+        if row is None:
+            con.execute("INSERT INTO meta (key, value) VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),))
+            con.execute("INSERT INTO meta (key, value) VALUES ('created_utc', ?)", (_now(),))
+            con.execute("INSERT INTO meta (key, value) VALUES ('application', 'conecal calibration history')")
+        else:
+            _check_version(row[0], p)
+        con.execute("COMMIT")
+    except BaseException:
+        con.execute("ROLLBACK")
+        raise
+
+
+def _check_version(value, p: Path) -> None:
+    try:
+        v = int(value)
+    except ValueError:
+        raise ConecalError(f"{p}: meta.schema_version = {value!r} is not a number") from None
+    if v > SCHEMA_VERSION:
+        raise ConecalError(f"{p}: history schema version {v} is newer than this conecal's ({SCHEMA_VERSION}); "
+                           "update conecal to read it")
+
+
+def _now() -> str:
+    return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="microseconds")
+
+
+def _finite_or_none(x):
+    try:
+        x = float(x)
+    except (TypeError, ValueError):
+        return None
+    return x if math.isfinite(x) else None
+
+
+def _std_of(geometry_dict: dict) -> dict:
+    std = geometry_dict.get("std") or {}
+    out = {}
+    for p in HISTORY_PARAMETERS:
+        key, i = STD_KEYS[p]
+        try:
+            out[p] = _finite_or_none(std[key] if i is None else std[key][i])
+        except (KeyError, IndexError, TypeError):
+            out[p] = None
+    return out
+
+
+def _detector_spec(detector):
+    if detector is None:
+        return None
+    if isinstance(detector, dict):
+        from conecal.io.scan import detector_from_spec
+
+        detector = detector_from_spec(detector, "detector")
+    return detector.to_spec()
+
+
+def record(db_path, scanner: str, geometry_dict: dict, *, inputs=(), command=None, detector=None,
+           time_utc: str | None = None) -> int:
+    """Append one calibration of a scanner to a history database (created when missing).
+
+    Parameters
+    ----------
+    db_path : str or Path
+        The SQLite file.
+    scanner : str
+        The scanner's name; the history is kept per name.
+    geometry_dict : dict
+        A ``conecal/geometry@1`` object (as written by ``conecal calibrate``); stored whole.
+    inputs : iterable of paths or dicts
+        The files the calibration came from; their SHA-256 is stored (see :func:`hash_inputs`).
+    command : str or list of str, optional
+        The command line that made the calibration.
+    detector : DetectorGrid or dict, optional
+        The detector (a scan's ``detector`` block); defaults to ``geometry_dict["detector"]``
+        when present. :func:`drift_flags` needs it to express changes in pixels.
+    time_utc : str, optional
+        ISO time of the calibration; default now (UTC).
+
+    Returns
+    -------
+    int
+        The new record's id.
+
+    Examples
+    --------
+    >>> import tempfile, os
+    >>> from conecal.io.formats import geometry_to_dict
+    >>> from conecal.model.section7 import section7_geometry
+    >>> db = os.path.join(tempfile.mkdtemp(), "calib.sqlite")
+    >>> record(db, "lab-ct", geometry_to_dict(section7_geometry()))
+    1
+    """
+    from conecal import __version__
+    from conecal.io.formats import geometry_from_dict
+
+    if not isinstance(scanner, str) or not scanner.strip():
+        raise ConecalError("a calibration history needs a scanner name (--scanner NAME)")
+    g = geometry_from_dict(geometry_dict, "geometry")
+    params = g.parameters()
+    std = _std_of(geometry_dict)
+    if detector is None and isinstance(geometry_dict.get("detector"), dict):
+        detector = geometry_dict["detector"]
+    det_spec = _detector_spec(detector)
+    rms_mm = _finite_or_none(geometry_dict.get("rms_reprojection_mm"))
+    rms_px = None
+    if rms_mm is not None and det_spec is not None:
+        pitch = det_spec["pixel_pitch_mm"]
+        rms_px = rms_mm / (float(pitch) if not isinstance(pitch, list) else math.sqrt(pitch[0] * pitch[1]))
+    if isinstance(command, (list, tuple)):
+        import shlex
+
+        command = shlex.join(str(c) for c in command)
+    hashed = hash_inputs(inputs)
+    text = json.dumps(geometry_dict, allow_nan=False, sort_keys=False)
+    cols = (["scanner", "time_utc"] + list(HISTORY_PARAMETERS) + [f"std_{p}" for p in HISTORY_PARAMETERS]
+            + ["rms_mm", "max_mm", "rms_px", "n_outliers", "detector_json", "inputs_json", "command", "conecal_version",
+               "geometry_json"])
+    values = ([scanner, time_utc or _now()] + [float(params[p]) for p in HISTORY_PARAMETERS]
+              + [std[p] for p in HISTORY_PARAMETERS]
+              + [rms_mm, _finite_or_none(geometry_dict.get("max_reprojection_mm")), rms_px,
+                 len(geometry_dict.get("outliers") or []), json.dumps(det_spec) if det_spec else None,
+                 json.dumps(hashed), command, __version__, text])
+    con = connect(db_path)
+    try:
+        con.execute("BEGIN IMMEDIATE")
+        try:
+            cur = con.execute(f"INSERT INTO calibrations ({', '.join(cols)}) VALUES ({', '.join('?' * len(cols))})",
+                              values)
+            rid = int(cur.lastrowid)
+            con.execute("COMMIT")
+        except BaseException:
+            if con.in_transaction:
+                con.execute("ROLLBACK")
+            raise
+    finally:
+        con.close()
+    return rid
+
+
+def list_calibrations(db_path, scanner: str | None = None) -> list[dict]:
+    """The calibrations of a history database, oldest first (per scanner when given).
+
+    Each item holds ``id, scanner, time_utc``, the parameters of :data:`HISTORY_PARAMETERS`,
+    ``std`` (parameter -> std or None), ``rms_mm, max_mm, rms_px, n_outliers``, ``detector``
+    (a detector spec or None), ``inputs``, ``command``, ``conecal_version`` and ``geometry``
+    (the stored geometry object).
+
+    Examples
+    --------
+    >>> import tempfile, os
+    >>> from conecal.io.formats import geometry_to_dict
+    >>> from conecal.model.section7 import section7_geometry
+    >>> db = os.path.join(tempfile.mkdtemp(), "calib.sqlite")
+    >>> _ = record(db, "lab-ct", geometry_to_dict(section7_geometry()))
+    >>> [round(r["beta_deg"], 3) for r in list_calibrations(db, "lab-ct")]
+    [-5.0]
+    """
+    con = connect(db_path, create=False)
+    try:
+        con.row_factory = sqlite3.Row
+        q = "SELECT * FROM calibrations"
+        args = ()
+        if scanner is not None:
+            q += " WHERE scanner = ?"
+            args = (scanner,)
+        rows = con.execute(q + " ORDER BY scanner, time_utc, id", args).fetchall()
+    finally:
+        con.close()
+    out = []
+    for r in rows:
+        d = {"id": r["id"], "scanner": r["scanner"], "time_utc": r["time_utc"]}
+        d.update({p: r[p] for p in HISTORY_PARAMETERS})
+        d["std"] = {p: r[f"std_{p}"] for p in HISTORY_PARAMETERS}
+        for k in ("rms_mm", "max_mm", "rms_px", "n_outliers", "command", "conecal_version"):
+            d[k] = r[k]
+        d["detector"] = json.loads(r["detector_json"]) if r["detector_json"] else None
+        d["inputs"] = json.loads(r["inputs_json"])
+        d["geometry"] = json.loads(r["geometry_json"])
+        out.append(d)
+    return out
+
+
+def _grid(spec):
+    from conecal.io.scan import detector_from_spec
+
+    return detector_from_spec(spec, "history record") if isinstance(spec, dict) else spec
+
+
+def drift_flags(records: list[dict], tolerance_px: float = 0.25, detector=None) -> list[dict]:
+    """Compare each calibration with the previous one of the same scanner, at the detector edge.
+
+    Parameters
+    ----------
+    records : list of dict
+        From :func:`list_calibrations`.
+    tolerance_px : float
+        A change larger than this (max displacement at the detector's edges and corners over a
+        turn, :func:`conecal.report.adjust.edge_displacement_px`) is flagged.
+    detector : DetectorGrid, optional
+        Used when a record stores no detector (the later record's detector is used first).
+
+    Returns
+    -------
+    list of dict
+        One per consecutive pair: ``scanner, from_id, to_id, from_time, to_time, edge_px``
+        (None without a detector), ``exceeds`` (True, False, or None when unknown),
+        ``largest`` (the parameter whose change alone moves the edge most, with its px),
+        ``detector_source`` (``"record"``, ``"option"`` or None).
+
+    Examples
+    --------
+    >>> import tempfile, os
+    >>> from conecal.io.formats import geometry_to_dict
+    >>> from conecal.model.detector import DetectorGrid
+    >>> from conecal.model.geometry import ScannerGeometry
+    >>> db = os.path.join(tempfile.mkdtemp(), "calib.sqlite")
+    >>> for b in (0.0, 0.5):
+    ...     _ = record(db, "ct", geometry_to_dict(ScannerGeometry.from_deg(beta_deg=b, gamma_deg=0,
+    ...                source_mm=(100, 0), detector_ref_mm=(-50, 0, 0))))
+    >>> f = drift_flags(list_calibrations(db), 0.25, DetectorGrid.centred((1000, 1000), 0.1))
+    >>> f[0]["exceeds"], f[0]["largest"][0]
+    (True, 'beta_deg')
+    """
+    from conecal.io.formats import geometry_from_dict
+    from conecal.report.adjust import compare_geometries
+
+    out = []
+    prev = {}
+    names = {"beta_rad": "beta_deg", "gamma_rad": "gamma_deg"}
+    for r in records:
+        p = prev.get(r["scanner"])
+        prev[r["scanner"]] = r
+        if p is None:
+            continue
+        det, src = None, None
+        for spec in (r.get("detector"), p.get("detector")):
+            if spec:
+                det, src = _grid(spec), "record"
+                break
+        if det is None and detector is not None:
+            det, src = _grid(detector), "option"
+        item = {"scanner": r["scanner"], "from_id": p["id"], "to_id": r["id"], "from_time": p["time_utc"],
+                "to_time": r["time_utc"], "edge_px": None, "exceeds": None, "largest": None, "detector_source": src,
+                "difference": {k: r[k] - p[k] for k in HISTORY_PARAMETERS}}
+        if det is not None:
+            a = geometry_from_dict(p["geometry"], f"record {p['id']}")
+            b = geometry_from_dict(r["geometry"], f"record {r['id']}")
+            c = compare_geometries(a, b, det)
+            item["edge_px"] = c["total"]["max_px"]
+            item["exceeds"] = bool(c["total"]["max_px"] > tolerance_px)
+            k, v = max(c["effect_of_each_px"].items(), key=lambda kv: kv[1])
+            item["largest"] = (names.get(k, k), float(v))
+        out.append(item)
+    return out
+
+
+def format_history(records: list[dict], flags: list[dict] | None = None, tolerance_px: float = 0.25) -> str:
+    """A text table of the calibrations, each row with the change from the previous one.
+
+    Examples
+    --------
+    >>> print(format_history([]))
+    no calibrations recorded
+    """
+    if not records:
+        return "no calibrations recorded"
+    by_to = {f["to_id"]: f for f in flags or []}
+    head = (f"{'id':>4s} {'scanner':<12s} {'time (UTC)':<20s} {'beta':>9s} {'gamma':>9s} {'Fx':>9s} {'Fy':>8s} "
+            f"{'D':>9s} {'Pu':>8s} {'Pv':>8s} {'RMS um':>7s} {'change px':>9s} flag")
+    lines = [head]
+    for r in records:
+        f = by_to.get(r["id"])
+        if f is None:
+            ch, flag = "", ""
+        elif f["edge_px"] is None:
+            ch, flag = "?", "no detector"
+        else:
+            ch = f"{f['edge_px']:.3f}"
+            flag = f"DRIFT > {tolerance_px:g} px ({f['largest'][0]})" if f["exceeds"] else "ok"
+        rms = f"{r['rms_mm'] * 1e3:7.2f}" if r["rms_mm"] is not None else f"{'':7s}"
+        lines.append(f"{r['id']:4d} {r['scanner'][:12]:<12s} {r['time_utc'][:19]:<20s} {r['beta_deg']:9.4f} "
+                     f"{r['gamma_deg']:9.4f} {r['Fx_mm']:9.3f} {r['Fy_mm']:8.3f} {r['D_mm']:9.3f} {r['Pu_mm']:8.3f} "
+                     f"{r['Pv_mm']:8.3f} {rms} {ch:>9s} {flag}")
+    return "\n".join(lines)
