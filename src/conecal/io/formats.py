@@ -16,7 +16,7 @@ from conecal.errors import ConecalError, FormatError
 from conecal.io.jsonfile import check_format, number, read_json, write_json_atomic
 from conecal.measurements import MEASUREMENTS_FORMAT, Measurements, View
 from conecal.model.geometry import ScannerGeometry
-from conecal.model.phantoms import Octahedron, PointPhantom, PointSet
+from conecal.model.phantoms import Octahedron, PointPhantom, PointSet, UnknownPointSet
 
 __all__ = [
     "MEASUREMENTS_FORMAT",
@@ -35,8 +35,24 @@ __all__ = [
 GEOMETRY_FORMAT = "conecal/geometry@1"
 
 
-def parse_phantom(spec, src: str = "phantom"):
-    """Build a phantom object from its JSON description (measurements@1 and scan@1)."""
+def parse_phantom(spec, src: str = "phantom", views=None):
+    """Build a phantom object from its JSON description (measurements@1 and scan@1).
+
+    Parameters
+    ----------
+    spec : dict
+        The ``phantom`` object.
+    src : str
+        The file, for messages.
+    views : list, optional
+        The measurements' raw ``views``: a ``points`` phantom with ``"coordinates": "unknown"``
+        and no ``points_mm`` takes its labels from their markers.
+
+    Raises
+    ------
+    FormatError
+        One line naming the problem and the fix.
+    """
     if not isinstance(spec, dict):
         raise FormatError(f"{src}: 'phantom' must be an object like {{\"kind\": \"octahedron\", \"delta_mm\": 40.0}}")
     kind = spec.get("kind")
@@ -48,6 +64,8 @@ def parse_phantom(spec, src: str = "phantom"):
         if "radius_mm" not in spec:
             raise FormatError(f"{src}: a point phantom needs 'radius_mm' (its distance from the rotation axis)")
         return PointPhantom(number(spec["radius_mm"], "phantom.radius_mm", src, positive=True))
+    if kind == "points" and spec.get("coordinates", "known") != "known":
+        return _unknown_points(spec, src, views)
     if kind == "points":
         pts = spec.get("points_mm")
         if not isinstance(pts, dict) or not pts:
@@ -64,10 +82,39 @@ def parse_phantom(spec, src: str = "phantom"):
     )
 
 
+def _unknown_points(spec, src, views):
+    """A ``points`` phantom with ``"coordinates": "unknown"`` and one ``scale`` (docs/formats.md)."""
+    if spec.get("coordinates") != "unknown":
+        raise FormatError(f"{src}: phantom.coordinates must be 'known' or 'unknown', got {spec.get('coordinates')!r}")
+    if "scale" not in spec:
+        raise FormatError(f"{src}: a phantom of unknown coordinates needs one 'scale': {{\"distance_mm\": d, "
+                          "\"labels\": [a, b]}, {\"orbit_radius_mm\": r, \"label\": a} or {\"source_axis_mm\": s}")
+    guess = {}
+    pts = spec.get("points_mm")
+    if pts is not None:
+        if not isinstance(pts, dict) or not pts:
+            raise FormatError(f"{src}: phantom.points_mm (a rough guess) must be {{label: [t, s, h], ...}} or left out")
+        for lab, p in pts.items():
+            if not isinstance(p, list) or len(p) != 3:
+                raise FormatError(f"{src}: guessed point {lab!r} must be a list of three numbers [t, s, h] in mm")
+            guess[lab] = [number(x, f"phantom point {lab!r}", src) for x in p]
+    labels = ()
+    if not guess and isinstance(views, list):
+        seen = {}
+        for v in views:
+            if isinstance(v, dict) and isinstance(v.get("markers"), dict):
+                seen.update(dict.fromkeys(v["markers"]))
+        labels = tuple(seen)
+    try:
+        return UnknownPointSet(spec["scale"], guess, labels)
+    except ConecalError as exc:
+        raise FormatError(f"{src}: phantom: {exc}") from None
+
+
 def measurements_from_dict(obj: dict, src: str = "measurements") -> Measurements:
     """Validate and convert a ``conecal/measurements@1`` object."""
     check_format(obj, MEASUREMENTS_FORMAT, src)
-    phantom = parse_phantom(obj.get("phantom"), src)
+    phantom = parse_phantom(obj.get("phantom"), src, views=obj.get("views"))
     views_in = obj.get("views")
     if not isinstance(views_in, list) or not views_in:
         raise FormatError(f"{src}: no views; 'views' must be a non-empty list of {{angle_deg, markers}} objects")

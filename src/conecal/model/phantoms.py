@@ -2,6 +2,12 @@
 
 A phantom is a set of labelled points known in its own frame Otsh (offsets from its initial
 point p0, eq. 30). Placing it in the scanner gives the points in Oxyz at stage angle 0.
+
+:class:`UnknownPointSet` is a set of labelled points whose coordinates are *not* known (a column
+or a helix of balls glued into a cylinder without a drawing): the calibration fits the scanner
+and the points together, and one :class:`PhantomScale` fixes the scale that images alone cannot
+give (the whole scene, source and points, may be scaled about the rotation axis without changing
+a single projection).
 """
 
 from __future__ import annotations
@@ -13,7 +19,8 @@ import numpy as np
 
 from conecal.errors import ConecalError
 
-__all__ = ["OCTAHEDRON_LABELS", "Octahedron", "PointPhantom", "PointSet", "rotation_h_then_t"]
+__all__ = ["OCTAHEDRON_LABELS", "Octahedron", "PointPhantom", "PointSet", "PhantomScale", "UnknownPointSet",
+           "SCALE_KINDS", "rotation_h_then_t"]
 
 #: Vertex labels of the octahedron: +t, +s, +h form a right-handed frame (eq. 30).
 OCTAHEDRON_LABELS = ("+t", "-t", "+s", "-s", "+h", "-h")
@@ -53,6 +60,7 @@ class Octahedron:
 
     kind = "octahedron"
     labels = OCTAHEDRON_LABELS
+    coordinates_known = True
 
     @property
     def offsets_mm(self) -> np.ndarray:
@@ -84,6 +92,7 @@ class PointPhantom:
 
     kind = "point"
     labels = ("p",)
+    coordinates_known = True
 
     def points_mm(self, z_mm: float = 10.0, angle0_rad: float = 0.0) -> dict:
         """The point at stage angle 0: (r cos a0, r sin a0, z0) (eq. 38)."""
@@ -100,6 +109,7 @@ class PointSet:
     points: dict = field(default_factory=dict)
 
     kind = "points"
+    coordinates_known = True
 
     def __post_init__(self):
         pts = {}
@@ -127,3 +137,210 @@ class PointSet:
 
     def to_spec(self) -> dict:
         return {"kind": "points", "points_mm": {k: [float(x) for x in v] for k, v in self.points.items()}}
+
+
+#: The three ways to give the scale of a phantom of unknown coordinates, and what each needs.
+SCALE_KINDS = {"distance_mm": "two markers d apart: {\"distance_mm\": d, \"labels\": [a, b]}",
+               "orbit_radius_mm": "marker a on a circle of radius r about the axis: {\"orbit_radius_mm\": r, \"label\": a}",
+               "source_axis_mm": "the source-to-axis distance s: {\"source_axis_mm\": s}"}
+
+
+def _positive(x, what: str) -> float:
+    if isinstance(x, bool) or not isinstance(x, (int, float, np.integer, np.floating)) or not math.isfinite(x) or x <= 0:
+        raise ConecalError(f"the scale's {what} must be a positive finite number, got {x!r}")
+    return float(x)
+
+
+@dataclass(frozen=True)
+class PhantomScale:
+    """The one length that fixes the scale of a phantom of unknown coordinates.
+
+    Images fix the scene only up to a scale about the rotation axis: scaling the source
+    position (Fx, Fy) and every point by the same factor leaves every projection unchanged
+    (D, P, beta and gamma do not change). Exactly one of the three lengths below ends that.
+
+    Parameters
+    ----------
+    kind : {"distance_mm", "orbit_radius_mm", "source_axis_mm"}
+        ``distance_mm``: markers ``labels[0]`` and ``labels[1]`` are ``value_mm`` apart;
+        ``orbit_radius_mm``: marker ``labels[0]`` lies ``value_mm`` from the rotation axis;
+        ``source_axis_mm``: the source lies ``value_mm`` from the rotation axis,
+        ``sqrt(Fx^2 + Fy^2)`` (docs/conventions.md: F = (Fx, Fy, 0), O on the axis).
+    value_mm : float
+        Positive, finite.
+    labels : tuple of str
+        Two labels for ``distance_mm``, one for ``orbit_radius_mm``, none for ``source_axis_mm``.
+
+    Examples
+    --------
+    >>> from conecal.model.phantoms import PhantomScale
+    >>> PhantomScale.from_spec({"distance_mm": 10.0, "labels": ["a", "b"]})
+    PhantomScale(kind='distance_mm', value_mm=10.0, labels=('a', 'b'))
+    >>> PhantomScale.from_spec({"source_axis_mm": 100.0}).to_spec()
+    {'source_axis_mm': 100.0}
+    """
+
+    kind: str
+    value_mm: float
+    labels: tuple = ()
+
+    def __post_init__(self):
+        if self.kind not in SCALE_KINDS:
+            raise ConecalError(f"unknown scale {self.kind!r}; give exactly one of: {'; '.join(SCALE_KINDS.values())}")
+        object.__setattr__(self, "value_mm", _positive(self.value_mm, self.kind))
+        labels = tuple(str(x) for x in (self.labels or ()))
+        need = {"distance_mm": 2, "orbit_radius_mm": 1, "source_axis_mm": 0}[self.kind]
+        if len(labels) != need:
+            raise ConecalError(f"a {self.kind} scale needs {need} label(s), got {len(labels)}: {SCALE_KINDS[self.kind]}")
+        if need == 2 and labels[0] == labels[1]:
+            raise ConecalError(f"a distance_mm scale needs two different labels, got {labels[0]!r} twice")
+        object.__setattr__(self, "labels", labels)
+
+    @classmethod
+    def from_spec(cls, spec) -> "PhantomScale":
+        """Build the scale from its JSON object (exactly one length).
+
+        Raises
+        ------
+        ConecalError
+            For no length or more than one, unknown keys, missing or extra labels, a length
+            that is not a positive finite number.
+        """
+        if not isinstance(spec, dict):
+            raise ConecalError(f"the scale must be an object; give exactly one of: {'; '.join(SCALE_KINDS.values())}")
+        kinds = [k for k in SCALE_KINDS if k in spec]
+        if len(kinds) != 1:
+            what = "no scale" if not kinds else f"{len(kinds)} scales ({', '.join(kinds)})"
+            raise ConecalError(f"{what} given; give exactly one of: {'; '.join(SCALE_KINDS.values())}")
+        kind = kinds[0]
+        extra = sorted(set(spec) - {kind, "labels", "label"})
+        if extra:
+            raise ConecalError(f"unknown key(s) {extra} in the scale; {SCALE_KINDS[kind]}")
+        if kind == "distance_mm":
+            if "label" in spec:
+                raise ConecalError(f"a distance_mm scale takes 'labels': [a, b], not 'label'; {SCALE_KINDS[kind]}")
+            labs = spec.get("labels")
+            if not isinstance(labs, (list, tuple)) or len(labs) != 2 or not all(isinstance(x, str) for x in labs):
+                raise ConecalError(f"a distance_mm scale needs 'labels': two marker labels; {SCALE_KINDS[kind]}")
+        elif kind == "orbit_radius_mm":
+            if "labels" in spec:
+                raise ConecalError(f"an orbit_radius_mm scale takes one 'label', not 'labels'; {SCALE_KINDS[kind]}")
+            lab = spec.get("label")
+            if not isinstance(lab, str):
+                raise ConecalError(f"an orbit_radius_mm scale needs 'label': the marker's label; {SCALE_KINDS[kind]}")
+            labs = [lab]
+        else:
+            if "label" in spec or "labels" in spec:
+                raise ConecalError(f"a source_axis_mm scale takes no label; {SCALE_KINDS[kind]}")
+            labs = []
+        return cls(kind=kind, value_mm=spec[kind], labels=tuple(labs))
+
+    def to_spec(self) -> dict:
+        """The JSON object of the scale (inverse of :meth:`from_spec`)."""
+        out = {self.kind: float(self.value_mm)}
+        if self.kind == "distance_mm":
+            out["labels"] = list(self.labels)
+        elif self.kind == "orbit_radius_mm":
+            out["label"] = self.labels[0]
+        return out
+
+    def value_of(self, source_xy, points: dict) -> float:
+        """The scale length of a scene: source ``(Fx, Fy)`` and points (label -> (x, y, z) in Oxyz).
+
+        Points are in the object frame at stage angle 0 (docs/conventions.md).
+        """
+        if self.kind == "source_axis_mm":
+            return float(math.hypot(source_xy[0], source_xy[1]))
+        if self.kind == "orbit_radius_mm":
+            p = np.asarray(points[self.labels[0]], dtype=float)
+            return float(math.hypot(p[0], p[1]))
+        a, b = (np.asarray(points[k], dtype=float) for k in self.labels)
+        return float(np.linalg.norm(a - b))
+
+
+@dataclass(frozen=True)
+class UnknownPointSet:
+    """Labelled points whose coordinates are not known; the calibration fits them.
+
+    The phantom frame of such a set is the object frame at stage angle 0 (Oxyz with the object
+    as it stands in the first view of angle 0): its pose is p0 = 0, A = I, and the fitted
+    points are given in it.
+
+    Parameters
+    ----------
+    scale : PhantomScale or dict
+        The one length that fixes the scale (see :class:`PhantomScale`).
+    points : dict, optional
+        A rough guess label -> (t, s, h) in mm (any frame), or empty. Its labels are the
+        phantom's labels; it is not used as the start of the fit (the tracks give better).
+    labels : sequence of str, optional
+        The labels when no guess is given (in a measurements file: the views' markers). Empty
+        when they are not known yet (a scan before its tracks are labelled):
+        :meth:`with_labels` binds them.
+
+    Raises
+    ------
+    ConecalError
+        For a guess that is not three finite numbers per label, labels that disagree with the
+        guess, a scale that names a label the phantom does not have.
+
+    Examples
+    --------
+    >>> from conecal.model.phantoms import UnknownPointSet
+    >>> ph = UnknownPointSet({"orbit_radius_mm": 20.0, "label": "b1"}, labels=["b0", "b1"])
+    >>> ph.labels, ph.coordinates_known, ph.scale.kind
+    (('b0', 'b1'), False, 'orbit_radius_mm')
+    >>> ph.to_spec()
+    {'kind': 'points', 'coordinates': 'unknown', 'scale': {'orbit_radius_mm': 20.0, 'label': 'b1'}}
+    """
+
+    scale: PhantomScale
+    points: dict = field(default_factory=dict)
+    labels: tuple = ()
+
+    kind = "points"
+    coordinates_known = False
+
+    def __post_init__(self):
+        sc = self.scale if isinstance(self.scale, PhantomScale) else PhantomScale.from_spec(self.scale)
+        object.__setattr__(self, "scale", sc)
+        pts = {}
+        for lab, p in (self.points or {}).items():
+            a = np.asarray(p, dtype=float)
+            if a.shape != (3,) or not np.all(np.isfinite(a)):
+                raise ConecalError(f"guessed point {lab!r} must be three finite numbers [t, s, h] in mm")
+            pts[str(lab)] = a
+        object.__setattr__(self, "points", pts)
+        labels = tuple(str(x) for x in (self.labels or ()))
+        if pts and labels and set(labels) != set(pts):
+            raise ConecalError(f"the labels {sorted(labels)} differ from those of the guessed points {sorted(pts)}")
+        if pts and not labels:
+            labels = tuple(pts)
+        if len(set(labels)) != len(labels):
+            raise ConecalError("the phantom's labels must be distinct")
+        object.__setattr__(self, "labels", labels)
+        if labels:
+            missing = [k for k in sc.labels if k not in labels]
+            if missing:
+                raise ConecalError(f"the scale names marker(s) {missing} that the phantom does not have "
+                                   f"(labels: {', '.join(labels)})")
+
+    def with_labels(self, labels) -> "UnknownPointSet":
+        """The same phantom with its labels bound (e.g. from the views' markers or the tracks)."""
+        return UnknownPointSet(self.scale, self.points, tuple(labels))
+
+    def points_mm(self, center_mm=(0.0, 0.0, 0.0), R_phantom2scanner=np.eye(3)) -> dict:
+        """The rough guess placed in the scanner (p = p0 + A q); empty without a guess."""
+        A = _check_rotation(R_phantom2scanner)
+        c = np.asarray(center_mm, dtype=float)
+        return {lab: c + A @ p for lab, p in self.points.items()}
+
+    def to_spec(self) -> dict:
+        """The JSON object of the phantom (``conecal/measurements@1``, ``conecal/scan@1``).
+
+        Labels without a guess are not written: a measurements file takes them from its views.
+        """
+        out = {"kind": "points", "coordinates": "unknown", "scale": self.scale.to_spec()}
+        if self.points:
+            out["points_mm"] = {k: [float(x) for x in v] for k, v in self.points.items()}
+        return out
