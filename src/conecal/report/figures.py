@@ -6,7 +6,8 @@ import numpy as np
 
 from conecal.model.geometry import ScannerGeometry
 
-__all__ = ["conventions_figure", "parameter_table", "PAPER_RESIDUALS"]
+__all__ = ["conventions_figure", "parameter_table", "PAPER_RESIDUALS", "calibration_report", "residual_arrows_figure",
+           "per_view_figure", "correlation_figure", "tracks_figure", "history_figure", "figure_png", "save_figure"]
 
 #: The paper's Tables 1-3 (residuum = estimate - truth, single noisy run from GEANT4 images).
 PAPER_RESIDUALS = {
@@ -224,3 +225,275 @@ def calibration_report(result, meas, path, detector=None) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
+
+
+# -- figures of the shared report (conecal report, report/html.py) -------------------------------------
+# Each ``draw_*`` function draws on a given matplotlib axis, so the HTML report (one figure each),
+# the PNG page and the PDF pages share them; each ``*_figure`` wraps one in its own figure.
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg", force=False)
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def figure_png(fig, dpi: int = 100) -> bytes:
+    """A matplotlib figure as PNG bytes (the figure is closed).
+
+    Examples
+    --------
+    >>> from conecal.report.figures import figure_png, _pyplot
+    >>> figure_png(_pyplot().figure(figsize=(1, 1)))[:4]
+    b'\\x89PNG'
+    """
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
+    _pyplot().close(fig)
+    return buf.getvalue()
+
+
+def draw_residual_arrows(ax, positions, residuals, angles=None, outlier_positions=None, *, detector=None,
+                         principal_point=None, unit="px") -> None:
+    """Residual arrows (measured - predicted) at the markers' positions on the detector.
+
+    ``positions`` and ``residuals`` are (N, 2): (column, row) and (d column, d row) in pixels
+    when ``unit == "px"`` (rows downwards, row 0 on top, as the image is stored), else (u, v) in
+    mm. Without positions (None) the residual vectors are drawn from a common origin.
+    Arrows are scaled to the inliers; ``outlier_positions`` are drawn as red crosses.
+    """
+    res = np.asarray(residuals, dtype=float).reshape(-1, 2)
+    norm = np.linalg.norm(res, axis=1) if res.size else np.zeros(0)
+    if positions is None:
+        sc = ax.scatter(res[:, 0], res[:, 1], c=angles if angles is not None else None, s=8, cmap="viridis")
+        if angles is not None:
+            ax.figure.colorbar(sc, ax=ax, label="stage angle (deg)", shrink=0.7)
+        ax.axhline(0, color="0.6", lw=0.5)
+        ax.axvline(0, color="0.6", lw=0.5)
+        if unit == "px":
+            ax.invert_yaxis()
+        ax.set_aspect("equal")
+        ax.set_xlabel(f"d column ({unit})" if unit == "px" else "du (mm)")
+        ax.set_ylabel(f"d row ({unit})" if unit == "px" else "dv (mm)")
+        ax.set_title("residual vectors (no marker positions: give the measurements)", fontsize=10)
+        return
+    pos = np.asarray(positions, dtype=float).reshape(-1, 2)
+    level = max(float(np.percentile(norm, 99)), 1e-12) if norm.size else 1.0
+    span = float(np.ptp(pos, axis=0).max()) if pos.size else 1.0
+    scale = max(0.06 * span / level, 1e-9)
+    if pos.size:
+        q = ax.quiver(pos[:, 0], pos[:, 1], res[:, 0] * scale, res[:, 1] * scale,
+                      angles if angles is not None else norm, angles="xy", scale_units="xy", scale=1, cmap="viridis",
+                      width=0.004)
+        ax.figure.colorbar(q, ax=ax, label="stage angle (deg)" if angles is not None else f"|residual| ({unit})",
+                           shrink=0.7)
+    if outlier_positions is not None and len(outlier_positions):
+        uo = np.asarray(outlier_positions, dtype=float).reshape(-1, 2)
+        ax.plot(uo[:, 0], uo[:, 1], "rx", ms=9, mew=2, label=f"outliers left out ({len(uo)})")
+    if detector is not None:
+        nr, nc = detector.shape
+        if unit == "px":
+            ax.plot([-0.5, nc - 0.5, nc - 0.5, -0.5, -0.5], [-0.5, -0.5, nr - 0.5, nr - 0.5, -0.5], "k-", lw=0.8)
+        else:
+            c = detector.px_to_uv(np.array([0, 0, nr - 1, nr - 1, 0]), np.array([0, nc - 1, nc - 1, 0, 0]))
+            ax.plot(c[:, 0], c[:, 1], "k-", lw=0.8)
+    if principal_point is not None:
+        ax.plot(*principal_point, "r+", ms=12, label="principal point P")
+    if unit == "px":
+        ax.invert_yaxis()
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(loc="lower right", fontsize=8)
+    ax.set_aspect("equal")
+    ax.set_xlabel("column (px)" if unit == "px" else "u (mm)")
+    ax.set_ylabel("row (px)" if unit == "px" else "v (mm)")
+    mx = float(norm.max()) if norm.size else 0.0
+    rms = float(np.sqrt(np.mean(norm**2))) if norm.size else 0.0
+    ax.set_title(f"residuals on the detector, measured - predicted (arrows x{scale:.3g})\n"
+                 f"RMS {rms:.3g} {unit}, worst {mx:.3g} {unit} (outliers left out)", fontsize=10)
+
+
+def residual_arrows_figure(*args, **kwargs):
+    """:func:`draw_residual_arrows` in a figure of its own (returned)."""
+    fig, ax = _pyplot().subplots(figsize=(7.5, 6.5))
+    draw_residual_arrows(ax, *args, **kwargs)
+    return fig
+
+
+def draw_per_view(ax, angles, per_view_rms, outlier_angles=(), *, unit="px", thresholds=None) -> None:
+    """RMS residual per view against the stage angle (view index when angles are None)."""
+    x = np.arange(len(per_view_rms)) if angles is None else np.asarray(angles, dtype=float)
+    ax.plot(x, per_view_rms, "o-", ms=3, label="RMS per view (outliers left out)")
+    for a in outlier_angles:
+        ax.axvline(a, color="r", lw=0.8, alpha=0.6)
+    if len(outlier_angles):
+        ax.plot([], [], "r-", lw=0.8, label="view with an outlier")
+    for name, t in (thresholds or {}).items():
+        ax.axhline(t, color="0.4", ls="--", lw=0.8, label=name)
+    ax.set_xlabel("stage angle (deg)" if angles is not None else "view")
+    ax.set_ylabel(f"RMS residual ({unit})")
+    ax.set_ylim(bottom=0)
+    ax.legend(fontsize=8)
+    ax.set_title("residual per view", fontsize=10)
+
+
+def per_view_figure(*args, **kwargs):
+    """:func:`draw_per_view` in a figure of its own (returned)."""
+    fig, ax = _pyplot().subplots(figsize=(7.5, 3.6))
+    draw_per_view(ax, *args, **kwargs)
+    return fig
+
+
+def draw_correlation(ax, matrix, names, threshold: float = 0.99) -> None:
+    """The parameter correlation matrix, the pairs with |r| > threshold outlined."""
+    R = np.asarray(matrix, dtype=float)
+    im = ax.imshow(R, vmin=-1, vmax=1, cmap="RdBu_r")
+    ax.figure.colorbar(im, ax=ax, shrink=0.75, label="correlation r")
+    ax.set_xticks(range(len(names)))
+    ax.set_yticks(range(len(names)))
+    ax.set_xticklabels(names, rotation=90, fontsize=7)
+    ax.set_yticklabels(names, fontsize=7)
+    n = len(names)
+    for i in range(n):
+        for j in range(n):
+            if i != j and abs(R[i, j]) > threshold:
+                ax.add_patch(_pyplot().Rectangle((j - 0.5, i - 0.5), 1, 1, fill=False, ec="k", lw=1.5))
+            if n <= 16:
+                ax.text(j, i, f"{R[i, j]:.2f}", ha="center", va="center", fontsize=5,
+                        color="w" if abs(R[i, j]) > 0.6 else "k")
+    ax.set_title(f"parameter correlation (boxed: |r| > {threshold:g})", fontsize=10)
+
+
+def correlation_figure(*args, **kwargs):
+    """:func:`draw_correlation` in a figure of its own (returned)."""
+    fig, ax = _pyplot().subplots(figsize=(7, 6))
+    draw_correlation(ax, *args, **kwargs)
+    return fig
+
+
+def draw_tracks(ax, image, measured=None, predicted=None, title="") -> None:
+    """Marker tracks over a projection image (row 0 on top).
+
+    ``measured`` and ``predicted``: label -> (N, 2) array of (row, col) pixel positions.
+    """
+    img = np.asarray(image, dtype=float)
+    lo, hi = np.percentile(img, [0.5, 99.5])
+    ax.imshow(img, cmap="gray", vmin=lo, vmax=hi if hi > lo else lo + 1, interpolation="nearest")
+    colours = _pyplot().rcParams["axes.prop_cycle"].by_key()["color"]
+    labels = sorted(set(measured or {}) | set(predicted or {}))
+    for k, lab in enumerate(labels):
+        col = colours[k % len(colours)]
+        if predicted and lab in predicted:
+            p = np.asarray(predicted[lab])
+            ax.plot(p[:, 1], p[:, 0], "-", color=col, lw=0.8, alpha=0.8)
+        if measured and lab in measured:
+            m = np.asarray(measured[lab])
+            ax.plot(m[:, 1], m[:, 0], "o", color=col, ms=2.5, mfc="none", label=lab)
+    if labels and measured:
+        ax.legend(fontsize=7, loc="upper right", ncol=2, title="measured (o), model (line)", title_fontsize=7)
+    ax.set_xlim(-0.5, img.shape[1] - 0.5)
+    ax.set_ylim(img.shape[0] - 0.5, -0.5)
+    ax.set_xlabel("column (px)")
+    ax.set_ylabel("row (px)")
+    ax.set_title(title or "marker tracks over the scan", fontsize=10)
+
+
+def tracks_figure(*args, **kwargs):
+    """:func:`draw_tracks` in a figure of its own (returned)."""
+    fig, ax = _pyplot().subplots(figsize=(7.5, 7))
+    draw_tracks(ax, *args, **kwargs)
+    return fig
+
+
+def history_figure(records, flags=None, path=None, parameters=None):
+    """Every scanner parameter over time with its error bars (one standard deviation).
+
+    Parameters
+    ----------
+    records : list of dict
+        From :func:`conecal.report.history.list_calibrations`.
+    flags : list of dict, optional
+        From :func:`conecal.report.history.drift_flags`; calibrations after a change beyond the
+        tolerance are drawn in red.
+    path : str or Path, optional
+        Also save the figure (PNG, PDF, SVG); it is then closed and None returned.
+    parameters : sequence of str, optional
+        Default: the ten of :data:`conecal.report.history.HISTORY_PARAMETERS`.
+
+    Returns
+    -------
+    matplotlib Figure, or None when saved to ``path``.
+
+    Examples
+    --------
+    >>> from conecal.report.figures import history_figure
+    >>> fig = history_figure([])
+    >>> len(fig.axes)
+    10
+    """
+    import datetime as dt
+
+    from conecal.report.history import HISTORY_PARAMETERS
+
+    plt = _pyplot()
+    names = tuple(parameters or HISTORY_PARAMETERS)
+    ncol = 2
+    nrow = (len(names) + ncol - 1) // ncol
+    fig, axes = plt.subplots(nrow, ncol, figsize=(11, 1.9 * nrow + 0.8), sharex=True, squeeze=False)
+    bad = {f["to_id"] for f in flags or [] if f.get("exceeds")}
+    scanners = sorted({r["scanner"] for r in records})
+    for k, name in enumerate(names):
+        ax = axes[k // ncol][k % ncol]
+        for s_i, sc in enumerate(scanners):
+            rs = [r for r in records if r["scanner"] == sc]
+            t = [dt.datetime.fromisoformat(r["time_utc"]) for r in rs]
+            y = np.array([r[name] for r in rs], dtype=float)
+            e = np.array([r["std"].get(name) if r["std"].get(name) is not None else np.nan for r in rs], dtype=float)
+            ax.errorbar(t, y, yerr=np.where(np.isfinite(e), e, 0.0), fmt="o-", ms=3, capsize=2, lw=0.8,
+                        label=sc if k == 0 else None)
+            tb = [ti for ti, r in zip(t, rs) if r["id"] in bad]
+            yb = [yi for yi, r in zip(y, rs) if r["id"] in bad]
+            if tb:
+                ax.plot(tb, yb, "o", ms=7, mfc="none", mec="r", mew=1.5,
+                        label="change beyond tolerance" if k == 0 and s_i == 0 else None)
+        ax.set_ylabel(name, fontsize=8)
+        ax.tick_params(labelsize=7)
+        ax.ticklabel_format(axis="y", useOffset=True, style="plain")
+    for k in range(len(names), nrow * ncol):
+        axes[k // ncol][k % ncol].axis("off")
+    if records:
+        axes[0][0].legend(fontsize=7)
+    fig.autofmt_xdate()
+    fig.suptitle(f"calibration history: {len(records)} calibration(s)"
+                 + (f" of {', '.join(scanners)}" if scanners else "") + " (error bars: one std)", fontsize=11)
+    fig.tight_layout()
+    if path is not None:
+        save_figure(fig, path)
+        return None
+    return fig
+
+
+def save_figure(fig, path, dpi: int = 100):
+    """Save a figure atomically (format from the extension: png, pdf, svg) and close it.
+
+    Examples
+    --------
+    >>> import tempfile, os
+    >>> from conecal.report.figures import save_figure, _pyplot
+    >>> p = save_figure(_pyplot().figure(figsize=(1, 1)), os.path.join(tempfile.mkdtemp(), "f.png"))
+    >>> p.suffix
+    '.png'
+    """
+    from pathlib import Path
+
+    from conecal.io.safe import write_atomic
+
+    fmt = Path(path).suffix.lower().lstrip(".") or "png"
+    try:
+        return write_atomic(path, lambda tmp: fig.savefig(tmp, format=fmt, dpi=dpi))
+    finally:
+        _pyplot().close(fig)
