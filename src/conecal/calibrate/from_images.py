@@ -1,192 +1,517 @@
-"""From images to measurements: find, label and localise the markers of a scan, in two passes.
+"""From images to measurements: find, track, label and localise the markers of a scan.
 
-First geometry-free localisers (centroids for balls, the paper's line fit for cones) and a
-calibration; then the model fit of every shadow with the geometry of the first pass, which
-removes the perspective bias of centroids and the tip bias of the line fit. This room sits on
-the calibrate floor because its second pass needs a calibration.
+The stages (each timed in :attr:`DetectionResult.timings`):
+
+1. **read and find** (every image on its own, on every core): attenuation with the flat and
+   dark fields, connected shadows, and a geometry-free localiser (attenuation-weighted
+   centroids for balls, the paper's line fit for cones);
+2. **track and label**: one marker per image (translation stage) is labelled by the manifest;
+   the six shadows of an octahedron by the concurrency of opposite vertices
+   (:mod:`conecal.calibrate.labelling`); one ball by itself; any other point set by linking
+   the shadows into tracks over the rotation (:func:`conecal.imaging.track.link_tracks`) and
+   assigning tracks to the phantom's labels by the geometry they imply
+   (:func:`conecal.imaging.label.label_tracks`); shadows that cannot be linked or labelled are
+   reported and left out;
+3. **first calibration** from the geometry-free positions;
+4. **localise** every marker once more with the model fit of its shadow at that geometry
+   (:func:`conecal.imaging.localise.fit_marker`; on every core), which removes the perspective
+   bias of centroids and the tip bias of the line fit; markers whose predicted shadows merge
+   with another's are flagged and left out of that view, never mislabelled.
+
+This room sits on the calibrate floor because stage 4 needs a calibration.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
 import math
+import multiprocessing
+import os
+import time
 
 import numpy as np
 from tqdm import tqdm
 
 from conecal.calibrate.labelling import label_views
 from conecal.calibrate.refine.fit import refine
+from conecal.calibrate.section5 import beta_zero_geometry, rational_fit_coefficients
 from conecal.errors import ConecalError
+from conecal.imaging.label import label_tracks, provisional_points
 from conecal.imaging.localise import attenuation, ball_centroid, cone_line_fit, find_blobs, fit_marker
+from conecal.imaging.track import link_tracks, track_points
+from conecal.io.formats import geometry_from_dict
 from conecal.io.scan import load_scan, read_image
 from conecal.measurements import Measurements, View
 from conecal.model.detector import DetectorGrid
 from conecal.model.geometry import ScannerGeometry
-from conecal.model.phantoms import Octahedron
+from conecal.model.phantoms import Octahedron, PointPhantom, PointSet
 
-__all__ = ["DetectionResult", "detect_scan"]
+__all__ = ["DetectionResult", "detect_scan", "default_workers"]
 
 
 @dataclass
 class DetectionResult:
+    """What :func:`detect_scan` found.
+
+    Attributes
+    ----------
+    measurements : Measurements
+        The labelled marker positions of the last pass (with ``quality`` per marker).
+    first_pass : Measurements
+        The geometry-free positions.
+    warnings : list of str
+    geometry_first_pass : ScannerGeometry or None
+    timings : dict
+        Wall time (s) of each stage: ``read_find``, ``track_label``, ``calibrate_first``, ``localise``.
+    labelling : dict
+        How tracks were labelled (notes, equivalent labellings, unlabelled tracks), for point sets.
+    left_out : list of dict
+        Shadows left out: image, reason.
+    """
+
     measurements: Measurements
     first_pass: Measurements
     warnings: list
     geometry_first_pass: ScannerGeometry | None
+    timings: dict = field(default_factory=dict)
+    labelling: dict = field(default_factory=dict)
+    left_out: list = field(default_factory=list)
 
 
-def _group_views(entries, phantom) -> Measurements:
-    """entries: list of (angle, shift, label, (u, v), quality dict)."""
+def default_workers() -> int:
+    """The number of processes for per-image work: the cores this process may use."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # pragma: no cover - not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+# -- per-image work (runs in worker processes: module-level functions, small picklable inputs) -----
+_CACHE: dict = {}
+
+
+def _fields(scan):
+    """Flat and dark of a scan, read once per process."""
+    key = str(scan.path)
+    if _CACHE.get("key") != key:
+        det = scan.detector
+        _CACHE.clear()
+        _CACHE["key"] = key
+        _CACHE["flat"] = read_image(scan.flat, det.shape, allow_constant=True) if scan.flat else None
+        _CACHE["dark"] = read_image(scan.dark, det.shape, allow_constant=True) if scan.dark else None
+    return _CACHE["flat"], _CACHE["dark"]
+
+
+def _load(scan, im):
+    """(image, attenuation, I0, intensities with the flat field divided out) of one image."""
+    flat, dark = _fields(scan)
+    img = read_image(im.file, scan.detector.shape)
+    p, I0 = attenuation(img, flat=flat, dark=dark)
+    raw = img - (dark if dark is not None else 0.0)
+    if flat is not None:
+        raw = raw / np.maximum(flat - (dark if dark is not None else 0.0), 1e-9) * I0
+    return img, p, I0, raw
+
+
+def _find_in_image(args):
+    """Stage 1 for one image: blobs and their geometry-free localisations."""
+    scan, im = args
+    img, p, I0, _ = _load(scan, im)
+    saturated = bool(img.max() >= 65535)
+    del img
+    base = ball_centroid if scan.marker.kind == "ball" else cone_line_fit
+    blobs = find_blobs(p, I0)
+    locs = []
+    for b in blobs:
+        try:
+            loc = base(p, b)
+        except ConecalError as exc:
+            locs.append(str(exc))
+            continue
+        if im.marker is None and len(find_blobs(p[b["box"][0]:b["box"][1] + 1, b["box"][2]:b["box"][3] + 1], I0)) > 1:
+            loc.flags.append("overlapping another shadow")
+        locs.append(loc)
+    return {"I0": I0, "saturated": saturated, "blobs": blobs, "locs": locs}
+
+
+def _fit_in_image(args):
+    """Stage 4 for one image: the model fit of each of its markers at the given geometry."""
+    scan, im, jobs = args
+    raw = _load(scan, im)[3]
+    out = []
+    for lab, loc, I0, pose, depth, others in jobs:
+        try:
+            f = fit_marker(raw, I0, pose, scan.detector, scan.marker, (loc.row, loc.col), depth, blur_px=scan.blur_px,
+                           others=others, fit_size=not scan.marker_size_known)
+            f.flags = sorted(set(f.flags) | {x for x in loc.flags if not x.startswith(("poor fit", "the fit moved"))})
+            out.append((lab, f))
+        except ConecalError as exc:
+            loc.flags.append(f"model fit failed: {exc}")
+            out.append((lab, loc))
+    return out
+
+
+def _map(fn, items, workers: int, bar):
+    """``fn`` over ``items`` in order, on ``workers`` processes (fork) or here for one."""
+    if workers <= 1 or len(items) < 4:
+        for it in items:
+            yield fn(it)
+            if bar:
+                bar.update()
+        return
+    ctx = multiprocessing.get_context("fork") if "fork" in multiprocessing.get_all_start_methods() else None
+    chunk = max(1, min(16, len(items) // (8 * workers)))
+    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+        for res in pool.map(fn, items, chunksize=chunk):
+            yield res
+            if bar:
+                bar.update()
+
+
+# -- measurements from entries -------------------------------------------------------------------
+def _std_mm(loc, det: DetectorGrid):
+    sr, sc = loc.std_px
+    if not (math.isfinite(sr) and math.isfinite(sc)):
+        return None
+    return [sc * det.pitch_col, sr * det.pitch_row]
+
+
+def _group_views(entries, phantom, det) -> Measurements:
+    """entries: list of [angle, shift, label, Localisation, I0, image]; one View per (angle, shift)."""
     views = {}
-    for a, s, lab, uv, q in entries:
+    for a, s, lab, loc, _, _ in entries:
         key = (round(a, 9), round(s, 9))
         v = views.setdefault(key, {"markers": {}, "quality": {}})
-        v["markers"][lab] = np.asarray(uv, dtype=float)
-        v["quality"][lab] = q
-    out = []
-    for (a, s), v in sorted(views.items()):
-        out.append(View(angle_deg=a, shift_mm=s, markers=v["markers"], extra={"quality": v["quality"]}))
+        v["markers"][lab] = np.asarray(det.px_to_uv(loc.row, loc.col), dtype=float)
+        v["quality"][lab] = {**loc.to_dict(), "std_mm": _std_mm(loc, det)}
+    out = [View(angle_deg=a, shift_mm=s, markers=v["markers"], extra={"quality": v["quality"]})
+           for (a, s), v in sorted(views.items())]
     return Measurements(phantom=phantom, views=tuple(out))
 
 
-def detect_scan(path, *, passes: int | None = None, progress: bool = False, localiser: str = "auto") -> DetectionResult:
-    """Find, localise and label the markers of a scan; two passes (geometry-free, then model fit).
+def _to_meas(entries, ph, det, warnings) -> Measurements:
+    m = _group_views(entries, ph, det)
+    if isinstance(ph, PointSet):  # a point set's views may omit markers
+        views = [v for v in m.views if v.markers]
+    else:
+        views = [v for v in m.views if len(v.markers) == len(ph.labels)]
+        for v in m.views:
+            if len(v.markers) < len(ph.labels):
+                warnings.append(f"view at {v.angle_deg:g} deg (shift {v.shift_mm:g} mm): "
+                                f"{len(ph.labels) - len(v.markers)} marker(s) missing; view left out")
+    if not views:
+        raise ConecalError("no view has all the phantom's markers; check the scan (markers off the detector?)")
+    return Measurements(phantom=ph, views=tuple(views))
+
+
+# -- labelling of point sets ---------------------------------------------------------------------
+def nominal_from_tracks(uv_tracks: np.ndarray, angles_deg, design_spread_mm: float | None) -> dict:
+    """A rough geometry from the tracks alone, for labelling: D and P from one track's circle.
+
+    The track of one point over a rotation gives D, P and gamma (section 5, eq. 46) whatever
+    the point's radius; the scene scale (the source-to-axis distance) is then set so that the
+    triangulated points spread as the design does (a cone-beam image does not change when
+    the source, the axis and the points all scale about the source).
+
+    Parameters
+    ----------
+    uv_tracks : ndarray, shape (n_tracks, n_views, 2)
+        NaN where a track is absent.
+    angles_deg : array_like, shape (n_views,)
+    design_spread_mm : float or None
+        RMS distance of the design's points from their centroid; None keeps the unit scale.
+
+    Returns
+    -------
+    dict with ``sod_mm``, ``sdd_mm``, ``principal_point_mm``.
+    """
+    ok = np.all(np.isfinite(uv_tracks), axis=-1)
+    order = np.argsort(-ok.sum(1))
+    ang = np.radians(np.asarray(angles_deg, dtype=float))
+    last = None
+    for i in order[:4]:
+        sel = ok[i]
+        if sel.sum() < 6:
+            break
+        try:
+            coef, _ = rational_fit_coefficients(ang[sel], uv_tracks[i, sel], 1.0)
+            sol = beta_zero_geometry(coef, 1.0)
+        except ConecalError as exc:
+            last = exc
+            continue
+        g = sol.geometry
+        sod = float(np.hypot(*g.source_mm[:2]))
+        out = {"sod_mm": sod, "sdd_mm": float(g.D_mm), "principal_point_mm": (float(g.Pu_mm), float(g.Pv_mm))}
+        if design_spread_mm:
+            X = track_points(uv_tracks, angles_deg, sod_mm=sod, sdd_mm=out["sdd_mm"],
+                             principal_point_mm=out["principal_point_mm"], refine=False)
+            X = X[np.all(np.isfinite(X), axis=1)]
+            if len(X) >= 2:
+                spread = float(np.sqrt(((X - X.mean(0)) ** 2).sum(1).mean()))
+                if spread > 0:
+                    out["sod_mm"] = sod * design_spread_mm / spread
+        return out
+    raise ConecalError("no track is long enough (six views or more) to estimate the geometry for labelling"
+                       + (f" ({last})" if last else "") + "; give the scanner's nominal geometry in the manifest")
+
+
+def _label_point_set(found, images, ph, det, nominal, warnings, left_out):
+    """Track the shadows of a point set over the views and label the tracks; returns entries and a summary."""
+    n = len(images)
+    dets, flags = [], []
+    for r in found:
+        uv, fl = [], []
+        for loc in r["locs"]:
+            if isinstance(loc, str):
+                continue
+            uv.append(det.px_to_uv(loc.row, loc.col))
+            fl.append("edge" if "partly off the detector" in loc.flags else
+                      "merged" if "overlapping another shadow" in loc.flags else None)
+        dets.append(np.array(uv, dtype=float).reshape(-1, 2))
+        flags.append(fl)
+    angles = np.array([im.angle_deg for im in images])
+    tracks = link_tracks(dets, angles, flags=flags)
+    for view, idx, reason in tracks.unassigned:
+        left_out.append({"image": images[view].file.name, "angle_deg": float(angles[view]), "reason": reason})
+    if tracks.n_tracks == 0:
+        raise ConecalError("no marker could be followed over the views; check the angles and the images")
+    known = getattr(ph, "coordinates_known", True)
+    if known:
+        design = ph.offsets_mm
+        spread = float(np.sqrt(((design - design.mean(0)) ** 2).sum(1).mean())) if len(design) > 1 else None
+    else:
+        spread = None
+    nom = nominal or nominal_from_tracks(tracks.uv_mm, angles, spread)
+    summary = {"tracks": int(tracks.n_tracks), "nominal": {k: (list(v) if isinstance(v, tuple) else v)
+                                                           for k, v in nom.items()}}
+    if known:
+        lab = label_tracks(tracks, angles, ph.points, sod_mm=nom["sod_mm"], sdd_mm=nom["sdd_mm"],
+                           principal_point_mm=nom["principal_point_mm"])
+        label_of_track = dict(lab.label_of_track)
+        summary.update(notes=list(lab.notes), rms_mm=float(lab.rms_mm), equivalent=len(lab.equivalent),
+                       unlabelled_tracks=[int(t) for t in lab.unlabelled_tracks])
+        if len(lab.equivalent) > 1:
+            warnings.append(f"the phantom's design is symmetric for these data: {len(lab.equivalent)} equivalent "
+                            "labellings; one was picked (the geometry is the same; the label names may be shifted)")
+        if lab.unlabelled_tracks:
+            warnings.append(f"{len(lab.unlabelled_tracks)} track(s) match no marker of the phantom; left out")
+    else:
+        pts, track_of_label = provisional_points(tracks, angles, sod_mm=nom["sod_mm"], sdd_mm=nom["sdd_mm"],
+                                                 principal_point_mm=nom["principal_point_mm"])
+        label_of_track = {t: lab for lab, t in track_of_label.items()}
+        summary.update(notes=["coordinates unknown: tracks named from the top down"], provisional_points_mm=pts)
+    entries = []
+    for t, label in label_of_track.items():
+        for k in range(n):
+            j = int(tracks.detection_index[t, k])
+            if j < 0:
+                continue
+            locs = [loc for loc in found[k]["locs"] if not isinstance(loc, str)]
+            entries.append([images[k].angle_deg, images[k].shift_mm, label, locs[j], found[k]["I0"], images[k]])
+    return entries, summary
+
+
+# -- the pipeline ----------------------------------------------------------------------------------
+def _first_pass_entries(scan, images, found, ph, warnings, left_out, nominal):
+    """Stage 2: labelled geometry-free localisations as entries [angle, shift, label, loc, I0, image]."""
+    det = scan.detector
+    entries, multi, summary = [], [], {}
+    for im, r in zip(images, found):
+        if r["saturated"]:
+            warnings.append(f"{im.file.name}: saturated pixels (65535): the shadows' model fit may be biased")
+        locs = [x for x in r["locs"] if not isinstance(x, str)]
+        for x in r["locs"]:
+            if isinstance(x, str):
+                left_out.append({"image": im.file.name, "angle_deg": im.angle_deg, "reason": x})
+        if im.marker is not None:
+            if not locs:
+                warnings.append(f"{im.file.name}: no marker shadow found (off the detector?); marker left out")
+                continue
+            loc = locs[0]
+            if len(r["blobs"]) > 1:
+                loc.flags.append(f"{len(r['blobs']) - 1} other shadow(s) in the image")
+            entries.append([im.angle_deg, im.shift_mm, im.marker, loc, r["I0"], im])
+        elif isinstance(ph, PointPhantom):
+            if not locs:
+                warnings.append(f"{im.file.name}: no shadow of the ball found (off the detector?); view left out")
+                continue
+            entries.append([im.angle_deg, im.shift_mm, "p", locs[0], r["I0"], im])
+            if len(locs) > 1:
+                warnings.append(f"{im.file.name}: {len(locs)} shadows for one ball; the largest taken")
+        elif isinstance(ph, Octahedron):
+            if len(locs) != len(ph.labels):
+                warnings.append(f"{im.file.name}: {len(locs)} shadows found, {len(ph.labels)} expected; image left out")
+                continue
+            multi.append((im, locs, r["I0"]))
+    if multi:
+        uv_views = [np.array([det.px_to_uv(loc.row, loc.col) for loc in locs]) for _, locs, _ in multi]
+        labs = label_views(uv_views, [math.radians(im.angle_deg) for im, _, _ in multi], ph.delta_mm)
+        for (im, locs, I0), lab in zip(multi, labs):
+            for name, idx in lab.items():
+                entries.append([im.angle_deg, im.shift_mm, name, locs[idx], I0, im])
+    if isinstance(ph, PointSet) and any(im.marker is None for im in images):
+        sel = [k for k, im in enumerate(images) if im.marker is None]
+        e, summary = _label_point_set([found[k] for k in sel], [images[k] for k in sel], ph, det, nominal,
+                                      warnings, left_out)
+        entries += e
+    return entries, summary
+
+
+def _merged(pred_px: dict, radius_px: float) -> set:
+    """Labels whose predicted shadow centres lie within 1.5 shadow radii of another's (heavily merged)."""
+    labs = list(pred_px)
+    if len(labs) < 2:
+        return set()
+    P = np.array([pred_px[k] for k in labs])
+    d = np.linalg.norm(P[:, None] - P[None], axis=-1)
+    np.fill_diagonal(d, np.inf)
+    return {labs[i] for i in np.flatnonzero(d.min(1) < 1.5 * radius_px)}
+
+
+def _model_jobs(entries, r, ph, scan, warnings, left_out):
+    """Stage 4 inputs: per image, the markers to fit with their poses, depths and neighbours."""
+    det, mk = scan.detector, scan.marker
+    g = r.geometry
+    pts = _points_of(ph, r)
+    by_image: dict = {}
+    for a, s, lab, loc, I0, im in entries:
+        by_image.setdefault(im.file, (im, []))[1].append((a, s, lab, loc, I0))
+    jobs = []
+    for f, (im, items) in sorted(by_image.items(), key=lambda kv: str(kv[0])):
+        a, s = items[0][0], items[0][1]
+        pose = g.pose(math.radians(a), s, r.shift_direction if s else None)
+        merged = set()
+        if im.marker is None and len(pts) > 1 and mk.kind == "ball":
+            pred = {lab: det.uv_to_px(g.project(P[None], math.radians(a), s, r.shift_direction if s else None)[0])
+                    for lab, P in pts.items()}
+            mag = g.D_mm / max(np.linalg.norm(next(iter(pts.values())) - pose.source_mm), 1e-9)
+            merged = _merged(pred, mk.radius_mm * mag / min(det.pitch_row, det.pitch_col))
+        todo = []
+        for _, _, lab, loc, I0 in items:
+            if lab in merged:
+                left_out.append({"image": im.file.name, "angle_deg": float(a), "label": lab,
+                                 "reason": "merged with another shadow"})
+                continue
+            P = pts[lab]
+            Q = det.pixel_position(pose, loc.row, loc.col)
+            depth = float(np.linalg.norm(P - pose.source_mm) / np.linalg.norm(Q - pose.source_mm))
+            others = [] if im.marker is not None else [(mk, pts[o]) for o in pts if o != lab]
+            todo.append((lab, loc, I0, pose, depth, others))
+        if todo:
+            jobs.append((im, todo))
+    return jobs
+
+
+def _points_of(ph, r) -> dict:
+    """The phantom's points at stage angle 0 (Oxyz) from a refinement result."""
+    if isinstance(ph, PointPhantom):
+        return {"p": np.asarray(r.point_mm, dtype=float)}
+    if r.phantom_points_mm is not None:
+        return {k: np.asarray(r.phantom_center_mm) + r.R_phantom2scanner @ np.asarray(v)
+                for k, v in r.phantom_points_mm.items()}
+    return ph.points_mm(r.phantom_center_mm, r.R_phantom2scanner)
+
+
+def detect_scan(path, *, passes: int | None = None, progress: bool = False, localiser: str = "auto",
+                workers: int | None = None, nominal: dict | None = None, refine_options: dict | None = None
+                ) -> DetectionResult:
+    """Find, track, label and localise the markers of a scan (see the module's stages).
 
     Parameters
     ----------
     path : str or Path
         The scan manifest (or its folder).
     passes : int, optional
-        1: centroids / line fits only; 2: then the model fit with the first-pass geometry; 3: one
-        more model fit with the second pass's geometry. Default: 3 for cones (the line fit's
-        first geometry is rougher), 2 for balls.
+        1: geometry-free localisers only; 2: then the model fit at the first geometry; 3: one
+        more model fit at the second geometry. Default: 3 for cones (the line fit's first
+        geometry is rougher), 2 for balls.
+    progress : bool
+        Progress bars with an ETA on stderr.
     localiser : {"auto", "baseline", "model"}
-        ``baseline`` stops after the first pass.
+        ``baseline`` stops after the geometry-free localisers.
+    workers : int, optional
+        Processes for the per-image work; default: every core this process may use.
+    nominal : dict, optional
+        ``sod_mm``, ``sdd_mm``, ``principal_point_mm`` for labelling a point set's tracks;
+        default: the manifest's ``nominal`` geometry, else estimated from the tracks.
+    refine_options : dict, optional
+        Passed to :func:`conecal.calibrate.refine.fit.refine` between passes (``fixed``, ...).
+
+    Returns
+    -------
+    DetectionResult
+
+    Raises
+    ------
+    ConecalError
+        When no marker can be localised or labelled.
+
+    Examples
+    --------
+    >>> from conecal.calibrate.from_images import detect_scan  # doctest: +SKIP
+    >>> res = detect_scan("scan/scan.json", progress=True)  # doctest: +SKIP
     """
+    if localiser not in ("auto", "baseline", "model"):
+        raise ConecalError(f"unknown localiser {localiser!r}; choose auto, baseline or model")
     scan = load_scan(path)
     det, ph, mk = scan.detector, scan.phantom, scan.marker
-    if not isinstance(ph, Octahedron):
-        raise ConecalError("detection supports octahedron phantoms; give marker positions in a measurements file for others")
-    flat = read_image(scan.flat, det.shape, allow_constant=True) if scan.flat else None
-    dark = read_image(scan.dark, det.shape, allow_constant=True) if scan.dark else None
-    warnings = []
-    it = list(scan.images)
-    bar = None
-    if progress:
-        n_pass = 1 if localiser == "baseline" else (passes or (3 if mk.kind == "cone" else 2))
-        bar = tqdm(total=len(it) * n_pass, desc="detecting", unit="image")
-    def load(im):
-        """(attenuation, I0, intensities with the flat field divided out) of one image; read again when
-        needed, so that a long scan is never held in memory at once."""
-        img = read_image(im.file, det.shape)
-        p, I0 = attenuation(img, flat=flat, dark=dark)
-        raw = img - (dark if dark is not None else 0.0)
-        if flat is not None:
-            raw = raw / np.maximum(flat - (dark if dark is not None else 0.0), 1e-9) * I0
-        return img, p, I0, raw
-
-    # pass 1: geometry-free localisers
-    entries, multi = [], []
-    base = ball_centroid if mk.kind == "ball" else cone_line_fit
-    for im in it:
-        img, p, I0, _ = load(im)
-        if img.max() >= 65535:
-            warnings.append(f"{im.file.name}: saturated pixels (65535): the shadows' model fit may be biased")
-        del img
-        blobs = find_blobs(p, I0)
-        if im.marker is not None:
-            if not blobs:
-                warnings.append(f"{im.file.name}: no marker shadow found (off the detector?); marker left out")
-                continue
-            try:
-                loc = base(p, blobs[0])
-            except ConecalError as exc:
-                warnings.append(f"{im.file.name}: {exc}; marker left out")
-                continue
-            if len(blobs) > 1:
-                loc.flags.append(f"{len(blobs) - 1} other shadow(s) in the image")
-            entries.append([im.angle_deg, im.shift_mm, im.marker, loc, I0, im])
-        else:
-            if len(blobs) != len(ph.labels):
-                warnings.append(f"{im.file.name}: {len(blobs)} shadows found, {len(ph.labels)} expected; image left out")
-                continue
-            locs = [base(p, b) for b in blobs]
-            for b, loc in zip(blobs, locs):
-                if len(find_blobs(p[b["box"][0]:b["box"][1] + 1, b["box"][2]:b["box"][3] + 1], I0)) > 1:
-                    loc.flags.append("overlapping another shadow")
-            multi.append((im, locs, I0))
-        if bar:
-            bar.update()
-    if multi:
-        uv_views = [np.array([det.px_to_uv(l.row, l.col) for l in locs]) for _, locs, _ in multi]
-        labs = label_views(uv_views, [math.radians(im.angle_deg) for im, _, _ in multi], ph.delta_mm)
-        for (im, locs, I0), lab in zip(multi, labs):
-            for name, idx in lab.items():
-                entries.append([im.angle_deg, im.shift_mm, name, locs[idx], I0, im])
+    workers = default_workers() if workers is None else max(1, int(workers))
+    nominal = nominal or _nominal_of_manifest(scan.raw)
+    warnings, left_out, timings = [], [], {}
+    images = list(scan.images)
+    t0 = time.perf_counter()
+    bar = tqdm(total=len(images), desc="finding markers", unit="image", disable=not progress)
+    found = list(_map(_find_in_image, [(scan, im) for im in images], workers, bar))
+    bar.close()
+    timings["read_find"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    entries, summary = _first_pass_entries(scan, images, found, ph, warnings, left_out, nominal)
+    timings["track_label"] = time.perf_counter() - t0
     if not entries:
         raise ConecalError("no marker could be localised in the scan")
-    warnings = list(dict.fromkeys(warnings))
-
-    def to_meas(ents):
-        m = _group_views([(a, s, lab, det.px_to_uv(l.row, l.col),
-                           {**l.to_dict(), "std_mm": _std_mm(l, det)}) for a, s, lab, l, _, _ in ents], ph)
-        full = [v for v in m.views if len(v.markers) == len(ph.labels)]
-        for v in m.views:
-            if len(v.markers) < len(ph.labels):
-                warnings.append(f"view at {v.angle_deg:g} deg (shift {v.shift_mm:g} mm): "
-                                f"{len(ph.labels) - len(v.markers)} marker(s) missing; view left out")
-        if not full:
-            raise ConecalError("no view has all the phantom's markers; check the scan (markers off the detector?)")
-        return Measurements(phantom=ph, views=tuple(full))
-
-    first = to_meas(entries)
+    first = _to_meas(entries, _phantom_for(ph, summary), det, warnings)
+    ph = first.phantom
     if (passes is not None and passes < 2) or localiser == "baseline":
-        if bar:
-            bar.close()
-        return DetectionResult(measurements=first, first_pass=first, warnings=warnings, geometry_first_pass=None)
+        return DetectionResult(measurements=first, first_pass=first, warnings=list(dict.fromkeys(warnings)),
+                               geometry_first_pass=None, timings=timings, labelling=summary, left_out=left_out)
     if passes is None:
-        passes = 3 if mk.kind == "cone" else 2  # the line fit's geometry is rougher: one more round for cones
+        passes = 3 if mk.kind == "cone" else 2
     meas, current, g1 = first, entries, None
+    timings["calibrate_first"] = timings["localise"] = 0.0
     for _ in range(passes - 1):
-        r = refine(meas)
+        t0 = time.perf_counter()
+        r = refine(meas, **(refine_options or {}))
         g1 = g1 or r.geometry
-        current = _model_pass(current, r, ph, mk, det, load, scan, bar)
-        meas = to_meas(current)
-    if bar:
+        timings["calibrate_first"] += time.perf_counter() - t0
+        t0 = time.perf_counter()
+        jobs = _model_jobs(current, r, ph, scan, warnings, left_out)
+        bar = tqdm(total=len(jobs), desc="localising markers", unit="image", disable=not progress)
+        fitted = list(_map(_fit_in_image, [(scan, im, todo) for im, todo in jobs], workers, bar))
         bar.close()
+        current = [[im.angle_deg, im.shift_mm, lab, loc, todo[0][2], im]
+                   for (im, todo), res in zip(jobs, fitted) for lab, loc in res]
+        meas = _to_meas(current, ph, det, warnings)
+        timings["localise"] += time.perf_counter() - t0
     return DetectionResult(measurements=meas, first_pass=first, warnings=list(dict.fromkeys(warnings)),
-                           geometry_first_pass=g1)
+                           geometry_first_pass=g1, timings=timings, labelling=summary, left_out=left_out)
 
 
-def _model_pass(entries, r, ph, mk, det, load, scan, bar):
-    """Fit every shadow's model with the geometry and phantom pose of the previous pass."""
-    g = r.geometry
-    pts = ph.points_mm(r.phantom_center_mm, r.R_phantom2scanner)
-    new = []
-    raw, current_file = None, None
-    for a, s, lab, loc, I0, im in sorted(entries, key=lambda e: str(e[5].file)):
-        if im.file != current_file:  # each image read once per pass
-            raw, current_file = load(im)[3], im.file
-            if bar:
-                bar.update()
-        pose = g.pose(math.radians(a), s, r.shift_direction if s else None)
-        P = pts[lab]
-        Q = det.pixel_position(pose, loc.row, loc.col)
-        depth = float(np.linalg.norm(P - pose.source_mm) / np.linalg.norm(Q - pose.source_mm))
-        others = [] if im.marker is not None else [(mk, pts[o]) for o in ph.labels if o != lab]
-        try:
-            f = fit_marker(raw, I0, pose, det, mk, (loc.row, loc.col), depth, blur_px=scan.blur_px,
-                           others=others, fit_size=not scan.marker_size_known)
-            f.flags = sorted(set(f.flags) | {x for x in loc.flags if not x.startswith(("poor fit", "the fit moved"))})
-            new.append([a, s, lab, f, I0, im])
-        except ConecalError as exc:
-            loc.flags.append(f"model fit failed: {exc}")
-            new.append([a, s, lab, loc, I0, im])
-    return new
+def _phantom_for(ph, summary):
+    """The phantom of the measurements: an unknown-coordinate set gets the tracks' provisional points."""
+    if getattr(ph, "coordinates_known", True) or "provisional_points_mm" not in summary:
+        return ph
+    return ph.with_guess(summary["provisional_points_mm"])
 
 
-def _std_mm(loc, det: DetectorGrid):
-    sr, sc = loc.std_px
-    if not (math.isfinite(sr) and math.isfinite(sc)):
+def _nominal_of_manifest(raw: dict) -> dict | None:
+    """``sod_mm``, ``sdd_mm``, ``principal_point_mm`` from a manifest's ``nominal`` geometry, if any."""
+    nom = raw.get("nominal") if isinstance(raw, dict) else None
+    if not isinstance(nom, dict):
         return None
-    return [sc * det.pitch_col, sr * det.pitch_row]
+    try:
+        g = geometry_from_dict(nom, "the manifest's nominal geometry")
+    except ConecalError:
+        return None
+    return {"sod_mm": float(np.hypot(*g.source_mm[:2])), "sdd_mm": float(g.D_mm),
+            "principal_point_mm": (float(g.Pu_mm), float(g.Pv_mm))}
