@@ -362,9 +362,6 @@ def draw_correlation(ax, matrix, names, threshold: float = 0.99) -> None:
         for j in range(n):
             if i != j and abs(R[i, j]) > threshold:
                 ax.add_patch(_pyplot().Rectangle((j - 0.5, i - 0.5), 1, 1, fill=False, ec="k", lw=1.5))
-            if n <= 16:
-                ax.text(j, i, f"{R[i, j]:.2f}", ha="center", va="center", fontsize=5,
-                        color="w" if abs(R[i, j]) > 0.6 else "k")
     ax.set_title(f"parameter correlation (boxed: |r| > {threshold:g})", fontsize=10)
 
 
