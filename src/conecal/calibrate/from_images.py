@@ -24,13 +24,14 @@ This room sits on the calibrate floor because stage 4 needs a calibration.
 from __future__ import annotations
 
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 import math
 import multiprocessing
 import os
 import time
 
 import numpy as np
+from scipy import ndimage
 from tqdm import tqdm
 
 from conecal.calibrate.labelling import label_views
@@ -45,9 +46,10 @@ from conecal.io.scan import load_scan, read_image
 from conecal.measurements import Measurements, View
 from conecal.model.detector import DetectorGrid
 from conecal.model.geometry import ScannerGeometry
-from conecal.model.phantoms import Octahedron, PointPhantom, PointSet
+from conecal.model.phantoms import Octahedron, PointPhantom, UnknownPointSet
 
-__all__ = ["DetectionResult", "detect_scan", "default_workers"]
+__all__ = ["DetectionResult", "detect_scan", "default_workers", "nominal_from_tracks", "ideal_tracks",
+           "smooth_background"]
 
 
 @dataclass
@@ -114,12 +116,52 @@ def _load(scan, im):
     return img, p, I0, raw
 
 
+def smooth_background(p: np.ndarray, shadow_diameter_px: float, factor: int = 4) -> np.ndarray:
+    """The smooth background of an attenuation image (a plastic holder), without the markers' shadows.
+
+    A grey opening (erosion then dilation) removes every bright feature narrower than its
+    window, here 1.5 shadow diameters, and keeps what is broader: the holder's projection. It
+    runs on a ``factor``-times smaller image and is interpolated back, so it costs little.
+
+    Parameters
+    ----------
+    p : ndarray
+        Attenuation image.
+    shadow_diameter_px : float
+        The largest marker shadow's diameter.
+    factor : int
+        Block size of the reduction.
+
+    Returns
+    -------
+    ndarray, the shape of ``p``
+    """
+    nr, nc = p.shape
+    f = max(1, int(factor))
+    small = p[: nr - nr % f, : nc - nc % f].reshape(nr // f, f, nc // f, f).mean(axis=(1, 3))
+    size = int(math.ceil(1.5 * shadow_diameter_px / f)) + 2
+    bg = ndimage.grey_opening(small, size=(size, size))
+    bg = ndimage.uniform_filter(bg, size=3)
+    full = ndimage.zoom(bg, (nr / bg.shape[0], nc / bg.shape[1]), order=1)
+    return full[:nr, :nc]
+
+
+def _shadow_diameter_px(scan, nominal) -> float:
+    """A generous estimate of a marker shadow's diameter: the nominal magnification, else 5."""
+    mag = nominal.D_mm / max(float(np.hypot(*nominal.source_mm[:2])), 1e-9) if nominal else 5.0
+    size = max(scan.marker.radius_mm, scan.marker.height_mm if scan.marker.kind == "cone" else 0.0)
+    return 2.0 * size * mag / min(scan.detector.pitch_row, scan.detector.pitch_col)
+
+
 def _find_in_image(args):
     """Stage 1 for one image: blobs and their geometry-free localisations."""
-    scan, im = args
+    scan, im, nominal = args
     img, p, I0, _ = _load(scan, im)
     saturated = bool(img.max() >= 65535)
     del img
+    bg = smooth_background(p, _shadow_diameter_px(scan, nominal))
+    if float(np.percentile(bg, 99)) > 0.05:  # a holder's background (5 % of the beam or more): take it away
+        p = p - bg
     base = ball_centroid if scan.marker.kind == "ball" else cone_line_fit
     blobs = find_blobs(p, I0)
     locs = []
@@ -192,7 +234,7 @@ def _group_views(entries, phantom, det) -> Measurements:
 
 def _to_meas(entries, ph, det, warnings) -> Measurements:
     m = _group_views(entries, ph, det)
-    if isinstance(ph, PointSet):  # a point set's views may omit markers
+    if _is_point_set(ph):  # a point set's views may omit markers
         views = [v for v in m.views if v.markers]
     else:
         views = [v for v in m.views if len(v.markers) == len(ph.labels)]
@@ -206,54 +248,70 @@ def _to_meas(entries, ph, det, warnings) -> Measurements:
 
 
 # -- labelling of point sets ---------------------------------------------------------------------
-def nominal_from_tracks(uv_tracks: np.ndarray, angles_deg, design_spread_mm: float | None) -> dict:
-    """A rough geometry from the tracks alone, for labelling: D and P from one track's circle.
+def nominal_from_tracks(uv_tracks: np.ndarray, angles_deg) -> ScannerGeometry:
+    """A rough geometry from the tracks alone, for labelling: the circle of the longest track.
 
-    The track of one point over a rotation gives D, P and gamma (section 5, eq. 46) whatever
-    the point's radius; the scene scale (the source-to-axis distance) is then set so that the
-    triangulated points spread as the design does (a cone-beam image does not change when
-    the source, the axis and the points all scale about the source).
+    The track of one point over a rotation gives D, P and gamma (section 5, eq. 46, with
+    beta = 0) whatever the point's radius; the returned geometry is that of a point of radius
+    1 mm (the scene scale is fixed later from the design, see :func:`ideal_tracks`).
 
     Parameters
     ----------
     uv_tracks : ndarray, shape (n_tracks, n_views, 2)
         NaN where a track is absent.
     angles_deg : array_like, shape (n_views,)
-    design_spread_mm : float or None
-        RMS distance of the design's points from their centroid; None keeps the unit scale.
 
     Returns
     -------
-    dict with ``sod_mm``, ``sdd_mm``, ``principal_point_mm``.
+    ScannerGeometry
+
+    Raises
+    ------
+    ConecalError
+        When no track is seen in six views or more.
     """
     ok = np.all(np.isfinite(uv_tracks), axis=-1)
-    order = np.argsort(-ok.sum(1))
     ang = np.radians(np.asarray(angles_deg, dtype=float))
     last = None
-    for i in order[:4]:
+    for i in np.argsort(-ok.sum(1))[:4]:
         sel = ok[i]
         if sel.sum() < 6:
             break
         try:
             coef, _ = rational_fit_coefficients(ang[sel], uv_tracks[i, sel], 1.0)
-            sol = beta_zero_geometry(coef, 1.0)
+            return beta_zero_geometry(coef, 1.0).geometry
         except ConecalError as exc:
             last = exc
-            continue
-        g = sol.geometry
-        sod = float(np.hypot(*g.source_mm[:2]))
-        out = {"sod_mm": sod, "sdd_mm": float(g.D_mm), "principal_point_mm": (float(g.Pu_mm), float(g.Pv_mm))}
-        if design_spread_mm:
-            X = track_points(uv_tracks, angles_deg, sod_mm=sod, sdd_mm=out["sdd_mm"],
-                             principal_point_mm=out["principal_point_mm"], refine=False)
-            X = X[np.all(np.isfinite(X), axis=1)]
-            if len(X) >= 2:
-                spread = float(np.sqrt(((X - X.mean(0)) ** 2).sum(1).mean()))
-                if spread > 0:
-                    out["sod_mm"] = sod * design_spread_mm / spread
-        return out
     raise ConecalError("no track is long enough (six views or more) to estimate the geometry for labelling"
                        + (f" ({last})" if last else "") + "; give the scanner's nominal geometry in the manifest")
+
+
+def ideal_tracks(uv_tracks: np.ndarray, geometry: ScannerGeometry) -> tuple[np.ndarray, float]:
+    """Detector positions re-expressed on the ideal detector of ``geometry``'s source.
+
+    Each (u, v) defines a ray from the source; the ray meets the plane perpendicular to the
+    source-to-axis line at distance D from the source at (u', v'), the coordinates of the ideal
+    scanner of :mod:`conecal.imaging.track` (source on +x, u' along +y, v' along +z, the
+    principal point at 0) after a turn of the frame about z that puts the source on x (a
+    constant offset of the stage angle, which the labelling does not see).
+
+    Returns
+    -------
+    uv_ideal : ndarray, the shape of ``uv_tracks``
+    sod_mm : float
+        The source-to-axis distance of ``geometry``.
+    """
+    pose = geometry.pose(0.0)
+    F = np.asarray(pose.source_mm, dtype=float)
+    phi = math.atan2(F[1], F[0])
+    c, s = math.cos(-phi), math.sin(-phi)
+    Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    uv = np.asarray(uv_tracks, dtype=float)
+    Q = pose.detector_origin_mm + uv[..., :1] * pose.u_axis + uv[..., 1:2] * pose.v_axis
+    d = (Q - F) @ Rz.T
+    sod = float(np.hypot(F[0], F[1]))
+    t = -geometry.D_mm / d[..., 0]  # the ray reaches x = sod - D
+    return np.stack([t * d[..., 1], t * d[..., 2]], -1), sod
 
 
 def _label_point_set(found, images, ph, det, nominal, warnings, left_out):
@@ -277,17 +335,23 @@ def _label_point_set(found, images, ph, det, nominal, warnings, left_out):
     if tracks.n_tracks == 0:
         raise ConecalError("no marker could be followed over the views; check the angles and the images")
     known = getattr(ph, "coordinates_known", True)
-    if known:
+    g_nom = nominal or nominal_from_tracks(tracks.uv_mm, angles)
+    uv_ideal, sod = ideal_tracks(tracks.uv_mm, g_nom)
+    ideal = replace(tracks, uv_mm=uv_ideal)
+    if nominal is None and known and len(ph.labels) > 1:  # the scene scale from the design's spread
         design = ph.offsets_mm
-        spread = float(np.sqrt(((design - design.mean(0)) ** 2).sum(1).mean())) if len(design) > 1 else None
-    else:
-        spread = None
-    nom = nominal or nominal_from_tracks(tracks.uv_mm, angles, spread)
-    summary = {"tracks": int(tracks.n_tracks), "nominal": {k: (list(v) if isinstance(v, tuple) else v)
-                                                           for k, v in nom.items()}}
+        X = track_points(ideal, angles, sod_mm=sod, sdd_mm=g_nom.D_mm, refine=False)
+        X = X[np.all(np.isfinite(X), axis=1)]
+        spread = float(np.sqrt(((X - X.mean(0)) ** 2).sum(1).mean())) if len(X) > 1 else 0.0
+        if spread > 0:
+            sod *= float(np.sqrt(((design - design.mean(0)) ** 2).sum(1).mean())) / spread
+    nom = {"sod_mm": sod, "sdd_mm": float(g_nom.D_mm), "principal_point_mm": [0.0, 0.0]}
+    summary = {"tracks": int(tracks.n_tracks), "nominal": nom}
     if known:
-        lab = label_tracks(tracks, angles, ph.points, sod_mm=nom["sod_mm"], sdd_mm=nom["sdd_mm"],
-                           principal_point_mm=nom["principal_point_mm"])
+        # phantoms stand upright on the stage: first the labellings that keep the design's +h up
+        lab = label_tracks(ideal, angles, ph.points, sod_mm=nom["sod_mm"], sdd_mm=nom["sdd_mm"], max_tilt_deg=60.0)
+        if not lab.label_of_track:
+            lab = label_tracks(ideal, angles, ph.points, sod_mm=nom["sod_mm"], sdd_mm=nom["sdd_mm"])
         label_of_track = dict(lab.label_of_track)
         summary.update(notes=list(lab.notes), rms_mm=float(lab.rms_mm), equivalent=len(lab.equivalent),
                        unlabelled_tracks=[int(t) for t in lab.unlabelled_tracks])
@@ -297,8 +361,7 @@ def _label_point_set(found, images, ph, det, nominal, warnings, left_out):
         if lab.unlabelled_tracks:
             warnings.append(f"{len(lab.unlabelled_tracks)} track(s) match no marker of the phantom; left out")
     else:
-        pts, track_of_label = provisional_points(tracks, angles, sod_mm=nom["sod_mm"], sdd_mm=nom["sdd_mm"],
-                                                 principal_point_mm=nom["principal_point_mm"])
+        pts, track_of_label = provisional_points(ideal, angles, sod_mm=nom["sod_mm"], sdd_mm=nom["sdd_mm"])
         label_of_track = {t: lab for lab, t in track_of_label.items()}
         summary.update(notes=["coordinates unknown: tracks named from the top down"], provisional_points_mm=pts)
     entries = []
@@ -350,7 +413,7 @@ def _first_pass_entries(scan, images, found, ph, warnings, left_out, nominal):
         for (im, locs, I0), lab in zip(multi, labs):
             for name, idx in lab.items():
                 entries.append([im.angle_deg, im.shift_mm, name, locs[idx], I0, im])
-    if isinstance(ph, PointSet) and any(im.marker is None for im in images):
+    if _is_point_set(ph) and any(im.marker is None for im in images):
         sel = [k for k, im in enumerate(images) if im.marker is None]
         e, summary = _label_point_set([found[k] for k in sel], [images[k] for k in sel], ph, det, nominal,
                                       warnings, left_out)
@@ -432,9 +495,9 @@ def detect_scan(path, *, passes: int | None = None, progress: bool = False, loca
         ``baseline`` stops after the geometry-free localisers.
     workers : int, optional
         Processes for the per-image work; default: every core this process may use.
-    nominal : dict, optional
-        ``sod_mm``, ``sdd_mm``, ``principal_point_mm`` for labelling a point set's tracks;
-        default: the manifest's ``nominal`` geometry, else estimated from the tracks.
+    nominal : ScannerGeometry, optional
+        A rough geometry for labelling a point set's tracks; default: the manifest's
+        ``nominal`` geometry, else one estimated from the tracks (:func:`nominal_from_tracks`).
     refine_options : dict, optional
         Passed to :func:`conecal.calibrate.refine.fit.refine` between passes (``fixed``, ...).
 
@@ -462,7 +525,7 @@ def detect_scan(path, *, passes: int | None = None, progress: bool = False, loca
     images = list(scan.images)
     t0 = time.perf_counter()
     bar = tqdm(total=len(images), desc="finding markers", unit="image", disable=not progress)
-    found = list(_map(_find_in_image, [(scan, im) for im in images], workers, bar))
+    found = list(_map(_find_in_image, [(scan, im, nominal) for im in images], workers, bar))
     bar.close()
     timings["read_find"] = time.perf_counter() - t0
     t0 = time.perf_counter()
@@ -498,14 +561,18 @@ def detect_scan(path, *, passes: int | None = None, progress: bool = False, loca
 
 
 def _phantom_for(ph, summary):
-    """The phantom of the measurements: an unknown-coordinate set gets the tracks' provisional points."""
+    """The phantom of the measurements: an unknown-coordinate set gets the tracks' labels and points as its guess."""
     if getattr(ph, "coordinates_known", True) or "provisional_points_mm" not in summary:
         return ph
-    return ph.with_guess(summary["provisional_points_mm"])
+    return UnknownPointSet(ph.scale, points=summary["provisional_points_mm"])
 
 
-def _nominal_of_manifest(raw: dict) -> dict | None:
-    """``sod_mm``, ``sdd_mm``, ``principal_point_mm`` from a manifest's ``nominal`` geometry, if any."""
+def _is_point_set(ph) -> bool:
+    return getattr(ph, "kind", None) == "points"
+
+
+def _nominal_of_manifest(raw: dict) -> ScannerGeometry | None:
+    """The manifest's ``nominal`` geometry (a ``conecal/geometry@1``-shaped object), if any."""
     nom = raw.get("nominal") if isinstance(raw, dict) else None
     if not isinstance(nom, dict):
         return None
@@ -513,5 +580,4 @@ def _nominal_of_manifest(raw: dict) -> dict | None:
         g = geometry_from_dict(nom, "the manifest's nominal geometry")
     except ConecalError:
         return None
-    return {"sod_mm": float(np.hypot(*g.source_mm[:2])), "sdd_mm": float(g.D_mm),
-            "principal_point_mm": (float(g.Pu_mm), float(g.Pv_mm))}
+    return g

@@ -184,12 +184,14 @@ def gain_map(det: DetectorGrid, settings: ImageSettings, seed=None) -> np.ndarra
 
 def simulate_image(geometry: ScannerGeometry, det: DetectorGrid, markers, angle_rad: float = 0.0, *, shift_mm=0.0,
                    shift_direction=None, settings: ImageSettings = ImageSettings(), rng=None, noise: bool = True,
-                   gain=None):
+                   gain=None, transmission=None):
     """One projection image (float64 intensities, shape det.shape) of markers at object points.
 
     ``markers``: list of (Marker, point_mm) with points in the object frame (stage angle 0). The
     markers move with the stage: a cone's axis stays along +z. ``gain`` (a :func:`gain_map`)
     multiplies the expected counts before the Poisson noise; ``settings.dark`` is added after.
+    ``transmission`` (shape det.shape) multiplies the expected counts too: the background of
+    the plastic holder the markers sit in (:func:`conecal.imaging.simulate.cylinder_transmission`).
     """
     rng = np.random.default_rng(rng)
     pose = geometry.pose(angle_rad, shift_mm, shift_direction)
@@ -203,6 +205,8 @@ def simulate_image(geometry: ScannerGeometry, det: DetectorGrid, markers, angle_
                                                   I0=settings.I0, supersample=settings.supersample,
                                                   blur_px=settings.blur_px, focal_spot_mm=settings.focal_spot_mm,
                                                   margin=m)
+    if transmission is not None:
+        img = img * transmission
     if gain is not None:
         img = img * gain
     if noise:
