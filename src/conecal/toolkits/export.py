@@ -23,7 +23,8 @@ import numpy as np
 from conecal.toolkits._itk import load_itk_rtk
 from conecal.model.detector import DetectorGrid
 from conecal.errors import ConecalError
-from conecal.io.jsonfile import write_json_atomic
+from conecal.io.jsonfile import to_json_text
+from conecal.io.safe import OutputSet, check_outputs
 from conecal.model.geometry import ScannerGeometry, ViewPose
 
 __all__ = ["TARGETS", "R_conecal2rtk", "pixel_matrices", "pose_from_pixel_matrix", "astra_vectors", "cil_vectors",
@@ -158,12 +159,32 @@ def rtk_projection_frame(det: DetectorGrid) -> dict:
             "direction": "identity", "size": [det.shape[1], det.shape[0]]}
 
 
-def export(g: ScannerGeometry, det: DetectorGrid, angles_deg, target: str, out) -> list[Path]:
+def export(g: ScannerGeometry, det: DetectorGrid, angles_deg, target: str, out, *, inputs=()) -> list[Path]:
     """Write the geometry for a toolkit. Returns the files written.
 
-    ``out`` is a file name whose suffix is replaced per file (``.xml`` for RTK, ``.npy`` and
-    ``.txt`` for ASTRA vectors, ``.json`` for TIGRE and CIL, ``.npy`` for matrices); a JSON
-    sidecar ``<out>.conecal.json`` records the detector, the angles and the conventions.
+    Parameters
+    ----------
+    g : ScannerGeometry
+    det : DetectorGrid
+    angles_deg : array_like
+        The stage angles of the projections.
+    target : {"rtk", "astra", "tigre", "cil", "matrices"}
+    out : str or Path
+        A file name whose suffix is replaced per file (``.xml`` for RTK, ``.npy`` and ``.txt``
+        for ASTRA vectors, ``.json`` for TIGRE and CIL, ``.npy`` for matrices); a JSON sidecar
+        ``<out>.conecal.json`` records the detector, the angles and the conventions.
+    inputs : sequence of path, optional
+        Files the outputs must not overwrite (the geometry file, the scan manifest).
+
+    Returns
+    -------
+    list of Path
+
+    Raises
+    ------
+    ConecalError
+        For an unknown target, no angles, an output over an input or over another output, or an
+        output that cannot be written; then no file is written at all.
     """
     if target not in TARGETS:
         raise ConecalError(f"unknown export target {target!r}; choose one of {', '.join(TARGETS)}")
@@ -171,67 +192,71 @@ def export(g: ScannerGeometry, det: DetectorGrid, angles_deg, target: str, out) 
     if angles.size == 0:
         raise ConecalError("no stage angles to export; give --angles-deg or a scan")
     out = Path(out)
-    if not out.parent.is_dir():
-        raise ConecalError(f"cannot write {out}: the folder {out.parent} does not exist")
     base = out.with_suffix("") if out.suffix else out
-    written = []
+    files, side = _export_content(g, det, angles, target, base)
+    sidecar = base.with_name(base.name + ".conecal.json")
+    files.append((sidecar, _json_writer(side)))
+    check_outputs([p for p, _ in files], inputs)
+    with OutputSet() as outs:
+        for path, writer in files:
+            outs.add(path, writer)
+    return [p for p, _ in files]
+
+
+def _json_writer(obj: dict):
+    text = to_json_text(obj)
+    return lambda tmp: Path(tmp).write_text(text, encoding="utf-8")
+
+
+def _export_content(g, det, angles, target, base) -> tuple[list, dict]:
+    """[(path, writer)] of the toolkit's files, and the sidecar's content."""
     side = {"format": "conecal/export@1", "target": target, "detector": det.to_spec(), "angles_deg": angles.tolist(),
             "frame": "conecal object frame (Oxyz at stage angle 0, z = rotation axis)"}
     if target == "matrices":
-        M = pixel_matrices(g, det, angles)
-        path = base.with_suffix(".npy")
-        _save_npy(path, M)
-        written.append(path)
         side["maps"] = "homogeneous object points (mm) -> homogeneous (column, row) pixels of the stored images"
-    elif target == "astra":
+        return [(base.with_suffix(".npy"), _npy_writer(pixel_matrices(g, det, angles)))], side
+    if target == "astra":
         V = astra_vectors(g, det, angles)
-        for path in (base.with_suffix(".npy"), base.with_suffix(".txt")):
-            _save_npy(path, V) if path.suffix == ".npy" else _save_txt(path, V)
-            written.append(path)
         side["astra"] = {"geometry": "cone_vec", "det_row_count": det.shape[0], "det_col_count": det.shape[1],
                          "projection_data_order": "(det_row, angle, det_col)",
                          "columns": "srcX srcY srcZ dX dY dZ uX uY uZ vX vY vZ"}
-    elif target == "tigre":
-        path = base.with_suffix(".json")
-        write_json_atomic(path, {"format": "conecal/tigre@1", **tigre_parameters(g, det, angles)})
-        written.append(path)
-    elif target == "cil":
+        return [(base.with_suffix(".npy"), _npy_writer(V)), (base.with_suffix(".txt"), _txt_writer(V))], side
+    if target == "tigre":
+        return [(base.with_suffix(".json"), _json_writer({"format": "conecal/tigre@1",
+                                                          **tigre_parameters(g, det, angles)}))], side
+    if target == "cil":
         cv = cil_vectors(g, det, angles)
-        path = base.with_suffix(".json")
-        write_json_atomic(path, {"format": "conecal/cil@1", **{k: (v.tolist() if isinstance(v, np.ndarray) else v)
-                                                               for k, v in cv.items()}})
-        written.append(path)
-    else:
-        _, rtk = load_itk_rtk()
-        geo = rtk_geometry(g, det, angles)
-        path = base.with_suffix(".xml")
-        tmp = path.with_name(f".{path.name}.tmp")
+        obj = {"format": "conecal/cil@1", **{k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in cv.items()}}
+        return [(base.with_suffix(".json"), _json_writer(obj))], side
+    _, rtk = load_itk_rtk()
+    geo = rtk_geometry(g, det, angles)
+
+    def write_xml(tmp):
         w = rtk.ThreeDCircularProjectionGeometryXMLFileWriter.New()
         w.SetFilename(str(tmp))
         w.SetObject(geo)
         w.WriteFile()
-        tmp.replace(path)
-        written.append(path)
-        side["rtk"] = {"projections": rtk_projection_frame(det),
-                       "frame": "RTK (X, Y, Z) = conecal (y, z, x); rotation axis along Y"}
-    sidecar = base.with_name(base.name + ".conecal.json")
-    write_json_atomic(sidecar, side)
-    written.append(sidecar)
-    return written
+
+    side["rtk"] = {"projections": rtk_projection_frame(det),
+                   "frame": "RTK (X, Y, Z) = conecal (y, z, x); rotation axis along Y"}
+    return [(base.with_suffix(".xml"), write_xml)], side
 
 
-def _save_npy(path: Path, arr: np.ndarray) -> None:
+def _npy_writer(arr: np.ndarray):
     if not np.all(np.isfinite(arr)):
         raise ConecalError("refusing to write non-finite numbers")
-    tmp = path.with_name(f".{path.name}.tmp.npy")
-    np.save(tmp, arr)
-    tmp.replace(path)
+
+    def write(tmp):
+        with open(tmp, "wb") as f:
+            np.save(f, arr)
+
+    return write
 
 
-def _save_txt(path: Path, arr: np.ndarray) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    np.savetxt(tmp, arr, fmt="%.12g")
-    tmp.replace(path)
+def _txt_writer(arr: np.ndarray):
+    if not np.all(np.isfinite(arr)):
+        raise ConecalError("refusing to write non-finite numbers")
+    return lambda tmp: np.savetxt(tmp, arr, fmt="%.12g")
 
 
 # -- import -----------------------------------------------------------------------------------

@@ -1,0 +1,238 @@
+"""``conecal calibrate`` and ``conecal detect``: markers to geometry, images to markers."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+
+from conecal.calibrate.from_images import detect_scan
+from conecal.calibrate.pipeline import calibrate_best
+from conecal.cli.common import refuse_overwrite, warn
+from conecal.errors import ConecalError
+from conecal.io.formats import load_measurements
+from conecal.io.jsonfile import read_json, to_json_text
+from conecal.io.safe import OutputSet
+from conecal.io.scan import SCAN_FORMAT, load_scan_header
+from conecal.model.parameters import fix_parameter
+from conecal.report.figures import calibration_report
+from conecal.report.summary import format_summary
+from conecal.cli.figures import check_figure_name, figure_writer
+
+__all__ = ["register", "cmd_calibrate", "cmd_detect", "parse_fix", "measurements_or_scan"]
+
+CALIBRATE_DESCRIPTION = """\
+Calibrate from a conecal/measurements@1 file.
+
+By default (--method auto) the paper's analytic solution is refined by least squares
+over every marker of every view, with outlier markers found and left out, and every
+parameter gets a standard deviation. The analytic start follows from the phantom and
+views: two-view (octahedron, views 180 deg apart), per-view poses (octahedron or point
+set at any angles), beta-zero (point phantom, section 5; beta held at 0).
+--method two-view|single-view|beta-zero gives the paper's formulas alone;
+--method per-view refines the pose of each view on its own (section 8)."""
+
+
+def _is_scan(p: Path) -> bool:
+    if p.is_dir() and (p / "scan.json").is_file():
+        return True
+    if p.is_file() and p.suffix == ".json":
+        try:
+            return read_json(p).get("format") == SCAN_FORMAT
+        except ConecalError:
+            return False
+    return False
+
+
+def measurements_or_scan(path, progress: bool = True):
+    """A measurements file, or a scan manifest (or its folder) whose markers are detected first."""
+    p = Path(path)
+    if _is_scan(p):
+        res = detect_scan(p, progress=progress)
+        for w in res.warnings:
+            warn(w)
+        return res.measurements
+    return load_measurements(p)
+
+
+def parse_fix(text: str) -> tuple[tuple[str, ...], dict]:
+    """``--fix NAME[=VALUE][,NAME[=VALUE]...]`` in the geometry file's units -> (fixed, fixed_values).
+
+    Examples
+    --------
+    >>> from conecal.cli.calibrate import parse_fix
+    >>> parse_fix("beta_deg=0,gamma_rad")
+    (('beta_rad', 'gamma_rad'), {'beta_rad': 0.0})
+    """
+    fixed, values = [], {}
+    for item in (x.strip() for x in text.split(",")):
+        if not item:
+            continue
+        name, eq, val = item.partition("=")
+        value = None
+        if eq:
+            try:
+                value = float(val)
+            except ValueError:
+                raise ConecalError(f"--fix {name.strip()}={val}: the value must be a number in the name's units") from None
+        fit_name, fit_value = fix_parameter(name.strip(), value)
+        fixed.append(fit_name)
+        if fit_value is not None:
+            values[fit_name] = fit_value
+    return tuple(fixed), values
+
+
+def _refine_options(args) -> dict:
+    opts = {}
+    if args.fix:
+        opts["fixed"], values = parse_fix(args.fix)
+        if values:
+            opts["fixed_values"] = values
+    if args.no_robust:
+        opts["robust"] = False
+    if args.bundle:
+        opts["bundle"] = True
+        if args.known_distance:
+            opts["known_distance"] = args.known_distance
+    elif args.known_distance:
+        raise ConecalError("--known-distance applies to the bundle adjustment: add --bundle")
+    if opts and args.method not in ("auto", "refine"):
+        raise ConecalError("--fix, --no-robust and --bundle apply to the refinement; drop --method or use --method refine")
+    return opts
+
+
+def _check_known_distance(opts: dict, m) -> None:
+    kd = opts.get("known_distance")
+    if kd:
+        unknown = [lab for lab in kd[:2] if lab not in m.phantom.labels]
+        if unknown:
+            raise ConecalError(f"--known-distance: unknown label(s) {unknown} for this {m.phantom.kind} phantom; "
+                               f"labels are {', '.join(m.phantom.labels)}")
+
+
+def _per_view_dict(r) -> dict:
+    for k, p in enumerate(r):
+        print(f"view {k} ({p['angle_deg']:g} deg): D = {p['sdd_mm']:.4f} +/- {p['std']['sdd_mm']:.4f} mm, "
+              f"P = ({p['principal_point_mm'][0]:.4f}, {p['principal_point_mm'][1]:.4f}) mm, RMS {p['rms_mm']:.5f} mm")
+    return {"format": "conecal/poses@1", "method": "per-view refined poses", "per_view_poses": r}
+
+
+def _detector_of(path):
+    """The detector of a scan manifest, or None for a measurements file."""
+    try:
+        return load_scan_header(path)["detector"]
+    except ConecalError:
+        return None
+
+
+def cmd_calibrate(args) -> int:
+    """Run ``conecal calibrate``."""
+    refuse_overwrite([args.output, args.report], [args.measurements])
+    if args.report:
+        check_figure_name(args.report, "--report")
+    opts = _refine_options(args)
+    m = measurements_or_scan(args.measurements, progress=not args.quiet)
+    _check_known_distance(opts, m)
+    r = calibrate_best(m, args.method, **opts)
+    per_view = isinstance(r, list)
+    if per_view and args.report:
+        raise ConecalError("--report draws a calibrated geometry; the per-view method has none")
+    if per_view:
+        d = _per_view_dict(r)
+    else:
+        d = r.to_dict()
+        print(format_summary(r))
+    d["source_measurements"] = str(args.measurements)
+    with OutputSet() as outs:
+        if args.output:
+            text = to_json_text(d)
+            outs.add(args.output, lambda tmp: Path(tmp).write_text(text, encoding="utf-8"))
+        if args.report:
+            det = _detector_of(args.measurements)
+            outs.add(args.report, figure_writer(args.report, lambda f: calibration_report(r, m, f, det)))
+    for f in (args.output, args.report):
+        if f:
+            print(f"wrote {f}")
+    return 0
+
+
+def _known_distance(text: str):
+    parts = text.split(",")
+    if len(parts) != 3:
+        raise argparse.ArgumentTypeError("--known-distance needs LABEL_A,LABEL_B,DISTANCE_MM, e.g. +t,-t,80")
+    try:
+        d = float(parts[2])
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--known-distance: {parts[2]!r} is not a distance in mm") from None
+    if not (np.isfinite(d) and d > 0):
+        raise argparse.ArgumentTypeError(f"--known-distance: the distance must be positive and finite, got {parts[2]!r}")
+    return parts[0].strip(), parts[1].strip(), d
+
+
+def _add_calibrate(sub) -> None:
+    s = sub.add_parser("calibrate", help="determine the geometry from a measurements file or a scan",
+                       formatter_class=argparse.RawDescriptionHelpFormatter, description=CALIBRATE_DESCRIPTION)
+    s.add_argument("measurements", help="conecal/measurements@1 file, or a conecal/scan@1 manifest (or its folder): "
+                   "the markers are then detected in the images first")
+    s.add_argument("-o", "--output", help="geometry file to write (conecal/geometry@1)")
+    s.add_argument("--quiet", action="store_true", help="no progress bar")
+    s.add_argument("--report", metavar="PNG", help="also draw a one-page report: residuals on the detector and per "
+                   "view, parameters with their uncertainty")
+    s.add_argument("--method", default="auto", choices=("auto", "refine", "two-view", "single-view", "beta-zero", "per-view"))
+    s.add_argument("--fix", metavar="NAME[=VALUE],...", help="parameters held fixed, at VALUE in the geometry file's "
+                   "units or at their analytic value, e.g. beta_deg=0 or beta_deg=0,gamma_deg=0.5 (names: beta_deg "
+                   "gamma_deg Fx_mm Fy_mm D_mm Pu_mm Pv_mm x0_mm y0_mm z0_mm; beta_rad, gamma_rad also accepted)")
+    s.add_argument("--no-robust", action="store_true", help="plain least squares, no outlier rejection")
+    s.add_argument("--bundle", action="store_true", help="also fit the phantom's own point coordinates (bundle adjustment)")
+    s.add_argument("--known-distance", metavar="A,B,MM", type=_known_distance,
+                   help="with --bundle: the distance that fixes the scale (default: the nominal distance of the "
+                   "phantom's first two points)")
+    s.set_defaults(func=cmd_calibrate)
+
+
+def _print_detection(output, m) -> None:
+    n = sum(len(v.markers) for v in m.views)
+    flagged = [(k, lab, q["flags"]) for k, v in enumerate(m.views) for lab, q in v.extra.get("quality", {}).items()
+               if q.get("flags")]
+    stds = [q["std_px"] for v in m.views for q in v.extra.get("quality", {}).values() if q.get("std_px")
+            and q["std_px"][0] is not None]
+    print(f"wrote {output}: {n} markers in {len(m.views)} views")
+    if stds:
+        s = np.array(stds, dtype=float)
+        print(f"  localisation precision (model fit): median {np.median(s[:, 0]):.3f} px (rows), "
+              f"{np.median(s[:, 1]):.3f} px (columns)")
+    for k, lab, fl in flagged[:20]:
+        print(f"  view {k} {lab}: {'; '.join(fl)}")
+
+
+def cmd_detect(args) -> int:
+    """Run ``conecal detect``."""
+    refuse_overwrite([args.output], [args.scan])
+    res = detect_scan(args.scan, progress=not args.quiet, passes=1 if args.localiser == "baseline" else None)
+    for w in res.warnings:
+        warn(w)
+    text = to_json_text(res.measurements.to_dict())
+    with OutputSet() as outs:
+        outs.add(args.output, lambda tmp: Path(tmp).write_text(text, encoding="utf-8"))
+    _print_detection(args.output, res.measurements)
+    return 0
+
+
+def _add_detect(sub) -> None:
+    s = sub.add_parser("detect", help="find, localise and label the markers of a scan: a measurements file",
+                       description="Detect the markers in a conecal/scan@1 scan: geometry-free localisers (centroids, the "
+                                   "paper's cone line fit) and a first calibration, then the model fit of every shadow. "
+                                   "Writes conecal/measurements@1 with per-marker precision and quality flags.")
+    s.add_argument("scan", help="scan manifest or its folder")
+    s.add_argument("-o", "--output", required=True)
+    s.add_argument("--localiser", choices=("model", "baseline"), default="model",
+                   help="model (default): two passes with the model fit; baseline: centroids / line fits only")
+    s.add_argument("--quiet", action="store_true")
+    s.set_defaults(func=cmd_detect)
+
+
+def register(sub) -> None:
+    """Add ``calibrate`` and ``detect`` to the subparsers."""
+    _add_calibrate(sub)
+    _add_detect(sub)

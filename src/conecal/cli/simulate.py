@@ -1,0 +1,190 @@
+"""``conecal simulate-markers`` and ``conecal simulate-scan``: data without a scanner."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+from conecal.cli.common import (add_geometry_options, add_placement_options, angles, float_list, geometry_from_args,
+                                orientation_matrix, refuse_overwrite, seed, shape)
+from conecal.errors import ConecalError
+from conecal.imaging.simulate import simulate_scan
+from conecal.io.formats import geometry_to_dict
+from conecal.io.jsonfile import to_json_text
+from conecal.io.safe import OutputSet, check_target
+from conecal.measurements import simulate_markers
+from conecal.model.detector import DetectorGrid
+from conecal.model.markers import ImageSettings, Marker
+from conecal.model.phantoms import Octahedron, PointPhantom
+
+__all__ = ["register", "cmd_simulate_markers", "cmd_simulate_scan"]
+
+
+def _truth_text(g, extra: dict) -> str:
+    d = geometry_to_dict(g)
+    for k, v in extra.items():
+        d.setdefault(k, v)
+    return to_json_text(d)
+
+
+def _phantom_points(args, angles_deg):
+    """(phantom, points, angles, truth extras) of the simulate-markers options."""
+    if args.phantom == "octahedron":
+        if args.delta_mm <= 0:
+            raise ConecalError("--delta-mm must be positive")
+        ph = Octahedron(args.delta_mm)
+        A = orientation_matrix(args)
+        pts = ph.points_mm(args.center_mm, A)
+        extra = {"phantom_center_mm": list(args.center_mm), "phantom_orientation": A.tolist()}
+        return ph, pts, np.array([0.0, 180.0]) if angles_deg is None else angles_deg, extra
+    if args.radius_mm <= 0:
+        raise ConecalError("--radius-mm must be positive")
+    ph = PointPhantom(args.radius_mm)
+    pts = ph.points_mm(args.z_mm, math.radians(args.angle0_deg))
+    extra = {"phantom_center_mm": [0.0, 0.0, args.z_mm], "point_mm": pts["p"].tolist()}
+    return ph, pts, np.array([0.0, 90.0, 180.0, 270.0]) if angles_deg is None else angles_deg, extra
+
+
+def _shifts(args, n_views: int, extra: dict):
+    if not args.shifts_mm:
+        return None, None
+    shifts = np.array(args.shifts_mm)
+    if shifts.size != n_views:
+        raise ConecalError(f"--shifts-mm has {shifts.size} values for {n_views} angles; give one per view")
+    e = np.array(args.shift_direction)
+    if np.linalg.norm(e) == 0:
+        raise ConecalError("--shift-direction must not be zero")
+    e = e / np.linalg.norm(e)
+    extra["shift_direction"] = e.tolist()
+    return shifts, e
+
+
+def cmd_simulate_markers(args) -> int:
+    """Run ``conecal simulate-markers``."""
+    refuse_overwrite([args.output, args.truth], [args.geometry])
+    g = geometry_from_args(args)
+    ph, pts, angles_deg, extra = _phantom_points(args, args.angles_deg)
+    shifts, e = _shifts(args, angles_deg.size, extra)
+    if args.noise_mm < 0:
+        raise ConecalError("--noise-mm must not be negative")
+    m = simulate_markers(g, ph, pts, angles_deg, shifts_mm=shifts, shift_direction=e, noise_mm=args.noise_mm,
+                         rng=args.seed)
+    text = to_json_text(m.to_dict())
+    truth = _truth_text(g, {"method": "truth (simulation)", **extra}) if args.truth else None
+    with OutputSet() as outs:
+        outs.add(args.output, lambda tmp: Path(tmp).write_text(text, encoding="utf-8"))
+        if truth:
+            outs.add(args.truth, lambda tmp: Path(tmp).write_text(truth, encoding="utf-8"))
+    print(f"wrote {args.output}: {len(m.views)} views of the {ph.kind} phantom, noise {args.noise_mm:g} mm")
+    if args.truth:
+        print(f"wrote {args.truth}: the true geometry")
+    return 0
+
+
+def _add_simulate_markers(sub) -> None:
+    s = sub.add_parser("simulate-markers", help="project a phantom through a geometry to a measurements file",
+                       description="Write a conecal/measurements@1 file of simulated marker positions.",
+                       epilog="example: conecal simulate-markers --angles-deg 0,180 --noise-mm 0.01 --seed 3 -o meas.json")
+    add_geometry_options(s)
+    ph = s.add_argument_group("phantom")
+    ph.add_argument("--phantom", choices=("octahedron", "point"), default="octahedron")
+    add_placement_options(s, ph)
+    ph.add_argument("--radius-mm", type=float, default=40.0, help="point phantom: distance from the rotation axis")
+    ph.add_argument("--z-mm", type=float, default=10.0, help="point phantom: height above the central plane")
+    ph.add_argument("--angle0-deg", type=float, default=0.0, help="point phantom: azimuth at stage angle 0")
+    s.add_argument("--angles-deg", type=angles(), help="stage angles: 0,180 or start:stop:step (default 0,180; point: "
+                   "0,90,180,270)")
+    s.add_argument("--shifts-mm", type=float_list(None, "--shifts-mm"),
+                   help="shift of the phantom per view along --shift-direction (comma list)")
+    s.add_argument("--shift-direction", type=float_list(3, "--shift-direction"), default="0,0,1", metavar="EX,EY,EZ",
+                   help="direction of the shift (default 0,0,1)")
+    s.add_argument("--noise-mm", type=float, default=0.0, help="Gaussian noise on u and v, standard deviation in mm")
+    s.add_argument("--seed", type=seed, default=None, help="random seed")
+    s.add_argument("-o", "--output", required=True, help="measurements file to write")
+    s.add_argument("--truth", help="also write the true geometry to this file")
+    s.set_defaults(func=cmd_simulate_markers)
+
+
+def _marker(args) -> Marker:
+    radius = args.marker_radius_mm
+    if args.marker == "cone":
+        return Marker(kind="cone", radius_mm=2.0 if radius is None else radius, height_mm=args.marker_height_mm,
+                      mu_per_mm=args.mu_per_mm)
+    return Marker(kind="ball", radius_mm=1.0 if radius is None else radius, height_mm=8.0, mu_per_mm=args.mu_per_mm)
+
+
+def _settings(args) -> ImageSettings:
+    if args.i0 <= 0 or args.blur_px < 0 or args.supersample < 1:
+        raise ConecalError("--i0 must be positive, --blur-px not negative, --supersample at least 1")
+    if args.dark < 0 or args.gain_sigma < 0:
+        raise ConecalError("--dark and --gain-sigma must not be negative")
+    return ImageSettings(I0=args.i0, blur_px=args.blur_px, supersample=args.supersample,
+                         focal_spot_mm=args.focal_spot_mm, dark=args.dark, gain_sigma=args.gain_sigma)
+
+
+def cmd_simulate_scan(args) -> int:
+    """Run ``conecal simulate-scan``."""
+    refuse_overwrite([args.output, args.truth], [args.geometry])
+    g = geometry_from_args(args)
+    det = DetectorGrid.centred(args.shape, tuple(args.pixel_pitch_mm))
+    mk = _marker(args)
+    settings = _settings(args)
+    A = orientation_matrix(args)
+    c = list(args.center_mm)
+    out = Path(args.output)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise ConecalError(f"{out} exists and is not an empty folder; give a new folder")
+    if args.truth:
+        check_target(args.truth)  # checked now, written after the scan
+    truth = simulate_scan(out, g, det, args.delta_mm, mk, c, A, args.angles_deg, settings=settings,
+                          flat=args.flat or args.dark > 0 or args.gain_sigma > 0,
+                          one_marker_per_image=None if args.layout == "auto" else args.layout == "one-per-image",
+                          seed=args.seed, progress=not args.quiet)
+    print(f"wrote {truth['manifest']} and {len(list(out.glob('*.tif')))} TIFF images")
+    if args.truth:
+        truth_text = _truth_text(g, {"method": "truth (simulation)", "phantom_center_mm": c,
+                                     "phantom_orientation": A.tolist(), "points_mm": truth["points_mm"]})
+        with OutputSet() as outs:
+            outs.add(args.truth, lambda tmp: Path(tmp).write_text(truth_text, encoding="utf-8"))
+        print(f"wrote {args.truth}: the true geometry")
+    return 0
+
+
+def _add_simulate_scan(sub) -> None:
+    s = sub.add_parser("simulate-scan", help="simulate X-ray images of a marker phantom: a scan folder",
+                       description="Write a conecal/scan@1 folder (TIFF projections + scan.json) of an octahedron of cones "
+                                   "(one cone per image, as with the paper's translation stage) or balls (all six in each "
+                                   "image): Beer-Lambert through exact chord lengths, supersampled pixels, Gaussian blur, "
+                                   "Poisson noise. The truth goes to a separate file (--truth).")
+    add_geometry_options(s)
+    s.add_argument("-o", "--output", required=True, help="folder to create")
+    s.add_argument("--truth", help="write the true geometry and phantom here")
+    s.add_argument("--marker", choices=("cone", "ball"), default="cone")
+    s.add_argument("--layout", choices=("auto", "one-per-image", "all-in-one"), default="auto",
+                   help="auto: one cone per image, all balls in one image")
+    s.add_argument("--marker-radius-mm", type=float, help="cone base radius (2) or ball radius (1)")
+    s.add_argument("--marker-height-mm", type=float, default=8.0, help="cone height (default 8)")
+    s.add_argument("--mu-per-mm", type=float, default=0.2, help="marker attenuation (default 0.2 /mm)")
+    add_placement_options(s)
+    s.add_argument("--angles-deg", type=angles(), default="0,180")
+    s.add_argument("--shape", type=shape, default="1536,1536", help="detector ROWS,COLS (default 1536,1536)")
+    s.add_argument("--pixel-pitch-mm", type=float_list(None, "--pixel-pitch-mm"), default="0.1")
+    s.add_argument("--i0", type=float, default=1e4, help="photons per unattenuated pixel (default 1e4)")
+    s.add_argument("--blur-px", type=float, default=0.5, help="Gaussian detector blur sigma in pixels (default 0.5)")
+    s.add_argument("--supersample", type=int, default=4, help="sub-pixel rays per pixel side (default 4)")
+    s.add_argument("--focal-spot-mm", type=float, default=0.0, help="Gaussian focal spot FWHM (default 0)")
+    s.add_argument("--flat", action="store_true", help="also write an open-beam image")
+    s.add_argument("--dark", type=float, default=0.0, help="dark level added to every pixel; writes dark.tif")
+    s.add_argument("--gain-sigma", type=float, default=0.0,
+                   help="relative pixel gain variation (e.g. 0.05); the flat field records it")
+    s.add_argument("--seed", type=seed, default=None)
+    s.add_argument("--quiet", action="store_true")
+    s.set_defaults(func=cmd_simulate_scan)
+
+
+def register(sub) -> None:
+    """Add ``simulate-markers`` and ``simulate-scan`` to the subparsers."""
+    _add_simulate_markers(sub)
+    _add_simulate_scan(sub)
