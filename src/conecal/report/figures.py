@@ -253,7 +253,7 @@ def figure_png(fig, dpi: int = 100) -> bytes:
     import io
 
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=dpi, bbox_inches="tight")
+    fig.savefig(buf, format="png", dpi=dpi, bbox_inches=None if getattr(fig, "_conecal_laid_out", False) else "tight")
     _pyplot().close(fig)
     return buf.getvalue()
 
@@ -464,10 +464,16 @@ def history_figure(records, flags=None, path=None, parameters=None):
         axes[k // ncol][k % ncol].axis("off")
     if records:
         axes[0][0].legend(fontsize=7)
-    fig.autofmt_xdate()
+    import matplotlib.dates as mdates
+
+    for ax in axes[-1] if records else ():
+        loc = mdates.AutoDateLocator()
+        ax.xaxis.set_major_locator(loc)
+        ax.xaxis.set_major_formatter(mdates.ConciseDateFormatter(loc))
     fig.suptitle(f"calibration history: {len(records)} calibration(s)"
                  + (f" of {', '.join(scanners)}" if scanners else "") + " (error bars: one std)", fontsize=11)
-    fig.tight_layout()
+    fig.subplots_adjust(left=0.09, right=0.98, bottom=0.07, top=0.93, wspace=0.28, hspace=0.15)
+    fig._conecal_laid_out = True  # figure_png: no second layout pass
     if path is not None:
         save_figure(fig, path)
         return None

@@ -58,8 +58,9 @@ def file_sha256(path) -> str:
 
     Examples
     --------
-    >>> import tempfile, os
-    >>> p = os.path.join(tempfile.mkdtemp(), "x.txt"); _ = open(p, "w").write("abc")
+    >>> import tempfile, pathlib
+    >>> p = pathlib.Path(tempfile.mkdtemp()) / "x.txt"
+    >>> _ = p.write_text("abc")
     >>> file_sha256(p)[:16]
     'ba7816bf8f01cfea'
     """

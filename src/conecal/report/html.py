@@ -193,10 +193,15 @@ def correlation_of(geometry_dict: dict):
     return R, names, pairs
 
 
-def _edge_uncertainty_px(gd: dict, g, det, n_draws: int = 100, seed: int = 0):
-    """95th percentile of the edge displacement over draws of Omega from the covariance."""
+def _edge_uncertainty_px(gd: dict, g, det, n_draws: int = 4000, seed: int = 0):
+    """95th percentile of the largest edge displacement over draws of Omega from the covariance.
+
+    The same points as :func:`conecal.report.adjust.edge_displacement_px` (the detector's edges,
+    corners and centre, on the plane through the axis), at 12 angles; the displacement is
+    linear in the parameters' errors (a Jacobian by finite differences), so the draws are cheap.
+    """
     from conecal.model.geometry import ScannerGeometry
-    from conecal.report.adjust import edge_displacement_px
+    from conecal.report.adjust import _edge_pixels
 
     order = gd.get("covariance_order")
     C = gd.get("covariance")
@@ -204,21 +209,29 @@ def _edge_uncertainty_px(gd: dict, g, det, n_draws: int = 100, seed: int = 0):
         return None
     C = np.asarray(C, dtype=float)
     idx = [order.index(n) for n in _OMEGA_COV]
-    S = C[np.ix_(idx, idx)]
     scale = np.array([math.pi / 180, math.pi / 180, 1, 1, 1, 1, 1])
-    S = S * np.outer(scale, scale)
+    S = C[np.ix_(idx, idx)] * np.outer(scale, scale)
     w, V = np.linalg.eigh((S + S.T) / 2)
     L = V * np.sqrt(np.clip(w, 0, None))
-    rng = np.random.default_rng(seed)
+    px = _edge_pixels(det)
+    pose = g.pose(0.0)
+    pts = det.pixel_position(pose, px[:, 0], px[:, 1])
+    F = pose.source_mm
+    n = np.array([F[0], F[1], 0.0]) / math.hypot(F[0], F[1])
+    X = F + (-(F @ n) / ((pts - F) @ n))[:, None] * (pts - F)
+    ang = np.radians(np.arange(0, 360, 30.0))
     om = g.omega
-    out = []
-    for z in rng.standard_normal((n_draws, 7)):
-        try:
-            out.append(edge_displacement_px(g, ScannerGeometry.from_omega_vector(om + L @ z), det,
-                                            np.arange(0, 360, 45.0))["max_px"])
-        except ConecalError:
-            continue
-    return float(np.percentile(out, 95)) if out else None
+    base = det.uv_to_px(g.project(X, ang))
+    J = []
+    for i in range(7):
+        h = 1e-7 if i < 2 else 1e-5
+        o = om.copy()
+        o[i] += h
+        J.append((det.uv_to_px(ScannerGeometry.from_omega_vector(o).project(X, ang)) - base) / h)
+    J = np.stack(J, -1)  # (angles, points, 2, 7)
+    delta = L @ np.random.default_rng(seed).standard_normal((7, n_draws))
+    d = np.linalg.norm(np.einsum("apcj,jn->apcn", J, delta), axis=2)
+    return float(np.percentile(d.reshape(-1, n_draws).max(0), 95))
 
 
 def _phantom_points(gd: dict, phantom=None):

@@ -1,0 +1,307 @@
+"""The shared report (report/html.py) and the calibration history (report/history.py)."""
+
+from __future__ import annotations
+
+import base64
+import copy
+import html.parser
+import json
+import multiprocessing as mp
+import os
+import signal
+import sqlite3
+import time
+
+import numpy as np
+import pytest
+
+from conecal.errors import ConecalError
+from conecal.io.formats import geometry_from_dict, geometry_to_dict, save_measurements
+from conecal.io.scan import write_tiff
+from conecal.model.detector import DetectorGrid
+from conecal.model.geometry import ScannerGeometry
+from conecal.model.phantoms import Octahedron
+from conecal.model.section7 import section7_geometry, section7_octahedron_pose
+from conecal.report import history as H
+from conecal.report.html import SECTIONS, correlation_of, report_data, write_report
+
+# a 96 x 96 detector of 1.6 mm pixels covers the section 7 scanner's 153.6 mm: small images, fast tests
+DET = DetectorGrid.centred((96, 96), 1.6)
+ANGLES = np.arange(0.0, 360.0, 30.0)
+
+
+@pytest.fixture(scope="module")
+def calibration(tmp_path_factory):
+    """A refined calibration of 12 simulated views with one outlier, its measurements and a scan."""
+    from conecal.calibrate.pipeline import calibrate_best
+    from conecal.measurements import simulate_markers
+
+    d = tmp_path_factory.mktemp("calib")
+    g = section7_geometry()
+    c, A = section7_octahedron_pose()
+    ph = Octahedron(40.0)
+    pts = ph.points_mm(c, A)
+    m = simulate_markers(g, ph, pts, ANGLES, noise_mm=0.02, rng=3)
+    v = m.views[4]
+    v.markers["+s"] = v.markers["+s"] + np.array([0.8, -0.5])  # one outlier
+    for view in m.views:  # localisation precision as conecal detect writes it
+        view.extra["quality"] = {lab: {"std_px": [0.03, 0.04], "flags": []} for lab in view.markers}
+    r = calibrate_best(m)
+    gd = r.to_dict()
+    gd["warnings"] = list(gd.get("warnings", [])) + ["<b>evil</b> & co"]
+    meas_path = save_measurements(d / "meas.json", m)
+    geom_path = d / "geometry.json"
+    geom_path.write_text(json.dumps(gd))
+    # a scan: one image per view with dark shadows at the markers
+    rr, cc = np.mgrid[0:96, 0:96]
+    images = []
+    for k, a in enumerate(ANGLES):
+        img = np.full((96, 96), 1000.0)
+        for lab, uv in m.views[k].markers.items():
+            pr, pc = DET.uv_to_px(uv)
+            img -= 400 * np.exp(-((rr - pr) ** 2 + (cc - pc) ** 2) / 2.0)
+        images.append({"file": write_tiff(d / f"v{k:03d}.tif", img), "angle_deg": float(a)})
+    nominal = geometry_to_dict(ScannerGeometry.from_deg(beta_deg=-5.0, gamma_deg=4.0, source_mm=(101.0, 1.0),
+                                                        detector_ref_mm=(-50.0, 0.0, 0.0)))
+    scan = {"format": "conecal/scan@1", "detector": DET.to_spec(), "phantom": {"kind": "octahedron", "delta_mm": 40.0,
+            "marker": "ball"}, "images": images, "nominal": nominal}
+    scan_path = d / "scan.json"
+    scan_path.write_text(json.dumps(scan))
+    return {"dir": d, "geometry": gd, "geometry_path": geom_path, "meas": m, "meas_path": meas_path,
+            "scan_path": scan_path, "truth": g}
+
+
+class _Parser(html.parser.HTMLParser):
+    def __init__(self):
+        super().__init__()
+        self.ids, self.imgs, self.urls, self.scripts, self.svgs = [], [], [], 0, 0
+        self.section = None
+        self.figures = {}
+
+    def handle_starttag(self, tag, attrs):
+        a = dict(attrs)
+        if "id" in a:
+            self.ids.append(a["id"])
+        if tag == "section":
+            self.section = a.get("id")
+        if tag == "img":
+            self.imgs.append(a.get("src", ""))
+            self.figures.setdefault(self.section, 0)
+            self.figures[self.section] += 1
+        if tag == "svg":
+            self.svgs += 1
+        if tag == "script":
+            self.scripts += 1
+        for k in ("src", "href", "data", "action", "poster"):
+            if k in a:
+                self.urls.append(a[k])
+
+
+def _parse(text):
+    p = _Parser()
+    p.feed(text)
+    p.close()
+    return p
+
+
+def _previous(gd):
+    prev = copy.deepcopy(gd)
+    g = geometry_from_dict(gd)
+    g2 = ScannerGeometry.from_deg(beta_deg=g.beta_deg, gamma_deg=g.gamma_deg + 0.05, source_mm=g.source[:2],
+                                  detector_ref_mm=g.detector_ref)
+    prev.update(geometry_to_dict(g2))
+    return prev
+
+
+def test_html_report_every_section_and_figure_embedded(calibration, tmp_path):
+    db = tmp_path / "calib.sqlite"
+    for k in range(3):
+        H.record(db, "lab-ct", calibration["geometry"], time_utc=f"2024-01-0{k + 1}T10:00:00+00:00",
+                 detector=DET)
+    prev = tmp_path / "previous.json"
+    prev.write_text(json.dumps(_previous(calibration["geometry"])))
+    out = write_report(tmp_path / "report.html", calibration["geometry_path"], measurements=calibration["meas_path"],
+                       scan=calibration["scan_path"], compare=prev, history=db, scanner="lab-ct",
+                       command=["conecal", "report", "<script>alert(1)</script>"],
+                       inputs=[calibration["geometry_path"]])
+    text = out.read_text(encoding="utf-8")
+    p = _parse(text)
+    assert set(SECTIONS) <= set(p.ids)
+    # every figure embedded, and where it belongs
+    assert p.imgs and all(s.startswith("data:image/png;base64,") for s in p.imgs)
+    for s in p.imgs:
+        assert base64.b64decode(s.split(",", 1)[1])[:8] == b"\x89PNG\r\n\x1a\n"
+    for sec in ("residuals", "per-view", "correlation", "tracks", "history"):
+        assert p.figures.get(sec) == 1, sec
+    # no external reference, no script at all (escaped command line included)
+    assert p.scripts == 0
+    assert not any(u.lower().startswith(("http://", "https://", "//")) for u in p.urls)
+    assert "http://" not in text.replace("data:image", "") and "https://" not in text
+    assert "&lt;script&gt;alert(1)&lt;/script&gt;" in text
+    assert "&lt;b&gt;evil&lt;/b&gt; &amp; co" in text
+    # content: verdict with the threshold named, localisation, outlier, comparison, provenance hash
+    assert "RMS &lt; 0.1 px" in text and "worst &lt; 0.5 px" in text
+    assert "median 0.035 px" in text
+    assert "+s" in text and "1 marker(s) left out" in text
+    assert "value - nominal" in text and "value - previous" in text
+    from conecal.report.history import file_sha256
+
+    assert file_sha256(calibration["geometry_path"]) in text
+    assert file_sha256(calibration["scan_path"]) in text
+
+
+def test_report_data_verdict_comparison_and_correlation(calibration):
+    gd = calibration["geometry"]
+    d = report_data(gd, measurements=calibration["meas"], detector=DET, compare=_previous(gd))
+    assert d["unit"] == "px" and len(d["outliers"]) == 1
+    assert d["verdict"]["status"] == "good", d["verdict"]
+    assert {c["name"] for c in d["verdict"]["checks"]} >= {"RMS residual", "worst residual"}
+    gamma = next(r for r in d["parameters"] if r["parameter"] == "gamma_deg")
+    assert gamma["refs"][0]["difference"] == pytest.approx(-0.05, abs=1e-9)
+    assert gamma["refs"][0]["effect_px"] > 0.05  # 0.05 deg over a 48-pixel half width
+    assert d["references"][0]["total_px"] > 0.05
+    # a tighter detector makes the same residuals too large
+    fine = report_data(gd, measurements=calibration["meas"], detector=DetectorGrid.centred((3072, 3072), 0.05))
+    assert fine["verdict"]["status"] == "not good enough"
+    # without a detector: no verdict in pixels, said so
+    none = report_data(gd)
+    assert none["verdict"]["status"] == "unknown" and none["adjustment"] is None
+    R, names, pairs = correlation_of(gd)
+    assert R.shape == (len(names),) * 2 and np.allclose(np.diag(R), 1.0)
+    assert "Fz_mm" not in names  # zero variance left out
+    assert all(abs(r) > 0.99 for _, _, r in pairs)
+    given = dict(gd, correlation={"names": ["beta_deg", "gamma_deg"], "matrix": [[1.0, -0.995], [-0.995, 1.0]]})
+    assert correlation_of(given)[2] == [("beta_deg", "gamma_deg", -0.995)]
+
+
+def test_png_pdf_and_bad_extension(calibration, tmp_path):
+    gd = geometry_to_dict(section7_geometry())
+    gd["per_marker_residuals_mm"] = [{"+t": [0.001, 0.0], "-t": [0.0, -0.002]}, {"+t": [0.0005, 0.001]}]
+    png = write_report(tmp_path / "r.png", gd, detector=DET)
+    assert png.read_bytes()[:4] == b"\x89PNG"
+    pdf = write_report(tmp_path / "r.pdf", gd, detector=DET, inputs=[calibration["meas_path"]])
+    assert pdf.read_bytes()[:5] == b"%PDF-"
+    with pytest.raises(ConecalError, match="extension"):
+        write_report(tmp_path / "r.docx", gd)
+    assert not (tmp_path / "r.docx").exists()
+
+
+# -- history ----------------------------------------------------------------------------------------
+
+
+def _geometry(beta=-5.0, gamma=4.0):
+    d = geometry_to_dict(ScannerGeometry.from_deg(beta_deg=beta, gamma_deg=gamma, source_mm=(101.0, 1.0),
+                                                  detector_ref_mm=(-50.0, 0.0, 0.0)))
+    d["rms_reprojection_mm"] = 0.004
+    return d
+
+
+def _writer(db, name, n, pad):
+    gd = _geometry()
+    if pad:
+        gd["padding"] = "x" * pad
+    for i in range(n):
+        H.record(db, "ct", gd, command=f"{name} {i}")
+
+
+def test_two_concurrent_writers_lose_nothing(tmp_path):
+    db = tmp_path / "calib.sqlite"
+    ctx = mp.get_context("fork")
+    ps = [ctx.Process(target=_writer, args=(db, f"w{k}", 50, 0)) for k in range(2)]
+    for p in ps:
+        p.start()
+    for p in ps:
+        p.join(60)
+        assert p.exitcode == 0
+    con = sqlite3.connect(db)
+    assert con.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+    assert con.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+    cmds = {r[0] for r in con.execute("SELECT command FROM calibrations")}
+    con.close()
+    assert cmds == {f"w{k} {i}" for k in range(2) for i in range(50)}
+    assert len(H.list_calibrations(db)) == 100
+
+
+def test_killed_writer_leaves_a_valid_database(tmp_path):
+    db = tmp_path / "calib.sqlite"
+    H.record(db, "ct", _geometry())  # the schema exists before the writer starts
+    ctx = mp.get_context("fork")
+    p = ctx.Process(target=_writer, args=(db, "k", 10**6, 3_000_000))  # 3 MB rows: the kill lands mid-write
+    p.start()
+    t0 = time.time()
+    while time.time() - t0 < 20:
+        con = sqlite3.connect(db, timeout=10)
+        n = con.execute("SELECT count(*) FROM calibrations").fetchone()[0]
+        con.close()
+        if n >= 3:
+            break
+        time.sleep(0.02)
+    time.sleep(0.013)
+    os.kill(p.pid, signal.SIGKILL)
+    p.join(10)
+    assert p.exitcode == -signal.SIGKILL
+    con = sqlite3.connect(db)
+    assert con.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
+    con.close()
+    recs = H.list_calibrations(db)
+    assert len(recs) >= 3
+    for r in recs:  # every row whole: its columns agree with its stored geometry
+        g = geometry_from_dict(r["geometry"])
+        assert r["beta_deg"] == pytest.approx(g.beta_deg) and r["D_mm"] == pytest.approx(g.D_mm)
+        assert r["inputs"] == [] and r["time_utc"]
+    H.record(db, "ct", _geometry())  # and it takes the next record
+    assert len(H.list_calibrations(db)) == len(recs) + 1
+
+
+def test_history_lists_and_flags_drift(tmp_path, capsys):
+    db = tmp_path / "calib.sqlite"
+    gammas = (4.0, 4.001, 4.3, 4.3005)
+    for k, gm in enumerate(gammas):
+        gd = _geometry(gamma=gm)
+        gd["std"] = {"beta_deg": 0.001, "gamma_deg": 0.0005, "source_mm": [0.01, 0.01, 0.0],
+                     "detector_ref_mm": [0.01, 0.01, 0.01], "sdd_mm": 0.02, "principal_point_mm": [0.01, 0.01],
+                     "phantom_center_mm": [0.0, 0.0, 0.0]}
+        H.record(db, "lab-ct", gd, time_utc=f"2024-03-{k + 1:02d}T09:00:00+00:00", inputs=[__file__])
+    H.record(db, "other", _geometry(gamma=9.0), time_utc="2024-03-02T09:00:00+00:00")
+    recs = H.list_calibrations(db, "lab-ct")
+    assert [r["gamma_deg"] for r in recs] == pytest.approx(gammas)
+    assert recs[0]["std"]["gamma_deg"] == 0.0005 and recs[0]["inputs"][0]["sha256"]
+    # no detector anywhere: said so, nothing flagged
+    f0 = H.drift_flags(recs, 0.25)
+    assert [f["exceeds"] for f in f0] == [None, None, None]
+    assert "no detector" in H.format_history(recs, f0)
+    flags = H.drift_flags(recs, 0.25, DET)
+    assert [f["exceeds"] for f in flags] == [False, True, False]
+    assert flags[1]["largest"][0] == "gamma_deg" and flags[1]["detector_source"] == "option"
+    text = H.format_history(recs, flags, 0.25)
+    assert "DRIFT > 0.25 px (gamma_deg)" in text
+    # the other scanner is not compared with lab-ct
+    assert len(H.drift_flags(H.list_calibrations(db), 0.25, DET)) == 3
+    # a detector stored with the record is used first
+    H.record(db, "det", _geometry(), detector=DET, time_utc="2024-01-01T00:00:00+00:00")
+    H.record(db, "det", _geometry(gamma=4.3), detector=DET.to_spec(), time_utc="2024-01-02T00:00:00+00:00")
+    f = H.drift_flags(H.list_calibrations(db, "det"))
+    assert f[0]["exceeds"] is True and f[0]["detector_source"] == "record"
+    from conecal.report.figures import history_figure
+
+    history_figure(recs, flags, tmp_path / "drift.png")
+    assert (tmp_path / "drift.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_history_schema_version_checked(tmp_path):
+    db = tmp_path / "calib.sqlite"
+    H.record(db, "ct", _geometry())
+    con = sqlite3.connect(db)
+    assert con.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()[0] == str(H.SCHEMA_VERSION)
+    con.execute("UPDATE meta SET value = '99' WHERE key = 'schema_version'")
+    con.commit()
+    con.close()
+    with pytest.raises(ConecalError, match="newer"):
+        H.list_calibrations(db)
+    with pytest.raises(ConecalError, match="no such history"):
+        H.list_calibrations(tmp_path / "missing.sqlite")
+    (tmp_path / "junk.sqlite").write_bytes(b"not a database at all" * 100)
+    with pytest.raises(ConecalError):
+        H.record(tmp_path / "junk.sqlite", "ct", _geometry())
+    with pytest.raises(ConecalError, match="scanner"):
+        H.record(db, " ", _geometry())
