@@ -26,7 +26,7 @@ import math
 import numpy as np
 from scipy.optimize import least_squares
 
-from conecal.calibrate.refine.model import JointModel, covariances
+from conecal.calibrate.refine.model import JointModel, correlation_analysis, covariances, report_name
 from conecal.calibrate.refine.result import RefinementResult
 from conecal.calibrate.start import analytic_start
 from conecal.errors import DegenerateConfigurationError, NoRedundancyError
@@ -86,7 +86,7 @@ def refine(meas: Measurements, *, init: dict | None = None, fixed=(), fixed_valu
     model = JointModel(meas, init, fixed, bundle, known_distance)
     x0 = model.x_all0[model.idx_free]
     n_obs = model.obs.size
-    n_par = x0.size - (7 if model.bundle else 0)
+    n_par = x0.size - model.n_constraints
     if n_obs <= n_par:
         raise NoRedundancyError(
             f"{n_obs} marker coordinates for {n_par} free parameters: add views or hold parameters fixed"
@@ -99,12 +99,15 @@ def refine(meas: Measurements, *, init: dict | None = None, fixed=(), fixed_valu
     if robust:
         r0 = (model.predict(model.full(x)) - model.obs)
         s0 = max(1.4826 * float(np.median(np.abs(r0))), 1e-6)
-        sol = least_squares(lambda z: model.residuals(z), x, loss="soft_l1", f_scale=s0, x_scale="jac",
-                            max_nfev=max_nfev, method="trf")
+        if model.unknown:
+            sol = _levenberg_marquardt(model, x, None, loss="soft_l1", f_scale=s0, max_nfev=max_nfev)
+        else:
+            sol = least_squares(lambda z: model.residuals(z), x, loss="soft_l1", f_scale=s0, x_scale="jac",
+                                max_nfev=max_nfev, method="trf")
         x = sol.x
         r = (model.predict(model.full(x)) - model.obs)
         # standardise by the leverage: with few views the fit absorbs much of each residual
-        Jn = numeric_jacobian(lambda z: model.residuals(z), x)
+        Jn = model.jacobian(x) if model.unknown else numeric_jacobian(lambda z: model.residuals(z), x)
         try:
             lev = np.einsum("ij,ji->i", Jn, np.linalg.solve(Jn.T @ Jn, Jn.T))[: r.size].reshape(r.shape)
         except np.linalg.LinAlgError:
@@ -122,8 +125,11 @@ def refine(meas: Measurements, *, init: dict | None = None, fixed=(), fixed_valu
         if model.obs[mask].size <= n_par:
             raise DegenerateConfigurationError("too many markers look like outliers; check the labels and the angles")
     for _ in range(3):
-        sol = least_squares(lambda z: model.residuals(z, mask), x, x_scale="jac", max_nfev=max_nfev, method="trf",
-                            xtol=1e-12, ftol=1e-12, gtol=1e-12)
+        if model.unknown:
+            sol = _levenberg_marquardt(model, x, mask, max_nfev=max_nfev)
+        else:
+            sol = least_squares(lambda z: model.residuals(z, mask), x, x_scale="jac", max_nfev=max_nfev, method="trf",
+                                xtol=1e-12, ftol=1e-12, gtol=1e-12)
         x = sol.x
         if mask.all():
             break
@@ -133,7 +139,7 @@ def refine(meas: Measurements, *, init: dict | None = None, fixed=(), fixed_valu
         r_in = r_all[mask]
         s_hat = max(math.sqrt((r_in**2).sum() / max(r_in.size - n_par, 1)), NOISE_FLOOR_MM)
         # prediction residual of a left-out marker: variance s^2 (1 + j^T (J^T J)^-1 j)
-        Jall = numeric_jacobian(lambda z: model.residuals(z), x)
+        Jall = model.jacobian(x) if model.unknown else numeric_jacobian(lambda z: model.residuals(z), x)
         Jin = sol.jac
         Nin = np.linalg.pinv(Jin.T @ Jin)
         Jout = Jall[: r_all.size].reshape(len(r_all), 2, -1)
@@ -157,6 +163,10 @@ def refine(meas: Measurements, *, init: dict | None = None, fixed=(), fixed_valu
         warnings.append("the fit is nearly singular: some parameters are poorly determined by these views")
     xf = model.full(x)
     om, c, A, e, P, q = model.unpack(xf)
+    corr = correlation_analysis(cov_x, [report_name(n) for n in model.free])
+    degenerate = _degenerate_groups(corr, model, cov_x, sigma, float(om[4]))
+    if degenerate:
+        warnings.append(_degeneracy_warning(degenerate, P))
     geometry = ScannerGeometry.from_omega_vector(om)
     std_out = np.sqrt(np.clip(np.diag(cov_out), 0, None))
     # residual dicts per view
@@ -165,23 +175,103 @@ def refine(meas: Measurements, *, init: dict | None = None, fixed=(), fixed_valu
         res[k][model.labels[j]] = -rfull[i]  # measured - predicted
     rms = float(np.sqrt((rin**2).sum(1).mean()))
     par_std = {n: float(s) for n, s in zip(model.free, np.sqrt(np.clip(np.diag(cov_x), 0, None)))}
-    pp, dev = None, None
+    pp, pp_std, dev = None, None, None
     if model.bundle:
         pp = {lab: q[i] for i, lab in enumerate(model.labels)}
-        dev = _deviation_from_drawing(model.q0, q, model.labels)
+        pp_std = {lab: [par_std.get(f"q[{lab}][{c}]", 0.0) for c in "tsh"] for lab in model.labels}
+        if not model.unknown:
+            dev = _deviation_from_drawing(model.q0, q, model.labels)
+        elif meas.phantom.points and len(meas.phantom.points) >= 3:  # the rough guess, if any
+            guess = np.array([meas.phantom.points[k] for k in model.labels])
+            dev = _deviation_from_drawing(guess, q, model.labels)
     if outliers:
         warnings.append(f"{len(outliers)} marker(s) left out as outliers (residual > {outlier_sigma:g} robust sigmas)")
     if not sol.success:
         warnings.append(f"the optimiser stopped early: {sol.message}")
-    method = "refined least squares" + (" with bundle adjustment" if model.bundle else "")
+    method = "refined least squares" + (" of the scanner and the points (coordinates unknown)" if model.unknown
+                                        else " with bundle adjustment" if model.bundle else "")
     return RefinementResult(
         geometry=geometry, method=f"{method} (start: {start_name})", phantom_center_mm=np.asarray(c),
         R_phantom2scanner=A, shift_direction=e, point_mm=P[0] if model.is_point else None, residuals=res, rms_mm=rms,
         sigma_mm=sigma, std=std_dict(std_out, e is not None), covariance=cov_out,
         covariance_order=output_names(e is not None), parameter_std=par_std, outliers=outliers,
-        converged=bool(sol.success), message=str(sol.message), dof=dof, fixed=model.fixed, phantom_points_mm=pp,
-        phantom_deviation_mm=dev, warnings=warnings,
+        converged=bool(sol.success), message=str(sol.message), dof=dof,
+        fixed=tuple(f for f in model.fixed if f not in model.gauge_fixed), phantom_points_mm=pp,
+        phantom_points_std_mm=pp_std, phantom_deviation_mm=dev, warnings=warnings,
+        correlation={"order": corr["order"], "matrix": corr["matrix"]}, degenerate_parameters=degenerate,
         start={"method": start_name, "geometry": geometry_to_dict(init["geometry"]), "spread": init.get("spread", {})})
+
+
+class _Solution:
+    """What :func:`_levenberg_marquardt` returns: the fields of scipy's OptimizeResult that refine reads."""
+
+    def __init__(self, x, jac, success, message, nfev):
+        self.x, self.jac, self.success, self.message, self.nfev = x, jac, success, message, nfev
+
+
+def _levenberg_marquardt(model: JointModel, x0, mask, loss: str = "linear", f_scale: float = 1.0,
+                         max_nfev: int | None = None, max_iter: int = 200) -> _Solution:
+    """Levenberg-Marquardt on the normal equations, for the many points of a phantom of unknown coordinates.
+
+    scipy's trust-region solver factorises the whole Jacobian (thousands of rows) at every step;
+    with a few dozen parameters the normal matrix J^T J (small) holds the same information, and
+    the grouped Jacobian (:meth:`JointModel.jacobian`) costs a fraction of a plain one. The
+    soft-L1 loss rho(z) = 2 (sqrt(1 + z) - 1) is handled by reweighting (the Gauss-Newton
+    model of scipy's ``loss="soft_l1"``). Stops when a step changes no parameter by more than
+    1e-10 of its scale or the cost by less than 1e-14 relatively.
+    """
+    def cost(r):
+        if loss == "soft_l1":
+            z = (r / f_scale) ** 2
+            return float(f_scale**2 * np.sum(np.sqrt(1.0 + z) - 1.0))
+        return float(0.5 * r @ r)
+
+    x = np.asarray(x0, dtype=float).copy()
+    r = model.residuals(x, mask)
+    c = cost(r)
+    lam, nfev, message, success = 1e-3, 1, "maximum number of iterations", False
+    J = None
+    for _ in range(max_iter):
+        J = model.jacobian(x, mask)
+        if loss == "soft_l1":
+            w = (1.0 + (r / f_scale) ** 2) ** -0.25  # sqrt(rho'(z)): the reweighted Gauss-Newton model
+            Jw, rw = J * w[:, None], r * w
+        else:
+            Jw, rw = J, r
+        H, g = Jw.T @ Jw, Jw.T @ rw
+        d = np.sqrt(np.clip(np.diag(H), 1e-300, None))
+        Hs = H / np.outer(d, d)
+        gs = g / d
+        accepted = False
+        for _ in range(30):
+            try:
+                step = -np.linalg.solve(Hs + lam * np.eye(len(x)), gs) / d
+            except np.linalg.LinAlgError:
+                lam *= 10.0
+                continue
+            xn = x + step
+            rn = model.residuals(xn, mask)
+            nfev += 1
+            cn = cost(rn)
+            if np.isfinite(cn) and cn <= c:
+                accepted = True
+                break
+            lam *= 10.0
+        if not accepted:
+            message, success = "no step lowers the cost", True
+            break
+        small = np.all(np.abs(step) * d <= 1e-10 * max(1.0, float(np.sqrt(np.sum(gs**2)))) + 1e-12 * np.maximum(1.0, np.abs(x)))
+        rel = (c - cn) / max(c, 1e-300)
+        x, r, c = xn, rn, cn
+        lam = max(lam / 10.0, 1e-12)
+        if rel < 1e-14 or small:
+            message, success = "converged", True
+            break
+        if max_nfev is not None and nfev >= max_nfev:
+            message = "maximum number of function evaluations"
+            break
+    J = model.jacobian(x, mask)
+    return _Solution(x, J, success, message, nfev)
 
 
 def _deviation_from_drawing(q_nom, q_fit, labels) -> dict:
@@ -190,3 +280,69 @@ def _deviation_from_drawing(q_nom, q_fit, labels) -> dict:
     dev = q_fit @ R.T + t - q_nom
     return {"rms_mm": float(np.sqrt((dev**2).sum(1).mean())), "max_mm": float(np.linalg.norm(dev, axis=1).max()),
             "per_point_mm": {lab: [float(x) for x in dv] for lab, dv in zip(labels, dev)}}
+
+
+#: Parameters of the scanner (as reported) that a degeneracy warning names first.
+_SCANNER = ("beta_deg", "gamma_deg", "Fx_mm", "Fy_mm", "D_mm", "Pu_mm", "Pv_mm")
+
+
+#: A nearly inseparable set is reported when one of its scanner parameters is known only to this
+#: many marker standard deviations or worse (angles taken at the detector, times D): strongly
+#: correlated parameters that are each still known to the marker noise (Fy and Pu, Fx and D in
+#: every cone-beam fit) are not a problem the user must act on.
+DEGENERATE_STD_IN_SIGMAS = 10.0
+
+
+def _degenerate_groups(corr: dict, model: JointModel, cov_x, sigma: float, D: float) -> list:
+    """The sets of nearly inseparable parameters (see :func:`correlation_analysis`), for the file.
+
+    A set is kept when it holds a scanner parameter whose standard deviation exceeds
+    :data:`DEGENERATE_STD_IN_SIGMAS` marker sigmas (an angle's std is taken times D, its
+    effect at the detector); that the points of a bundle adjustment are correlated with each
+    other says nothing about the geometry.
+    """
+    std = {report_name(n): float(np.sqrt(max(cov_x[i, i], 0.0))) for i, n in enumerate(model.free)}
+    at_detector = dict(std)
+    for n in ("beta_deg", "gamma_deg"):
+        if n in std:
+            at_detector[n] = std[n] * D
+            std[n] = math.degrees(std[n])
+    out = []
+    for g in corr["groups"]:
+        scanner = [k for k in g if k in _SCANNER]
+        if not scanner or max(at_detector[k] for k in scanner) <= DEGENERATE_STD_IN_SIGMAS * sigma:
+            continue
+        r = max((abs(c) for a, b, c in corr["pairs"] if a in g and b in g),
+                default=math.sqrt(max(0.0, 1.0 - 1.0 / max(corr["vif"][k] for k in g))))  # multiple correlation
+        out.append({"parameters": scanner, "others": [k for k in g if k not in _SCANNER],
+                    "max_abs_correlation": r, "std": {k: std[k] for k in scanner},
+                    "vif": {k: corr["vif"][k] for k in scanner}})
+    return out
+
+
+def _degeneracy_warning(groups: list, points) -> str:
+    """One warning naming the nearly inseparable parameters and the remedies."""
+    names = list(dict.fromkeys(k for g in groups for k in g["parameters"]))
+    r = max(g["max_abs_correlation"] for g in groups)
+    unit = {"beta_deg": "deg", "gamma_deg": "deg"}
+    std = ", ".join(f"{k} +/- {g['std'][k]:.3g} {unit.get(k, 'mm')}" for g in groups for k in g["parameters"])
+    what = f"|corr| = {r:.5f}"
+    others = [k for g in groups for k in g["others"]]
+    msg = (f"near-degenerate: these views barely separate {' and '.join(names)} ({what}; {std})"
+           + (f", also tied to {len(others)} phantom parameter(s)" if others else ""))
+    P = np.asarray(points, dtype=float)
+    line = False
+    if len(P) >= 2:
+        sv = np.linalg.svd(P - P.mean(0), compute_uv=False)
+        line = len(P) == 2 or sv[1] < 0.05 * sv[0]
+    if line and "beta_deg" in names:
+        msg += "; the tilt of the markers' line mimics the detector tilt beta"
+    if "beta_deg" in names:
+        fix = "hold beta (--fix beta_deg=0, or refine(..., fixed=('beta_rad',), fixed_values={'beta_rad': 0.0}))"
+    elif "gamma_deg" in names:
+        fix = "hold gamma at a known value (--fix gamma_deg=VALUE)"
+    else:
+        fix = f"hold one of them at a known value (--fix {names[0]}=VALUE)"
+    msg += (f". Remedy: {fix}, add a prior (e.g. the balls lie on a line parallel to the rotation axis), "
+            "or use a phantom with markers off that line")
+    return msg

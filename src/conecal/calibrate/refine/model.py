@@ -21,7 +21,10 @@ from conecal.model.parameters import OMEGA_NAMES, POINT_POSE_NAMES, POSE_NAMES
 from conecal.model.phantoms import PointPhantom
 from conecal.numerics import numeric_jacobian, tangent_basis
 
-__all__ = ["JointModel", "covariances"]
+__all__ = ["JointModel", "covariances", "correlation_analysis", "report_name", "CORRELATION_LIMIT"]
+
+#: |correlation| above which two parameters are called nearly inseparable (issue 9: 0.999).
+CORRELATION_LIMIT = 0.999
 
 
 class JointModel:
@@ -44,7 +47,27 @@ class JointModel:
         ph = meas.phantom
         self.phantom = ph
         self.is_point = isinstance(ph, PointPhantom)
-        if self.is_point:
+        #: a phantom of unknown coordinates: its points are fitted in the object frame at stage angle 0
+        #: (pose held at p0 = 0, A = I) and its one scale is a constraint row
+        self.unknown = not getattr(ph, "coordinates_known", True)
+        self.gauge_fixed = ()
+        if self.unknown:
+            if "points_mm" not in init:
+                raise ConecalError("a phantom of unknown coordinates needs start points (init['points_mm']); "
+                                   "use conecal.calibrate.start.start_unknown_points")
+            self.labels = list(ph.labels) or list(dict.fromkeys(k for v in meas.views for k in v.markers))
+            missing = [k for k in self.labels if k not in init["points_mm"]]
+            if missing:
+                raise ConecalError(f"no start point for marker(s) {missing}")
+            self.q0 = np.array([init["points_mm"][k] for k in self.labels], dtype=float)
+            init = {**init, "center_mm": np.zeros(3), "R_phantom2scanner": np.eye(3)}
+            bundle = True
+            self.gauge_fixed = tuple(n for n in POSE_NAMES if n not in fixed)
+            fixed = tuple(fixed) + self.gauge_fixed
+            for k in ph.scale.labels:
+                if k not in self.labels:
+                    raise ConecalError(f"the scale names marker {k!r}, which no view shows")
+        elif self.is_point:
             self.labels = ["p"]
             self.q0 = np.zeros((1, 3))
         else:
@@ -75,7 +98,7 @@ class JointModel:
             names += [f"q[{lab}][{c}]" for lab in self.labels for c in "tsh"]
         # rotations are parametrised in a basis; for points on one line the turn about it is not seen
         self.Bmat = np.eye(3)
-        if not self.is_point:
+        if not self.is_point and not self.unknown:
             A0 = np.asarray(init["R_phantom2scanner"], dtype=float)
             sv, vt = np.linalg.svd(self.q0 - self.q0.mean(0))[1:]
             if len(self.q0) < 3 or sv[1] < 1e-9 * max(sv[0], 1e-12):
@@ -110,7 +133,9 @@ class JointModel:
                 x_all[names.index(n)] = val
         self.idx_free = np.array([names.index(n) for n in self.free])
         self.known_distance = known_distance
-        if self.bundle:
+        if self.unknown:
+            self.known_distance = None
+        elif self.bundle:
             if known_distance is None:
                 a, b = 0, 1
                 self.known_distance = (self.labels[a], self.labels[b], float(np.linalg.norm(self.q0[a] - self.q0[b])))
@@ -156,10 +181,25 @@ class JointModel:
             Xr = Xr + self.shift[self.vk][:, None] * e
         return project_omega(om, Xr)[0]
 
+    @property
+    def n_constraints(self) -> int:
+        """Number of independent constraint rows (:meth:`gauge_rows`): 7, 1 (unknown coordinates) or 0."""
+        return 1 if self.unknown else 7 if self.bundle else 0
+
     def gauge_rows(self, x):
-        """Bundle adjustment: fix translation, rotation and scale of the phantom's own points."""
+        """Bundle adjustment: fix translation, rotation and scale of the phantom's own points.
+
+        For a phantom of unknown coordinates the pose is held (the phantom frame is the object
+        frame) and the one row holds the phantom's scale: the distance of two markers, a marker's
+        distance from the axis, or the source's, ``sqrt(Fx^2 + Fy^2)``.
+        """
         if not self.bundle:
             return np.zeros(0)
+        if self.unknown:
+            om, *_, q = self.unpack(x)
+            sc = self.phantom.scale
+            val = sc.value_of(om[2:4], {lab: q[i] for i, lab in enumerate(self.labels)})
+            return np.array([1e3 * (val - sc.value_mm)])
         *_, q = self.unpack(x)
         dq = q - self.q0
         ia, ib, dist = self.kd_idx
@@ -172,6 +212,55 @@ class JointModel:
         if mask is not None:
             r = r[mask]
         return np.concatenate([r.ravel(), self.gauge_rows(x)])
+
+    def jacobian(self, x_free, mask=None, rel_step: float = 1e-6) -> np.ndarray:
+        """Central-difference Jacobian of :meth:`residuals`, the points' columns in three groups.
+
+        A point's coordinates move only that point's markers, so the t (s, h) coordinates of
+        every point are perturbed at once: 2 (n_scanner + 3) evaluations of the projections
+        instead of 2 (n_scanner + 3 n_points). The constraint rows are differenced column by
+        column (they are cheap). Same steps and same result as
+        :func:`conecal.numerics.numeric_jacobian`.
+        """
+        x_free = np.asarray(x_free, dtype=float)
+        n = x_free.size
+        sel = np.ones(len(self.obs), dtype=bool) if mask is None else mask
+        rows_pj = np.repeat(self.pj[sel], 2)
+        h = rel_step * np.maximum(1.0, np.abs(x_free))
+        groups, point_of = [], {}
+        for c in "tsh":
+            cols = [i for i, nm in enumerate(self.free) if nm.startswith("q[") and nm.endswith(f"][{c}]")]
+            if cols:
+                groups.append(cols)
+                for i in cols:
+                    point_of[i] = self.labels.index(self.free[i][2:-4])
+        grouped = {i for g in groups for i in g}
+        groups = [[i] for i in range(n) if i not in grouped] + groups
+        nres = 2 * int(sel.sum())
+        ng = self.gauge_rows(self.full(x_free)).size
+        J = np.zeros((nres + ng, n))
+
+        def proj(z):
+            return (self.predict(self.full(z))[sel]).ravel()
+
+        for cols in groups:
+            xp, xm = x_free.copy(), x_free.copy()
+            xp[cols] += h[cols]
+            xm[cols] -= h[cols]
+            d = proj(xp) - proj(xm)
+            if len(cols) == 1 and cols[0] not in point_of:
+                J[:nres, cols[0]] = d / (2 * h[cols[0]])
+            else:
+                for i in cols:
+                    rows = rows_pj == point_of[i]
+                    J[:nres, i][rows] = d[rows] / (2 * h[i])
+        if ng:
+            for i in range(n):
+                xp, xm = x_free.copy(), x_free.copy()
+                xp[i] += h[i]
+                xm[i] -= h[i]
+                J[nres:, i] = (self.gauge_rows(self.full(xp)) - self.gauge_rows(self.full(xm))) / (2 * h[i])
+        return J
 
     def outputs(self, x) -> np.ndarray:
         om, c, A, e, P, q = self.unpack(x)
@@ -196,3 +285,80 @@ def covariances(model: JointModel, x_free, J, sigma):
     G = output_jacobian(model, x_free)
     cov_out = G @ cov_x @ G.T
     return cov_x, cov_out, cond
+
+
+def report_name(fit_name: str) -> str:
+    """A fit parameter's name in the geometry file's units (``beta_rad`` -> ``beta_deg``)."""
+    return {"beta_rad": "beta_deg", "gamma_rad": "gamma_deg", "alpha0_rad": "alpha0_deg"}.get(fit_name, fit_name)
+
+
+def correlation_analysis(cov, names, limit: float = CORRELATION_LIMIT) -> dict:
+    """Correlations of the fitted parameters and the directions the data barely determine.
+
+    Parameters
+    ----------
+    cov : ndarray of shape (n, n)
+        Covariance of the free fit parameters.
+    names : sequence of str
+        Their names (any vocabulary; returned as given).
+    limit : float
+        A pair with ``|corr| > limit`` is nearly inseparable.
+
+    Returns
+    -------
+    dict
+        ``order`` (names with a non-zero variance), ``matrix`` (correlation, list of lists),
+        ``pairs`` (``[a, b, corr]`` with ``|corr| > limit``, strongest first), ``groups``
+        (sets of parameters linked by such pairs),
+        ``vif`` (name -> variance inflation: the factor by which the variance exceeds what it
+        would be if every other parameter were known) and ``weakest`` (the eigenvector of the
+        normalised information matrix with the smallest eigenvalue: name -> component for the
+        components above 0.2, and ``inflation``, the reciprocal of that eigenvalue).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from conecal.calibrate.refine.model import correlation_analysis
+    >>> c = correlation_analysis(np.array([[1.0, 0.9999], [0.9999, 1.0]]), ["a", "b"])
+    >>> c["pairs"], c["groups"]
+    ([['a', 'b', 0.9999]], [['a', 'b']])
+    """
+    cov = np.asarray(cov, dtype=float)
+    std = np.sqrt(np.clip(np.diag(cov), 0, None))
+    keep = np.flatnonzero(std > 0)
+    order = [names[i] for i in keep]
+    C = cov[np.ix_(keep, keep)] / np.outer(std[keep], std[keep])
+    C = np.clip((C + C.T) / 2, -1.0, 1.0)
+    n = len(order)
+    pairs = [[order[i], order[j], float(C[i, j])] for i in range(n) for j in range(i + 1, n) if abs(C[i, j]) > limit]
+    pairs.sort(key=lambda p: -abs(p[2]))
+    # the normalised information matrix is C^-1 (the correlation matrix inverted); its diagonal is the VIF
+    w, V = np.linalg.eigh(C)
+    w = np.clip(w, 1e-300, None)
+    vif = np.einsum("ij,j,ij->i", V, 1.0 / w, V)
+    Cinv = (V / w) @ V.T
+    s = 1.0 / np.sqrt(np.clip(np.diag(Cinv), 1e-300, None))
+    N = Cinv * np.outer(s, s)  # information normalised to a unit diagonal
+    wn, Vn = np.linalg.eigh((N + N.T) / 2)
+    e = Vn[:, 0]
+    e = e * np.sign(e[np.argmax(np.abs(e))])
+    weakest = {"inflation": float(1.0 / max(wn[0], 1e-300)),
+               "components": {order[i]: float(e[i]) for i in np.argsort(-np.abs(e)) if abs(e[i]) > 0.2}}
+    # groups: parameters linked by strong pairs (connected components)
+    parent = list(range(n))
+
+    def root(i):
+        while parent[i] != i:
+            i = parent[i]
+        return i
+
+    index = {k: i for i, k in enumerate(order)}
+    for a, b, _ in pairs:
+        parent[root(index[a])] = root(index[b])
+    groups = {}
+    for a, b, _ in pairs:
+        for k in (a, b):
+            groups.setdefault(root(index[k]), []).append(k)
+    groups = [list(dict.fromkeys(g)) for g in groups.values()]
+    return {"order": order, "matrix": C.tolist(), "pairs": pairs, "groups": groups,
+            "vif": {k: float(v) for k, v in zip(order, vif)}, "weakest": weakest}

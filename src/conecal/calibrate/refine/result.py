@@ -31,7 +31,18 @@ class RefinementResult:
     outliers : list of dict
         Markers left out as outliers: view index, angle, label, residual (mm).
     phantom_points_mm : dict or None
-        Bundle adjustment: the fitted point coordinates in the phantom frame.
+        Bundle adjustment: the fitted point coordinates in the phantom frame (for a phantom of
+        unknown coordinates: the object frame at stage angle 0).
+    phantom_points_std_mm : dict or None
+        Their standard deviations (label -> [t, s, h]); for a known phantom they depend on the
+        gauge (translation, rotation and scale held relative to the drawing).
+    correlation : dict
+        ``order`` (free fit parameters, in the file's units: ``beta_deg``, ``Pv_mm``, ...) and
+        ``matrix``, their correlation.
+    degenerate_parameters : list of dict
+        Sets of nearly inseparable parameters (|corr| > 0.999 or a multiple correlation above
+        0.999): ``parameters`` (scanner), ``others`` (phantom), ``max_abs_correlation``, ``std``,
+        ``vif``. Empty when the data separate every parameter.
     """
 
     geometry: ScannerGeometry
@@ -56,6 +67,9 @@ class RefinementResult:
     phantom_deviation_mm: dict | None = None
     warnings: list = field(default_factory=list)
     start: dict = field(default_factory=dict)
+    phantom_points_std_mm: dict | None = None
+    correlation: dict | None = None
+    degenerate_parameters: list = field(default_factory=list)
 
     @property
     def t95(self) -> float:
@@ -84,7 +98,14 @@ class RefinementResult:
         d["converged"] = self.converged
         if self.phantom_points_mm is not None:
             d["phantom_points_mm"] = {k: [float(x) for x in v] for k, v in self.phantom_points_mm.items()}
-            d["phantom_deviation_mm"] = self.phantom_deviation_mm
+            if self.phantom_points_std_mm is not None:
+                d["phantom_points_std_mm"] = {k: [float(x) for x in v] for k, v in self.phantom_points_std_mm.items()}
+            if self.phantom_deviation_mm is not None:
+                d["phantom_deviation_mm"] = self.phantom_deviation_mm
+        if self.correlation is not None:
+            d["correlation"] = {"order": list(self.correlation["order"]),
+                                "matrix": np.asarray(self.correlation["matrix"], dtype=float).tolist()}
+        d["degenerate_parameters"] = [dict(g) for g in self.degenerate_parameters]
         if self.warnings:
             d["warnings"] = list(self.warnings)
         if self.start:
