@@ -57,7 +57,7 @@ def calibration(tmp_path_factory):
     images = []
     for k, a in enumerate(ANGLES):
         img = np.full((96, 96), 1000.0)
-        for lab, uv in m.views[k].markers.items():
+        for uv in m.views[k].markers.values():
             pr, pc = DET.uv_to_px(uv)
             img -= 400 * np.exp(-((rr - pr) ** 2 + (cc - pc) ** 2) / 2.0)
         images.append({"file": write_tiff(d / f"v{k:03d}.tif", img), "angle_deg": float(a)})
@@ -104,10 +104,10 @@ def _parse(text):
     return p
 
 
-def _previous(gd):
+def _previous(gd, dgamma=0.05):
     prev = copy.deepcopy(gd)
     g = geometry_from_dict(gd)
-    g2 = ScannerGeometry.from_deg(beta_deg=g.beta_deg, gamma_deg=g.gamma_deg + 0.05, source_mm=g.source[:2],
+    g2 = ScannerGeometry.from_deg(beta_deg=g.beta_deg, gamma_deg=g.gamma_deg + dgamma, source_mm=g.source[:2],
                                   detector_ref_mm=g.detector_ref)
     prev.update(geometry_to_dict(g2))
     return prev
@@ -179,7 +179,8 @@ def test_png_pdf_and_bad_extension(calibration, tmp_path):
     gd["per_marker_residuals_mm"] = [{"+t": [0.001, 0.0], "-t": [0.0, -0.002]}, {"+t": [0.0005, 0.001]}]
     png = write_report(tmp_path / "r.png", gd, detector=DET)
     assert png.read_bytes()[:4] == b"\x89PNG"
-    pdf = write_report(tmp_path / "r.pdf", gd, detector=DET, inputs=[calibration["meas_path"]])
+    pdf = write_report(tmp_path / "r.pdf", geometry_to_dict(section7_geometry()), detector=DET,
+                       inputs=[calibration["meas_path"]])
     assert pdf.read_bytes()[:5] == b"%PDF-"
     with pytest.raises(ConecalError, match="extension"):
         write_report(tmp_path / "r.docx", gd)
@@ -282,10 +283,6 @@ def test_history_lists_and_flags_drift(tmp_path, capsys):
     H.record(db, "det", _geometry(gamma=4.3), detector=DET.to_spec(), time_utc="2024-01-02T00:00:00+00:00")
     f = H.drift_flags(H.list_calibrations(db, "det"))
     assert f[0]["exceeds"] is True and f[0]["detector_source"] == "record"
-    from conecal.report.figures import history_figure
-
-    history_figure(recs, flags, tmp_path / "drift.png")
-    assert (tmp_path / "drift.png").read_bytes()[:4] == b"\x89PNG"
 
 
 def test_history_schema_version_checked(tmp_path):
@@ -305,3 +302,30 @@ def test_history_schema_version_checked(tmp_path):
         H.record(tmp_path / "junk.sqlite", "ct", _geometry())
     with pytest.raises(ConecalError, match="scanner"):
         H.record(db, " ", _geometry())
+
+
+# -- command line -----------------------------------------------------------------------------------
+
+
+def test_cli_calibrate_report_history(calibration, tmp_path, capsys):
+    from conecal.cli import main
+
+    db, rep, geo = tmp_path / "calib.sqlite", tmp_path / "cal.html", tmp_path / "geometry.json"
+    assert main(["calibrate", str(calibration["meas_path"]), "-o", str(geo), "--report", str(rep), "--history", str(db),
+                 "--scanner", "lab-ct", "--quiet"]) == 0
+    p = _parse(rep.read_text(encoding="utf-8"))
+    assert set(SECTIONS) <= set(p.ids) and p.scripts == 0
+    assert "conecal calibrate" in rep.read_text(encoding="utf-8")
+    assert main(["calibrate", str(calibration["meas_path"]), "--history", str(db), "--quiet"]) == 2  # no --scanner
+    # a second calibration, drifted in gamma, then the history with a detector from the options
+    drifted = _previous(json.loads(geo.read_text()), dgamma=0.5)
+    H.record(db, "lab-ct", drifted)
+    capsys.readouterr()
+    assert main(["history", str(db), "--scanner", "lab-ct", "--plot", str(tmp_path / "drift.png"),
+                 "--shape", "96,96", "--pixel-pitch-mm", "1.6"]) == 0
+    out = capsys.readouterr().out
+    assert "1 change(s) beyond 0.25 px" in out and (tmp_path / "drift.png").is_file()
+    assert main(["history", str(db)]) == 0
+    assert "not judged: no detector" in capsys.readouterr().out
+    assert main(["report", str(geo), "-o", str(tmp_path / "r.docx")]) == 2
+    assert main(["report", str(geo), "--scanner", "lab-ct", "-o", str(tmp_path / "r.html")]) == 2  # no --history

@@ -16,9 +16,8 @@ from conecal.io.jsonfile import read_json, to_json_text
 from conecal.io.safe import OutputSet
 from conecal.io.scan import SCAN_FORMAT, load_scan_header
 from conecal.model.parameters import fix_parameter
-from conecal.report.figures import calibration_report
 from conecal.report.summary import format_summary
-from conecal.cli.figures import check_figure_name, figure_writer
+from conecal.cli.report import add_history_options, calibrate_command, check_report_name, record_calibration, report_writer
 
 __all__ = ["register", "cmd_calibrate", "cmd_detect", "parse_fix", "measurements_or_scan"]
 
@@ -130,14 +129,16 @@ def cmd_calibrate(args) -> int:
     """Run ``conecal calibrate``."""
     refuse_overwrite([args.output, args.report], [args.measurements])
     if args.report:
-        check_figure_name(args.report, "--report")
+        check_report_name(args.report, "--report")
+    if bool(args.history) != bool(args.scanner):
+        raise ConecalError("--history DB and --scanner NAME go together: the history is kept per scanner")
     opts = _refine_options(args)
     m = measurements_or_scan(args.measurements, progress=not args.quiet)
     _check_known_distance(opts, m)
     r = calibrate_best(m, args.method, **opts)
     per_view = isinstance(r, list)
-    if per_view and args.report:
-        raise ConecalError("--report draws a calibrated geometry; the per-view method has none")
+    if per_view and (args.report or args.history):
+        raise ConecalError("--report and --history need a calibrated geometry; the per-view method has none")
     if per_view:
         d = _per_view_dict(r)
     else:
@@ -150,10 +151,15 @@ def cmd_calibrate(args) -> int:
             outs.add(args.output, lambda tmp: Path(tmp).write_text(text, encoding="utf-8"))
         if args.report:
             det = _detector_of(args.measurements)
-            outs.add(args.report, figure_writer(args.report, lambda f: calibration_report(r, m, f, det)))
+            outs.add(args.report, report_writer(args.report, d, result=r, measurements=m, scan=args.measurements,
+                                                detector=det, command=calibrate_command(args),
+                                                inputs=[args.measurements], history=args.history, scanner=args.scanner))
     for f in (args.output, args.report):
         if f:
             print(f"wrote {f}")
+    if args.history:
+        record_calibration(args, d, inputs=[args.measurements], command=calibrate_command(args),
+                           detector=_detector_of(args.measurements))
     return 0
 
 
@@ -177,8 +183,9 @@ def _add_calibrate(sub) -> None:
                    "the markers are then detected in the images first")
     s.add_argument("-o", "--output", help="geometry file to write (conecal/geometry@1)")
     s.add_argument("--quiet", action="store_true", help="no progress bar")
-    s.add_argument("--report", metavar="PNG", help="also draw a one-page report: residuals on the detector and per "
-                   "view, parameters with their uncertainty")
+    s.add_argument("--report", metavar="FILE", help="also write a report: .html (one self-contained file to share), "
+                   ".pdf, or .png (one page: residuals on the detector and per view, parameters with their uncertainty)")
+    add_history_options(s)
     s.add_argument("--method", default="auto", choices=("auto", "refine", "two-view", "single-view", "beta-zero", "per-view"))
     s.add_argument("--fix", metavar="NAME[=VALUE],...", help="parameters held fixed, at VALUE in the geometry file's "
                    "units or at their analytic value, e.g. beta_deg=0 or beta_deg=0,gamma_deg=0.5 (names: beta_deg "

@@ -1,8 +1,8 @@
 """``conecal report`` and ``conecal history``: a report to share, and the scanner's calibration history.
 
 Also the pieces ``conecal calibrate --report FILE --history DB --scanner NAME`` uses:
-:func:`add_history_options`, :func:`check_report_name`, :func:`write_calibration_report` and
-:func:`record_calibration`.
+:func:`add_history_options`, :func:`check_report_name`, :func:`report_writer`,
+:func:`calibrate_command` and :func:`record_calibration`.
 """
 
 from __future__ import annotations
@@ -14,8 +14,8 @@ from pathlib import Path
 from conecal.cli.common import add_detector_options, detector_from_args, positive_float, refuse_overwrite
 from conecal.errors import ConecalError
 
-__all__ = ["register", "cmd_report", "cmd_history", "add_history_options", "check_report_name",
-           "write_calibration_report", "record_calibration", "REPORT_SUFFIXES"]
+__all__ = ["register", "cmd_report", "cmd_history", "add_history_options", "check_report_name", "report_writer",
+           "calibrate_command", "record_calibration", "REPORT_SUFFIXES"]
 
 #: The report's kinds, by the output's extension.
 REPORT_SUFFIXES = (".html", ".htm", ".png", ".pdf")
@@ -76,23 +76,46 @@ def _command(args, name: str, positional=(), options=()) -> str:
         if v is True:
             words.append(opt)
         else:
-            words += [opt, ",".join(f"{x:g}" for x in v) if isinstance(v, (list, tuple)) else str(v)]
+            words += [opt, ",".join(format(x, "g") if isinstance(x, float) else str(x) for x in v)
+                      if isinstance(v, (list, tuple)) else str(v)]
     return shlex.join(words)
 
 
-def write_calibration_report(path, geometry_dict: dict, *, measurements=None, scan=None, detector=None, command=None,
-                             inputs=(), history=None, scanner=None) -> Path:
-    """``calibrate --report``: the report of a fresh calibration (see :func:`conecal.report.html.write_report`).
+def report_writer(path, geometry_dict: dict, *, result=None, measurements=None, scan=None, detector=None,
+                  command=None, inputs=(), history=None, scanner=None):
+    """A writer for :class:`~conecal.io.safe.OutputSet` (``writer(tmp)``) of ``calibrate --report PATH``.
 
-    ``scan`` is used for the tracks only when it is a scan manifest (a measurements file is not).
+    ``.png`` with the calibration ``result`` and its ``measurements``: the one-page figure of
+    :func:`conecal.report.figures.calibration_report`; otherwise the shared report of
+    :func:`conecal.report.html.write_report` (kind from ``path``'s extension).
     """
     from conecal.report.html import write_report
 
     check_report_name(path, "--report")
+    kind = Path(path).suffix.lower()
     if scan is not None and not _is_scan_path(scan):
         scan = None
-    return write_report(path, geometry_dict, measurements=measurements, scan=scan, detector=detector,
-                        command=command, inputs=inputs, history=history, scanner=scanner)
+
+    def write(tmp):
+        if kind == ".png" and result is not None and measurements is not None:
+            import matplotlib
+
+            from conecal.report.figures import calibration_report
+
+            with matplotlib.rc_context({"savefig.format": "png"}):  # tmp has no extension
+                calibration_report(result, measurements, tmp, detector)
+            return
+        write_report(tmp, geometry_dict, measurements=measurements, scan=scan, detector=detector, command=command,
+                     inputs=inputs, history=history, scanner=scanner, kind=kind)
+
+    return write
+
+
+def calibrate_command(args) -> str:
+    """The ``conecal calibrate`` command line, rebuilt from its parsed options (for the provenance)."""
+    return _command(args, "calibrate", ("measurements",),
+                    ("--method", "--fix", "--no-robust", "--bundle", "--known-distance", "--output", "--report",
+                     "--history", "--scanner"))
 
 
 def _is_scan_path(p) -> bool:

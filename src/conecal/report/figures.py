@@ -258,6 +258,13 @@ def figure_png(fig, dpi: int = 100) -> bytes:
     return buf.getvalue()
 
 
+def _laid_out(fig, **margins):
+    """Fixed margins instead of a layout pass at saving (one draw, not two)."""
+    fig.subplots_adjust(**margins)
+    fig._conecal_laid_out = True
+    return fig
+
+
 def draw_residual_arrows(ax, positions, residuals, angles=None, outlier_positions=None, *, detector=None,
                          principal_point=None, unit="px") -> None:
     """Residual arrows (measured - predicted) at the markers' positions on the detector.
@@ -321,7 +328,7 @@ def residual_arrows_figure(*args, **kwargs):
     """:func:`draw_residual_arrows` in a figure of its own (returned)."""
     fig, ax = _pyplot().subplots(figsize=(7.5, 6.5))
     draw_residual_arrows(ax, *args, **kwargs)
-    return fig
+    return _laid_out(fig, left=0.1, right=0.97, bottom=0.08, top=0.9)
 
 
 def draw_per_view(ax, angles, per_view_rms, outlier_angles=(), *, unit="px", thresholds=None) -> None:
@@ -345,7 +352,7 @@ def per_view_figure(*args, **kwargs):
     """:func:`draw_per_view` in a figure of its own (returned)."""
     fig, ax = _pyplot().subplots(figsize=(7.5, 3.6))
     draw_per_view(ax, *args, **kwargs)
-    return fig
+    return _laid_out(fig, left=0.1, right=0.98, bottom=0.14, top=0.9)
 
 
 def draw_correlation(ax, matrix, names, threshold: float = 0.99) -> None:
@@ -369,7 +376,7 @@ def correlation_figure(*args, **kwargs):
     """:func:`draw_correlation` in a figure of its own (returned)."""
     fig, ax = _pyplot().subplots(figsize=(7, 6))
     draw_correlation(ax, *args, **kwargs)
-    return fig
+    return _laid_out(fig, left=0.14, right=0.97, bottom=0.16, top=0.93)
 
 
 def draw_tracks(ax, image, measured=None, predicted=None, title="") -> None:
@@ -403,7 +410,7 @@ def tracks_figure(*args, **kwargs):
     """:func:`draw_tracks` in a figure of its own (returned)."""
     fig, ax = _pyplot().subplots(figsize=(7.5, 7))
     draw_tracks(ax, *args, **kwargs)
-    return fig
+    return _laid_out(fig, left=0.1, right=0.97, bottom=0.08, top=0.93)
 
 
 def history_figure(records, flags=None, path=None, parameters=None):
@@ -472,8 +479,7 @@ def history_figure(records, flags=None, path=None, parameters=None):
         ax.xaxis.set_major_formatter(mdates.ConciseDateFormatter(loc))
     fig.suptitle(f"calibration history: {len(records)} calibration(s)"
                  + (f" of {', '.join(scanners)}" if scanners else "") + " (error bars: one std)", fontsize=11)
-    fig.subplots_adjust(left=0.09, right=0.98, bottom=0.07, top=0.93, wspace=0.28, hspace=0.15)
-    fig._conecal_laid_out = True  # figure_png: no second layout pass
+    _laid_out(fig, left=0.09, right=0.98, bottom=0.07, top=0.93, wspace=0.28, hspace=0.15)
     if path is not None:
         save_figure(fig, path)
         return None

@@ -520,7 +520,7 @@ def report_data(geometry_dict, *, measurements=None, scan=None, compare=None, de
     if history is not None:
         from conecal.report.history import drift_flags, list_calibrations
 
-        recs = list_calibrations(history, scanner)
+        recs = list_calibrations(history, scanner) if Path(history).is_file() else []
         d["history"] = {"path": str(history), "scanner": scanner, "records": recs,
                         "flags": drift_flags(recs, tolerance_px, det)}
     return d
@@ -639,8 +639,6 @@ def render_html(d: dict, *, command=None, inputs=(), figures=None, title: str | 
     from conecal.report.history import hash_inputs
 
     figs = _figures(d) if figures is None else figures
-    g = d["geometry"]
-    u = d["unit"]
     det = d["detector"]
     parts = []
     # verdict
@@ -726,7 +724,7 @@ def render_html(d: dict, *, command=None, inputs=(), figures=None, title: str | 
         body += _table(["marker", "median std (px)"], [[_e(k), _n(v, ".3g")] for k, v in lo["by_label"].items()], (0,))
     else:
         body = ("<p>The measurements carry no localisation precision (measurements written by <code>conecal "
-                "detect</code> do, in <code>quality.std_px</code>)" + ("" if d.get("localisation") else "") + ".</p>")
+                "detect</code> do, in <code>quality.std_px</code>).</p>")
     if lo["noise_sigma_mm"] is not None:
         body += (f"<p>Noise per coordinate estimated from the residuals: {_n(lo['noise_sigma_mm'] * 1e3, '.3g')} &micro;m"
                  + (f" = {_n(lo['noise_sigma_px'], '.3g')} px" if lo["noise_sigma_px"] is not None else "") + ".</p>")
@@ -821,7 +819,7 @@ def render_html(d: dict, *, command=None, inputs=(), figures=None, title: str | 
 def _summary_lines(d: dict, command=None) -> list[str]:
     import re
 
-    status, sentence = _verdict_sentence(d)
+    _, sentence = _verdict_sentence(d)
     plain = html.unescape(re.sub("<[^>]+>", "", sentence))
     import textwrap
 
@@ -923,7 +921,7 @@ def _write_pdf(path, d, command, inputs):
 
 
 def write_report(path, geometry_dict, *, measurements=None, scan=None, compare=None, detector=None, command=None,
-                 inputs=(), history=None, scanner=None, tolerance_px: float = 0.25):
+                 inputs=(), history=None, scanner=None, tolerance_px: float = 0.25, kind: str | None = None):
     """Write a calibration report; the extension picks the kind: ``.html``, ``.png`` or ``.pdf``.
 
     Parameters
@@ -938,6 +936,8 @@ def write_report(path, geometry_dict, *, measurements=None, scan=None, compare=N
         See :func:`report_data`. Paths given here are added to ``inputs``.
     command : str or list of str, optional
         The command line, for the provenance.
+    kind : {".html", ".htm", ".png", ".pdf"}, optional
+        Overrides the extension (to write a temporary file of another name).
     inputs : iterable of paths
         Input files listed with their SHA-256 in the provenance.
 
@@ -960,7 +960,7 @@ def write_report(path, geometry_dict, *, measurements=None, scan=None, compare=N
     from conecal.io.safe import write_text_atomic
 
     p = Path(path)
-    kind = p.suffix.lower()
+    kind = (kind or p.suffix).lower()
     if kind not in (".html", ".htm", ".png", ".pdf"):
         raise ConecalError(f"{p}: the report's extension picks its kind: .html, .png or .pdf (not {kind or 'none'!r})")
     names = [str(x) for x in inputs or ()]
