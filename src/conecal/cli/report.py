@@ -102,8 +102,8 @@ def report_writer(path, geometry_dict: dict, *, result=None, measurements=None, 
 
             from conecal.report.figures import calibration_report
 
-            with matplotlib.rc_context({"savefig.format": "png"}):  # tmp has no extension
-                calibration_report(result, measurements, tmp, detector)
+            with matplotlib.rc_context({"savefig.format": "png"}), open(tmp, "wb") as f:  # tmp ends in .tmp
+                calibration_report(result, measurements, f, detector)
             return
         write_report(tmp, geometry_dict, measurements=measurements, scan=scan, detector=detector, command=command,
                      inputs=inputs, history=history, scanner=scanner, kind=kind)
