@@ -35,7 +35,7 @@ from scipy import ndimage
 from tqdm import tqdm
 
 from conecal.calibrate.labelling import label_views
-from conecal.calibrate.refine.fit import refine
+from conecal.calibrate.pipeline import calibrate_best
 from conecal.calibrate.section5 import beta_zero_geometry, rational_fit_coefficients
 from conecal.errors import ConecalError
 from conecal.imaging.label import label_tracks, provisional_points
@@ -49,7 +49,7 @@ from conecal.model.geometry import ScannerGeometry
 from conecal.model.phantoms import Octahedron, PointPhantom, UnknownPointSet
 
 __all__ = ["DetectionResult", "detect_scan", "default_workers", "nominal_from_tracks", "ideal_tracks",
-           "smooth_background"]
+           "smooth_background", "find_shadows"]
 
 
 @dataclass
@@ -138,12 +138,23 @@ def smooth_background(p: np.ndarray, shadow_diameter_px: float, factor: int = 4)
     """
     nr, nc = p.shape
     f = max(1, int(factor))
+    small = _reduced_background(p, shadow_diameter_px, f)
+    return _expand(small, f, p.shape)
+
+
+def _reduced_background(p: np.ndarray, shadow_diameter_px: float, f: int) -> np.ndarray:
+    nr, nc = p.shape
     small = p[: nr - nr % f, : nc - nc % f].reshape(nr // f, f, nc // f, f).mean(axis=(1, 3))
     size = int(math.ceil(1.5 * shadow_diameter_px / f)) + 2
-    bg = ndimage.grey_opening(small, size=(size, size))
-    bg = ndimage.uniform_filter(bg, size=3)
-    full = ndimage.zoom(bg, (nr / bg.shape[0], nc / bg.shape[1]), order=1)
-    return full[:nr, :nc]
+    return ndimage.uniform_filter(ndimage.grey_opening(small, size=(size, size)), size=3)
+
+
+def _expand(small: np.ndarray, f: int, shape) -> np.ndarray:
+    """Blocks back to full size (edge rows repeated), smoothed over one block."""
+    full = np.repeat(np.repeat(small, f, axis=0), f, axis=1)
+    pad = ((0, shape[0] - full.shape[0]), (0, shape[1] - full.shape[1]))
+    full = np.pad(full, pad, mode="edge")
+    return ndimage.uniform_filter(full, size=f) if f > 1 else full
 
 
 def _shadow_diameter_px(scan, nominal) -> float:
@@ -153,17 +164,73 @@ def _shadow_diameter_px(scan, nominal) -> float:
     return 2.0 * size * mag / min(scan.detector.pitch_row, scan.detector.pitch_col)
 
 
+def find_shadows(p: np.ndarray, I0: float, min_pixels: int = 6, factor: int = 1) -> list[dict]:
+    """Connected shadows in an attenuation image, found on a ``factor``-times reduced copy.
+
+    The same blobs as :func:`conecal.imaging.localise.find_blobs` (bounding box, area, peak,
+    centroid, in full-resolution pixels) at a quarter of the cost for ``factor`` 2: the noise
+    level from a sample of the pixels, the threshold max(3 noise, 15 % of the peak) on the
+    reduced image smoothed by one pixel, boxes scaled back and grown by one reduced pixel.
+    """
+    f = max(1, int(factor))
+    nr, nc = p.shape
+    small = p[: nr - nr % f, : nc - nc % f].reshape(nr // f, f, nc // f, f).mean(axis=(1, 3)) if f > 1 else p
+    sample = small.ravel()[:: max(1, small.size // 65_536)]
+    med = float(np.median(sample))
+    noise = 1.4826 * float(np.median(np.abs(sample - med))) or 1.0 / math.sqrt(max(I0, 1.0))
+    sm = ndimage.gaussian_filter(small, 1.0)
+    peak = float(sm.max())
+    thr = max(3 * noise, 0.15 * peak) if peak > 0 else np.inf
+    lab, _ = ndimage.label(sm > thr)
+    blobs = []
+    for sl in ndimage.find_objects(lab):
+        if sl is None:
+            continue
+        r0, r1 = max(sl[0].start * f - f, 0), min(sl[0].stop * f + f, nr) - 1
+        c0, c1 = max(sl[1].start * f - f, 0), min(sl[1].stop * f + f, nc) - 1
+        w = p[r0:r1 + 1, c0:c1 + 1]
+        m = w > thr
+        if m.sum() < min_pixels:
+            continue
+        rows, cols = np.nonzero(m)
+        ww = w[m]
+        blobs.append({"box": (r0 + int(rows.min()), r0 + int(rows.max()), c0 + int(cols.min()), c0 + int(cols.max())),
+                      "area": int(m.sum()), "peak": float(ww.max()),
+                      "centroid": (float(r0 + (rows * ww).sum() / ww.sum()), float(c0 + (cols * ww).sum() / ww.sum()))})
+    blobs.sort(key=lambda b: -b["area"] * b["peak"])
+    return blobs
+
+
+def _plausible(blobs: list[dict], kind: str) -> list[dict]:
+    """The blobs that look like marker shadows: the markers of one phantom are alike, so a blob much
+    fainter than the typical one, or (for balls) a long thin one, is a residue of the background."""
+    if len(blobs) < 2:
+        return blobs
+    typical = float(np.median([b["peak"] for b in blobs]))
+    out = []
+    for b in blobs:
+        h, w = b["box"][1] - b["box"][0] + 1, b["box"][3] - b["box"][2] + 1
+        if b["peak"] < 0.4 * typical or (kind == "ball" and max(h, w) > 4 * min(h, w) and b["area"] < 0.5 * h * w):
+            continue
+        out.append(b)
+    return out
+
+
 def _find_in_image(args):
     """Stage 1 for one image: blobs and their geometry-free localisations."""
     scan, im, nominal = args
     img, p, I0, _ = _load(scan, im)
     saturated = bool(img.max() >= 65535)
     del img
-    bg = smooth_background(p, _shadow_diameter_px(scan, nominal))
-    if float(np.percentile(bg, 99)) > 0.05:  # a holder's background (5 % of the beam or more): take it away
-        p = p - bg
+    small = _reduced_background(p, _shadow_diameter_px(scan, nominal), 4)
+    if float(np.percentile(small, 99)) > 0.05:  # a holder's background (5 % of the beam or more): take it away
+        p = p - _expand(small, 4, p.shape)
     base = ball_centroid if scan.marker.kind == "ball" else cone_line_fit
-    blobs = find_blobs(p, I0)
+    # the octahedron scans keep the full-resolution finder of earlier versions (same results)
+    if isinstance(scan.phantom, Octahedron):
+        blobs = find_blobs(p, I0)
+    else:
+        blobs = _plausible(find_shadows(p, I0), scan.marker.kind)
     locs = []
     for b in blobs:
         try:
@@ -171,7 +238,8 @@ def _find_in_image(args):
         except ConecalError as exc:
             locs.append(str(exc))
             continue
-        if im.marker is None and len(find_blobs(p[b["box"][0]:b["box"][1] + 1, b["box"][2]:b["box"][3] + 1], I0)) > 1:
+        if (im.marker is None and isinstance(scan.phantom, Octahedron)
+                and len(find_blobs(p[b["box"][0]:b["box"][1] + 1, b["box"][2]:b["box"][3] + 1], I0)) > 1):
             loc.flags.append("overlapping another shadow")
         locs.append(loc)
     return {"I0": I0, "saturated": saturated, "blobs": blobs, "locs": locs}
@@ -467,7 +535,9 @@ def _model_jobs(entries, r, ph, scan, warnings, left_out):
 
 
 def _points_of(ph, r) -> dict:
-    """The phantom's points at stage angle 0 (Oxyz) from a refinement result."""
+    """The phantom's points at stage angle 0 (Oxyz) from a refinement (or analytic) result."""
+    if isinstance(getattr(r, "points_mm", None), dict):  # the analytic CalibrationResult
+        return {k: np.asarray(v, dtype=float) for k, v in r.points_mm.items()}
     if isinstance(ph, PointPhantom):
         return {"p": np.asarray(r.point_mm, dtype=float)}
     if r.phantom_points_mm is not None:
@@ -499,7 +569,7 @@ def detect_scan(path, *, passes: int | None = None, progress: bool = False, loca
         A rough geometry for labelling a point set's tracks; default: the manifest's
         ``nominal`` geometry, else one estimated from the tracks (:func:`nominal_from_tracks`).
     refine_options : dict, optional
-        Passed to :func:`conecal.calibrate.refine.fit.refine` between passes (``fixed``, ...).
+        Passed to :func:`conecal.calibrate.pipeline.calibrate_best` between passes (``fixed``, ...).
 
     Returns
     -------
@@ -544,7 +614,7 @@ def detect_scan(path, *, passes: int | None = None, progress: bool = False, loca
     timings["calibrate_first"] = timings["localise"] = 0.0
     for _ in range(passes - 1):
         t0 = time.perf_counter()
-        r = refine(meas, **(refine_options or {}))
+        r = calibrate_best(meas, **(refine_options or {}))
         g1 = g1 or r.geometry
         timings["calibrate_first"] += time.perf_counter() - t0
         t0 = time.perf_counter()

@@ -188,7 +188,7 @@ def simulate_phantom_scan(out_dir, geometry: ScannerGeometry, det: DetectorGrid,
     """
     out = Path(out_dir)
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise ConecalError(f"{out} exists and is not an empty folder; choose a new folder for the scan")
+        raise ConecalError(f"{out} exists and is not empty; choose a new folder for the scan")
     if not out.parent.is_dir():
         raise ConecalError(f"cannot write {out}: the folder {out.parent} does not exist; create it first")
     ph, pts, marker = _phantom_points(phantom, center_mm, R_phantom2scanner)
