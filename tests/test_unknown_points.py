@@ -86,7 +86,7 @@ def test_helix_unknown_coordinates_beta_free_is_weak_and_said():
     pts = _helix()
     ph = UnknownPointSet(_scales(pts)[2])
     ph = ph.with_labels(list(pts))
-    m = simulate_markers(g, ph, pts, np.arange(0, 360, 3.0), noise_mm=0.005, rng=3)
+    m = simulate_markers(g, ph, pts, np.arange(0, 360, 5.0), noise_mm=0.005, rng=3)
     r = refine(m)
     zg, zp = _z_scores(r, g, pts)
     assert max(abs(z) for z in zg.values()) < 3, zg
@@ -240,3 +240,15 @@ def test_unknown_points_end_to_end_through_a_file(tmp_path):
     assert "unknown" in d["method"]
     write_json_atomic(tmp_path / "geom.json", d)
     assert abs(r.geometry.D_mm - g.D_mm) < 3 * r.std["sdd_mm"]
+
+
+def test_crlb_of_unknown_coordinates_names_the_degeneracy():
+    """Planning: the bound of a column of unknown coordinates shows beta-Pv before any scan."""
+    from conecal.uncertainty.crlb import crlb
+    g = section7_geometry()
+    pts = _column(tilt_deg=0.0)
+    ph = UnknownPointSet({"distance_mm": 42.0, "labels": ["b0", "b7"]}, labels=list(pts))
+    b = crlb(g, ph, angles_deg=np.arange(0, 360, 3.0), noise_mm=0.005, point_mm=pts)
+    assert any({"beta_deg", "Pv_mm"} <= set(grp) for grp in b["correlation"]["groups"])
+    held = crlb(g, ph, angles_deg=np.arange(0, 360, 3.0), noise_mm=0.005, point_mm=pts, fixed=("beta_rad",))
+    assert held["std"]["principal_point_mm"][1] < 0.05 * b["std"]["principal_point_mm"][1]

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from conecal.calibrate.refine.model import JointModel, covariances
+from conecal.calibrate.refine.model import JointModel, correlation_analysis, covariances, report_name
 from conecal.measurements import Measurements, View
 from conecal.model.geometry import ScannerGeometry
 from conecal.model.parameters import output_names, std_dict
@@ -21,12 +21,22 @@ def crlb(geometry: ScannerGeometry, phantom, *, angles_deg, noise_mm: float, cen
     """Cramer-Rao bound of every reported parameter for a planned setup and marker noise.
 
     Gaussian noise of standard deviation ``noise_mm`` on u and v of every marker. Returns
-    ``{"std": {key: ...}, "covariance": ..., "covariance_order": [...]}``.
+    ``{"std": {key: ...}, "covariance": ..., "covariance_order": [...], "correlation": ...}``;
+    ``correlation`` is :func:`conecal.calibrate.refine.model.correlation_analysis` of the free
+    fit parameters (its ``pairs`` name those nearly inseparable, |corr| > 0.999).
+
+    For a phantom of unknown coordinates (:class:`conecal.model.phantoms.UnknownPointSet`)
+    give the points as ``point_mm`` (label -> point in the object frame at stage angle 0): the
+    bound is that of fitting the scanner and the points together, the scale held by the
+    phantom's scale.
     """
 
     ang = np.atleast_1d(np.asarray(angles_deg, dtype=float))
     shifts = np.zeros_like(ang) if shifts_mm is None else np.broadcast_to(np.asarray(shifts_mm, float), ang.shape)
-    if isinstance(phantom, PointPhantom):
+    if not getattr(phantom, "coordinates_known", True):
+        pts = {k: np.asarray(p, dtype=float) for k, p in dict(point_mm).items()}
+        init = {"geometry": geometry, "points_mm": pts, "shift_direction": shift_direction}
+    elif isinstance(phantom, PointPhantom):
         pts = {"p": np.asarray(point_mm, dtype=float)}
         init = {"geometry": geometry, "point_mm": pts["p"]}
         if "beta_rad" not in fixed:
@@ -44,7 +54,8 @@ def crlb(geometry: ScannerGeometry, phantom, *, angles_deg, noise_mm: float, cen
     model = JointModel(meas, init, tuple(fixed), bundle)
     x = model.x_all0[model.idx_free]
     J = numeric_jacobian(lambda z: model.residuals(z), x)
-    _, cov_out, _ = covariances(model, x, J, noise_mm)
+    cov_x, cov_out, _ = covariances(model, x, J, noise_mm)
     e = shift_direction is not None and np.any(shifts != 0)
     return {"std": std_dict(np.sqrt(np.clip(np.diag(cov_out), 0, None)), bool(e)), "covariance": cov_out,
-            "covariance_order": output_names(bool(e))}
+            "covariance_order": output_names(bool(e)),
+            "correlation": correlation_analysis(cov_x, [report_name(n) for n in model.free])}

@@ -100,7 +100,7 @@ def refine(meas: Measurements, *, init: dict | None = None, fixed=(), fixed_valu
         r0 = (model.predict(model.full(x)) - model.obs)
         s0 = max(1.4826 * float(np.median(np.abs(r0))), 1e-6)
         if model.unknown:
-            sol = _levenberg_marquardt(model, x, None, loss="soft_l1", f_scale=s0, max_nfev=max_nfev)
+            sol = _levenberg_marquardt(model, x, None, loss="soft_l1", f_scale=s0, max_nfev=max_nfev, ftol=1e-8)
         else:
             sol = least_squares(lambda z: model.residuals(z), x, loss="soft_l1", f_scale=s0, x_scale="jac",
                                 max_nfev=max_nfev, method="trf")
@@ -210,15 +210,15 @@ class _Solution:
 
 
 def _levenberg_marquardt(model: JointModel, x0, mask, loss: str = "linear", f_scale: float = 1.0,
-                         max_nfev: int | None = None, max_iter: int = 200) -> _Solution:
+                         max_nfev: int | None = None, max_iter: int = 200, ftol: float = 1e-14) -> _Solution:
     """Levenberg-Marquardt on the normal equations, for the many points of a phantom of unknown coordinates.
 
     scipy's trust-region solver factorises the whole Jacobian (thousands of rows) at every step;
     with a few dozen parameters the normal matrix J^T J (small) holds the same information, and
     the grouped Jacobian (:meth:`JointModel.jacobian`) costs a fraction of a plain one. The
     soft-L1 loss rho(z) = 2 (sqrt(1 + z) - 1) is handled by reweighting (the Gauss-Newton
-    model of scipy's ``loss="soft_l1"``). Stops when a step changes no parameter by more than
-    1e-10 of its scale or the cost by less than 1e-14 relatively.
+    model of scipy's ``loss="soft_l1"``). Stops when a step changes the cost by less than
+    ``ftol`` relatively or no parameter by more than 1e-12 of its size.
     """
     def cost(r):
         if loss == "soft_l1":
@@ -260,11 +260,11 @@ def _levenberg_marquardt(model: JointModel, x0, mask, loss: str = "linear", f_sc
         if not accepted:
             message, success = "no step lowers the cost", True
             break
-        small = np.all(np.abs(step) * d <= 1e-10 * max(1.0, float(np.sqrt(np.sum(gs**2)))) + 1e-12 * np.maximum(1.0, np.abs(x)))
+        small = np.all(np.abs(step) <= 1e-12 * np.maximum(1.0, np.abs(x)))
         rel = (c - cn) / max(c, 1e-300)
         x, r, c = xn, rn, cn
         lam = max(lam / 10.0, 1e-12)
-        if rel < 1e-14 or small:
+        if rel < ftol or small:
             message, success = "converged", True
             break
         if max_nfev is not None and nfev >= max_nfev:
