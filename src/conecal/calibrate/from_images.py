@@ -23,11 +23,8 @@ This room sits on the calibrate floor because stage 4 needs a calibration.
 
 from __future__ import annotations
 
-from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field, replace
 import math
-import multiprocessing
-import os
 import time
 
 import numpy as np
@@ -47,8 +44,9 @@ from conecal.measurements import Measurements, View
 from conecal.model.detector import DetectorGrid
 from conecal.model.geometry import ScannerGeometry
 from conecal.model.phantoms import Octahedron, PointPhantom, UnknownPointSet
+from conecal.parallel import default_workers, map_ordered
 
-__all__ = ["DetectionResult", "detect_scan", "default_workers", "nominal_from_tracks", "ideal_tracks",
+__all__ = ["DetectionResult", "detect_scan", "nominal_from_tracks", "ideal_tracks",
            "smooth_background", "find_shadows"]
 
 
@@ -65,7 +63,9 @@ class DetectionResult:
     warnings : list of str
     geometry_first_pass : ScannerGeometry or None
     timings : dict
-        Wall time (s) of each stage: ``read_find``, ``track_label``, ``calibrate_first``, ``localise``.
+        Wall time (s) of each stage: ``read_find``, ``track_label`` (of which ``track`` and
+        ``label`` for point sets), ``calibrate_first``, ``localise``; and the processor time
+        summed over the workers of reading (``cpu_read``) and finding (``cpu_find``).
     labelling : dict
         How tracks were labelled (notes, equivalent labellings, unlabelled tracks), for point sets.
     left_out : list of dict
@@ -79,14 +79,6 @@ class DetectionResult:
     timings: dict = field(default_factory=dict)
     labelling: dict = field(default_factory=dict)
     left_out: list = field(default_factory=list)
-
-
-def default_workers() -> int:
-    """The number of processes for per-image work: the cores this process may use."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # pragma: no cover - not Linux
-        return max(1, os.cpu_count() or 1)
 
 
 # -- per-image work (runs in worker processes: module-level functions, small picklable inputs) -----
@@ -109,11 +101,32 @@ def _load(scan, im):
     """(image, attenuation, I0, intensities with the flat field divided out) of one image."""
     flat, dark = _fields(scan)
     img = read_image(im.file, scan.detector.shape)
-    p, I0 = attenuation(img, flat=flat, dark=dark)
+    if isinstance(scan.phantom, Octahedron):  # as in earlier versions (same results)
+        p, I0 = attenuation(img, flat=flat, dark=dark)
+    else:
+        p, I0 = _attenuation_fast(img, flat, dark)
     raw = img - (dark if dark is not None else 0.0)
     if flat is not None:
         raw = raw / np.maximum(flat - (dark if dark is not None else 0.0), 1e-9) * I0
     return img, p, I0, raw
+
+
+def _attenuation_fast(img, flat, dark):
+    """-log(I / I0) in single precision, I0 the median of a sample (of the flat field when given)."""
+    if flat is not None:
+        if "gain" not in _CACHE:
+            f = flat - (dark if dark is not None else 0.0)
+            _CACHE["I0"] = float(np.median(f.ravel()[:: max(1, f.size // 65_536)]))
+            _CACHE["gain"] = (1.0 / np.maximum(f, 1e-9)).astype(np.float32)
+        ratio = (img - (dark if dark is not None else 0.0)).astype(np.float32) * _CACHE["gain"]
+        I0 = _CACHE["I0"]
+    else:
+        I0 = float(np.median(img.ravel()[:: max(1, img.size // 65_536)]))
+        ratio = img.astype(np.float32) * np.float32(1.0 / max(I0, 1e-9))
+    np.clip(ratio, 1e-6, None, out=ratio)
+    np.log(ratio, out=ratio)
+    np.negative(ratio, out=ratio)
+    return ratio, I0
 
 
 def smooth_background(p: np.ndarray, shadow_diameter_px: float, factor: int = 4) -> np.ndarray:
@@ -167,10 +180,11 @@ def _shadow_diameter_px(scan, nominal) -> float:
 def find_shadows(p: np.ndarray, I0: float, min_pixels: int = 6, factor: int = 1) -> list[dict]:
     """Connected shadows in an attenuation image, found on a ``factor``-times reduced copy.
 
-    The same blobs as :func:`conecal.imaging.localise.find_blobs` (bounding box, area, peak,
-    centroid, in full-resolution pixels) at a quarter of the cost for ``factor`` 2: the noise
-    level from a sample of the pixels, the threshold max(3 noise, 15 % of the peak) on the
-    reduced image smoothed by one pixel, boxes scaled back and grown by one reduced pixel.
+    The blobs of :func:`conecal.imaging.localise.find_blobs` (bounding box, area, peak,
+    centroid, in full-resolution pixels) at a fraction of its cost: the noise level from a
+    sample of the pixels, the threshold max(3 noise, 15 % of the peak) on the image smoothed by
+    a 3 x 3 box (reduced ``factor`` times first, if asked), boxes scaled back and grown by one
+    reduced pixel.
     """
     f = max(1, int(factor))
     nr, nc = p.shape
@@ -178,7 +192,9 @@ def find_shadows(p: np.ndarray, I0: float, min_pixels: int = 6, factor: int = 1)
     sample = small.ravel()[:: max(1, small.size // 65_536)]
     med = float(np.median(sample))
     noise = 1.4826 * float(np.median(np.abs(sample - med))) or 1.0 / math.sqrt(max(I0, 1.0))
-    sm = ndimage.gaussian_filter(small, 1.0)
+    peak = float(small.max())
+    # smoothing for the segmentation only, and only where the noise is within 8 sigma of the threshold
+    sm = small if 0.15 * peak > 8 * noise else ndimage.uniform_filter(small, 3)
     peak = float(sm.max())
     thr = max(3 * noise, 0.15 * peak) if peak > 0 else np.inf
     lab, _ = ndimage.label(sm > thr)
@@ -219,7 +235,9 @@ def _plausible(blobs: list[dict], kind: str) -> list[dict]:
 def _find_in_image(args):
     """Stage 1 for one image: blobs and their geometry-free localisations."""
     scan, im, nominal = args
+    t0 = time.perf_counter()
     img, p, I0, _ = _load(scan, im)
+    t_read = time.perf_counter() - t0
     saturated = bool(img.max() >= 65535)
     del img
     small = _reduced_background(p, _shadow_diameter_px(scan, nominal), 4)
@@ -242,7 +260,8 @@ def _find_in_image(args):
                 and len(find_blobs(p[b["box"][0]:b["box"][1] + 1, b["box"][2]:b["box"][3] + 1], I0)) > 1):
             loc.flags.append("overlapping another shadow")
         locs.append(loc)
-    return {"I0": I0, "saturated": saturated, "blobs": blobs, "locs": locs}
+    return {"I0": I0, "saturated": saturated, "blobs": blobs, "locs": locs, "seconds_read": t_read,
+            "seconds_find": time.perf_counter() - t0 - t_read}
 
 
 def _fit_in_image(args):
@@ -260,23 +279,6 @@ def _fit_in_image(args):
             loc.flags.append(f"model fit failed: {exc}")
             out.append((lab, loc))
     return out
-
-
-def _map(fn, items, workers: int, bar):
-    """``fn`` over ``items`` in order, on ``workers`` processes (fork) or here for one."""
-    if workers <= 1 or len(items) < 4:
-        for it in items:
-            yield fn(it)
-            if bar:
-                bar.update()
-        return
-    ctx = multiprocessing.get_context("fork") if "fork" in multiprocessing.get_all_start_methods() else None
-    chunk = max(1, min(16, len(items) // (8 * workers)))
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-        for res in pool.map(fn, items, chunksize=chunk):
-            yield res
-            if bar:
-                bar.update()
 
 
 # -- measurements from entries -------------------------------------------------------------------
@@ -397,7 +399,9 @@ def _label_point_set(found, images, ph, det, nominal, warnings, left_out):
         dets.append(np.array(uv, dtype=float).reshape(-1, 2))
         flags.append(fl)
     angles = np.array([im.angle_deg for im in images])
+    t0 = time.perf_counter()
     tracks = link_tracks(dets, angles, flags=flags)
+    t_track = time.perf_counter() - t0
     for view, idx, reason in tracks.unassigned:
         left_out.append({"image": images[view].file.name, "angle_deg": float(angles[view]), "reason": reason})
     if tracks.n_tracks == 0:
@@ -414,7 +418,7 @@ def _label_point_set(found, images, ph, det, nominal, warnings, left_out):
         if spread > 0:
             sod *= float(np.sqrt(((design - design.mean(0)) ** 2).sum(1).mean())) / spread
     nom = {"sod_mm": sod, "sdd_mm": float(g_nom.D_mm), "principal_point_mm": [0.0, 0.0]}
-    summary = {"tracks": int(tracks.n_tracks), "nominal": nom}
+    summary = {"tracks": int(tracks.n_tracks), "nominal": nom, "seconds_track": t_track}
     if known:
         # phantoms stand upright on the stage: first the labellings that keep the design's +h up
         lab = label_tracks(ideal, angles, ph.points, sod_mm=nom["sod_mm"], sdd_mm=nom["sdd_mm"], max_tilt_deg=60.0)
@@ -595,12 +599,17 @@ def detect_scan(path, *, passes: int | None = None, progress: bool = False, loca
     images = list(scan.images)
     t0 = time.perf_counter()
     bar = tqdm(total=len(images), desc="finding markers", unit="image", disable=not progress)
-    found = list(_map(_find_in_image, [(scan, im, nominal) for im in images], workers, bar))
+    found = list(map_ordered(_find_in_image, [(scan, im, nominal) for im in images], workers, bar))
     bar.close()
     timings["read_find"] = time.perf_counter() - t0
+    timings["cpu_read"] = float(sum(r["seconds_read"] for r in found))
+    timings["cpu_find"] = float(sum(r["seconds_find"] for r in found))
     t0 = time.perf_counter()
     entries, summary = _first_pass_entries(scan, images, found, ph, warnings, left_out, nominal)
     timings["track_label"] = time.perf_counter() - t0
+    if "seconds_track" in summary:
+        timings["track"] = summary["seconds_track"]
+        timings["label"] = timings["track_label"] - summary["seconds_track"]
     if not entries:
         raise ConecalError("no marker could be localised in the scan")
     first = _to_meas(entries, _phantom_for(ph, summary), det, warnings)
@@ -620,7 +629,7 @@ def detect_scan(path, *, passes: int | None = None, progress: bool = False, loca
         t0 = time.perf_counter()
         jobs = _model_jobs(current, r, ph, scan, warnings, left_out)
         bar = tqdm(total=len(jobs), desc="localising markers", unit="image", disable=not progress)
-        fitted = list(_map(_fit_in_image, [(scan, im, todo) for im, todo in jobs], workers, bar))
+        fitted = list(map_ordered(_fit_in_image, [(scan, im, todo) for im, todo in jobs], workers, bar))
         bar.close()
         current = [[im.angle_deg, im.shift_mm, lab, loc, todo[0][2], im]
                    for (im, todo), res in zip(jobs, fitted) for lab, loc in res]

@@ -24,14 +24,14 @@ import sys
 import warnings
 
 from conecal import __version__
-from conecal.cli import calibrate, demo, figures, geometry, report, simulate, uncertainty
+from conecal.cli import calibrate, demo, figures, geometry, phantoms, report, scans, simulate, uncertainty
 from conecal.errors import ConecalError
 
 __all__ = ["main", "build_parser", "COMMAND_GROUPS", "OneLineParser", "UsageError"]
 
 #: The command groups, in the order of ``conecal --help``. Adding a command group is adding one
 #: module with ``register(subparsers)`` under ``conecal/cli/`` and its name to this tuple.
-COMMAND_GROUPS = (demo, simulate, calibrate, geometry, uncertainty, figures, report)
+COMMAND_GROUPS = (demo, phantoms, simulate, scans, calibrate, geometry, uncertainty, figures, report)
 
 EPILOG = """\
 typical session:

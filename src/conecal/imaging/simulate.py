@@ -2,9 +2,7 @@
 
 from __future__ import annotations
 
-from concurrent.futures import ProcessPoolExecutor
 import math
-import multiprocessing
 from pathlib import Path
 import secrets
 import shutil
@@ -21,8 +19,9 @@ from conecal.model.markers import ImageSettings, Marker
 from conecal.io.formats import parse_phantom
 from conecal.model.phantoms import Octahedron, PointPhantom, PointSet
 from conecal.imaging.render import gain_map, simulate_image
+from conecal.parallel import map_ordered
 
-__all__ = ["simulate_scan", "simulate_phantom_scan", "cylinder_transmission"]
+__all__ = ["simulate_scan", "simulate_phantom_scan", "cylinder_transmission", "phantom_points"]
 
 
 def simulate_scan(out_dir, geometry: ScannerGeometry, det: DetectorGrid, delta_mm: float, marker: Marker, center_mm,
@@ -42,8 +41,20 @@ def simulate_scan(out_dir, geometry: ScannerGeometry, det: DetectorGrid, delta_m
                                  _one_stream=True)
 
 
-def _phantom_points(spec: dict, center_mm, R_phantom2scanner) -> tuple[object, dict, Marker]:
-    """The phantom object, its points in Oxyz at stage angle 0, and its marker, from a description."""
+def phantom_points(spec: dict, center_mm, R_phantom2scanner) -> tuple[object, dict, Marker]:
+    """The phantom object, its points in Oxyz at stage angle 0, and its marker, from a description.
+
+    Parameters
+    ----------
+    spec : dict
+        A phantom description (``conecal phantom`` writes them).
+    center_mm, R_phantom2scanner
+        The pose at stage angle 0.
+
+    Returns
+    -------
+    (phantom, {label: point}, Marker)
+    """
     ph = parse_phantom({k: v for k, v in spec.items() if k not in ("design", "holder")}, "phantom description")
     if not getattr(ph, "coordinates_known", True) and not ph.points:
         raise ConecalError("a phantom of unknown coordinates cannot be simulated without its points: give points_mm")
@@ -191,7 +202,7 @@ def simulate_phantom_scan(out_dir, geometry: ScannerGeometry, det: DetectorGrid,
         raise ConecalError(f"{out} exists and is not empty; choose a new folder for the scan")
     if not out.parent.is_dir():
         raise ConecalError(f"cannot write {out}: the folder {out.parent} does not exist; create it first")
-    ph, pts, marker = _phantom_points(phantom, center_mm, R_phantom2scanner)
+    ph, pts, marker = phantom_points(phantom, center_mm, R_phantom2scanner)
     if (settings.gain_sigma > 0 or settings.dark) and not flat:
         raise ConecalError("a detector gain or dark level needs the flat (and dark) images: simulate with flat=True")
     angles = np.atleast_1d(np.asarray(angles_deg, dtype=float))
@@ -276,13 +287,7 @@ def _write_images(folder, geometry, det, pts, marker, jobs, shift_direction, set
     else:
         work = [(geometry, det, mks(lab), a, s, shift_direction, settings, sd, gain, hold)
                 for (k, a, s, lab), sd in zip(jobs, seeds)]
-        if workers > 1 and len(work) > 4:
-            ctx = multiprocessing.get_context("fork") if "fork" in multiprocessing.get_all_start_methods() else None
-            with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-                for (k, a, s, lab), img in zip(jobs, pool.map(_render_one, work, chunksize=4)):
-                    entry(k, a, s, lab, img)
-        else:
-            for (k, a, s, lab), w in zip(jobs, work):
-                entry(k, a, s, lab, _render_one(w))
+        for (k, a, s, lab), img in zip(jobs, map_ordered(_render_one, work, workers, chunksize=4)):
+            entry(k, a, s, lab, img)
     bar.close()
     return images

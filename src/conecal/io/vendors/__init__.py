@@ -24,6 +24,8 @@ import math
 import os
 from pathlib import Path
 
+from conecal.errors import FormatError
+
 __all__ = ["VendorFormatError", "scan_from", "scan_from_nikon", "scan_from_bruker", "scan_from_nxtomo",
            "scan_from_tiffs", "SCAN_FORMAT", "MAX_VIEWS"]
 
@@ -32,7 +34,7 @@ SCAN_FORMAT = "conecal/scan@1"
 MAX_VIEWS = 100_000
 
 
-class VendorFormatError(ValueError):
+class VendorFormatError(FormatError, ValueError):
     """A scanner file lacks a key conecal needs, or holds contradictory or impossible values.
 
     The message is one line: the file, the key, what is wrong and how to fix it.
