@@ -1,1 +1,1 @@
-"""."""
+"""Images without a calibration: render and simulate X-ray images, find, track, label and localise marker shadows."""
