@@ -406,12 +406,13 @@ def _label_point_set(found, images, ph, det, nominal, warnings, left_out):
         left_out.append({"image": images[view].file.name, "angle_deg": float(angles[view]), "reason": reason})
     if tracks.n_tracks == 0:
         raise ConecalError("no marker could be followed over the views; check the angles and the images")
-    known = getattr(ph, "coordinates_known", True)
+    # an unknown-coordinate phantom with a rough guess is labelled against the guess
+    known = getattr(ph, "coordinates_known", True) or bool(getattr(ph, "points", None))
     g_nom = nominal or nominal_from_tracks(tracks.uv_mm, angles)
     uv_ideal, sod = ideal_tracks(tracks.uv_mm, g_nom)
     ideal = replace(tracks, uv_mm=uv_ideal)
     if nominal is None and known and len(ph.labels) > 1:  # the scene scale from the design's spread
-        design = ph.offsets_mm
+        design = np.array([ph.points[k] for k in ph.labels])
         X = track_points(ideal, angles, sod_mm=sod, sdd_mm=g_nom.D_mm, refine=False)
         X = X[np.all(np.isfinite(X), axis=1)]
         spread = float(np.sqrt(((X - X.mean(0)) ** 2).sum(1).mean())) if len(X) > 1 else 0.0
