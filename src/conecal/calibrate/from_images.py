@@ -616,6 +616,7 @@ def detect_scan(path, *, passes: int | None = None, progress: bool = False, loca
     first = _to_meas(entries, _phantom_for(ph, summary), det, warnings)
     ph = first.phantom
     if (passes is not None and passes < 2) or localiser == "baseline":
+        first = _with_report(first, summary, left_out, timings)
         return DetectionResult(measurements=first, first_pass=first, warnings=list(dict.fromkeys(warnings)),
                                geometry_first_pass=None, timings=timings, labelling=summary, left_out=left_out)
     if passes is None:
@@ -636,8 +637,18 @@ def detect_scan(path, *, passes: int | None = None, progress: bool = False, loca
                    for (im, todo), res in zip(jobs, fitted) for lab, loc in res]
         meas = _to_meas(current, ph, det, warnings)
         timings["localise"] += time.perf_counter() - t0
+    meas = _with_report(meas, summary, left_out, timings)
     return DetectionResult(measurements=meas, first_pass=first, warnings=list(dict.fromkeys(warnings)),
                            geometry_first_pass=g1, timings=timings, labelling=summary, left_out=left_out)
+
+
+def _with_report(meas: Measurements, summary: dict, left_out: list, timings: dict) -> Measurements:
+    """The measurements with what the detection did: ``detection`` = labelling, shadows left out, stage times."""
+    lab = {k: v for k, v in summary.items() if k != "provisional_points_mm"}
+    if "provisional_points_mm" in summary:
+        lab["provisional_points_mm"] = {k: [float(x) for x in v] for k, v in summary["provisional_points_mm"].items()}
+    report = {"labelling": lab, "left_out": left_out, "seconds": {k: float(v) for k, v in timings.items()}}
+    return Measurements(phantom=meas.phantom, views=meas.views, extra={**meas.extra, "detection": report})
 
 
 def _phantom_for(ph, summary):
