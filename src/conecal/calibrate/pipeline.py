@@ -5,6 +5,11 @@
 
 from __future__ import annotations
 
+import dataclasses
+import math
+
+import numpy as np
+
 from conecal.calibrate.analytic import ANALYTIC_METHODS, calibrate
 from conecal.calibrate.refine.fit import refine
 from conecal.calibrate.refine.per_view import refine_per_view
@@ -13,7 +18,18 @@ from conecal.errors import ConecalError, NoRedundancyError
 from conecal.measurements import Measurements
 from conecal.model.phantoms import Octahedron
 
-__all__ = ["METHODS", "calibrate_best"]
+__all__ = ["METHODS", "calibrate_best", "negate_angles", "expected_noise_mm", "diagnose_bad_fit", "BAD_FIT_FACTOR",
+           "DEFAULT_NOISE_MM"]
+
+#: A fit whose RMS reprojection error is more than this many times the expected marker noise has failed.
+BAD_FIT_FACTOR = 10.0
+#: The marker noise expected when the measurements carry no precision (mm): half a 0.1 mm pixel.
+DEFAULT_NOISE_MM = 0.05
+#: The smallest RMS limit (mm): systematic errors of a real detection reach a few hundredths of a mm.
+MIN_LIMIT_MM = 0.1
+#: The advice when the same data with the stage angles negated fit.
+REVERSED_ANGLES = ("the stage angles look reversed (the rotation sense differs between vendors): negate them "
+                   "(--negate-angles)")
 
 METHODS = ("auto", "two-view", "single-view", "beta-zero", "refine", "per-view")
 
@@ -54,3 +70,72 @@ def calibrate_best(meas: Measurements, method: str = "auto", **refine_options):
     r.warnings.append("no redundancy for a least-squares refinement (as many marker coordinates as unknowns): "
                       "the analytic solution is exact for these data but has no uncertainty; add views")
     return r
+
+
+def negate_angles(meas: Measurements) -> Measurements:
+    """The same measurements with every stage angle negated (the other rotation sense).
+
+    Examples
+    --------
+    >>> from conecal.measurements import Measurements, View
+    >>> from conecal.model.phantoms import PointPhantom
+    >>> from conecal.calibrate.pipeline import negate_angles
+    >>> m = Measurements(phantom=PointPhantom(radius_mm=10.0), views=[View(angle_deg=30.0, markers={"p": (1, 2)})])
+    >>> negate_angles(m).views[0].angle_deg
+    -30.0
+    """
+    views = tuple(dataclasses.replace(v, angle_deg=-v.angle_deg) for v in meas.views)
+    return dataclasses.replace(meas, views=views)
+
+
+def expected_noise_mm(meas: Measurements) -> float:
+    """The marker noise the data claim: the median per-marker precision (``quality.std_mm``), else
+    :data:`DEFAULT_NOISE_MM`."""
+    stds = []
+    for v in meas.views:
+        for q in (v.extra.get("quality") or {}).values():
+            s = q.get("std_mm") if isinstance(q, dict) else None
+            if isinstance(s, (list, tuple)) and s and all(isinstance(x, (int, float)) and math.isfinite(x) for x in s):
+                stds.append(float(np.mean(s)))
+    return float(np.median(stds)) if stds else DEFAULT_NOISE_MM
+
+
+def diagnose_bad_fit(meas: Measurements, result, *, max_rms_mm: float | None = None, method: str = "auto",
+                     **refine_options) -> str | None:
+    """Why a calibration cannot be trusted, or None when its residuals fit the marker noise.
+
+    A fit fails when its RMS reprojection error is above ``max_rms_mm`` (default
+    :data:`BAD_FIT_FACTOR` times :func:`expected_noise_mm`). Then the same data are calibrated with
+    the stage angles negated: when that fits, the message says the rotation sense is reversed.
+
+    Parameters
+    ----------
+    meas : Measurements
+    result : CalibrationResult or RefinementResult
+        What :func:`calibrate_best` gave for ``meas``.
+    max_rms_mm : float, optional
+    method : str
+        The method ``result`` came from, used again for the negated angles.
+    **refine_options
+        As given to :func:`calibrate_best`.
+
+    Returns
+    -------
+    str or None
+        One line: what is wrong and what to do.
+    """
+    rms = float(getattr(result, "rms_mm", float("nan")))
+    limit = float(max_rms_mm) if max_rms_mm is not None else max(BAD_FIT_FACTOR * expected_noise_mm(meas), MIN_LIMIT_MM)
+    if math.isfinite(rms) and rms <= limit:
+        return None
+    text = (f"the fit failed: the RMS reprojection error {rms:.4g} mm is far above the marker noise (limit "
+            f"{limit:.3g} mm), so the geometry cannot be trusted")
+    try:
+        flipped = calibrate_best(negate_angles(meas), method, **refine_options)
+        flipped_rms = float(getattr(flipped, "rms_mm", float("nan")))
+    except ConecalError:
+        flipped_rms = float("nan")
+    if math.isfinite(flipped_rms) and flipped_rms <= limit:
+        return f"{text}; {REVERSED_ANGLES}"
+    return (f"{text}; check the marker labels, the stage angles and the phantom's size (or write it anyway with "
+            "--force)")

@@ -8,13 +8,13 @@ from pathlib import Path
 import numpy as np
 
 from conecal.calibrate.from_images import detect_scan
-from conecal.calibrate.pipeline import calibrate_best
-from conecal.cli.common import refuse_overwrite, warn
-from conecal.errors import ConecalError
+from conecal.calibrate.pipeline import calibrate_best, diagnose_bad_fit, negate_angles
+from conecal.cli.common import positive_float, refuse_overwrite, warn
+from conecal.errors import ConecalError, InconsistentDataError
 from conecal.io.formats import load_measurements
 from conecal.io.jsonfile import read_json, to_json_text
 from conecal.io.safe import OutputSet
-from conecal.io.scan import SCAN_FORMAT, load_scan_header
+from conecal.io.scan import SCAN_FORMAT, load_scan, load_scan_header
 from conecal.model.parameters import fix_parameter
 from conecal.report.summary import format_summary
 from conecal.cli.report import add_history_options, calibrate_command, check_report_name, record_calibration, report_writer
@@ -44,11 +44,11 @@ def _is_scan(p: Path) -> bool:
     return False
 
 
-def measurements_or_scan(path, progress: bool = True):
+def measurements_or_scan(path, progress: bool = True, allow_outside: bool = False):
     """A measurements file, or a scan manifest (or its folder) whose markers are detected first."""
     p = Path(path)
     if _is_scan(p):
-        res = detect_scan(p, progress=progress)
+        res = detect_scan(load_scan(p, allow_outside=allow_outside), progress=progress)
         for w in res.warnings:
             warn(w)
         return res.measurements
@@ -110,6 +110,14 @@ def _check_known_distance(opts: dict, m) -> None:
                                f"labels are {', '.join(m.phantom.labels)}")
 
 
+def _refuse_bad_fit(args, m, r, opts) -> None:
+    problem = diagnose_bad_fit(m, r, max_rms_mm=args.max_rms_mm, method=args.method, **opts)
+    if problem and not args.force:
+        raise InconsistentDataError(problem)
+    if problem:
+        warn(f"{problem}; written anyway (--force)")
+
+
 def _per_view_dict(r) -> dict:
     for k, p in enumerate(r):
         print(f"view {k} ({p['angle_deg']:g} deg): D = {p['sdd_mm']:.4f} +/- {p['std']['sdd_mm']:.4f} mm, "
@@ -133,7 +141,9 @@ def cmd_calibrate(args) -> int:
     if bool(args.history) != bool(args.scanner):
         raise ConecalError("--history DB and --scanner NAME go together: the history is kept per scanner")
     opts = _refine_options(args)
-    m = measurements_or_scan(args.measurements, progress=not args.quiet)
+    m = measurements_or_scan(args.measurements, progress=not args.quiet, allow_outside=args.allow_outside)
+    if args.negate_angles:
+        m = negate_angles(m)
     _check_known_distance(opts, m)
     r = calibrate_best(m, args.method, **opts)
     per_view = isinstance(r, list)
@@ -144,6 +154,7 @@ def cmd_calibrate(args) -> int:
     else:
         d = r.to_dict()
         print(format_summary(r))
+        _refuse_bad_fit(args, m, r, opts)
     d["source_measurements"] = str(args.measurements)
     with OutputSet() as outs:
         if args.output:
@@ -195,6 +206,15 @@ def _add_calibrate(sub) -> None:
     s.add_argument("--known-distance", metavar="A,B,MM", type=_known_distance,
                    help="with --bundle: the distance that fixes the scale (default: the nominal distance of the "
                    "phantom's first two points)")
+    s.add_argument("--negate-angles", action="store_true", help="negate every stage angle first (for scanners whose "
+                   "stage turns the other way than conecal's right-handed convention)")
+    s.add_argument("--force", action="store_true", help="write the geometry even when the fit failed (residuals far "
+                   "above the marker noise)")
+    s.add_argument("--max-rms-mm", type=positive_float("--max-rms-mm"), help="the RMS reprojection error above which "
+                   "the fit counts as failed (default: 10 times the markers' precision, at least 0.1 mm; 0.5 mm when "
+                   "the markers carry no precision)")
+    s.add_argument("--allow-outside", action="store_true", help="with a scan: let the manifest name images outside "
+                   "its folder")
     s.set_defaults(func=cmd_calibrate)
 
 
@@ -216,7 +236,8 @@ def _print_detection(output, m) -> None:
 def cmd_detect(args) -> int:
     """Run ``conecal detect``."""
     refuse_overwrite([args.output], [args.scan])
-    res = detect_scan(args.scan, progress=not args.quiet, passes=1 if args.localiser == "baseline" else None)
+    res = detect_scan(load_scan(args.scan, allow_outside=args.allow_outside), progress=not args.quiet,
+                      passes=1 if args.localiser == "baseline" else None)
     for w in res.warnings:
         warn(w)
     text = to_json_text(res.measurements.to_dict())
@@ -236,6 +257,7 @@ def _add_detect(sub) -> None:
     s.add_argument("--localiser", choices=("model", "baseline"), default="model",
                    help="model (default): two passes with the model fit; baseline: centroids / line fits only")
     s.add_argument("--quiet", action="store_true")
+    s.add_argument("--allow-outside", action="store_true", help="let the manifest name images outside its folder")
     s.set_defaults(func=cmd_detect)
 
 

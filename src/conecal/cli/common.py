@@ -142,6 +142,8 @@ def finite_float(what: str, lo: float = -math.inf, hi: float = math.inf, lo_open
 
     def check(text):
         x = _number(text, what)
+        if lo_open and lo == 0 and x <= 0:
+            raise ConecalError(f"{what} must be positive, got {text!r}")
         if (x <= lo if lo_open else x < lo) or x > hi:
             lo_s = "(" if lo_open else "["
             raise ConecalError(f"{what} = {x:g} is out of range {lo_s}{lo:g}, {hi:g}]")
@@ -210,7 +212,7 @@ def add_geometry_options(p: argparse.ArgumentParser) -> None:
 def add_placement_options(p, group=None) -> None:
     """The octahedron's size, centre and orientation."""
     g = group or p
-    g.add_argument("--delta-mm", type=float, default=40.0,
+    g.add_argument("--delta-mm", type=finite_float("--delta-mm"), default=40.0,
                    help="octahedron: half the distance between opposite vertices")
     g.add_argument("--center-mm", type=float_list(3, "--center-mm"), default="1,-2,3", metavar="X,Y,Z",
                    help="octahedron centre at stage angle 0")

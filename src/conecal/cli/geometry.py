@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 from pathlib import Path
+import warnings
 
 import numpy as np
 
-from conecal.cli.common import (add_detector_options, add_geometry_options, angles, detector_from_args,
-                                geometry_from_args, parse_floats, refuse_overwrite)
+from conecal.cli.common import (MAX_VIEWS, add_detector_options, add_geometry_options, angles, detector_from_args,
+                                finite_float, geometry_from_args, int_range, nonnegative_float, parse_floats,
+                                refuse_overwrite, seed)
 from conecal.cli.figures import check_figure_name, figure_writer
 from conecal.errors import ConecalError
 from conecal.io.formats import load_geometry
@@ -89,6 +91,41 @@ def cmd_project(args) -> int:
     return 0
 
 
+#: The largest file of ASTRA vectors read (bytes).
+MAX_VECTOR_BYTES = 64 * 1024 * 1024
+
+
+def read_astra_vectors(path) -> np.ndarray:
+    """ASTRA ``cone_vec`` rows from a ``.npy`` file or a text file: an (n, 12) array of finite numbers.
+
+    Raises
+    ------
+    ConecalError
+        For a missing, empty, too large, unreadable or malformed file.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise ConecalError(f"{p}: no such file of ASTRA vectors")
+    if p.stat().st_size > MAX_VECTOR_BYTES:
+        raise ConecalError(f"{p}: larger than {MAX_VECTOR_BYTES} bytes; not read")
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            V = np.load(p, allow_pickle=False) if p.suffix.lower() == ".npy" else np.loadtxt(p, ndmin=2)
+    except Exception as exc:  # noqa: BLE001 - numpy's readers raise many kinds
+        raise ConecalError(f"{p}: cannot read ASTRA vectors ({type(exc).__name__}); give a .npy array or a text file "
+                           "of 12 numbers per line") from None
+    if V.dtype.kind not in "uif" or V.ndim != 2 or V.shape[0] == 0 or V.shape[1] != 12:
+        raise ConecalError(f"{p}: ASTRA cone_vec vectors are rows of 12 real numbers, got an array of shape {V.shape} "
+                           f"and type {V.dtype}")
+    V = V.astype(float)
+    if not np.all(np.isfinite(V)):
+        raise ConecalError(f"{p}: the ASTRA vectors hold NaN or infinite numbers")
+    if V.shape[0] > MAX_VIEWS:
+        raise ConecalError(f"{p}: {V.shape[0]} views; at most {MAX_VIEWS} are read")
+    return V
+
+
 def load_any_geometry(path, det):
     """A conecal geometry file, an RTK XML file or ASTRA vectors (.npy / .txt); returns (geometry, description)."""
     p = Path(path)
@@ -101,7 +138,7 @@ def load_any_geometry(path, det):
     if suffix in (".npy", ".txt"):
         if det is None:
             raise ConecalError(f"{p}: reading ASTRA vectors needs the detector (--scan or --shape)")
-        g, angles_deg, spread = import_astra(p, det)
+        g, angles_deg, spread = import_astra(read_astra_vectors(p), det)
         return g, f"ASTRA vectors, {len(angles_deg)} views"
     return load_geometry(p)[0], "conecal geometry"
 
@@ -228,7 +265,7 @@ def _add_compare_adjust(sub) -> None:
                        description="Turn a calibrated geometry into adjustment steps for a technician, with the effect of "
                                    "each residual misalignment in detector pixels.")
     s.add_argument("geometry")
-    s.add_argument("--tolerance-px", type=float, default=0.25,
+    s.add_argument("--tolerance-px", type=nonnegative_float("--tolerance-px"), default=0.25,
                    help="misalignments whose effect at the detector edge is below this are left (default 0.25 px)")
     add_detector_options(s)
     s.set_defaults(func=cmd_adjust)
@@ -240,13 +277,13 @@ def _add_reconstruct(sub) -> None:
                                    "scanner from simulated marker views, and reconstruct with FDK using the perfect, the "
                                    "nominal and the calibrated geometry; print the RMSE of each and save central slices.")
     add_geometry_options(s)
-    s.add_argument("--size", type=int, default=64, help="volume size in voxels per side (default 64)")
-    s.add_argument("--views", type=int, default=180, help="projections over a full turn (default 180)")
-    s.add_argument("--detector-pixels", type=int, default=96, help="detector pixels per side (default 96)")
-    s.add_argument("--detector-size-mm", type=float, default=153.6, help="detector side length (default 153.6)")
-    s.add_argument("--calibration-views", type=int, default=36, help="octahedron views for the calibration")
-    s.add_argument("--noise-mm", type=float, default=0.01, help="marker noise of the calibration (default 0.01)")
-    s.add_argument("--seed", type=int, default=1)
+    s.add_argument("--size", type=int_range("--size", 8, 512), default=64, help="volume size in voxels per side (default 64)")
+    s.add_argument("--views", type=int_range("--views", 8, 100_000), default=180, help="projections over a full turn (default 180)")
+    s.add_argument("--detector-pixels", type=int_range("--detector-pixels", 8, 8192), default=96, help="detector pixels per side (default 96)")
+    s.add_argument("--detector-size-mm", type=finite_float("--detector-size-mm"), default=153.6, help="detector side length (default 153.6)")
+    s.add_argument("--calibration-views", type=int_range("--calibration-views", 2, 100_000), default=36, help="octahedron views for the calibration")
+    s.add_argument("--noise-mm", type=finite_float("--noise-mm"), default=0.01, help="marker noise of the calibration (default 0.01)")
+    s.add_argument("--seed", type=seed, default=1)
     s.add_argument("-o", "--output", default="reconstruction.png", help="PNG of the central slices")
     s.set_defaults(func=cmd_reconstruct)
 

@@ -7,19 +7,23 @@ from pathlib import Path
 
 import numpy as np
 
-from conecal.cli.common import (add_geometry_options, add_placement_options, angles, float_list, geometry_from_args,
-                                orientation_matrix, refuse_overwrite, seed, shape)
+from conecal.cli.common import (add_geometry_options, add_placement_options, angles, finite_float, float_list,
+                                geometry_from_args, int_range, orientation_matrix, refuse_overwrite, seed, shape)
 from conecal.errors import ConecalError
-from conecal.imaging.simulate import simulate_scan
+from conecal.imaging.simulate import phantom_points, simulate_phantom_scan, simulate_scan
 from conecal.io.formats import geometry_to_dict
-from conecal.io.jsonfile import to_json_text
-from conecal.io.safe import OutputSet, check_target
+from conecal.io.jsonfile import read_json, to_json_text
+from conecal.io.safe import OutputSet
 from conecal.measurements import simulate_markers
 from conecal.model.detector import DetectorGrid
 from conecal.model.markers import ImageSettings, Marker
 from conecal.model.phantoms import Octahedron, PointPhantom
+from conecal.parallel import default_workers
 
-__all__ = ["register", "cmd_simulate_markers", "cmd_simulate_scan"]
+__all__ = ["register", "cmd_simulate_markers", "cmd_simulate_scan", "MAX_SIMULATED_RAYS"]
+
+#: The most rays (pixels times supersampling squared) of one simulated image.
+MAX_SIMULATED_RAYS = 4e8
 
 
 def _truth_text(g, extra: dict) -> str:
@@ -91,16 +95,16 @@ def _add_simulate_markers(sub) -> None:
     ph = s.add_argument_group("phantom")
     ph.add_argument("--phantom", choices=("octahedron", "point"), default="octahedron")
     add_placement_options(s, ph)
-    ph.add_argument("--radius-mm", type=float, default=40.0, help="point phantom: distance from the rotation axis")
-    ph.add_argument("--z-mm", type=float, default=10.0, help="point phantom: height above the central plane")
-    ph.add_argument("--angle0-deg", type=float, default=0.0, help="point phantom: azimuth at stage angle 0")
+    ph.add_argument("--radius-mm", type=finite_float("--radius-mm"), default=40.0, help="point phantom: distance from the rotation axis")
+    ph.add_argument("--z-mm", type=finite_float("--z-mm"), default=10.0, help="point phantom: height above the central plane")
+    ph.add_argument("--angle0-deg", type=finite_float("--angle0-deg"), default=0.0, help="point phantom: azimuth at stage angle 0")
     s.add_argument("--angles-deg", type=angles(), help="stage angles: 0,180 or start:stop:step (default 0,180; point: "
                    "0,90,180,270)")
     s.add_argument("--shifts-mm", type=float_list(None, "--shifts-mm"),
                    help="shift of the phantom per view along --shift-direction (comma list)")
     s.add_argument("--shift-direction", type=float_list(3, "--shift-direction"), default="0,0,1", metavar="EX,EY,EZ",
                    help="direction of the shift (default 0,0,1)")
-    s.add_argument("--noise-mm", type=float, default=0.0, help="Gaussian noise on u and v, standard deviation in mm")
+    s.add_argument("--noise-mm", type=finite_float("--noise-mm"), default=0.0, help="Gaussian noise on u and v, standard deviation in mm")
     s.add_argument("--seed", type=seed, default=None, help="random seed")
     s.add_argument("-o", "--output", required=True, help="measurements file to write")
     s.add_argument("--truth", help="also write the true geometry to this file")
@@ -125,29 +129,49 @@ def _settings(args) -> ImageSettings:
 
 
 def cmd_simulate_scan(args) -> int:
-    """Run ``conecal simulate-scan``."""
+    """Run ``conecal simulate-scan``.
+
+    The scan is written into a temporary folder renamed into place when complete
+    (:func:`conecal.imaging.simulate.simulate_scan`); the truth file is staged first and put in
+    place only with the scan.
+    """
     refuse_overwrite([args.output, args.truth], [args.geometry])
     g = geometry_from_args(args)
     det = DetectorGrid.centred(args.shape, tuple(args.pixel_pitch_mm))
-    mk = _marker(args)
-    settings = _settings(args)
-    A = orientation_matrix(args)
-    c = list(args.center_mm)
+    if det.shape[0] * det.shape[1] * args.supersample ** 2 > MAX_SIMULATED_RAYS:
+        raise ConecalError(f"{det.shape[0]} x {det.shape[1]} pixels at --supersample {args.supersample} is more than "
+                           f"{MAX_SIMULATED_RAYS:.0e} rays per image; give a smaller --shape or --supersample")
+    mk, settings = _marker(args), _settings(args)
+    if args.delta_mm <= 0:
+        raise ConecalError("--delta-mm must be positive")
+    A, c = orientation_matrix(args), list(args.center_mm)
     out = Path(args.output)
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
-        raise ConecalError(f"{out} exists and is not an empty folder; give a new folder")
-    if args.truth:
-        check_target(args.truth)  # checked now, written after the scan
-    truth = simulate_scan(out, g, det, args.delta_mm, mk, c, A, args.angles_deg, settings=settings,
-                          flat=args.flat or args.dark > 0 or args.gain_sigma > 0,
-                          one_marker_per_image=None if args.layout == "auto" else args.layout == "one-per-image",
-                          seed=args.seed, progress=not args.quiet)
+    if out.exists() and (not out.is_dir() or out.is_symlink() or any(out.iterdir())):
+        raise ConecalError(f"{out} exists and is not empty (or not a folder); give a new folder")
+    if not (out.parent if str(out.parent) else Path(".")).is_dir():
+        raise ConecalError(f"cannot write {out}: the folder {out.parent} does not exist; create it first")
+    layout = None if args.layout == "auto" else args.layout == "one-per-image"
+    flat = args.flat or args.dark > 0 or args.gain_sigma > 0
+    if args.phantom:  # any phantom from its description (conecal phantom ... -o PHANTOM.json)
+        spec = read_json(args.phantom, "phantom file")
+        points = {lab: list(map(float, p)) for lab, p in phantom_points(spec, c, A)[1].items()}
+    else:
+        spec = None
+        points = {lab: p.tolist() for lab, p in Octahedron(args.delta_mm).points_mm(c, A).items()}
+    with OutputSet() as outs:
+        if args.truth:
+            text = _truth_text(g, {"method": "truth (simulation)", "phantom_center_mm": c,
+                                   "phantom_orientation": A.tolist(), "points_mm": points})
+            outs.add(args.truth, lambda f: Path(f).write_text(text, encoding="utf-8"))
+        if spec is not None:
+            truth = simulate_phantom_scan(out, g, det, spec, c, A, args.angles_deg, settings=settings, flat=flat,
+                                          one_marker_per_image=layout, seed=args.seed, progress=not args.quiet,
+                                          workers=default_workers())
+        else:
+            truth = simulate_scan(out, g, det, args.delta_mm, mk, c, A, args.angles_deg, settings=settings, flat=flat,
+                                  one_marker_per_image=layout, seed=args.seed, progress=not args.quiet)
     print(f"wrote {truth['manifest']} and {len(list(out.glob('*.tif')))} TIFF images")
     if args.truth:
-        truth_text = _truth_text(g, {"method": "truth (simulation)", "phantom_center_mm": c,
-                                     "phantom_orientation": A.tolist(), "points_mm": truth["points_mm"]})
-        with OutputSet() as outs:
-            outs.add(args.truth, lambda tmp: Path(tmp).write_text(truth_text, encoding="utf-8"))
         print(f"wrote {args.truth}: the true geometry")
     return 0
 
@@ -156,28 +180,31 @@ def _add_simulate_scan(sub) -> None:
     s = sub.add_parser("simulate-scan", help="simulate X-ray images of a marker phantom: a scan folder",
                        description="Write a conecal/scan@1 folder (TIFF projections + scan.json) of an octahedron of cones "
                                    "(one cone per image, as with the paper's translation stage) or balls (all six in each "
-                                   "image): Beer-Lambert through exact chord lengths, supersampled pixels, Gaussian blur, "
+                                   "image), or of any phantom (--phantom: a helix, a column, a ring, two balls, ..., in "
+                                   "their plastic holder): Beer-Lambert through exact chord lengths, supersampled pixels, Gaussian blur, "
                                    "Poisson noise. The truth goes to a separate file (--truth).")
     add_geometry_options(s)
     s.add_argument("-o", "--output", required=True, help="folder to create")
     s.add_argument("--truth", help="write the true geometry and phantom here")
+    s.add_argument("--phantom", help="any phantom, from its description (conecal phantom ... -o PHANTOM.json; its "
+                                     "marker and holder included); default: the octahedron of --delta-mm")
     s.add_argument("--marker", choices=("cone", "ball"), default="cone")
     s.add_argument("--layout", choices=("auto", "one-per-image", "all-in-one"), default="auto",
                    help="auto: one cone per image, all balls in one image")
-    s.add_argument("--marker-radius-mm", type=float, help="cone base radius (2) or ball radius (1)")
-    s.add_argument("--marker-height-mm", type=float, default=8.0, help="cone height (default 8)")
-    s.add_argument("--mu-per-mm", type=float, default=0.2, help="marker attenuation (default 0.2 /mm)")
+    s.add_argument("--marker-radius-mm", type=finite_float("--marker-radius-mm"), help="cone base radius (2) or ball radius (1)")
+    s.add_argument("--marker-height-mm", type=finite_float("--marker-height-mm"), default=8.0, help="cone height (default 8)")
+    s.add_argument("--mu-per-mm", type=finite_float("--mu-per-mm"), default=0.2, help="marker attenuation (default 0.2 /mm)")
     add_placement_options(s)
     s.add_argument("--angles-deg", type=angles(), default="0,180")
     s.add_argument("--shape", type=shape, default="1536,1536", help="detector ROWS,COLS (default 1536,1536)")
     s.add_argument("--pixel-pitch-mm", type=float_list(None, "--pixel-pitch-mm"), default="0.1")
-    s.add_argument("--i0", type=float, default=1e4, help="photons per unattenuated pixel (default 1e4)")
-    s.add_argument("--blur-px", type=float, default=0.5, help="Gaussian detector blur sigma in pixels (default 0.5)")
-    s.add_argument("--supersample", type=int, default=4, help="sub-pixel rays per pixel side (default 4)")
-    s.add_argument("--focal-spot-mm", type=float, default=0.0, help="Gaussian focal spot FWHM (default 0)")
+    s.add_argument("--i0", type=finite_float("--i0"), default=1e4, help="photons per unattenuated pixel (default 1e4)")
+    s.add_argument("--blur-px", type=finite_float("--blur-px"), default=0.5, help="Gaussian detector blur sigma in pixels (default 0.5)")
+    s.add_argument("--supersample", type=int_range("--supersample", 1, 32), default=4, help="sub-pixel rays per pixel side (default 4)")
+    s.add_argument("--focal-spot-mm", type=finite_float("--focal-spot-mm"), default=0.0, help="Gaussian focal spot FWHM (default 0)")
     s.add_argument("--flat", action="store_true", help="also write an open-beam image")
-    s.add_argument("--dark", type=float, default=0.0, help="dark level added to every pixel; writes dark.tif")
-    s.add_argument("--gain-sigma", type=float, default=0.0,
+    s.add_argument("--dark", type=finite_float("--dark"), default=0.0, help="dark level added to every pixel; writes dark.tif")
+    s.add_argument("--gain-sigma", type=finite_float("--gain-sigma"), default=0.0,
                    help="relative pixel gain variation (e.g. 0.05); the flat field records it")
     s.add_argument("--seed", type=seed, default=None)
     s.add_argument("--quiet", action="store_true")

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from conecal.cli.common import (MAX_VIEWS, add_geometry_options, add_placement_options, angles, float_list,
-                                geometry_from_args, orientation_matrix, seed)
+from conecal.cli.common import (MAX_VIEWS, add_geometry_options, add_placement_options, angles, finite_float,
+                                float_list, geometry_from_args, int_range, orientation_matrix, positive_float, seed)
 from conecal.errors import ConecalError
 from conecal.model.phantoms import Octahedron
 from conecal.uncertainty.montecarlo import two_view_noise_study
@@ -89,7 +89,7 @@ def register(sub) -> None:
                        description="Monte Carlo of the two-view method on the section 7 setup.")
     s.add_argument("--noise-mm", type=float_list(None, "--noise-mm"), default="0.005,0.01,0.02,0.05",
                    help="noise levels (comma list, mm)")
-    s.add_argument("--trials", type=int, default=200)
+    s.add_argument("--trials", type=int_range("--trials", 2, 1_000_000), default=200)
     s.add_argument("--seed", type=seed, default=0)
     s.add_argument("--quiet", action="store_true", help="no progress bar")
     s.set_defaults(func=cmd_montecarlo)
@@ -100,9 +100,9 @@ def register(sub) -> None:
                                    "for two and for all views; then search for a better phantom placement.")
     add_geometry_options(s)
     add_placement_options(s)
-    s.add_argument("--noise-mm", type=float, default=0.01, help="marker noise, standard deviation (default 0.01)")
-    s.add_argument("--views", type=int, default=360, help="number of views over a full turn (default 360)")
+    s.add_argument("--noise-mm", type=finite_float("--noise-mm"), default=0.01, help="marker noise, standard deviation (default 0.01)")
+    s.add_argument("--views", type=int_range("--views", -2**31, 2**31), default=360, help="number of views over a full turn (default 360)")
     s.add_argument("--angles-deg", type=angles(), help="explicit stage angles instead of --views")
-    s.add_argument("--detector-half-size-mm", type=float, help="keep every vertex within this |u|, |v| of R")
+    s.add_argument("--detector-half-size-mm", type=positive_float("--detector-half-size-mm"), help="keep every vertex within this |u|, |v| of R")
     s.add_argument("--no-search", action="store_true", help="skip the placement search")
     s.set_defaults(func=cmd_plan)

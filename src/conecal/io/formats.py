@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from conecal.errors import ConecalError, FormatError
-from conecal.io.jsonfile import check_format, number, read_json, write_json_atomic
+from conecal.io.jsonfile import MAX_ABS_MM, check_format, number, read_json, write_json_atomic
 from conecal.measurements import MEASUREMENTS_FORMAT, Measurements, View
 from conecal.model.geometry import ScannerGeometry
 from conecal.model.phantoms import Octahedron, PointPhantom, PointSet, UnknownPointSet
@@ -33,6 +33,8 @@ __all__ = [
 ]
 
 GEOMETRY_FORMAT = "conecal/geometry@1"
+#: The largest stage angle magnitude in a file (deg): 100 turns.
+MAX_ANGLE_DEG = 36_000.0
 
 
 def parse_phantom(spec, src: str = "phantom", views=None):
@@ -59,11 +61,11 @@ def parse_phantom(spec, src: str = "phantom", views=None):
     if kind == "octahedron":
         if "delta_mm" not in spec:
             raise FormatError(f"{src}: an octahedron phantom needs 'delta_mm' (half the distance between opposite vertices)")
-        return Octahedron(number(spec["delta_mm"], "phantom.delta_mm", src, positive=True))
+        return Octahedron(number(spec["delta_mm"], "phantom.delta_mm", src, positive=True, hi=MAX_ABS_MM))
     if kind == "point":
         if "radius_mm" not in spec:
             raise FormatError(f"{src}: a point phantom needs 'radius_mm' (its distance from the rotation axis)")
-        return PointPhantom(number(spec["radius_mm"], "phantom.radius_mm", src, positive=True))
+        return PointPhantom(number(spec["radius_mm"], "phantom.radius_mm", src, positive=True, hi=MAX_ABS_MM))
     if kind == "points" and spec.get("coordinates", "known") != "known":
         return _unknown_points(spec, src, views)
     if kind == "points":
@@ -74,7 +76,7 @@ def parse_phantom(spec, src: str = "phantom", views=None):
         for lab, p in pts.items():
             if not isinstance(p, list) or len(p) != 3:
                 raise FormatError(f"{src}: point {lab!r} must be a list of three numbers [t, s, h] in mm")
-            parsed[lab] = [number(x, f"phantom point {lab!r}", src) for x in p]
+            parsed[lab] = [number(x, f"phantom point {lab!r}", src, lo=-MAX_ABS_MM, hi=MAX_ABS_MM) for x in p]
         return PointSet(parsed)
     raise FormatError(
         f"{src}: unknown phantom kind {kind!r}; use 'octahedron' (with delta_mm), 'point' (with radius_mm) "
@@ -97,7 +99,7 @@ def _unknown_points(spec, src, views):
         for lab, p in pts.items():
             if not isinstance(p, list) or len(p) != 3:
                 raise FormatError(f"{src}: guessed point {lab!r} must be a list of three numbers [t, s, h] in mm")
-            guess[lab] = [number(x, f"phantom point {lab!r}", src) for x in p]
+            guess[lab] = [number(x, f"phantom point {lab!r}", src, lo=-MAX_ABS_MM, hi=MAX_ABS_MM) for x in p]
     labels = ()
     if not guess and isinstance(views, list):
         seen = {}
@@ -111,13 +113,34 @@ def _unknown_points(spec, src, views):
         raise FormatError(f"{src}: phantom: {exc}") from None
 
 
+#: The most views a measurements file may hold.
+MAX_VIEWS = 100_000
+
+
 def measurements_from_dict(obj: dict, src: str = "measurements") -> Measurements:
-    """Validate and convert a ``conecal/measurements@1`` object."""
+    """Validate and convert a ``conecal/measurements@1`` object.
+
+    Raises
+    ------
+    FormatError
+        For anything that does not follow docs/formats.md, including values out of range.
+    """
+    try:
+        return _measurements_from_dict(obj, src)
+    except FormatError:
+        raise
+    except ConecalError as exc:
+        raise FormatError(f"{src}: {exc}") from None
+
+
+def _measurements_from_dict(obj: dict, src: str) -> Measurements:
     check_format(obj, MEASUREMENTS_FORMAT, src)
     phantom = parse_phantom(obj.get("phantom"), src, views=obj.get("views"))
     views_in = obj.get("views")
     if not isinstance(views_in, list) or not views_in:
         raise FormatError(f"{src}: no views; 'views' must be a non-empty list of {{angle_deg, markers}} objects")
+    if len(views_in) > MAX_VIEWS:
+        raise FormatError(f"{src}: {len(views_in)} views; at most {MAX_VIEWS} are read")
     labels = set(phantom.labels)
     views = []
     for i, v in enumerate(views_in):
@@ -126,8 +149,8 @@ def measurements_from_dict(obj: dict, src: str = "measurements") -> Measurements
             raise FormatError(f"{where} must be an object with 'angle_deg' and 'markers'")
         if "angle_deg" not in v:
             raise FormatError(f"{where} has no 'angle_deg'; give the stage angle in degrees")
-        angle = number(v["angle_deg"], "angle_deg", where)
-        shift = number(v.get("shift_mm", 0.0), "shift_mm", where)
+        angle = number(v["angle_deg"], "angle_deg", where, lo=-MAX_ANGLE_DEG, hi=MAX_ANGLE_DEG)
+        shift = number(v.get("shift_mm", 0.0), "shift_mm", where, lo=-MAX_ABS_MM, hi=MAX_ABS_MM)
         markers = v.get("markers")
         if not isinstance(markers, dict) or not markers:
             raise FormatError(f"{where} has no 'markers'; give {{label: [u_mm, v_mm]}} for {sorted(labels)}")
@@ -145,7 +168,7 @@ def measurements_from_dict(obj: dict, src: str = "measurements") -> Measurements
                 raise FormatError(f"{where}: marker {lab!r} must be [u_mm, v_mm], got {json.dumps(uv)}")
             if any(x is None for x in uv):
                 raise FormatError(f"{where}: marker {lab!r} has a null coordinate; remove the view or measure the marker")
-            mk[lab] = np.array([number(x, f"marker {lab!r}", where) for x in uv])
+            mk[lab] = np.array([number(x, f"marker {lab!r}", where, lo=-MAX_ABS_MM, hi=MAX_ABS_MM) for x in uv])
         extra = {k: val for k, val in v.items() if k not in ("angle_deg", "shift_mm", "markers")}
         views.append(View(angle_deg=angle, shift_mm=shift, markers=mk, extra=extra))
     extra = {k: val for k, val in obj.items() if k not in ("format", "phantom", "views")}
@@ -181,6 +204,15 @@ def geometry_from_dict(obj: dict, src: str = "geometry") -> ScannerGeometry:
     The geometry is built from beta, gamma, the source and the detector reference point; the
     redundant keys ``sdd_mm`` and ``principal_point_mm`` must agree with them (to 1e-6 mm).
     """
+    try:
+        return _geometry_from_dict(obj, src)
+    except FormatError:
+        raise
+    except ConecalError as exc:
+        raise FormatError(f"{src}: {exc}") from None
+
+
+def _geometry_from_dict(obj: dict, src: str) -> ScannerGeometry:
     check_format(obj, GEOMETRY_FORMAT, src)
     try:
         beta = number(obj["beta_deg"], "beta_deg", src)
@@ -193,8 +225,8 @@ def geometry_from_dict(obj: dict, src: str = "geometry") -> ScannerGeometry:
         raise FormatError(f"{src}: source_mm must be [Fx, Fy, 0]")
     if not isinstance(R, list) or len(R) != 3:
         raise FormatError(f"{src}: detector_ref_mm must be [Rx, Ry, Rz]")
-    F = [number(x, "source_mm", src) for x in F]
-    R = [number(x, "detector_ref_mm", src) for x in R]
+    F = [number(x, "source_mm", src, lo=-MAX_ABS_MM, hi=MAX_ABS_MM) for x in F]
+    R = [number(x, "detector_ref_mm", src, lo=-MAX_ABS_MM, hi=MAX_ABS_MM) for x in R]
     if len(F) == 3 and abs(F[2]) > 1e-9:
         raise FormatError(f"{src}: source_mm[2] = {F[2]:g}; in the scanner frame the source lies in the central plane (z = 0)")
     try:
@@ -203,6 +235,14 @@ def geometry_from_dict(obj: dict, src: str = "geometry") -> ScannerGeometry:
         raise FormatError(f"{src}: {exc}") from None
     if "sdd_mm" in obj and abs(number(obj["sdd_mm"], "sdd_mm", src) - g.D_mm) > 1e-6:
         raise FormatError(f"{src}: sdd_mm = {obj['sdd_mm']} contradicts the source and detector (D = {g.D_mm:.6f} mm)")
+    if "principal_point_mm" in obj:
+        P = obj["principal_point_mm"]
+        if not isinstance(P, list) or len(P) != 2:
+            raise FormatError(f"{src}: principal_point_mm must be [Pu, Pv]")
+        P = [number(x, "principal_point_mm", src) for x in P]
+        if max(abs(P[0] - g.Pu_mm), abs(P[1] - g.Pv_mm)) > 1e-6:
+            raise FormatError(f"{src}: principal_point_mm = {P} contradicts the source and detector (Pu, Pv = "
+                              f"{g.Pu_mm:.6f}, {g.Pv_mm:.6f} mm); correct it or leave it out")
     return g
 
 

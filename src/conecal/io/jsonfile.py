@@ -9,37 +9,131 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
+import stat
 
 import numpy as np
 
 from conecal.errors import ConecalError, FormatError
 from conecal.io.safe import write_text_atomic
 
-__all__ = ["read_json", "write_json_atomic", "to_json_text", "check_format", "number"]
+__all__ = ["read_json", "parse_json_text", "write_json_atomic", "to_json_text", "check_format", "number",
+           "MAX_JSON_BYTES", "MAX_JSON_DEPTH", "MAX_ABS_MM"]
+
+
+#: The largest JSON file a reader takes (bytes).
+MAX_JSON_BYTES = 64 * 1024 * 1024
+#: The deepest nesting of lists and objects a reader takes (the formats need 4).
+MAX_JSON_DEPTH = 32
+
+
+def _read_text(p: Path, what: str) -> str:
+    try:
+        st = p.stat()
+    except FileNotFoundError:
+        raise FormatError(f"{p}: no such {what}; check the path") from None
+    except OSError as exc:
+        raise FormatError(f"{p}: cannot read the {what} ({exc.strerror}); check the path and permissions") from None
+    if stat.S_ISDIR(st.st_mode):
+        raise FormatError(f"{p} is a directory; give the path of the {what}")
+    if not stat.S_ISREG(st.st_mode):
+        raise FormatError(f"{p} is not a regular file (a device or a pipe?); give the path of the {what}")
+    if st.st_size > MAX_JSON_BYTES:
+        raise FormatError(f"{p}: the {what} is {st.st_size} bytes; at most {MAX_JSON_BYTES} are read")
+    try:
+        with open(p, "rb") as f:
+            data = f.read(MAX_JSON_BYTES + 1)
+        if len(data) > MAX_JSON_BYTES:
+            raise FormatError(f"{p}: the {what} is larger than {MAX_JSON_BYTES} bytes; at most that is read")
+        return data.decode("utf-8")
+    except (OSError, UnicodeDecodeError) as exc:
+        raise FormatError(f"{p}: cannot read the {what} ({type(exc).__name__}); check permissions and that it is a "
+                          "UTF-8 text file") from None
+
+
+def _no_duplicates(pairs):
+    obj = {}
+    for k, v in pairs:
+        if k in obj:
+            raise ValueError(f"the key {k!r} appears twice in one object")
+        obj[k] = v
+    return obj
+
+
+def _check_depth(obj, src) -> None:
+    stack = [(obj, 1)]
+    while stack:
+        o, d = stack.pop()
+        if d > MAX_JSON_DEPTH:
+            raise FormatError(f"{src}: JSON nested deeper than {MAX_JSON_DEPTH} levels; this is not a conecal file")
+        if isinstance(o, dict):
+            stack.extend((v, d + 1) for v in o.values())
+        elif isinstance(o, list):
+            stack.extend((v, d + 1) for v in o)
+
+
+def parse_json_text(text: str, src: str = "JSON") -> dict:
+    """Parse JSON text as a conecal reader does: an object, no duplicate keys, no NaN, bounded depth.
+
+    Parameters
+    ----------
+    text : str
+    src : str
+        The file name, for the messages.
+
+    Returns
+    -------
+    dict
+
+    Raises
+    ------
+    FormatError
+        One line naming the problem and the fix.
+
+    Examples
+    --------
+    >>> from conecal.io.jsonfile import parse_json_text
+    >>> parse_json_text('{"a": 1}')
+    {'a': 1}
+    """
+    try:
+        obj = json.loads(text, parse_constant=_reject_constant, object_pairs_hook=_no_duplicates)
+    except json.JSONDecodeError as exc:
+        raise FormatError(
+            f"{src} is not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg}); fix the file or write it again"
+        ) from None
+    except RecursionError:
+        raise FormatError(f"{src}: JSON nested deeper than {MAX_JSON_DEPTH} levels; this is not a conecal file") from None
+    except ValueError as exc:
+        hint = ("write each key once" if "twice" in str(exc)
+                else "write finite numbers (NaN and Infinity are not JSON)")
+        raise FormatError(f"{src}: {exc}; {hint}") from None
+    if not isinstance(obj, dict):
+        raise FormatError(f"{src}: expected a JSON object at the top level, got {type(obj).__name__}")
+    _check_depth(obj, src)
+    return obj
 
 
 def read_json(path, what: str = "file") -> dict:
-    """Read a JSON object, turning every failure into a one-line FormatError."""
+    """Read a JSON object, turning every failure into a one-line FormatError.
+
+    Parameters
+    ----------
+    path : str or Path
+    what : str
+        What the file is, for the messages ("measurements file", ...).
+
+    Returns
+    -------
+    dict
+
+    Raises
+    ------
+    FormatError
+        A missing, unreadable, special or too large file; invalid JSON, duplicate keys, NaN,
+        nesting deeper than :data:`MAX_JSON_DEPTH`, or a top level that is not an object.
+    """
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise FormatError(f"{p}: no such {what}; check the path") from None
-    except IsADirectoryError:
-        raise FormatError(f"{p} is a directory; give the path of the {what}") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise FormatError(f"{p}: cannot read the {what} ({exc}); check permissions and that it is a text file") from None
-    try:
-        obj = json.loads(text, parse_constant=_reject_constant)
-    except json.JSONDecodeError as exc:
-        raise FormatError(
-            f"{p} is not valid JSON (line {exc.lineno}, column {exc.colno}: {exc.msg}); fix the file or write it again"
-        ) from None
-    except ValueError as exc:
-        raise FormatError(f"{p}: {exc}; write finite numbers (NaN and Infinity are not JSON)") from None
-    if not isinstance(obj, dict):
-        raise FormatError(f"{p}: expected a JSON object at the top level, got {type(obj).__name__}")
-    return obj
+    return parse_json_text(_read_text(p, what), str(p))
 
 
 def _reject_constant(name):
@@ -87,6 +181,14 @@ def write_json_atomic(path, obj: dict) -> Path:
 
 
 def check_format(obj: dict, expected: str, src: str) -> None:
+    """Refuse an object whose ``format`` is not ``expected`` (name and version), with the fix.
+
+    Raises
+    ------
+    FormatError
+    """
+    if not isinstance(obj, dict):
+        raise FormatError(f"{src}: expected a JSON object with \"format\": \"{expected}\", got {type(obj).__name__}")
     fmt = obj.get("format")
     if fmt is None:
         raise FormatError(f"{src}: no 'format' key; the first key must be \"format\": \"{expected}\"")
@@ -103,12 +205,40 @@ def check_format(obj: dict, expected: str, src: str) -> None:
         )
 
 
-def number(x, what: str, src: str, positive: bool = False) -> float:
+#: The largest magnitude of a length in a file (mm): 1 km.
+MAX_ABS_MM = 1e6
+
+
+def number(x, what: str, src: str, positive: bool = False, lo: float | None = None, hi: float | None = None) -> float:
+    """A finite JSON number (not a boolean), optionally > 0 and within [lo, hi].
+
+    Raises
+    ------
+    FormatError
+        One line naming the value and the allowed range.
+
+    Examples
+    --------
+    >>> from conecal.io.jsonfile import number
+    >>> number(2, "delta_mm", "f.json", positive=True)
+    2.0
+    """
     if isinstance(x, bool) or not isinstance(x, (int, float)):
-        raise FormatError(f"{src}: {what} must be a number, got {json.dumps(x)}")
-    x = float(x)
+        raise FormatError(f"{src}: {what} must be a number, got {_short(x)}")
+    try:
+        x = float(x)
+    except OverflowError:
+        raise FormatError(f"{src}: {what} is too large a number") from None
     if not math.isfinite(x):
         raise FormatError(f"{src}: {what} must be finite, got {x}")
     if positive and x <= 0:
         raise FormatError(f"{src}: {what} must be positive, got {x:g}")
+    if (lo is not None and x < lo) or (hi is not None and x > hi):
+        raise FormatError(f"{src}: {what} = {x:g} is out of range [{-math.inf if lo is None else lo:g}, "
+                          f"{math.inf if hi is None else hi:g}]")
     return x
+
+
+def _short(x) -> str:
+    text = json.dumps(x)
+    return text if len(text) <= 60 else text[:57] + "..."

@@ -9,13 +9,14 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 import json
 from pathlib import Path
+import warnings
 
 import numpy as np
 import tifffile
 
 from conecal.errors import ConecalError, FormatError
 from conecal.io.formats import parse_phantom
-from conecal.io.jsonfile import check_format, number, read_json
+from conecal.io.jsonfile import MAX_ABS_MM, check_format, number, read_json
 from conecal.io.safe import write_atomic
 from conecal.model.detector import DetectorGrid
 from conecal.model.markers import Marker
@@ -24,6 +25,13 @@ __all__ = ["SCAN_FORMAT", "Scan", "ScanImage", "load_scan", "load_scan_header", 
            "write_tiff"]
 
 SCAN_FORMAT = "conecal/scan@1"
+#: The range of a pixel pitch (mm) and of the reference point's pixel position.
+MIN_PITCH_MM, MAX_PITCH_MM = 1e-4, 100.0
+MAX_REFERENCE_PX = 1e7
+#: The most images a manifest may list.
+MAX_IMAGES = 600_000
+#: The largest stage angle magnitude in a file (deg): 100 turns.
+MAX_ANGLE_DEG = 36_000.0
 
 
 def detector_from_spec(spec, src: str = "scan"):
@@ -40,11 +48,14 @@ def detector_from_spec(spec, src: str = "scan"):
     pitch_list = pitch if isinstance(pitch, list) else [pitch]
     if len(pitch_list) not in (1, 2):
         raise FormatError(f"{src}: detector.pixel_pitch_mm must be a number or [pitch_row, pitch_col]")
-    pitch_v = [number(x, "detector.pixel_pitch_mm", src, positive=True) for x in pitch_list]
+    pitch_v = [number(x, "detector.pixel_pitch_mm", src, lo=MIN_PITCH_MM, hi=MAX_PITCH_MM) for x in pitch_list]
     if not (isinstance(ref, list) and len(ref) == 2):
         raise FormatError(f"{src}: detector.reference_px must be [r_ref, c_ref]")
-    ref_v = [number(x, "detector.reference_px", src) for x in ref]
-    return DetectorGrid(shape=tuple(shape), pixel_pitch_mm=tuple(pitch_v), reference_px=tuple(ref_v))
+    ref_v = [number(x, "detector.reference_px", src, lo=-MAX_REFERENCE_PX, hi=MAX_REFERENCE_PX) for x in ref]
+    try:
+        return DetectorGrid(shape=tuple(shape), pixel_pitch_mm=tuple(pitch_v), reference_px=tuple(ref_v))
+    except ConecalError as exc:
+        raise FormatError(f"{src}: {exc}") from None
 
 
 def load_scan_header(path) -> dict:
@@ -57,14 +68,14 @@ def load_scan_header(path) -> dict:
     images = obj.get("images")
     if not isinstance(images, list) or not images:
         raise FormatError(f"{path}: the manifest lists no images; 'images' must be a non-empty list")
-    angles = []
+    if len(images) > MAX_IMAGES:
+        raise FormatError(f"{path}: {len(images)} images listed; at most {MAX_IMAGES} are read")
+    angles = {}
     for i, im in enumerate(images):
         if not isinstance(im, dict) or "angle_deg" not in im:
             raise FormatError(f"{path}: image {i} needs 'angle_deg'")
-        a = number(im["angle_deg"], "angle_deg", f"{path}: image {i}")
-        if a not in angles:
-            angles.append(a)
-    return {"object": obj, "detector": det, "angles_deg": angles}
+        angles[number(im["angle_deg"], "angle_deg", f"{path}: image {i}", lo=-MAX_ANGLE_DEG, hi=MAX_ANGLE_DEG)] = None
+    return {"object": obj, "detector": det, "angles_deg": list(angles)}
 
 
 # -- geometry ---------------------------------------------------------------------------------------
@@ -92,9 +103,108 @@ class Scan:
     raw: dict = field(default_factory=dict)
 
 
-def load_scan(path) -> Scan:
-    """Read and validate a ``conecal/scan@1`` manifest (a JSON file, or a folder holding scan.json)."""
-    p = Path(path)
+#: Largest sizes of a marker (mm) and its attenuation (1/mm).
+MAX_MARKER_MM = 1000.0
+MAX_MU_PER_MM = 1000.0
+#: Largest detector blur recorded in a manifest (pixels).
+MAX_BLUR_PX = 100.0
+
+
+def _relative_file(name, what: str, src: str, folder: Path, allow_outside: bool) -> Path:
+    """A manifest's file entry: a non-empty string naming a file inside the manifest's folder."""
+    if not isinstance(name, str) or not name.strip():
+        raise FormatError(f"{src}: {what} must be a file name (a non-empty string), got {json.dumps(name)[:60]}")
+    if "\x00" in name:
+        raise FormatError(f"{src}: {what} {name!r} holds a NUL character")
+    f = folder / name
+    if not allow_outside:
+        root = folder.resolve()
+        try:
+            f.resolve().relative_to(root)
+        except ValueError:
+            raise FormatError(f"{src}: {what} {name!r} lies outside the manifest's folder {folder}; move the images "
+                              "next to scan.json or allow it (--allow-outside)") from None
+    return f
+
+
+def _optional_file(obj, key, src, folder, allow_outside) -> Path | None:
+    if obj.get(key) is None:
+        return None
+    return _relative_file(obj[key], f"'{key}'", src, folder, allow_outside)
+
+
+def _marker_of(ph_spec: dict, src: str) -> Marker:
+    kind = ph_spec.get("marker", "ball")
+    if kind not in ("ball", "cone"):
+        raise FormatError(f"{src}: phantom.marker must be 'cone' or 'ball', got {json.dumps(kind)[:40]}")
+    defaults = {"ball": (1.0, 8.0), "cone": (2.0, 8.0)}[kind]
+    vals = {}
+    for key, name, default, hi in (("marker_radius_mm", "radius_mm", defaults[0], MAX_MARKER_MM),
+                                   ("marker_height_mm", "height_mm", defaults[1], MAX_MARKER_MM),
+                                   ("marker_mu_per_mm", "mu_per_mm", 0.2, MAX_MU_PER_MM)):
+        vals[name] = number(ph_spec.get(key, default), f"phantom.{key}", src, positive=True, hi=hi)
+    try:
+        return Marker(kind=kind, **vals)
+    except ConecalError as exc:
+        raise FormatError(f"{src}: {exc}") from None
+
+
+def _image_entry(im, i: int, src: str, folder: Path, labels, kind: str, allow_outside: bool) -> ScanImage:
+    where = f"{src}: image {i}"
+    if not isinstance(im, dict) or "file" not in im or "angle_deg" not in im:
+        raise FormatError(f"{where} needs 'file' and 'angle_deg'")
+    lab = im.get("marker")
+    if lab is not None and (not isinstance(lab, str) or lab not in labels):
+        raise FormatError(f"{where}: marker {json.dumps(lab)[:40]} is not a label of the {kind} phantom ({sorted(labels)})")
+    return ScanImage(file=_relative_file(im["file"], "'file'", where, folder, allow_outside),
+                     angle_deg=number(im["angle_deg"], "angle_deg", where, lo=-MAX_ANGLE_DEG, hi=MAX_ANGLE_DEG),
+                     shift_mm=number(im.get("shift_mm", 0.0), "shift_mm", where, lo=-MAX_ABS_MM, hi=MAX_ABS_MM),
+                     marker=lab)
+
+
+def _blur_of(obj: dict, src: str) -> float | None:
+    acq = obj.get("acquisition")
+    if acq is None:
+        return None
+    if not isinstance(acq, dict):
+        raise FormatError(f"{src}: 'acquisition' must be an object (or left out)")
+    blur = acq.get("blur_px")
+    if blur is None:
+        return None
+    return number(blur, "acquisition.blur_px", src, lo=0.0, hi=MAX_BLUR_PX)
+
+
+def load_scan(path, *, allow_outside: bool = False) -> Scan:
+    """Read and validate a ``conecal/scan@1`` manifest (a JSON file, or a folder holding scan.json).
+
+    Parameters
+    ----------
+    path : str, Path or Scan
+        A scan already read is returned as it is.
+    allow_outside : bool
+        Allow image files outside the manifest's folder (``../``, absolute paths, symlinks out).
+
+    Returns
+    -------
+    Scan
+
+    Raises
+    ------
+    FormatError
+        For any field of the wrong type or out of range (see docs/formats.md), a missing image
+        file, or a file outside the folder.
+    """
+    if isinstance(path, Scan):
+        return path
+    try:
+        return _load_scan(Path(path), allow_outside)
+    except FormatError:
+        raise
+    except ConecalError as exc:
+        raise FormatError(f"{path}: {exc}") from None
+
+
+def _load_scan(p: Path, allow_outside: bool) -> Scan:
     if p.is_dir():
         p = p / "scan.json"
     obj = read_json(p, "scan manifest")
@@ -103,42 +213,25 @@ def load_scan(path) -> Scan:
     det = detector_from_spec(obj.get("detector"), src)
     ph_spec = obj.get("phantom")
     phantom = parse_phantom(ph_spec, src)
-    kind = ph_spec.get("marker", "ball")
-    if kind not in ("ball", "cone"):
-        raise FormatError(f"{src}: phantom.marker must be 'cone' or 'ball', got {kind!r}")
-    defaults = {"ball": (1.0, 8.0), "cone": (2.0, 8.0)}[kind]
-    marker = Marker(kind=kind,
-                    radius_mm=number(ph_spec.get("marker_radius_mm", defaults[0]), "marker_radius_mm", src, True),
-                    height_mm=number(ph_spec.get("marker_height_mm", defaults[1]), "marker_height_mm", src, True),
-                    mu_per_mm=number(ph_spec.get("marker_mu_per_mm", 0.2), "marker_mu_per_mm", src, True))
+    marker = _marker_of(ph_spec, src)
     images = obj.get("images")
     if not isinstance(images, list) or not images:
         raise FormatError(f"{src}: 'images' must be a non-empty list of {{file, angle_deg, ...}}")
+    if len(images) > MAX_IMAGES:
+        raise FormatError(f"{src}: {len(images)} images listed; at most {MAX_IMAGES} are read")
     labels = set(phantom.labels)
-    out = []
-    for i, im in enumerate(images):
-        where = f"{src}: image {i}"
-        if not isinstance(im, dict) or "file" not in im or "angle_deg" not in im:
-            raise FormatError(f"{where} needs 'file' and 'angle_deg'")
-        lab = im.get("marker")
-        if lab is not None and lab not in labels:
-            raise FormatError(f"{where}: marker {lab!r} is not a label of the {phantom.kind} phantom ({sorted(labels)})")
-        f = p.parent / im["file"]
-        out.append(ScanImage(file=f, angle_deg=number(im["angle_deg"], "angle_deg", where),
-                             shift_mm=number(im.get("shift_mm", 0.0), "shift_mm", where), marker=lab))
+    out = [_image_entry(im, i, src, p.parent, labels, phantom.kind, allow_outside) for i, im in enumerate(images)]
     missing = [str(im.file) for im in out if not im.file.is_file()]
     if missing:
         raise FormatError(f"{src}: {len(missing)} image file(s) missing, e.g. {missing[0]}; check the 'file' entries")
-    flat = p.parent / obj["flat"] if obj.get("flat") else None
-    dark = p.parent / obj["dark"] if obj.get("dark") else None
+    flat = _optional_file(obj, "flat", src, p.parent, allow_outside)
+    dark = _optional_file(obj, "dark", src, p.parent, allow_outside)
     for f in (flat, dark):
         if f is not None and not f.is_file():
             raise FormatError(f"{src}: flat/dark image {f} is missing")
-    acq = obj.get("acquisition", {}) if isinstance(obj.get("acquisition"), dict) else {}
-    blur = acq.get("blur_px")
-    size_known = "marker_radius_mm" in ph_spec and (kind == "ball" or "marker_height_mm" in ph_spec)
+    size_known = "marker_radius_mm" in ph_spec and (marker.kind == "ball" or "marker_height_mm" in ph_spec)
     return Scan(path=p, detector=det, phantom=phantom, marker=marker, images=tuple(out), flat=flat, dark=dark,
-                blur_px=float(blur) if isinstance(blur, (int, float)) else None, marker_size_known=size_known, raw=obj)
+                blur_px=_blur_of(obj, src), marker_size_known=size_known, raw=obj)
 
 
 def write_tiff(path: Path, img: np.ndarray) -> str:
@@ -151,20 +244,72 @@ def write_tiff(path: Path, img: np.ndarray) -> str:
     return path.name
 
 
-def read_image(path: Path, shape, allow_constant: bool = False) -> np.ndarray:
-    """Read one TIFF projection and check it: readable, the manifest's shape, finite, not constant
-    (``allow_constant`` for flat and dark fields)."""
+#: The most pixels an image may have (a 16384 x 16384 detector).
+MAX_IMAGE_PIXELS = 16384 * 16384
+
+
+def _check_header(path: Path, shape) -> None:
+    """Shape and dtype from the TIFF header, before anything is decoded."""
     try:
-        img = tifffile.imread(path)
+        with tifffile.TiffFile(path) as tif:
+            page = tif.pages[0]
+            hshape, dtype = tuple(page.shape), np.dtype(page.dtype) if page.dtype is not None else None
+            n_pages = len(tif.pages)
     except Exception as exc:  # noqa: BLE001 - any decoder error
-        raise ConecalError(f"{path}: cannot read the image ({type(exc).__name__}: {exc}); is it a TIFF?") from None
-    if img.ndim != 2:
-        raise ConecalError(f"{path}: expected a 2D image, got shape {img.shape}")
-    if tuple(img.shape) != tuple(shape):
+        raise ConecalError(f"{path}: cannot read the image ({type(exc).__name__}); is it a TIFF?") from None
+    if n_pages != 1 or len(hshape) != 2:
+        raise ConecalError(f"{path}: expected one 2D image, got {n_pages} page(s) of shape {hshape}")
+    if int(np.prod(hshape)) > MAX_IMAGE_PIXELS:
+        raise ConecalError(f"{path}: the image is {hshape[0]} x {hshape[1]} pixels; at most {MAX_IMAGE_PIXELS} are read")
+    if hshape != tuple(shape):
+        raise ConecalError(f"{path}: image shape {hshape} differs from the manifest's detector shape {tuple(shape)}")
+    _check_dtype(path, dtype)
+
+
+def _check_dtype(path, dtype) -> None:
+    if dtype is None or dtype.kind not in "uif":
+        what = {"c": "complex numbers", "b": "booleans"}.get(getattr(dtype, "kind", ""), f"values of type {dtype}")
+        raise ConecalError(f"{path}: the image holds {what}; a projection holds real intensities (integers or floats)")
+
+
+def read_image(path: Path, shape, allow_constant: bool = False) -> np.ndarray:
+    """Read one TIFF projection and check it.
+
+    The header is checked before the pixels are decoded: one 2D page of the manifest's shape,
+    real intensities (integer or float; not complex, not boolean). Then the values: finite, not
+    negative, and not constant (``allow_constant`` for flat and dark fields).
+
+    Parameters
+    ----------
+    path : Path
+    shape : (n_rows, n_cols)
+    allow_constant : bool
+
+    Returns
+    -------
+    numpy.ndarray of float
+
+    Raises
+    ------
+    ConecalError
+        One line naming the file and the reason.
+    """
+    _check_header(path, shape)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            img = tifffile.imread(path)
+    except Exception as exc:  # noqa: BLE001 - any decoder error
+        raise ConecalError(f"{path}: cannot read the image ({type(exc).__name__}); is it a TIFF?") from None
+    _check_dtype(path, img.dtype)
+    if img.ndim != 2 or tuple(img.shape) != tuple(shape):
         raise ConecalError(f"{path}: image shape {img.shape} differs from the manifest's detector shape {tuple(shape)}")
     a = img.astype(float)
     if not np.all(np.isfinite(a)):
         raise ConecalError(f"{path}: the image holds NaN or infinite values")
+    if float(a.min()) < 0:
+        raise ConecalError(f"{path}: the image holds negative intensities (min {a.min():g}); a projection counts "
+                           "photons: subtract no offset, or give the dark field separately")
     if not allow_constant and float(a.max()) == float(a.min()):
         raise ConecalError(f"{path}: the image is constant ({a.max():g}): no markers to find")
     return a

@@ -16,7 +16,12 @@ import numpy as np
 from conecal.errors import ConecalError
 from conecal.model.geometry import ViewPose
 
-__all__ = ["DetectorGrid"]
+__all__ = ["DetectorGrid", "MAX_SIDE_PX", "MIN_PITCH_MM", "MAX_PITCH_MM"]
+
+#: The most pixels per detector side.
+MAX_SIDE_PX = 65536
+#: The range of a pixel pitch (mm).
+MIN_PITCH_MM, MAX_PITCH_MM = 1e-4, 100.0
 
 
 @dataclass(frozen=True)
@@ -36,17 +41,24 @@ class DetectorGrid:
     reference_px: tuple
 
     def __post_init__(self):
-        shp = tuple(int(x) for x in np.atleast_1d(self.shape))
-        if len(shp) != 2 or min(shp) < 1:
-            raise ConecalError(f"detector shape must be [n_rows, n_cols] of positive integers, got {self.shape}")
+        try:
+            raw = np.atleast_1d(np.asarray(self.shape, dtype=float))
+        except (TypeError, ValueError):
+            raw = np.array([])
+        if raw.size != 2 or not np.all(np.isfinite(raw)) or np.any(raw != np.round(raw)) or raw.min() < 1:
+            raise ConecalError(f"detector shape must be [n_rows, n_cols] of positive whole numbers, got {self.shape}")
+        shp = tuple(int(x) for x in raw)
+        if max(shp) > MAX_SIDE_PX:
+            raise ConecalError(f"detector shape {shp}: at most {MAX_SIDE_PX} pixels per side")
         p = np.atleast_1d(np.asarray(self.pixel_pitch_mm, dtype=float))
         if p.size == 1:
             p = np.array([p[0], p[0]])
-        if p.size != 2 or not np.all(np.isfinite(p)) or np.any(p <= 0):
-            raise ConecalError(f"pixel_pitch_mm must be a positive number or [pitch_row, pitch_col], got {self.pixel_pitch_mm}")
+        if p.size != 2 or not np.all(np.isfinite(p)) or np.any(p < MIN_PITCH_MM) or np.any(p > MAX_PITCH_MM):
+            raise ConecalError(f"pixel_pitch_mm must be a number or [pitch_row, pitch_col] in [{MIN_PITCH_MM:g}, "
+                               f"{MAX_PITCH_MM:g}] mm, got {self.pixel_pitch_mm}")
         ref = np.asarray(self.reference_px, dtype=float).reshape(-1)
-        if ref.size != 2 or not np.all(np.isfinite(ref)):
-            raise ConecalError(f"reference_px must be [r_ref, c_ref], got {self.reference_px}")
+        if ref.size != 2 or not np.all(np.isfinite(ref)) or np.any(np.abs(ref) > 1e7):
+            raise ConecalError(f"reference_px must be [r_ref, c_ref], finite and within 1e7 px, got {self.reference_px}")
         object.__setattr__(self, "shape", shp)
         object.__setattr__(self, "pixel_pitch_mm", (float(p[0]), float(p[1])))
         object.__setattr__(self, "reference_px", (float(ref[0]), float(ref[1])))

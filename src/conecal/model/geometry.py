@@ -97,7 +97,7 @@ def _vec(x, n: int, name: str) -> np.ndarray:
     return a
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class ViewPose:
     """The pose of source and detector for one view, in some fixed frame (usually the object's).
 
@@ -125,6 +125,19 @@ class ViewPose:
             abs(np.linalg.norm(self.u_axis) - 1) < 1e-9 and abs(np.linalg.norm(self.v_axis) - 1) < 1e-9
         ):
             raise ConecalError("u_axis and v_axis must be orthonormal unit vectors")
+
+    def _key(self) -> tuple:
+        return tuple(float(x) for name in ("source_mm", "detector_origin_mm", "u_axis", "v_axis")
+                     for x in getattr(self, name))
+
+    def __eq__(self, other):
+        """Equal when every component is equal (use :meth:`project` tolerances for closeness)."""
+        if not isinstance(other, ViewPose):
+            return NotImplemented
+        return self._key() == other._key()
+
+    def __hash__(self):
+        return hash(self._key())
 
     @property
     def normal(self) -> np.ndarray:

@@ -11,6 +11,9 @@ from conecal.errors import ConecalError
 
 __all__ = ["Marker", "ImageSettings"]
 
+#: The largest marker size (mm) and attenuation (1/mm).
+MAX_MARKER = 1000.0
+
 
 @dataclass(frozen=True)
 class Marker:
@@ -26,8 +29,10 @@ class Marker:
             raise ConecalError(f"unknown marker {self.kind!r}; use 'ball' or 'cone'")
         for name in ("radius_mm", "height_mm", "mu_per_mm"):
             v = getattr(self, name)
-            if not (math.isfinite(v) and v > 0):
-                raise ConecalError(f"marker {name} must be positive, got {v}")
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)):
+                raise ConecalError(f"marker {name} must be a number, got {v!r}")
+            if not (math.isfinite(v) and 0 < v <= MAX_MARKER):
+                raise ConecalError(f"marker {name} must be positive and at most {MAX_MARKER:g}, got {v}")
 
     def bounding_points(self, point_mm) -> np.ndarray:
         """Points whose projections bound the marker's shadow."""
@@ -56,3 +61,16 @@ class ImageSettings:
     focal_spot_mm: float = 0.0
     dark: float = 0.0
     gain_sigma: float = 0.0
+
+    def __post_init__(self):
+        for name, lo, hi, lo_open in (("I0", 0.0, 1e15, True), ("blur_px", 0.0, 100.0, False),
+                                      ("focal_spot_mm", 0.0, 10.0, False), ("dark", 0.0, 1e15, False),
+                                      ("gain_sigma", 0.0, 1.0, False)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)) or not math.isfinite(v):
+                raise ConecalError(f"image setting {name} must be a finite number, got {v!r}")
+            if (v <= lo if lo_open else v < lo) or v > hi:
+                raise ConecalError(f"image setting {name} = {v:g} is out of range {'(' if lo_open else '['}{lo:g}, {hi:g}]")
+        k = self.supersample
+        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 1 <= k <= 32:
+            raise ConecalError(f"image setting supersample must be a whole number in [1, 32], got {k!r}")

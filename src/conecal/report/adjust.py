@@ -12,6 +12,7 @@ import math
 
 import numpy as np
 
+from conecal.errors import ConecalError
 from conecal.model.detector import DetectorGrid
 from conecal.model.geometry import ScannerGeometry
 
@@ -61,6 +62,27 @@ def compare_geometries(a: ScannerGeometry, b: ScannerGeometry, det: DetectorGrid
             "effect_of_each_px": effect}
 
 
+def _check_tolerance(tolerance_px) -> float:
+    if isinstance(tolerance_px, bool) or not isinstance(tolerance_px, (int, float, np.floating, np.integer)) \
+            or not math.isfinite(tolerance_px) or tolerance_px < 0:
+        raise ConecalError(f"the tolerance must be a finite number of pixels >= 0, got {tolerance_px!r}")
+    return float(tolerance_px)
+
+
+def _check_std(std) -> dict | None:
+    """The ``std`` block of a geometry file: beta_deg and gamma_deg, when present, must be numbers >= 0."""
+    if std is None:
+        return None
+    if not isinstance(std, dict):
+        raise ConecalError(f"the geometry's 'std' must be an object of standard deviations, got {type(std).__name__}")
+    for key in ("beta_deg", "gamma_deg"):
+        if key in std:
+            v = std[key]
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+                raise ConecalError(f"the geometry's std.{key} must be a finite number >= 0, got {str(v)[:40]!r}")
+    return std
+
+
 def adjustment_plan(g: ScannerGeometry, det: DetectorGrid, tolerance_px: float = 0.25, std: dict | None = None) -> list[dict]:
     """What to move to reach the ideal alignment, in the order a technician would do it.
 
@@ -71,6 +93,8 @@ def adjustment_plan(g: ScannerGeometry, det: DetectorGrid, tolerance_px: float =
     its effect in pixels at the detector edge if left as is, and whether it matters at
     ``tolerance_px``.
     """
+    tolerance_px = _check_tolerance(tolerance_px)
+    std = _check_std(std)
     steps = []
     cu, cv = det.px_to_uv(*det.center_px)
     H, W = det.shape[0] * det.pitch_row, det.shape[1] * det.pitch_col

@@ -18,6 +18,8 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+from defusedxml import DefusedXmlException
+import defusedxml.ElementTree as defused_et
 import numpy as np
 
 from conecal.toolkits._itk import load_itk_rtk
@@ -260,6 +262,34 @@ def _txt_writer(arr: np.ndarray):
 
 
 # -- import -----------------------------------------------------------------------------------
+#: The largest RTK XML file read (bytes): about 100000 projections.
+MAX_XML_BYTES = 256 * 1024 * 1024
+
+
+def check_rtk_xml(path) -> None:
+    """Parse an XML file safely first: no entity declarations (billion laughs), no external references.
+
+    Raises
+    ------
+    ConecalError
+        For a file that is too large, not well-formed, or declares a DTD or entities.
+    """
+    p = Path(path)
+    size = p.stat().st_size
+    if size > MAX_XML_BYTES:
+        raise ConecalError(f"{p}: {size} bytes is larger than an RTK geometry of {MAX_XML_BYTES} bytes; not read")
+    try:
+        root = defused_et.parse(p, forbid_dtd=False, forbid_entities=True, forbid_external=True).getroot()
+    except DefusedXmlException:
+        raise ConecalError(f"{p}: the XML declares entities or external references; an RTK geometry has none (refused for "
+                           "safety)") from None
+    except (defused_et.ParseError, UnicodeDecodeError, ValueError) as exc:
+        raise ConecalError(f"{p}: not well-formed XML ({type(exc).__name__}); give an RTK geometry file") from None
+    if root.tag != "RTKThreeDCircularGeometry":
+        raise ConecalError(f"{p}: the XML's root is <{root.tag[:40]}>, not <RTKThreeDCircularGeometry>; "
+                           "give an RTK geometry file")
+
+
 def read_rtk_xml(path):
     """Read an RTK geometry XML file with itk-rtk."""
     _, rtk = load_itk_rtk()
@@ -267,6 +297,7 @@ def read_rtk_xml(path):
     p = Path(path)
     if not p.is_file():
         raise ConecalError(f"{p}: no such RTK geometry file")
+    check_rtk_xml(p)
     r = rtk.ThreeDCircularProjectionGeometryXMLFileReader.New()
     r.SetFilename(str(p))
     try:

@@ -1,0 +1,400 @@
+"""The input contract of the command line: every failure class of issue 8, one row each.
+
+Each row runs ``main(argv)`` in-process and checks: a non-zero exit status (the row's), exactly
+one line on stderr naming the problem, no traceback, and no file written.
+"""
+
+import json
+import math
+import os
+import signal
+import time
+import warnings
+
+import numpy as np
+import pytest
+import tifffile
+from hypothesis import HealthCheck, given, settings, strategies as st
+
+from conecal.cli import main
+from conecal.errors import ConecalError, FormatError
+from conecal.io import jsonfile
+from conecal.io.formats import geometry_from_dict, geometry_to_dict, measurements_from_dict, save_geometry
+from conecal.measurements import simulate_markers
+from conecal.model.geometry import ViewPose
+from conecal.model.markers import ImageSettings
+from conecal.model.phantoms import Octahedron
+from conecal.model.section7 import section7_geometry, section7_octahedron_pose
+
+G = section7_geometry()
+C, A = section7_octahedron_pose()
+PH = Octahedron(40.0)
+
+
+def _meas(tmp, angles=(0, 180), name="meas.json", negate=False, noise=0.0):
+    m = simulate_markers(G, PH, PH.points_mm(C, A), [-a if negate else a for a in angles], noise_mm=noise, rng=1)
+    d = m.to_dict()
+    if negate:
+        for v, a in zip(d["views"], angles):
+            v["angle_deg"] = float(a)
+    p = tmp / name
+    p.write_text(json.dumps(d))
+    return p
+
+
+def _geom(tmp, name="geo.json"):
+    p = tmp / name
+    save_geometry(p, G)
+    return p
+
+
+def _scan(tmp, mutate=None, images=None):
+    """A tiny scan folder: 8 x 8 detector, two TIFFs, manifest ``scan/scan.json``."""
+    d = tmp / "scan"
+    d.mkdir()
+    rng = np.random.default_rng(0)
+    for k in range(2):
+        img = images[k] if images else rng.integers(100, 1000, (8, 8)).astype(np.uint16)
+        tifffile.imwrite(d / f"v{k}.tif", img)
+    man = {"format": "conecal/scan@1",
+           "detector": {"shape": [8, 8], "pixel_pitch_mm": 0.1, "reference_px": [3.5, 3.5]},
+           "phantom": {"kind": "octahedron", "delta_mm": 40.0, "marker": "ball", "marker_radius_mm": 1.0},
+           "images": [{"file": f"v{k}.tif", "angle_deg": 180.0 * k} for k in range(2)]}
+    if mutate:
+        mutate(man)
+    (d / "scan.json").write_text(json.dumps(man))
+    return d
+
+
+def _write(tmp, name, text):
+    p = tmp / name
+    p.write_text(text) if isinstance(text, str) else p.write_bytes(text)
+    return p
+
+
+def _set(path, value):
+    """A mutator setting ``man[path[0]][path[1]]... = value``."""
+    def mutate(man):
+        o = man
+        for k in path[:-1]:
+            o = o[k]
+        o[path[-1]] = value
+    return mutate
+
+
+def _bomb(tmp):
+    return _write(tmp, "bomb.xml", '<?xml version="1.0"?>\n<!DOCTYPE lolz [<!ENTITY lol "lol">'
+                  '<!ENTITY lol2 "&lol;&lol;&lol;&lol;&lol;&lol;&lol;&lol;&lol;&lol;">]>\n'
+                  '<RTKThreeDCircularGeometry version="3">&lol2;</RTKThreeDCircularGeometry>\n')
+
+
+def _raise_in(monkeypatch, target, exc_factory):
+    def boom(*a, **k):
+        raise exc_factory()
+    monkeypatch.setattr(target, boom)
+
+
+def _sigterm(*a, **k):
+    os.kill(os.getpid(), signal.SIGTERM)
+    time.sleep(5)
+
+
+def _warn_then_fail(*a, **k):
+    warnings.warn("a library warning", RuntimeWarning)
+    raise FormatError("meas.json: bad")
+
+
+# name: (setup(tmp, monkeypatch) -> argv, text expected in the one stderr line, exit status)
+ROWS = {
+    # -- JSON readers -------------------------------------------------------------------------------------
+    "json nested deeply (RecursionError)": (
+        lambda t, mp: ["calibrate", str(_write(t, "m.json", "[" * 100_000))], "nested deeper", 2),
+    "json too large": (
+        lambda t, mp: (mp.setattr(jsonfile, "MAX_JSON_BYTES", 50), ["calibrate", str(_meas(t))])[1], "at most 50", 2),
+    "json duplicate keys": (
+        lambda t, mp: ["calibrate", str(_write(t, "m.json", '{"format": "conecal/measurements@1", "format": "x"}'))],
+        "appears twice", 2),
+    "json number 1e400": (
+        lambda t, mp: ["project", str(_write(t, "g.json", json.dumps(geometry_to_dict(G)).replace(
+            '"beta_deg": -5.0', '"beta_deg": 1e400'))), "--points", "0,0,0"], "must be finite", 2),
+    "json input is a device": (lambda t, mp: ["calibrate", "/dev/zero"], "not a regular file", 2),
+    # -- manifest fields ----------------------------------------------------------------------------------
+    "manifest file is a number": (lambda t, mp: ["detect", str(_scan(t, _set(["images", 0, "file"], 5))), "-o",
+                                                 str(t / "m.json"), "--quiet"], "must be a file name", 2),
+    "manifest file is a list": (lambda t, mp: ["detect", str(_scan(t, _set(["images", 0, "file"], ["a"]))), "-o",
+                                               str(t / "m.json"), "--quiet"], "must be a file name", 2),
+    "manifest file is a boolean": (lambda t, mp: ["detect", str(_scan(t, _set(["images", 0, "file"], True))), "-o",
+                                                  str(t / "m.json"), "--quiet"], "must be a file name", 2),
+    "manifest file is null": (lambda t, mp: ["detect", str(_scan(t, _set(["images", 0, "file"], None))), "-o",
+                                             str(t / "m.json"), "--quiet"], "must be a file name", 2),
+    "manifest flat is a number": (lambda t, mp: ["detect", str(_scan(t, _set(["flat"], 3))), "-o", str(t / "m.json"), "--quiet"],
+                                  "must be a file name", 2),
+    "manifest blur_px out of range": (
+        lambda t, mp: ["detect", str(_scan(t, _set(["acquisition"], {"blur_px": 1e6}))), "-o", str(t / "m.json"), "--quiet"],
+        "out of range", 2),
+    "manifest blur_px negative": (
+        lambda t, mp: ["detect", str(_scan(t, _set(["acquisition"], {"blur_px": -3}))), "-o", str(t / "m.json"), "--quiet"],
+        "out of range", 2),
+    "manifest pitch 1e-300": (
+        lambda t, mp: ["detect", str(_scan(t, _set(["detector", "pixel_pitch_mm"], 1e-300))), "-o", str(t / "m.json"), "--quiet"],
+        "out of range", 2),
+    "manifest marker radius huge": (
+        lambda t, mp: ["detect", str(_scan(t, _set(["phantom", "marker_radius_mm"], 1e9))), "-o", str(t / "m.json"), "--quiet"],
+        "out of range", 2),
+    "manifest path outside its folder": (
+        lambda t, mp: (_write(t, "x.tif", b""), ["detect", str(_scan(t, _set(["images", 0, "file"], "../x.tif"))),
+                                                 "-o", str(t / "m.json"), "--quiet"])[1], "outside the manifest's folder", 2),
+    "manifest absolute path": (
+        lambda t, mp: ["detect", str(_scan(t, _set(["images", 0, "file"], "/etc/passwd"))), "-o", str(t / "m.json"), "--quiet"],
+        "outside the manifest's folder", 2),
+    # -- images -------------------------------------------------------------------------------------------
+    "image complex": (lambda t, mp: ["detect", str(_scan(t, images=[np.ones((8, 8), complex)] * 2)), "-o",
+                                     str(t / "m.json"), "--quiet"], "complex", 2),
+    "image boolean": (lambda t, mp: ["detect", str(_scan(t, images=[np.eye(8, dtype=bool)] * 2)), "-o",
+                                     str(t / "m.json"), "--quiet"], "booleans", 2),
+    "image negative": (lambda t, mp: ["detect", str(_scan(t, images=[np.eye(8, dtype=np.float32) - 0.5] * 2)), "-o",
+                                      str(t / "m.json"), "--quiet"], "negative", 2),
+    "image shape from the header": (
+        lambda t, mp: (mp.setattr(tifffile, "imread", None),
+                       ["detect", str(_scan(t, images=[np.ones((16, 16), np.uint16)] * 2)), "-o", str(t / "m.json"), "--quiet"])[1],
+        "differs from the manifest", 2),
+    # -- outputs ------------------------------------------------------------------------------------------
+    "export sidecar over its input": (lambda t, mp: ["export", str(_geom(t)), "--to", "cil", "-o", str(t / "geo.xml"),
+                                                     "--shape", "8,8", "--angles-deg", "0,90"], "overwrite the input", 2),
+    "calibrate -o onto its input": (lambda t, mp: ["calibrate", str(_meas(t)), "-o", str(t / "meas.json")],
+                                    "overwrite the input", 2),
+    "detect -o onto its manifest": (lambda t, mp: ["detect", str(_scan(t)), "-o", str(t / "scan" / "scan.json"),
+                                                   "--quiet"],
+                                    "overwrite the input", 2),
+    "two outputs the same file": (lambda t, mp: ["simulate-markers", "-o", str(t / "a.json"), "--truth",
+                                                 str(t / "a.json")], "same file", 2),
+    "-o onto a device node": (lambda t, mp: ["simulate-markers", "-o", "/dev/null"], "not a regular file", 2),
+    "-o onto a folder": (lambda t, mp: (os.mkdir(t / "d.json"), ["simulate-markers", "-o", str(t / "d.json")])[1],
+                         "not a regular file", 2),
+    "all outputs or none": (lambda t, mp: ["calibrate", str(_meas(t)), "-o", str(t / "out.json"), "--report",
+                                           str(t / "nodir" / "r.png")], "does not exist", 2),
+    "simulate-scan interrupted": (
+        lambda t, mp: (_raise_in(mp, "conecal.imaging.simulate.write_tiff", KeyboardInterrupt),
+                       ["simulate-scan", "-o", str(t / "s"), "--shape", "16,16", "--quiet", "--truth",
+                        str(t / "truth.json")])[1], "interrupted", 130),
+    "Ctrl-C": (lambda t, mp: (_raise_in(mp, "conecal.cli.calibrate.load_measurements", KeyboardInterrupt),
+                              ["calibrate", str(_meas(t)), "-o", str(t / "g.json")])[1], "interrupted", 130),
+    "SIGTERM": (lambda t, mp: (mp.setattr("conecal.cli.calibrate.load_measurements", _sigterm),
+                               ["calibrate", str(_meas(t)), "-o", str(t / "g.json")])[1], "terminated", 143),
+    # -- denial of service --------------------------------------------------------------------------------
+    "XML billion laughs": (lambda t, mp: ["compare", str(_bomb(t)), str(_geom(t)), "--shape", "8,8"], "entities", 2),
+    "angle list of 1e8 views": (lambda t, mp: ["project", str(_geom(t)), "--points", "0,0,0", "--angles-deg",
+                                               "0:360:0.0000036"], "at most 100000", 2),
+    "plan --views 10000000": (lambda t, mp: ["plan", "--views", "10000000"], "at most 100000", 2),
+    "plan --views 0": (lambda t, mp: ["plan", "--views", "0"], "at least 2 views", 2),
+    "plan --views 1": (lambda t, mp: ["plan", "--views", "1"], "at least 2 views", 2),
+    "--shape 100000,100000": (lambda t, mp: ["simulate-scan", "-o", str(t / "s"), "--shape", "100000,100000"],
+                              "at most", 2),
+    "--supersample 2000": (lambda t, mp: ["simulate-scan", "-o", str(t / "s"), "--supersample", "2000"],
+                           "out of range", 2),
+    # -- values -------------------------------------------------------------------------------------------
+    "--seed -1": (lambda t, mp: ["simulate-markers", "-o", str(t / "m.json"), "--seed", "-1"], "out of range", 2),
+    "--marker-radius-mm 0": (lambda t, mp: ["simulate-scan", "-o", str(t / "s"), "--marker-radius-mm", "0"],
+                             "positive", 2),
+    "--shape 64.9,64.9": (lambda t, mp: ["simulate-scan", "-o", str(t / "s"), "--shape", "64.9,64.9"],
+                          "whole numbers", 2),
+    "--i0 nan": (lambda t, mp: ["simulate-scan", "-o", str(t / "s"), "--i0", "nan"], "finite", 2),
+    "--i0 1e30": (lambda t, mp: ["simulate-scan", "-o", str(t / "s"), "--i0", "1e30"], "out of range", 2),
+    "--blur-px nan": (lambda t, mp: ["simulate-scan", "-o", str(t / "s"), "--blur-px", "nan"], "finite", 2),
+    "adjust --tolerance-px nan": (lambda t, mp: ["adjust", str(_geom(t)), "--tolerance-px", "nan"], "finite", 2),
+    "adjust with a string std": (
+        lambda t, mp: ["adjust", str(_write(t, "g.json", json.dumps({**geometry_to_dict(G),
+                                                                     "std": {"beta_deg": "x"}})))],
+        "std.beta_deg", 2),
+    "unknown label in --known-distance": (
+        lambda t, mp: ["calibrate", str(_meas(t, angles=range(0, 360, 30))), "--bundle", "--known-distance",
+                       "+t,zz,80"], "unknown label", 2),
+    "figure with an unsupported suffix": (lambda t, mp: ["conventions-figure", "-o", str(t / "f.gif")],
+                                          "not supported", 2),
+    "principal point contradicts": (
+        lambda t, mp: ["project", str(_write(t, "g.json", json.dumps({**geometry_to_dict(G),
+                                                                      "principal_point_mm": [9.0, 9.0]}))),
+                       "--points", "0,0,0"], "contradicts", 2),
+    # -- compare's readers --------------------------------------------------------------------------------
+    "compare garbage .npy": (lambda t, mp: ["compare", str(_write(t, "v.npy", b"\x93NUMPY garbage")), str(_geom(t)),
+                                            "--shape", "8,8"], "cannot read ASTRA vectors", 2),
+    "compare empty .npy": (lambda t, mp: ["compare", str(_write(t, "v.npy", b"")), str(_geom(t)), "--shape", "8,8"],
+                           "cannot read ASTRA vectors", 2),
+    "compare upper-case .NPY of text": (
+        lambda t, mp: ["compare", str(_write(t, "v.NPY", "1 2 3\n")), str(_geom(t)), "--shape", "8,8"],
+        "cannot read ASTRA vectors", 2),
+    "compare text of words": (lambda t, mp: ["compare", str(_write(t, "v.txt", "hello world\n")), str(_geom(t)),
+                                             "--shape", "8,8"], "cannot read ASTRA vectors", 2),
+    "compare text of 3 columns": (lambda t, mp: ["compare", str(_write(t, "v.txt", "1 2 3\n")), str(_geom(t)),
+                                                 "--shape", "8,8"], "rows of 12", 2),
+    "ragged --points-file": (lambda t, mp: ["project", str(_geom(t)), "--points-file",
+                                            str(_write(t, "p.csv", "1,2,3\n4,5\n"))], "line 2", 2),
+    # -- the command line itself --------------------------------------------------------------------------
+    "unknown option": (lambda t, mp: ["calibrate", "x.json", "--bogus"], "unrecognized arguments", 2),
+    "missing value": (lambda t, mp: ["simulate-markers"], "required", 2),
+    "warnings never precede the error": (
+        lambda t, mp: (mp.setattr("conecal.cli.calibrate.load_measurements", _warn_then_fail),
+                       ["calibrate", str(_meas(t))])[1], "meas.json: bad", 2),
+    # -- results that cannot be trusted -------------------------------------------------------------------
+    "reversed rotation sense": (lambda t, mp: ["calibrate", str(_meas(t, range(0, 360, 45), negate=True, noise=0.01)),
+                                               "-o", str(t / "g.json")], "look reversed", 2),
+}
+
+
+def _files(tmp):
+    return {os.path.relpath(os.path.join(r, f), tmp) for r, ds, fs in os.walk(tmp) for f in fs + ds}
+
+
+@pytest.mark.parametrize("case", list(ROWS))
+def test_contract(tmp_path, monkeypatch, capsys, case):
+    setup, text, status = ROWS[case]
+    argv = setup(tmp_path, monkeypatch)
+    before = _files(tmp_path)
+    capsys.readouterr()
+    code = main(argv)
+    err = capsys.readouterr().err
+    assert code == status, (case, err)
+    lines = err.strip().splitlines()
+    assert len(lines) == 1, (case, err)
+    assert lines[0].startswith("conecal: ") and "Traceback" not in err
+    assert text in lines[0], (case, lines[0])
+    assert _files(tmp_path) == before, (case, _files(tmp_path) - before)
+
+
+# -- what must work ---------------------------------------------------------------------------------------------
+def test_negative_values_accepted(tmp_path, capsys):
+    assert main(["simulate-markers", "-o", str(tmp_path / "m.json"), "--detector-ref-mm", "-50,0,0",
+                 "--center-mm", "-1,-2,-3"]) == 0
+    assert main(["project", str(_geom(tmp_path)), "--points", "-10,0,0", "--angles-deg", "-90,0"]) == 0
+
+
+def test_reversed_angles_fixed_by_flag_or_forced(tmp_path, capsys):
+    m = _meas(tmp_path, range(0, 360, 45), negate=True, noise=0.01)
+    assert main(["calibrate", str(m), "--negate-angles", "-o", str(tmp_path / "g.json")]) == 0
+    assert abs(json.loads((tmp_path / "g.json").read_text())["sdd_mm"] - G.D_mm) < 0.1
+    capsys.readouterr()
+    assert main(["calibrate", str(m), "--force", "-o", str(tmp_path / "f.json")]) == 0
+    assert "look reversed" in capsys.readouterr().err and (tmp_path / "f.json").exists()
+
+
+def test_fix_with_values(tmp_path, capsys):
+    m = _meas(tmp_path, range(0, 360, 45), noise=0.005)
+    assert main(["calibrate", str(m), "--fix", "beta_deg=-5,gamma_rad", "-o", str(tmp_path / "g.json")]) == 0
+    assert json.loads((tmp_path / "g.json").read_text())["beta_deg"] == pytest.approx(-5.0)
+    assert main(["calibrate", str(m), "--fix", "beta_deg=x"]) == 2
+    assert main(["calibrate", str(m), "--fix", "nope=1"]) == 2
+
+
+def test_symlink_at_a_temporary_name_is_not_followed(tmp_path, capsys):
+    victim = _write(tmp_path, "victim", "keep me")
+    os.symlink(victim, tmp_path / ".out.npy.tmp")
+    os.symlink(victim, tmp_path / ".out.npy.tmp.npy")
+    assert main(["export", str(_geom(tmp_path)), "--to", "astra", "-o", str(tmp_path / "out.npy"),
+                 "--shape", "8,8", "--angles-deg", "0,90"]) == 0
+    assert victim.read_text() == "keep me"
+    mode = os.stat(tmp_path / "out.npy").st_mode & 0o777
+    umask = os.umask(0)
+    os.umask(umask)
+    assert mode == 0o666 & ~umask
+
+
+def test_allow_outside(tmp_path, capsys):
+    scan = _scan(tmp_path, _set(["images", 0, "file"], "../x.tif"))
+    tifffile.imwrite(tmp_path / "x.tif", np.ones((8, 8), np.uint16))
+    from conecal.io.scan import load_scan
+
+    assert load_scan(scan, allow_outside=True).images[0].file.name == "x.tif"
+    with pytest.raises(FormatError, match="outside"):
+        load_scan(scan)
+
+
+# -- value objects ----------------------------------------------------------------------------------------------
+def test_value_objects_refuse_what_the_cli_refuses():
+    p, q = G.pose(0.3), G.pose(0.3)
+    assert p == q and hash(p) == hash(q) and p != G.pose(0.4) and len({p, q}) == 1
+    assert isinstance(p, ViewPose)
+    for kw in ({"I0": -5}, {"I0": math.nan}, {"blur_px": math.nan}, {"supersample": 2000}, {"blur_px": 1e6}):
+        with pytest.raises(ConecalError):
+            ImageSettings(**kw)
+    from conecal.model.detector import DetectorGrid
+
+    for shape, pitch in (((64.9, 64.9), 0.1), ((100000, 100000), 0.1), ((8, 8), 1e-300)):
+        with pytest.raises(ConecalError):
+            DetectorGrid.centred(shape, pitch)
+    d = geometry_to_dict(G)
+    d["principal_point_mm"] = [d["principal_point_mm"][0] + 1.0, d["principal_point_mm"][1]]
+    with pytest.raises(FormatError, match="contradicts"):
+        geometry_from_dict(d)
+
+
+# -- property-based: any JSON-like input gives a result or a FormatError -----------------------------------------
+_json = st.recursive(st.none() | st.booleans() | st.integers(-10**6, 10**6) | st.floats(allow_nan=True)
+                     | st.text(max_size=8),
+                     lambda kids: st.lists(kids, max_size=4) | st.dictionaries(st.text(max_size=8), kids, max_size=4),
+                     max_leaves=20)
+_labels = st.sampled_from(["+t", "-t", "+s", "-s", "+h", "-h", "p", "q"])
+_num = st.one_of(st.floats(allow_nan=True, allow_infinity=True), st.integers(-10**400, 10**400), st.text(max_size=3),
+                 st.none(), st.booleans())
+_view = st.fixed_dictionaries({"angle_deg": _num, "markers": st.dictionaries(_labels, st.lists(_num, max_size=3)
+                                                                             | _json, max_size=6)},
+                              optional={"shift_mm": _num, "quality": _json})
+_meas_obj = st.fixed_dictionaries({"format": st.sampled_from(["conecal/measurements@1", "conecal/measurements@2", 3]),
+                                   "phantom": st.one_of(_json, st.fixed_dictionaries(
+                                       {"kind": st.sampled_from(["octahedron", "point", "points", "x"]),
+                                        "delta_mm": _num, "radius_mm": _num})),
+                                   "views": st.lists(_view, max_size=3) | _json})
+_geom_obj = st.fixed_dictionaries({"format": st.just("conecal/geometry@1"), "beta_deg": _num, "gamma_deg": _num,
+                                   "source_mm": st.lists(_num, max_size=4), "detector_ref_mm": st.lists(_num, max_size=4)},
+                                  optional={"sdd_mm": _num, "principal_point_mm": st.lists(_num, max_size=3) | _json})
+_FAST = settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+
+
+@_FAST
+@given(st.one_of(_meas_obj, _json))
+def test_measurements_reader_total(obj):
+    try:
+        measurements_from_dict(obj, "m.json")
+    except FormatError:
+        pass
+
+
+@_FAST
+@given(st.one_of(_geom_obj, _json))
+def test_geometry_reader_total(obj):
+    try:
+        geometry_from_dict(obj, "g.json")
+    except FormatError:
+        pass
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow,
+                                                                  HealthCheck.function_scoped_fixture])
+@given(mutation=st.tuples(st.sampled_from([("detector",), ("detector", "shape"), ("detector", "pixel_pitch_mm"),
+                                            ("detector", "reference_px"), ("phantom",), ("phantom", "marker"),
+                                            ("phantom", "marker_radius_mm"), ("images",), ("images", 0),
+                                            ("images", 0, "file"), ("images", 0, "angle_deg"), ("images", 0, "marker"),
+                                            ("flat",), ("dark",), ("acquisition",), ("format",)]),
+                          st.one_of(_json, _num)))
+def test_scan_reader_total(tmp_path_factory, mutation):
+    from conecal.io.scan import load_scan
+
+    tmp = tmp_path_factory.mktemp("s")
+    path, value = mutation
+
+    def mutate(man):
+        o = man
+        for k in path[:-1]:
+            o = o[k]
+        o[path[-1]] = value
+
+    scan = _scan(tmp, mutate)
+    try:
+        load_scan(scan)
+    except FormatError:
+        pass
+
+
+def test_json_text_reader_total():
+    for text in ("[" * 10**5, "{" * 10**5, '{"a": ' * 40 + "1" + "}" * 40, '{"a": NaN}', "\ufeff{}", "{}" * 3):
+        with pytest.raises(FormatError):
+            jsonfile.parse_json_text(text)
