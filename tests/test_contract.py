@@ -398,3 +398,20 @@ def test_json_text_reader_total():
     for text in ("[" * 10**5, "{" * 10**5, '{"a": ' * 40 + "1" + "}" * 40, '{"a": NaN}', "\ufeff{}", "{}" * 3):
         with pytest.raises(FormatError):
             jsonfile.parse_json_text(text)
+
+
+def _commands():
+    from conecal.cli import build_parser
+
+    sub = next(a for a in build_parser()._actions if a.dest == "command")
+    return sorted(sub.choices)
+
+
+@pytest.mark.parametrize("command", _commands())
+def test_every_subcommand_bad_input_one_line(tmp_path, capsys, command):
+    bad = _write(tmp_path, "bad.json", "{not json")
+    for argv in ([command, "--no-such-option"], [command, str(bad), "--geometry", str(bad), "-o", str(tmp_path / "o")]):
+        code = main(argv)
+        err = capsys.readouterr().err
+        assert code == 2 and len(err.strip().splitlines()) == 1 and "Traceback" not in err, (argv, err)
+    assert sorted(os.listdir(tmp_path)) == ["bad.json"]
