@@ -430,3 +430,25 @@ def test_parse_angles_lists(values):
 def test_parse_angles_refuses_non_numbers(bad):
     with pytest.raises(VendorFormatError):
         parse_angles(f"1,{bad},2" if bad else "1,,2" + "x")
+
+
+def test_nikon_export_through_the_cli(tmp_path, capsys):
+    """conecal scan-from, then conecal export --to nikon --template: the vendor's file with the geometry."""
+    from conecal.cli import main
+    from conecal.io.formats import geometry_from_dict
+    from conecal.io.jsonfile import write_json_atomic
+
+    p = nikon_scan(tmp_path / "scan", sod=120.0, sdd=700.0, dx=0.4, dy=-0.2, ox=0.1)
+    assert main(["scan-from", str(p), "-o", str(tmp_path / "scan" / "scan.json"), "--quiet"]) == 0
+    man = json.loads((tmp_path / "scan" / "scan.json").read_text())
+    write_json_atomic(tmp_path / "geo.json", {"format": "conecal/geometry@1", **{k: v for k, v in man["nominal"].items()
+                                                                                if k != "format"}})
+    out = tmp_path / "corrected.xtekct"
+    assert main(["export", str(tmp_path / "geo.json"), "--to", "nikon", "--template", str(p), "--scan",
+                 str(tmp_path / "scan" / "scan.json"), "-o", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "wrote" in text and out.is_file()
+    back = scan_from_nikon(nikon_scan(tmp_path / "scan2", text=out.read_text()))["nominal"]
+    assert geometry_from_dict(back).isclose(geometry_from_dict(man["nominal"]), atol_mm=1e-6, atol_rad=1e-9)
+    # the template itself is never the output
+    assert main(["export", str(tmp_path / "geo.json"), "--to", "nikon", "--template", str(p), "-o", str(p)]) == 2

@@ -13,7 +13,7 @@ from conecal.cli.common import (MAX_VIEWS, add_detector_options, add_geometry_op
 from conecal.cli.figures import check_figure_name, figure_writer
 from conecal.errors import ConecalError
 from conecal.io.formats import load_geometry
-from conecal.io.jsonfile import to_json_text
+from conecal.io.jsonfile import read_json, to_json_text
 from conecal.io.safe import OutputSet
 from conecal.io.scan import load_scan_header
 from conecal.measurements import simulate_markers
@@ -23,6 +23,7 @@ from conecal.model.section7 import section7_octahedron_pose
 from conecal.calibrate.refine.fit import refine
 from conecal.report.adjust import adjustment_plan, compare_geometries, format_adjustment
 from conecal.toolkits.export import TARGETS, export, import_astra, import_rtk
+from conecal.toolkits.nikon import export_nikon
 from conecal.toolkits.reconstruct import reconstruction_check, save_slices
 
 __all__ = ["register", "cmd_project", "cmd_export", "cmd_compare", "cmd_adjust", "cmd_reconstruct", "load_points",
@@ -143,8 +144,29 @@ def load_any_geometry(path, det):
     return load_geometry(p)[0], "conecal geometry"
 
 
+def _export_vendor(args) -> int:
+    """``conecal export --to nikon --template SCAN.xtekct``: the vendor's file with the calibrated values."""
+    if not args.template:
+        raise ConecalError("--to nikon needs the scan's own file: --template SCAN.xtekct")
+    refuse_overwrite([args.output], [args.geometry, args.template, args.scan])
+    gd = read_json(args.geometry, "geometry file")
+    load_geometry(args.geometry)  # the same checks as every geometry reader
+    ref = None
+    if args.scan:
+        ref = load_scan_header(args.scan)["detector"].reference_px
+    rep = export_nikon(gd, args.template, args.output, reference_px=ref, add_missing_keys=args.add_missing_keys)
+    print(f"wrote {rep['out']}: {', '.join(f'{k} = {v}' for k, v in rep['written'].items())}")
+    for item in rep["not_held"]:
+        print(f"not held: {item['parameter']} = {item['value']:.6g} ({item['key']}): costs {item['cost_px']:.3f} px at the "
+              "detector edge")
+    print(f"the file as written differs from the calibration by up to {rep['cost_px']:.3f} px at the detector edge")
+    return 0
+
+
 def cmd_export(args) -> int:
     """Run ``conecal export``."""
+    if args.to == "nikon":
+        return _export_vendor(args)
     g = load_geometry(args.geometry)[0]
     det = detector_from_args(args)
     if args.angles_deg is not None:
@@ -245,7 +267,11 @@ def _add_project_export(sub) -> None:
                                    "stored (row 0 first; no flipping needed). See docs/interop.md.",
                        epilog="example: conecal export geometry.json --to rtk --scan scan.json -o geometry.xml")
     s.add_argument("geometry", help="conecal/geometry@1 file")
-    s.add_argument("--to", required=True, choices=TARGETS)
+    s.add_argument("--to", required=True, choices=TARGETS + ("nikon",),
+                   help="a toolkit, or nikon: a copy of the scan's .xtekct with the calibrated values (--template)")
+    s.add_argument("--template", help="--to nikon: the scan's own .xtekct file, copied with the calibrated values")
+    s.add_argument("--add-missing-keys", action="store_true",
+                   help="--to nikon: append the geometry keys the template lacks (else reported as not held)")
     s.add_argument("-o", "--output", required=True, help="output file (its suffix is set per toolkit)")
     s.add_argument("--angles-deg", type=angles(), help="stage angles: comma list or start:stop:step (default: the scan's)")
     add_detector_options(s)
