@@ -599,9 +599,8 @@ def detect_scan(path, *, passes: int | None = None, progress: bool = False, loca
     warnings, left_out, timings = [], [], {}
     images = list(scan.images)
     t0 = time.perf_counter()
-    bar = tqdm(total=len(images), desc="finding markers", unit="image", disable=not progress)
-    found = list(map_ordered(_find_in_image, [(scan, im, nominal) for im in images], workers, bar))
-    bar.close()
+    with tqdm(total=len(images), desc="finding markers", unit="image", disable=not progress) as bar:
+        found = list(map_ordered(_find_in_image, [(scan, im, nominal) for im in images], workers, bar))
     timings["read_find"] = time.perf_counter() - t0
     timings["cpu_read"] = float(sum(r["seconds_read"] for r in found))
     timings["cpu_find"] = float(sum(r["seconds_find"] for r in found))
@@ -630,9 +629,8 @@ def detect_scan(path, *, passes: int | None = None, progress: bool = False, loca
         timings["calibrate_first"] += time.perf_counter() - t0
         t0 = time.perf_counter()
         jobs = _model_jobs(current, r, ph, scan, warnings, left_out)
-        bar = tqdm(total=len(jobs), desc="localising markers", unit="image", disable=not progress)
-        fitted = list(map_ordered(_fit_in_image, [(scan, im, todo) for im, todo in jobs], workers, bar))
-        bar.close()
+        with tqdm(total=len(jobs), desc="localising markers", unit="image", disable=not progress) as bar:
+            fitted = list(map_ordered(_fit_in_image, [(scan, im, todo) for im, todo in jobs], workers, bar))
         current = [[im.angle_deg, im.shift_mm, lab, loc, todo[0][2], im]
                    for (im, todo), res in zip(jobs, fitted) for lab, loc in res]
         meas = _to_meas(current, ph, det, warnings)

@@ -44,11 +44,15 @@ def _is_scan(p: Path) -> bool:
     return False
 
 
-def measurements_or_scan(path, progress: bool = True, allow_outside: bool = False):
-    """A measurements file, or a scan manifest (or its folder) whose markers are detected first."""
+def measurements_or_scan(path, progress: bool = True, allow_outside: bool = False, refine_options=None):
+    """A measurements file, or a scan manifest (or its folder) whose markers are detected first.
+
+    ``refine_options`` (``fixed``, ``fixed_values``) also hold for the detection's first calibration.
+    """
     p = Path(path)
     if _is_scan(p):
-        res = detect_scan(load_scan(p, allow_outside=allow_outside), progress=progress)
+        opts = {k: v for k, v in (refine_options or {}).items() if k in ("fixed", "fixed_values")}
+        res = detect_scan(load_scan(p, allow_outside=allow_outside), progress=progress, refine_options=opts or None)
         for w in res.warnings:
             warn(w)
         return res.measurements
@@ -141,7 +145,8 @@ def cmd_calibrate(args) -> int:
     if bool(args.history) != bool(args.scanner):
         raise ConecalError("--history DB and --scanner NAME go together: the history is kept per scanner")
     opts = _refine_options(args)
-    m = measurements_or_scan(args.measurements, progress=not args.quiet, allow_outside=args.allow_outside)
+    m = measurements_or_scan(args.measurements, progress=not args.quiet, allow_outside=args.allow_outside,
+                             refine_options=opts)
     if args.negate_angles:
         m = negate_angles(m)
     _check_known_distance(opts, m)
