@@ -1,0 +1,426 @@
+"""The angle direction of every vendor reader, end to end: a simulated scan written as the vendor stores it.
+
+One helix scan is simulated with conecal (images in conecal's convention: the view from the source,
+stage angle right-handed about +z) for a scanner described by Nikon keys through CIL's geometry
+model of a Nikon scan (written out here, independently of the reader). Each test then writes the
+files a vendor's software would write for that scan, applying the vendor's documented convention
+in reverse (docs/vendors.md):
+
+* Nikon ``.xtekct`` + ``_ctdata.txt`` (or ``.ang``): images flipped left-right (CIL's panel origin
+  is top-right), angles in Nikon's sense (CIL's anticlockwise angle is ``180 - angle``);
+* Bruker SkyScan ``.log``: images as seen from the source, ``Rotation Direction`` CW (and CC, by
+  reordering the same images);
+* a folder of TIFFs with the angles in conecal's convention;
+* NXtomo: frames as seen from the source, ``rotation_angle`` right-handed about the up axis.
+
+``scan_from`` -> manifest -> ``detect_scan`` -> ``calibrate_best`` must then give the true
+geometry mapped by the documented frame map (Nikon: conecal's mirror world, where Pu and gamma
+change sign), within 4 standard deviations and a small slack; and the manifest's ``nominal``
+must be the geometry written into the vendor file. A wrong angle sign makes the calibration fail
+or the geometry mirrored: both caught here (a negated-angle control shows it).
+"""
+
+import json
+import math
+
+import numpy as np
+import pytest
+import tifffile
+
+from conecal.calibrate.from_images import detect_scan
+from conecal.calibrate.pipeline import calibrate_best, negate_angles
+from conecal.errors import ConecalError
+from conecal.imaging.simulate import simulate_phantom_scan
+from conecal.io.formats import geometry_from_dict, geometry_to_dict
+from conecal.io.vendors import scan_from
+from conecal.model.designs import helix
+from conecal.model.detector import DetectorGrid
+from conecal.model.geometry import ScannerGeometry, ViewPose
+from conecal.model.markers import ImageSettings
+from conecal.model.parameters import std_by_parameter
+from conecal.toolkits.nikon import export_nikon
+
+SHAPE = (112, 112)  # rows, columns
+PITCH = 0.9  # mm
+N_VIEWS = 24
+STEP = 15.0  # deg per projection, a full turn
+#: the truth, as Nikon keys (mm, deg); every value off zero so that a mirror or a sign shows
+NIKON = {"SrcToObject": 300.0, "SrcToDetector": 700.0, "DetectorOffsetX": 2.7, "DetectorOffsetY": -1.8,
+         "ObjectOffsetX": 0.6, "ObjectTilt": 0.5, "ObjectRoll": -0.8}
+NIKON_ANGLES = STEP * np.arange(N_VIEWS)  # InitialAngle = 0
+SETTINGS = ImageSettings(I0=2e4, blur_px=0.5, supersample=2)
+PHANTOM = helix(8, radius_mm=15.0, height_mm=30.0, ball_radius_mm=1.2)
+#: parameters compared with the truth, and the slack added to 4 std (mm or deg)
+SLACK = {"D_mm": 0.1, "SAD_mm": 0.1, "Pu_mm": 0.1, "Pv_mm": 0.1, "beta_deg": 0.01, "gamma_deg": 0.005}
+
+
+def _rot_axis(a, t):
+    a = np.asarray(a, float) / np.linalg.norm(a)
+    K = np.array([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    return np.eye(3) + math.sin(t) * K + (1 - math.cos(t)) * K @ K
+
+
+def cil_physical_geometry(keys):
+    """conecal's geometry of the physical scanner (view from the source) that Nikon keys describe.
+
+    CIL's ``NikonDataReader`` model, written out here: source ``(0, -SOD, 0)``, beam along +y, z
+    up; detector centre ``(-DetectorOffsetX, SDD - SOD, DetectorOffsetY)`` perpendicular to y, its
+    panel origin top-right (columns run along -x, rows down); the rotation axis through
+    ``(-ObjectOffsetX, 0, 0)`` along ``R_x(-ObjectTilt) R_y(ObjectRoll) z``; CIL's anticlockwise
+    (right-handed about that axis) angle is ``180 - angle``. Seen from the source (looking along
+    +y, z up) +x is to the right: the physical view has u = +x, v = +z, and the Nikon image is its
+    left-right mirror.
+
+    Returns
+    -------
+    ScannerGeometry
+        With the reference point at the detector centre (the centre pixel).
+    """
+    sod, sdd = keys["SrcToObject"], keys["SrcToDetector"]
+    t, r = math.radians(-keys["ObjectTilt"]), math.radians(keys["ObjectRoll"])
+    a = _rot_axis([1, 0, 0], t) @ _rot_axis([0, 1, 0], r) @ np.array([0.0, 0.0, 1.0])
+    pose = ViewPose(source_mm=np.array([0.0, -sod, 0.0]),
+                    detector_origin_mm=np.array([-keys["DetectorOffsetX"], sdd - sod, keys["DetectorOffsetY"]]),
+                    u_axis=np.array([1.0, 0.0, 0.0]), v_axis=np.array([0.0, 0.0, 1.0]))
+    g, _ = ScannerGeometry.from_pose(pose, axis_point_mm=(-keys["ObjectOffsetX"], 0.0, 0.0), axis_direction=a)
+    return g
+
+
+def physical_angles(nikon_angles):
+    """CIL's right-handed angle of each Nikon angle (``180 - angle``)."""
+    return 180.0 - np.asarray(nikon_angles, float)
+
+
+def _params(g: ScannerGeometry) -> dict:
+    p = g.parameters()
+    return {"D_mm": p["D_mm"], "SAD_mm": math.hypot(*g.source_mm[:2]), "Pu_mm": p["Pu_mm"], "Pv_mm": p["Pv_mm"],
+            "beta_deg": p["beta_deg"], "gamma_deg": p["gamma_deg"]}
+
+
+def mirrored(params: dict) -> dict:
+    """The documented frame map of a left-right mirrored detector (Nikon): Pu and gamma change sign."""
+    out = dict(params)
+    out["Pu_mm"], out["gamma_deg"] = -params["Pu_mm"], -params["gamma_deg"]
+    return out
+
+
+def mirrored_phantom(spec):
+    """A points phantom mirrored t -> -t, as docs/vendors.md asks for a mirrored (Nikon) scan."""
+    out = json.loads(json.dumps(spec))
+    out["points_mm"] = {k: [-p[0], p[1], p[2]] for k, p in spec["points_mm"].items()}
+    return out
+
+
+@pytest.fixture(scope="module")
+def sim(tmp_path_factory):
+    """One simulated helix scan (conecal's convention) of the scanner described by ``NIKON``."""
+    g = cil_physical_geometry(NIKON)
+    det = DetectorGrid.centred(SHAPE, PITCH)
+    out = tmp_path_factory.mktemp("sim") / "scan"
+    truth = simulate_phantom_scan(out, g, det, PHANTOM, (0.5, -0.3, 1.0), np.eye(3), physical_angles(NIKON_ANGLES),
+                                  settings=SETTINGS, flat=True, seed=7, workers=1)
+    man = json.loads((out / "scan.json").read_text())
+    images = [tifffile.imread(out / im["file"]) for im in man["images"]]
+    return {"geometry": g, "params": _params(g), "images": images, "flat": tifffile.imread(out / man["flat"]),
+            "angles": [im["angle_deg"] for im in man["images"]], "folder": out}
+
+
+def _calibrate(manifest: dict, folder, name="scan.json"):
+    path = folder / name
+    path.write_text(json.dumps(manifest, allow_nan=False))
+    res = detect_scan(path, workers=1)
+    return res, calibrate_best(res.measurements)
+
+
+def _check_against_truth(r, expected: dict, what: str):
+    sd = std_by_parameter(r.std)
+    got = _params(r.geometry)
+    # the source-axis distance's std: Fx's (the source is at (Fx, Fy) with |Fy| << Fx)
+    sd["SAD_mm"] = sd["Fx_mm"]
+    for k, slack in SLACK.items():
+        assert abs(got[k] - expected[k]) < 4 * sd[k] + slack, \
+            f"{what}: {k} = {got[k]:.5g}, truth {expected[k]:.5g} (std {sd[k]:.2g})"
+
+
+def _check_nominal(nominal: dict, expected: dict, keys, what: str, tol=1e-6):
+    got = _params(geometry_from_dict(nominal, "nominal"))
+    for k in keys:
+        assert abs(got[k] - expected[k]) < tol, f"{what} nominal: {k} = {got[k]:.8g}, truth {expected[k]:.8g}"
+
+
+def _angles_match_content(manifest_angles, content_angles, sense: float):
+    """Each image's manifest angle is its content's physical angle (times ``sense``) up to one constant."""
+    d = np.asarray(manifest_angles, float) - sense * np.asarray(content_angles, float)
+    d = (d - d[0] + 180.0) % 360.0 - 180.0
+    np.testing.assert_allclose(d, 0.0, atol=1e-9)
+
+
+# --------------------------------------------------------------------------------------------- Nikon
+
+XTEKCT = """[XTekCT]
+Name=part
+SrcToObject={SrcToObject}
+SrcToDetector={SrcToDetector}
+DetectorPixelsX={cols}
+DetectorPixelsY={rows}
+DetectorPixelSizeX={pitch}
+DetectorPixelSizeY={pitch}
+DetectorOffsetX={DetectorOffsetX}
+DetectorOffsetY={DetectorOffsetY}
+CentreOfRotationTop=0
+CentreOfRotationBottom=0
+ObjectOffsetX={ObjectOffsetX}
+ObjectTilt={ObjectTilt}
+ObjectRoll={ObjectRoll}
+WhiteLevel={white}
+Projections={n}
+InitialAngle=0
+AngularStep={step}
+InputSeparator=_
+InputDigits=4
+Units=mm
+
+[Xrays]
+XraykV=120
+"""
+
+
+def write_nikon(folder, sim, angle_file="ctdata"):
+    """The files Nikon's software writes for the simulated scan: mirrored images, Nikon's angles."""
+    folder.mkdir()
+    (folder / "part.xtekct").write_text(XTEKCT.format(cols=SHAPE[1], rows=SHAPE[0], pitch=PITCH, white=SETTINGS.I0,
+                                                      n=N_VIEWS, step=STEP, **NIKON))
+    for k, img in enumerate(sim["images"]):
+        tifffile.imwrite(folder / f"part_{k + 1:04d}.tif", np.ascontiguousarray(img[:, ::-1]))
+    if angle_file == "ctdata":  # measured angles, as TIGRE's reader expects: header lines, then 'n angle ...'
+        rows = "".join(f"{k + 1}\t{a:.4f}\t120\t100\n" for k, a in enumerate(NIKON_ANGLES))
+        (folder / "part_ctdata.txt").write_text("CT data\nProjections\t24\nProjection\tAngle(deg)\tkV\tuA\n" + rows)
+    elif angle_file == "ang":  # an .ang file counting the other way (as CIL's old reader has it)
+        rows = "".join(f"{k + 1}:\t{-a:.4f}\n" for k, a in enumerate(NIKON_ANGLES))
+        (folder / "part.ang").write_text("Projection\tAngle(deg)\n" + rows)
+    return folder / "part.xtekct"
+
+
+@pytest.fixture(scope="module")
+def nikon(sim, tmp_path_factory):
+    folder = tmp_path_factory.mktemp("nikon") / "scan"
+    xtekct = write_nikon(folder, sim)
+    m = scan_from(xtekct, phantom=mirrored_phantom(PHANTOM))
+    res, r = _calibrate(m, folder)
+    return {"manifest": m, "detection": res, "result": r, "folder": folder, "xtekct": xtekct}
+
+
+def test_nikon_scan_calibrates_to_the_truth_in_the_mirror_world(sim, nikon):
+    """Nikon: mirrored images + Nikon's clockwise angles -> the truth with Pu and gamma negated."""
+    m, r = nikon["manifest"], nikon["result"]
+    assert m["vendor"]["mirrored"] is True
+    # conecal's angle is the Nikon angle: in the mirror world the image content turns the other way
+    _angles_match_content([im["angle_deg"] for im in m["images"]], sim["angles"], -1.0)
+    expected = mirrored(sim["params"])
+    _check_against_truth(r, expected, "Nikon")
+    # the nominal geometry is the truth written into the .xtekct, mapped the same way
+    _check_nominal(m["nominal"], expected, SLACK, "Nikon")
+    assert m["acquisition"]["I0"] == SETTINGS.I0
+    # control: the same markers with the angles negated (what a reader with the wrong sign gives) admit no
+    # scanner: the fit fails, or ends far from the noise level
+    try:
+        wrong = calibrate_best(negate_angles(nikon["detection"].measurements), robust=False, max_nfev=300)
+    except ConecalError:
+        return
+    assert wrong.rms_mm > 10 * r.rms_mm, "negated angles fit as well: the test would not catch a wrong angle sign"
+
+
+def test_nikon_ang_file_and_nominal_angles_give_the_same_angles(sim, nikon, tmp_path):
+    """The .ang file (counting the other way) and InitialAngle/AngularStep alone: the same angles per image."""
+    ref = [im["angle_deg"] for im in nikon["manifest"]["images"]]
+    m_ang = scan_from(write_nikon(tmp_path / "ang", sim, angle_file="ang"))
+    assert m_ang["vendor"]["angle_source"] == "part.ang"
+    np.testing.assert_allclose([im["angle_deg"] for im in m_ang["images"]], ref, atol=1e-9)
+    m_none = scan_from(write_nikon(tmp_path / "none", sim, angle_file=None))
+    assert m_none["vendor"]["angle_source"] == "InitialAngle/AngularStep"
+    np.testing.assert_allclose([im["angle_deg"] for im in m_none["images"]], ref, atol=1e-9)
+
+
+def test_nikon_export_round_trip_of_the_calibrated_geometry(sim, nikon, tmp_path):
+    """The calibrated geometry written into a copy of the .xtekct: read back it is the same geometry, and
+    its keys are the truth's keys within the calibration's uncertainty."""
+    r, m = nikon["result"], nikon["manifest"]
+    g = geometry_to_dict(r.geometry)
+    out = nikon["folder"] / "corrected.xtekct"
+    report = export_nikon(g, nikon["xtekct"], out, reference_px=m["detector"]["reference_px"])
+    assert not report["not_held"]
+    assert report["cost_px"] < 1e-6
+    back = scan_from(out)["nominal"]
+    gb = geometry_from_dict(back, "read back")
+    for k, v in r.geometry.parameters().items():
+        assert abs(gb.parameters()[k] - v) < 1e-6, k
+    # the written keys against the keys the scan was made with
+    from conecal.io.vendors.nikon import read_xtekct
+
+    ini = read_xtekct(out)
+    sd = std_by_parameter(r.std)
+    tol = {"SrcToDetector": 4 * sd["D_mm"] + 0.1, "DetectorOffsetX": 4 * sd["Pu_mm"] + 0.1,
+           "DetectorOffsetY": 4 * sd["Pv_mm"] + 0.1, "ObjectTilt": 4 * sd["beta_deg"] + 0.01,
+           "ObjectRoll": 4 * sd["gamma_deg"] + 0.005, "SrcToObject": 4 * sd["Fx_mm"] + 0.1,
+           "ObjectOffsetX": 4 * sd["Fy_mm"] + 0.1}
+    for k, t in tol.items():
+        assert abs(float(ini.get(k, "xtekct")) - NIKON[k]) < t, f"{k} = {ini.get(k, 'xtekct')}, truth {NIKON[k]}"
+
+
+# --------------------------------------------------------------------------------------------- Bruker
+
+LOG = """[System]
+Scanner=SkyScan1172
+Camera Pixel Size (um)={cam_um}
+CameraXYRatio=1.0000
+[Acquisition]
+Filename Prefix=cal_
+Filename Index Length=4
+Number Of Files={n}
+Number Of Rows={rows}
+Number Of Columns={cols}
+Optical Axis (line)={axis_line}
+Object to Source (mm)={sod}
+Camera to Source (mm)={sdd}
+Image Pixel Size (um)={img_um}
+Image Format=TIFF
+Camera binning=1x1
+Scanning Start Angle=0
+Rotation Step (deg)={step}
+Rotation Direction={direction}
+Reference Intensity={i0}
+Flat Field Correction=ON
+"""
+
+
+def write_bruker(folder, sim, direction):
+    """The files SkyScan writes: images as seen from the source, angles start + k step turning ``direction``.
+
+    The simulated physical angles are ``180 - 15 k``: clockwise, so CW files are the images in order
+    and CC files the same images in the order that turns anticlockwise.
+    """
+    folder.mkdir()
+    g = sim["geometry"]
+    p = sim["params"]
+    sod, sdd = p["SAD_mm"], p["D_mm"]
+    ref_r = (SHAPE[0] - 1) / 2
+    axis_line = ref_r - p["Pv_mm"] / PITCH  # the row of the central ray (the principal point)
+    (folder / "cal.log").write_text(LOG.format(cam_um=PITCH * 1000, n=N_VIEWS, rows=SHAPE[0], cols=SHAPE[1],
+                                               axis_line=f"{axis_line:.6f}", sod=f"{sod:.6f}", sdd=f"{sdd:.6f}",
+                                               img_um=PITCH * 1000 * sod / sdd, step=STEP, direction=direction,
+                                               i0=SETTINGS.I0))
+    assert g.D_mm == pytest.approx(sdd)
+    order = list(range(N_VIEWS)) if direction == "CW" else [(12 - j) % N_VIEWS for j in range(N_VIEWS)]
+    for j, k in enumerate(order):
+        tifffile.imwrite(folder / f"cal_{j:04d}.tif", sim["images"][k])
+    return folder / "cal.log", order
+
+
+def test_bruker_cw_scan_calibrates_to_the_truth(sim, tmp_path):
+    """Bruker: images as seen from the source, CW -> negated angles; the truth itself (no mirror)."""
+    log, order = write_bruker(tmp_path / "cw", sim, "CW")
+    m = scan_from(log, phantom=PHANTOM)
+    assert m["vendor"]["mirrored"] is False
+    _angles_match_content([im["angle_deg"] for im in m["images"]], [sim["angles"][k] for k in order], 1.0)
+    _, r = _calibrate(m, tmp_path / "cw")
+    _check_against_truth(r, sim["params"], "Bruker CW")
+    # the .log holds the distances and the central ray's row (not the tilts nor the axis's column)
+    _check_nominal(m["nominal"], sim["params"], ("D_mm", "SAD_mm", "Pv_mm"), "Bruker", tol=1e-5)
+    assert m["detector"]["pixel_pitch_mm"] == pytest.approx([PITCH, PITCH])
+
+
+def test_bruker_cc_gives_each_image_its_physical_angle(sim, tmp_path):
+    """CC: the same images, reordered to turn anticlockwise: every image keeps its physical angle."""
+    log, order = write_bruker(tmp_path / "cc", sim, "CC")
+    m = scan_from(log, phantom=PHANTOM)
+    _angles_match_content([im["angle_deg"] for im in m["images"]], [sim["angles"][k] for k in order], 1.0)
+
+
+# --------------------------------------------------------------------------------------------- TIFFs
+
+
+def test_tiff_folder_scan_calibrates_to_the_truth(sim, tmp_path):
+    """A folder of TIFFs, angles given in conecal's convention, a flat among them."""
+    folder = tmp_path / "tiffs"
+    folder.mkdir()
+    for k, img in enumerate(sim["images"]):
+        tifffile.imwrite(folder / f"proj{k}.tif", img)  # natural order: proj2 before proj10
+    tifffile.imwrite(folder / "flat.tif", sim["flat"])
+    m = scan_from(folder, phantom=PHANTOM, angles_deg=",".join(f"{a:g}" for a in sim["angles"]),
+                  pixel_pitch_mm=PITCH)
+    assert m["flat"] == "flat.tif" and m["nominal"] is None
+    assert [im["file"] for im in m["images"]] == [f"proj{k}.tif" for k in range(N_VIEWS)]
+    _, r = _calibrate(m, folder)
+    _check_against_truth(r, sim["params"], "TIFF folder")
+
+
+# --------------------------------------------------------------------------------------------- NXtomo
+
+
+def write_nxtomo(path, sim, *, lr_flipped=False):
+    """An NXtomo file (written with the nxtomo package): a dark, a flat, then the projections."""
+    pytest.importorskip("nxtomo")
+    import pint
+    from nxtomo.application.nxtomo import NXtomo
+    from nxtomo.nxobject.nxdetector import ImageKey
+
+    p = sim["params"]
+    frames = [np.zeros(SHAPE), sim["flat"]] + [img[:, ::-1] if lr_flipped else img for img in sim["images"]]
+    angles = [0.0, 0.0] + list(sim["angles"])  # the stage's own (physical) angle, flipped detector or not
+    nx = NXtomo()
+    nx.instrument.detector.data = np.stack(frames).astype(np.float32)
+    nx.instrument.detector.image_key_control = ([ImageKey.DARK_FIELD, ImageKey.FLAT_FIELD]
+                                                + [ImageKey.PROJECTION] * len(sim["images"]))
+    ureg = pint.get_application_registry()
+    nx.sample.rotation_angle = np.asarray(angles) * ureg.degree
+    nx.instrument.detector.x_pixel_size = PITCH * ureg.millimeter
+    nx.instrument.detector.y_pixel_size = PITCH * ureg.millimeter
+    nx.instrument.source.distance = p["SAD_mm"] * ureg.millimeter
+    nx.instrument.detector.distance = (p["D_mm"] - p["SAD_mm"]) * ureg.millimeter
+    # the axis's column, from the detector centre: where the axis point O of the central plane projects
+    uv = sim["geometry"].project(np.zeros((1, 3)), 0.0)[0]
+    nx.instrument.detector.x_rotation_axis_pixel_position = float(uv[0] / PITCH)
+    if lr_flipped:
+        from nxtomo.utils.transformation import DetYFlipTransformation
+
+        nx.instrument.detector.transformations.add_transformation(DetYFlipTransformation(flip=True))
+    nx.save(str(path), "entry0000")
+    return path
+
+
+def test_nxtomo_scan_calibrates_to_the_truth(sim, tmp_path):
+    """NXtomo: frames as seen from the source, rotation_angle right-handed; the frames read inside the file."""
+    pytest.importorskip("nxtomo")
+    folder = tmp_path / "nx"
+    folder.mkdir()
+    path = write_nxtomo(folder / "scan.nx", sim)
+    m = scan_from(path, phantom=PHANTOM)
+    assert m["vendor"]["mirrored"] is False
+    assert m["images"][0]["frame"] == 2 and m["flat"]["frames"] == [1] and m["dark"]["frames"] == [0]
+    _angles_match_content([im["angle_deg"] for im in m["images"]], sim["angles"], 1.0)
+    _check_nominal(m["nominal"], sim["params"], ("D_mm", "SAD_mm"), "NXtomo", tol=1e-5)
+    nom = geometry_from_dict(m["nominal"], "nominal")
+    assert nom.project(np.zeros((1, 3)), 0.0)[0][0] == pytest.approx(
+        sim["geometry"].project(np.zeros((1, 3)), 0.0)[0][0], abs=1e-6)
+    _, r = _calibrate(m, folder)
+    _check_against_truth(r, sim["params"], "NXtomo")
+
+
+def test_nxtomo_lr_flipped_detector_is_the_mirror_world(sim, tmp_path):
+    """A left-right flipped detector: conecal negates rotation_angle and works in the mirror world."""
+    pytest.importorskip("nxtomo")
+    path = write_nxtomo(tmp_path / "flipped.nx", sim, lr_flipped=True)
+    m = scan_from(path)
+    assert m["vendor"]["mirrored"] is True
+    # the stored frames are the mirror of the physical view: in the mirror world the content turns the
+    # other way round
+    _angles_match_content([im["angle_deg"] for im in m["images"]], sim["angles"], -1.0)
+
+
+def test_physical_geometry_is_what_the_nikon_keys_say(sim):
+    """Sanity of the CIL model above: the principal point and distances follow from the keys directly."""
+    p = sim["params"]
+    assert p["Pu_mm"] == pytest.approx(NIKON["DetectorOffsetX"], abs=1e-9)
+    assert p["Pv_mm"] == pytest.approx(-NIKON["DetectorOffsetY"], abs=1e-9)
+    assert p["D_mm"] == pytest.approx(NIKON["SrcToDetector"], abs=1e-9)
+    assert p["SAD_mm"] == pytest.approx(math.hypot(NIKON["SrcToObject"], NIKON["ObjectOffsetX"]), rel=1e-4)
