@@ -11,8 +11,24 @@ import argparse
 import shlex
 from pathlib import Path
 
-from conecal.cli.common import add_detector_options, detector_from_args, positive_float, refuse_overwrite
+from conecal.cli.common import (
+    add_detector_options,
+    detector_from_args,
+    positive_float,
+    refuse_overwrite,
+)
+from conecal.cli.figures import check_figure_name
 from conecal.errors import ConecalError
+from conecal.io.jsonfile import read_json
+from conecal.io.scan import SCAN_FORMAT
+from conecal.report.figures import calibration_report, history_figure
+from conecal.report.history import (
+    drift_flags,
+    format_history,
+    list_calibrations,
+    record,
+)
+from conecal.report.html import write_report
 
 __all__ = ["register", "cmd_report", "cmd_history", "add_history_options", "check_report_name", "report_writer",
            "calibrate_command", "record_calibration", "REPORT_SUFFIXES"]
@@ -89,7 +105,6 @@ def report_writer(path, geometry_dict: dict, *, result=None, measurements=None, 
     :func:`conecal.report.figures.calibration_report`; otherwise the shared report of
     :func:`conecal.report.html.write_report` (kind from ``path``'s extension).
     """
-    from conecal.report.html import write_report
 
     check_report_name(path, "--report")
     kind = Path(path).suffix.lower()
@@ -100,7 +115,6 @@ def report_writer(path, geometry_dict: dict, *, result=None, measurements=None, 
         if kind == ".png" and result is not None and measurements is not None:
             import matplotlib
 
-            from conecal.report.figures import calibration_report
 
             with matplotlib.rc_context({"savefig.format": "png"}), open(tmp, "wb") as f:  # tmp ends in .tmp
                 calibration_report(result, measurements, f, detector)
@@ -119,8 +133,6 @@ def calibrate_command(args) -> str:
 
 
 def _is_scan_path(p) -> bool:
-    from conecal.io.jsonfile import read_json
-    from conecal.io.scan import SCAN_FORMAT
 
     p = Path(p)
     if p.is_dir():
@@ -139,7 +151,6 @@ def record_calibration(args, geometry_dict: dict, *, inputs=(), command=None, de
     ConecalError
         ``--history`` without ``--scanner`` (or the reverse).
     """
-    from conecal.report.history import record
 
     db, name = getattr(args, "history", None), getattr(args, "scanner", None)
     if not db and not name:
@@ -153,7 +164,6 @@ def record_calibration(args, geometry_dict: dict, *, inputs=(), command=None, de
 
 def cmd_report(args) -> int:
     """Run ``conecal report``."""
-    from conecal.report.html import write_report
 
     check_report_name(args.output)
     inputs = [x for x in (args.geometry, args.measurements, args.scan, args.compare) if x]
@@ -173,11 +183,8 @@ def cmd_report(args) -> int:
 
 def cmd_history(args) -> int:
     """Run ``conecal history``."""
-    from conecal.report.figures import history_figure
-    from conecal.report.history import drift_flags, format_history, list_calibrations
 
     if args.plot:
-        from conecal.cli.figures import check_figure_name
 
         check_figure_name(args.plot, "--plot")
         refuse_overwrite([args.plot], [args.db])

@@ -9,7 +9,7 @@ from conecal.cli.common import (MAX_VIEWS, add_geometry_options, add_placement_o
 from conecal.errors import ConecalError
 from conecal.model.phantoms import Octahedron
 from conecal.uncertainty.montecarlo import two_view_noise_study
-from conecal.uncertainty.plan import _score, format_plan, predict_accuracy, suggest_placement
+from conecal.uncertainty.plan import placement_score, format_plan, predict_accuracy, suggest_placement
 
 __all__ = ["register", "cmd_montecarlo", "cmd_plan"]
 
@@ -46,7 +46,7 @@ def _print_search(args, g, pred, c, A, angles_deg) -> None:
     if not ranked:
         print("no placement in the search grid keeps the phantom in the field of view; try a smaller --delta-mm")
         return
-    mine = _score(pred["crlb_all_views"], g.D_mm)
+    mine = placement_score(pred["crlb_all_views"], g.D_mm)
     best = ranked[0]
     print(f"\nplacement search ({len(ranked)} placements; score = RMS of the CRLB of Fx, Fy, D, Pu, Pv and of "
           "beta, gamma times D, in mm):")

@@ -19,7 +19,8 @@ from conecal.model.geometry import ScannerGeometry
 __all__ = ["edge_displacement_px", "compare_geometries", "adjustment_plan", "format_adjustment"]
 
 
-def _edge_pixels(det: DetectorGrid) -> np.ndarray:
+def edge_pixels(det: DetectorGrid) -> np.ndarray:
+    """The (row, col) of the detector's corners, edge midpoints and centre: where geometry errors show most."""
     nr, nc = det.shape
     r = [0, 0, 0, (nr - 1) / 2, (nr - 1) / 2, nr - 1, nr - 1, nr - 1, (nr - 1) / 2]
     c = [0, (nc - 1) / 2, nc - 1, 0, nc - 1, 0, (nc - 1) / 2, nc - 1, (nc - 1) / 2]
@@ -34,7 +35,7 @@ def edge_displacement_px(a: ScannerGeometry, b: ScannerGeometry, det: DetectorGr
     Returns ``max_px``, ``rms_px`` and ``per_point_max_px``.
     """
     angles = np.arange(0, 360, 30.0) if angles_deg is None else np.asarray(angles_deg, dtype=float)
-    px = _edge_pixels(det)
+    px = edge_pixels(det)
     pose = a.pose(0.0)
     pts = det.pixel_position(pose, px[:, 0], px[:, 1])
     F = pose.source_mm

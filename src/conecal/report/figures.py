@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from conecal.io.safe import write_atomic
 from conecal.model.geometry import ScannerGeometry
+from conecal.report.history import HISTORY_PARAMETERS
 
 __all__ = ["conventions_figure", "parameter_table", "PAPER_RESIDUALS", "calibration_report", "residual_arrows_figure",
            "per_view_figure", "correlation_figure", "tracks_figure", "history_figure", "figure_png", "save_figure"]
@@ -441,7 +443,6 @@ def history_figure(records, flags=None, path=None, parameters=None):
     """
     import datetime as dt
 
-    from conecal.report.history import HISTORY_PARAMETERS
 
     plt = _pyplot()
     names = tuple(parameters or HISTORY_PARAMETERS)
@@ -499,7 +500,6 @@ def save_figure(fig, path, dpi: int = 100):
     """
     from pathlib import Path
 
-    from conecal.io.safe import write_atomic
 
     fmt = Path(path).suffix.lower().lstrip(".") or "png"
     try:

@@ -24,8 +24,12 @@ import math
 import sqlite3
 from pathlib import Path
 
+from conecal import __version__
 from conecal.errors import ConecalError
+from conecal.io.formats import geometry_from_dict
+from conecal.io.scan import detector_from_spec
 from conecal.model.parameters import STD_KEYS
+from conecal.report.adjust import compare_geometries
 
 __all__ = ["SCHEMA_VERSION", "HISTORY_PARAMETERS", "record", "list_calibrations", "drift_flags", "format_history",
            "file_sha256", "hash_inputs", "connect"]
@@ -192,7 +196,6 @@ def _detector_spec(detector):
     if detector is None:
         return None
     if isinstance(detector, dict):
-        from conecal.io.scan import detector_from_spec
 
         detector = detector_from_spec(detector, "detector")
     return detector.to_spec()
@@ -234,8 +237,6 @@ def record(db_path, scanner: str, geometry_dict: dict, *, inputs=(), command=Non
     >>> record(db, "lab-ct", geometry_to_dict(section7_geometry()))
     1
     """
-    from conecal import __version__
-    from conecal.io.formats import geometry_from_dict
 
     if not isinstance(scanner, str) or not scanner.strip():
         raise ConecalError("a calibration history needs a scanner name (--scanner NAME)")
@@ -325,7 +326,6 @@ def list_calibrations(db_path, scanner: str | None = None) -> list[dict]:
 
 
 def _grid(spec):
-    from conecal.io.scan import detector_from_spec
 
     return detector_from_spec(spec, "history record") if isinstance(spec, dict) else spec
 
@@ -365,8 +365,6 @@ def drift_flags(records: list[dict], tolerance_px: float = 0.25, detector=None) 
     >>> f[0]["exceeds"], f[0]["largest"][0]
     (True, 'beta_deg')
     """
-    from conecal.io.formats import geometry_from_dict
-    from conecal.report.adjust import compare_geometries
 
     out = []
     prev = {}

@@ -47,8 +47,23 @@ from pathlib import Path
 
 import numpy as np
 
+from conecal import __version__
 from conecal.errors import ConecalError
+from conecal.io.formats import geometry_from_dict, geometry_to_dict, load_measurements
+from conecal.io.jsonfile import read_json
+from conecal.io.safe import write_atomic, write_text_atomic
+from conecal.io.scan import detector_from_spec, load_scan, read_image
+from conecal.model.geometry import ScannerGeometry
 from conecal.model.parameters import PARAMETERS, STD_KEYS
+from conecal.report import figures as F
+from conecal.report.adjust import (
+    edge_pixels,
+    adjustment_plan,
+    compare_geometries,
+    format_adjustment,
+)
+from conecal.report.figures import figure_png
+from conecal.report.history import drift_flags, hash_inputs, list_calibrations
 
 __all__ = ["THRESHOLDS", "SECTIONS", "DEGENERATE_R", "report_data", "write_report", "render_html", "correlation_of"]
 
@@ -85,9 +100,6 @@ _OMEGA_COV = ("beta_deg", "gamma_deg", "source_mm[0]", "source_mm[1]", "sdd_mm",
 
 
 def _as_geometry_dict(obj, what="geometry"):
-    from conecal.io.formats import geometry_to_dict
-    from conecal.io.jsonfile import read_json
-    from conecal.model.geometry import ScannerGeometry
 
     if obj is None:
         return None, None
@@ -99,7 +111,6 @@ def _as_geometry_dict(obj, what="geometry"):
 
 
 def _as_measurements(obj):
-    from conecal.io.formats import load_measurements
 
     if obj is None or not isinstance(obj, (str, Path)):
         return obj, None
@@ -107,7 +118,6 @@ def _as_measurements(obj):
 
 
 def _as_scan(obj):
-    from conecal.io.scan import load_scan
 
     if obj is None or not isinstance(obj, (str, Path)):
         return obj, None
@@ -200,8 +210,6 @@ def _edge_uncertainty_px(gd: dict, g, det, n_draws: int = 4000, seed: int = 0):
     corners and centre, on the plane through the axis), at 12 angles; the displacement is
     linear in the parameters' errors (a Jacobian by finite differences), so the draws are cheap.
     """
-    from conecal.model.geometry import ScannerGeometry
-    from conecal.report.adjust import _edge_pixels
 
     order = gd.get("covariance_order")
     C = gd.get("covariance")
@@ -213,7 +221,7 @@ def _edge_uncertainty_px(gd: dict, g, det, n_draws: int = 4000, seed: int = 0):
     S = C[np.ix_(idx, idx)] * np.outer(scale, scale)
     w, V = np.linalg.eigh((S + S.T) / 2)
     L = V * np.sqrt(np.clip(w, 0, None))
-    px = _edge_pixels(det)
+    px = edge_pixels(det)
     pose = g.pose(0.0)
     pts = det.pixel_position(pose, px[:, 0], px[:, 1])
     F = pose.source_mm
@@ -252,7 +260,6 @@ def _phantom_points(gd: dict, phantom=None):
 
 def _mip(scan, max_images: int):
     """Minimum-intensity projection (marker shadows are dark) of a subsample of the scan's images."""
-    from conecal.io.scan import read_image
 
     n = len(scan.images)
     idx = sorted(set(np.linspace(0, n - 1, min(n, max_images)).round().astype(int).tolist()))
@@ -303,7 +310,6 @@ def report_data(geometry_dict, *, measurements=None, scan=None, compare=None, de
     >>> d["verdict"]["status"]
     'unknown'
     """
-    from conecal.io.formats import geometry_from_dict
 
     gd, _ = _as_geometry_dict(geometry_dict)
     meas, _ = _as_measurements(measurements)
@@ -316,7 +322,6 @@ def report_data(geometry_dict, *, measurements=None, scan=None, compare=None, de
     elif detector is not None:
         det, det_src = detector, "the options"
     elif isinstance(gd.get("detector"), dict):
-        from conecal.io.scan import detector_from_spec
 
         det, det_src = detector_from_spec(gd["detector"], "geometry"), "the geometry file"
     notes = []
@@ -419,7 +424,6 @@ def report_data(geometry_dict, *, measurements=None, scan=None, compare=None, de
             continue
         item = {"name": name, "source": src, "geometry": rg, "dict": ref, "effect_px": {}, "total_px": None}
         if det is not None:
-            from conecal.report.adjust import compare_geometries
 
             c = compare_geometries(rg, g, det)
             item["effect_px"] = {_OMEGA_TO_REPORTED[k]: v for k, v in c["effect_of_each_px"].items()}
@@ -487,7 +491,6 @@ def report_data(geometry_dict, *, measurements=None, scan=None, compare=None, de
     # adjustment guide
     d["adjustment"] = None
     if det is not None:
-        from conecal.report.adjust import adjustment_plan, format_adjustment
 
         steps = adjustment_plan(g, det, tolerance_px, gd.get("std"))
         d["adjustment"] = {"steps": steps, "text": format_adjustment(steps, tolerance_px)}
@@ -518,7 +521,6 @@ def report_data(geometry_dict, *, measurements=None, scan=None, compare=None, de
     # history
     d["history"] = None
     if history is not None:
-        from conecal.report.history import drift_flags, list_calibrations
 
         recs = list_calibrations(history, scanner) if Path(history).is_file() else []
         d["history"] = {"path": str(history), "scanner": scanner, "records": recs,
@@ -531,7 +533,6 @@ def report_data(geometry_dict, *, measurements=None, scan=None, compare=None, de
 
 def _figures(d: dict) -> dict:
     """Matplotlib figures by section id (only the sections with data)."""
-    from conecal.report import figures as F
 
     figs = {}
     r = d["residuals"]
@@ -588,7 +589,6 @@ def _n(x, fmt=".4g", none="&mdash;") -> str:
 
 
 def _img(fig, alt: str, dpi: int = 90) -> str:
-    from conecal.report.figures import figure_png
 
     data = base64.b64encode(figure_png(fig, dpi)).decode("ascii")
     return f'<p><img src="data:image/png;base64,{data}" alt="{_e(alt)}"></p>'
@@ -635,8 +635,6 @@ def render_html(d: dict, *, command=None, inputs=(), figures=None, title: str | 
     >>> '<section id="verdict">' in text and "<script" not in text
     True
     """
-    from conecal import __version__
-    from conecal.report.history import hash_inputs
 
     figs = _figures(d) if figures is None else figures
     det = d["detector"]
@@ -844,7 +842,6 @@ def _summary_lines(d: dict, command=None) -> list[str]:
 
 
 def _write_png(path, d, command):
-    from conecal.report import figures as F
 
     plt = F._pyplot()
     fig = plt.figure(figsize=(17, 10))
@@ -884,9 +881,6 @@ def _write_png(path, d, command):
 def _write_pdf(path, d, command, inputs):
     from matplotlib.backends.backend_pdf import PdfPages
 
-    from conecal.io.safe import write_atomic
-    from conecal.report import figures as F
-    from conecal.report.history import hash_inputs
 
     plt = F._pyplot()
     figs = _figures(d)
@@ -908,7 +902,6 @@ def _write_pdf(path, d, command, inputs):
                     lines += textwrap.wrap(ln, 110, subsequent_indent="     ") or [""]
                 pages.append(text_page(lines, "adjustment guide"))
             pages += [figs[k] for k in ("residuals", "per-view", "correlation", "tracks", "history") if k in figs]
-            from conecal import __version__
 
             prov = [f"conecal {__version__}", f"written {_dt.datetime.now(_dt.timezone.utc).isoformat(timespec='seconds')}",
                     ""] + [f"{i.get('path')}  sha256 {i.get('sha256')}" for i in hash_inputs(inputs)]
@@ -957,7 +950,6 @@ def write_report(path, geometry_dict, *, measurements=None, scan=None, compare=N
     >>> "Adjustment guide" in p.read_text()
     True
     """
-    from conecal.io.safe import write_text_atomic
 
     p = Path(path)
     kind = (kind or p.suffix).lower()

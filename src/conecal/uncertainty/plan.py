@@ -90,7 +90,7 @@ def _distance_to_FP(g: ScannerGeometry, c) -> float:
     return float(np.linalg.norm(d - (d @ xi) * xi))
 
 
-def _score(vec: np.ndarray, D: float) -> float:
+def placement_score(vec: np.ndarray, D: float) -> float:
     """One number for a placement: RMS of the mm errors, angles counted as their effect at distance D."""
     mm = [vec[PARAMETERS.index(k)] for k in ("Fx_mm", "Fy_mm", "D_mm", "Pu_mm", "Pv_mm")]
     ang = [math.radians(vec[PARAMETERS.index(k)]) * D for k in ("beta_deg", "gamma_deg")]
@@ -141,7 +141,7 @@ def suggest_placement(geometry: ScannerGeometry, delta_mm: float, noise_mm: floa
                         # scale to the full number of views (the CRLB falls as 1 / sqrt(n))
                         v = v * math.sqrt(sub.size / ang.size)
                         out.append({"center_mm": c.tolist(), "alpha1_deg": a1, "alpha2_deg": a2,
-                                    "score_mm": _score(v, g.D_mm), "crlb": v,
+                                    "score_mm": placement_score(v, g.D_mm), "crlb": v,
                                     "distance_to_FP_mm": _distance_to_FP(g, c), "center_norm_mm": float(np.linalg.norm(c))})
     out.sort(key=lambda d: d["score_mm"])
     return out
