@@ -24,16 +24,16 @@ import math
 
 import numpy as np
 from scipy import ndimage
-from scipy.optimize import least_squares
+from scipy.ndimage import gaussian_filter
 
 from conecal.model.detector import DetectorGrid
 from conecal.errors import ConecalError
 from conecal.model.geometry import ViewPose
-from conecal.imaging.render import patch_rays, render_rays, shadow_box
+from conecal.imaging.render import chord_cone, chord_sphere
 from conecal.model.markers import Marker
 
 __all__ = ["Localisation", "attenuation", "find_blobs", "ball_centroid", "cone_line_fit", "fit_marker",
-           "marker_crlb"]
+           "fit_markers", "fit_window", "fit_crop", "marker_crlb"]
 
 
 @dataclass
@@ -176,46 +176,921 @@ def _point_from_uv(pose: ViewPose, det: DetectorGrid, rc, s):
     return pose.source_mm + s * (Q - pose.source_mm)
 
 
+# -- the model fit ---------------------------------------------------------------------------------
+#
+# The fitted image model of a window of pixels is
+#
+#     m = blur( I0 * b(r, c) * < T_others * exp(-mu_scale * mu * L(ray; marker)) >_pixel )
+#
+# with b = exp(-sum_k a_k phi_k(r, c)) a low-order polynomial background in attenuation and < . >
+# the mean over the pixel's rays: ``supersample`` x ``supersample`` sub-pixel rays (the offsets of
+# :func:`conecal.imaging.render.patch_rays`) in pixels near an edge of a shadow, one central ray in
+# pixels where the transmission is smooth. The derivatives of m are analytic for balls (chord of a
+# sphere) and central differences of the chord for cones; the blur is linear and is applied to
+# the model and to every derivative column at once. A damped Gauss-Newton (Levenberg-Marquardt)
+# loop minimises the Pearson residuals.
+
+# -- compiled kernels (numba, imported at the first fit; pure-numpy fallback) -------------------------
+
+_JIT_NAMES = []
+
+
+def _jit(f):
+    """Mark a kernel for numba.njit(cache=True) at the first fit (numba's import is not paid at import)."""
+    _JIT_NAMES.append(f.__name__)
+    return f
+
+
+_ENGINE = None
+
+
+def _engine(want: str = "auto") -> str:
+    """'numba' when numba is importable (the kernels compiled, or loaded from numba's cache), else 'numpy'."""
+    global _ENGINE
+    if want == "numpy":
+        return "numpy"
+    if _ENGINE is None:
+        try:
+            import numba
+        except ImportError:  # pragma: no cover - numba is a dependency
+            _ENGINE = "numpy"
+        else:
+            g = globals()
+            for name in _JIT_NAMES:  # callees first: each kernel's globals resolve to compiled ones
+                g[name] = numba.njit(cache=True, nogil=True)(g[name])
+            _ENGINE = "numba"
+    if want == "numba" and _ENGINE != "numba":
+        raise ConecalError("numba is not available")
+    return _ENGINE
+
+
+@_jit
+def _k_chord_ball(F, d0, d1, d2, C, R):
+    w0, w1, w2 = C[0] - F[0], C[1] - F[1], C[2] - F[2]
+    b = d0 * w0 + d1 * w1 + d2 * w2
+    disc = R * R - (w0 * w0 + w1 * w1 + w2 * w2) + b * b
+    if disc <= 0.0:
+        return 0.0
+    return 2.0 * math.sqrt(disc)
+
+
+@_jit
+def _k_chord_cone(F, d0, d1, d2, A, R, H):
+    # the scalar form of conecal.imaging.render.chord_cone
+    k2 = (R / H) ** 2
+    w0, w1, w2 = F[0] - A[0], F[1] - A[1], F[2] - A[2]
+    a = d0 * d0 + d1 * d1 - k2 * d2 * d2
+    b = w0 * d0 + w1 * d1 - k2 * w2 * d2
+    c = w0 * w0 + w1 * w1 - k2 * w2 * w2
+    if d2 != 0.0:
+        t_lo = (-H - w2) / d2
+        t_hi = -w2 / d2
+        s0 = min(t_lo, t_hi)
+        s1 = max(t_lo, t_hi)
+    else:
+        if not (w2 >= -H and w2 <= 0.0):
+            return 0.0
+        s0 = -np.inf
+        s1 = np.inf
+    disc = b * b - a * c
+    if a > 0.0:
+        if disc <= 0.0:
+            return 0.0
+        sq = math.sqrt(disc)
+        r1 = (-b - sq) / a
+        r2 = (-b + sq) / a
+        L = min(max(r1, r2), s1) - max(min(r1, r2), s0)
+        L = L if L > 0.0 else 0.0
+    elif a < 0.0:
+        if disc <= 0.0:
+            L = s1 - s0
+        else:
+            sq = math.sqrt(disc)
+            r1 = (-b - sq) / a
+            r2 = (-b + sq) / a
+            lo, hi = min(r1, r2), max(r1, r2)
+            p1 = min(lo, s1) - s0
+            p2 = s1 - max(hi, s0)
+            L = (p1 if p1 > 0.0 else 0.0) + (p2 if p2 > 0.0 else 0.0)
+    else:
+        return 0.0
+    if not math.isfinite(L):
+        return 0.0
+    return L
+
+
+@_jit
+def _k_attenuation(rr, cc, Q00, er, ec, F, kinds, pts, Rs, Hs, mus, out):
+    """Sum of mu L over the markers for the rays through detector positions (rr, cc)."""
+    P = np.empty(3)
+    for j in range(rr.size):
+        d0 = Q00[0] + rr[j] * er[0] + cc[j] * ec[0] - F[0]
+        d1 = Q00[1] + rr[j] * er[1] + cc[j] * ec[1] - F[1]
+        d2 = Q00[2] + rr[j] * er[2] + cc[j] * ec[2] - F[2]
+        nd = 1.0 / math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        d0 *= nd
+        d1 *= nd
+        d2 *= nd
+        s = 0.0
+        for k in range(kinds.size):
+            for i in range(3):
+                P[i] = pts[k, i]
+            if kinds[k] == 0:
+                s += mus[k] * _k_chord_ball(F, d0, d1, d2, P, Rs[k])
+            else:
+                s += mus[k] * _k_chord_cone(F, d0, d1, d2, P, Rs[k], Hs[k])
+        out[j] = s
+
+
+@_jit
+def _k_model_ball(rr, cc, wts, starts, T_oth, Q00, er, ec, F, C, R, R0, V, mu, mu0, sgn, n_size, cell, base, phi,
+                  A):
+    """A ball's window before the blur: A[k, p] for the pixels p of the window and its margin.
+
+    Rows k: the model I0 b <T>, its derivatives along V's three columns (then radius_scale when
+    n_size), along mu_scale (times ``sgn``), and -phi_k times the model (the background's).
+    Near the edge 1/sqrt(disc) is averaged over the ray's sub-pixel cell (``cell`` sqrt(weight)
+    wide in the object): the smooth derivative of a pixel's mean, where a point ray's own
+    derivative is singular at tangency.
+    """
+    npix = starts.size - 1
+    nbg = phi.shape[1]
+    w0, w1, w2 = C[0] - F[0], C[1] - F[1], C[2] - F[2]
+    ww = w0 * w0 + w1 * w1 + w2 * w2
+    wv0 = w0 * V[0, 0] + w1 * V[1, 0] + w2 * V[2, 0]
+    wv1 = w0 * V[0, 1] + w1 * V[1, 1] + w2 * V[2, 1]
+    wv2 = w0 * V[0, 2] + w1 * V[1, 2] + w2 * V[2, 2]
+    sq2R = math.sqrt(2.0 / R)
+    kmu = 4 + n_size
+    for p in range(npix):
+        sT = 0.0
+        s0 = 0.0
+        s1 = 0.0
+        s2 = 0.0
+        sR = 0.0
+        sm = 0.0
+        if starts[p + 1] == starts[p]:
+            sT = 1.0  # no rays: no shadow reaches the pixel
+        for j in range(starts[p], starts[p + 1]):
+            d0 = Q00[0] + rr[j] * er[0] + cc[j] * ec[0] - F[0]
+            d1 = Q00[1] + rr[j] * er[1] + cc[j] * ec[1] - F[1]
+            d2 = Q00[2] + rr[j] * er[2] + cc[j] * ec[2] - F[2]
+            nd = 1.0 / math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+            d0 *= nd
+            d1 *= nd
+            d2 *= nd
+            b = d0 * w0 + d1 * w1 + d2 * w2
+            rho2 = ww - b * b
+            disc = R * R - rho2
+            L = 2.0 * math.sqrt(disc) if disc > 0.0 else 0.0
+            T = math.exp(-mu * L) * T_oth[j] * wts[j]
+            sT += T
+            sm -= mu0 * L * T
+            dlt = R - math.sqrt(rho2 if rho2 > 0.0 else 0.0)
+            wc = cell * math.sqrt(wts[j])
+            if dlt > -0.5 * wc:
+                if dlt >= 2.0 * wc:
+                    inv = 1.0 / math.sqrt(disc)
+                else:
+                    lo = dlt - 0.5 * wc
+                    inv = sq2R * (math.sqrt(dlt + 0.5 * wc) - math.sqrt(lo if lo > 0.0 else 0.0)) / wc
+                g = -2.0 * mu * T * inv
+                s0 += g * (b * (d0 * V[0, 0] + d1 * V[1, 0] + d2 * V[2, 0]) - wv0)
+                s1 += g * (b * (d0 * V[0, 1] + d1 * V[1, 1] + d2 * V[2, 1]) - wv1)
+                s2 += g * (b * (d0 * V[0, 2] + d1 * V[1, 2] + d2 * V[2, 2]) - wv2)
+                sR += g * R * R0
+        bp = base[p]
+        A[0, p] = bp * sT
+        A[1, p] = bp * s0
+        A[2, p] = bp * s1
+        A[3, p] = bp * s2
+        if n_size:
+            A[4, p] = bp * sR
+        A[kmu, p] = bp * sm * sgn
+        for k in range(nbg):
+            A[kmu + 1 + k, p] = -phi[p, k] * bp * sT
+
+
+@_jit
+def _k_model_cone(rr, cc, wts, starts, T_oth, Q00, er, ec, F, C, R, H, R0, H0, V, mu, mu0, sgn, n_size, hstep, base,
+                  phi, A):
+    """A cone's window before the blur, as :func:`_k_model_ball` (n_size 2: radius and height
+    scales); derivatives of the chord by central differences (``hstep`` mm for the apex)."""
+    npix = starts.size - 1
+    nbg = phi.shape[1]
+    kmu = 4 + n_size
+    acc = np.zeros(kmu + 1)
+    Cp = np.empty(3)
+    Cm = np.empty(3)
+    ts = np.empty(3)
+    for k in range(3):
+        ts[k] = hstep / math.sqrt(V[0, k] ** 2 + V[1, k] ** 2 + V[2, k] ** 2)
+    e = 1e-4
+    for p in range(npix):
+        for k in range(kmu + 1):
+            acc[k] = 0.0
+        if starts[p + 1] == starts[p]:
+            acc[0] = 1.0
+        for j in range(starts[p], starts[p + 1]):
+            d0 = Q00[0] + rr[j] * er[0] + cc[j] * ec[0] - F[0]
+            d1 = Q00[1] + rr[j] * er[1] + cc[j] * ec[1] - F[1]
+            d2 = Q00[2] + rr[j] * er[2] + cc[j] * ec[2] - F[2]
+            nd = 1.0 / math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+            d0 *= nd
+            d1 *= nd
+            d2 *= nd
+            L = _k_chord_cone(F, d0, d1, d2, C, R, H)
+            T = math.exp(-mu * L) * T_oth[j] * wts[j]
+            acc[0] += T
+            acc[kmu] -= mu0 * L * T
+            for k in range(3):
+                for i in range(3):
+                    Cp[i] = C[i] + ts[k] * V[i, k]
+                    Cm[i] = C[i] - ts[k] * V[i, k]
+                Lp = _k_chord_cone(F, d0, d1, d2, Cp, R, H)
+                Lm = _k_chord_cone(F, d0, d1, d2, Cm, R, H)
+                if Lp != 0.0 or Lm != 0.0:
+                    acc[1 + k] -= mu * T * (Lp - Lm) / (2 * ts[k])
+            if n_size:
+                dL = (_k_chord_cone(F, d0, d1, d2, C, R * (1 + e), H)
+                      - _k_chord_cone(F, d0, d1, d2, C, R * (1 - e), H)) / (2 * e * R / R0)
+                acc[4] -= mu * T * dL
+                dL = (_k_chord_cone(F, d0, d1, d2, C, R, H * (1 + e))
+                      - _k_chord_cone(F, d0, d1, d2, C, R, H * (1 - e))) / (2 * e * H / H0)
+                acc[5] -= mu * T * dL
+        bp = base[p]
+        for k in range(kmu):
+            A[k, p] = bp * acc[k]
+        A[kmu, p] = bp * acc[kmu] * sgn
+        for k in range(nbg):
+            A[kmu + 1 + k, p] = -phi[p, k] * bp * acc[0]
+
+
+@_jit
+def _k_blur(A, kern, m, out):
+    """Separable convolution of the rows of A (k, nr, nc) by kern (odd length <= 2 m + 1), cropped by m.
+
+    The crop never reaches the border, so this equals scipy's gaussian_filter with any mode.
+    """
+    nk, nr, nc = A.shape
+    rad = (kern.size - 1) // 2
+    ncc = nc - 2 * m
+    nro = nr - 2 * m
+    tmp = np.empty((nr, ncc))
+    for k in range(nk):
+        for i in range(nr):
+            for jo in range(ncc):
+                s = 0.0
+                j0 = jo + m - rad
+                for t in range(2 * rad + 1):
+                    s += kern[t] * A[k, i, j0 + t]
+                tmp[i, jo] = s
+        for io in range(nro):
+            i0 = io + m - rad
+            for jo in range(ncc):
+                s = 0.0
+                for t in range(2 * rad + 1):
+                    s += kern[t] * tmp[i0 + t, jo]
+                out[k, io, jo] = s
+
+
+@_jit
+def _k_max3(a):
+    """3 x 3 maximum filter of an integer image (the border replicated)."""
+    nr, nc = a.shape
+    out = np.empty_like(a)
+    for i in range(nr):
+        for j in range(nc):
+            v = a[i, j]
+            for di in range(-1, 2):
+                ii = min(max(i + di, 0), nr - 1)
+                for dj in range(-1, 2):
+                    jj = min(max(j + dj, 0), nc - 1)
+                    if a[ii, jj] > v:
+                        v = a[ii, jj]
+            out[i, j] = v
+    return out
+
+
+@_jit
+def _k_levels(rows, cols, Q00, er, ec, F, kinds, pts, Rs, Hs, mus, tol, ss, dilate):
+    """Sub-pixel rays per side for each pixel: ss where a shadow's edge crosses the pixel (its four
+    corners and centre disagree on being in a shadow) or the transmission is strongly curved,
+    ss // 2 where it is curved (|T(centre) - mean T(corners)| > tol), 1 elsewhere near a shadow,
+    0 where no shadow is near; the edge levels grown by ``dilate`` pixels."""
+    nr, nc = rows.size, cols.size
+    nk = (nr + 1) * (nc + 1)
+    rr = np.empty(nk + nr * nc)
+    cc = np.empty(nk + nr * nc)
+    q = 0
+    for i in range(nr + 1):
+        for j in range(nc + 1):
+            rr[q] = rows[0] - 0.5 + i
+            cc[q] = cols[0] - 0.5 + j
+            q += 1
+    for i in range(nr):
+        for j in range(nc):
+            rr[q] = rows[i]
+            cc[q] = cols[j]
+            q += 1
+    att = np.empty(rr.size)
+    _k_attenuation(rr, cc, Q00, er, ec, F, kinds, pts, Rs, Hs, mus, att)
+    ak = att[:nk].reshape((nr + 1, nc + 1))
+    ac = att[nk:].reshape((nr, nc))
+    tk = np.exp(-ak)
+    lev = np.zeros((nr, nc), dtype=np.int64)
+    hit = np.zeros((nr, nc), dtype=np.int64)
+    half = max(ss // 2, 1)
+    for i in range(nr):
+        for j in range(nc):
+            n_in = ((ak[i, j] > 0) + (ak[i, j + 1] > 0) + (ak[i + 1, j] > 0) + (ak[i + 1, j + 1] > 0)
+                    + (ac[i, j] > 0))
+            e = abs(math.exp(-ac[i, j]) - 0.25 * (tk[i, j] + tk[i, j + 1] + tk[i + 1, j] + tk[i + 1, j + 1]))
+            if (0 < n_in < 5) or e > 4 * tol:
+                lev[i, j] = ss
+            elif e > tol:
+                lev[i, j] = half
+            else:
+                lev[i, j] = 1
+            hit[i, j] = 1 if n_in > 0 else 0
+    for _ in range(dilate):
+        lev = _k_max3(lev)
+    for _ in range(1 + dilate):
+        hit = _k_max3(hit)
+    for i in range(nr):
+        for j in range(nc):
+            if hit[i, j] == 0:
+                lev[i, j] = 0
+    return lev
+
+
+@_jit
+def _k_rays(level, rows, cols, r, c, w, starts):
+    """The sub-pixel rays (detector positions, weights) of every pixel at its level, pixel by pixel."""
+    nr, nc = level.shape
+    p = 0
+    j = 0
+    for i in range(nr):
+        for k in range(nc):
+            n = level[i, k]
+            starts[p] = j
+            for a in range(n):
+                for b in range(n):
+                    r[j] = rows[i] + (a + 0.5) / n - 0.5
+                    c[j] = cols[k] + (b + 0.5) / n - 0.5
+                    w[j] = 1.0 / (n * n)
+                    j += 1
+            p += 1
+    starts[p] = j
+
+
+_DILATE = 1
+_BACKGROUNDS = {"none": 0, "constant": 0, "plane": 2, "quadratic": 5}
+
+
+def _background_basis(kind: str, rr, cc, centre, half):
+    """Columns phi_k (..., k) of the background's polynomial in normalised window coordinates."""
+    if kind not in _BACKGROUNDS:
+        raise ConecalError(f"unknown background {kind!r}; use one of {sorted(_BACKGROUNDS)}")
+    u = (rr - centre[0]) / half[0]
+    v = (cc - centre[1]) / half[1]
+    if kind == "plane":
+        return np.stack([u, v], -1)
+    if kind == "quadratic":
+        return np.stack([u, v, u * u - 1.0 / 3.0, u * v, v * v - 1.0 / 3.0], -1)
+    return np.zeros(u.shape + (0,))
+
+
+def _hull_points(marker: Marker, point_mm, source_mm, grow: float = 1.0) -> np.ndarray:
+    """Points whose projections' convex hull holds the marker's shadow (its size grown by ``grow``).
+
+    A ball's shadow is bounded by the circle where the cone of rays from the source touches the
+    sphere (a 16-gon that circumscribes it); a cone's is the hull of its apex and base disk.
+    """
+    p = np.asarray(point_mm, dtype=float)
+    a = np.linspace(0, 2 * np.pi, 16, endpoint=False)
+    out = 1.0 / math.cos(math.pi / 16)  # the 16-gon circumscribes the circle
+    if marker.kind == "ball":
+        R = grow * marker.radius_mm
+        F = np.asarray(source_mm, dtype=float)
+        w = p - F
+        dist = float(np.linalg.norm(w))
+        if dist <= R * 1.001:
+            raise ConecalError("the source is inside the ball")
+        n = w / dist
+        e1 = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(n, e1)
+        c = F + w * (1 - (R / dist) ** 2)  # the circle of tangency: centre and radius
+        rad = R * math.sqrt(1 - (R / dist) ** 2) * out
+        return c + rad * (np.cos(a)[:, None] * e1 + np.sin(a)[:, None] * e2)
+    r = grow * marker.radius_mm * out
+    h = grow * marker.height_mm
+    base = p + np.stack([r * np.cos(a), r * np.sin(a), -h + 0 * a], 1)
+    return np.vstack([p, base])
+
+
+def fit_window(pose: ViewPose, det: DetectorGrid, marker: Marker, start_rc, depth_fraction: float, *,
+               pad: int = 4, fit_size: bool = False):
+    """The pixel box (r0, r1, c0, c1) that :func:`fit_marker` fits, clipped to the detector.
+
+    It holds the marker's shadow at its start (grown by 30 % when the size is fitted) and ``pad``
+    pixels of background around it. The model is computed on a few more pixels around the box for
+    the blur: to hand a worker only a crop of the image, cut it with :func:`fit_crop`.
+    Returns None when the box is off the detector.
+    """
+    p0 = _point_from_uv(pose, det, start_rc, depth_fraction)
+    rc = det.uv_to_px(pose.project(_hull_points(marker, p0, pose.source_mm, 1.3 if fit_size else 1.0)))
+    r0, c0 = np.floor(rc.min(0)).astype(int) - pad
+    r1, c1 = np.ceil(rc.max(0)).astype(int) + pad
+    nr, nc = det.shape
+    box = (max(int(r0), 0), min(int(r1), nr - 1), max(int(c0), 0), min(int(c1), nc - 1))
+    if box[0] > box[1] or box[2] > box[3]:
+        return None
+    return box
+
+
+def fit_crop(image: np.ndarray, box, origin=(0, 0)):
+    """The part of ``image`` that a fit of the pixel ``box`` reads, and its origin (row, col).
+
+    ``fit_marker(crop, ..., origin=origin)`` then gives the same result as with the whole image:
+    a small, cheaply pickled input for a process pool.
+    """
+    r0, r1, c0, c1 = box
+    o = (int(origin[0]), int(origin[1]))
+    return np.asarray(image)[r0 - o[0]:r1 + 1 - o[0], c0 - o[1]:c1 + 1 - o[1]], (r0, c0)
+
+
+class _Marker:
+    """Chord lengths of one marker's rays and their derivatives (analytic for balls)."""
+
+    def __init__(self, marker: Marker, F):
+        self.kind = marker.kind
+        self.R0, self.H0 = marker.radius_mm, marker.height_mm
+        self.F = F
+
+    def chords(self, d, C, R, H):
+        if self.kind == "ball":
+            return chord_sphere(self.F, d, C, R)
+        return chord_cone(self.F, d, C, R, H)
+
+    def chords_and_derivatives(self, d, C, R, H, V, size_cols, cell):
+        """L (N,) and dL (N, k): along the 3-vectors of V (3, kv) then d/d radius_scale (d/d height_scale).
+
+        ``cell`` (N,) is the width of each ray's sub-pixel cell in the object: near a ball's edge
+        1/sqrt(disc) is averaged over it (see :func:`_k_model_ball`).
+        """
+        if self.kind == "ball":
+            w = C - self.F
+            b = d @ w
+            ww = w @ w
+            disc = R * R - ww + b * b
+            inside = disc > 0
+            sq = np.sqrt(np.where(inside, disc, 0.0))
+            dlt = R - np.sqrt(np.maximum(ww - b * b, 0.0))
+            with np.errstate(divide="ignore", invalid="ignore"):
+                near = np.sqrt(2.0 / R) * (np.sqrt(np.maximum(dlt + 0.5 * cell, 0.0))
+                                           - np.sqrt(np.maximum(dlt - 0.5 * cell, 0.0))) / cell
+                inv = np.where(dlt >= 2.0 * cell, 1.0 / np.sqrt(np.where(inside, disc, 1.0)), near)
+            inv = np.where(dlt > -0.5 * cell, inv, 0.0)
+            cols = [2.0 * (b[:, None] * (d @ V) - (w @ V)[None, :]) * inv[:, None]]
+            if size_cols:
+                cols.append((2.0 * R * self.R0 * inv)[:, None])
+            return 2.0 * sq, np.hstack(cols)
+        # cones: central differences of the exact chord (a thousandth of the marker's radius)
+        L = chord_cone(self.F, d, C, R, H)
+        out = []
+        h = 1e-3 * self.R0
+        for v in V.T:
+            t = h / max(float(np.linalg.norm(v)), 1e-300)
+            out.append((chord_cone(self.F, d, C + t * v, R, H) - chord_cone(self.F, d, C - t * v, R, H)) / (2 * t))
+        if size_cols:
+            e = 1e-4
+            out.append((chord_cone(self.F, d, C, R * (1 + e), H) - chord_cone(self.F, d, C, R * (1 - e), H))
+                       / (2 * e * R / self.R0))
+            out.append((chord_cone(self.F, d, C, R, H * (1 + e)) - chord_cone(self.F, d, C, R, H * (1 - e)))
+                       / (2 * e * H / self.H0))
+        return L, np.stack(out, 1)
+
+
+def _others_chord(F, d, others):
+    att = np.zeros(len(d))
+    for mk, p in others:
+        if mk.kind == "ball":
+            att += mk.mu_per_mm * chord_sphere(F, d, np.asarray(p, dtype=float), mk.radius_mm)
+        else:
+            att += mk.mu_per_mm * chord_cone(F, d, np.asarray(p, dtype=float), mk.radius_mm, mk.height_mm)
+    return att
+
+
+class _ShadowModel:
+    """The image model of a window: rays, background basis, blur; model and Jacobian of the parameters.
+
+    Each pixel of the window (and of a margin around it for the blur) has ``level`` x ``level``
+    sub-pixel rays at the offsets of :func:`conecal.imaging.render.patch_rays`: ``supersample``
+    near an edge, half of it where the transmission is curved, one where it is smooth.
+    """
+
+    def __init__(self, pose, det, marker, box, margin, supersample, background, others, blur_px, size_cols,
+                 depth, engine="auto"):
+        self.engine = _engine(engine)
+        self.pose, self.det, self.marker = pose, det, marker
+        self.F = np.asarray(pose.source_mm, dtype=float)
+        self.mk = _Marker(marker, self.F)
+        r0, r1, c0, c1 = box
+        self.box, self.margin = box, margin
+        self.rows = np.arange(r0 - margin, r1 + margin + 1, dtype=float)
+        self.cols = np.arange(c0 - margin, c1 + margin + 1, dtype=float)
+        self.shape = (len(self.rows), len(self.cols))
+        self.ss = int(supersample)
+        self.Q00 = det.pixel_position(pose, 0.0, 0.0)
+        self.er = det.pixel_position(pose, 1.0, 0.0) - self.Q00  # 3D step of one row
+        self.ec = det.pixel_position(pose, 0.0, 1.0) - self.Q00  # of one column
+        rr, cc = np.meshgrid(self.rows, self.cols, indexing="ij")
+        centre = ((r0 + r1) / 2, (c0 + c1) / 2)
+        half = (max((r1 - r0) / 2, 1.0), max((c1 - c0) / 2, 1.0))
+        self.phi = np.ascontiguousarray(
+            _background_basis(background, rr, cc, centre, half).reshape(rr.size, _BACKGROUNDS[background]))
+        self.others = list(others)
+        self.blur = blur_px
+        self.size_cols = size_cols
+        # a pixel's width in the object at the marker (for the derivatives at a ball's edge)
+        self.cell = min(det.pitch_row, det.pitch_col) * abs(depth)
+        self.level = None
+        kinds = [0 if mk.kind == "ball" else 1 for mk, _ in self.others]
+        self._oth = (np.array(kinds, dtype=np.int64), np.array([p for _, p in self.others], dtype=float).reshape(-1, 3),
+                     np.array([mk.radius_mm for mk, _ in self.others], dtype=float),
+                     np.array([mk.height_mm for mk, _ in self.others], dtype=float),
+                     np.array([mk.mu_per_mm for mk, _ in self.others], dtype=float))
+
+    # rays ----------------------------------------------------------------------------------------
+    def _dirs(self, r, c):
+        Q = self.Q00 + r[:, None] * self.er + c[:, None] * self.ec
+        d = Q - self.F
+        return d / np.sqrt(np.einsum("ij,ij->i", d, d))[:, None]
+
+    def _attenuation(self, r, c, C, R, H, with_marker=True):
+        """mu L of the rays through detector positions (r, c): the fitted marker (optionally) and the others."""
+        kinds, pts, Rs, Hs, mus = self._oth
+        if with_marker:
+            kinds = np.append(kinds, 0 if self.marker.kind == "ball" else 1)
+            pts = np.vstack([pts, np.asarray(C, dtype=float)[None]])
+            Rs, Hs, mus = np.append(Rs, R), np.append(Hs, H), np.append(mus, self.marker.mu_per_mm)
+        if self.engine == "numba":
+            out = np.empty(r.size)
+            _k_attenuation(np.ascontiguousarray(r), np.ascontiguousarray(c), self.Q00, self.er, self.ec, self.F,
+                           kinds, pts, Rs, Hs, mus, out)
+            return out
+        d = self._dirs(r, c)
+        others = [(Marker("ball" if k == 0 else "cone", Ri, Hi, mi), p) for k, p, Ri, Hi, mi in
+                  zip(kinds, pts, Rs, Hs, mus)]
+        return _others_chord(self.F, d, others)
+
+    def levels(self, C, R, H, tol, dilate):
+        """Sub-pixel rays per side for every pixel at this marker position: ss at edges, ss/2 where curved, 1."""
+        if self.engine == "numba":
+            kinds, pts, Rs, Hs, mus = self._oth
+            return _k_levels(self.rows, self.cols, self.Q00, self.er, self.ec, self.F,
+                             np.append(kinds, 0 if self.marker.kind == "ball" else 1),
+                             np.vstack([pts, np.asarray(C, dtype=float)[None]]), np.append(Rs, R), np.append(Hs, H),
+                             np.append(mus, self.marker.mu_per_mm), float(tol), self.ss, int(dilate))
+        nr, nc = self.shape
+        rk = np.concatenate([self.rows - 0.5, [self.rows[-1] + 0.5]])
+        ck = np.concatenate([self.cols - 0.5, [self.cols[-1] + 0.5]])
+        rr, cc = np.meshgrid(rk, ck, indexing="ij")
+        rm, cm = np.meshgrid(self.rows, self.cols, indexing="ij")
+        att = self._attenuation(np.concatenate([rr.ravel(), rm.ravel()]), np.concatenate([cc.ravel(), cm.ravel()]),
+                                C, R, H)
+        T = np.exp(-att)
+        nk = rr.size
+        Tk = T[:nk].reshape(nr + 1, nc + 1)
+        Tc = T[nk:].reshape(nr, nc)
+        hk = (att[:nk] > 0).reshape(nr + 1, nc + 1)
+        hc = (att[nk:] > 0).reshape(nr, nc)
+        hits = (hk[:-1, :-1], hk[:-1, 1:], hk[1:, :-1], hk[1:, 1:], hc)
+        crossing = np.any(hits, axis=0) & ~np.all(hits, axis=0)
+        # |T(centre) - mean T(corners)| is about 3x the error of the one-ray mean; ss/2 per side
+        # has about a quarter of that error
+        e = np.abs(Tc - 0.25 * (Tk[:-1, :-1] + Tk[:-1, 1:] + Tk[1:, :-1] + Tk[1:, 1:]))
+        half = max(self.ss // 2, 1)
+        lev = np.where(crossing | (e > 4 * tol), self.ss, np.where(e > tol, half, 1))
+        if dilate > 0:
+            lev = ndimage.grey_dilation(lev, size=(2 * dilate + 1, 2 * dilate + 1), mode="nearest")
+        # no rays where no shadow is near: the pixel's transmission is 1
+        near = ndimage.binary_dilation(np.any(hits, axis=0), iterations=1 + max(int(dilate), 0))
+        return np.where(near, lev, 0)
+
+    def set_rays(self, level):
+        """The rays of the pixels at these levels, grouped by pixel (``starts``)."""
+        self.level = level
+        # the core: the pixels with rays, and twice the margin around them (the blur's input)
+        on_r, on_c = np.nonzero(level > 0)
+        nr, nc = self.shape
+        m = self.margin
+        if on_r.size:
+            i0, i1 = max(on_r.min() - 2 * m, 0), min(on_r.max() + 1 + 2 * m, nr)
+            j0, j1 = max(on_c.min() - 2 * m, 0), min(on_c.max() + 1 + 2 * m, nc)
+            self.core = (int(i0), int(i1), int(j0), int(j1)) if (i1 - i0 > 2 * m and j1 - j0 > 2 * m) else None
+        else:
+            self.core = None
+        lev = level.ravel()
+        cnt = lev * lev
+        self.empty = np.nonzero(cnt == 0)[0]  # pixels without rays: T = 1 (no shadow reaches them)
+        self.nonempty = np.nonzero(cnt > 0)[0]
+        if self.engine == "numba":
+            N = int(cnt.sum())
+            self.r, self.c, self.w = np.empty(N), np.empty(N), np.empty(N)
+            self.starts = np.empty(lev.size + 1, dtype=np.int64)
+            _k_rays(np.ascontiguousarray(level, dtype=np.int64), self.rows, self.cols, self.r, self.c, self.w,
+                    self.starts)
+            self.n_rays, self.d = N, None
+            self.T_others = (np.exp(-self._attenuation(self.r, self.c, None, 0.0, 0.0, with_marker=False))
+                             if self.others else None)
+            self._ones = np.ones(N)
+            return
+        rm, cm = np.meshgrid(self.rows, self.cols, indexing="ij")
+        starts = np.concatenate([[0], np.cumsum(cnt)]).astype(np.int64)
+        N = int(starts[-1])
+        r = np.empty(N)
+        c = np.empty(N)
+        w = np.empty(N)
+        for n in np.unique(lev[lev > 0]):
+            sel = np.nonzero(lev == n)[0]
+            off = (np.arange(n) + 0.5) / n - 0.5
+            dr, dc = np.repeat(off, n), np.tile(off, n)
+            pos = starts[sel][:, None] + np.arange(n * n)[None, :]
+            r[pos] = rm.ravel()[sel][:, None] + dr[None, :]
+            c[pos] = cm.ravel()[sel][:, None] + dc[None, :]
+            w[pos] = 1.0 / (n * n)
+        self.r, self.c, self.w, self.starts, self.n_rays = r, c, w, starts, N
+        self.d = self._dirs(r, c) if self.engine == "numpy" else None
+        self.T_others = (np.exp(-self._attenuation(r, c, None, 0.0, 0.0, with_marker=False)) if self.others
+                         else None)
+        self._ones = np.ones(N)
+
+    # model ---------------------------------------------------------------------------------------
+    def _window(self, C, R, H, V, mu, sgn, base):
+        """A (k, n_pix_ext): the model I0 b <T> and its derivatives before the blur (see _k_model_ball)."""
+        ball = self.marker.kind == "ball"
+        n_size = (1 if ball else 2) if self.size_cols else 0
+        nbg = self.phi.shape[1]
+        kmu = 4 + n_size
+        if self.engine == "numba":
+            A = np.empty((kmu + 1 + nbg, self.starts.size - 1))
+            T_oth = self.T_others if self.T_others is not None else self._ones
+            if ball:
+                _k_model_ball(self.r, self.c, self.w, self.starts, T_oth, self.Q00, self.er, self.ec, self.F, C, R,
+                              self.mk.R0, V, mu, self.marker.mu_per_mm, sgn, n_size, self.cell, base, self.phi, A)
+            else:
+                _k_model_cone(self.r, self.c, self.w, self.starts, T_oth, self.Q00, self.er, self.ec, self.F, C, R,
+                              H, self.mk.R0, self.mk.H0, V, mu, self.marker.mu_per_mm, sgn, n_size,
+                              1e-3 * self.mk.R0, base, self.phi, A)
+            return A
+        L, dL = self.mk.chords_and_derivatives(self.d, C, R, H, V, self.size_cols, self.cell * np.sqrt(self.w))
+        T = np.exp(-mu * L)
+        if self.T_others is not None:
+            T = T * self.T_others
+        Tw = T * self.w
+        cols = np.column_stack([Tw, -mu * Tw[:, None] * dL, -self.marker.mu_per_mm * L * Tw])
+        P = np.zeros((self.starts.size - 1, cols.shape[1]))
+        P[self.empty, 0] = 1.0
+        if self.nonempty.size:
+            P[self.nonempty] = np.add.reduceat(cols, self.starts[self.nonempty], axis=0)
+        A = (base[:, None] * P).T
+        A[kmu] *= sgn
+        return np.vstack([A, -self.phi.T * A[0]])
+
+    def _blur(self, A, sigma):
+        """Gaussian blur (scipy's kernel, truncated at 4 sigma) of (k, nr, nc), cropped by the margin."""
+        m = self.margin
+        if sigma <= 0:
+            return A[:, m:-m, m:-m] if m else A
+        if self.engine == "numba":
+            rad = int(4.0 * sigma + 0.5)
+            if rad > m:
+                raise ConecalError(f"blur {sigma} px is too wide for the window's margin of {m} px")
+            x = np.arange(-rad, rad + 1)
+            kern = np.exp(-0.5 / (sigma * sigma) * x * x)
+            kern /= kern.sum()
+            out = np.empty((A.shape[0], A.shape[1] - 2 * m, A.shape[2] - 2 * m))
+            _k_blur(np.ascontiguousarray(A), kern, m, out)
+            return out
+        A = gaussian_filter(A, (0, sigma, sigma), mode="nearest")
+        return A[:, m:-m, m:-m] if m else A
+
+    def evaluate(self, x, idx, want_jac=True):
+        """Model of the box (flattened) and, unless want_jac is False, its Jacobian (n_pix, n_params)."""
+        row, col, s, ms, I0 = x[0], x[1], x[2], x[3], x[4]
+        a = x[idx["bg"]]
+        rs = abs(x[idx["radius_scale"]]) if "radius_scale" in idx else 1.0
+        hs = abs(x[idx["height_scale"]]) if "height_scale" in idx else (rs if self.marker.kind == "ball" else 1.0)
+        R, H = self.mk.R0 * rs, self.mk.H0 * hs
+        Qc = self.Q00 + row * self.er + col * self.ec
+        C = self.F + s * (Qc - self.F)
+        mu = self.marker.mu_per_mm * abs(ms)
+        V = np.empty((3, 3))
+        V[:, 0] = s * self.er
+        V[:, 1] = s * self.ec
+        V[:, 2] = Qc - self.F
+        base = I0 * np.exp(-(self.phi @ a)) if a.size else np.full(self.phi.shape[0], float(I0))
+        A = self._window(C, R, H, V, mu, 1.0 if ms >= 0 else -1.0, base)
+        nr, nc = self.shape
+        A = A.reshape(A.shape[0], nr, nc)
+        b = self.blur if self.blur is not None else min(abs(x[idx["blur"]]), 2.0)
+        # far from every shadow the blurred model is I0 b itself (b is smooth: the blur changes it
+        # by ~ sigma^2 |grad log b|^2, below 1e-5): blur the core of the window only
+        m = self.margin
+        M = np.zeros((A.shape[0], nr - 2 * m, nc - 2 * m))
+        M[0] = base.reshape(nr, nc)[m:nr - m, m:nc - m]
+        nbg = self.phi.shape[1]
+        if nbg:
+            M[-nbg:] = -np.moveaxis(self.phi.reshape(nr, nc, nbg)[m:nr - m, m:nc - m], -1, 0) * M[0]
+        if self.core is not None:
+            i0, i1, j0, j1 = self.core
+            M[:, i0:i1 - 2 * m, j0:j1 - 2 * m] = self._blur(A[:, i0:i1, j0:j1], b)
+        M = M.reshape(M.shape[0], -1)
+        if not want_jac:
+            return M[0], None
+        n_size = M.shape[0] - 5 - idx["bg"].size
+        J = np.empty((len(x), M.shape[1]))
+        J[0:3] = M[1:4]
+        J[3] = M[4 + n_size]
+        J[4] = M[0] / I0
+        J[idx["bg"]] = M[5 + n_size:]
+        if "blur" in idx:
+            h = 1e-3
+            lo = max(b - h, 0.0)
+            Jb = np.zeros((nr - 2 * m, nc - 2 * m))
+            if self.core is not None:
+                i0, i1, j0, j1 = self.core
+                Ac = A[:1, i0:i1, j0:j1]
+                Jb[i0:i1 - 2 * m, j0:j1 - 2 * m] = (self._blur(Ac, b + h) - self._blur(Ac, lo))[0] / (b + h - lo)
+            J[idx["blur"]] = Jb.ravel() * (1.0 if x[idx["blur"]] >= 0 else -1.0)
+        if "radius_scale" in idx:
+            J[idx["radius_scale"]] = M[4] * np.sign(x[idx["radius_scale"]])
+        if "height_scale" in idx:
+            J[idx["height_scale"]] = M[5] * np.sign(x[idx["height_scale"]])
+        return M[0], J.T
+
+
+def _levenberg_marquardt(fun, x0, free, max_iter=30, tol=1e-4):
+    """Solve J' r = 0 over the free parameters; fun(x) -> (r, J) with J of all parameters.
+
+    Far from the solution (a Gauss-Newton step longer than one standard deviation,
+    dx' J'J dx > 1) the steps are damped and must lower |r|^2 (Levenberg-Marquardt); near it
+    plain Gauss-Newton steps are taken. J is the smooth derivative of the pixels' means (see
+    :func:`_k_model_ball`), not the derivative of the point rays: its root differs from the
+    least-squares minimum of the point-sampled model by a fraction of a standard deviation and is
+    the estimator (an unbiased estimating equation, as E r = 0 at the truth). Converged when the
+    step is below sqrt(tol) standard deviations; that last step is taken without a new evaluation.
+    Returns (x, r, J, nfev, converged).
+    """
+    x = x0.copy()
+    r, J = fun(x)
+    cost = float(r @ r)
+    lam = 1e-3
+    nfev = 1
+    for _ in range(max_iter):
+        Jf = J[:, free]
+        H = Jf.T @ Jf
+        g = Jf.T @ r
+        dg = np.diag(H).copy()
+        dg[dg <= 0] = 1.0
+        try:
+            gn = -np.linalg.solve(H + 1e-12 * np.diag(dg), g)
+            size_gn = float(gn @ (H @ gn))
+        except np.linalg.LinAlgError:
+            gn, size_gn = None, np.inf
+        if size_gn < tol:
+            x = x.copy()
+            x[free] += gn
+            return x, r, J, nfev, True
+        if size_gn <= 1.0:  # near the solution: Gauss-Newton
+            x = x.copy()
+            x[free] += gn
+            r, J = fun(x)
+            nfev += 1
+            cost = float(r @ r)
+            continue
+        while True:
+            try:
+                dx = -np.linalg.solve(H + lam * np.diag(dg), g)
+            except np.linalg.LinAlgError:
+                dx = None
+            if dx is not None:
+                xn = x.copy()
+                xn[free] += dx
+                rn, Jn = fun(xn)
+                nfev += 1
+                cn = float(rn @ rn)
+                if np.isfinite(cn) and cn <= cost:
+                    break
+            lam *= 10
+            if lam > 1e6:
+                return x, r, J, nfev, False
+        x, r, J, cost = xn, rn, Jn, cn
+        lam = max(lam / 10, 1e-6)
+    return x, r, J, nfev, False
+
+
+def _start_background(obs, box, phi_box, ring):
+    """I0 and background coefficients from the window's border pixels (log-linear least squares)."""
+    o = obs.ravel()
+    sel = ring.ravel() & (o > 0)
+    if sel.sum() < phi_box.shape[1] + 3:
+        return None
+    A = np.hstack([np.ones((sel.sum(), 1)), -phi_box[sel]])
+    coef, *_ = np.linalg.lstsq(A, np.log(o[sel]), rcond=None)
+    return float(np.exp(coef[0])), coef[1:]
+
+
 def fit_marker(image: np.ndarray, I0: float, pose: ViewPose, det: DetectorGrid, marker: Marker, start_rc,
-               depth_fraction: float, *, blur_px: float | None = 0.5, supersample: int = 4, pad: int = 6,
-               fit_depth: bool = True, fit_size: bool = False, others=()) -> Localisation:
+               depth_fraction: float, *, blur_px: float | None = 0.5, supersample: int = 4, pad: int = 4,
+               fit_depth: bool = True, fit_size: bool = False, others=(), background: str = "plane",
+               adaptive: bool = True, smooth_tol: float = 0.05, max_iter: int = 30, origin=(0, 0),
+               engine: str = "auto") -> Localisation:
     """Fit the exact shadow model of a marker to the grey values around it.
 
     Parameters
     ----------
     image : ndarray
-        Raw intensities (dark subtracted; flat-normalised images times I0 are fine).
+        Raw intensities (dark subtracted; flat-normalised images times I0 are fine): the whole
+        image, or a crop of it whose first pixel is detector pixel ``origin`` (see :func:`fit_crop`).
     I0 : float
-        Unattenuated intensity (fitted as well, starting here).
+        Unattenuated intensity (fitted as well; the start comes from the window's border).
     pose : ViewPose
         The view's source and detector (from a first calibration), in any frame in which the
         cone's axis is +z.
+    det : DetectorGrid
+    marker : Marker
     start_rc : (row, col)
         Starting position of the calibration point's projection.
     depth_fraction : float
         Starting value of s in point = F + s (Q - F) (1 / magnification).
     blur_px : float or None
         Detector blur (Gaussian sigma, px); None fits it.
+    supersample : int
+        Sub-pixel rays per side in the pixels near an edge of a shadow (the simulator's default 4).
+    pad : int
+        Pixels of background around the shadow in the fitted window (:func:`fit_window`).
+    fit_depth : bool
+        Fit the depth s (else hold it at ``depth_fraction``).
     fit_size : bool
         Marker size unknown: fit the ball radius (cone base radius and height) and hold the
         depth at ``depth_fraction`` (size and depth are nearly interchangeable in a shadow).
     others : list of (Marker, point_mm)
         Neighbouring markers whose shadows reach into the window (modelled, not fitted).
+    background : {"plane", "quadratic", "none"}
+        The window's background b(r, c) = exp(-polynomial) (a polynomial in attenuation) that
+        multiplies I0: "plane" (a gradient: 2 parameters, the default), "quadratic" (5), "none"
+        (a flat I0 only). Real markers sit in a holder whose smooth attenuation would bias the
+        centre of a flat-background fit.
+    adaptive : bool
+        Supersample only the pixels near an edge (where the transmission is not smooth to within
+        ``smooth_tol`` of the pixel's Poisson noise at I0); False supersamples every pixel.
+    smooth_tol : float
+        Largest error of a pixel's one-ray mean allowed, in units of its noise (about).
+    max_iter : int
+        Gauss-Newton iterations at most.
+    origin : (row, col)
+        Detector pixel of ``image[0, 0]`` when ``image`` is a crop.
+    engine : {"auto", "numba", "numpy"}
+        The model's kernels: compiled by numba (cached on disk after the first compilation), or
+        plain numpy (slower; the reference).
 
+    Returns
+    -------
+    Localisation
+        Position (row, col), its standard deviation (from the covariance scaled by the reduced
+        chi-square), flags; ``info`` holds the other parameters (depth, mu_scale, I0, the
+        background coefficients ``bg``, blur, sizes), ``chi2_reduced``, ``nfev`` and ``n_rays``.
+
+    Notes
+    -----
     The free parameters are the position, the depth (unless ``fit_size``), the attenuation
-    scale, I0, and optionally the blur and the size.
+    scale, I0, the background coefficients, and optionally the blur and the size. Derivatives
+    are analytic for balls and central differences of the chord for cones; one evaluation of
+    the model gives all columns of the Jacobian.
     """
-    p0 = _point_from_uv(pose, det, start_rc, depth_fraction)
-    grow = 1.5 if fit_size else 1.0
-    big = Marker(marker.kind, marker.radius_mm * grow, marker.height_mm * grow, marker.mu_per_mm)
-    box = shadow_box(pose, det, big, p0, pad_px=pad)
+    if background not in _BACKGROUNDS:
+        raise ConecalError(f"unknown background {background!r}; use one of {sorted(_BACKGROUNDS)}")
+    box = fit_window(pose, det, marker, start_rc, depth_fraction, pad=pad, fit_size=fit_size)
     if box is None:
         raise ConecalError("the marker's shadow is off the detector")
     r0, r1, c0, c1 = box
-    obs = np.asarray(image, dtype=float)[r0:r1 + 1, c0:c1 + 1]
-    rows, cols = np.arange(r0, r1 + 1), np.arange(c0, c1 + 1)
+    o = (int(origin[0]), int(origin[1]))
+    img = np.asarray(image)
+    if r0 < o[0] or c0 < o[1] or r1 - o[0] >= img.shape[0] or c1 - o[1] >= img.shape[1]:
+        raise ConecalError(f"the image crop at {o} of shape {img.shape} does not hold the fit's window {box}")
+    obs = np.asarray(img[r0 - o[0]:r1 + 1 - o[0], c0 - o[1]:c1 + 1 - o[1]], dtype=float)
+    margin = int(math.ceil(4 * blur_px)) + 1 if blur_px is not None else 9  # a fitted blur up to 2 px
+    size_cols = bool(fit_size)
+    model = _ShadowModel(pose, det, marker, box, margin, supersample, background, others, blur_px, size_cols,
+                         depth_fraction, engine)
     names = ["row", "col", "depth", "mu_scale", "I0"]
-    x0 = [start_rc[0], start_rc[1], depth_fraction, 1.0, float(I0)]
+    nbg = _BACKGROUNDS[background]
+    names += [f"bg{k}" for k in range(nbg)]
+    x0 = [start_rc[0], start_rc[1], depth_fraction, 1.0, float(I0)] + [0.0] * nbg
     if blur_px is None:
         names.append("blur")
         x0.append(0.5)
@@ -225,90 +1100,169 @@ def fit_marker(image: np.ndarray, I0: float, pose: ViewPose, det: DetectorGrid, 
         if marker.kind == "cone":
             names.append("height_scale")
             x0.append(1.0)
-    ix = {n: i for i, n in enumerate(names)}
-    margin = int(math.ceil(4 * blur_px)) + 1 if blur_px is not None else 9  # a fitted blur up to 2 px
-    rays = patch_rays(pose, det, rows, cols, supersample=supersample, margin=margin)  # fixed: computed once
-
-    def model(x):
-        rs = x[ix["radius_scale"]] if fit_size else 1.0
-        hs = x[ix["height_scale"]] if "height_scale" in ix else rs if marker.kind == "ball" else 1.0
-        mk = Marker(marker.kind, marker.radius_mm * abs(rs), marker.height_mm * abs(hs), marker.mu_per_mm * abs(x[3]))
-        b = blur_px if blur_px is not None else min(abs(x[ix["blur"]]), 2.0)
-        pt = _point_from_uv(pose, det, (x[0], x[1]), x[2])
-        return render_rays(rays, [(mk, pt), *others], I0=x[4], blur_px=b)
-
-    def resid(x):
-        m = model(x)
-        return ((obs - m) / np.sqrt(np.maximum(m, 1.0))).ravel()
-
+    idx = {n: i for i, n in enumerate(names)}
+    idx["bg"] = np.arange(5, 5 + nbg)
     x0 = np.array(x0, dtype=float)
+    # the start of I0 and of the background: the window's border (outside every shadow)
+    m = margin
+    phi_box = model.phi.reshape(model.shape + (nbg,))[m:m + obs.shape[0], m:m + obs.shape[1]].reshape(obs.size, nbg)
+    ring = np.zeros(obs.shape, dtype=bool)
+    k = max(min(pad, 3), 1)
+    ring[:k], ring[-k:], ring[:, :k], ring[:, -k:] = True, True, True, True
+    st = _start_background(obs, box, phi_box, ring)
+    if st is not None and math.isfinite(st[0]) and st[0] > 0:
+        x0[4] = st[0]
+        x0[idx["bg"]] = st[1]
     free = np.ones(x0.size, dtype=bool)
     if not fit_depth or fit_size:
-        free[ix["depth"]] = False
+        free[idx["depth"]] = False
+    tol = smooth_tol * 3.0 / math.sqrt(max(float(x0[4]), 1.0))  # |T(centre) - mean T(corners)| ~ 3x the error
 
-    def rfree(z):
-        x = x0.copy()
-        x[free] = z
-        return resid(x)
+    def marker_state(x):
+        rs = abs(x[idx["radius_scale"]]) if "radius_scale" in idx else 1.0
+        hs = abs(x[idx["height_scale"]]) if "height_scale" in idx else (rs if marker.kind == "ball" else 1.0)
+        return _point_from_uv(pose, det, (x[0], x[1]), x[2]), marker.radius_mm * rs, marker.height_mm * hs
 
-    sol = least_squares(rfree, x0[free], x_scale="jac", diff_step=1e-6, method="trf")
-    x = x0.copy()
-    x[free] = sol.x
-    dof = max(sol.fun.size - free.sum(), 1)
-    chi2 = float((sol.fun**2).sum() / dof)
-    counts = x[ix["I0"]] >= 50  # Poisson counts: chi-square about 1 for a good fit
+    def levels(x, tol_, dilate):
+        if not adaptive:
+            return np.full(model.shape, int(supersample))
+        C, R, H = marker_state(x)
+        return model.levels(C, R, H, tol_, dilate)
+
+    def fun(x):
+        mdl, J = model.evaluate(x, idx)
+        mm = np.maximum(mdl, 1.0)
+        sq = np.sqrt(mm)
+        r = (o_flat - mdl) / sq
+        # d/dm of (o - m) / sqrt(m) = -(o + m) / (2 m^1.5)
+        fac = np.where(mdl > 1.0, -(o_flat + mdl) / (2.0 * mm * sq), -1.0 / sq)
+        J *= fac[:, None]
+        return r, J
+
+    o_flat = obs.ravel()
+    model.set_rays(levels(x0, tol, _DILATE))
+    x = x0
+    nfev = 0
+    for _ in range(3):
+        x, r, J, n, ok = _levenberg_marquardt(fun, x, free, max_iter=max_iter)
+        nfev += n
+        # the shadow may have moved or grown out of its sub-pixel rays: check (with some slack), refit
+        need = levels(x, 2 * tol, 0)
+        if not np.any(need > model.level):
+            break
+        model.set_rays(np.maximum(levels(x, tol, _DILATE), model.level))
+    dof = max(r.size - int(free.sum()), 1)
+    chi2 = float((r @ r) / dof)
+    counts = x[4] >= 50  # Poisson counts: chi-square about 1 for a good fit
+    Jf = J[:, free]
     try:
-        cov = np.linalg.inv(sol.jac.T @ sol.jac) * (max(chi2, 1.0) if counts else chi2)
+        cov = np.linalg.inv(Jf.T @ Jf) * (max(chi2, 1.0) if counts else chi2)
         std = (math.sqrt(cov[0, 0]), math.sqrt(cov[1, 1]))
-    except np.linalg.LinAlgError:
+    except (np.linalg.LinAlgError, ValueError):
         std = (float("nan"), float("nan"))
-    flags = _flags_for_box(box, image.shape)
+    flags = _flags_for_box(box, det.shape)
     if counts and chi2 > 2.0:
         flags.append(f"poor fit (reduced chi-square {chi2:.1f})")
     if abs(x[0] - start_rc[0]) > 5 or abs(x[1] - start_rc[1]) > 5:
         flags.append("the fit moved far from its start")
-    info = {n: float(x[i]) for n, i in ix.items() if n not in ("row", "col")}
-    info.update(chi2_reduced=chi2, nfev=int(sol.nfev))
+    if not ok:
+        flags.append("the fit did not converge")
+    info = {n: float(x[i]) for n, i in idx.items() if n not in ("row", "col", "bg") and not n.startswith("bg")}
+    info["bg"] = [float(v) for v in x[idx["bg"]]]
+    info.update(chi2_reduced=chi2, nfev=int(nfev), n_rays=int(model.n_rays), window=tuple(int(b) for b in box))
     return Localisation(row=float(x[0]), col=float(x[1]), std_px=std, flags=flags, method=f"{marker.kind} model fit",
                         info=info)
 
 
+def fit_markers(image: np.ndarray, I0: float, pose: ViewPose, det: DetectorGrid, jobs, *, on_error: str = "raise",
+                **options) -> list:
+    """Fit several markers of one image: :func:`fit_marker` for each job.
+
+    Parameters
+    ----------
+    image, I0, pose, det
+        As in :func:`fit_marker`, shared by the jobs.
+    jobs : iterable of dict
+        Each with ``marker``, ``start_rc``, ``depth_fraction`` and optionally ``others`` and any
+        keyword option of :func:`fit_marker` for that marker alone.
+    on_error : {"raise", "return"}
+        On a :class:`ConecalError`, raise it, or put the exception in the result's place.
+    **options
+        Keyword options of :func:`fit_marker` for every job.
+
+    Returns
+    -------
+    list of Localisation (or ConecalError with ``on_error="return"``), in the order of the jobs.
+
+    Notes
+    -----
+    Every argument is a small picklable value (dataclasses, arrays, tuples), so a process pool
+    can run one image per task, e.g. ``pool.submit(fit_markers, image, I0, pose, det, jobs)``;
+    to send less than a whole image, cut each marker's window with :func:`fit_window` and
+    :func:`fit_crop` and pass ``origin``.
+    """
+    out = []
+    for job in jobs:
+        job = dict(job)
+        kw = {**options, **{k: v for k, v in job.items() if k not in ("marker", "start_rc", "depth_fraction")}}
+        try:
+            out.append(fit_marker(image, I0, pose, det, job["marker"], job["start_rc"], job["depth_fraction"], **kw))
+        except ConecalError as exc:
+            if on_error != "return":
+                raise
+            out.append(exc)
+    return out
+
+
 def marker_crlb(pose: ViewPose, det: DetectorGrid, marker: Marker, point_mm, I0: float, *, blur_px: float = 0.5,
-                supersample: int = 4, pad: int = 6) -> dict:
+                supersample: int = 4, pad: int = 4, background: str = "plane", others=(), engine: str = "auto") -> dict:
     """Cramer-Rao bound (px) of the projected marker position under Poisson noise.
 
-    Nuisance parameters (depth, attenuation scale, I0) are estimated jointly, as in
-    :func:`fit_marker`. Returns ``{"row_px", "col_px", "radial_px"}`` standard deviations.
+    Parameters
+    ----------
+    pose, det, marker
+        As in :func:`fit_marker`.
+    point_mm : array_like of shape (3,)
+        The marker's true point.
+    I0 : float
+        Unattenuated counts per pixel.
+    blur_px, supersample, pad, background, others
+        The image model and window of :func:`fit_marker` (every pixel supersampled here); with
+        ``background="none"`` the bound of a known flat background.
+
+    Returns
+    -------
+    dict
+        ``{"row_px", "col_px", "radial_px"}`` standard deviations. Nuisance parameters (depth,
+        attenuation scale, I0, background) are estimated jointly, as in :func:`fit_marker`.
     """
     pt = np.asarray(point_mm, dtype=float)
-    box = shadow_box(pose, det, marker, pt, pad_px=pad)
-    r0, r1, c0, c1 = box
-    rows, cols = np.arange(r0, r1 + 1), np.arange(c0, c1 + 1)
     rc = det.uv_to_px(pose.project(pt[None])[0])
     F = pose.source_mm
     Q = det.pixel_position(pose, rc[0], rc[1])
     s = float(np.linalg.norm(pt - F) / np.linalg.norm(Q - F))
-    x = np.array([rc[0], rc[1], s, 1.0, I0])
-
-    rays = patch_rays(pose, det, rows, cols, supersample=supersample, margin=int(math.ceil(4 * blur_px)) + 1)
-
-    def lam(x):
-        mk = Marker(marker.kind, marker.radius_mm, marker.height_mm, marker.mu_per_mm * x[3])
-        p = _point_from_uv(pose, det, (x[0], x[1]), x[2])
-        return render_rays(rays, [(mk, p)], I0=x[4], blur_px=blur_px).ravel()
-
-    l0 = lam(x)
-    J = np.empty((l0.size, x.size))
-    steps = [1e-3, 1e-3, 1e-6, 1e-5, 1e-3 * I0]
+    box = fit_window(pose, det, marker, rc, s, pad=pad)
+    if box is None:
+        raise ConecalError("the marker's shadow is off the detector")
+    nbg = _BACKGROUNDS.get(background)
+    if nbg is None:
+        raise ConecalError(f"unknown background {background!r}; use one of {sorted(_BACKGROUNDS)}")
+    model = _ShadowModel(pose, det, marker, box, int(math.ceil(4 * blur_px)) + 1, supersample, background, others,
+                         blur_px, False, s, engine)
+    model.set_rays(np.full(model.shape, int(supersample)))
+    x = np.array([rc[0], rc[1], s, 1.0, float(I0)] + [0.0] * nbg)
+    idx = {"bg": np.arange(5, 5 + nbg)}
+    # central differences of the image model as simulated (every pixel supersampled): the
+    # derivative of the expected image itself
+    lam = model.evaluate(x, idx, want_jac=False)[0]
+    J = np.empty((lam.size, x.size))
+    steps = [1e-3, 1e-3, 1e-6, 1e-5, 1e-3 * I0] + [1e-5] * nbg
     for i, h in enumerate(steps):
         xp, xm = x.copy(), x.copy()
         xp[i] += h
         xm[i] -= h
-        J[:, i] = (lam(xp) - lam(xm)) / (2 * h)
-    Fi = (J / l0[:, None]).T @ J
+        J[:, i] = (model.evaluate(xp, idx, want_jac=False)[0] - model.evaluate(xm, idx, want_jac=False)[0]) / (2 * h)
+    Fi = (J / lam[:, None]).T @ J
     C = np.linalg.inv(Fi)
     return {"row_px": float(math.sqrt(C[0, 0])), "col_px": float(math.sqrt(C[1, 1])),
             "radial_px": float(math.sqrt(C[0, 0] + C[1, 1]))}
-
-
-# -- labelling ------------------------------------------------------------------------------------
