@@ -375,8 +375,9 @@ def write_nxtomo(path, sim, *, lr_flipped=False):
     nx.sample.rotation_angle = np.asarray(angles) * ureg.degree
     nx.instrument.detector.x_pixel_size = PITCH * ureg.millimeter
     nx.instrument.detector.y_pixel_size = PITCH * ureg.millimeter
-    nx.instrument.source.distance = p["SAD_mm"] * ureg.millimeter
-    nx.instrument.detector.distance = (p["D_mm"] - p["SAD_mm"]) * ureg.millimeter
+    # distances along the beam (the detector normal): the Nikon keys the scan was made with
+    nx.instrument.source.distance = NIKON["SrcToObject"] * ureg.millimeter
+    nx.instrument.detector.distance = (NIKON["SrcToDetector"] - NIKON["SrcToObject"]) * ureg.millimeter
     # the axis's column, from the detector centre: where the axis point O of the central plane projects
     uv = sim["geometry"].project(np.zeros((1, 3)), 0.0)[0]
     nx.instrument.detector.x_rotation_axis_pixel_position = float(uv[0] / PITCH)
@@ -398,7 +399,9 @@ def test_nxtomo_scan_calibrates_to_the_truth(sim, tmp_path):
     assert m["vendor"]["mirrored"] is False
     assert m["images"][0]["frame"] == 2 and m["flat"]["frames"] == [1] and m["dark"]["frames"] == [0]
     _angles_match_content([im["angle_deg"] for im in m["images"]], sim["angles"], 1.0)
-    _check_nominal(m["nominal"], sim["params"], ("D_mm", "SAD_mm"), "NXtomo", tol=1e-5)
+    _check_nominal(m["nominal"], sim["params"], ("D_mm",), "NXtomo")
+    # the file holds no tilts: the source-axis distance is right up to what the 0.5 deg tilt changes (0.01 mm)
+    _check_nominal(m["nominal"], sim["params"], ("SAD_mm",), "NXtomo", tol=0.02)
     nom = geometry_from_dict(m["nominal"], "nominal")
     assert nom.project(np.zeros((1, 3)), 0.0)[0][0] == pytest.approx(
         sim["geometry"].project(np.zeros((1, 3)), 0.0)[0][0], abs=1e-6)

@@ -21,7 +21,7 @@ from conecal.io.safe import write_atomic
 from conecal.model.detector import DetectorGrid
 from conecal.model.markers import Marker
 
-__all__ = ["SCAN_FORMAT", "Scan", "ScanImage", "load_scan", "load_scan_header", "detector_from_spec", "read_image",
+__all__ = ["SCAN_FORMAT", "Scan", "ScanImage", "ImageRef", "load_scan", "load_scan_header", "detector_from_spec", "read_image",
            "write_tiff"]
 
 SCAN_FORMAT = "conecal/scan@1"
@@ -32,6 +32,9 @@ MAX_REFERENCE_PX = 1e7
 MAX_IMAGES = 600_000
 #: The largest stage angle magnitude in a file (deg): 100 turns.
 MAX_ANGLE_DEG = 36_000.0
+#: The largest page or frame index, and the most frames averaged into one flat or dark image.
+MAX_INDEX = 2**31 - 1
+MAX_AVERAGED = 10_000
 
 
 def detector_from_spec(spec, src: str = "scan"):
@@ -82,8 +85,53 @@ def load_scan_header(path) -> dict:
 
 
 @dataclass(frozen=True)
+class ImageRef:
+    """An image inside a file: a page of a multi-page TIFF, or frames of an HDF5 dataset (averaged).
+
+    Stands where a TIFF file's path stands (``ScanImage.file``, ``Scan.flat``, ``Scan.dark``):
+    :func:`read_image` reads it, ``name`` and ``str`` say which image it is, equal references are
+    the same image. Deliberately not a path (no ``__fspath__``): opened as a file it would give
+    the wrong image.
+
+    Parameters
+    ----------
+    path : Path
+        The file.
+    page : int, optional
+        TIFF: the page (from 0).
+    dataset : str, optional
+        HDF5: the dataset of shape (frames, rows, columns).
+    frames : tuple of int
+        HDF5: the frames (from 0); several are averaged (flat and dark fields).
+    """
+
+    path: Path
+    page: int | None = None
+    dataset: str | None = None
+    frames: tuple = ()
+
+    @property
+    def name(self) -> str:
+        """The file's name with the image in brackets, e.g. ``scan.nx[/entry/data:17]``."""
+        return f"{self.path.name}[{self._where()}]"
+
+    def _where(self) -> str:
+        if self.dataset is None:
+            return f"page {self.page}"
+        f = ",".join(map(str, self.frames[:4])) + (",..." if len(self.frames) > 4 else "")
+        return f"{self.dataset}:{f}"
+
+    def is_file(self) -> bool:
+        """Whether the file holding the image exists (the image itself is checked when read)."""
+        return self.path.is_file()
+
+    def __str__(self) -> str:
+        return f"{self.path}[{self._where()}]"
+
+
+@dataclass(frozen=True)
 class ScanImage:
-    file: Path
+    file: "Path | ImageRef"
     angle_deg: float
     shift_mm: float = 0.0
     marker: str | None = None
@@ -96,8 +144,8 @@ class Scan:
     phantom: object
     marker: Marker
     images: tuple
-    flat: Path | None = None
-    dark: Path | None = None
+    flat: "Path | ImageRef | None" = None
+    dark: "Path | ImageRef | None" = None
     blur_px: float | None = None
     marker_size_known: bool = True
     raw: dict = field(default_factory=dict)
@@ -127,10 +175,52 @@ def _relative_file(name, what: str, src: str, folder: Path, allow_outside: bool)
     return f
 
 
-def _optional_file(obj, key, src, folder, allow_outside) -> Path | None:
-    if obj.get(key) is None:
+def _index(x, what: str, src: str) -> int:
+    if isinstance(x, bool) or not isinstance(x, int) or not 0 <= x <= MAX_INDEX:
+        raise FormatError(f"{src}: {what} must be a whole number from 0 to {MAX_INDEX}, got {json.dumps(x)[:40]}")
+    return x
+
+
+def _inside(entry: dict, what: str, src: str, folder: Path, allow_outside: bool, *, many: bool) -> "Path | ImageRef":
+    """The file of an entry, or an ImageRef when the entry names a page or dataset frames inside it."""
+    f = _relative_file(entry["file"], f"{what} 'file'", src, folder, allow_outside)
+    has_page, has_dataset = "page" in entry, "dataset" in entry
+    frame_keys = [k for k in ("frame", "frames") if k in entry]
+    if has_page and (has_dataset or frame_keys):
+        raise FormatError(f"{src}: {what} names both a TIFF 'page' and an HDF5 'dataset'/'frame'; give one")
+    if has_page:
+        return ImageRef(path=f, page=_index(entry["page"], f"{what} 'page'", src))
+    if not has_dataset:
+        if frame_keys:
+            raise FormatError(f"{src}: {what} has '{frame_keys[0]}' but no 'dataset'; name the HDF5 dataset")
+        return f
+    ds = entry["dataset"]
+    if not isinstance(ds, str) or not ds.strip() or "\x00" in ds:
+        raise FormatError(f"{src}: {what} 'dataset' must be an HDF5 dataset path (a non-empty string), got "
+                          f"{json.dumps(ds)[:60]}")
+    allowed = ("frame", "frames") if many else ("frame",)
+    if len(frame_keys) != 1 or frame_keys[0] not in allowed:
+        raise FormatError(f"{src}: {what} needs exactly one of {' or '.join(repr(k) for k in allowed)} with its "
+                          "'dataset'")
+    if frame_keys[0] == "frame":
+        frames = (_index(entry["frame"], f"{what} 'frame'", src),)
+    else:
+        fr = entry["frames"]
+        if not isinstance(fr, list) or not fr or len(fr) > MAX_AVERAGED:
+            raise FormatError(f"{src}: {what} 'frames' must be a list of 1 to {MAX_AVERAGED} frame numbers")
+        frames = tuple(_index(x, f"{what} 'frames'", src) for x in fr)
+    return ImageRef(path=f, dataset=ds, frames=frames)
+
+
+def _optional_file(obj, key, src, folder, allow_outside) -> "Path | ImageRef | None":
+    v = obj.get(key)
+    if v is None:
         return None
-    return _relative_file(obj[key], f"'{key}'", src, folder, allow_outside)
+    if isinstance(v, dict):
+        if "file" not in v:
+            raise FormatError(f"{src}: '{key}' as an object needs 'file' (and 'page', or 'dataset' and 'frames')")
+        return _inside(v, f"'{key}'", src, folder, allow_outside, many=True)
+    return _relative_file(v, f"'{key}'", src, folder, allow_outside)
 
 
 def _marker_of(ph_spec: dict, src: str) -> Marker:
@@ -156,7 +246,7 @@ def _image_entry(im, i: int, src: str, folder: Path, labels, kind: str, allow_ou
     lab = im.get("marker")
     if lab is not None and (not isinstance(lab, str) or lab not in labels):
         raise FormatError(f"{where}: marker {json.dumps(lab)[:40]} is not a label of the {kind} phantom ({sorted(labels)})")
-    return ScanImage(file=_relative_file(im["file"], "'file'", where, folder, allow_outside),
+    return ScanImage(file=_inside(im, "the image", where, folder, allow_outside, many=False),
                      angle_deg=number(im["angle_deg"], "angle_deg", where, lo=-MAX_ANGLE_DEG, hi=MAX_ANGLE_DEG),
                      shift_mm=number(im.get("shift_mm", 0.0), "shift_mm", where, lo=-MAX_ABS_MM, hi=MAX_ABS_MM),
                      marker=lab)
@@ -272,16 +362,83 @@ def _check_dtype(path, dtype) -> None:
         raise ConecalError(f"{path}: the image holds {what}; a projection holds real intensities (integers or floats)")
 
 
-def read_image(path: Path, shape, allow_constant: bool = False) -> np.ndarray:
-    """Read one TIFF projection and check it.
+def _read_page(ref: ImageRef, shape) -> np.ndarray:
+    """One page of a multi-page TIFF, its header checked before it is decoded."""
+    path = ref.path
+    try:
+        with tifffile.TiffFile(path) as tif:
+            n_pages = len(tif.pages)
+            if ref.page >= n_pages:
+                raise ConecalError(f"{ref}: the file has {n_pages} page(s); page {ref.page} does not exist")
+            page = tif.pages[ref.page]
+            hshape, dtype = tuple(page.shape), np.dtype(page.dtype) if page.dtype is not None else None
+            if len(hshape) != 2:
+                raise ConecalError(f"{ref}: expected a 2D image, got a page of shape {hshape}")
+            if int(np.prod(hshape)) > MAX_IMAGE_PIXELS:
+                raise ConecalError(f"{ref}: the image is {hshape[0]} x {hshape[1]} pixels; at most {MAX_IMAGE_PIXELS} "
+                                   "are read")
+            if hshape != tuple(shape):
+                raise ConecalError(f"{ref}: image shape {hshape} differs from the manifest's detector shape "
+                                   f"{tuple(shape)}")
+            _check_dtype(ref, dtype)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                return page.asarray()
+    except ConecalError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - any decoder error
+        raise ConecalError(f"{ref}: cannot read the image ({type(exc).__name__}); is it a TIFF?") from None
 
-    The header is checked before the pixels are decoded: one 2D page of the manifest's shape,
-    real intensities (integer or float; not complex, not boolean). Then the values: finite, not
-    negative, and not constant (``allow_constant`` for flat and dark fields).
+
+def _read_frames(ref: ImageRef, shape) -> np.ndarray:
+    """Frames of an HDF5 dataset (frames, rows, columns), averaged; the dataset's shape and type checked first."""
+    try:
+        import h5py  # noqa: PLC0415 - optional dependency (conecal[nxtomo]), imported lazily
+    except ImportError:
+        raise ConecalError(f"{ref}: reading images from HDF5 files needs the 'h5py' package: "
+                           "pip install 'conecal[nxtomo]'") from None
+    try:
+        with h5py.File(ref.path, "r") as f:
+            ds = f.get(ref.dataset)
+            if not isinstance(ds, h5py.Dataset):
+                raise ConecalError(f"{ref}: the file has no dataset {ref.dataset}")
+            if ds.ndim != 3:
+                raise ConecalError(f"{ref}: {ref.dataset} has shape {ds.shape}; expected (frames, rows, columns)")
+            hshape = tuple(int(x) for x in ds.shape[1:])
+            if int(np.prod(hshape)) > MAX_IMAGE_PIXELS:
+                raise ConecalError(f"{ref}: the image is {hshape[0]} x {hshape[1]} pixels; at most {MAX_IMAGE_PIXELS} "
+                                   "are read")
+            if hshape != tuple(shape):
+                raise ConecalError(f"{ref}: image shape {hshape} differs from the manifest's detector shape "
+                                   f"{tuple(shape)}")
+            _check_dtype(ref, ds.dtype)
+            bad = [k for k in ref.frames if k >= ds.shape[0]]
+            if bad:
+                raise ConecalError(f"{ref}: {ref.dataset} has {ds.shape[0]} frames; frame {bad[0]} does not exist")
+            acc = np.zeros(hshape)
+            for k in ref.frames:
+                a = np.asarray(ds[k])
+                _check_dtype(ref, a.dtype)
+                acc += a.astype(float)
+            return acc / len(ref.frames)
+    except ConecalError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - any HDF5 error
+        raise ConecalError(f"{ref}: cannot read the frames ({type(exc).__name__}); is it an HDF5 file?") from None
+
+
+def read_image(path, shape, allow_constant: bool = False) -> np.ndarray:
+    """Read one projection (a TIFF file, a TIFF page or HDF5 frames) and check it.
+
+    The header is checked before the pixels are decoded: one 2D page of the manifest's shape
+    (a TIFF file holding one page; or the named page of a multi-page TIFF; or frames of a 3D HDF5
+    dataset whose frames have that shape), real intensities (integer or float; not complex, not
+    boolean). Then the values: finite, not negative, and not constant (``allow_constant`` for flat
+    and dark fields). Several HDF5 frames (a flat or dark field) are averaged.
 
     Parameters
     ----------
-    path : Path
+    path : Path or ImageRef
     shape : (n_rows, n_cols)
     allow_constant : bool
 
@@ -292,19 +449,23 @@ def read_image(path: Path, shape, allow_constant: bool = False) -> np.ndarray:
     Raises
     ------
     ConecalError
-        One line naming the file and the reason.
+        One line naming the file (and the page or frames) and the reason.
     """
-    _check_header(path, shape)
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            img = tifffile.imread(path)
-    except Exception as exc:  # noqa: BLE001 - any decoder error
-        raise ConecalError(f"{path}: cannot read the image ({type(exc).__name__}); is it a TIFF?") from None
-    _check_dtype(path, img.dtype)
-    if img.ndim != 2 or tuple(img.shape) != tuple(shape):
-        raise ConecalError(f"{path}: image shape {img.shape} differs from the manifest's detector shape {tuple(shape)}")
-    a = img.astype(float)
+    if isinstance(path, ImageRef):
+        a = (_read_page(path, shape) if path.dataset is None else _read_frames(path, shape)).astype(float)
+    else:
+        _check_header(path, shape)
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                img = tifffile.imread(path)
+        except Exception as exc:  # noqa: BLE001 - any decoder error
+            raise ConecalError(f"{path}: cannot read the image ({type(exc).__name__}); is it a TIFF?") from None
+        _check_dtype(path, img.dtype)
+        if img.ndim != 2 or tuple(img.shape) != tuple(shape):
+            raise ConecalError(f"{path}: image shape {img.shape} differs from the manifest's detector shape "
+                               f"{tuple(shape)}")
+        a = img.astype(float)
     if not np.all(np.isfinite(a)):
         raise ConecalError(f"{path}: the image holds NaN or infinite values")
     if float(a.min()) < 0:
