@@ -104,13 +104,6 @@ def mirrored(params: dict) -> dict:
     return out
 
 
-def mirrored_phantom(spec):
-    """A points phantom mirrored t -> -t, as docs/vendors.md asks for a mirrored (Nikon) scan."""
-    out = json.loads(json.dumps(spec))
-    out["points_mm"] = {k: [-p[0], p[1], p[2]] for k, p in spec["points_mm"].items()}
-    return out
-
-
 @pytest.fixture(scope="module")
 def sim(tmp_path_factory):
     """One simulated helix scan (conecal's convention) of the scanner described by ``NIKON``."""
@@ -205,7 +198,7 @@ def write_nikon(folder, sim, angle_file="ctdata"):
 def nikon(sim, tmp_path_factory):
     folder = tmp_path_factory.mktemp("nikon") / "scan"
     xtekct = write_nikon(folder, sim)
-    m = scan_from(xtekct, phantom=mirrored_phantom(PHANTOM))
+    m = scan_from(xtekct, phantom=PHANTOM)  # the helix's real coordinates: the reader mirrors them
     res, r = _calibrate(m, folder)
     return {"manifest": m, "detection": res, "result": r, "folder": folder, "xtekct": xtekct}
 
@@ -213,7 +206,8 @@ def nikon(sim, tmp_path_factory):
 def test_nikon_scan_calibrates_to_the_truth_in_the_mirror_world(sim, nikon):
     """Nikon: mirrored images + Nikon's clockwise angles -> the truth with Pu and gamma negated."""
     m, r = nikon["manifest"], nikon["result"]
-    assert m["vendor"]["mirrored"] is True
+    assert m["vendor"]["mirrored"] is True and m["vendor"]["phantom_mirrored"] is True
+    assert m["phantom"]["points_mm"]["b01"] == [-PHANTOM["points_mm"]["b01"][0]] + PHANTOM["points_mm"]["b01"][1:]
     # conecal's angle is the Nikon angle: in the mirror world the image content turns the other way
     _angles_match_content([im["angle_deg"] for im in m["images"]], sim["angles"], -1.0)
     expected = mirrored(sim["params"])
@@ -427,3 +421,66 @@ def test_physical_geometry_is_what_the_nikon_keys_say(sim):
     assert p["Pv_mm"] == pytest.approx(-NIKON["DetectorOffsetY"], abs=1e-9)
     assert p["D_mm"] == pytest.approx(NIKON["SrcToDetector"], abs=1e-9)
     assert p["SAD_mm"] == pytest.approx(math.hypot(NIKON["SrcToObject"], NIKON["ObjectOffsetX"]), rel=1e-4)
+
+
+# --------------------------------------------------------------------------------------------- images inside a file
+
+
+def test_multipage_tiff_pages_are_read_as_the_images(sim, tmp_path):
+    """One multi-page TIFF: {file, page} entries, each page read (with the checks) as its own image."""
+    from conecal.io.scan import ImageRef, load_scan, read_image
+
+    f = tmp_path / "scan.tif"
+    tifffile.imwrite(f, np.stack(sim["images"]))
+    m = scan_from(f, phantom=PHANTOM, angles_deg=sim["angles"], pixel_pitch_mm=PITCH)
+    assert m["images"][3]["page"] == 3 and m["images"][3]["file"] == "scan.tif"
+    (tmp_path / "scan.json").write_text(json.dumps(m))
+    scan = load_scan(tmp_path / "scan.json")
+    assert all(isinstance(im.file, ImageRef) for im in scan.images)
+    assert len({im.file for im in scan.images}) == N_VIEWS  # one image per page, not one per file
+    for k in (0, 7, N_VIEWS - 1):
+        np.testing.assert_array_equal(read_image(scan.images[k].file, SHAPE), sim["images"][k])
+    assert scan.images[7].file.name == "scan.tif[page 7]"
+    with pytest.raises(ConecalError, match="page 24 does not exist"):
+        read_image(ImageRef(path=f, page=N_VIEWS), SHAPE)
+    with pytest.raises(ConecalError, match="differs from the manifest's detector shape"):
+        read_image(ImageRef(path=f, page=0), (SHAPE[0], SHAPE[1] + 1))
+
+
+def test_hdf5_frames_are_read_and_bad_entries_refused(sim, tmp_path):
+    """{file, dataset, frame} entries: the frame read; flat {frames} averaged; bad entries named in one line."""
+    pytest.importorskip("nxtomo")
+    from conecal.io.scan import ImageRef, load_scan, read_image
+
+    path = write_nxtomo(tmp_path / "scan.nx", sim)
+    m = scan_from(path, phantom=PHANTOM)
+    (tmp_path / "scan.json").write_text(json.dumps(m))
+    scan = load_scan(tmp_path / "scan.json")
+    ds = m["images"][0]["dataset"]
+    np.testing.assert_allclose(read_image(scan.images[5].file, SHAPE), sim["images"][5])
+    np.testing.assert_allclose(read_image(scan.flat, SHAPE, allow_constant=True), sim["flat"])
+    assert np.all(read_image(scan.dark, SHAPE, allow_constant=True) == 0)
+    assert len({im.file for im in scan.images}) == N_VIEWS
+    with pytest.raises(ConecalError, match="frame 99 does not exist"):
+        read_image(ImageRef(path=path, dataset=ds, frames=(99,)), SHAPE)
+    with pytest.raises(ConecalError, match="no dataset /nope"):
+        read_image(ImageRef(path=path, dataset="/nope", frames=(0,)), SHAPE)
+    with pytest.raises(ConecalError, match="the image is constant"):
+        read_image(scan.dark, SHAPE)
+    bad = {"frame without dataset": ({"frame": 2}, "no 'dataset'"),
+           "page and dataset": ({"page": 0, "dataset": ds, "frame": 2}, "both a TIFF 'page'"),
+           "negative frame": ({"dataset": ds, "frame": -1}, "whole number from 0"),
+           "boolean frame": ({"dataset": ds, "frame": True}, "whole number from 0"),
+           "frames for a projection": ({"dataset": ds, "frames": [2, 3]}, "exactly one of 'frame'"),
+           "empty dataset": ({"dataset": "", "frame": 2}, "HDF5 dataset path")}
+    for what, (entry, msg) in bad.items():
+        m2 = json.loads(json.dumps(m))
+        m2["images"][0] = {"file": "scan.nx", "angle_deg": 0.0, **entry}
+        (tmp_path / "bad.json").write_text(json.dumps(m2))
+        with pytest.raises(ConecalError, match=msg):
+            load_scan(tmp_path / "bad.json")
+    m2 = json.loads(json.dumps(m))
+    m2["flat"] = {"file": "scan.nx", "dataset": ds, "frames": []}
+    (tmp_path / "bad.json").write_text(json.dumps(m2))
+    with pytest.raises(ConecalError, match="list of 1 to"):
+        load_scan(tmp_path / "bad.json")

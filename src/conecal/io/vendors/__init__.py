@@ -26,7 +26,7 @@ from pathlib import Path
 
 from conecal.errors import FormatError
 
-__all__ = ["VendorFormatError", "scan_from", "scan_from_nikon", "scan_from_bruker", "scan_from_nxtomo",
+__all__ = ["VendorFormatError", "mirror_phantom", "scan_from", "scan_from_nikon", "scan_from_bruker", "scan_from_nxtomo",
            "scan_from_tiffs", "SCAN_FORMAT", "MAX_VIEWS"]
 
 SCAN_FORMAT = "conecal/scan@1"
@@ -108,12 +108,46 @@ def _tiff_shape(path, src) -> tuple[int, ...]:
                                 "check that the file is a TIFF") from None
 
 
+def mirror_phantom(phantom: dict) -> dict:
+    """A phantom description for a mirrored scan: a point set's coordinates mirrored t -> -t.
+
+    In conecal's mirror world (a left-right mirrored detector: Nikon, a flipped NXtomo detector)
+    the images show the mirror image of the phantom; a chiral point set (a helix) must be
+    described mirrored, or no rigid pose fits it. The octahedron and the one-point phantom are
+    their own mirror images (up to a relabelling conecal does not need) and are returned as they are.
+
+    Parameters
+    ----------
+    phantom : dict
+        The phantom description as written by ``conecal phantom`` (its real coordinates).
+
+    Returns
+    -------
+    dict
+        A copy, with ``points_mm`` mirrored for a ``points`` phantom.
+    """
+    out = json.loads(json.dumps(phantom))
+    pts = out.get("points_mm")
+    if out.get("kind") == "points" and isinstance(pts, dict):
+        bad = [k for k, v in pts.items() if not (isinstance(v, list) and len(v) == 3)]
+        if bad:
+            raise VendorFormatError(f"phantom: points_mm[{bad[0]!r}] must be [t, s, h]; fix the phantom description")
+        out["points_mm"] = {k: [-_num(v[0], f"points_mm[{k!r}][0]", "phantom"), v[1], v[2]] for k, v in pts.items()}
+    return out
+
+
 def _manifest(*, shape, pitch_rc, reference_px, images, phantom, nominal, vendor: dict,
               flat=None, dark=None, acquisition: dict | None = None) -> dict:
-    """Assemble a scan@1 manifest dict (validated numbers)."""
+    """Assemble a scan@1 manifest dict (validated numbers); a mirrored scan gets its point set mirrored."""
     if phantom is not None and not isinstance(phantom, dict):
         raise VendorFormatError("phantom: a phantom description (a JSON object as written by 'conecal phantom') "
                                 f"is needed, got {type(phantom).__name__}")
+    if phantom is not None and vendor.get("mirrored") and phantom.get("kind") == "points":
+        phantom = mirror_phantom(phantom)
+        vendor = {**vendor, "phantom_mirrored": True,
+                  "notes": list(vendor.get("notes", [])) + [
+                      "mirrored scan: the phantom's points_mm are written mirrored (t -> -t), as the images show "
+                      "them; give the phantom's real coordinates"]}
     obj = {"format": SCAN_FORMAT,
            "detector": {"shape": [int(shape[0]), int(shape[1])],
                         "pixel_pitch_mm": [float(pitch_rc[0]), float(pitch_rc[1])],
