@@ -31,14 +31,13 @@ from conecal.calibrate.from_images import detect_scan
 from conecal.calibrate.pipeline import calibrate_best, negate_angles
 from conecal.errors import ConecalError
 from conecal.imaging.simulate import simulate_phantom_scan
-from conecal.io.formats import geometry_from_dict, geometry_to_dict
+from conecal.io.formats import geometry_from_dict
 from conecal.io.vendors import scan_from
 from conecal.model.designs import helix
 from conecal.model.detector import DetectorGrid
 from conecal.model.geometry import ScannerGeometry, ViewPose
 from conecal.model.markers import ImageSettings
 from conecal.model.parameters import std_by_parameter
-from conecal.toolkits.nikon import export_nikon
 
 SHAPE = (112, 112)  # rows, columns
 PITCH = 0.9  # mm
@@ -235,19 +234,22 @@ def test_nikon_ang_file_and_nominal_angles_give_the_same_angles(sim, nikon, tmp_
     np.testing.assert_allclose([im["angle_deg"] for im in m_none["images"]], ref, atol=1e-9)
 
 
-def test_nikon_export_round_trip_of_the_calibrated_geometry(sim, nikon, tmp_path):
-    """The calibrated geometry written into a copy of the .xtekct: read back it is the same geometry, and
-    its keys are the truth's keys within the calibration's uncertainty."""
-    r, m = nikon["result"], nikon["manifest"]
-    g = geometry_to_dict(r.geometry)
+def test_nikon_export_round_trip_of_the_calibrated_geometry(sim, nikon, tmp_path, capsys):
+    """``conecal export --to nikon --template``: the calibrated geometry written into a copy of the .xtekct;
+    read back it is the same geometry, and its keys are the truth's keys within the calibration's uncertainty."""
+    from conecal.cli import main
+    from conecal.io.jsonfile import write_json_atomic
+
+    r = nikon["result"]
+    d = r.to_dict()
+    d["format"] = "conecal/geometry@1"
+    write_json_atomic(tmp_path / "calibrated.json", d)
     out = nikon["folder"] / "corrected.xtekct"
-    report = export_nikon(g, nikon["xtekct"], out, reference_px=m["detector"]["reference_px"])
-    assert not report["not_held"]
-    assert report["cost_px"] < 1e-6
-    back = scan_from(out)["nominal"]
-    gb = geometry_from_dict(back, "read back")
-    for k, v in r.geometry.parameters().items():
-        assert abs(gb.parameters()[k] - v) < 1e-6, k
+    assert main(["export", str(tmp_path / "calibrated.json"), "--to", "nikon", "--template", str(nikon["xtekct"]),
+                 "--scan", str(nikon["folder"] / "scan.json"), "-o", str(out)]) == 0
+    capsys.readouterr()
+    back = geometry_from_dict(scan_from(out)["nominal"], "read back")
+    assert back.isclose(r.geometry, atol_mm=1e-6, atol_rad=1e-9)
     # the written keys against the keys the scan was made with
     from conecal.io.vendors.nikon import read_xtekct
 
