@@ -109,7 +109,7 @@ def sim(tmp_path_factory):
     g = cil_physical_geometry(NIKON)
     det = DetectorGrid.centred(SHAPE, PITCH)
     out = tmp_path_factory.mktemp("sim") / "scan"
-    truth = simulate_phantom_scan(out, g, det, PHANTOM, (0.5, -0.3, 1.0), np.eye(3), physical_angles(NIKON_ANGLES),
+    simulate_phantom_scan(out, g, det, PHANTOM, (0.5, -0.3, 1.0), np.eye(3), physical_angles(NIKON_ANGLES),
                                   settings=SETTINGS, flat=True, seed=7, workers=1)
     man = json.loads((out / "scan.json").read_text())
     images = [tifffile.imread(out / im["file"]) for im in man["images"]]
@@ -360,7 +360,6 @@ def write_nxtomo(path, sim, *, lr_flipped=False):
     from nxtomo.application.nxtomo import NXtomo
     from nxtomo.nxobject.nxdetector import ImageKey
 
-    p = sim["params"]
     frames = [np.zeros(SHAPE), sim["flat"]] + [img[:, ::-1] if lr_flipped else img for img in sim["images"]]
     angles = [0.0, 0.0] + list(sim["angles"])  # the stage's own (physical) angle, flipped detector or not
     nx = NXtomo()
@@ -475,7 +474,7 @@ def test_hdf5_frames_are_read_and_bad_entries_refused(sim, tmp_path):
            "boolean frame": ({"dataset": ds, "frame": True}, "whole number from 0"),
            "frames for a projection": ({"dataset": ds, "frames": [2, 3]}, "exactly one of 'frame'"),
            "empty dataset": ({"dataset": "", "frame": 2}, "HDF5 dataset path")}
-    for what, (entry, msg) in bad.items():
+    for entry, msg in bad.values():
         m2 = json.loads(json.dumps(m))
         m2["images"][0] = {"file": "scan.nx", "angle_deg": 0.0, **entry}
         (tmp_path / "bad.json").write_text(json.dumps(m2))

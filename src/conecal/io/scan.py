@@ -131,7 +131,7 @@ class ImageRef:
 
 @dataclass(frozen=True)
 class ScanImage:
-    file: "Path | ImageRef"
+    file: Path | ImageRef
     angle_deg: float
     shift_mm: float = 0.0
     marker: str | None = None
@@ -144,8 +144,8 @@ class Scan:
     phantom: object
     marker: Marker
     images: tuple
-    flat: "Path | ImageRef | None" = None
-    dark: "Path | ImageRef | None" = None
+    flat: Path | ImageRef | None = None
+    dark: Path | ImageRef | None = None
     blur_px: float | None = None
     marker_size_known: bool = True
     raw: dict = field(default_factory=dict)
@@ -181,7 +181,7 @@ def _index(x, what: str, src: str) -> int:
     return x
 
 
-def _inside(entry: dict, what: str, src: str, folder: Path, allow_outside: bool, *, many: bool) -> "Path | ImageRef":
+def _inside(entry: dict, what: str, src: str, folder: Path, allow_outside: bool, *, many: bool) -> Path | ImageRef:
     """The file of an entry, or an ImageRef when the entry names a page or dataset frames inside it."""
     f = _relative_file(entry["file"], f"{what} 'file'", src, folder, allow_outside)
     has_page, has_dataset = "page" in entry, "dataset" in entry
@@ -212,7 +212,7 @@ def _inside(entry: dict, what: str, src: str, folder: Path, allow_outside: bool,
     return ImageRef(path=f, dataset=ds, frames=frames)
 
 
-def _optional_file(obj, key, src, folder, allow_outside) -> "Path | ImageRef | None":
+def _optional_file(obj, key, src, folder, allow_outside) -> Path | ImageRef | None:
     v = obj.get(key)
     if v is None:
         return None
@@ -393,7 +393,7 @@ def _read_page(ref: ImageRef, shape) -> np.ndarray:
 def _read_frames(ref: ImageRef, shape) -> np.ndarray:
     """Frames of an HDF5 dataset (frames, rows, columns), averaged; the dataset's shape and type checked first."""
     try:
-        import h5py  # noqa: PLC0415 - optional dependency (conecal[nxtomo]), imported lazily
+        import h5py  # optional dependency (conecal[nxtomo]), imported lazily
     except ImportError:
         raise ConecalError(f"{ref}: reading images from HDF5 files needs the 'h5py' package: "
                            "pip install 'conecal[nxtomo]'") from None
