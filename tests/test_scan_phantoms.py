@@ -1,0 +1,106 @@
+"""Scans of any phantom: one ball (section 5), a helix with crossings and markers leaving the detector."""
+
+import math
+
+import numpy as np
+import pytest
+
+from conecal.calibrate.from_images import detect_scan, ideal_tracks, nominal_from_tracks
+from conecal.calibrate.pipeline import calibrate_best
+from conecal.errors import ConecalError
+from conecal.imaging.simulate import simulate_phantom_scan
+from conecal.model.designs import helix, holder, ring, two_balls
+from conecal.model.detector import DetectorGrid
+from conecal.model.geometry import ScannerGeometry
+from conecal.model.markers import ImageSettings
+from conecal.model.parameters import std_by_parameter
+
+G = ScannerGeometry.from_deg(beta_deg=0.4, gamma_deg=-0.7, source_mm=(300.0, 0.6), detector_ref_mm=(-400.0, 0.3, -0.2))
+SETTINGS = ImageSettings(I0=2e4, blur_px=0.5, supersample=2)
+
+
+def _wrong_labels(meas, truth_points, geometry, tol_mm=0.3):
+    wrong = total = 0
+    for v in meas.views:
+        for lab, uv in v.markers.items():
+            pred = geometry.project(np.asarray(truth_points[lab])[None], math.radians(v.angle_deg))[0]
+            total += 1
+            wrong += np.linalg.norm(pred - uv) > tol_mm
+    return wrong, total
+
+
+@pytest.mark.parametrize("n_views", [4, 36])
+def test_single_ball_scan_section5(tmp_path, n_views):
+    g = ScannerGeometry.from_deg(beta_deg=0.0, gamma_deg=-0.7, source_mm=(300.0, 0.6), detector_ref_mm=(-400.0, 0.3, -0.2))
+    det = DetectorGrid.centred((256, 256), 1.2)
+    spec = {"kind": "point", "radius_mm": 20.0, "marker": "ball", "marker_radius_mm": 1.5, "marker_mu_per_mm": 0.5}
+    turn = np.array([[math.cos(0.7), -math.sin(0.7), 0.0], [math.sin(0.7), math.cos(0.7), 0.0], [0.0, 0.0, 1.0]])
+    truth = simulate_phantom_scan(tmp_path / "s", g, det, spec, (0.0, 0.0, 5.0), turn,  # not on the central ray at 0 deg
+                                  np.arange(n_views) * 360.0 / n_views, settings=SETTINGS, seed=4)
+    res = detect_scan(truth["manifest"], workers=1)
+    assert len(res.measurements.views) == n_views
+    P = np.asarray(truth["points_mm"]["p"])
+    for v in res.measurements.views:  # the model fit finds the ball to a few hundredths of a pixel (1.2 mm)
+        assert np.linalg.norm(v.markers["p"] - g.project(P[None], math.radians(v.angle_deg))[0]) < 0.04
+    r = calibrate_best(res.measurements)
+    if n_views == 4:  # section 5 exactly determined: the answer is exact for the data, and says it has no redundancy
+        assert any("no redundancy" in w for w in r.warnings)
+        return
+    assert abs(r.geometry.D_mm - g.D_mm) < 3 * r.std["sdd_mm"] + 0.05
+    assert abs(r.geometry.Pv_mm - g.Pv_mm) < 3 * r.std["principal_point_mm"][1] + 0.05
+    assert abs(r.geometry.gamma_deg - g.gamma_deg) < 3 * r.std["gamma_deg"] + 0.005
+
+
+def test_helix_full_turn_crossings_and_edges_no_wrong_label(tmp_path):
+    # a narrow detector: the helix's shadows cross each other and leave the detector at the sides
+    det = DetectorGrid.centred((300, 100), 1.6)
+    spec = helix(12, radius_mm=40.0, height_mm=60.0, ball_radius_mm=1.0)
+    truth = simulate_phantom_scan(tmp_path / "s", G, det, spec, (1.0, -0.5, 0.5), np.eye(3), np.arange(0, 360, 7.5),
+                                  settings=SETTINGS, seed=2, workers=2)
+    res = detect_scan(truth["manifest"], workers=2, passes=1)  # labels come from the first pass
+    # a wrong label is off by the distance between two balls; centroids of touching shadows by < 1 mm
+    wrong, total = _wrong_labels(res.first_pass, truth["points_mm"], G, tol_mm=1.0)
+    assert wrong == 0 and total > 0.4 * 12 * 48
+    assert any(x["reason"] == "edge" for x in res.left_out)  # shadows cut by the detector edge: reported
+    r = calibrate_best(res.measurements)  # from centroids: the geometry within its (larger) uncertainty
+    sd = std_by_parameter(r.std)
+    for name in ("D_mm", "Pu_mm", "Pv_mm", "gamma_deg", "beta_deg"):
+        assert abs(r.geometry.parameters()[name] - G.parameters()[name]) < 4 * sd[name], name
+    assert set(res.timings) >= {"read_find", "track_label"}
+
+
+def test_helix_in_a_plastic_holder(tmp_path):
+    det = DetectorGrid.centred((256, 256), 1.6)
+    spec = holder(helix(8, radius_mm=15.0, height_mm=40.0), radius_mm=20.0, height_mm=60.0)
+    truth = simulate_phantom_scan(tmp_path / "s", G, det, spec, (0.5, 0.0, 0.0), np.eye(3), np.arange(0, 360, 10.0),
+                                  settings=SETTINGS, seed=5)
+    res = detect_scan(truth["manifest"], workers=1)
+    wrong, total = _wrong_labels(res.measurements, truth["points_mm"], G)
+    assert wrong == 0 and total >= 0.75 * 8 * 36  # shadows that merge are left out, never mislabelled
+
+
+def test_ring_symmetric_design_says_so(tmp_path):
+    det = DetectorGrid.centred((256, 256), 1.6)
+    tilt = np.radians(25.0)  # a ring seen edge-on would put every shadow on one line
+    A = np.array([[1.0, 0.0, 0.0], [0.0, np.cos(tilt), -np.sin(tilt)], [0.0, np.sin(tilt), np.cos(tilt)]])
+    truth = simulate_phantom_scan(tmp_path / "s", G, det, ring(6, radius_mm=20.0), (0.0, 0.0, 10.0), A,
+                                  np.arange(0, 360, 5.0), settings=SETTINGS, seed=1)
+    res = detect_scan(truth["manifest"], workers=1, passes=1)
+    assert any("equivalent labellings" in w for w in res.warnings)
+
+
+def test_nominal_geometry_from_one_track():
+    ang = np.arange(0, 360, 10.0)
+    P = np.array([[12.0, 5.0, 8.0], [-3.0, 9.0, -4.0]])
+    uv = np.stack([G.project(P, math.radians(a)) for a in ang], 1)  # (2, n_views, 2)
+    g = nominal_from_tracks(uv, ang)
+    assert abs(g.D_mm - G.D_mm) < 1.0  # beta = 0.4 deg is assumed 0 here: a rough geometry
+    ideal, sod = ideal_tracks(uv, g)
+    assert ideal.shape == uv.shape and sod > 0
+
+
+def test_points_outside_the_source_detector_span_refused(tmp_path):
+    det = DetectorGrid.centred((64, 64), 1.0)
+    with pytest.raises(ConecalError, match="between the source and the detector"):
+        simulate_phantom_scan(tmp_path / "s", G, det, two_balls(offset_mm=350.0), (0.0, 0.0, 0.0), np.eye(3), [0, 90])
+    assert not (tmp_path / "s").exists()
