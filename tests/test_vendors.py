@@ -15,7 +15,7 @@ import tifffile
 from hypothesis import given, settings, strategies as st
 
 from conecal.io.vendors import VendorFormatError, scan_from, scan_from_bruker, scan_from_nikon, scan_from_tiffs
-from conecal.io.vendors._frames import edge_displacement_px, project_px
+from conecal.io.vendors.frames import edge_displacement_px, project_px
 from conecal.io.vendors.nikon import nikon_geometry, nikon_keys_from_geometry
 from conecal.io.vendors.tiffs import parse_angles
 from conecal.toolkits.nikon import export_nikon

@@ -29,10 +29,10 @@ import math
 import os
 from pathlib import Path
 
-from ..io.vendors import VendorFormatError, _num
-from ..io.vendors._frames import check_geometry, edge_displacement_px
-from ..io.vendors._ini import IniFile
-from ..io.vendors.nikon import nikon_geometry, nikon_keys_from_geometry, read_xtekct
+from conecal.io.vendors.common import VendorFormatError, number
+from conecal.io.vendors.frames import check_geometry, edge_displacement_px
+from conecal.io.vendors.ini import IniFile
+from conecal.io.vendors.nikon import nikon_geometry, nikon_keys_from_geometry, read_xtekct
 
 __all__ = ["export_nikon"]
 
@@ -56,7 +56,7 @@ def _template_detector(ini: IniFile):
         v = ini.get(key, "xtekct")
         if v is None or v == "":
             raise VendorFormatError(f"{src}: the template lacks {key}; use the .xtekct file of the calibration scan")
-        return _num(v, key, src, **kw)
+        return number(v, key, src, **kw)
     n_x = int(req("DetectorPixelsX", positive=True))
     n_y = int(req("DetectorPixelsY", positive=True))
     return (n_y, n_x), (req("DetectorPixelSizeY", positive=True), req("DetectorPixelSizeX", positive=True))

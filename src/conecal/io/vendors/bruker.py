@@ -21,9 +21,9 @@ from pathlib import Path
 
 import numpy as np
 
-from . import VendorFormatError, _check_views, _int, _manifest, _num, _rel, _tiff_shape, MAX_VIEWS
-from ._frames import geometry_from_vectors
-from ._ini import IniFile
+from conecal.io.vendors.common import MAX_VIEWS, VendorFormatError, build_manifest, check_views, integer, number, relative_path, tiff_shape
+from conecal.io.vendors.frames import geometry_from_vectors
+from conecal.io.vendors.ini import IniFile
 
 __all__ = ["scan_from_bruker"]
 
@@ -40,12 +40,12 @@ def _req(ini, *keys, **kw) -> float:
     k, v = _get(ini, *keys)
     if v is None:
         raise VendorFormatError(f"{ini.path}: key '{keys[0]}' is missing; add it to the [Acquisition] section")
-    return _num(v, k, ini.path, **kw)
+    return number(v, k, ini.path, **kw)
 
 
 def _opt(ini, *keys, default=None, **kw):
     k, v = _get(ini, *keys)
-    return default if v is None else _num(v, k, ini.path, **kw)
+    return default if v is None else number(v, k, ini.path, **kw)
 
 
 def _binning(text, src) -> tuple[int, int]:
@@ -107,10 +107,10 @@ def scan_from_bruker(path, *, phantom=None, manifest_dir=None) -> dict:
     src = p
     if not ini.has_section("acquisition"):
         raise VendorFormatError(f"{src}: no [Acquisition] section; is this a SkyScan .log file?")
-    n_files = _int(_req(ini, "Number Of Files"), "Number Of Files", src, hi=MAX_VIEWS)
-    _check_views(n_files, src, "Number Of Files")
-    n_rows = _int(_req(ini, "Number Of Rows"), "Number Of Rows", src, hi=1 << 20)
-    n_cols = _int(_req(ini, "Number Of Columns"), "Number Of Columns", src, hi=1 << 20)
+    n_files = integer(_req(ini, "Number Of Files"), "Number Of Files", src, hi=MAX_VIEWS)
+    check_views(n_files, src, "Number Of Files")
+    n_rows = integer(_req(ini, "Number Of Rows"), "Number Of Rows", src, hi=1 << 20)
+    n_cols = integer(_req(ini, "Number Of Columns"), "Number Of Columns", src, hi=1 << 20)
     sod = _req(ini, "Object to Source (mm)", positive=True)
     sdd = _req(ini, "Camera to Source (mm)", positive=True)
     if not sod < sdd:
@@ -155,12 +155,12 @@ def scan_from_bruker(path, *, phantom=None, manifest_dir=None) -> dict:
         raise VendorFormatError(f"{src}: key 'Filename Prefix' is missing; add it (the projections' name before "
                                 "the index)")
     prefix = prefix.replace("\\", "/").split("/")[-1]
-    digits = _int(_opt(ini, "Filename Index Length", default=4), "Filename Index Length", src, hi=12)
+    digits = integer(_opt(ini, "Filename Index Length", default=4), "Filename Index Length", src, hi=12)
     fmt = (_get(ini, "Image Format")[1] or "TIFF").strip().upper()
     if fmt not in ("TIFF", "TIF"):
         raise VendorFormatError(f"{src}: Image Format = {fmt!r}; conecal reads TIFF projections only")
     files = _find_files(p.parent, prefix, digits, n_files, ".tif", src)
-    shape = _tiff_shape(files[0], src)
+    shape = tiff_shape(files[0], src)
     if shape != (n_rows, n_cols):
         raise VendorFormatError(f"{src}: Number Of Rows x Columns = {n_rows} x {n_cols} but {files[0].name} is "
                                 f"{' x '.join(map(str, shape))}; fix the keys")
@@ -186,7 +186,7 @@ def scan_from_bruker(path, *, phantom=None, manifest_dir=None) -> dict:
                                     method="nominal (Bruker SkyScan .log)")
     mdir = Path(manifest_dir) if manifest_dir is not None else p.parent
     angles = [sign * (start + k * step) for k in range(n_files)]
-    images = [{"file": _rel(f, mdir), "angle_deg": float(a), "shift_mm": 0.0} for f, a in zip(files, angles)]
+    images = [{"file": relative_path(f, mdir), "angle_deg": float(a), "shift_mm": 0.0} for f, a in zip(files, angles)]
     acq = {}
     i0 = _opt(ini, "Reference Intensity", default=None, positive=True)
     if i0 is not None:
@@ -195,7 +195,7 @@ def scan_from_bruker(path, *, phantom=None, manifest_dir=None) -> dict:
     if ffc.startswith("ON"):
         notes.append("Flat Field Correction=ON: the projections are flat-field corrected by the scanner; no flat "
                      "image is referenced")
-    vendor = {"kind": "bruker", "file": _rel(p, mdir), "mirrored": False,
+    vendor = {"kind": "bruker", "file": relative_path(p, mdir), "mirrored": False,
               "angle_rule": f"angle_deg = {'+' if sign > 0 else '-'}(Scanning Start Angle + k Rotation Step), "
                             f"Rotation Direction = {direction or 'CC (assumed)'}",
               "frame": "images taken as the view from the source, row 0 on top (assumed; see docs/vendors.md)",
@@ -203,5 +203,5 @@ def scan_from_bruker(path, *, phantom=None, manifest_dir=None) -> dict:
                          "Rotation Step (deg)": step, "Camera binning": [bx, by], "Camera X/Y Ratio": ratio,
                          "Image Rotation": image_rotation},
               "notes": notes}
-    return _manifest(shape=(n_rows, n_cols), pitch_rc=(pr, pc), reference_px=ref, images=images, phantom=phantom,
+    return build_manifest(shape=(n_rows, n_cols), pitch_rc=(pr, pc), reference_px=ref, images=images, phantom=phantom,
                      nominal=nominal, vendor=vendor, acquisition=acq)

@@ -27,9 +27,9 @@ from pathlib import Path
 
 import numpy as np
 
-from . import (VendorFormatError, _check_views, _int, _manifest, _num, _rel, _tiff_shape, MAX_VIEWS)
-from ._frames import geometry_from_vectors, rot_x, rot_z, vectors_from_geometry
-from ._ini import IniFile
+from conecal.io.vendors.common import MAX_VIEWS, VendorFormatError, build_manifest, check_views, integer, number, relative_path, tiff_shape
+from conecal.io.vendors.frames import geometry_from_vectors, rot_x, rot_z, vectors_from_geometry
+from conecal.io.vendors.ini import IniFile
 
 __all__ = ["scan_from_nikon", "nikon_geometry", "nikon_keys_from_geometry", "read_xtekct", "MIRROR"]
 
@@ -62,14 +62,14 @@ def _req(ini: IniFile, key: str, **kw) -> float:
     v = ini.get(key, _SECTION)
     if v is None or v == "":
         raise VendorFormatError(f"{ini.path}: key {key} is missing from [XTekCT]; add it (see docs/vendors.md)")
-    return _num(v, key, ini.path, **kw)
+    return number(v, key, ini.path, **kw)
 
 
 def _opt(ini: IniFile, key: str, default=None, **kw):
     v = ini.get(key, _SECTION)
     if v is None or v == "":
         return default
-    return _num(v, key, ini.path, **kw)
+    return number(v, key, ini.path, **kw)
 
 
 def nikon_geometry(*, src_to_object: float, src_to_detector: float, detector_offset_mm=(0.0, 0.0),
@@ -315,8 +315,8 @@ def scan_from_nikon(path, *, phantom=None, manifest_dir=None) -> dict:
     if units is not None and units.strip().lower() not in ("", "mm", "millimetre", "millimeter", "millimetres",
                                                             "millimeters"):
         raise VendorFormatError(f"{src}: Units = {units!r}; conecal reads xtekct geometry in mm only")
-    n_x = _int(_req(ini, "DetectorPixelsX"), "DetectorPixelsX", src, hi=1 << 20)
-    n_y = _int(_req(ini, "DetectorPixelsY"), "DetectorPixelsY", src, hi=1 << 20)
+    n_x = integer(_req(ini, "DetectorPixelsX"), "DetectorPixelsX", src, hi=1 << 20)
+    n_y = integer(_req(ini, "DetectorPixelsY"), "DetectorPixelsY", src, hi=1 << 20)
     px = _req(ini, "DetectorPixelSizeX", positive=True)
     py = _req(ini, "DetectorPixelSizeY", positive=True)
     sod = _req(ini, "SrcToObject", positive=True)
@@ -355,14 +355,14 @@ def scan_from_nikon(path, *, phantom=None, manifest_dir=None) -> dict:
     if abs(tilt) >= 45 or abs(roll) >= 45:
         raise VendorFormatError(f"{src}: ObjectTilt = {tilt:g} / ObjectRoll = {roll:g} deg: conecal supports "
                                 "axis tilts below 45 deg; check the keys")
-    n_proj = _int(_req(ini, "Projections"), "Projections", src, hi=MAX_VIEWS)
-    _check_views(n_proj, src, "Projections")
+    n_proj = integer(_req(ini, "Projections"), "Projections", src, hi=MAX_VIEWS)
+    check_views(n_proj, src, "Projections")
     step = _opt(ini, "AngularStep", None)
     init = _opt(ini, "InitialAngle", 0.0)
     name = ini.get("Name", _SECTION) or p.stem
     sep = ini.get("InputSeparator", _SECTION)
     sep = "_" if sep is None else sep
-    digits = _int(_opt(ini, "InputDigits", 4), "InputDigits", src, hi=12)
+    digits = integer(_opt(ini, "InputDigits", 4), "InputDigits", src, hi=12)
     folders = [p.parent]
     in_folder = ini.get("InputFolderName", _SECTION)
     if in_folder:
@@ -381,7 +381,7 @@ def scan_from_nikon(path, *, phantom=None, manifest_dir=None) -> dict:
             last_err = exc
     if files is None:
         raise last_err
-    shape = _tiff_shape(files[0], src)
+    shape = tiff_shape(files[0], src)
     if shape != (n_y, n_x):
         raise VendorFormatError(f"{src}: DetectorPixelsY x DetectorPixelsX = {n_y} x {n_x} but {files[0].name} is "
                                 f"{' x '.join(map(str, shape))}; fix the keys (binned scan?)")
@@ -403,13 +403,13 @@ def scan_from_nikon(path, *, phantom=None, manifest_dir=None) -> dict:
     nominal = nikon_geometry(src_to_object=sod, src_to_detector=sdd, detector_offset_mm=(det_dx, det_dy),
                              object_offset_x=obj_x, object_tilt_deg=tilt, object_roll_deg=roll, shape=shape_rc,
                              pixel_pitch_rc=pitch, reference_px=ref)
-    images = [{"file": _rel(f, mdir), "angle_deg": float(a), "shift_mm": 0.0} for f, a in zip(files, angles)]
+    images = [{"file": relative_path(f, mdir), "angle_deg": float(a), "shift_mm": 0.0} for f, a in zip(files, angles)]
     acq = {}
     wl = _opt(ini, "WhiteLevel", None, positive=True)
     if wl is not None:
         acq["I0"] = wl
-    vendor = {"kind": "nikon", "file": _rel(p, mdir), "mirrored": True,
-              "angle_source": _rel(angle_source, mdir) if angle_source is not None else "InitialAngle/AngularStep",
+    vendor = {"kind": "nikon", "file": relative_path(p, mdir), "mirrored": True,
+              "angle_source": relative_path(angle_source, mdir) if angle_source is not None else "InitialAngle/AngularStep",
               "angle_rule": rule,
               "frame": "conecal works in the mirror image (X -> -X) of Nikon's frame, in which the images as "
                        "stored are the view from the source; see docs/vendors.md",
@@ -418,5 +418,5 @@ def scan_from_nikon(path, *, phantom=None, manifest_dir=None) -> dict:
                          "DetectorOffsetY": det_dy, "ObjectOffsetX": obj_x, "ObjectTilt": tilt, "ObjectRoll": roll,
                          "InitialAngle": init, "AngularStep": step, "Projections": n_proj},
               "notes": notes}
-    return _manifest(shape=shape_rc, pitch_rc=pitch, reference_px=ref, images=images, phantom=phantom,
+    return build_manifest(shape=shape_rc, pitch_rc=pitch, reference_px=ref, images=images, phantom=phantom,
                      nominal=nominal, vendor=vendor, acquisition=acq)

@@ -19,8 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from . import VendorFormatError, _check_views, _manifest, _num, _rel
-from ._frames import geometry_from_vectors
+from conecal.io.vendors.common import VendorFormatError, build_manifest, check_views, number, relative_path
+from conecal.io.vendors.frames import geometry_from_vectors
 
 __all__ = ["scan_from_nxtomo", "nxtomo_entries"]
 
@@ -74,7 +74,7 @@ def _mm(q, key: str, src, *, positive=True):
         x = float(q.to("mm").magnitude)
     except Exception:  # noqa: BLE001 - pint errors or plain numbers
         raise VendorFormatError(f"{src}: {key} has no length unit; fix its 'units' attribute") from None
-    return _num(x, key, src, positive=positive)
+    return number(x, key, src, positive=positive)
 
 
 def scan_from_nxtomo(path, *, entry: str | None = None, phantom=None, manifest_dir=None) -> dict:
@@ -130,7 +130,7 @@ def scan_from_nxtomo(path, *, entry: str | None = None, phantom=None, manifest_d
     if len(dshape) != 3:
         raise VendorFormatError(f"{src}: {dataset} has shape {dshape}; expected (frames, rows, columns)")
     n_frames, n_rows, n_cols = dshape
-    _check_views(n_frames, src, "number of frames")
+    check_views(n_frames, src, "number of frames")
     keys = det.image_key_control
     if keys is None:
         raise VendorFormatError(f"{src}: instrument/detector/image_key_control (or image_key) is missing; add it")
@@ -183,7 +183,7 @@ def scan_from_nxtomo(path, *, entry: str | None = None, phantom=None, manifest_d
     if lr:
         notes.append("left-right flipped detector: conecal works in the mirror world, angle_deg = -rotation_angle")
     cor = det.x_rotation_axis_pixel_position
-    cor = 0.0 if cor is None else _num(cor, "x_rotation_axis_pixel_position", src)
+    cor = 0.0 if cor is None else number(cor, "x_rotation_axis_pixel_position", src)
     ref = ((n_rows - 1) / 2, (n_cols - 1) / 2)
     # frame: source at the origin, beam along +Z, Y up, u = -X, v = +Y (images seen from the source)
     u = np.array([-1.0, 0.0, 0.0])
@@ -194,7 +194,7 @@ def scan_from_nxtomo(path, *, entry: str | None = None, phantom=None, manifest_d
     A0 = np.array([0.0, 0.0, sod]) + (cor * px * sod / sdd) * u
     nominal = geometry_from_vectors(np.zeros(3), R, u, v, A0, v, method="nominal (NXtomo)")
     mdir = Path(manifest_dir) if manifest_dir is not None else p.parent
-    rel = _rel(p, mdir)
+    rel = relative_path(p, mdir)
     images = [{"file": rel, "dataset": dataset, "frame": int(i), "angle_deg": float(sign * angles[i]),
                "shift_mm": 0.0} for i in proj]
     flats = np.flatnonzero(keys == 1)
@@ -213,5 +213,5 @@ def scan_from_nxtomo(path, *, entry: str | None = None, phantom=None, manifest_d
               "notes": notes}
     if math.isclose(px, 0.0) or math.isclose(py, 0.0):
         raise VendorFormatError(f"{src}: a pixel size is zero")
-    return _manifest(shape=(n_rows, n_cols), pitch_rc=(py, px), reference_px=ref, images=images, phantom=phantom,
+    return build_manifest(shape=(n_rows, n_cols), pitch_rc=(py, px), reference_px=ref, images=images, phantom=phantom,
                      nominal=nominal, vendor=vendor, flat=flat, dark=dark)

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import MAX_VIEWS, VendorFormatError, _check_views, _manifest, _num, _rel
+from conecal.io.vendors.common import MAX_VIEWS, VendorFormatError, build_manifest, check_views, number, relative_path
 
 __all__ = ["scan_from_tiffs", "parse_angles"]
 
@@ -39,13 +39,13 @@ def parse_angles(spec, src="angles_deg") -> list[float]:
             parts = s.split(":")
             if len(parts) != 3:
                 raise VendorFormatError(f"{src}: {spec!r}: use start:stop:step")
-            a, b, st = (_num(x, src, src) for x in parts)
+            a, b, st = (number(x, src, src) for x in parts)
             if st == 0:
                 raise VendorFormatError(f"{src}: {spec!r}: the step must not be 0")
             n = int(np.floor((b - a) / st - 1e-9)) + 1
             if n < 1:
                 raise VendorFormatError(f"{src}: {spec!r} gives no angle; check start, stop and step")
-            _check_views(n, src)
+            check_views(n, src)
             return [a + k * st for k in range(n)]
         spec = [x for x in re.split(r"[,\s]+", s) if x]
     try:
@@ -53,8 +53,8 @@ def parse_angles(spec, src="angles_deg") -> list[float]:
     except TypeError:
         raise VendorFormatError(f"{src}: give a list of numbers or a string, got {type(spec).__name__}") from None
     if len(vals) > MAX_VIEWS:
-        _check_views(len(vals), src)
-    return [_num(x, f"{src}[{i}]", src) for i, x in enumerate(vals)]
+        check_views(len(vals), src)
+    return [number(x, f"{src}[{i}]", src) for i, x in enumerate(vals)]
 
 
 def _pitch(p, src="pixel_pitch_mm") -> tuple[float, float]:
@@ -66,10 +66,10 @@ def _pitch(p, src="pixel_pitch_mm") -> tuple[float, float]:
         if len(p) == 1:
             p = p[0]
         elif len(p) == 2:
-            return (_num(p[0], f"{src}[0]", src, positive=True), _num(p[1], f"{src}[1]", src, positive=True))
+            return (number(p[0], f"{src}[0]", src, positive=True), number(p[1], f"{src}[1]", src, positive=True))
         else:
             raise VendorFormatError(f"{src}: give one pitch or two (pitch_row, pitch_col)")
-    x = _num(p, src, src, positive=True)
+    x = number(p, src, src, positive=True)
     return x, x
 
 
@@ -126,7 +126,7 @@ def scan_from_tiffs(source, *, angles_deg, pixel_pitch_mm, reference_px=None, ph
                                     "keep one of each (average them first)")
         if not files:
             raise VendorFormatError(f"{src}: no TIFF files in the folder")
-        _check_views(len(files), src, "number of TIFF files")
+        check_views(len(files), src, "number of TIFF files")
         shapes = {}
         for q in files + flats + darks:
             try:
@@ -145,9 +145,9 @@ def scan_from_tiffs(source, *, angles_deg, pixel_pitch_mm, reference_px=None, ph
             raise VendorFormatError(f"{src}: images of different sizes ({bad[0]} is {shapes[Path(p / bad[0])]}, "
                                     f"{files[0].name} is {shape}); all must match")
         mdir = Path(manifest_dir) if manifest_dir is not None else p
-        entries = [{"file": _rel(q, mdir)} for q in files]
-        flat = _rel(flats[0], mdir) if flats else None
-        dark = _rel(darks[0], mdir) if darks else None
+        entries = [{"file": relative_path(q, mdir)} for q in files]
+        flat = relative_path(flats[0], mdir) if flats else None
+        dark = relative_path(darks[0], mdir) if darks else None
     elif p.is_file():
         try:
             with tifffile.TiffFile(p) as tf:
@@ -160,9 +160,9 @@ def scan_from_tiffs(source, *, angles_deg, pixel_pitch_mm, reference_px=None, ph
         shape = shapes.pop()
         if len(shape) == 3 and n_pages == 1:
             raise VendorFormatError(f"{p}: one page holding a {shape} volume; write one projection per page")
-        _check_views(n_pages, src, "number of pages")
+        check_views(n_pages, src, "number of pages")
         mdir = Path(manifest_dir) if manifest_dir is not None else p.parent
-        rel = _rel(p, mdir)
+        rel = relative_path(p, mdir)
         entries = [{"file": rel, "page": k} for k in range(n_pages)] if n_pages > 1 else [{"file": rel}]
     else:
         raise VendorFormatError(f"{p}: no such file or folder")
@@ -177,12 +177,12 @@ def scan_from_tiffs(source, *, angles_deg, pixel_pitch_mm, reference_px=None, ph
             reference_px = [x for x in re.split(r"[,\s]+", reference_px.strip()) if x]
         if len(reference_px) != 2:
             raise VendorFormatError("reference_px: give two numbers, row and column")
-        ref = (_num(reference_px[0], "reference_px[0]", src), _num(reference_px[1], "reference_px[1]", src))
+        ref = (number(reference_px[0], "reference_px[0]", src), number(reference_px[1], "reference_px[1]", src))
     for e, a in zip(entries, angles):
         e["angle_deg"] = float(a)
         e["shift_mm"] = 0.0
     vendor = {"kind": "tiff", "mirrored": False,
               "angle_rule": "angle_deg as given (conecal's convention)",
               "frame": "images taken as the view from the source, row 0 on top", "notes": []}
-    return _manifest(shape=shape, pitch_rc=pitch, reference_px=ref, images=entries, phantom=phantom, nominal=None,
+    return build_manifest(shape=shape, pitch_rc=pitch, reference_px=ref, images=entries, phantom=phantom, nominal=None,
                      vendor=vendor, flat=flat, dark=dark)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from . import VendorFormatError
+from conecal.io.vendors.common import VendorFormatError
 
 
 class IniFile:
