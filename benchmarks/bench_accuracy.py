@@ -19,14 +19,14 @@ from conecal.uncertainty.bounds import paper_bounds
 from conecal.errors import ConecalError
 from conecal.model.parameters import PARAMETERS, parameter_vector, std_vector
 from conecal.model.phantoms import Octahedron
-from conecal.calibrate.refine.fit import refine
+from conecal.calibration.refine.fit import refine
 from conecal.uncertainty.crlb import crlb
 from conecal.measurements import simulate_markers
 from conecal.model.section7 import section7_geometry, section7_octahedron_pose
-from conecal.calibrate.analytic import calibrate
-from conecal.calibrate.coefficients import linear_coefficients
-from conecal.calibrate.poses import geometry_from_poses
-from conecal.calibrate.section3 import single_view_pose, two_view_geometry
+from conecal.calibration.analytic import calibrate
+from conecal.calibration.coefficients import linear_coefficients
+from conecal.calibration.poses import geometry_from_poses
+from conecal.calibration.section3 import single_view_pose, two_view_geometry
 from conecal.model.geometry import rot_z
 
 

@@ -18,10 +18,10 @@ from conecal.model.markers import ImageSettings, Marker
 from conecal.model.parameters import PARAMETERS, parameter_vector
 from conecal.uncertainty.plan import two_view_std
 from conecal.model.phantoms import Octahedron
-from conecal.calibrate.from_images import detect_scan
+from conecal.calibration.from_images import detect_scan
 from conecal.imaging.simulate import simulate_scan
 from conecal.model.section7 import section7_geometry, section7_octahedron_pose
-from conecal.calibrate.analytic import calibrate
+from conecal.calibration.analytic import calibrate
 
 
 def localiser_table(trials):

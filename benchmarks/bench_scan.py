@@ -21,8 +21,8 @@ import time
 
 import numpy as np
 
-from conecal.calibrate.from_images import detect_scan
-from conecal.calibrate.pipeline import calibrate_best
+from conecal.calibration.from_images import detect_scan
+from conecal.calibration.pipeline import calibrate_best
 from conecal.imaging.localise import marker_crlb
 from conecal.imaging.simulate import simulate_phantom_scan
 from conecal.io.scan import load_scan

@@ -11,7 +11,7 @@ from conecal.model.phantoms import Octahedron, PointPhantom
 from conecal.model.geometry import ScannerGeometry
 from conecal.measurements import simulate_markers
 from conecal.model.section7 import section7_geometry, section7_octahedron_pose
-from conecal.calibrate.analytic import calibrate, single_view_pose, view_coefficients
+from conecal.calibration.analytic import calibrate, single_view_pose, view_coefficients
 
 
 def best_time(fn, repeat=5, number=200):

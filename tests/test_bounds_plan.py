@@ -10,7 +10,7 @@ from conecal.model.phantoms import Octahedron
 from conecal.uncertainty.plan import predict_accuracy, suggest_placement
 from conecal.measurements import simulate_markers
 from conecal.model.section7 import section7_geometry, section7_octahedron_pose
-from conecal.calibrate.analytic import calibrate
+from conecal.calibration.analytic import calibrate
 
 from conftest import random_geometry, random_octahedron_pose
 

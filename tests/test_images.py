@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from conecal.imaging.localise import attenuation, ball_centroid, cone_line_fit, find_blobs, fit_marker, marker_crlb
-from conecal.calibrate.labelling import label_views
+from conecal.calibration.labelling import label_views
 from conecal.model.detector import DetectorGrid
 from conecal.imaging.render import chord_cone, chord_sphere, simulate_image
 from conecal.model.markers import ImageSettings, Marker

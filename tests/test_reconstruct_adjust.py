@@ -10,7 +10,7 @@ from conecal.io.formats import save_geometry
 from conecal.model.geometry import ScannerGeometry
 from conecal.model.phantoms import Octahedron
 from conecal.toolkits.reconstruct import nominal_geometry, reconstruction_check, save_slices
-from conecal.calibrate.refine.fit import refine
+from conecal.calibration.refine.fit import refine
 from conecal.measurements import simulate_markers
 from conecal.model.section7 import section7_geometry, section7_octahedron_pose
 

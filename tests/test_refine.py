@@ -9,12 +9,12 @@ from scipy.spatial.transform import Rotation
 from conecal.errors import ConecalError
 from conecal.model.geometry import ScannerGeometry
 from conecal.model.phantoms import Octahedron, PointPhantom, PointSet
-from conecal.calibrate.refine.fit import refine
-from conecal.calibrate.refine.per_view import refine_per_view
+from conecal.calibration.refine.fit import refine
+from conecal.calibration.refine.per_view import refine_per_view
 from conecal.uncertainty.crlb import crlb
 from conecal.measurements import simulate_markers
 from conecal.model.section7 import section7_geometry, section7_octahedron_pose
-from conecal.calibrate.pipeline import calibrate_best
+from conecal.calibration.pipeline import calibrate_best
 
 from conftest import random_geometry, random_octahedron_pose
 

@@ -33,7 +33,7 @@ ANGLES = np.arange(0.0, 360.0, 30.0)
 @pytest.fixture(scope="module")
 def calibration(tmp_path_factory):
     """A refined calibration of 12 simulated views with one outlier, its measurements and a scan."""
-    from conecal.calibrate.pipeline import calibrate_best
+    from conecal.calibration.pipeline import calibrate_best
     from conecal.measurements import simulate_markers
 
     d = tmp_path_factory.mktemp("calib")

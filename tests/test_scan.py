@@ -9,10 +9,10 @@ from conecal.cli import main
 from conecal.model.detector import DetectorGrid
 from conecal.model.markers import ImageSettings, Marker
 from conecal.io.scan import load_scan
-from conecal.calibrate.from_images import detect_scan
+from conecal.calibration.from_images import detect_scan
 from conecal.imaging.simulate import simulate_scan
 from conecal.model.section7 import section7_geometry, section7_octahedron_pose
-from conecal.calibrate.analytic import calibrate
+from conecal.calibration.analytic import calibrate
 
 G = section7_geometry()
 DET = DetectorGrid.centred((1536, 1536), 0.1)

@@ -5,8 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from conecal.calibrate.from_images import detect_scan, ideal_tracks, nominal_from_tracks
-from conecal.calibrate.pipeline import calibrate_best
+from conecal.calibration.from_images import detect_scan, ideal_tracks, nominal_from_tracks
+from conecal.calibration.pipeline import calibrate_best
 from conecal.errors import ConecalError
 from conecal.imaging.simulate import simulate_phantom_scan
 from conecal.model.designs import helix, holder, ring, two_balls

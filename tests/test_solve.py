@@ -12,7 +12,7 @@ from conecal.uncertainty.montecarlo import two_view_noise_study
 from conecal.model.phantoms import Octahedron, PointPhantom, rotation_h_then_t
 from conecal.measurements import simulate_markers
 from conecal.model.section7 import section7_geometry, section7_octahedron_pose
-from conecal.calibrate.analytic import calibrate, single_view_pose, view_coefficients
+from conecal.calibration.analytic import calibrate, single_view_pose, view_coefficients
 
 from conftest import random_geometry, random_octahedron_pose
 

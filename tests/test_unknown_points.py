@@ -14,10 +14,10 @@ import math
 import numpy as np
 import pytest
 
-from conecal.calibrate.pipeline import calibrate_best
-from conecal.calibrate.refine.fit import refine
-from conecal.calibrate.refine.model import correlation_analysis
-from conecal.calibrate.start import start_unknown_points, triangulate
+from conecal.calibration.pipeline import calibrate_best
+from conecal.calibration.refine.fit import refine
+from conecal.calibration.refine.model import correlation_analysis
+from conecal.calibration.start import start_unknown_points, triangulate
 from conecal.errors import ConecalError, FormatError
 from conecal.io.formats import load_measurements, measurements_from_dict, parse_phantom, save_measurements
 from conecal.io.jsonfile import write_json_atomic

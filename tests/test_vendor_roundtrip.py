@@ -27,8 +27,8 @@ import numpy as np
 import pytest
 import tifffile
 
-from conecal.calibrate.from_images import detect_scan
-from conecal.calibrate.pipeline import calibrate_best, negate_angles
+from conecal.calibration.from_images import detect_scan
+from conecal.calibration.pipeline import calibrate_best, negate_angles
 from conecal.errors import ConecalError
 from conecal.imaging.simulate import simulate_phantom_scan
 from conecal.io.formats import geometry_from_dict

@@ -28,10 +28,10 @@ from conecal.errors import ConecalError, DegenerateConfigurationError, Inconsist
 from conecal.measurements import Measurements
 from conecal.model.geometry import ScannerGeometry, rot_z
 from conecal.model.phantoms import Octahedron, PointPhantom
-from conecal.calibrate.quality import reprojection_residuals, result_dict, spread_summary, summarize_residuals
-from conecal.calibrate.coefficients import Coefficients, octahedron_coefficients, linear_coefficients
-from conecal.calibrate.section3 import ANGLE_TOLERANCE_DEG, _orthonormalize, single_view_pose, two_view_geometry, shift_direction
-from conecal.calibrate.section5 import beta_zero_geometry, quarter_turn_coefficients, rational_fit_coefficients
+from conecal.calibration.quality import reprojection_residuals, result_dict, spread_summary, summarize_residuals
+from conecal.calibration.coefficients import Coefficients, octahedron_coefficients, linear_coefficients
+from conecal.calibration.section3 import ANGLE_TOLERANCE_DEG, _orthonormalize, single_view_pose, two_view_geometry, shift_direction
+from conecal.calibration.section5 import beta_zero_geometry, quarter_turn_coefficients, rational_fit_coefficients
 
 __all__ = ["CalibrationResult", "calibrate", "ANALYTIC_METHODS", "pi_pairs", "view_coefficients", "Coefficients", "single_view_pose",
            "two_view_geometry", "octahedron_coefficients", "linear_coefficients", "beta_zero_geometry"]
@@ -168,7 +168,7 @@ def calibrate(meas: Measurements, method: str = "auto") -> CalibrationResult:
         else:
             raise ConecalError(
                 "a 'points' phantom has no closed-form two-view solution in the paper; use the refinement "
-                "(conecal calibrate without --method, or conecal.calibrate.refine.fit.refine)"
+                "(conecal calibrate without --method, or conecal.calibration.refine.fit.refine)"
             )
     if method == "beta-zero":
         if not isinstance(ph, PointPhantom):

@@ -7,7 +7,7 @@ The stages (each timed in :attr:`DetectionResult.timings`):
    centroids for balls, the paper's line fit for cones);
 2. **track and label**: one marker per image (translation stage) is labelled by the manifest;
    the six shadows of an octahedron by the concurrency of opposite vertices
-   (:mod:`conecal.calibrate.labelling`); one ball by itself; any other point set by linking
+   (:mod:`conecal.calibration.labelling`); one ball by itself; any other point set by linking
    the shadows into tracks over the rotation (:func:`conecal.imaging.track.link_tracks`) and
    assigning tracks to the phantom's labels by the geometry they imply
    (:func:`conecal.imaging.label.label_tracks`); shadows that cannot be linked or labelled are
@@ -31,9 +31,9 @@ import numpy as np
 from scipy import ndimage
 from tqdm import tqdm
 
-from conecal.calibrate.labelling import label_views
-from conecal.calibrate.pipeline import calibrate_best
-from conecal.calibrate.section5 import beta_zero_geometry, rational_fit_coefficients
+from conecal.calibration.labelling import label_views
+from conecal.calibration.pipeline import calibrate_best
+from conecal.calibration.section5 import beta_zero_geometry, rational_fit_coefficients
 from conecal.errors import ConecalError
 from conecal.imaging.label import label_tracks, provisional_points
 from conecal.imaging.localise import attenuation, ball_centroid, cone_line_fit, find_blobs, fit_marker
@@ -574,7 +574,7 @@ def detect_scan(path, *, passes: int | None = None, progress: bool = False, loca
         A rough geometry for labelling a point set's tracks; default: the manifest's
         ``nominal`` geometry, else one estimated from the tracks (:func:`nominal_from_tracks`).
     refine_options : dict, optional
-        Passed to :func:`conecal.calibrate.pipeline.calibrate_best` between passes (``fixed``, ...).
+        Passed to :func:`conecal.calibration.pipeline.calibrate_best` between passes (``fixed``, ...).
 
     Returns
     -------
@@ -587,7 +587,7 @@ def detect_scan(path, *, passes: int | None = None, progress: bool = False, loca
 
     Examples
     --------
-    >>> from conecal.calibrate.from_images import detect_scan  # doctest: +SKIP
+    >>> from conecal.calibration.from_images import detect_scan  # doctest: +SKIP
     >>> res = detect_scan("scan/scan.json", progress=True)  # doctest: +SKIP
     """
     if localiser not in ("auto", "baseline", "model"):

@@ -11,8 +11,8 @@ import itertools
 
 import numpy as np
 
-from conecal.calibrate.coefficients import lines_intersection, octahedron_coefficients
-from conecal.calibrate.section3 import single_view_pose
+from conecal.calibration.coefficients import lines_intersection, octahedron_coefficients
+from conecal.calibration.section3 import single_view_pose
 from conecal.errors import ConecalError
 from conecal.numerics import angle_distance, rotation_angle, rotation_axis
 

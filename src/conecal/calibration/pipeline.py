@@ -10,10 +10,10 @@ import math
 
 import numpy as np
 
-from conecal.calibrate.analytic import ANALYTIC_METHODS, calibrate
-from conecal.calibrate.refine.fit import refine
-from conecal.calibrate.refine.per_view import refine_per_view
-from conecal.calibrate.start import analytic_start
+from conecal.calibration.analytic import ANALYTIC_METHODS, calibrate
+from conecal.calibration.refine.fit import refine
+from conecal.calibration.refine.per_view import refine_per_view
+from conecal.calibration.start import analytic_start
 from conecal.errors import ConecalError, NoRedundancyError
 from conecal.measurements import Measurements
 from conecal.model.phantoms import Octahedron
@@ -42,11 +42,11 @@ def calibrate_best(meas: Measurements, method: str = "auto", **refine_options):
     meas : Measurements
     method : {"auto", "refine", "two-view", "single-view", "beta-zero", "per-view"}
         ``auto``: one view -> the single-view pose; otherwise the analytic method for the
-        phantom (or per-view poses at any angles) as the start of :func:`conecal.calibrate.refine.fit.refine`.
+        phantom (or per-view poses at any angles) as the start of :func:`conecal.calibration.refine.fit.refine`.
         ``refine`` forces the refinement; the analytic names return the paper's formulas alone;
         ``per-view`` refines each view's pose on its own (section 8).
     **refine_options
-        Passed to :func:`conecal.calibrate.refine.fit.refine` (``fixed``, ``robust``, ``bundle``, ...).
+        Passed to :func:`conecal.calibration.refine.fit.refine` (``fixed``, ``robust``, ``bundle``, ...).
 
     Returns
     -------
@@ -79,7 +79,7 @@ def negate_angles(meas: Measurements) -> Measurements:
     --------
     >>> from conecal.measurements import Measurements, View
     >>> from conecal.model.phantoms import PointPhantom
-    >>> from conecal.calibrate.pipeline import negate_angles
+    >>> from conecal.calibration.pipeline import negate_angles
     >>> m = Measurements(phantom=PointPhantom(radius_mm=10.0), views=[View(angle_deg=30.0, markers={"p": (1, 2)})])
     >>> negate_angles(m).views[0].angle_deg
     -30.0

@@ -23,7 +23,7 @@ import numpy as np
 
 from conecal.errors import DegenerateConfigurationError, InconsistentDataError
 from conecal.model.geometry import ScannerGeometry, rot_z
-from conecal.calibrate.section3 import ANGLE_TOLERANCE_DEG, SingleViewPose, _orthonormalize
+from conecal.calibration.section3 import ANGLE_TOLERANCE_DEG, SingleViewPose, _orthonormalize
 
 __all__ = ["geometry_from_poses"]
 

@@ -20,7 +20,7 @@ import numpy as np
 
 from conecal.errors import DegenerateConfigurationError, InconsistentDataError
 from conecal.model.geometry import R_scanner2det, ScannerGeometry, ViewPose, rot_z
-from conecal.calibrate.coefficients import Coefficients
+from conecal.calibration.coefficients import Coefficients
 
 __all__ = ["SingleViewPose", "single_view_pose", "TwoViewSolution", "two_view_geometry", "shift_direction",
            "MIN_ALPHA_ZH"]

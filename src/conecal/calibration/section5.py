@@ -31,7 +31,7 @@ import numpy as np
 
 from conecal.errors import DegenerateConfigurationError, InconsistentDataError
 from conecal.model.geometry import ScannerGeometry
-from conecal.calibrate.coefficients import Coefficients, octahedron_coefficients
+from conecal.calibration.coefficients import Coefficients, octahedron_coefficients
 
 __all__ = ["BetaZeroSolution", "quarter_turn_coefficients", "rational_fit_coefficients", "beta_zero_geometry"]
 

@@ -14,10 +14,10 @@ from __future__ import annotations
 
 import numpy as np
 
-from conecal.calibrate.analytic import calibrate, pi_pairs, view_coefficients
-from conecal.calibrate.poses import geometry_from_poses
-from conecal.calibrate.section3 import shift_direction, single_view_pose
-from conecal.calibrate.section5 import beta_zero_geometry, rational_fit_coefficients
+from conecal.calibration.analytic import calibrate, pi_pairs, view_coefficients
+from conecal.calibration.poses import geometry_from_poses
+from conecal.calibration.section3 import shift_direction, single_view_pose
+from conecal.calibration.section5 import beta_zero_geometry, rational_fit_coefficients
 from conecal.errors import ConecalError, DegenerateConfigurationError, InconsistentDataError
 from conecal.measurements import Measurements
 from conecal.model.geometry import ScannerGeometry

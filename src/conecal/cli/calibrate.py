@@ -7,8 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from conecal.calibrate.from_images import detect_scan
-from conecal.calibrate.pipeline import calibrate_best, diagnose_bad_fit, negate_angles
+from conecal.calibration.from_images import detect_scan
+from conecal.calibration.pipeline import calibrate_best, diagnose_bad_fit, negate_angles
 from conecal.cli.common import positive_float, refuse_overwrite, warn
 from conecal.errors import ConecalError, InconsistentDataError
 from conecal.io.formats import load_measurements

@@ -20,7 +20,7 @@ from conecal.measurements import simulate_markers
 from conecal.model.detector import DetectorGrid
 from conecal.model.phantoms import Octahedron
 from conecal.model.section7 import section7_octahedron_pose
-from conecal.calibrate.refine.fit import refine
+from conecal.calibration.refine.fit import refine
 from conecal.report.adjust import adjustment_plan, compare_geometries, format_adjustment
 from conecal.toolkits.export import TARGETS, export, import_astra, import_rtk
 from conecal.toolkits.nikon import export_nikon

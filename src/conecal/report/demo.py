@@ -19,9 +19,9 @@ from typing import Iterator
 import numpy as np
 from tqdm import tqdm
 
-from conecal.calibrate.analytic import calibrate
-from conecal.calibrate.from_images import detect_scan
-from conecal.calibrate.refine.fit import refine
+from conecal.calibration.analytic import calibrate
+from conecal.calibration.from_images import detect_scan
+from conecal.calibration.refine.fit import refine
 from conecal.imaging.simulate import simulate_scan
 from conecal.measurements import simulate_markers
 from conecal.model.detector import DetectorGrid

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from conecal.calibrate.refine.model import JointModel, correlation_analysis, covariances, report_name
+from conecal.calibration.refine.model import JointModel, correlation_analysis, covariances, report_name
 from conecal.measurements import Measurements, View
 from conecal.model.geometry import ScannerGeometry
 from conecal.model.parameters import output_names, std_dict
@@ -22,7 +22,7 @@ def crlb(geometry: ScannerGeometry, phantom, *, angles_deg, noise_mm: float, cen
 
     Gaussian noise of standard deviation ``noise_mm`` on u and v of every marker. Returns
     ``{"std": {key: ...}, "covariance": ..., "covariance_order": [...], "correlation": ...}``;
-    ``correlation`` is :func:`conecal.calibrate.refine.model.correlation_analysis` of the free
+    ``correlation`` is :func:`conecal.calibration.refine.model.correlation_analysis` of the free
     fit parameters (its ``pairs`` name those nearly inseparable, |corr| > 0.999).
 
     For a phantom of unknown coordinates (:class:`conecal.model.phantoms.UnknownPointSet`)

@@ -9,7 +9,7 @@ from conecal.model.geometry import ScannerGeometry
 from conecal.model.phantoms import Octahedron
 from conecal.measurements import simulate_markers
 from conecal.model.section7 import section7_geometry, section7_octahedron_pose
-from conecal.calibrate.analytic import calibrate
+from conecal.calibration.analytic import calibrate
 from conecal.model.parameters import PARAMETERS, parameter_vector
 
 __all__ = ["NoiseStudy", "two_view_noise_study"]

@@ -19,7 +19,7 @@ import math
 
 import numpy as np
 
-from conecal.calibrate.analytic import calibrate
+from conecal.calibration.analytic import calibrate
 from conecal.uncertainty.bounds import paper_bounds
 from conecal.errors import ConecalError
 from conecal.measurements import Measurements, View

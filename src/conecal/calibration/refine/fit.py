@@ -26,9 +26,9 @@ import math
 import numpy as np
 from scipy.optimize import least_squares
 
-from conecal.calibrate.refine.model import JointModel, correlation_analysis, covariances, report_name
-from conecal.calibrate.refine.result import RefinementResult
-from conecal.calibrate.start import analytic_start
+from conecal.calibration.refine.model import JointModel, correlation_analysis, covariances, report_name
+from conecal.calibration.refine.result import RefinementResult
+from conecal.calibration.start import analytic_start
 from conecal.errors import DegenerateConfigurationError, NoRedundancyError
 from conecal.io.formats import geometry_to_dict
 from conecal.measurements import Measurements

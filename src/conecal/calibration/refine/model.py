@@ -1,4 +1,4 @@
-r"""The joint model of the refinement (see :mod:`conecal.calibrate.refine.fit`).
+r"""The joint model of the refinement (see :mod:`conecal.calibration.refine.fit`).
 
 .. math::
 
@@ -54,7 +54,7 @@ class JointModel:
         if self.unknown:
             if "points_mm" not in init:
                 raise ConecalError("a phantom of unknown coordinates needs start points (init['points_mm']); "
-                                   "use conecal.calibrate.start.start_unknown_points")
+                                   "use conecal.calibration.start.start_unknown_points")
             self.labels = list(ph.labels) or list(dict.fromkeys(k for v in meas.views for k in v.markers))
             missing = [k for k in self.labels if k not in init["points_mm"]]
             if missing:
@@ -318,7 +318,7 @@ def correlation_analysis(cov, names, limit: float = CORRELATION_LIMIT) -> dict:
     Examples
     --------
     >>> import numpy as np
-    >>> from conecal.calibrate.refine.model import correlation_analysis
+    >>> from conecal.calibration.refine.model import correlation_analysis
     >>> c = correlation_analysis(np.array([[1.0, 0.9999], [0.9999, 1.0]]), ["a", "b"])
     >>> c["pairs"], c["groups"]
     ([['a', 'b', 0.9999]], [['a', 'b']])

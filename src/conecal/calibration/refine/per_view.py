@@ -6,8 +6,8 @@ import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from conecal.calibrate.analytic import view_coefficients
-from conecal.calibrate.section3 import single_view_pose
+from conecal.calibration.analytic import view_coefficients
+from conecal.calibration.section3 import single_view_pose
 from conecal.errors import ConecalError, DegenerateConfigurationError
 from conecal.measurements import Measurements
 from conecal.model.phantoms import Octahedron, PointPhantom

@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.stats import t as student_t
 
-from conecal.calibrate.quality import result_dict, spread_summary
+from conecal.calibration.quality import result_dict, spread_summary
 from conecal.model.geometry import ScannerGeometry
 
 __all__ = ["RefinementResult"]
