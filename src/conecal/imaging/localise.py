@@ -172,8 +172,12 @@ def cone_line_fit(p: np.ndarray, blob: dict, frac=(0.15, 0.75), smooth_px: float
 
 
 def _point_from_uv(pose: ViewPose, det: DetectorGrid, rc, s):
-    Q = det.pixel_position(pose, rc[0], rc[1])
-    return pose.source_mm + s * (Q - pose.source_mm)
+    """The point F + s (Q(rc) - F) on the ray through the detector position rc = (row, col)."""
+    u = (float(rc[1]) - det.reference_px[1]) * det.pitch_col
+    v = (det.reference_px[0] - float(rc[0])) * det.pitch_row
+    Q = np.asarray(pose.detector_origin_mm, dtype=float) + u * np.asarray(pose.u_axis) + v * np.asarray(pose.v_axis)
+    F = np.asarray(pose.source_mm, dtype=float)
+    return F + s * (Q - F)
 
 
 # -- the model fit ---------------------------------------------------------------------------------
@@ -303,18 +307,16 @@ def _k_attenuation(rr, cc, Q00, er, ec, F, kinds, pts, Rs, Hs, mus, out):
 
 
 @_jit
-def _k_model_ball(rr, cc, wts, starts, T_oth, Q00, er, ec, F, C, R, R0, V, mu, mu0, sgn, n_size, cell, base, phi,
-                  A):
+def _k_model_ball(rr, cc, wts, starts, T_oth, Q00, er, ec, F, C, R, R0, V, mu, mu0, sgn, n_size, cell, base, A):
     """A ball's window before the blur: A[k, p] for the pixels p of the window and its margin.
 
     Rows k: the model I0 b <T>, its derivatives along V's three columns (then radius_scale when
-    n_size), along mu_scale (times ``sgn``), and -phi_k times the model (the background's).
+    n_size) and along mu_scale (times ``sgn``).
     Near the edge 1/sqrt(disc) is averaged over the ray's sub-pixel cell (``cell`` sqrt(weight)
     wide in the object): the smooth derivative of a pixel's mean, where a point ray's own
     derivative is singular at tangency.
     """
     npix = starts.size - 1
-    nbg = phi.shape[1]
     w0, w1, w2 = C[0] - F[0], C[1] - F[1], C[2] - F[2]
     ww = w0 * w0 + w1 * w1 + w2 * w2
     wv0 = w0 * V[0, 0] + w1 * V[1, 0] + w2 * V[2, 0]
@@ -367,17 +369,14 @@ def _k_model_ball(rr, cc, wts, starts, T_oth, Q00, er, ec, F, C, R, R0, V, mu, m
         if n_size:
             A[4, p] = bp * sR
         A[kmu, p] = bp * sm * sgn
-        for k in range(nbg):
-            A[kmu + 1 + k, p] = -phi[p, k] * bp * sT
 
 
 @_jit
 def _k_model_cone(rr, cc, wts, starts, T_oth, Q00, er, ec, F, C, R, H, R0, H0, V, mu, mu0, sgn, n_size, hstep, base,
-                  phi, A):
+                  A):
     """A cone's window before the blur, as :func:`_k_model_ball` (n_size 2: radius and height
     scales); derivatives of the chord by central differences (``hstep`` mm for the apex)."""
     npix = starts.size - 1
-    nbg = phi.shape[1]
     kmu = 4 + n_size
     acc = np.zeros(kmu + 1)
     Cp = np.empty(3)
@@ -422,8 +421,6 @@ def _k_model_cone(rr, cc, wts, starts, T_oth, Q00, er, ec, F, C, R, H, R0, H0, V
         for k in range(kmu):
             A[k, p] = bp * acc[k]
         A[kmu, p] = bp * acc[kmu] * sgn
-        for k in range(nbg):
-            A[kmu + 1 + k, p] = -phi[p, k] * bp * acc[0]
 
 
 @_jit
@@ -473,15 +470,20 @@ def _k_max3(a):
 
 
 @_jit
-def _k_levels(rows, cols, Q00, er, ec, F, kinds, pts, Rs, Hs, mus, tol, ss, dilate):
-    """Sub-pixel rays per side for each pixel: ss where a shadow's edge crosses the pixel (its four
-    corners and centre disagree on being in a shadow) or the transmission is strongly curved,
-    ss // 2 where it is curved (|T(centre) - mean T(corners)| > tol), 1 elsewhere near a shadow,
-    0 where no shadow is near; the edge levels grown by ``dilate`` pixels."""
+def _k_levels(rows, cols, Q00, er, ec, F, kinds, pts, Rs, Hs, mus, cone, C, R, H, mu, grow, tol, ss):
+    """Sub-pixel rays per side for each pixel of the window.
+
+    ss where the fitted marker's edge (or another marker's) crosses the pixel: its four corners
+    and its centre disagree on being in a shadow, the fitted marker grown by ``grow`` mm for
+    "in" and shrunk by it for "out" (a margin for its motion during the fit); ss where the
+    transmission is strongly curved (|T(centre) - mean T(corners)| > 4 tol) and ss // 2 where
+    it is curved (> tol); 1 elsewhere near a shadow; 0 where no shadow is near (T = 1).
+    """
     nr, nc = rows.size, cols.size
     nk = (nr + 1) * (nc + 1)
-    rr = np.empty(nk + nr * nc)
-    cc = np.empty(nk + nr * nc)
+    n = nk + nr * nc
+    rr = np.empty(n)
+    cc = np.empty(n)
     q = 0
     for i in range(nr + 1):
         for j in range(nc + 1):
@@ -493,30 +495,69 @@ def _k_levels(rows, cols, Q00, er, ec, F, kinds, pts, Rs, Hs, mus, tol, ss, dila
             rr[q] = rows[i]
             cc[q] = cols[j]
             q += 1
-    att = np.empty(rr.size)
-    _k_attenuation(rr, cc, Q00, er, ec, F, kinds, pts, Rs, Hs, mus, att)
-    ak = att[:nk].reshape((nr + 1, nc + 1))
-    ac = att[nk:].reshape((nr, nc))
-    tk = np.exp(-ak)
+    att = np.empty(n)
+    _k_attenuation(rr, cc, Q00, er, ec, F, kinds, pts, Rs, Hs, mus, att)  # the other markers
+    in_g = np.empty(n, dtype=np.bool_)
+    in_s = np.empty(n, dtype=np.bool_)
+    T = np.empty(n)
+    Cg = np.empty(3)
+    Cs = np.empty(3)
+    for i in range(3):
+        Cg[i] = C[i]
+        Cs[i] = C[i]
+    if cone:
+        Cg[2] = C[2] + grow  # the apex up (down) by grow, the base radius and height grown (shrunk)
+        Cs[2] = C[2] - grow
+    for q in range(n):
+        d0 = Q00[0] + rr[q] * er[0] + cc[q] * ec[0] - F[0]
+        d1 = Q00[1] + rr[q] * er[1] + cc[q] * ec[1] - F[1]
+        d2 = Q00[2] + rr[q] * er[2] + cc[q] * ec[2] - F[2]
+        nd = 1.0 / math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+        d0 *= nd
+        d1 *= nd
+        d2 *= nd
+        oth = att[q] > 0.0
+        if cone:
+            L = _k_chord_cone(F, d0, d1, d2, C, R, H)
+            Lg = _k_chord_cone(F, d0, d1, d2, Cg, R + grow, H + 2 * grow) if grow > 0 else L
+            Ls = (_k_chord_cone(F, d0, d1, d2, Cs, max(R - grow, 1e-9 * R), max(H - 2 * grow, 1e-9 * H))
+                  if grow > 0 and Lg > 0.0 else L)
+        else:
+            # a ball: the ray's distance from the centre against the three radii
+            w0, w1, w2 = C[0] - F[0], C[1] - F[1], C[2] - F[2]
+            b = d0 * w0 + d1 * w1 + d2 * w2
+            rho2 = w0 * w0 + w1 * w1 + w2 * w2 - b * b
+            disc = R * R - rho2
+            L = 2.0 * math.sqrt(disc) if disc > 0.0 else 0.0
+            Rg = R + grow
+            Rs_ = max(R - grow, 0.0)
+            Lg = 1.0 if Rg * Rg > rho2 else 0.0
+            Ls = 1.0 if Rs_ * Rs_ > rho2 else 0.0
+        a = att[q] + mu * L
+        T[q] = math.exp(-a) if a > 0.0 else 1.0
+        in_g[q] = oth or Lg > 0.0
+        in_s[q] = oth or Ls > 0.0
     lev = np.zeros((nr, nc), dtype=np.int64)
     hit = np.zeros((nr, nc), dtype=np.int64)
     half = max(ss // 2, 1)
     for i in range(nr):
         for j in range(nc):
-            n_in = ((ak[i, j] > 0) + (ak[i, j + 1] > 0) + (ak[i + 1, j] > 0) + (ak[i + 1, j + 1] > 0)
-                    + (ac[i, j] > 0))
-            e = abs(math.exp(-ac[i, j]) - 0.25 * (tk[i, j] + tk[i, j + 1] + tk[i + 1, j] + tk[i + 1, j + 1]))
-            if (0 < n_in < 5) or e > 4 * tol:
+            q0 = i * (nc + 1) + j
+            q1 = q0 + 1
+            q2 = q0 + nc + 1
+            q3 = q2 + 1
+            qc = nk + i * nc + j
+            any_g = in_g[q0] or in_g[q1] or in_g[q2] or in_g[q3] or in_g[qc]
+            all_s = in_s[q0] and in_s[q1] and in_s[q2] and in_s[q3] and in_s[qc]
+            e = abs(T[qc] - 0.25 * (T[q0] + T[q1] + T[q2] + T[q3]))
+            if (any_g and not all_s) or e > 4 * tol:
                 lev[i, j] = ss
             elif e > tol:
                 lev[i, j] = half
             else:
                 lev[i, j] = 1
-            hit[i, j] = 1 if n_in > 0 else 0
-    for _ in range(dilate):
-        lev = _k_max3(lev)
-    for _ in range(1 + dilate):
-        hit = _k_max3(hit)
+            hit[i, j] = 1 if any_g else 0
+    hit = _k_max3(hit)
     for i in range(nr):
         for j in range(nc):
             if hit[i, j] == 0:
@@ -544,7 +585,49 @@ def _k_rays(level, rows, cols, r, c, w, starts):
     starts[p] = j
 
 
-_DILATE = 1
+@_jit
+def _k_residuals(Mc, ci0, cj0, base_box, phi_box, obs, I0, rowcol, colsign, icol_I0, icol_bg, r, J):
+    """Pearson residuals (o - m) / sqrt(m) of the box and their Jacobian (n_pix, n_params).
+
+    Mc (k, ., .) is the blurred core of the window at rows ci0.., columns cj0.. of the box (rows of
+    _k_model_ball; rowcol maps them to parameters, -1 for none); outside it the model is I0 b.
+    The background's derivatives are -phi_k m (the blur of a smooth b commutes with it to
+    ~ sigma^2 |grad log b| / window, below 1e-4).
+    """
+    nbr, nbc = obs.shape
+    nk, ncr, ncc = Mc.shape
+    nbg = phi_box.shape[1]
+    npar = J.shape[1]
+    for i in range(nbr):
+        ii = i - ci0
+        for j in range(nbc):
+            jj = j - cj0
+            p = i * nbc + j
+            for q in range(npar):
+                J[p, q] = 0.0
+            if ii >= 0 and ii < ncr and jj >= 0 and jj < ncc:
+                m0 = Mc[0, ii, jj]
+                for k in range(1, nk):
+                    c = rowcol[k]
+                    if c >= 0:
+                        J[p, c] = Mc[k, ii, jj] * colsign[c]
+            else:
+                m0 = base_box[p]
+            for k in range(nbg):
+                J[p, icol_bg + k] = -phi_box[p, k] * m0
+            J[p, icol_I0] = m0 / I0
+            mm = m0 if m0 > 1.0 else 1.0
+            sq = math.sqrt(mm)
+            o = obs[i, j]
+            r[p] = (o - m0) / sq
+            # d/dm of (o - m) / sqrt(m) = -(o + m) / (2 m^1.5)
+            fac = -(o + m0) / (2.0 * mm * sq) if m0 > 1.0 else -1.0 / sq
+            for q in range(npar):
+                J[p, q] *= fac
+
+
+_LM_TOL = 1e-2  # Gauss-Newton stops at a step below 0.1 std (taken blind): within 0.01 std of the root
+_GROW_PX = 0.25  # the margin (px) of the fitted marker's edge for its motion during the fit
 _BACKGROUNDS = {"none": 0, "constant": 0, "plane": 2, "quadratic": 5}
 
 
@@ -561,6 +644,10 @@ def _background_basis(kind: str, rr, cc, centre, half):
     return np.zeros(u.shape + (0,))
 
 
+_A16 = np.linspace(0, 2 * np.pi, 16, endpoint=False)
+_COS16, _SIN16 = np.cos(_A16), np.sin(_A16)
+
+
 def _hull_points(marker: Marker, point_mm, source_mm, grow: float = 1.0) -> np.ndarray:
     """Points whose projections' convex hull holds the marker's shadow (its size grown by ``grow``).
 
@@ -568,7 +655,7 @@ def _hull_points(marker: Marker, point_mm, source_mm, grow: float = 1.0) -> np.n
     sphere (a 16-gon that circumscribes it); a cone's is the hull of its apex and base disk.
     """
     p = np.asarray(point_mm, dtype=float)
-    a = np.linspace(0, 2 * np.pi, 16, endpoint=False)
+    a = _A16
     out = 1.0 / math.cos(math.pi / 16)  # the 16-gon circumscribes the circle
     if marker.kind == "ball":
         R = grow * marker.radius_mm
@@ -578,15 +665,16 @@ def _hull_points(marker: Marker, point_mm, source_mm, grow: float = 1.0) -> np.n
         if dist <= R * 1.001:
             raise ConecalError("the source is inside the ball")
         n = w / dist
-        e1 = np.cross(n, [1.0, 0.0, 0.0] if abs(n[0]) < 0.9 else [0.0, 1.0, 0.0])
-        e1 /= np.linalg.norm(e1)
-        e2 = np.cross(n, e1)
+        # two unit vectors normal to n (n x e_x, or n x e_y when n is near e_x), n x e1
+        e1 = np.array([0.0, n[2], -n[1]]) if abs(n[0]) < 0.9 else np.array([-n[2], 0.0, n[0]])
+        e1 /= math.sqrt(float(e1 @ e1))
+        e2 = np.array([n[1] * e1[2] - n[2] * e1[1], n[2] * e1[0] - n[0] * e1[2], n[0] * e1[1] - n[1] * e1[0]])
         c = F + w * (1 - (R / dist) ** 2)  # the circle of tangency: centre and radius
         rad = R * math.sqrt(1 - (R / dist) ** 2) * out
-        return c + rad * (np.cos(a)[:, None] * e1 + np.sin(a)[:, None] * e2)
+        return c + rad * (_COS16[:, None] * e1 + _SIN16[:, None] * e2)
     r = grow * marker.radius_mm * out
     h = grow * marker.height_mm
-    base = p + np.stack([r * np.cos(a), r * np.sin(a), -h + 0 * a], 1)
+    base = p + np.stack([r * _COS16, r * _SIN16, -h + 0 * a], 1)
     return np.vstack([p, base])
 
 
@@ -599,10 +687,20 @@ def fit_window(pose: ViewPose, det: DetectorGrid, marker: Marker, start_rc, dept
     the blur: to hand a worker only a crop of the image, cut it with :func:`fit_crop`.
     Returns None when the box is off the detector.
     """
+    F = np.asarray(pose.source_mm, dtype=float)
     p0 = _point_from_uv(pose, det, start_rc, depth_fraction)
-    rc = det.uv_to_px(pose.project(_hull_points(marker, p0, pose.source_mm, 1.3 if fit_size else 1.0)))
-    r0, c0 = np.floor(rc.min(0)).astype(int) - pad
-    r1, c1 = np.ceil(rc.max(0)).astype(int) + pad
+    pts = _hull_points(marker, p0, F, 1.3 if fit_size else 1.0)
+    # central projection onto the detector plane, then (u, v) -> (row, col)
+    O = np.asarray(pose.detector_origin_mm, dtype=float)
+    u, v = np.asarray(pose.u_axis, dtype=float), np.asarray(pose.v_axis, dtype=float)
+    n = np.array([u[1] * v[2] - u[2] * v[1], u[2] * v[0] - u[0] * v[2], u[0] * v[1] - u[1] * v[0]])
+    d = pts - F
+    t = ((O - F) @ n) / (d @ n)
+    q = F + t[:, None] * d - O
+    rows = det.reference_px[0] - (q @ v) / det.pitch_row
+    cols = det.reference_px[1] + (q @ u) / det.pitch_col
+    r0, c0 = int(math.floor(rows.min())) - pad, int(math.floor(cols.min())) - pad
+    r1, c1 = int(math.ceil(rows.max())) + pad, int(math.ceil(cols.max())) + pad
     nr, nc = det.shape
     box = (max(int(r0), 0), min(int(r1), nr - 1), max(int(c0), 0), min(int(c1), nc - 1))
     if box[0] > box[1] or box[2] > box[3]:
@@ -703,9 +801,11 @@ class _ShadowModel:
         self.cols = np.arange(c0 - margin, c1 + margin + 1, dtype=float)
         self.shape = (len(self.rows), len(self.cols))
         self.ss = int(supersample)
-        self.Q00 = det.pixel_position(pose, 0.0, 0.0)
-        self.er = det.pixel_position(pose, 1.0, 0.0) - self.Q00  # 3D step of one row
-        self.ec = det.pixel_position(pose, 0.0, 1.0) - self.Q00  # of one column
+        u, v = np.asarray(pose.u_axis, dtype=float), np.asarray(pose.v_axis, dtype=float)
+        self.er = -det.pitch_row * v  # 3D step of one row
+        self.ec = det.pitch_col * u  # of one column
+        self.Q00 = (np.asarray(pose.detector_origin_mm, dtype=float) - det.reference_px[1] * self.ec
+                    - det.reference_px[0] * self.er)  # pixel (0, 0)
         rr, cc = np.meshgrid(self.rows, self.cols, indexing="ij")
         centre = ((r0 + r1) / 2, (c0 + c1) / 2)
         half = (max((r1 - r0) / 2, 1.0), max((c1 - c0) / 2, 1.0))
@@ -717,6 +817,7 @@ class _ShadowModel:
         # a pixel's width in the object at the marker (for the derivatives at a ball's edge)
         self.cell = min(det.pitch_row, det.pitch_col) * abs(depth)
         self.level = None
+        self._kernels = {}
         kinds = [0 if mk.kind == "ball" else 1 for mk, _ in self.others]
         self._oth = (np.array(kinds, dtype=np.int64), np.array([p for _, p in self.others], dtype=float).reshape(-1, 3),
                      np.array([mk.radius_mm for mk, _ in self.others], dtype=float),
@@ -746,43 +847,54 @@ class _ShadowModel:
                   zip(kinds, pts, Rs, Hs, mus)]
         return _others_chord(self.F, d, others)
 
-    def levels(self, C, R, H, tol, dilate):
-        """Sub-pixel rays per side for every pixel at this marker position: ss at edges, ss/2 where curved, 1."""
+    def levels(self, C, R, H, tol, grow):
+        """Sub-pixel rays per side for every pixel at this marker position (see :func:`_k_levels`)."""
+        kinds, pts, Rs, Hs, mus = self._oth
+        cone = self.marker.kind == "cone"
+        C = np.asarray(C, dtype=float)
         if self.engine == "numba":
-            kinds, pts, Rs, Hs, mus = self._oth
-            return _k_levels(self.rows, self.cols, self.Q00, self.er, self.ec, self.F,
-                             np.append(kinds, 0 if self.marker.kind == "ball" else 1),
-                             np.vstack([pts, np.asarray(C, dtype=float)[None]]), np.append(Rs, R), np.append(Hs, H),
-                             np.append(mus, self.marker.mu_per_mm), float(tol), self.ss, int(dilate))
+            return _k_levels(self.rows, self.cols, self.Q00, self.er, self.ec, self.F, kinds, pts, Rs, Hs, mus,
+                             cone, C, float(R), float(H), float(self.marker.mu_per_mm), float(grow), float(tol),
+                             self.ss)
         nr, nc = self.shape
         rk = np.concatenate([self.rows - 0.5, [self.rows[-1] + 0.5]])
         ck = np.concatenate([self.cols - 0.5, [self.cols[-1] + 0.5]])
         rr, cc = np.meshgrid(rk, ck, indexing="ij")
         rm, cm = np.meshgrid(self.rows, self.cols, indexing="ij")
-        att = self._attenuation(np.concatenate([rr.ravel(), rm.ravel()]), np.concatenate([cc.ravel(), cm.ravel()]),
-                                C, R, H)
+        r = np.concatenate([rr.ravel(), rm.ravel()])
+        c = np.concatenate([cc.ravel(), cm.ravel()])
+        oth = self._attenuation(r, c, None, 0.0, 0.0, with_marker=False)
+        d = self._dirs(r, c)
+        L = self.mk.chords(d, C, R, H)
+        if grow > 0:
+            up = np.array([0.0, 0.0, grow]) if cone else np.zeros(3)
+            Lg = self.mk.chords(d, C + up, R + grow, H + 2 * grow)
+            Ls = self.mk.chords(d, C - up, max(R - grow, 1e-9 * R), max(H - 2 * grow, 1e-9 * H))
+        else:
+            Lg = Ls = L
+        att = oth + self.marker.mu_per_mm * L
+        in_g = (oth > 0) | (Lg > 0)
+        in_s = (oth > 0) | (Ls > 0)
         T = np.exp(-att)
         nk = rr.size
-        Tk = T[:nk].reshape(nr + 1, nc + 1)
-        Tc = T[nk:].reshape(nr, nc)
-        hk = (att[:nk] > 0).reshape(nr + 1, nc + 1)
-        hc = (att[nk:] > 0).reshape(nr, nc)
-        hits = (hk[:-1, :-1], hk[:-1, 1:], hk[1:, :-1], hk[1:, 1:], hc)
-        crossing = np.any(hits, axis=0) & ~np.all(hits, axis=0)
-        # |T(centre) - mean T(corners)| is about 3x the error of the one-ray mean; ss/2 per side
-        # has about a quarter of that error
-        e = np.abs(Tc - 0.25 * (Tk[:-1, :-1] + Tk[:-1, 1:] + Tk[1:, :-1] + Tk[1:, 1:]))
+
+        def split(v):
+            k = v[:nk].reshape(nr + 1, nc + 1)
+            return (k[:-1, :-1], k[:-1, 1:], k[1:, :-1], k[1:, 1:], v[nk:].reshape(nr, nc))
+
+        g5, s5, t5 = split(in_g), split(in_s), split(T)
+        any_g = np.any(g5, axis=0)
+        crossing = any_g & ~np.all(s5, axis=0)
+        e = np.abs(t5[4] - 0.25 * (t5[0] + t5[1] + t5[2] + t5[3]))
         half = max(self.ss // 2, 1)
         lev = np.where(crossing | (e > 4 * tol), self.ss, np.where(e > tol, half, 1))
-        if dilate > 0:
-            lev = ndimage.grey_dilation(lev, size=(2 * dilate + 1, 2 * dilate + 1), mode="nearest")
-        # no rays where no shadow is near: the pixel's transmission is 1
-        near = ndimage.binary_dilation(np.any(hits, axis=0), iterations=1 + max(int(dilate), 0))
+        near = ndimage.binary_dilation(any_g, structure=np.ones((3, 3), dtype=bool))
         return np.where(near, lev, 0)
 
     def set_rays(self, level):
         """The rays of the pixels at these levels, grouped by pixel (``starts``)."""
         self.level = level
+        self._fused = None
         # the core: the pixels with rays, and twice the margin around them (the blur's input)
         on_r, on_c = np.nonzero(level > 0)
         nr, nc = self.shape
@@ -829,22 +941,36 @@ class _ShadowModel:
         self._ones = np.ones(N)
 
     # model ---------------------------------------------------------------------------------------
-    def _window(self, C, R, H, V, mu, sgn, base):
+    def _state(self, x, idx):
+        """The marker's point, sizes and the derivative directions V of the parameters x."""
+        row, col, s, ms = x[0], x[1], x[2], x[3]
+        ball = self.marker.kind == "ball"
+        rs = abs(x[idx["radius_scale"]]) if "radius_scale" in idx else 1.0
+        hs = abs(x[idx["height_scale"]]) if "height_scale" in idx else (rs if ball else 1.0)
+        Qc = self.Q00 + row * self.er + col * self.ec
+        V = np.empty((3, 3))
+        V[:, 0] = s * self.er
+        V[:, 1] = s * self.ec
+        V[:, 2] = Qc - self.F
+        return self.F + s * (Qc - self.F), self.mk.R0 * rs, self.mk.H0 * hs, V, self.marker.mu_per_mm * abs(ms)
+
+    def _window(self, x, idx, base):
         """A (k, n_pix_ext): the model I0 b <T> and its derivatives before the blur (see _k_model_ball)."""
+        C, R, H, V, mu = self._state(x, idx)
+        sgn = 1.0 if x[3] >= 0 else -1.0
         ball = self.marker.kind == "ball"
         n_size = (1 if ball else 2) if self.size_cols else 0
-        nbg = self.phi.shape[1]
         kmu = 4 + n_size
         if self.engine == "numba":
-            A = np.empty((kmu + 1 + nbg, self.starts.size - 1))
+            A = np.empty((kmu + 1, self.starts.size - 1))
             T_oth = self.T_others if self.T_others is not None else self._ones
             if ball:
                 _k_model_ball(self.r, self.c, self.w, self.starts, T_oth, self.Q00, self.er, self.ec, self.F, C, R,
-                              self.mk.R0, V, mu, self.marker.mu_per_mm, sgn, n_size, self.cell, base, self.phi, A)
+                              self.mk.R0, V, mu, self.marker.mu_per_mm, sgn, n_size, self.cell, base, A)
             else:
                 _k_model_cone(self.r, self.c, self.w, self.starts, T_oth, self.Q00, self.er, self.ec, self.F, C, R,
                               H, self.mk.R0, self.mk.H0, V, mu, self.marker.mu_per_mm, sgn, n_size,
-                              1e-3 * self.mk.R0, base, self.phi, A)
+                              1e-3 * self.mk.R0, base, A)
             return A
         L, dL = self.mk.chords_and_derivatives(self.d, C, R, H, V, self.size_cols, self.cell * np.sqrt(self.w))
         T = np.exp(-mu * L)
@@ -856,84 +982,133 @@ class _ShadowModel:
         P[self.empty, 0] = 1.0
         if self.nonempty.size:
             P[self.nonempty] = np.add.reduceat(cols, self.starts[self.nonempty], axis=0)
-        A = (base[:, None] * P).T
+        A = np.ascontiguousarray((base[:, None] * P).T)
         A[kmu] *= sgn
-        return np.vstack([A, -self.phi.T * A[0]])
+        return A
 
     def _blur(self, A, sigma):
         """Gaussian blur (scipy's kernel, truncated at 4 sigma) of (k, nr, nc), cropped by the margin."""
         m = self.margin
         if sigma <= 0:
-            return A[:, m:-m, m:-m] if m else A
+            return A[:, m:A.shape[1] - m, m:A.shape[2] - m]
         if self.engine == "numba":
-            rad = int(4.0 * sigma + 0.5)
-            if rad > m:
-                raise ConecalError(f"blur {sigma} px is too wide for the window's margin of {m} px")
-            x = np.arange(-rad, rad + 1)
-            kern = np.exp(-0.5 / (sigma * sigma) * x * x)
-            kern /= kern.sum()
+            kern = self._kernels.get(sigma)
+            if kern is None:
+                rad = int(4.0 * sigma + 0.5)
+                if rad > m:
+                    raise ConecalError(f"blur {sigma} px is too wide for the window's margin of {m} px")
+                x = np.arange(-rad, rad + 1)
+                kern = np.exp(-0.5 / (sigma * sigma) * x * x)
+                kern /= kern.sum()
+                self._kernels[sigma] = kern
             out = np.empty((A.shape[0], A.shape[1] - 2 * m, A.shape[2] - 2 * m))
             _k_blur(np.ascontiguousarray(A), kern, m, out)
             return out
         A = gaussian_filter(A, (0, sigma, sigma), mode="nearest")
-        return A[:, m:-m, m:-m] if m else A
+        return A[:, m:A.shape[1] - m, m:A.shape[2] - m]
+
+    def _core(self, x, idx):
+        """(blurred core (k, ., .), base of the box, blur sigma) at x; core None when no shadow is near."""
+        a = x[idx["bg"]]
+        base = x[4] * np.exp(-(self.phi @ a)) if a.size else np.full(self.phi.shape[0], float(x[4]))
+        nr, nc = self.shape
+        m = self.margin
+        base_box = np.ascontiguousarray(base.reshape(nr, nc)[m:nr - m, m:nc - m]).ravel()
+        b = self.blur if self.blur is not None else min(abs(x[idx["blur"]]), 2.0)
+        if self.core is None:
+            return None, base_box, b, None
+        A = self._window(x, idx, base)
+        i0, i1, j0, j1 = self.core
+        Ac = A.reshape(A.shape[0], nr, nc)[:, i0:i1, j0:j1]
+        return self._blur(Ac, b), base_box, b, Ac
+
+    def _rowcol(self, idx, npar):
+        """Parameter column of each row of the window's A (-1: none; the model row 0)."""
+        n_size = (1 if self.marker.kind == "ball" else 2) if self.size_cols else 0
+        rowcol = np.full(5 + n_size, -1, dtype=np.int64)
+        rowcol[1:4] = (0, 1, 2)
+        if n_size:
+            rowcol[4] = idx["radius_scale"]
+            if n_size == 2:
+                rowcol[5] = idx["height_scale"]
+        rowcol[4 + n_size] = 3
+        return rowcol
+
+    def residuals(self, x, idx, obs):
+        """Pearson residuals (o - m) / sqrt(m) of the box and their Jacobian (n_pix, n_params)."""
+        if self.engine != "numba" or self.blur is None:
+            mdl, J = self.evaluate(x, idx)
+            o = obs.ravel()
+            mm = np.maximum(mdl, 1.0)
+            sq = np.sqrt(mm)
+            r = (o - mdl) / sq
+            # d/dm of (o - m) / sqrt(m) = -(o + m) / (2 m^1.5)
+            fac = np.where(mdl > 1.0, -(o + mdl) / (2.0 * mm * sq), -1.0 / sq)
+            return r, J * fac[:, None]
+        Mc, base_box, _, _ = self._core(x, idx)
+        if self._fused is None or self._fused[0] != len(x):
+            nr, nc = self.shape
+            m = self.margin
+            nbg = self.phi.shape[1]
+            phi_box = np.ascontiguousarray(self.phi.reshape(nr, nc, nbg)[m:nr - m, m:nc - m].reshape(-1, nbg))
+            self._fused = (len(x), self._rowcol(idx, len(x)), phi_box)
+        _, rowcol, phi_box = self._fused
+        colsign = np.ones(len(x))
+        for name in ("radius_scale", "height_scale"):
+            if name in idx and x[idx[name]] < 0:
+                colsign[idx[name]] = -1.0
+        if Mc is None:
+            Mc, i0, j0 = np.zeros((rowcol.size, 0, 0)), 0, 0
+        else:
+            i0, j0 = self.core[0], self.core[2]
+        r = np.empty(obs.size)
+        J = np.empty((obs.size, len(x)))
+        nbg = phi_box.shape[1]
+        _k_residuals(Mc, i0, j0, base_box, phi_box, np.ascontiguousarray(obs), float(x[4]), rowcol, colsign, 4,
+                     5 if nbg else 0, r, J)
+        return r, J
 
     def evaluate(self, x, idx, want_jac=True):
-        """Model of the box (flattened) and, unless want_jac is False, its Jacobian (n_pix, n_params)."""
-        row, col, s, ms, I0 = x[0], x[1], x[2], x[3], x[4]
-        a = x[idx["bg"]]
-        rs = abs(x[idx["radius_scale"]]) if "radius_scale" in idx else 1.0
-        hs = abs(x[idx["height_scale"]]) if "height_scale" in idx else (rs if self.marker.kind == "ball" else 1.0)
-        R, H = self.mk.R0 * rs, self.mk.H0 * hs
-        Qc = self.Q00 + row * self.er + col * self.ec
-        C = self.F + s * (Qc - self.F)
-        mu = self.marker.mu_per_mm * abs(ms)
-        V = np.empty((3, 3))
-        V[:, 0] = s * self.er
-        V[:, 1] = s * self.ec
-        V[:, 2] = Qc - self.F
-        base = I0 * np.exp(-(self.phi @ a)) if a.size else np.full(self.phi.shape[0], float(I0))
-        A = self._window(C, R, H, V, mu, 1.0 if ms >= 0 else -1.0, base)
+        """Model of the box (flattened) and, unless want_jac is False, its Jacobian (n_pix, n_params).
+
+        Outside the core (farther than the blur from every pixel with rays) the model is I0 b;
+        the background's derivatives are -phi_k m (see :func:`_k_residuals`).
+        """
+        Mc, base_box, b, Ac = self._core(x, idx)
         nr, nc = self.shape
-        A = A.reshape(A.shape[0], nr, nc)
-        b = self.blur if self.blur is not None else min(abs(x[idx["blur"]]), 2.0)
-        # far from every shadow the blurred model is I0 b itself (b is smooth: the blur changes it
-        # by ~ sigma^2 |grad log b|^2, below 1e-5): blur the core of the window only
         m = self.margin
-        M = np.zeros((A.shape[0], nr - 2 * m, nc - 2 * m))
-        M[0] = base.reshape(nr, nc)[m:nr - m, m:nc - m]
+        nbr, nbc = nr - 2 * m, nc - 2 * m
+        model = base_box.reshape(nbr, nbc).copy()
+        if Mc is not None:
+            i0, j0 = self.core[0], self.core[2]
+            model[i0:i0 + Mc.shape[1], j0:j0 + Mc.shape[2]] = Mc[0]
+        model = model.ravel()
+        if not want_jac:
+            return model, None
+        J = np.zeros((len(x), nbr, nbc))
+        if Mc is not None:
+            sl = (slice(i0, i0 + Mc.shape[1]), slice(j0, j0 + Mc.shape[2]))
+            for k, c in enumerate(self._rowcol(idx, len(x))):
+                if c >= 0:
+                    J[c][sl] = Mc[k]
+            if "blur" in idx:
+                h = 1e-3
+                lo = max(b - h, 0.0)
+                J[idx["blur"]][sl] = ((self._blur(Ac[:1], b + h) - self._blur(Ac[:1], lo))[0] / (b + h - lo)
+                                      * (1.0 if x[idx["blur"]] >= 0 else -1.0))
+        J = J.reshape(len(x), -1)
+        for name in ("radius_scale", "height_scale"):
+            if name in idx and x[idx[name]] < 0:
+                J[idx[name]] *= -1.0
+        J[4] = model / x[4]
         nbg = self.phi.shape[1]
         if nbg:
-            M[-nbg:] = -np.moveaxis(self.phi.reshape(nr, nc, nbg)[m:nr - m, m:nc - m], -1, 0) * M[0]
-        if self.core is not None:
-            i0, i1, j0, j1 = self.core
-            M[:, i0:i1 - 2 * m, j0:j1 - 2 * m] = self._blur(A[:, i0:i1, j0:j1], b)
-        M = M.reshape(M.shape[0], -1)
-        if not want_jac:
-            return M[0], None
-        n_size = M.shape[0] - 5 - idx["bg"].size
-        J = np.empty((len(x), M.shape[1]))
-        J[0:3] = M[1:4]
-        J[3] = M[4 + n_size]
-        J[4] = M[0] / I0
-        J[idx["bg"]] = M[5 + n_size:]
-        if "blur" in idx:
-            h = 1e-3
-            lo = max(b - h, 0.0)
-            Jb = np.zeros((nr - 2 * m, nc - 2 * m))
-            if self.core is not None:
-                i0, i1, j0, j1 = self.core
-                Ac = A[:1, i0:i1, j0:j1]
-                Jb[i0:i1 - 2 * m, j0:j1 - 2 * m] = (self._blur(Ac, b + h) - self._blur(Ac, lo))[0] / (b + h - lo)
-            J[idx["blur"]] = Jb.ravel() * (1.0 if x[idx["blur"]] >= 0 else -1.0)
-        if "radius_scale" in idx:
-            J[idx["radius_scale"]] = M[4] * np.sign(x[idx["radius_scale"]])
-        if "height_scale" in idx:
-            J[idx["height_scale"]] = M[5] * np.sign(x[idx["height_scale"]])
-        return M[0], J.T
+            phi_box = self.phi.reshape(nr, nc, nbg)[m:nr - m, m:nc - m].reshape(-1, nbg)
+            J[idx["bg"]] = -phi_box.T * model
+        return model, J.T
 
 
-def _levenberg_marquardt(fun, x0, free, max_iter=30, tol=1e-4):
+def _levenberg_marquardt(fun, x0, free, max_iter=30, tol=1e-2):
     """Solve J' r = 0 over the free parameters; fun(x) -> (r, J) with J of all parameters.
 
     Far from the solution (a Gauss-Newton step longer than one standard deviation,
@@ -943,28 +1118,27 @@ def _levenberg_marquardt(fun, x0, free, max_iter=30, tol=1e-4):
     least-squares minimum of the point-sampled model by a fraction of a standard deviation and is
     the estimator (an unbiased estimating equation, as E r = 0 at the truth). Converged when the
     step is below sqrt(tol) standard deviations; that last step is taken without a new evaluation.
-    Returns (x, r, J, nfev, converged).
+    Returns (x, r, H, nfev, converged) with H = J'J of the free parameters at the last evaluation.
     """
     x = x0.copy()
+    all_free = bool(free.all())
     r, J = fun(x)
     cost = float(r @ r)
     lam = 1e-3
     nfev = 1
     for _ in range(max_iter):
-        Jf = J[:, free]
+        Jf = J if all_free else J[:, free]
         H = Jf.T @ Jf
         g = Jf.T @ r
-        dg = np.diag(H).copy()
-        dg[dg <= 0] = 1.0
         try:
-            gn = -np.linalg.solve(H + 1e-12 * np.diag(dg), g)
-            size_gn = float(gn @ (H @ gn))
+            gn = np.linalg.solve(H, -g)
+            size_gn = float(-(gn @ g))  # gn' H gn
         except np.linalg.LinAlgError:
             gn, size_gn = None, np.inf
         if size_gn < tol:
             x = x.copy()
             x[free] += gn
-            return x, r, J, nfev, True
+            return x, r, H, nfev, True
         if size_gn <= 1.0:  # near the solution: Gauss-Newton
             x = x.copy()
             x[free] += gn
@@ -972,6 +1146,8 @@ def _levenberg_marquardt(fun, x0, free, max_iter=30, tol=1e-4):
             nfev += 1
             cost = float(r @ r)
             continue
+        dg = np.diag(H).copy()
+        dg[dg <= 0] = 1.0
         while True:
             try:
                 dx = -np.linalg.solve(H + lam * np.diag(dg), g)
@@ -987,20 +1163,26 @@ def _levenberg_marquardt(fun, x0, free, max_iter=30, tol=1e-4):
                     break
             lam *= 10
             if lam > 1e6:
-                return x, r, J, nfev, False
+                return x, r, H, nfev, False
         x, r, J, cost = xn, rn, Jn, cn
         lam = max(lam / 10, 1e-6)
-    return x, r, J, nfev, False
+    Jf = J if all_free else J[:, free]
+    return x, r, Jf.T @ Jf, nfev, False
 
 
-def _start_background(obs, box, phi_box, ring):
+def _start_background(obs, phi_box, ring):
     """I0 and background coefficients from the window's border pixels (log-linear least squares)."""
     o = obs.ravel()
     sel = ring.ravel() & (o > 0)
     if sel.sum() < phi_box.shape[1] + 3:
         return None
-    A = np.hstack([np.ones((sel.sum(), 1)), -phi_box[sel]])
-    coef, *_ = np.linalg.lstsq(A, np.log(o[sel]), rcond=None)
+    A = np.empty((int(sel.sum()), phi_box.shape[1] + 1))
+    A[:, 0] = 1.0
+    A[:, 1:] = -phi_box[sel]
+    try:
+        coef = np.linalg.solve(A.T @ A, A.T @ np.log(o[sel]))
+    except np.linalg.LinAlgError:
+        return None
     return float(np.exp(coef[0])), coef[1:]
 
 
@@ -1109,7 +1291,7 @@ def fit_marker(image: np.ndarray, I0: float, pose: ViewPose, det: DetectorGrid, 
     ring = np.zeros(obs.shape, dtype=bool)
     k = max(min(pad, 3), 1)
     ring[:k], ring[-k:], ring[:, :k], ring[:, -k:] = True, True, True, True
-    st = _start_background(obs, box, phi_box, ring)
+    st = _start_background(obs, phi_box, ring)
     if st is not None and math.isfinite(st[0]) and st[0] > 0:
         x0[4] = st[0]
         x0[idx["bg"]] = st[1]
@@ -1123,40 +1305,40 @@ def fit_marker(image: np.ndarray, I0: float, pose: ViewPose, det: DetectorGrid, 
         hs = abs(x[idx["height_scale"]]) if "height_scale" in idx else (rs if marker.kind == "ball" else 1.0)
         return _point_from_uv(pose, det, (x[0], x[1]), x[2]), marker.radius_mm * rs, marker.height_mm * hs
 
-    def levels(x, tol_, dilate):
+    def levels(x, tol_, grow_px):
         if not adaptive:
             return np.full(model.shape, int(supersample))
         C, R, H = marker_state(x)
-        return model.levels(C, R, H, tol_, dilate)
+        return model.levels(C, R, H, tol_, grow_px * model.cell)
 
     def fun(x):
-        mdl, J = model.evaluate(x, idx)
-        mm = np.maximum(mdl, 1.0)
-        sq = np.sqrt(mm)
-        r = (o_flat - mdl) / sq
-        # d/dm of (o - m) / sqrt(m) = -(o + m) / (2 m^1.5)
-        fac = np.where(mdl > 1.0, -(o_flat + mdl) / (2.0 * mm * sq), -1.0 / sq)
-        J *= fac[:, None]
-        return r, J
+        return model.residuals(x, idx, obs)
 
-    o_flat = obs.ravel()
-    model.set_rays(levels(x0, tol, _DILATE))
-    x = x0
+    def size_px(x):
+        rs = abs(x[idx["radius_scale"]]) if "radius_scale" in idx else 1.0
+        return marker.radius_mm * rs / (abs(x[2]) * min(det.pitch_row, det.pitch_col))
+
+    model.set_rays(levels(x0, tol, _GROW_PX))
+    x = x_rays = x0
     nfev = 0
     for _ in range(3):
-        x, r, J, n, ok = _levenberg_marquardt(fun, x, free, max_iter=max_iter)
+        x, r, H, n, ok = _levenberg_marquardt(fun, x, free, max_iter=max_iter, tol=_LM_TOL)
         nfev += n
-        # the shadow may have moved or grown out of its sub-pixel rays: check (with some slack), refit
-        need = levels(x, 2 * tol, 0)
+        # the shadow may have moved or grown out of its sub-pixel rays (their margin is _GROW_PX):
+        # check, refit
+        moved = math.hypot(x[0] - x_rays[0], x[1] - x_rays[1]) + abs(size_px(x) - size_px(x_rays))
+        if adaptive is False or (moved < 0.8 * _GROW_PX and marker.kind == "ball"):
+            break
+        need = levels(x, 2 * tol, 0.0)
         if not np.any(need > model.level):
             break
-        model.set_rays(np.maximum(levels(x, tol, _DILATE), model.level))
+        model.set_rays(np.maximum(levels(x, tol, _GROW_PX), model.level))
+        x_rays = x
     dof = max(r.size - int(free.sum()), 1)
     chi2 = float((r @ r) / dof)
     counts = x[4] >= 50  # Poisson counts: chi-square about 1 for a good fit
-    Jf = J[:, free]
     try:
-        cov = np.linalg.inv(Jf.T @ Jf) * (max(chi2, 1.0) if counts else chi2)
+        cov = np.linalg.inv(H) * (max(chi2, 1.0) if counts else chi2)
         std = (math.sqrt(cov[0, 0]), math.sqrt(cov[1, 1]))
     except (np.linalg.LinAlgError, ValueError):
         std = (float("nan"), float("nan"))
