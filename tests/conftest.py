@@ -36,6 +36,13 @@ def random_octahedron_pose(rng, g, min_alpha_zh=0.5):
         return Octahedron(delta), center, A
 
 
+def pytest_collection_modifyitems(config, items):
+    """Tests that load RTK's wrappers (tens of seconds the first time) run on one worker."""
+    for item in items:
+        if "rtk" in item.name or item.module.__name__.endswith("test_reconstruct_adjust"):
+            item.add_marker(pytest.mark.xdist_group("itk"))
+
+
 @pytest.fixture
 def rng():
     return np.random.default_rng(12345)

@@ -338,15 +338,7 @@ def write_tiff(path: Path, img: np.ndarray) -> str:
 MAX_IMAGE_PIXELS = 16384 * 16384
 
 
-def _check_header(path: Path, shape) -> None:
-    """Shape and dtype from the TIFF header, before anything is decoded."""
-    try:
-        with tifffile.TiffFile(path) as tif:
-            page = tif.pages[0]
-            hshape, dtype = tuple(page.shape), np.dtype(page.dtype) if page.dtype is not None else None
-            n_pages = len(tif.pages)
-    except Exception as exc:  # noqa: BLE001 - any decoder error
-        raise ConecalError(f"{path}: cannot read the image ({type(exc).__name__}); is it a TIFF?") from None
+def _check_header_values(path, shape, hshape, dtype, n_pages) -> None:
     if n_pages != 1 or len(hshape) != 2:
         raise ConecalError(f"{path}: expected one 2D image, got {n_pages} page(s) of shape {hshape}")
     if int(np.prod(hshape)) > MAX_IMAGE_PIXELS:
@@ -452,25 +444,43 @@ def read_image(path, shape, allow_constant: bool = False) -> np.ndarray:
         One line naming the file (and the page or frames) and the reason.
     """
     if isinstance(path, ImageRef):
-        a = (_read_page(path, shape) if path.dataset is None else _read_frames(path, shape)).astype(float)
+        raw = _read_page(path, shape) if path.dataset is None else _read_frames(path, shape)
     else:
-        _check_header(path, shape)
-        try:
+        raw = _read_tiff(path, shape)
+    return _checked_values(path, raw, allow_constant)
+
+
+def _read_tiff(path: Path, shape) -> np.ndarray:
+    """A one-page TIFF, opened once: its header checked (shape, dtype, size) before the pixels are decoded."""
+    try:
+        with tifffile.TiffFile(path) as tif:
+            page = tif.pages[0]
+            hshape, dtype = tuple(page.shape), np.dtype(page.dtype) if page.dtype is not None else None
+            n_pages = len(tif.pages)
+            _check_header_values(path, shape, hshape, dtype, n_pages)
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
-                img = tifffile.imread(path)
-        except Exception as exc:  # noqa: BLE001 - any decoder error
-            raise ConecalError(f"{path}: cannot read the image ({type(exc).__name__}); is it a TIFF?") from None
-        _check_dtype(path, img.dtype)
-        if img.ndim != 2 or tuple(img.shape) != tuple(shape):
-            raise ConecalError(f"{path}: image shape {img.shape} differs from the manifest's detector shape "
-                               f"{tuple(shape)}")
-        a = img.astype(float)
-    if not np.all(np.isfinite(a)):
+                img = page.asarray()
+    except ConecalError:
+        raise
+    except Exception as exc:  # noqa: BLE001 - any decoder error
+        raise ConecalError(f"{path}: cannot read the image ({type(exc).__name__}); is it a TIFF?") from None
+    _check_dtype(path, img.dtype)
+    if img.ndim != 2 or tuple(img.shape) != tuple(shape):
+        raise ConecalError(f"{path}: image shape {img.shape} differs from the manifest's detector shape {tuple(shape)}")
+    return img
+
+
+def _checked_values(path, raw: np.ndarray, allow_constant: bool) -> np.ndarray:
+    """Finite (floats), not negative (signed types), not constant; as float64. Integer images skip the checks
+    their type cannot fail, so a 16-bit image costs two reductions."""
+    kind = raw.dtype.kind
+    if kind == "f" and not np.all(np.isfinite(raw)):
         raise ConecalError(f"{path}: the image holds NaN or infinite values")
-    if float(a.min()) < 0:
-        raise ConecalError(f"{path}: the image holds negative intensities (min {a.min():g}); a projection counts "
+    lo, hi = float(raw.min()), float(raw.max())
+    if kind != "u" and lo < 0:
+        raise ConecalError(f"{path}: the image holds negative intensities (min {lo:g}); a projection counts "
                            "photons: subtract no offset, or give the dark field separately")
-    if not allow_constant and float(a.max()) == float(a.min()):
-        raise ConecalError(f"{path}: the image is constant ({a.max():g}): no markers to find")
-    return a
+    if not allow_constant and hi == lo:
+        raise ConecalError(f"{path}: the image is constant ({hi:g}): no markers to find")
+    return raw.astype(float)
