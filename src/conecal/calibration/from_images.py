@@ -97,14 +97,16 @@ def _fields(scan):
     return _CACHE["flat"], _CACHE["dark"]
 
 
-def _load(scan, im):
-    """(image, attenuation, I0, intensities with the flat field divided out) of one image."""
+def _load(scan, im, with_raw: bool = True):
+    """(image, attenuation, I0, intensities with the flat field divided out or None) of one image."""
     flat, dark = _fields(scan)
     img = read_image(im.file, scan.detector.shape)
     if isinstance(scan.phantom, Octahedron):  # as in earlier versions (same results)
         p, I0 = attenuation(img, flat=flat, dark=dark)
     else:
         p, I0 = _attenuation_fast(img, flat, dark)
+    if not with_raw:
+        return img, p, I0, None
     raw = img - (dark if dark is not None else 0.0)
     if flat is not None:
         raw = raw / np.maximum(flat - (dark if dark is not None else 0.0), 1e-9) * I0
@@ -197,22 +199,39 @@ def find_shadows(p: np.ndarray, I0: float, min_pixels: int = 6, factor: int = 1)
     sm = small if 0.15 * peak > 8 * noise else ndimage.uniform_filter(small, 3)
     peak = float(sm.max())
     thr = max(3 * noise, 0.15 * peak) if peak > 0 else np.inf
-    lab, _ = ndimage.label(sm > thr)
+    mask = sm > thr
+    # components on a 2 x 2 pooled mask (a quarter of the work), then split at full resolution in each box
+    g = 2 if min(mask.shape) >= 64 else 1
+    mr, mc = mask.shape[0] - mask.shape[0] % g, mask.shape[1] - mask.shape[1] % g
+    if g > 1:
+        mm = mask[:mr, :mc]
+        pooled = mm[0::2, 0::2] | mm[1::2, 0::2] | mm[0::2, 1::2] | mm[1::2, 1::2]
+    else:
+        pooled = mask
+    lab, _ = ndimage.label(pooled)
     blobs = []
-    for sl in ndimage.find_objects(lab):
+    for idx, sl in enumerate(ndimage.find_objects(lab), 1):
         if sl is None:
             continue
-        r0, r1 = max(sl[0].start * f - f, 0), min(sl[0].stop * f + f, nr) - 1
-        c0, c1 = max(sl[1].start * f - f, 0), min(sl[1].stop * f + f, nc) - 1
-        w = p[r0:r1 + 1, c0:c1 + 1]
-        m = w > thr
-        if m.sum() < min_pixels:
-            continue
-        rows, cols = np.nonzero(m)
-        ww = w[m]
-        blobs.append({"box": (r0 + int(rows.min()), r0 + int(rows.max()), c0 + int(cols.min()), c0 + int(cols.max())),
-                      "area": int(m.sum()), "peak": float(ww.max()),
-                      "centroid": (float(r0 + (rows * ww).sum() / ww.sum()), float(c0 + (cols * ww).sum() / ww.sum()))})
+        s0, s1 = max(sl[0].start - 1, 0), min(sl[0].stop + 1, lab.shape[0])
+        t0, t1 = max(sl[1].start - 1, 0), min(sl[1].stop + 1, lab.shape[1])
+        own = np.repeat(np.repeat(lab[s0:s1, t0:t1] == idx, g, axis=0), g, axis=1)  # this component only
+        b0, a0 = s0 * g * f, t0 * g * f
+        w_all = p[b0:b0 + own.shape[0] * f, a0:a0 + own.shape[1] * f]
+        m_all = (w_all > thr) if f > 1 else mask[b0:b0 + own.shape[0], a0:a0 + own.shape[1]]
+        if f > 1:
+            own = np.repeat(np.repeat(own, f, axis=0), f, axis=1)
+        m_all = m_all & own[: m_all.shape[0], : m_all.shape[1]]
+        parts, n_parts = ndimage.label(m_all)  # shadows that the pooling joined, apart again
+        for k in range(1, n_parts + 1):
+            m = parts == k
+            if m.sum() < min_pixels:
+                continue
+            rows, cols = np.nonzero(m)
+            ww = w_all[m]
+            blobs.append({"box": (b0 + int(rows.min()), b0 + int(rows.max()), a0 + int(cols.min()), a0 + int(cols.max())),
+                          "area": int(m.sum()), "peak": float(ww.max()),
+                          "centroid": (float(b0 + (rows * ww).sum() / ww.sum()), float(a0 + (cols * ww).sum() / ww.sum()))})
     blobs.sort(key=lambda b: -b["area"] * b["peak"])
     return blobs
 
@@ -236,13 +255,14 @@ def _find_in_image(args):
     """Stage 1 for one image: blobs and their geometry-free localisations."""
     scan, im, nominal = args
     t0 = time.perf_counter()
-    img, p, I0, _ = _load(scan, im)
+    img, p, I0, _ = _load(scan, im, with_raw=False)
     t_read = time.perf_counter() - t0
     saturated = bool(img.max() >= 65535)
     del img
-    small = _reduced_background(p, _shadow_diameter_px(scan, nominal), 4)
-    if float(np.percentile(small, 99)) > 0.05:  # a holder's background (5 % of the beam or more): take it away
-        p = p - _expand(small, 4, p.shape)
+    diameter = _shadow_diameter_px(scan, nominal)
+    coarse = _reduced_background(p, diameter, 8)  # is there a background at all? (cheap)
+    if float(np.percentile(coarse, 99)) > 0.05:  # a holder's background (5 % of the beam or more): take it away
+        p = p - _expand(_reduced_background(p, diameter, 4), 4, p.shape)
     base = ball_centroid if scan.marker.kind == "ball" else cone_line_fit
     # the octahedron scans keep the full-resolution finder of earlier versions (same results)
     if isinstance(scan.phantom, Octahedron):
