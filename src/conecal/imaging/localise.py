@@ -628,7 +628,7 @@ def _k_residuals(Mc, ci0, cj0, base_box, phi_box, obs, I0, rowcol, colsign, icol
 
 _LM_TOL = 1e-2  # Gauss-Newton stops at a step below 0.1 std (taken blind): within 0.01 std of the root
 _GROW_PX = 0.25  # the margin (px) of the fitted marker's edge for its motion during the fit
-_BACKGROUNDS = {"none": 0, "constant": 0, "plane": 2, "quadratic": 5}
+_BACKGROUNDS = {"none": 0, "constant": 0, "plane": 2, "quadratic": 5, "cubic": 9}
 
 
 def _background_basis(kind: str, rr, cc, centre, half):
@@ -641,6 +641,8 @@ def _background_basis(kind: str, rr, cc, centre, half):
         return np.stack([u, v], -1)
     if kind == "quadratic":
         return np.stack([u, v, u * u - 1.0 / 3.0, u * v, v * v - 1.0 / 3.0], -1)
+    if kind == "cubic":
+        return np.stack([u, v, u * u - 1.0 / 3.0, u * v, v * v - 1.0 / 3.0, u ** 3, u * u * v, u * v * v, v ** 3], -1)
     return np.zeros(u.shape + (0,))
 
 
@@ -679,7 +681,7 @@ def _hull_points(marker: Marker, point_mm, source_mm, grow: float = 1.0) -> np.n
 
 
 def fit_window(pose: ViewPose, det: DetectorGrid, marker: Marker, start_rc, depth_fraction: float, *,
-               pad: int = 4, fit_size: bool = False):
+               pad: int = 6, fit_size: bool = False):
     """The pixel box (r0, r1, c0, c1) that :func:`fit_marker` fits, clipped to the detector.
 
     It holds the marker's shadow at its start (grown by 30 % when the size is fitted) and ``pad``
@@ -1050,7 +1052,8 @@ class _ShadowModel:
             nr, nc = self.shape
             m = self.margin
             nbg = self.phi.shape[1]
-            phi_box = np.ascontiguousarray(self.phi.reshape(nr, nc, nbg)[m:nr - m, m:nc - m].reshape(-1, nbg))
+            phi_box = np.ascontiguousarray(self.phi.reshape(nr, nc, nbg)[m:nr - m, m:nc - m].reshape(
+                (nr - 2 * m) * (nc - 2 * m), nbg))
             self._fused = (len(x), self._rowcol(idx, len(x)), phi_box)
         _, rowcol, phi_box = self._fused
         colsign = np.ones(len(x))
@@ -1187,8 +1190,8 @@ def _start_background(obs, phi_box, ring):
 
 
 def fit_marker(image: np.ndarray, I0: float, pose: ViewPose, det: DetectorGrid, marker: Marker, start_rc,
-               depth_fraction: float, *, blur_px: float | None = 0.5, supersample: int = 4, pad: int = 4,
-               fit_depth: bool = True, fit_size: bool = False, others=(), background: str = "plane",
+               depth_fraction: float, *, blur_px: float | None = 0.5, supersample: int = 4, pad: int = 6,
+               fit_depth: bool = True, fit_size: bool = False, others=(), background: str = "quadratic",
                adaptive: bool = True, smooth_tol: float = 0.05, max_iter: int = 30, origin=(0, 0),
                engine: str = "auto") -> Localisation:
     """Fit the exact shadow model of a marker to the grey values around it.
@@ -1222,11 +1225,12 @@ def fit_marker(image: np.ndarray, I0: float, pose: ViewPose, det: DetectorGrid, 
         depth at ``depth_fraction`` (size and depth are nearly interchangeable in a shadow).
     others : list of (Marker, point_mm)
         Neighbouring markers whose shadows reach into the window (modelled, not fitted).
-    background : {"plane", "quadratic", "none"}
+    background : {"quadratic", "plane", "cubic", "none"}
         The window's background b(r, c) = exp(-polynomial) (a polynomial in attenuation) that
-        multiplies I0: "plane" (a gradient: 2 parameters, the default), "quadratic" (5), "none"
+        multiplies I0: "quadratic" (5 parameters, the default), "plane" (a gradient, 2), "cubic"
+        (9: for a ball near the edge of a plastic holder's shadow; 20-35 % less precise), "none"
         (a flat I0 only). Real markers sit in a holder whose smooth attenuation would bias the
-        centre of a flat-background fit.
+        centre of a flat-background fit (a 20 % gradient over the window: 1.5 px).
     adaptive : bool
         Supersample only the pixels near an edge (where the transmission is not smooth to within
         ``smooth_tol`` of the pixel's Poisson noise at I0); False supersamples every pixel.
@@ -1315,8 +1319,8 @@ def fit_marker(image: np.ndarray, I0: float, pose: ViewPose, det: DetectorGrid, 
         return model.residuals(x, idx, obs)
 
     def size_px(x):
-        rs = abs(x[idx["radius_scale"]]) if "radius_scale" in idx else 1.0
-        return marker.radius_mm * rs / (abs(x[2]) * min(det.pitch_row, det.pitch_col))
+        _, R, H = marker_state(x)
+        return (R if marker.kind == "ball" else max(R, H)) / (abs(x[2]) * min(det.pitch_row, det.pitch_col))
 
     model.set_rays(levels(x0, tol, _GROW_PX))
     x = x_rays = x0
@@ -1327,7 +1331,7 @@ def fit_marker(image: np.ndarray, I0: float, pose: ViewPose, det: DetectorGrid, 
         # the shadow may have moved or grown out of its sub-pixel rays (their margin is _GROW_PX):
         # check, refit
         moved = math.hypot(x[0] - x_rays[0], x[1] - x_rays[1]) + abs(size_px(x) - size_px(x_rays))
-        if adaptive is False or (moved < 0.8 * _GROW_PX and marker.kind == "ball"):
+        if adaptive is False or moved < 0.8 * _GROW_PX:
             break
         need = levels(x, 2 * tol, 0.0)
         if not np.any(need > model.level):
@@ -1397,7 +1401,7 @@ def fit_markers(image: np.ndarray, I0: float, pose: ViewPose, det: DetectorGrid,
 
 
 def marker_crlb(pose: ViewPose, det: DetectorGrid, marker: Marker, point_mm, I0: float, *, blur_px: float = 0.5,
-                supersample: int = 4, pad: int = 4, background: str = "plane", others=(), engine: str = "auto") -> dict:
+                supersample: int = 4, pad: int = 6, background: str = "quadratic", others=(), engine: str = "auto") -> dict:
     """Cramer-Rao bound (px) of the projected marker position under Poisson noise.
 
     Parameters
