@@ -18,7 +18,7 @@ import math
 
 import numpy as np
 
-__all__ = ["numeric_jacobian", "wrap_angle", "angle_distance", "rotation_angle", "rotation_axis", "kabsch",
+__all__ = ["finite_or_none", "numeric_jacobian", "wrap_angle", "angle_distance", "rotation_angle", "rotation_axis", "kabsch",
            "tangent_basis"]
 
 
@@ -118,3 +118,19 @@ def tangent_basis(e: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     t1 = np.cross(e, a)
     t1 /= np.linalg.norm(t1)
     return e, t1, np.cross(e, t1)
+
+
+def finite_or_none(x) -> float | None:
+    """``x`` as a float if it is a finite number, else None (for values read from files).
+
+    Examples
+    --------
+    >>> from conecal.numerics import finite_or_none
+    >>> finite_or_none("2.5"), finite_or_none(float("nan")), finite_or_none(None)
+    (2.5, None, None)
+    """
+    try:
+        x = float(x)
+    except (TypeError, ValueError):
+        return None
+    return x if math.isfinite(x) else None

@@ -29,6 +29,7 @@ from conecal.errors import ConecalError
 from conecal.io.formats import geometry_from_dict
 from conecal.io.scan import detector_from_spec
 from conecal.model.parameters import STD_KEYS
+from conecal.numerics import finite_or_none
 from conecal.report.adjust import compare_geometries
 
 __all__ = ["SCHEMA_VERSION", "HISTORY_PARAMETERS", "record", "list_calibrations", "drift_flags", "format_history",
@@ -172,21 +173,13 @@ def _now() -> str:
     return _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="microseconds")
 
 
-def _finite_or_none(x):
-    try:
-        x = float(x)
-    except (TypeError, ValueError):
-        return None
-    return x if math.isfinite(x) else None
-
-
 def _std_of(geometry_dict: dict) -> dict:
     std = geometry_dict.get("std") or {}
     out = {}
     for p in HISTORY_PARAMETERS:
         key, i = STD_KEYS[p]
         try:
-            out[p] = _finite_or_none(std[key] if i is None else std[key][i])
+            out[p] = finite_or_none(std[key] if i is None else std[key][i])
         except (KeyError, IndexError, TypeError):
             out[p] = None
     return out
@@ -246,7 +239,7 @@ def record(db_path, scanner: str, geometry_dict: dict, *, inputs=(), command=Non
     if detector is None and isinstance(geometry_dict.get("detector"), dict):
         detector = geometry_dict["detector"]
     det_spec = _detector_spec(detector)
-    rms_mm = _finite_or_none(geometry_dict.get("rms_reprojection_mm"))
+    rms_mm = finite_or_none(geometry_dict.get("rms_reprojection_mm"))
     rms_px = None
     if rms_mm is not None and det_spec is not None:
         pitch = det_spec["pixel_pitch_mm"]
@@ -262,7 +255,7 @@ def record(db_path, scanner: str, geometry_dict: dict, *, inputs=(), command=Non
                "geometry_json"])
     values = ([scanner, time_utc or _now()] + [float(params[p]) for p in HISTORY_PARAMETERS]
               + [std[p] for p in HISTORY_PARAMETERS]
-              + [rms_mm, _finite_or_none(geometry_dict.get("max_reprojection_mm")), rms_px,
+              + [rms_mm, finite_or_none(geometry_dict.get("max_reprojection_mm")), rms_px,
                  len(geometry_dict.get("outliers") or []), json.dumps(det_spec) if det_spec else None,
                  json.dumps(hashed), command, __version__, text])
     con = connect(db_path)

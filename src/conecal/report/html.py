@@ -55,11 +55,12 @@ from conecal.io.safe import write_atomic, write_text_atomic
 from conecal.io.scan import detector_from_spec, load_scan, read_image
 from conecal.model.geometry import ScannerGeometry
 from conecal.model.parameters import PARAMETERS, STD_KEYS
+from conecal.numerics import finite_or_none
 from conecal.report import figures as F
 from conecal.report.adjust import (
-    edge_pixels,
     adjustment_plan,
     compare_geometries,
+    edge_pixels,
     format_adjustment,
 )
 from conecal.report.figures import figure_png
@@ -124,18 +125,10 @@ def _as_scan(obj):
     return load_scan(obj), str(obj)
 
 
-def _finite(x):
-    try:
-        x = float(x)
-    except (TypeError, ValueError):
-        return None
-    return x if math.isfinite(x) else None
-
-
 def _param_value(gd: dict, g, name: str):
     if name in ("x0_mm", "y0_mm", "z0_mm"):
         c = gd.get("phantom_center_mm")
-        return _finite(c[("x0_mm", "y0_mm", "z0_mm").index(name)]) if isinstance(c, list) and len(c) == 3 else None
+        return finite_or_none(c[("x0_mm", "y0_mm", "z0_mm").index(name)]) if isinstance(c, list) and len(c) == 3 else None
     return float(g.parameters()[name])
 
 
@@ -144,7 +137,7 @@ def _block_value(block, name):
         return None
     key, i = STD_KEYS[name]
     try:
-        return _finite(block[key] if i is None else block[key][i])
+        return finite_or_none(block[key] if i is None else block[key][i])
     except (KeyError, IndexError, TypeError):
         return None
 
@@ -392,21 +385,21 @@ def report_data(geometry_dict, *, measurements=None, scan=None, compare=None, de
                       "from": "measured positions" if meas is not None and angles is not None else
                       ("positions predicted by the geometry" if pred_uv is not None else None)}
     d["per_view"] = {"angles": angles, "rms": per_view,
-                     "outlier_angles": sorted({o.get("angle_deg") for o in out if _finite(o.get("angle_deg")) is not None})}
+                     "outlier_angles": sorted({o.get("angle_deg") for o in out if finite_or_none(o.get("angle_deg")) is not None})}
     d["n_markers"] = int(norms.size + len(out))
-    d["rms"] = float(np.sqrt(np.mean(norms**2))) if norms.size else _finite(gd.get("rms_reprojection_mm"))
-    d["worst"] = float(norms.max()) if norms.size else _finite(gd.get("max_reprojection_mm"))
+    d["rms"] = float(np.sqrt(np.mean(norms**2))) if norms.size else finite_or_none(gd.get("rms_reprojection_mm"))
+    d["worst"] = float(norms.max()) if norms.size else finite_or_none(gd.get("max_reprojection_mm"))
     if not norms.size and d["rms"] is not None and det:
         p = math.sqrt(pc * pr)
         d["rms"], d["worst"] = d["rms"] / p, (d["worst"] / p if d["worst"] is not None else None)
-    d["rms_all_mm"] = _finite(gd.get("rms_reprojection_mm"))
+    d["rms_all_mm"] = finite_or_none(gd.get("rms_reprojection_mm"))
     d["outliers"] = []
     for o in out:
-        r_mm = _finite(o.get("residual_mm"))
+        r_mm = finite_or_none(o.get("residual_mm"))
         d["outliers"].append({"view": o.get("view"), "angle_deg": o.get("angle_deg"), "label": o.get("label"),
                               "residual_mm": r_mm, "residual_px": (r_mm / math.sqrt(pc * pr) if det and r_mm is not None
                                                                    else None),
-                              "residual_sigma": _finite(o.get("residual_sigma"))})
+                              "residual_sigma": finite_or_none(o.get("residual_sigma"))})
 
     # parameters and comparisons
     refs = []
@@ -471,10 +464,10 @@ def report_data(geometry_dict, *, measurements=None, scan=None, compare=None, de
         for v in meas.views:
             for lab, q in (v.extra.get("quality") or {}).items():
                 s = q.get("std_px") if isinstance(q, dict) else None
-                vals = [x for x in (s if isinstance(s, list) else [s]) if _finite(x) is not None]
+                vals = [x for x in (s if isinstance(s, list) else [s]) if finite_or_none(x) is not None]
                 stds += vals
                 by_label.setdefault(lab, []).extend(vals)
-    noise = _finite(gd.get("noise_sigma_mm"))
+    noise = finite_or_none(gd.get("noise_sigma_mm"))
     d["localisation"] = {"n": len(stds),
                          "median_px": float(np.median(stds)) if stds else None,
                          "p90_px": float(np.percentile(stds, 90)) if stds else None,
