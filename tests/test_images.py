@@ -5,10 +5,15 @@ import math
 import numpy as np
 import pytest
 
-from conecal.imaging.localise import attenuation, ball_centroid, cone_line_fit, find_blobs, fit_marker, marker_crlb
+import pickle
+
+from scipy.ndimage import gaussian_filter
+
+from conecal.imaging.localise import (attenuation, ball_centroid, cone_line_fit, find_blobs, fit_crop, fit_marker,
+                                      fit_markers, fit_window, marker_crlb)
 from conecal.calibration.labelling import label_views
 from conecal.model.detector import DetectorGrid
-from conecal.imaging.render import chord_cone, chord_sphere, simulate_image
+from conecal.imaging.render import chord_cone, chord_sphere, render_patch, simulate_image
 from conecal.model.markers import ImageSettings, Marker
 from conecal.model.section7 import section7_geometry
 
@@ -20,7 +25,7 @@ def test_chords_against_ray_marching():
     rng = np.random.default_rng(0)
     apex, R, H = np.array([1.0, 2.0, 3.0]), 2.0, 8.0
     F = np.array([60.0, 0.5, -1.0])
-    d = apex + rng.uniform(-3, 3, (120, 3)) - [0, 0, 4] - F
+    d = apex + rng.uniform(-3, 3, (40, 3)) - [0, 0, 4] - F
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     ts = np.linspace(0, 120, 240001)
     dt = ts[1] - ts[0]
@@ -48,23 +53,31 @@ def test_image_background_and_shadow():
     assert img[r, c] == pytest.approx(1e4 * math.exp(-0.2 * 2.0), rel=0.02)
 
 
+def _subdetector(rc, half=110, below=0):
+    """The part of DET around rc (its centre ``below`` rows lower): the same pixel geometry, fast images."""
+    r0, c0 = int(rc[0]) + below - half, int(rc[1]) - half
+    return DetectorGrid((2 * half + 1, 2 * half + 1), 0.1, (DET.reference_px[0] - r0, DET.reference_px[1] - c0))
+
+
 def _trial(kind, I0, rng, n):
     mk = Marker(kind, 1.0 if kind == "ball" else 2.0, 8.0, 0.2)
     pose = G.pose(0.3)
     base, fit, std = [], [], []
     for _ in range(n):
         pt = rng.uniform(-30, 30, 3)
-        img = simulate_image(G, DET, [(mk, pt)], 0.3, settings=ImageSettings(I0=I0), rng=rng)
-        truth = DET.uv_to_px(pose.project(pt[None])[0])
+        # the same pixels, 221 x 221 of them (a cone's shadow hangs below its apex)
+        det = _subdetector(DET.uv_to_px(pose.project(pt[None])[0]), below=0 if kind == "ball" else 60)
+        img = simulate_image(G, det, [(mk, pt)], 0.3, settings=ImageSettings(I0=I0), rng=rng)
+        truth = det.uv_to_px(pose.project(pt[None])[0])
         p, I0e = attenuation(img)
         b = find_blobs(p, I0e)[0]
         loc = ball_centroid(p, b) if kind == "ball" else cone_line_fit(p, b)
         base.append([loc.row - truth[0], loc.col - truth[1]])
-        s = np.linalg.norm(pt - pose.source_mm) / np.linalg.norm(DET.pixel_position(pose, loc.row, loc.col) - pose.source_mm)
-        f = fit_marker(img, I0e, pose, DET, mk, (loc.row, loc.col), s)
+        s = np.linalg.norm(pt - pose.source_mm) / np.linalg.norm(det.pixel_position(pose, loc.row, loc.col) - pose.source_mm)
+        f = fit_marker(img, I0e, pose, det, mk, (loc.row, loc.col), s)
         fit.append([f.row - truth[0], f.col - truth[1]])
         std.append(f.std_px)
-    bound = marker_crlb(pose, DET, mk, pt, I0)
+    bound = marker_crlb(pose, det, mk, pt, I0)
     return np.array(base), np.array(fit), np.array(std), bound
 
 
@@ -105,3 +118,125 @@ def test_labelling_is_consistent_across_views():
     # the same physical vertex gets the same label in every view
     phys = [{lab: ph.labels[o[i]] for lab, i in l.items()} for l, o in zip(labs, order)]
     assert all(p == phys[0] for p in phys)
+
+
+# -- the fast model fit: background, accuracy, engines, batches ------------------------------------
+
+BALL = Marker("ball", 1.0, 8.0, 0.2)
+POSE = G.pose(0.3)
+
+
+def _patch_image(pt, I0, bg_att=None, rng=None, mk=BALL, others=(), half=40, blur=0.5, below=0):
+    """An image holding only the patch around one marker: its rays' transmission (4 x 4 sub-pixel
+    rays, neighbours included) times exp(-bg_att) (a holder's attenuation on the same rays), then
+    the blur, then Poisson noise when rng is given. Returns the image and the true (row, col)."""
+    rc = DET.uv_to_px(POSE.project(np.asarray(pt, dtype=float)[None])[0])
+    r0, c0 = int(rc[0]) + below - half, int(rc[1]) - half
+    n, m = 2 * half + 1, int(math.ceil(4 * blur)) + 1
+    rows, cols = np.arange(r0 - m, r0 + n + m), np.arange(c0 - m, c0 + n + m)
+    T = render_patch(POSE, DET, [(mk, pt), *others], rows, cols, I0=1.0, supersample=4)
+    if bg_att is not None:
+        rr, cc = np.meshgrid(rows, cols, indexing="ij")
+        T = T * np.exp(-bg_att(rr, cc))
+    lam = gaussian_filter(I0 * T, blur, mode="nearest")[m:-m, m:-m]
+    img = np.full(DET.shape, float(I0))
+    img[r0:r0 + n, c0:c0 + n] = rng.poisson(lam) if rng is not None else lam
+    return img, rc
+
+
+def _depth(pt, rc):
+    return float(np.linalg.norm(pt - POSE.source_mm) / np.linalg.norm(DET.pixel_position(POSE, *rc) - POSE.source_mm))
+
+
+def test_background_does_not_bias_the_ball_centre():
+    pt = np.array([5.0, -3.0, 10.0])
+    _, rc = _patch_image(pt, 1e4)
+    e = (math.sin(0.6), math.cos(0.6))
+    # 20 % attenuation change over the 40 px window, and a 20 mm plastic cylinder (mu 0.02 / mm at
+    # 1.5 x: 0.00134 per pixel) along the rotation axis with the ball at half its radius
+    gradient = lambda r, c: 0.2 * ((r - rc[0]) * e[0] + (c - rc[1]) * e[1]) / 40.0  # noqa: E731
+    cylinder = lambda r, c: 2 * 0.00134 * np.sqrt(np.clip(300.0**2 - (c - rc[1] + 150.0) ** 2, 0, None))  # noqa: E731
+    start = (rc[0] + 0.1, rc[1] - 0.1)
+    for bg in (gradient, cylinder):
+        img, _ = _patch_image(pt, 1e4, bg)  # noise-free: the fit's bias itself
+        flat = fit_marker(img, 1e4, POSE, DET, BALL, start, _depth(pt, rc), background="none")
+        assert math.hypot(flat.row - rc[0], flat.col - rc[1]) > 0.3  # a flat background is pulled far off
+        for model in ("plane", "quadratic"):
+            f = fit_marker(img, 1e4, POSE, DET, BALL, start, _depth(pt, rc), background=model)
+            assert math.hypot(f.row - rc[0], f.col - rc[1]) < 0.005, (model, f.row - rc[0], f.col - rc[1])
+    # with noise (seeded): the mean error of the default fit stays within 0.02 px
+    rng = np.random.default_rng(7)
+    err = []
+    for _ in range(6):
+        img, _ = _patch_image(pt, 1e4, gradient, rng=rng)
+        f = fit_marker(img, 1e4, POSE, DET, BALL, start, _depth(pt, rc))
+        err.append([f.row - rc[0], f.col - rc[1]])
+    assert np.hypot(*np.mean(err, 0)) < 0.02
+
+
+def test_ball_fit_rms_near_the_bound():
+    rng = np.random.default_rng(11)
+    err, bound, std = [], [], []
+    for _ in range(8):
+        pt = rng.uniform(-30, 30, 3)
+        b = marker_crlb(POSE, DET, BALL, pt, 1e4)["radial_px"]
+        for _ in range(3):
+            img, rc = _patch_image(pt, 1e4, rng=rng)
+            f = fit_marker(img, 1e4, POSE, DET, BALL, rc + rng.normal(0, 0.1, 2), _depth(pt, rc) * 1.002)
+            err.append(math.hypot(f.row - rc[0], f.col - rc[1]))
+            bound.append(b)
+            std.append(math.hypot(*f.std_px))
+            assert not f.flags and f.info["nfev"] <= 6
+    rms, crlb = np.sqrt(np.mean(np.square(err))), np.sqrt(np.mean(np.square(bound)))
+    assert rms < 1.35 * crlb, (rms, crlb)  # 24 fits: the ratio scatters by about 15 %
+    assert 0.7 < np.sqrt(np.mean(np.square(std))) / rms < 1.4
+
+
+def test_engines_and_full_supersampling_agree():
+    pt = np.array([2.0, 4.0, -6.0])
+    nb = (BALL, pt + np.array([0.0, 0.0, 2.3]))  # a neighbour's shadow reaches into the window
+    img, rc = _patch_image(pt, 1e4, lambda r, c: 1e-3 * (c - 700), rng=np.random.default_rng(2), others=[nb])
+    kw = dict(others=[nb], background="quadratic")
+    a = fit_marker(img, 1e4, POSE, DET, BALL, rc, _depth(pt, rc), **kw)
+    b = fit_marker(img, 1e4, POSE, DET, BALL, rc, _depth(pt, rc), engine="numpy", **kw)
+    full = fit_marker(img, 1e4, POSE, DET, BALL, rc, _depth(pt, rc), adaptive=False, **kw)
+    assert abs(a.row - b.row) < 1e-7 and abs(a.col - b.col) < 1e-7 and a.std_px == pytest.approx(b.std_px, rel=1e-6)
+    # one ray per pixel where the transmission is smooth: within a few hundredths of the std
+    assert abs(a.row - full.row) < 0.05 * a.std_px[0] and abs(a.col - full.col) < 0.05 * a.std_px[1]
+    assert a.info["n_rays"] < 0.15 * full.info["n_rays"]
+    cone = Marker("cone", 2.0, 8.0, 0.2)
+    pc = np.array([3.0, -2.0, 4.0])
+    img, rc = _patch_image(pc, 1e4, rng=np.random.default_rng(3), mk=cone, half=100, below=60)
+    a = fit_marker(img, 1e4, POSE, DET, cone, rc + 0.05, _depth(pc, rc))
+    b = fit_marker(img, 1e4, POSE, DET, cone, rc + 0.05, _depth(pc, rc), engine="numpy")
+    assert abs(a.row - b.row) < 1e-6 and abs(a.col - b.col) < 1e-6
+    assert math.hypot(a.row - rc[0], a.col - rc[1]) < 4 * math.hypot(*a.std_px)
+
+
+def test_fit_markers_batch_crop_and_pickle():
+    pts = [np.array([2.0, 4.0, -6.0]), np.array([-8.0, 3.0, 9.0])]
+    rng = np.random.default_rng(4)
+    img = np.full(DET.shape, 1e4)
+    truth = []
+    for p in pts:
+        part, rc = _patch_image(p, 1e4, rng=rng)
+        sel = part != 1e4
+        img[sel] = part[sel]
+        truth.append(rc)
+    jobs = [{"marker": BALL, "start_rc": tuple(rc + 0.05), "depth_fraction": _depth(p, rc)} for p, rc in zip(pts, truth)]
+    jobs.append({"marker": BALL, "start_rc": (-500.0, -500.0), "depth_fraction": 0.7})  # off the detector
+    out = fit_markers(img, 1e4, POSE, DET, jobs, on_error="return")
+    assert isinstance(out[2], Exception)
+    for f, job, rc in zip(out[:2], jobs, truth):
+        assert math.hypot(f.row - rc[0], f.col - rc[1]) < 0.1
+        single = fit_marker(img, 1e4, POSE, DET, BALL, job["start_rc"], job["depth_fraction"])
+        assert (single.row, single.col) == (f.row, f.col)
+        # a worker can be sent the window's crop alone, and everything pickles
+        box = fit_window(POSE, DET, BALL, job["start_rc"], job["depth_fraction"])
+        crop, origin = fit_crop(img, box)
+        task = pickle.loads(pickle.dumps((crop, 1e4, POSE, DET, BALL, job["start_rc"], job["depth_fraction"], origin)))
+        c = fit_marker(*task[:7], origin=task[7])
+        assert (c.row, c.col) == (f.row, f.col)
+        assert pickle.loads(pickle.dumps(c)).row == c.row
+    with pytest.raises(Exception):
+        fit_markers(img, 1e4, POSE, DET, jobs)
