@@ -12,9 +12,14 @@ Localisers (each returns the position in pixels, an uncertainty and quality flag
   :func:`fit_marker`, the default, which fits the cone shadow convolved with pixel and blur to
   the whole shadow.
 
-Model fits minimise Pearson residuals (I - model) / sqrt(model), Poisson maximum likelihood to
-first order; their covariance is the inverse Fisher information at the fit, scaled by the
-reduced chi-square. :func:`marker_crlb` gives the Cramer-Rao bound of the same image model.
+Model fits solve for the Pearson residuals (I - model) / sqrt(model), Poisson maximum likelihood
+to first order; their covariance is the inverse Fisher information at the fit, scaled by the
+reduced chi-square. The model holds a local background (a polynomial in attenuation, quadratic by
+default) so that a plastic holder's gradient does not pull the centre; it is evaluated with
+sub-pixel rays only near the shadows' edges and with all its derivatives in one compiled pass
+(numba; a numpy fallback). :func:`fit_markers` fits a batch of one image; :func:`fit_window` and
+:func:`fit_crop` give the pixels a fit reads. :func:`marker_crlb` gives the Cramer-Rao bound of the
+same image model.
 """
 
 from __future__ import annotations
