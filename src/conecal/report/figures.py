@@ -149,9 +149,21 @@ def calibration_report(result, meas, path, detector=None) -> None:
 
     fig = plt.figure(figsize=(14, 8.5))
     gs = fig.add_gridspec(2, 3, width_ratios=[1.25, 1.0, 0.9])
-    ax = fig.add_subplot(gs[:, 0])
     out = getattr(result, "outliers", [])
     bad = {(o["view"], o["label"]) for o in out}
+    norm, n_out = _report_residual_panel(fig, fig.add_subplot(gs[:, 0]), result, meas, bad, detector)
+    _report_per_view_panel(fig.add_subplot(gs[0, 1]), result, meas, bad)
+    _report_histogram_panel(fig.add_subplot(gs[1, 1]), norm)
+    _report_parameter_panel(fig.add_subplot(gs[:, 2]), result, out)
+    fig.suptitle(f"conecal calibration: {len(meas.views)} views, {norm.size + n_out} markers"
+                 + (f", {n_out} left out as outliers" if n_out else ""))
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def _report_residual_panel(fig, ax, result, meas, bad: set, detector):
+    """The residual arrows on the detector; returns the residual lengths kept and the outlier count."""
     uv, res, ang, uv_out = [], [], [], []
     for k, (v, r) in enumerate(zip(meas.views, result.residuals)):
         for lab, d in r.items():
@@ -184,22 +196,33 @@ def calibration_report(result, meas, path, detector=None) -> None:
     ax.set_ylabel("v (mm)")
     ax.set_title(f"residuals, measured - predicted\n(arrows x{scale:.0f}; RMS {result.rms_mm * 1e3:.2f} um, "
                  f"max {norm.max() * 1e3:.2f} um)", fontsize=10)
-    ax2 = fig.add_subplot(gs[0, 1])
+    return norm, len(uv_out)
+
+
+def _report_per_view_panel(ax, result, meas, bad: set) -> None:
+    """The RMS residual of each view against its stage angle (outliers left out)."""
     per_view = []
     for k, r in enumerate(result.residuals):
         d = [x @ x for lab, x in r.items() if (k, lab) not in bad]
         per_view.append(float(np.sqrt(np.mean(d))) if d else np.nan)
-    ax2.plot([v.angle_deg for v in meas.views], np.array(per_view) * 1e3, "o-", ms=3)
-    ax2.set_title("per view (outliers left out)")
-    ax2.set_xlabel("stage angle (deg)")
-    ax2.set_ylabel("RMS residual (um)")
-    ax3 = fig.add_subplot(gs[1, 1])
-    ax3.hist(norm * 1e3, bins=min(40, max(5, norm.size // 5)), color="tab:blue")
-    ax3.set_xlabel("residual length (um)")
-    ax3.set_ylabel("markers")
-    ax4 = fig.add_subplot(gs[:, 2])
-    ax4.axis("off")
+    ax.plot([v.angle_deg for v in meas.views], np.array(per_view) * 1e3, "o-", ms=3)
+    ax.set_title("per view (outliers left out)")
+    ax.set_xlabel("stage angle (deg)")
+    ax.set_ylabel("RMS residual (um)")
+
+
+def _report_histogram_panel(ax, norm) -> None:
+    """The histogram of the residual lengths."""
+    ax.hist(norm * 1e3, bins=min(40, max(5, norm.size // 5)), color="tab:blue")
+    ax.set_xlabel("residual length (um)")
+    ax.set_ylabel("markers")
+
+
+def _report_parameter_panel(ax, result, out: list) -> None:
+    """The text panel: method, parameters with their standard deviations, noise and warnings."""
+    ax.axis("off")
     lines = [f"method: {result.method}", ""]
+    g = result.geometry
     if g is not None:
         std = getattr(result, "std", None) or {}
 
@@ -221,12 +244,7 @@ def calibration_report(result, meas, path, detector=None) -> None:
 
     for w in getattr(result, "warnings", [])[:4]:
         lines += [""] + textwrap.wrap("warning: " + w, 48)
-    ax4.text(0.0, 1.0, "\n".join(lines), va="top", family="monospace", fontsize=9)
-    fig.suptitle(f"conecal calibration: {len(meas.views)} views, {norm.size + len(uv_out)} markers"
-                 + (f", {len(uv_out)} left out as outliers" if uv_out else ""))
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    ax.text(0.0, 1.0, "\n".join(lines), va="top", family="monospace", fontsize=9)
 
 
 # -- figures of the shared report (conecal report, report/html.py) -------------------------------------

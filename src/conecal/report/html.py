@@ -309,22 +309,48 @@ def report_data(geometry_dict, *, measurements=None, scan=None, compare=None, de
     scan, _ = _as_scan(scan)
     prev, _ = _as_geometry_dict(compare, "previous geometry")
     g = geometry_from_dict(gd, "geometry")
-    det, det_src = None, None
-    if scan is not None:
-        det, det_src = scan.detector, "the scan manifest"
-    elif detector is not None:
-        det, det_src = detector, "the options"
-    elif isinstance(gd.get("detector"), dict):
-
-        det, det_src = detector_from_spec(gd["detector"], "geometry"), "the geometry file"
+    det, det_src = _report_detector(gd, scan, detector)
     notes = []
     d = {"geometry": g, "geometry_dict": gd, "detector": det, "detector_source": det_src, "notes": notes,
          "tolerance_px": float(tolerance_px), "method": gd.get("method"), "warnings": list(gd.get("warnings") or []),
          "converged": gd.get("converged")}
+    pts = _phantom_points(gd, (meas.phantom if meas is not None else None) or (scan.phantom if scan else None))
+    _add_residuals(d, gd, g, det, meas, scan, pts, notes)
+    refs = _references(gd, g, det, scan, prev, notes)
+    d["parameters"] = _parameter_rows(gd, g, refs)
+    d["references"] = refs
+    d["edge_uncertainty_px"] = _edge_uncertainty_px(gd, g, det)
+    d["verdict"] = _verdict(d, gd, det)
+    d["localisation"] = _localisation(gd, meas, det)
+    cr = correlation_of(gd)
+    d["correlation"] = None if cr is None else {"matrix": cr[0], "names": cr[1], "pairs": cr[2]}
+    d["degenerate_parameters"] = gd.get("degenerate_parameters")
+    d["adjustment"] = None
+    if det is not None:
+        steps = adjustment_plan(g, det, tolerance_px, gd.get("std"))
+        d["adjustment"] = {"steps": steps, "text": format_adjustment(steps, tolerance_px)}
+    d["tracks"] = _tracks(scan, meas, pts, g, max_images) if scan is not None else None
+    d["history"] = None
+    if history is not None:
+        recs = list_calibrations(history, scanner) if Path(history).is_file() else []
+        d["history"] = {"path": str(history), "scanner": scanner, "records": recs,
+                        "flags": drift_flags(recs, tolerance_px, det)}
+    return d
 
-    # residuals, per view, outliers
-    res = gd.get("per_marker_residuals_mm") or []
-    n_views = len(res)
+
+def _report_detector(gd: dict, scan, detector):
+    """The detector of the report and where it came from: the scan, the options, the geometry file, or none."""
+    if scan is not None:
+        return scan.detector, "the scan manifest"
+    if detector is not None:
+        return detector, "the options"
+    if isinstance(gd.get("detector"), dict):
+        return detector_from_spec(gd["detector"], "geometry"), "the geometry file"
+    return None, None
+
+
+def _view_angles(meas, scan, n_views: int, notes: list):
+    """The stage angles and shifts of the residuals' views (from the measurements or the scan), or None, None."""
     angles = shifts = None
     if meas is not None:
         if len(meas.views) == n_views:
@@ -340,20 +366,17 @@ def report_data(geometry_dict, *, measurements=None, scan=None, compare=None, de
                 a_s.append((im.angle_deg, im.shift_mm))
         if len(a_s) == n_views:
             angles, shifts = [a for a, _ in a_s], [s for _, s in a_s]
-    out = [o for o in gd.get("outliers") or [] if isinstance(o, dict)]
-    bad = {(o.get("view"), o.get("label")) for o in out}
+    return angles, shifts
+
+
+def _collect_residuals(res: list, bad: set, det, meas, angles, pred_uv):
+    """Per marker kept: position, residual vector (px or mm) and angle; the outliers' positions; RMS per view."""
     pc = det.pitch_col if det else None
     pr = det.pitch_row if det else None
 
     def to_unit(dd):  # (du, dv) mm -> (d col, d row) px, or (du, dv) mm
         return (dd[0] / pc, -dd[1] / pr) if det else (dd[0], dd[1])
 
-    pts = _phantom_points(gd, (meas.phantom if meas is not None else None) or (scan.phantom if scan else None))
-    pred_uv = None
-    if meas is None and pts is not None and angles is not None:
-        labels = list(pts)
-        P = g.project(np.array([pts[k] for k in labels]), np.radians(angles), shifts, gd.get("shift_direction"))
-        pred_uv = [dict(zip(labels, P[k])) for k in range(len(angles))]
     positions, vectors, vec_angles, out_pos, per_view = [], [], [], [], []
     for k, r in enumerate(res):
         sq = []
@@ -376,10 +399,24 @@ def report_data(geometry_dict, *, measurements=None, scan=None, compare=None, de
             if uv is not None:
                 positions.append(uv_pos)
         per_view.append(math.sqrt(np.mean(sq)) if sq else float("nan"))
+    return positions, vectors, vec_angles, out_pos, per_view
+
+
+def _add_residuals(d: dict, gd: dict, g, det, meas, scan, pts, notes: list) -> None:
+    """Fill ``d``'s residuals, per view, marker counts, RMS / worst residual and outliers."""
+    res = gd.get("per_marker_residuals_mm") or []
+    angles, shifts = _view_angles(meas, scan, len(res), notes)
+    out = [o for o in gd.get("outliers") or [] if isinstance(o, dict)]
+    bad = {(o.get("view"), o.get("label")) for o in out}
+    pred_uv = None
+    if meas is None and pts is not None and angles is not None:
+        labels = list(pts)
+        P = g.project(np.array([pts[k] for k in labels]), np.radians(angles), shifts, gd.get("shift_direction"))
+        pred_uv = [dict(zip(labels, P[k])) for k in range(len(angles))]
+    positions, vectors, vec_angles, out_pos, per_view = _collect_residuals(res, bad, det, meas, angles, pred_uv)
     vectors = np.array(vectors, dtype=float).reshape(-1, 2)
     norms = np.linalg.norm(vectors, axis=1)
-    unit = "px" if det else "mm"
-    d["unit"] = unit
+    d["unit"] = "px" if det else "mm"
     d["residuals"] = {"positions": np.array(positions).reshape(-1, 2) if len(positions) == len(vectors) and positions
                       else None, "vectors": vectors, "angles": vec_angles, "outlier_positions": out_pos,
                       "from": "measured positions" if meas is not None and angles is not None else
@@ -390,18 +427,23 @@ def report_data(geometry_dict, *, measurements=None, scan=None, compare=None, de
     d["rms"] = float(np.sqrt(np.mean(norms**2))) if norms.size else finite_or_none(gd.get("rms_reprojection_mm"))
     d["worst"] = float(norms.max()) if norms.size else finite_or_none(gd.get("max_reprojection_mm"))
     if not norms.size and d["rms"] is not None and det:
-        p = math.sqrt(pc * pr)
+        p = math.sqrt(det.pitch_col * det.pitch_row)
         d["rms"], d["worst"] = d["rms"] / p, (d["worst"] / p if d["worst"] is not None else None)
     d["rms_all_mm"] = finite_or_none(gd.get("rms_reprojection_mm"))
-    d["outliers"] = []
-    for o in out:
-        r_mm = finite_or_none(o.get("residual_mm"))
-        d["outliers"].append({"view": o.get("view"), "angle_deg": o.get("angle_deg"), "label": o.get("label"),
-                              "residual_mm": r_mm, "residual_px": (r_mm / math.sqrt(pc * pr) if det and r_mm is not None
-                                                                   else None),
-                              "residual_sigma": finite_or_none(o.get("residual_sigma"))})
+    d["outliers"] = [_outlier_row(o, det) for o in out]
 
-    # parameters and comparisons
+
+def _outlier_row(o: dict, det) -> dict:
+    """One outlier of the geometry file, its residual also in pixels when the detector is known."""
+    r_mm = finite_or_none(o.get("residual_mm"))
+    return {"view": o.get("view"), "angle_deg": o.get("angle_deg"), "label": o.get("label"),
+            "residual_mm": r_mm, "residual_px": (r_mm / math.sqrt(det.pitch_col * det.pitch_row)
+                                                 if det and r_mm is not None else None),
+            "residual_sigma": finite_or_none(o.get("residual_sigma"))}
+
+
+def _references(gd: dict, g, det, scan, prev, notes: list) -> list:
+    """The geometries to compare with (nominal, previous), each with its effect at the detector edge."""
     refs = []
     nominal = gd.get("nominal") if isinstance(gd.get("nominal"), dict) else None
     nominal_src = "the geometry file's nominal"
@@ -417,11 +459,15 @@ def report_data(geometry_dict, *, measurements=None, scan=None, compare=None, de
             continue
         item = {"name": name, "source": src, "geometry": rg, "dict": ref, "effect_px": {}, "total_px": None}
         if det is not None:
-
             c = compare_geometries(rg, g, det)
             item["effect_px"] = {_OMEGA_TO_REPORTED[k]: v for k, v in c["effect_of_each_px"].items()}
             item["total_px"] = c["total"]["max_px"]
         refs.append(item)
+    return refs
+
+
+def _parameter_rows(gd: dict, g, refs: list) -> list:
+    """One row per parameter: value, std, 95 % half-width and the differences from each reference."""
     rows = []
     std, ci = gd.get("std"), gd.get("ci95_halfwidth")
     for p in PARAMETERS:
@@ -434,11 +480,11 @@ def report_data(geometry_dict, *, measurements=None, scan=None, compare=None, de
             row["refs"].append({"value": rv, "difference": v - rv if rv is not None else None,
                                 "effect_px": ref["effect_px"].get(p)})
         rows.append(row)
-    d["parameters"] = rows
-    d["references"] = refs
+    return rows
 
-    # verdict
-    d["edge_uncertainty_px"] = _edge_uncertainty_px(gd, g, det)
+
+def _verdict(d: dict, gd: dict, det) -> dict:
+    """The verdict (good, not good enough, unknown) and its checks against :data:`THRESHOLDS`."""
     checks = []
     if det is not None:
         if d["rms"] is not None:
@@ -455,10 +501,12 @@ def report_data(geometry_dict, *, measurements=None, scan=None, compare=None, de
         status = "not good enough"
     else:
         status = "good"
-    d["verdict"] = {"status": status, "checks": [{"name": n, "value": v, "threshold": t, "ok": bool(v < t)}
-                                                 for n, v, t in checks]}
+    return {"status": status, "checks": [{"name": n, "value": v, "threshold": t, "ok": bool(v < t)}
+                                         for n, v, t in checks]}
 
-    # localisation precision
+
+def _localisation(gd: dict, meas, det) -> dict:
+    """The localisation precision of the measurements (``quality.std_px``) and the noise from the residuals."""
     stds, by_label = [], {}
     if meas is not None:
         for v in meas.views:
@@ -468,57 +516,37 @@ def report_data(geometry_dict, *, measurements=None, scan=None, compare=None, de
                 stds += vals
                 by_label.setdefault(lab, []).extend(vals)
     noise = finite_or_none(gd.get("noise_sigma_mm"))
-    d["localisation"] = {"n": len(stds),
-                         "median_px": float(np.median(stds)) if stds else None,
-                         "p90_px": float(np.percentile(stds, 90)) if stds else None,
-                         "max_px": float(np.max(stds)) if stds else None,
-                         "by_label": {k: float(np.median(v)) for k, v in sorted(by_label.items()) if v},
-                         "noise_sigma_mm": noise,
-                         "noise_sigma_px": noise / math.sqrt(pc * pr) if noise is not None and det else None}
+    return {"n": len(stds),
+            "median_px": float(np.median(stds)) if stds else None,
+            "p90_px": float(np.percentile(stds, 90)) if stds else None,
+            "max_px": float(np.max(stds)) if stds else None,
+            "by_label": {k: float(np.median(v)) for k, v in sorted(by_label.items()) if v},
+            "noise_sigma_mm": noise,
+            "noise_sigma_px": (noise / math.sqrt(det.pitch_col * det.pitch_row)
+                               if noise is not None and det else None)}
 
-    # correlation
-    cr = correlation_of(gd)
-    d["correlation"] = None if cr is None else {"matrix": cr[0], "names": cr[1], "pairs": cr[2]}
-    d["degenerate_parameters"] = gd.get("degenerate_parameters")
 
-    # adjustment guide
-    d["adjustment"] = None
-    if det is not None:
-
-        steps = adjustment_plan(g, det, tolerance_px, gd.get("std"))
-        d["adjustment"] = {"steps": steps, "text": format_adjustment(steps, tolerance_px)}
-
-    # tracks over the scan
-    d["tracks"] = None
-    if scan is not None:
-        img, n_read = _mip(scan, max_images)
-        measured = {}
-        if meas is not None:
-            for v in sorted(meas.views, key=lambda v: v.angle_deg):
-                for lab, uv in v.markers.items():
-                    measured.setdefault(lab, []).append(scan.detector.uv_to_px(np.asarray(uv, dtype=float)))
-        predicted = {}
-        if pts is not None:
-            a_s = sorted({im.angle_deg for im in scan.images})
-            dense = np.unique(np.concatenate([np.arange(0, 360, 2.0), a_s])) if len(a_s) > 1 else np.array(a_s)
-            labels = list(pts)
-            try:
-                P = g.project(np.array([pts[k] for k in labels]), np.radians(dense))
-                for i, lab in enumerate(labels):
-                    predicted[lab] = scan.detector.uv_to_px(P[:, i])
-            except ConecalError:
-                predicted = {}
-        d["tracks"] = {"image": img, "n_images": n_read, "n_total": len(scan.images), "measured": measured,
-                       "predicted": predicted}
-
-    # history
-    d["history"] = None
-    if history is not None:
-
-        recs = list_calibrations(history, scanner) if Path(history).is_file() else []
-        d["history"] = {"path": str(history), "scanner": scanner, "records": recs,
-                        "flags": drift_flags(recs, tolerance_px, det)}
-    return d
+def _tracks(scan, meas, pts, g, max_images: int) -> dict:
+    """The marker tracks over the scan: a minimum-intensity projection, measured and predicted positions."""
+    img, n_read = _mip(scan, max_images)
+    measured = {}
+    if meas is not None:
+        for v in sorted(meas.views, key=lambda v: v.angle_deg):
+            for lab, uv in v.markers.items():
+                measured.setdefault(lab, []).append(scan.detector.uv_to_px(np.asarray(uv, dtype=float)))
+    predicted = {}
+    if pts is not None:
+        a_s = sorted({im.angle_deg for im in scan.images})
+        dense = np.unique(np.concatenate([np.arange(0, 360, 2.0), a_s])) if len(a_s) > 1 else np.array(a_s)
+        labels = list(pts)
+        try:
+            P = g.project(np.array([pts[k] for k in labels]), np.radians(dense))
+            for i, lab in enumerate(labels):
+                predicted[lab] = scan.detector.uv_to_px(P[:, i])
+        except ConecalError:
+            predicted = {}
+    return {"image": img, "n_images": n_read, "n_total": len(scan.images), "measured": measured,
+            "predicted": predicted}
 
 
 # -- figures ----------------------------------------------------------------------------------------
@@ -630,9 +658,28 @@ def render_html(d: dict, *, command=None, inputs=(), figures=None, title: str | 
     """
 
     figs = _figures(d) if figures is None else figures
+    status, body = _verdict_html(d)
+    parts = [_section("verdict", body)]
+    parts.append(_section("parameters", _parameters_html(d)))
+    parts.append(_section("residuals", _residuals_html(d, figs)))
+    parts.append(_section("per-view", _per_view_html(d, figs)))
+    parts.append(_section("outliers", _outliers_html(d)))
+    parts.append(_section("localisation", _localisation_html(d)))
+    parts.append(_section("correlation", _correlation_html(d, figs)))
+    parts.append(_section("adjustment", _adjustment_html(d)))
+    parts.append(_section("tracks", _tracks_html(d, figs)))
+    parts.append(_section("history", _history_html(d, figs)))
+    parts.append(_section("provenance", _provenance_html(command, inputs)))
+    title = title or f"conecal calibration report: {status}"
+    return ("<!DOCTYPE html>\n<html lang=\"en\">\n<head>\n<meta charset=\"utf-8\">\n"
+            "<meta name=\"viewport\" content=\"width=device-width, initial-scale=1\">\n"
+            f"<title>{_e(title)}</title>\n<style>{_CSS}</style>\n</head>\n<body>\n<h1>{_e(title)}</h1>\n"
+            + "".join(parts) + "</body>\n</html>\n")
+
+
+def _verdict_html(d: dict) -> tuple[str, str]:
+    """The verdict section's body: the status, its reasons, the detector, the method, warnings and notes."""
     det = d["detector"]
-    parts = []
-    # verdict
     status, sentence = _verdict_sentence(d)
     cls = {"good": "good", "not good enough": "bad"}.get(status, "unknown")
     body = f'<p class="verdict"><span class="{cls}">{_e(status.upper())}</span> &mdash; {sentence}</p>'
@@ -655,8 +702,11 @@ def render_html(d: dict, *, command=None, inputs=(), figures=None, title: str | 
         body += "<p>Warnings of the calibration:</p><ul>" + "".join(f"<li>{_e(w)}</li>" for w in d["warnings"]) + "</ul>"
     if d["notes"]:
         body += "<p>Notes on the inputs:</p><ul>" + "".join(f"<li>{_e(w)}</li>" for w in d["notes"]) + "</ul>"
-    parts.append(_section("verdict", body))
-    # parameters
+    return status, body
+
+
+def _parameters_html(d: dict) -> str:
+    """The parameters section's body: the table with the references, and their total effect."""
     head = ["parameter", "value", "std", "95 % interval"]
     for ref in d["references"]:
         head += [f"{ref['name']}", f"value - {ref['name']}", "at the edge (px)"]
@@ -682,8 +732,11 @@ def render_html(d: dict, *, command=None, inputs=(), figures=None, title: str | 
     if not d["references"]:
         body += ("<p class='note'>No nominal geometry (key <code>nominal</code> of the geometry or the scan) and no "
                  "previous calibration (<code>--compare</code>) given: no differences shown.</p>")
-    parts.append(_section("parameters", body))
-    # residuals
+    return body
+
+
+def _residuals_html(d: dict, figs: dict) -> str:
+    """The residuals section's body: the arrows on the detector."""
     r = d["residuals"]
     if "residuals" in figs:
         src = r["from"] or "no positions"
@@ -691,13 +744,20 @@ def render_html(d: dict, *, command=None, inputs=(), figures=None, title: str | 
         body += f"<p class='note'>Arrows at the {_e(src)}; colour: stage angle; outliers as red crosses.</p>"
     else:
         body = "<p>The geometry file holds no per-marker residuals.</p>"
-    parts.append(_section("residuals", body))
+    return body
+
+
+def _per_view_html(d: dict, figs: dict) -> str:
+    """The per-view section's body: the RMS residual against the stage angle."""
     body = (_img(figs.pop("per-view"), "residual per view against the stage angle") if "per-view" in figs
             else "<p>No per-view residuals.</p>")
     if d["per_view"]["angles"] is None and d["per_view"]["rms"]:
         body += "<p class='note'>Stage angles unknown (give the measurements or the scan): plotted against the view.</p>"
-    parts.append(_section("per-view", body))
-    # outliers
+    return body
+
+
+def _outliers_html(d: dict) -> str:
+    """The outliers section's body: the markers left out of the fit."""
     if d["outliers"]:
         rows = [[_e(o["view"]), _n(o["angle_deg"], "g"), _e(o["label"]), _n(o["residual_mm"], ".4g"),
                  _n(o["residual_px"], ".3g"), _n(o["residual_sigma"], ".3g")] for o in d["outliers"]]
@@ -705,8 +765,11 @@ def render_html(d: dict, *, command=None, inputs=(), figures=None, title: str | 
                 + _table(["view", "angle (deg)", "label", "residual (mm)", "residual (px)", "robust sigmas"], rows, (2,)))
     else:
         body = "<p>No marker was left out as an outlier.</p>"
-    parts.append(_section("outliers", body))
-    # localisation
+    return body
+
+
+def _localisation_html(d: dict) -> str:
+    """The localisation section's body: the markers' localisation precision and the noise."""
     lo = d["localisation"]
     if lo["n"]:
         body = (f"<p>Marker localisation (the measurements' <code>quality.std_px</code>, {lo['n']} coordinates): "
@@ -719,8 +782,11 @@ def render_html(d: dict, *, command=None, inputs=(), figures=None, title: str | 
     if lo["noise_sigma_mm"] is not None:
         body += (f"<p>Noise per coordinate estimated from the residuals: {_n(lo['noise_sigma_mm'] * 1e3, '.3g')} &micro;m"
                  + (f" = {_n(lo['noise_sigma_px'], '.3g')} px" if lo["noise_sigma_px"] is not None else "") + ".</p>")
-    parts.append(_section("localisation", body))
-    # correlation
+    return body
+
+
+def _correlation_html(d: dict, figs: dict) -> str:
+    """The correlation section's body: the matrix and the near-degenerate pairs."""
     c = d["correlation"]
     if c is not None:
         body = _img(figs.pop("correlation"), "parameter correlation matrix")
@@ -736,8 +802,11 @@ def render_html(d: dict, *, command=None, inputs=(), figures=None, title: str | 
     dp = d.get("degenerate_parameters")
     if dp:
         body += f"<p>Parameters the calibration names degenerate: {_e(', '.join(map(str, dp)) if isinstance(dp, list) else dp)}.</p>"
-    parts.append(_section("correlation", body))
-    # adjustment
+    return body
+
+
+def _adjustment_html(d: dict) -> str:
+    """The adjustment section's body: the steps of the adjustment guide."""
     a = d["adjustment"]
     if a is not None:
         rows = []
@@ -752,8 +821,11 @@ def render_html(d: dict, *, command=None, inputs=(), figures=None, title: str | 
                  "centre.</p>")
     else:
         body = "<p>No detector given: the adjustment guide needs it (give the scan, or --shape and --pixel-pitch-mm).</p>"
-    parts.append(_section("adjustment", body))
-    # tracks
+    return body
+
+
+def _tracks_html(d: dict, figs: dict) -> str:
+    """The tracks section's body: the marker tracks over the scan."""
     t = d["tracks"]
     if t is not None:
         body = _img(figs.pop("tracks"), "marker tracks over a minimum-intensity projection of the scan")
@@ -762,8 +834,11 @@ def render_html(d: dict, *, command=None, inputs=(), figures=None, title: str | 
                  "calibrated geometry's prediction.</p>")
     else:
         body = "<p>No scan given (<code>--scan</code>): no image to draw the tracks on.</p>"
-    parts.append(_section("tracks", body))
-    # history
+    return body
+
+
+def _history_html(d: dict, figs: dict) -> str:
+    """The history section's body: the plot and the table of the recorded calibrations."""
     h = d["history"]
     if h is not None:
         body = f"<p>History database {_e(h['path'])}" + (f", scanner {_e(h['scanner'])}" if h["scanner"] else "") + ".</p>"
@@ -785,8 +860,11 @@ def render_html(d: dict, *, command=None, inputs=(), figures=None, title: str | 
             body += "<p>No calibration recorded.</p>"
     else:
         body = "<p>No history database given (<code>--history DB</code>).</p>"
-    parts.append(_section("history", body))
-    # provenance
+    return body
+
+
+def _provenance_html(command, inputs) -> str:
+    """The provenance section's body: versions, time, command and the inputs' hashes."""
     if isinstance(command, (list, tuple)):
         command = shlex.join(str(x) for x in command)
     hashed = hash_inputs(inputs)
@@ -796,12 +874,7 @@ def render_html(d: dict, *, command=None, inputs=(), figures=None, title: str | 
             f"{_e(_dt.datetime.now(_dt.timezone.utc).isoformat(timespec='seconds'))}.</p>"
             f"<p>Command: <code>{_e(command) if command else 'not given (library call)'}</code></p>")
     body += (_table(["input", "SHA-256", "bytes"], rows, (0, 1)) if rows else "<p>No input files named.</p>")
-    parts.append(_section("provenance", body))
-    title = title or f"conecal calibration report: {status}"
-    return ("<!DOCTYPE html>\n<html lang=\"en\">\n<head>\n<meta charset=\"utf-8\">\n"
-            "<meta name=\"viewport\" content=\"width=device-width, initial-scale=1\">\n"
-            f"<title>{_e(title)}</title>\n<style>{_CSS}</style>\n</head>\n<body>\n<h1>{_e(title)}</h1>\n"
-            + "".join(parts) + "</body>\n</html>\n")
+    return body
 
 
 # -- PNG and PDF --------------------------------------------------------------------------------------

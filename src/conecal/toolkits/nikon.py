@@ -119,22 +119,58 @@ def export_nikon(geometry: dict, template, out_path=None, *, reference_px=None, 
     if reference_px is None:
         reference_px = ((shape[0] - 1) / 2, (shape[1] - 1) / 2)
     reference_px = (float(reference_px[0]), float(reference_px[1]))
+    keys = _nikon_keys(geometry, shape, pitch, reference_px)
+    have = _template_keys(ini)
+    cor_pair = "CentreOfRotationTop" in have and "CentreOfRotationBottom" in have
+    values = _values_with_cor(keys, shape, pitch)
+    present, added = _present_keys(have, add_missing_keys)
+    not_held = _not_held_keys(present, cor_pair)
+    cost, report_missing = _costs(geometry, values, present, not_held, cor_pair, shape, pitch, reference_px)
+    written = {k: values[k] for k in _GEOMETRY_KEYS if k in present}
+    if cor_pair:
+        written["CentreOfRotationTop"] = values["CentreOfRotationTop"]
+        written["CentreOfRotationBottom"] = values["CentreOfRotationBottom"]
+    out = None
+    if out_path is not None:
+        out = Path(out_path)
+        _write_copy(template, out, written, added)
+    return {"written": written, "added": added, "not_held": report_missing, "cost_px": cost,
+            "out": str(out) if out is not None else None,
+            "note": "values in Nikon's own frame (conecal's mirror undone); see docs/vendors.md"}
+
+
+def _nikon_keys(geometry: dict, shape, pitch, reference_px) -> dict:
+    """The seven xtekct key values of ``geometry``; raises if it is not a Nikon geometry."""
     keys = nikon_keys_from_geometry(geometry, shape=shape, pixel_pitch_rc=pitch, reference_px=reference_px)
     if not 0 < keys["SrcToObject"] < keys["SrcToDetector"]:
         raise ValueError(f"the geometry puts the axis at {keys['SrcToObject']:g} mm from the source and the detector "
                          f"at {keys['SrcToDetector']:g} mm: not a Nikon geometry")
+    return keys
+
+
+def _template_keys(ini: IniFile) -> set:
+    """The geometry keys (and CoR pair) the template has; raises if it lacks the distances."""
     have = {k for k in _GEOMETRY_KEYS + ("CentreOfRotationTop", "CentreOfRotationBottom")
             if ini.get(k, "xtekct") is not None}
     for k in ("SrcToObject", "SrcToDetector"):
         if k not in have:
             raise VendorFormatError(f"{ini.path}: the template lacks {k}; use the .xtekct file of the calibration scan")
-    cor_pair = "CentreOfRotationTop" in have and "CentreOfRotationBottom" in have
+    return have
+
+
+def _values_with_cor(keys: dict, shape, pitch) -> dict:
+    """The key values plus the CentreOfRotationTop / Bottom pair equivalent to the axis offset and roll."""
     H = shape[0] * pitch[0]
     values = dict(keys)
     mean_det = keys["ObjectOffsetX"] * keys["SrcToDetector"] / keys["SrcToObject"]
     half = 0.5 * math.tan(math.radians(keys["ObjectRoll"])) * H
     values["CentreOfRotationTop"] = mean_det - half
     values["CentreOfRotationBottom"] = mean_det + half
+    return values
+
+
+def _present_keys(have: set, add_missing_keys: bool):
+    """The keys the written file will hold, and those appended to it (in ``_GEOMETRY_KEYS`` order)."""
     present = set(have)
     added = []
     if add_missing_keys:
@@ -142,14 +178,23 @@ def export_nikon(geometry: dict, template, out_path=None, *, reference_px=None, 
             if k not in present:
                 present.add(k)
                 added.append(k)
+    return present, added
+
+
+def _not_held_keys(present: set, cor_pair: bool) -> list:
+    """The geometry keys the file cannot hold, neither by their own key nor through the CoR pair."""
     # what the file holds: the axis offset and roll through the CoR pair when their own keys are absent
     held_by_cor = set()
     if cor_pair:
         for k in ("ObjectOffsetX", "ObjectRoll"):
             if k not in present:
                 held_by_cor.add(k)
-    not_held = [k for k in _GEOMETRY_KEYS if k not in present and k not in held_by_cor]
-    # the report: the file as written, and each missing parameter alone
+    return [k for k in _GEOMETRY_KEYS if k not in present and k not in held_by_cor]
+
+
+def _costs(geometry: dict, values: dict, present: set, not_held: list, cor_pair: bool, shape, pitch,
+           reference_px):
+    """The edge cost of the file as written, and the report of each missing parameter alone."""
     rb_present = set(present) | ({"CentreOfRotationTop", "CentreOfRotationBottom"} if cor_pair else set())
     rb_values = dict(values)
     if not cor_pair:
@@ -162,42 +207,37 @@ def export_nikon(geometry: dict, template, out_path=None, *, reference_px=None, 
         g1 = _read_back(rb_values, only, shape, pitch, reference_px)
         report_missing.append({"key": k, "parameter": _MEANING.get(k, k), "value": values[k],
                                "cost_px": edge_displacement_px(geometry, g1, shape, reference_px, pitch)})
-    written = {k: values[k] for k in _GEOMETRY_KEYS if k in present}
-    if cor_pair:
-        written["CentreOfRotationTop"] = values["CentreOfRotationTop"]
-        written["CentreOfRotationBottom"] = values["CentreOfRotationBottom"]
-    out = None
-    if out_path is not None:
-        out = Path(out_path)
-        text = Path(template).read_text(encoding="utf-8", errors="replace")
-        newline = "\r\n" if "\r\n" in text else "\n"
-        lines = text.splitlines()
-        section = ""
-        insert_at = None
-        norm = {IniFile.norm(k): k for k in written}
-        for i, line in enumerate(lines):
-            s = line.strip()
-            if s.startswith("[") and s.endswith("]"):
-                if section == "xtekct" and insert_at is None:
-                    insert_at = i
-                section = s[1:-1].strip().lower()
-                continue
-            if section != "xtekct" or "=" not in s:
-                continue
-            key = s.split("=", 1)[0].strip()
-            k = norm.get(IniFile.norm(key))
-            if k is not None:
-                lead = line[: len(line) - len(line.lstrip())]
-                lines[i] = f"{lead}{key}={_fmt(written[k])}"
-        if section == "xtekct" and insert_at is None:
-            insert_at = len(lines)
-        if added:
-            while insert_at > 0 and not lines[insert_at - 1].strip():
-                insert_at -= 1
-            lines[insert_at:insert_at] = [f"{k}={_fmt(written[k])}" for k in added]
-        tmp = out.with_name(f".{out.name}.tmp")
-        tmp.write_text(newline.join(lines) + newline, encoding="utf-8", newline="")
-        os.replace(tmp, out)
-    return {"written": written, "added": added, "not_held": report_missing, "cost_px": cost,
-            "out": str(out) if out is not None else None,
-            "note": "values in Nikon's own frame (conecal's mirror undone); see docs/vendors.md"}
+    return cost, report_missing
+
+
+def _write_copy(template, out: Path, written: dict, added: list) -> None:
+    """Write (atomically) the template with the ``written`` values, the ``added`` keys appended to [XTekCT]."""
+    text = Path(template).read_text(encoding="utf-8", errors="replace")
+    newline = "\r\n" if "\r\n" in text else "\n"
+    lines = text.splitlines()
+    section = ""
+    insert_at = None
+    norm = {IniFile.norm(k): k for k in written}
+    for i, line in enumerate(lines):
+        s = line.strip()
+        if s.startswith("[") and s.endswith("]"):
+            if section == "xtekct" and insert_at is None:
+                insert_at = i
+            section = s[1:-1].strip().lower()
+            continue
+        if section != "xtekct" or "=" not in s:
+            continue
+        key = s.split("=", 1)[0].strip()
+        k = norm.get(IniFile.norm(key))
+        if k is not None:
+            lead = line[: len(line) - len(line.lstrip())]
+            lines[i] = f"{lead}{key}={_fmt(written[k])}"
+    if section == "xtekct" and insert_at is None:
+        insert_at = len(lines)
+    if added:
+        while insert_at > 0 and not lines[insert_at - 1].strip():
+            insert_at -= 1
+        lines[insert_at:insert_at] = [f"{k}={_fmt(written[k])}" for k in added]
+    tmp = out.with_name(f".{out.name}.tmp")
+    tmp.write_text(newline.join(lines) + newline, encoding="utf-8", newline="")
+    os.replace(tmp, out)
