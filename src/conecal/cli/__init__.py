@@ -118,7 +118,9 @@ def _error_line(exc: BaseException) -> str:
 
 
 def _run(argv) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
+    args.command_line = ["conecal", *argv]  # as the user typed it (the reports' provenance)
     if not getattr(args, "func", None):
         build_parser().print_help()
         return 0

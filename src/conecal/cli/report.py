@@ -82,7 +82,9 @@ def add_history_options(s) -> None:
 
 
 def _command(args, name: str, positional=(), options=()) -> str:
-    """The command line as given, rebuilt from the parsed options (for the provenance)."""
+    """The command line as the user typed it (else rebuilt from the parsed options), for the provenance."""
+    if getattr(args, "command_line", None):
+        return shlex.join(args.command_line)
     words = ["conecal", name]
     words += [str(getattr(args, p)) for p in positional]
     for opt in options:
