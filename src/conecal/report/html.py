@@ -910,8 +910,8 @@ def _summary_lines(d: dict, command=None) -> list[str]:
 def _write_png(path, d, command):
 
     plt = F._pyplot()
-    fig = plt.figure(figsize=(17, 10))
-    gs = fig.add_gridspec(2, 3, width_ratios=[1.2, 1.0, 1.05])
+    fig = plt.figure(figsize=(17, 10), layout="constrained")
+    gs = fig.add_gridspec(2, 3, width_ratios=[1.3, 1.0, 1.0])
     r = d["residuals"]
     det = d["detector"]
     pp = None
@@ -940,7 +940,6 @@ def _write_png(path, d, command):
     ax.axis("off")
     ax.text(0, 1, "\n".join(_summary_lines(d, command)), va="top", family="monospace", fontsize=8)
     fig.suptitle(f"conecal calibration report: {d['verdict']['status']}")
-    fig.tight_layout()
     F.save_figure(fig, path)
 
 
