@@ -231,12 +231,81 @@ def label_tracks(tracks, angles_deg, points_mm, *, sod_mm: float, sdd_mm: float,
     if n == 0:
         raise ValueError("the phantom has no points")
     n_tracks = uv.shape[0]
+    notes = []
+    X, ok, pb = _triangulated_problem(uv, angles_deg, labels, D, sod_mm, sdd_mm, principal_point_mm,
+                                      min_views, max_track_rms_mm, scale_range, max_tilt_deg, notes)
+    cands = _candidate_labellings(pb, n_base)
+    if not cands:
+        notes.append("no labelling found: no similarity maps the design onto the triangulated tracks")
+        return Labelling({}, sorted(set(range(n_tracks))), [], [], float("nan"), float("nan"),
+                         np.full((3, 3), np.nan), np.full(3, np.nan), X, {}, notes)
+    best_key, best_rms, s, R, t, eq, tol = _rank_candidates(pb, cands, equivalent_tol_mm)
+    label_of_track = _labelling_of(pb, best_key, s, R, t, notes)
+    residual, rms_best = _label_residuals(pb, X, label_of_track, best_key, s, R, t)
+    equivalent = [label_of_track] + [_labelling_of(pb, k, v[1], v[2], v[3]) for k, v in eq[1:]]
+    unl = sorted(set(range(n_tracks)) - set(label_of_track))
+    _outcome_notes(notes, n, best_key, eq, tol, max_tilt_deg, [i for i in unl if ok[i]],
+                   sorted(set(labels) - set(label_of_track.values())))
+    return Labelling(
+        label_of_track=label_of_track, unlabelled_tracks=unl,
+        equivalent=equivalent, equivalent_rms_mm=[float(v[0]) for _, v in eq],
+        rms_mm=rms_best, scale=float(s), rotation=R, translation_mm=np.asarray(t, float),
+        points_mm=X, residual_mm=residual, notes=notes)
+
+
+@dataclass(frozen=True, eq=False)
+class _Problem:
+    """One labelling problem: the design and the usable triangulated tracks."""
+
+    labels: list             # design labels, in the order of the rows of D
+    D: np.ndarray            # design points, shape (n, 3)
+    P: np.ndarray            # triangulated points of the usable tracks, shape (m, 3)
+    use: np.ndarray          # track index of each row of P
+    nv: np.ndarray           # number of views of every track
+    views_of: list           # set of views of every track
+    dmin: float              # smallest design spacing
+    scale_range: tuple       # allowed similarity scale
+    cos_tilt: float | None   # smallest allowed cosine of the +h axis tilt, or None
+
+    @property
+    def n(self):
+        return self.D.shape[0]
+
+    @property
+    def m(self):
+        return self.P.shape[0]
+
+
+def _triangulated_problem(uv, angles_deg, labels, D, sod_mm, sdd_mm, principal_point_mm,
+                          min_views, max_track_rms_mm, scale_range, max_tilt_deg, notes):
+    """Triangulated points of every track, the mask of usable tracks, and the labelling problem."""
+    n_tracks = uv.shape[0]
     pp = (float(principal_point_mm[0]), float(principal_point_mm[1]))
     X = track_points(uv, angles_deg, sod_mm=sod_mm, sdd_mm=sdd_mm, principal_point_mm=pp)
     rms = track_reprojection_rms(uv, X, angles_deg, sod_mm=sod_mm, sdd_mm=sdd_mm, principal_point_mm=pp)
+    nv, ok = _usable_tracks(uv, X, rms, min_views, max_track_rms_mm, notes)
+    use = np.flatnonzero(ok)
+    pb = _Problem(
+        labels=labels, D=D, P=X[use], use=use, nv=nv,
+        views_of=[set(np.flatnonzero(np.all(np.isfinite(uv[i]), axis=-1)).tolist()) for i in range(n_tracks)],
+        dmin=_min_spacing(D), scale_range=scale_range,
+        cos_tilt=None if max_tilt_deg is None else math.cos(math.radians(max_tilt_deg)))
+    return X, ok, pb
+
+
+def _label_residuals(pb, X, label_of_track, best_key, s, R, t):
+    """Per labelled track, the distance to its transformed design point; and the rms of the best fit."""
+    Q = s * pb.D @ R.T + t
+    lab_index = {lab: a for a, lab in enumerate(pb.labels)}
+    residual = {i: float(np.linalg.norm(Q[lab_index[lb]] - X[i])) for i, lb in label_of_track.items()}
+    rms_best = (float(np.sqrt(np.mean([residual[int(pb.use[c])] ** 2 for c, _ in best_key])))
+                if pb.n > 1 and len(best_key) > 2 else 0.0)
+    return residual, rms_best
+
+
+def _usable_tracks(uv, X, rms, min_views, max_track_rms_mm, notes):
+    """Views per track and the mask of tracks fit for labelling (long enough, consistent)."""
     nv = np.sum(np.all(np.isfinite(uv), axis=-1), axis=1)
-    views_of = [set(np.flatnonzero(np.all(np.isfinite(uv[i]), axis=-1)).tolist()) for i in range(n_tracks)]
-    notes = []
     ok = (nv >= min_views) & np.all(np.isfinite(X), axis=1)
     if np.any(ok):
         lim = (max_track_rms_mm if max_track_rms_mm is not None
@@ -249,208 +318,221 @@ def label_tracks(tracks, angles_deg, points_mm, *, sod_mm: float, sdd_mm: float,
     if np.any((nv < min_views) & (nv > 0)):
         notes.append(f"tracks {np.flatnonzero((nv < min_views) & (nv > 0)).tolist()} left out: "
                      f"seen in fewer than {min_views} views")
-    use = np.flatnonzero(ok)
-    P = X[use]
-    m = use.size
-    dmin = _min_spacing(D)
-    cos_tilt = None if max_tilt_deg is None else math.cos(math.radians(max_tilt_deg))
+    return nv, ok
 
-    def allowed(s, R):
-        if not (scale_range[0] <= s <= scale_range[1]):
-            return False
-        if cos_tilt is not None and R[2, 2] < cos_tilt - 1e-12:
-            return False
-        return True
 
-    cands = {}
+def _allowed(pb, s, R):
+    """Whether a similarity's scale and tilt are within the allowed ranges."""
+    if not (pb.scale_range[0] <= s <= pb.scale_range[1]):
+        return False
+    if pb.cos_tilt is not None and R[2, 2] < pb.cos_tilt - 1e-12:
+        return False
+    return True
 
-    def evaluate(s, R, t):
-        """Match design to tracks under a similarity; refit; drop outliers."""
-        assign = None
-        for _ in range(3):
-            if not allowed(s, R):
-                return
-            Q = s * D @ R.T + t
-            dist = np.linalg.norm(Q[:, None, :] - P[None, :, :], axis=2)  # (n, m)
-            gate = s * dmin / 4.0
-            inside = dist < gate
-            if not inside.any():
-                return
-            r_, c_ = linear_sum_assignment(np.where(inside, dist ** 2, _BIG))
-            keep = inside[r_, c_]
-            r_, c_ = r_[keep], c_[keep]
-            res = dist[r_, c_]
-            # drop matches far beyond the others (never force a track onto a label)
-            if res.size >= 4:
-                lim = max(6.0 * float(np.median(res)) + 1e-3, 0.03 * s * dmin)
-                keep = res <= lim
-                r_, c_, res = r_[keep], c_[keep], res[keep]
-            if r_.size < min(2, n):
-                return
-            new = tuple(sorted(zip(c_.tolist(), r_.tolist())))
-            if new == assign:
-                break
-            assign = new
-            if r_.size >= 2:
-                s, R, t = similarity_fit(D[r_], P[c_])
-            else:
-                t = P[c_[0]] - s * R @ D[r_[0]]
-        if assign is None or not allowed(s, R):
+
+def _verify_similarity(pb, cands, s, R, t):
+    """Match design to tracks under a similarity; refit; drop outliers; record the candidate."""
+    D, P, n, dmin = pb.D, pb.P, pb.n, pb.dmin
+    assign = None
+    for _ in range(3):
+        if not _allowed(pb, s, R):
             return
         Q = s * D @ R.T + t
-        res = np.array([np.linalg.norm(Q[a] - P[c]) for c, a in assign])
-        if res.size >= 4 and res.max() > max(6.0 * float(np.median(res)) + 1e-3, 0.03 * s * dmin):
+        dist = np.linalg.norm(Q[:, None, :] - P[None, :, :], axis=2)  # (n, m)
+        gate = s * dmin / 4.0
+        inside = dist < gate
+        if not inside.any():
             return
-        key = assign
-        r_rms = float(np.sqrt(np.mean(res ** 2)))
-        if r_rms > 0.1 * s * dmin:
-            return  # not a match: a tenth of the smallest spacing is far beyond any nominal error
-        if r_.size <= 2 and n > 1:
-            # two points fit any similarity exactly: rank by how far the scale is from 1
-            r_rms = abs(math.log(s)) * dmin * 1e-3
-        if key not in cands or cands[key][0] > r_rms:
-            cands[key] = (r_rms, s, R, t, res)
-
-    if m >= 1:
-        if n >= 3 and m >= 3:
-            # (a) base triples of the longest, best-spread tracks and congruent design triples
-            order = use[np.argsort(-nv[use], kind="stable")]
-            top = [int(np.flatnonzero(use == i)[0]) for i in order[:min(m, 7)]]
-            design_span = np.linalg.svd(D - D.mean(0), compute_uv=False)
-            planar_design = design_span[1] > 1e-6 * design_span[0]
-            triples = []
-            for i, j, k in itertools.combinations(top, 3):
-                a, b, c = P[i], P[j], P[k]
-                sides = [np.linalg.norm(a - b), np.linalg.norm(b - c), np.linalg.norm(a - c)]
-                area = 0.5 * np.linalg.norm(np.cross(b - a, c - a))
-                q = area / max(max(sides) ** 2, 1e-12) if planar_design else min(sides)
-                triples.append((q, min(sides), (i, j, k)))
-            triples.sort(key=lambda z: (-z[0], -z[1]))
-            # the best triple, then the best one without each track, then without each pair:
-            # a spurious track cannot spoil every base
-            chosen = []
-            for excl in itertools.chain([()], itertools.combinations(top, 1), itertools.combinations(top, 2)):
-                for tq in triples:
-                    if not set(tq[2]) & set(excl):
-                        if tq[2] not in chosen:
-                            chosen.append(tq[2])
-                        break
-                if len(chosen) >= n_base:
-                    break
-            lab_tr = np.array(list(itertools.permutations(range(n), 3)))
-            DA, DB, DC = D[lab_tr[:, 0]], D[lab_tr[:, 1]], D[lab_tr[:, 2]]
-            dl = np.stack([np.linalg.norm(DA - DB, axis=1), np.linalg.norm(DB - DC, axis=1),
-                           np.linalg.norm(DA - DC, axis=1)], axis=1)
-            for i, j, k in chosen:
-                dt = np.array([np.linalg.norm(P[i] - P[j]), np.linalg.norm(P[j] - P[k]),
-                               np.linalg.norm(P[i] - P[k])])
-                s_est = dt.sum() / np.maximum(dl.sum(axis=1), 1e-12)
-                mis = np.max(np.abs(dt[None, :] - s_est[:, None] * dl), axis=1) / (s_est * dl.max(axis=1) + 1e-12)
-                sel = np.flatnonzero((mis < 0.08) & (s_est >= scale_range[0]) & (s_est <= scale_range[1]))
-                for q in sel:
-                    a, b, c = lab_tr[q]
-                    s, R, t = similarity_fit(D[[a, b, c]], P[[i, j, k]])
-                    evaluate(s, R, t)
-            # (b) sorted distance profiles, normalised by scale
-            pa, pt = _profiles(D), _profiles(P)
-            L = min(pa.shape[1], pt.shape[1])
-            if L >= 2:
-                cp = np.linalg.norm(pa[:, None, :L] - pt[None, :, :L], axis=2)
-                r_, c_ = linear_sum_assignment(cp)
-                if r_.size >= 3:
-                    s, R, t = similarity_fit(D[r_], P[c_])
-                    evaluate(s, R, t)
+        r_, c_ = linear_sum_assignment(np.where(inside, dist ** 2, _BIG))
+        keep = inside[r_, c_]
+        r_, c_ = r_[keep], c_[keep]
+        res = dist[r_, c_]
+        # drop matches far beyond the others (never force a track onto a label)
+        if res.size >= 4:
+            lim = max(6.0 * float(np.median(res)) + 1e-3, 0.03 * s * dmin)
+            keep = res <= lim
+            r_, c_, res = r_[keep], c_[keep], res[keep]
+        if r_.size < min(2, n):
+            return
+        new = tuple(sorted(zip(c_.tolist(), r_.tolist())))
+        if new == assign:
+            break
+        assign = new
+        if r_.size >= 2:
+            s, R, t = similarity_fit(D[r_], P[c_])
         else:
-            # one or two points on a side: every pairing, the scale decides
-            for k in range(1, min(m, n, 2) + 1):
-                for tr_idx in itertools.permutations(range(m), k):
-                    for lb in itertools.permutations(range(n), k):
-                        if k == 1:
-                            if n == 1:
-                                key = ((tr_idx[0], lb[0]),)
-                                r_rms = -float(nv[use[tr_idx[0]]])  # longest track first
-                                cands.setdefault(key, (r_rms, 1.0, np.eye(3), P[tr_idx[0]] - D[lb[0]],
-                                                       np.zeros(1)))
-                            continue
-                        dlen = np.linalg.norm(D[lb[1]] - D[lb[0]])
-                        tlen = np.linalg.norm(P[tr_idx[1]] - P[tr_idx[0]])
-                        if dlen <= 0:
-                            continue
-                        s = tlen / dlen
-                        R = _align(D[lb[1]] - D[lb[0]], P[tr_idx[1]] - P[tr_idx[0]])
-                        if not allowed(s, R):
-                            continue
-                        t = P[tr_idx[0]] - s * R @ D[lb[0]]
-                        key = tuple(sorted(zip(tr_idx, lb)))
-                        r_rms = abs(math.log(s)) * 1e-3 * dmin
-                        if key not in cands or cands[key][0] > r_rms:
-                            cands[key] = (r_rms, s, R, t, np.zeros(2))
+            t = P[c_[0]] - s * R @ D[r_[0]]
+    if assign is None or not _allowed(pb, s, R):
+        return
+    Q = s * D @ R.T + t
+    res = np.array([np.linalg.norm(Q[a] - P[c]) for c, a in assign])
+    if res.size >= 4 and res.max() > max(6.0 * float(np.median(res)) + 1e-3, 0.03 * s * dmin):
+        return
+    key = assign
+    r_rms = float(np.sqrt(np.mean(res ** 2)))
+    if r_rms > 0.1 * s * dmin:
+        return  # not a match: a tenth of the smallest spacing is far beyond any nominal error
+    if r_.size <= 2 and n > 1:
+        # two points fit any similarity exactly: rank by how far the scale is from 1
+        r_rms = abs(math.log(s)) * dmin * 1e-3
+    if key not in cands or cands[key][0] > r_rms:
+        cands[key] = (r_rms, s, R, t, res)
 
-    unl_all = sorted(set(range(n_tracks)))
-    if not cands:
-        notes.append("no labelling found: no similarity maps the design onto the triangulated tracks")
-        return Labelling({}, unl_all, [], [], float("nan"), float("nan"), np.full((3, 3), np.nan),
-                         np.full(3, np.nan), X, {}, notes)
 
+def _candidate_labellings(pb, n_base):
+    """Every verified candidate labelling: track-label pairs -> (rms, s, R, t, residuals)."""
+    cands = {}
+    if pb.m >= 1:
+        if pb.n >= 3 and pb.m >= 3:
+            _propose_from_triples(pb, cands, _base_triples(pb, n_base))
+            _propose_from_profiles(pb, cands)
+        else:
+            _propose_pairings(pb, cands)
+    return cands
+
+
+def _base_triples(pb, n_base):
+    """Well-spread triples of the longest tracks (rows of P), at most ``n_base``."""
+    P, use, nv, m = pb.P, pb.use, pb.nv, pb.m
+    order = use[np.argsort(-nv[use], kind="stable")]
+    top = [int(np.flatnonzero(use == i)[0]) for i in order[:min(m, 7)]]
+    design_span = np.linalg.svd(pb.D - pb.D.mean(0), compute_uv=False)
+    planar_design = design_span[1] > 1e-6 * design_span[0]
+    triples = []
+    for i, j, k in itertools.combinations(top, 3):
+        a, b, c = P[i], P[j], P[k]
+        sides = [np.linalg.norm(a - b), np.linalg.norm(b - c), np.linalg.norm(a - c)]
+        area = 0.5 * np.linalg.norm(np.cross(b - a, c - a))
+        q = area / max(max(sides) ** 2, 1e-12) if planar_design else min(sides)
+        triples.append((q, min(sides), (i, j, k)))
+    triples.sort(key=lambda z: (-z[0], -z[1]))
+    # the best triple, then the best one without each track, then without each pair:
+    # a spurious track cannot spoil every base
+    chosen = []
+    for excl in itertools.chain([()], itertools.combinations(top, 1), itertools.combinations(top, 2)):
+        for tq in triples:
+            if not set(tq[2]) & set(excl):
+                if tq[2] not in chosen:
+                    chosen.append(tq[2])
+                break
+        if len(chosen) >= n_base:
+            break
+    return chosen
+
+
+def _propose_from_triples(pb, cands, chosen):
+    """(a) Verify the similarity of every design triple congruent to a base triple of tracks."""
+    D, P, n, scale_range = pb.D, pb.P, pb.n, pb.scale_range
+    lab_tr = np.array(list(itertools.permutations(range(n), 3)))
+    DA, DB, DC = D[lab_tr[:, 0]], D[lab_tr[:, 1]], D[lab_tr[:, 2]]
+    dl = np.stack([np.linalg.norm(DA - DB, axis=1), np.linalg.norm(DB - DC, axis=1),
+                   np.linalg.norm(DA - DC, axis=1)], axis=1)
+    for i, j, k in chosen:
+        dt = np.array([np.linalg.norm(P[i] - P[j]), np.linalg.norm(P[j] - P[k]),
+                       np.linalg.norm(P[i] - P[k])])
+        s_est = dt.sum() / np.maximum(dl.sum(axis=1), 1e-12)
+        mis = np.max(np.abs(dt[None, :] - s_est[:, None] * dl), axis=1) / (s_est * dl.max(axis=1) + 1e-12)
+        sel = np.flatnonzero((mis < 0.08) & (s_est >= scale_range[0]) & (s_est <= scale_range[1]))
+        for q in sel:
+            a, b, c = lab_tr[q]
+            s, R, t = similarity_fit(D[[a, b, c]], P[[i, j, k]])
+            _verify_similarity(pb, cands, s, R, t)
+
+
+def _propose_from_profiles(pb, cands):
+    """(b) Verify the similarity of the assignment of sorted distance profiles (scale-free)."""
+    D, P = pb.D, pb.P
+    pa, pt = _profiles(D), _profiles(P)
+    L = min(pa.shape[1], pt.shape[1])
+    if L >= 2:
+        cp = np.linalg.norm(pa[:, None, :L] - pt[None, :, :L], axis=2)
+        r_, c_ = linear_sum_assignment(cp)
+        if r_.size >= 3:
+            s, R, t = similarity_fit(D[r_], P[c_])
+            _verify_similarity(pb, cands, s, R, t)
+
+
+def _propose_pairings(pb, cands):
+    """One or two points on a side: every pairing is a candidate, the scale decides."""
+    D, P, n, m, dmin = pb.D, pb.P, pb.n, pb.m, pb.dmin
+    for k in range(1, min(m, n, 2) + 1):
+        for tr_idx in itertools.permutations(range(m), k):
+            for lb in itertools.permutations(range(n), k):
+                if k == 1:
+                    if n == 1:
+                        key = ((tr_idx[0], lb[0]),)
+                        r_rms = -float(pb.nv[pb.use[tr_idx[0]]])  # longest track first
+                        cands.setdefault(key, (r_rms, 1.0, np.eye(3), P[tr_idx[0]] - D[lb[0]],
+                                               np.zeros(1)))
+                    continue
+                dlen = np.linalg.norm(D[lb[1]] - D[lb[0]])
+                tlen = np.linalg.norm(P[tr_idx[1]] - P[tr_idx[0]])
+                if dlen <= 0:
+                    continue
+                s = tlen / dlen
+                R = _align(D[lb[1]] - D[lb[0]], P[tr_idx[1]] - P[tr_idx[0]])
+                if not _allowed(pb, s, R):
+                    continue
+                t = P[tr_idx[0]] - s * R @ D[lb[0]]
+                key = tuple(sorted(zip(tr_idx, lb)))
+                r_rms = abs(math.log(s)) * 1e-3 * dmin
+                if key not in cands or cands[key][0] > r_rms:
+                    cands[key] = (r_rms, s, R, t, np.zeros(2))
+
+
+def _rank_candidates(pb, cands, equivalent_tol_mm):
+    """The best candidate (key, rms, s, R, t), those equivalent to it, and the tolerance used."""
     ranked = sorted(cands.items(), key=lambda kv: (-len(kv[0]), kv[1][0]))
-    best_key, (best_rms, s, R, t, res) = ranked[0]
-    if n == 1:
+    best_key, (best_rms, s, R, t, _res) = ranked[0]
+    if pb.n == 1:
         tol = 0.0
     else:
         tol = (equivalent_tol_mm if equivalent_tol_mm is not None
-               else 0.5 * max(best_rms, 0.0) + 0.02 * s * dmin)
+               else 0.5 * max(best_rms, 0.0) + 0.02 * s * pb.dmin)
     eq = [(k, v) for k, v in ranked if len(k) == len(best_key) and v[0] <= best_rms + tol]
+    return best_key, best_rms, s, R, t, eq, tol
+
+
+def _labelling_of(pb, key, s_, R_, t_, notes=None):
+    """Labelling of a candidate, with the second pieces of split tracks (noted in ``notes``)."""
+    D, P, use, labels = pb.D, pb.P, pb.use, pb.labels
     lab_index = {lab: a for a, lab in enumerate(labels)}
+    out = {int(use[c]): labels[a] for c, a in key}
+    if len(key) < 3:
+        return out
+    Q_ = s_ * D @ R_.T + t_
+    res_ = [float(np.linalg.norm(Q_[a] - P[c])) for c, a in key]
+    lim = max(3.0 * max(res_), 0.01 * s_ * pb.dmin)
+    for c in range(pb.m):
+        i = int(use[c])
+        if i in out:
+            continue
+        d = np.linalg.norm(Q_ - P[c], axis=1)
+        a = int(np.argmin(d))
+        holders = [tt for tt, lab in out.items() if lab_index[lab] == a]
+        # a marker split into two tracks that were not joined: same point, disjoint views
+        if d[a] <= lim and all(pb.views_of[i].isdisjoint(pb.views_of[h]) for h in holders):
+            out[i] = labels[a]
+            if notes is not None:
+                notes.append(f"track {i} is a second piece of label {labels[a]!r} (same point, "
+                             f"disjoint views): labelled too")
+    return dict(sorted(out.items()))
 
-    def as_dict(key, s_, R_, t_, note=False):
-        """Labelling of a candidate, with the second pieces of split tracks."""
-        out = {int(use[c]): labels[a] for c, a in key}
-        if len(key) < 3:
-            return out
-        Q_ = s_ * D @ R_.T + t_
-        res_ = [float(np.linalg.norm(Q_[a] - P[c])) for c, a in key]
-        lim = max(3.0 * max(res_), 0.01 * s_ * dmin)
-        for c in range(m):
-            i = int(use[c])
-            if i in out:
-                continue
-            d = np.linalg.norm(Q_ - P[c], axis=1)
-            a = int(np.argmin(d))
-            holders = [tt for tt, lab in out.items() if lab_index[lab] == a]
-            # a marker split into two tracks that were not joined: same point, disjoint views
-            if d[a] <= lim and all(views_of[i].isdisjoint(views_of[h]) for h in holders):
-                out[i] = labels[a]
-                if note:
-                    notes.append(f"track {i} is a second piece of label {labels[a]!r} (same point, "
-                                 f"disjoint views): labelled too")
-        return dict(sorted(out.items()))
 
-    label_of_track = as_dict(best_key, s, R, t, note=True)
-    Q = s * D @ R.T + t
-    residual = {i: float(np.linalg.norm(Q[lab_index[lb]] - X[i])) for i, lb in label_of_track.items()}
-    rms_best = (float(np.sqrt(np.mean([residual[int(use[c])] ** 2 for c, _ in best_key])))
-                if n > 1 and len(best_key) > 2 else 0.0)
+def _outcome_notes(notes, n, best_key, eq, tol, max_tilt_deg, unmatched_ok, missing):
+    """Append the notes on the chosen labelling: two-point fits, symmetries, leftovers."""
     if len(best_key) <= 2 and n > 1:
         notes.append("only two points matched: any similarity fits them exactly; the scale closest "
                      "to 1 ranks the labellings")
-    equivalent = [label_of_track] + [as_dict(k, v[1], v[2], v[3]) for k, v in eq[1:]]
     if len(eq) > 1:
         notes.append(f"{len(eq)} equivalent labellings (the design is symmetric for these data, "
                      f"residuals within {tol:.3g} mm of the best); picked the one with the smallest "
                      f"residual, the others are in `equivalent`"
                      + ("" if max_tilt_deg is not None else "; max_tilt_deg removes up/down flips"))
-    unl = sorted(set(range(n_tracks)) - set(label_of_track))
-    unmatched_ok = [i for i in unl if ok[i]]
     if unmatched_ok:
         notes.append(f"tracks {unmatched_ok} match no label (residual beyond the gate): left unlabelled")
-    missing = sorted(set(labels) - set(label_of_track.values()))
     if missing:
         notes.append(f"labels without a track: {missing}")
-    return Labelling(
-        label_of_track=label_of_track, unlabelled_tracks=unl,
-        equivalent=equivalent, equivalent_rms_mm=[float(v[0]) for _, v in eq],
-        rms_mm=rms_best, scale=float(s), rotation=R, translation_mm=np.asarray(t, float),
-        points_mm=X, residual_mm=residual, notes=notes)
 
 
 def _align(a, b):

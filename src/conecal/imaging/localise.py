@@ -475,15 +475,8 @@ def _k_max3(a):
 
 
 @_jit
-def _k_levels(rows, cols, Q00, er, ec, F, kinds, pts, Rs, Hs, mus, cone, C, R, H, mu, grow, tol, ss):
-    """Sub-pixel rays per side for each pixel of the window.
-
-    ss where the fitted marker's edge (or another marker's) crosses the pixel: its four corners
-    and its centre disagree on being in a shadow, the fitted marker grown by ``grow`` mm for
-    "in" and shrunk by it for "out" (a margin for its motion during the fit); ss where the
-    transmission is strongly curved (|T(centre) - mean T(corners)| > 4 tol) and ss // 2 where
-    it is curved (> tol); 1 elsewhere near a shadow; 0 where no shadow is near (T = 1).
-    """
+def _k_corner_centre_points(rows, cols):
+    """Detector (row, col) of every pixel corner of the window, then of every pixel centre."""
     nr, nc = rows.size, cols.size
     nk = (nr + 1) * (nc + 1)
     n = nk + nr * nc
@@ -500,8 +493,14 @@ def _k_levels(rows, cols, Q00, er, ec, F, kinds, pts, Rs, Hs, mus, cone, C, R, H
             rr[q] = rows[i]
             cc[q] = cols[j]
             q += 1
-    att = np.empty(n)
-    _k_attenuation(rr, cc, Q00, er, ec, F, kinds, pts, Rs, Hs, mus, att)  # the other markers
+    return rr, cc
+
+
+@_jit
+def _k_shadow_tests(rr, cc, Q00, er, ec, F, att, cone, C, R, H, mu, grow):
+    """Per point: the transmission, and whether it is in a shadow with the fitted marker grown
+    by ``grow`` (in_g) and shrunk by it (in_s); ``att`` is the other markers' attenuation."""
+    n = rr.size
     in_g = np.empty(n, dtype=np.bool_)
     in_s = np.empty(n, dtype=np.bool_)
     T = np.empty(n)
@@ -542,6 +541,13 @@ def _k_levels(rows, cols, Q00, er, ec, F, kinds, pts, Rs, Hs, mus, cone, C, R, H
         T[q] = math.exp(-a) if a > 0.0 else 1.0
         in_g[q] = oth or Lg > 0.0
         in_s[q] = oth or Ls > 0.0
+    return T, in_g, in_s
+
+
+@_jit
+def _k_pixel_levels(nr, nc, T, in_g, in_s, tol, ss):
+    """Rays per side of each pixel from the tests at its corners and centre (see :func:`_k_levels`)."""
+    nk = (nr + 1) * (nc + 1)
     lev = np.zeros((nr, nc), dtype=np.int64)
     hit = np.zeros((nr, nc), dtype=np.int64)
     half = max(ss // 2, 1)
@@ -568,6 +574,23 @@ def _k_levels(rows, cols, Q00, er, ec, F, kinds, pts, Rs, Hs, mus, cone, C, R, H
             if hit[i, j] == 0:
                 lev[i, j] = 0
     return lev
+
+
+@_jit
+def _k_levels(rows, cols, Q00, er, ec, F, kinds, pts, Rs, Hs, mus, cone, C, R, H, mu, grow, tol, ss):
+    """Sub-pixel rays per side for each pixel of the window.
+
+    ss where the fitted marker's edge (or another marker's) crosses the pixel: its four corners
+    and its centre disagree on being in a shadow, the fitted marker grown by ``grow`` mm for
+    "in" and shrunk by it for "out" (a margin for its motion during the fit); ss where the
+    transmission is strongly curved (|T(centre) - mean T(corners)| > 4 tol) and ss // 2 where
+    it is curved (> tol); 1 elsewhere near a shadow; 0 where no shadow is near (T = 1).
+    """
+    rr, cc = _k_corner_centre_points(rows, cols)
+    att = np.empty(rr.size)
+    _k_attenuation(rr, cc, Q00, er, ec, F, kinds, pts, Rs, Hs, mus, att)  # the other markers
+    T, in_g, in_s = _k_shadow_tests(rr, cc, Q00, er, ec, F, att, cone, C, R, H, mu, grow)
+    return _k_pixel_levels(rows.size, cols.size, T, in_g, in_s, tol, ss)
 
 
 @_jit
@@ -1268,18 +1291,50 @@ def fit_marker(image: np.ndarray, I0: float, pose: ViewPose, det: DetectorGrid, 
     box = fit_window(pose, det, marker, start_rc, depth_fraction, pad=pad, fit_size=fit_size)
     if box is None:
         raise ConecalError("the marker's shadow is off the detector")
+    obs = _window_values(image, origin, box)
+    margin = int(math.ceil(4 * blur_px)) + 1 if blur_px is not None else 9  # a fitted blur up to 2 px
+    size_cols = bool(fit_size)
+    model = _ShadowModel(pose, det, marker, box, margin, supersample, background, others, blur_px, size_cols,
+                         depth_fraction, engine)
+    nbg = _BACKGROUNDS[background]
+    idx, x0 = _start_parameters(start_rc, depth_fraction, I0, nbg, blur_px, fit_size, marker)
+    _start_background_from_border(x0, idx, model, obs, margin, nbg, pad)
+    free = np.ones(x0.size, dtype=bool)
+    if not fit_depth or fit_size:
+        free[idx["depth"]] = False
+    tol = smooth_tol * 3.0 / math.sqrt(max(float(x0[4]), 1.0))  # |T(centre) - mean T(corners)| ~ 3x the error
+    shape = _FittedShape(pose, det, marker, model, idx, adaptive, supersample)
+    x, r, H, nfev, ok = _fit_with_ray_updates(model, shape, lambda x: model.residuals(x, idx, obs), x0, free,
+                                             tol, max_iter, adaptive)
+    dof = max(r.size - int(free.sum()), 1)
+    chi2 = float((r @ r) / dof)
+    counts = x[4] >= 50  # Poisson counts: chi-square about 1 for a good fit
+    try:
+        cov = np.linalg.inv(H) * (max(chi2, 1.0) if counts else chi2)
+        std = (math.sqrt(cov[0, 0]), math.sqrt(cov[1, 1]))
+    except (np.linalg.LinAlgError, ValueError):
+        std = (float("nan"), float("nan"))
+    flags = _fit_flags(box, det, chi2, counts, x, start_rc, ok)
+    info = {n: float(x[i]) for n, i in idx.items() if n not in ("row", "col", "bg") and not n.startswith("bg")}
+    info["bg"] = [float(v) for v in x[idx["bg"]]]
+    info.update(chi2_reduced=chi2, nfev=int(nfev), n_rays=int(model.n_rays), window=tuple(int(b) for b in box))
+    return Localisation(row=float(x[0]), col=float(x[1]), std_px=std, flags=flags, method=f"{marker.kind} model fit",
+                        info=info)
+
+
+def _window_values(image, origin, box):
+    """The grey values of the fit's window, from the whole image or a crop at detector pixel ``origin``."""
     r0, r1, c0, c1 = box
     o = (int(origin[0]), int(origin[1]))
     img = np.asarray(image)
     if r0 < o[0] or c0 < o[1] or r1 - o[0] >= img.shape[0] or c1 - o[1] >= img.shape[1]:
         raise ConecalError(f"the image crop at {o} of shape {img.shape} does not hold the fit's window {box}")
-    obs = np.asarray(img[r0 - o[0]:r1 + 1 - o[0], c0 - o[1]:c1 + 1 - o[1]], dtype=float)
-    margin = int(math.ceil(4 * blur_px)) + 1 if blur_px is not None else 9  # a fitted blur up to 2 px
-    size_cols = bool(fit_size)
-    model = _ShadowModel(pose, det, marker, box, margin, supersample, background, others, blur_px, size_cols,
-                         depth_fraction, engine)
+    return np.asarray(img[r0 - o[0]:r1 + 1 - o[0], c0 - o[1]:c1 + 1 - o[1]], dtype=float)
+
+
+def _start_parameters(start_rc, depth_fraction, I0, nbg, blur_px, fit_size, marker):
+    """Index of each fitted parameter by name (``"bg"``: the background's), and the start vector."""
     names = ["row", "col", "depth", "mu_scale", "I0"]
-    nbg = _BACKGROUNDS[background]
     names += [f"bg{k}" for k in range(nbg)]
     x0 = [start_rc[0], start_rc[1], depth_fraction, 1.0, float(I0)] + [0.0] * nbg
     if blur_px is None:
@@ -1293,8 +1348,11 @@ def fit_marker(image: np.ndarray, I0: float, pose: ViewPose, det: DetectorGrid, 
             x0.append(1.0)
     idx = {n: i for i, n in enumerate(names)}
     idx["bg"] = np.arange(5, 5 + nbg)
-    x0 = np.array(x0, dtype=float)
-    # the start of I0 and of the background: the window's border (outside every shadow)
+    return idx, np.array(x0, dtype=float)
+
+
+def _start_background_from_border(x0, idx, model, obs, margin, nbg, pad):
+    """Set the start of I0 and of the background in ``x0`` from the window's border (outside every shadow)."""
     m = margin
     phi_box = model.phi.reshape(model.shape + (nbg,))[m:m + obs.shape[0], m:m + obs.shape[1]].reshape(obs.size, nbg)
     ring = np.zeros(obs.shape, dtype=bool)
@@ -1304,30 +1362,40 @@ def fit_marker(image: np.ndarray, I0: float, pose: ViewPose, det: DetectorGrid, 
     if st is not None and math.isfinite(st[0]) and st[0] > 0:
         x0[4] = st[0]
         x0[idx["bg"]] = st[1]
-    free = np.ones(x0.size, dtype=bool)
-    if not fit_depth or fit_size:
-        free[idx["depth"]] = False
-    tol = smooth_tol * 3.0 / math.sqrt(max(float(x0[4]), 1.0))  # |T(centre) - mean T(corners)| ~ 3x the error
 
-    def marker_state(x):
+
+class _FittedShape:
+    """The fitted marker at a parameter vector: its point and size, shadow size, ray levels."""
+
+    def __init__(self, pose, det, marker, model, idx, adaptive, supersample):
+        self.pose, self.det, self.marker, self.model, self.idx = pose, det, marker, model, idx
+        self.adaptive, self.supersample = adaptive, supersample
+
+    def state(self, x):
+        """The marker's point (mm), radius and height at ``x``."""
+        idx, marker = self.idx, self.marker
         rs = abs(x[idx["radius_scale"]]) if "radius_scale" in idx else 1.0
         hs = abs(x[idx["height_scale"]]) if "height_scale" in idx else (rs if marker.kind == "ball" else 1.0)
-        return _point_from_uv(pose, det, (x[0], x[1]), x[2]), marker.radius_mm * rs, marker.height_mm * hs
+        return _point_from_uv(self.pose, self.det, (x[0], x[1]), x[2]), marker.radius_mm * rs, marker.height_mm * hs
 
-    def levels(x, tol_, grow_px):
-        if not adaptive:
-            return np.full(model.shape, int(supersample))
-        C, R, H = marker_state(x)
-        return model.levels(C, R, H, tol_, grow_px * model.cell)
+    def levels(self, x, tol_, grow_px):
+        """Sub-pixel rays per side of every pixel at ``x`` (all ``supersample`` when not adaptive)."""
+        if not self.adaptive:
+            return np.full(self.model.shape, int(self.supersample))
+        C, R, H = self.state(x)
+        return self.model.levels(C, R, H, tol_, grow_px * self.model.cell)
 
-    def fun(x):
-        return model.residuals(x, idx, obs)
+    def size_px(self, x):
+        """The shadow's size (radius, or the larger of radius and height) in pixels at ``x``."""
+        _, R, H = self.state(x)
+        det = self.det
+        return (R if self.marker.kind == "ball" else max(R, H)) / (abs(x[2]) * min(det.pitch_row, det.pitch_col))
 
-    def size_px(x):
-        _, R, H = marker_state(x)
-        return (R if marker.kind == "ball" else max(R, H)) / (abs(x[2]) * min(det.pitch_row, det.pitch_col))
 
-    model.set_rays(levels(x0, tol, _GROW_PX))
+def _fit_with_ray_updates(model, shape, fun, x0, free, tol, max_iter, adaptive):
+    """Levenberg-Marquardt fits, the sub-pixel rays set again (up to twice) when the shadow moved
+    or grew out of them; returns x, residuals, H, evaluations, converged."""
+    model.set_rays(shape.levels(x0, tol, _GROW_PX))
     x = x_rays = x0
     nfev = 0
     for _ in range(3):
@@ -1335,22 +1403,19 @@ def fit_marker(image: np.ndarray, I0: float, pose: ViewPose, det: DetectorGrid, 
         nfev += n
         # the shadow may have moved or grown out of its sub-pixel rays (their margin is _GROW_PX):
         # check, refit
-        moved = math.hypot(x[0] - x_rays[0], x[1] - x_rays[1]) + abs(size_px(x) - size_px(x_rays))
+        moved = math.hypot(x[0] - x_rays[0], x[1] - x_rays[1]) + abs(shape.size_px(x) - shape.size_px(x_rays))
         if adaptive is False or moved < 0.8 * _GROW_PX:
             break
-        need = levels(x, 2 * tol, 0.0)
+        need = shape.levels(x, 2 * tol, 0.0)
         if not np.any(need > model.level):
             break
-        model.set_rays(np.maximum(levels(x, tol, _GROW_PX), model.level))
+        model.set_rays(np.maximum(shape.levels(x, tol, _GROW_PX), model.level))
         x_rays = x
-    dof = max(r.size - int(free.sum()), 1)
-    chi2 = float((r @ r) / dof)
-    counts = x[4] >= 50  # Poisson counts: chi-square about 1 for a good fit
-    try:
-        cov = np.linalg.inv(H) * (max(chi2, 1.0) if counts else chi2)
-        std = (math.sqrt(cov[0, 0]), math.sqrt(cov[1, 1]))
-    except (np.linalg.LinAlgError, ValueError):
-        std = (float("nan"), float("nan"))
+    return x, r, H, nfev, ok
+
+
+def _fit_flags(box, det, chi2, counts, x, start_rc, ok):
+    """The flags of a fit: the window's, a poor fit, a far move, no convergence."""
     flags = _flags_for_box(box, det.shape)
     if counts and chi2 > 2.0:
         flags.append(f"poor fit (reduced chi-square {chi2:.1f})")
@@ -1358,11 +1423,7 @@ def fit_marker(image: np.ndarray, I0: float, pose: ViewPose, det: DetectorGrid, 
         flags.append("the fit moved far from its start")
     if not ok:
         flags.append("the fit did not converge")
-    info = {n: float(x[i]) for n, i in idx.items() if n not in ("row", "col", "bg") and not n.startswith("bg")}
-    info["bg"] = [float(v) for v in x[idx["bg"]]]
-    info.update(chi2_reduced=chi2, nfev=int(nfev), n_rays=int(model.n_rays), window=tuple(int(b) for b in box))
-    return Localisation(row=float(x[0]), col=float(x[1]), std_px=std, flags=flags, method=f"{marker.kind} model fit",
-                        info=info)
+    return flags
 
 
 def fit_markers(image: np.ndarray, I0: float, pose: ViewPose, det: DetectorGrid, jobs, *, on_error: str = "raise",

@@ -312,6 +312,58 @@ def link_tracks(detections, angles_deg, *, flags=None, max_missed: int = 3, max_
     """
     angles_deg = np.asarray(angles_deg, dtype=float).ravel()
     n_views = angles_deg.size
+    dets = _checked_detections(detections, angles_deg, flags)
+    unassigned, usable = _usable_detections(dets, flags)
+
+    order, tun = _view_order(angles_deg)
+    steps = np.diff(tun)
+    typical = float(np.median(steps[steps > 1e-9])) if np.any(steps > 1e-9) else math.radians(1.0)
+    speed = _shadow_speed(dets, usable, speed_mm_per_rad)
+
+    opts = dict(max_missed=max_missed, max_coast=math.radians(max_coast_deg), noise=noise_mm,
+                gate_sigmas=gate_sigmas, typical=typical)
+    tracks, ambiguous = _online_measured(dets, usable, order, tun, speed, speed_mm_per_rad is None, opts)
+    pieces = [(np.array(tr.views), np.array(tr.t), np.array(tr.uv), np.array(tr.det)) for tr in tracks]
+    for (k, j) in sorted(ambiguous):
+        unassigned.append((k, j, "ambiguous"))
+
+    view_t = np.empty(n_views)
+    view_t[order] = tun
+    if join:
+        pieces = _joined_pieces(pieces, dets, usable, view_t, typical, noise_mm, gate_sigmas, unassigned)
+    final = _long_pieces(pieces, min_length, unassigned)
+    uv, di, rms = _track_arrays(final, n_views)
+    un = _unique_unassigned(unassigned, di)
+    return Tracks(uv_mm=uv, detection_index=di, unassigned=un, angles_deg=angles_deg.copy(), rms_mm=rms)
+
+
+def _online_measured(dets, usable, order, tun, speed, remeasure, opts):
+    """Tracks and ambiguous detections of :func:`_online`; with ``remeasure``, linked again with
+    a larger speed when the tracks found move faster than ``speed``."""
+    tracks, ambiguous = _online(dets, usable, order, tun, speed, **opts)
+    if remeasure:
+        # the shadows may move faster than the detector's extent suggests (orbits wider than
+        # the detector): measure the speed on the tracks found and link again if needed
+        measured = _measured_speed(tracks, opts["typical"])
+        if measured is not None and np.any(1.2 * measured > speed):
+            speed = np.maximum(speed, 1.4 * measured)
+            tracks, ambiguous = _online(dets, usable, order, tun, speed, **opts)
+    return tracks, ambiguous
+
+
+def _joined_pieces(pieces, dets, usable, view_t, typical, noise_mm, gate_sigmas, unassigned):
+    """Pieces cleaned, joined with the circular-orbit model, gap-filled and cleaned again."""
+    sigma = _noise_level(pieces, noise_mm)
+    pieces = _clean_pieces(pieces, sigma, unassigned)
+    pieces = _join_pieces(pieces, sigma)
+    pieces, _ = _fill_gaps(pieces, dets, usable, view_t, typical, sigma, gate_sigmas)
+    pieces = _clean_pieces(pieces, sigma, unassigned)
+    return pieces
+
+
+def _checked_detections(detections, angles_deg, flags):
+    """The detections as float arrays of shape (n_i, 2), checked against the angles and flags."""
+    n_views = angles_deg.size
     if len(detections) != n_views:
         raise ValueError(f"{len(detections)} detection arrays for {n_views} angles")
     if not np.all(np.isfinite(angles_deg)):
@@ -326,7 +378,11 @@ def link_tracks(detections, angles_deg, *, flags=None, max_missed: int = 3, max_
         dets.append(d)
     if flags is not None and len(flags) != n_views:
         raise ValueError(f"{len(flags)} flag lists for {n_views} views")
+    return dets
 
+
+def _usable_detections(dets, flags):
+    """The (view, detection, reason) of non-finite and flagged detections, and per view the rest."""
     unassigned = []
     usable = []
     for k, d in enumerate(dets):
@@ -342,11 +398,12 @@ def link_tracks(detections, angles_deg, *, flags=None, max_missed: int = 3, max_
                 unassigned.append((k, j, str(f[j])))
                 ok[j] = False
         usable.append(np.flatnonzero(ok))
+    return unassigned, usable
 
-    order, tun = _view_order(angles_deg)
-    steps = np.diff(tun)
-    typical = float(np.median(steps[steps > 1e-9])) if np.any(steps > 1e-9) else math.radians(1.0)
 
+def _shadow_speed(dets, usable, speed_mm_per_rad):
+    """Largest shadow speed (u, v) in mm/rad: as given, or from the spread of the detections."""
+    n_views = len(dets)
     allpts = np.concatenate([dets[k][usable[k]] for k in range(n_views)] + [np.zeros((0, 2))])
     if speed_mm_per_rad is None:
         if allpts.shape[0]:
@@ -360,30 +417,12 @@ def link_tracks(detections, angles_deg, *, flags=None, max_missed: int = 3, max_
         speed = np.array([1.3 * su + 1.0, 0.6 * sv + 0.25 * vmax + 0.5])
     else:
         speed = np.array([float(speed_mm_per_rad[0]), float(speed_mm_per_rad[1])])
+    return speed
 
-    opts = dict(max_missed=max_missed, max_coast=math.radians(max_coast_deg), noise=noise_mm,
-                gate_sigmas=gate_sigmas, typical=typical)
-    tracks, ambiguous = _online(dets, usable, order, tun, speed, **opts)
-    if speed_mm_per_rad is None:
-        # the shadows may move faster than the detector's extent suggests (orbits wider than
-        # the detector): measure the speed on the tracks found and link again if needed
-        measured = _measured_speed(tracks, typical)
-        if measured is not None and np.any(1.2 * measured > speed):
-            speed = np.maximum(speed, 1.4 * measured)
-            tracks, ambiguous = _online(dets, usable, order, tun, speed, **opts)
 
-    pieces = [(np.array(tr.views), np.array(tr.t), np.array(tr.uv), np.array(tr.det)) for tr in tracks]
-    for (k, j) in sorted(ambiguous):
-        unassigned.append((k, j, "ambiguous"))
-
-    view_t = np.empty(n_views)
-    view_t[order] = tun
-    if join:
-        sigma = _noise_level(pieces, noise_mm)
-        pieces = _clean_pieces(pieces, sigma, unassigned)
-        pieces = _join_pieces(pieces, sigma)
-        pieces, _ = _fill_gaps(pieces, dets, usable, view_t, typical, sigma, gate_sigmas)
-        pieces = _clean_pieces(pieces, sigma, unassigned)
+def _long_pieces(pieces, min_length, unassigned):
+    """Pieces of at least ``min_length`` detections, sorted by mean v then first view; the
+    detections of the others are reported as ``"short track"``."""
     final, short = [], []
     for p in pieces:
         (final if p[0].size >= min_length else short).append(p)
@@ -392,6 +431,11 @@ def link_tracks(detections, angles_deg, *, flags=None, max_missed: int = 3, max_
             unassigned.append((int(k), int(j), "short track"))
     # order: by mean v, then first view
     final.sort(key=lambda p: (-float(np.mean(p[2][:, 1])), int(p[0].min())))
+    return final
+
+
+def _track_arrays(final, n_views):
+    """Per track and view: the shadow (u, v), the detection index, and the orbit-fit rms."""
     n_tr = len(final)
     uv = np.full((n_tr, n_views, 2), np.nan)
     di = np.full((n_tr, n_views), -1, dtype=int)
@@ -402,7 +446,12 @@ def link_tracks(detections, angles_deg, *, flags=None, max_missed: int = 3, max_
         if vw.size >= 6:
             _, r = fit_orbit_model(t, puv)
             rms[i] = float(np.sqrt(np.mean(r ** 2)))
-    # remove duplicates from the unassigned list (a detection reported once)
+    return uv, di, rms
+
+
+def _unique_unassigned(unassigned, di):
+    """The unassigned list without duplicates and without detections in a track, sorted."""
+    n_tr = di.shape[0]
     in_track = {(int(k), int(j)) for i in range(n_tr) for k, j in zip(np.flatnonzero(di[i] >= 0), di[i][di[i] >= 0])}
     seen, un = set(), []
     for k, j, why in unassigned:
@@ -411,7 +460,7 @@ def link_tracks(detections, angles_deg, *, flags=None, max_missed: int = 3, max_
         seen.add((k, j))
         un.append((k, j, why))
     un.sort()
-    return Tracks(uv_mm=uv, detection_index=di, unassigned=un, angles_deg=angles_deg.copy(), rms_mm=rms)
+    return un
 
 
 def _measured_speed(tracks, typical):
@@ -436,7 +485,6 @@ def _online(dets, usable, order, tun, speed, *, max_missed, max_coast, noise, ga
     tracks: list[_Track] = []
     live: list[_Track] = []
     ambiguous = set()
-    floor = gate_sigmas * noise
     for pos, k in enumerate(order):
         t_k = tun[pos]
         cand = usable[k]
@@ -449,80 +497,99 @@ def _online(dets, usable, order, tun, speed, *, max_missed, max_coast, noise, ga
         for tier_no, tier in enumerate(tiers):
             if not tier or not np.any(free):
                 continue
-            fidx = np.flatnonzero(free)
-            P = pts[fidx]
-            last_t = np.array([tr.t[-1] for tr in tier])
-            dt_last = np.maximum(t_k - last_t, 0.0)
-            if tier_no == 0:
-                preds = _predict_established(tier, t_k, typical)
-                e2 = np.array([tr.e2 for tr in tier])
-                fresh = np.array([tr.n_innov < 3 for tr in tier])
-                base = gate_sigmas * np.sqrt(noise ** 2 + e2)
-                # not yet measured: the extrapolation error of the harmonic basis, at most
-                base = base + fresh[:, None] * (speed[None, :] * dt_last[:, None] ** 3 + 4 * floor)
-                growth = np.maximum(1.0, dt_last / typical) ** 2
-                gates = base * growth[:, None]
-            elif tier_no == 1:
-                u1 = np.array([tr.uv[-1] for tr in tier])
-                u0 = np.array([tr.uv[-2] for tr in tier])
-                dt12 = np.array([tr.t[-1] - tr.t[-2] for tr in tier])
-                ratio = np.where(dt12 > 1e-12, dt_last / np.maximum(dt12, 1e-12), 0.0)
-                preds = u1 + (u1 - u0) * ratio[:, None]
-                gates = speed[None, :] * (dt_last * (dt_last + dt12))[:, None] + 3 * floor
-            else:
-                preds = np.array([tr.uv[-1] for tr in tier])
-                gates = speed[None, :] * np.maximum(dt_last, 1e-6)[:, None] + 3 * floor
-            dd = (P[None, :, :] - preds[:, None, :]) / gates[:, None, :]
-            cost = np.sum(dd * dd, axis=2)
-            inside = cost <= 1.0
-            if not inside.any():
-                continue
-            rows, cols = linear_sum_assignment(np.where(inside, cost, _BIG))
-            assigned = {int(r): int(cc) for r, cc in zip(rows, cols) if inside[r, cc]}
-            # a merged blob the detector did not flag: one detection in the gates of two
-            # established tracks, only one of them served
-            bad = set()
-            if tier_no == 0:
-                for r, cc in assigned.items():
-                    for r2 in np.flatnonzero(inside[:, cc]):
-                        if r2 != r and int(r2) not in assigned:
-                            bad.add(cc)
-            for r, cc in assigned.items():
-                if cc in bad:
-                    continue
-                j = fidx[cc]
-                tr = tier[r]
-                if tier_no == 0:
-                    innov2 = (pts[j] - preds[r]) ** 2
-                    tr.e2 = innov2 if tr.n_innov == 0 else np.maximum(0.85 * tr.e2, innov2)
-                    tr.n_innov += 1
-                tr.views.append(int(k))
-                tr.t.append(float(t_k))
-                tr.uv.append(pts[j].copy())
-                tr.det.append(int(cand[j]))
-                tr.missed = 0
-                served.add(id(tr))
-                free[j] = False
-            for cc in bad:
-                j = fidx[cc]
-                free[j] = False
-                ambiguous.add((int(k), int(cand[j])))
+            preds, gates = _tier_gates(tier_no, tier, t_k, speed, noise, gate_sigmas, typical)
+            _serve_tier(tier_no, tier, preds, gates, k, t_k, cand, pts, free, served, ambiguous)
         # unserved tracks coast, or end
         nxt = tun[pos + 1] if pos + 1 < tun.size else np.inf
-        still = []
-        for tr in live:
-            if id(tr) not in served:
-                tr.missed += 1
-                limit = max_missed if len(tr) >= 3 else 1
-                if tr.missed > limit or nxt - tr.t[-1] > max_coast + 1e-9:
-                    continue
-            still.append(tr)
-        live = still
+        live = _continuing(live, served, nxt, max_missed, max_coast)
         for j in np.flatnonzero(free):
             tr = _Track(int(k), float(t_k), pts[j].copy(), int(cand[j]))
             tracks.append(tr)
             live.append(tr)
     return tracks, ambiguous
+
+
+def _tier_gates(tier_no, tier, t_k, speed, noise, gate_sigmas, typical):
+    """Predicted shadow and gate half-widths (u, v) at angle ``t_k`` of each track of a tier
+    (0: established, 1: two points, 2: one point)."""
+    floor = gate_sigmas * noise
+    last_t = np.array([tr.t[-1] for tr in tier])
+    dt_last = np.maximum(t_k - last_t, 0.0)
+    if tier_no == 0:
+        preds = _predict_established(tier, t_k, typical)
+        e2 = np.array([tr.e2 for tr in tier])
+        fresh = np.array([tr.n_innov < 3 for tr in tier])
+        base = gate_sigmas * np.sqrt(noise ** 2 + e2)
+        # not yet measured: the extrapolation error of the harmonic basis, at most
+        base = base + fresh[:, None] * (speed[None, :] * dt_last[:, None] ** 3 + 4 * floor)
+        growth = np.maximum(1.0, dt_last / typical) ** 2
+        gates = base * growth[:, None]
+    elif tier_no == 1:
+        u1 = np.array([tr.uv[-1] for tr in tier])
+        u0 = np.array([tr.uv[-2] for tr in tier])
+        dt12 = np.array([tr.t[-1] - tr.t[-2] for tr in tier])
+        ratio = np.where(dt12 > 1e-12, dt_last / np.maximum(dt12, 1e-12), 0.0)
+        preds = u1 + (u1 - u0) * ratio[:, None]
+        gates = speed[None, :] * (dt_last * (dt_last + dt12))[:, None] + 3 * floor
+    else:
+        preds = np.array([tr.uv[-1] for tr in tier])
+        gates = speed[None, :] * np.maximum(dt_last, 1e-6)[:, None] + 3 * floor
+    return preds, gates
+
+
+def _serve_tier(tier_no, tier, preds, gates, k, t_k, cand, pts, free, served, ambiguous):
+    """Assign the free detections of view ``k`` to the tracks of a tier within their gates
+    (global assignment); extend the tracks served, mark the detections used or ambiguous."""
+    fidx = np.flatnonzero(free)
+    P = pts[fidx]
+    dd = (P[None, :, :] - preds[:, None, :]) / gates[:, None, :]
+    cost = np.sum(dd * dd, axis=2)
+    inside = cost <= 1.0
+    if not inside.any():
+        return
+    rows, cols = linear_sum_assignment(np.where(inside, cost, _BIG))
+    assigned = {int(r): int(cc) for r, cc in zip(rows, cols) if inside[r, cc]}
+    # a merged blob the detector did not flag: one detection in the gates of two
+    # established tracks, only one of them served
+    bad = set()
+    if tier_no == 0:
+        for r, cc in assigned.items():
+            for r2 in np.flatnonzero(inside[:, cc]):
+                if r2 != r and int(r2) not in assigned:
+                    bad.add(cc)
+    for r, cc in assigned.items():
+        if cc in bad:
+            continue
+        j = fidx[cc]
+        tr = tier[r]
+        if tier_no == 0:
+            innov2 = (pts[j] - preds[r]) ** 2
+            tr.e2 = innov2 if tr.n_innov == 0 else np.maximum(0.85 * tr.e2, innov2)
+            tr.n_innov += 1
+        tr.views.append(int(k))
+        tr.t.append(float(t_k))
+        tr.uv.append(pts[j].copy())
+        tr.det.append(int(cand[j]))
+        tr.missed = 0
+        served.add(id(tr))
+        free[j] = False
+    for cc in bad:
+        j = fidx[cc]
+        free[j] = False
+        ambiguous.add((int(k), int(cand[j])))
+
+
+def _continuing(live, served, nxt, max_missed, max_coast):
+    """The live tracks that go on: served, or coasting within the allowed misses and angle."""
+    still = []
+    for tr in live:
+        if id(tr) not in served:
+            tr.missed += 1
+            limit = max_missed if len(tr) >= 3 else 1
+            if tr.missed > limit or nxt - tr.t[-1] > max_coast + 1e-9:
+                continue
+        still.append(tr)
+    return still
 
 
 def _noise_level(pieces, noise_mm):
