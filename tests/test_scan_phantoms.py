@@ -104,3 +104,29 @@ def test_points_outside_the_source_detector_span_refused(tmp_path):
     with pytest.raises(ConecalError, match="between the source and the detector"):
         simulate_phantom_scan(tmp_path / "s", G, det, two_balls(offset_mm=350.0), (0.0, 0.0, 0.0), np.eye(3), [0, 90])
     assert not (tmp_path / "s").exists()
+
+
+def test_column_of_unknown_coordinates_from_images(tmp_path):
+    """A column of balls without a drawing, one scale (the source-to-axis distance), beta held."""
+    import json
+
+    from conecal.model.designs import column
+
+    g = ScannerGeometry.from_deg(beta_deg=0.0, gamma_deg=-0.7, source_mm=(300.0, 0.6), detector_ref_mm=(-400.0, 0.3, -0.2))
+    det = DetectorGrid.centred((256, 256), 1.6)
+    tilt = 0.05  # glued a little askew
+    A = np.array([[1.0, 0.0, 0.0], [0.0, math.cos(tilt), -math.sin(tilt)], [0.0, math.sin(tilt), math.cos(tilt)]])
+    truth = simulate_phantom_scan(tmp_path / "s", g, det, column(6, spacing_mm=8.0, offset_mm=15.0), (0.0, 2.0, 0.0), A,
+                                  np.arange(0, 360, 10.0), settings=SETTINGS, seed=3)
+    man = json.loads((tmp_path / "s" / "scan.json").read_text())
+    man["phantom"] = {"kind": "points", "coordinates": "unknown", "scale": {"source_axis_mm": float(np.hypot(300, 0.6))},
+                      "marker": "ball", "marker_radius_mm": 1.0, "marker_mu_per_mm": 0.5}
+    (tmp_path / "s" / "scan.json").write_text(json.dumps(man))
+    hold = {"fixed": ("beta_rad",), "fixed_values": {"beta_rad": 0.0}}
+    res = detect_scan(tmp_path / "s", workers=1, refine_options=hold)
+    assert sorted(res.measurements.phantom.labels) == [f"m{k:02d}" for k in range(6)]
+    r = calibrate_best(res.measurements, **hold)
+    sd = std_by_parameter(r.std)
+    for name in ("D_mm", "Pu_mm", "Pv_mm", "gamma_deg"):
+        assert abs(r.geometry.parameters()[name] - g.parameters()[name]) < 3 * sd[name] + 1e-3, name
+    assert r.phantom_points_mm is not None and len(r.phantom_points_mm) == 6
