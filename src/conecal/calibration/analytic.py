@@ -204,6 +204,38 @@ def _calibrate_two_view(meas: Measurements) -> CalibrationResult:
             "add the view at the opposite angle, or use --method single-view for the pose of each view"
         )
     ph: Octahedron = meas.phantom
+    coefs, poses, view_errors = _view_poses(ph, views)
+    sols, failures = _pair_solutions(views, pairs, poses, view_errors)
+    warns = []
+    # with many pairs a few may fail (outlier markers); most must agree
+    if failures and (len(pairs) < 3 or len(failures) > len(pairs) // 2):
+        raise failures[0][1]
+    if failures:
+        warns.append(f"{len(failures)} of {len(pairs)} pairs of views were inconsistent and left out: "
+                     + "; ".join(f"{views[i].angle_deg:g}/{views[j].angle_deg:g} deg" for (i, j), _ in failures[:5]))
+        pairs = [p for p in pairs if p not in {f[0] for f in failures}]
+    geometry, center, A, spread = _combine_pairs(sols)
+    alpha = min(abs(s.alpha_zh) for _, s in sols)
+    if alpha < 0.3:
+        warns.append(f"alpha_zh = {alpha:.2f}: the phantom's h axis is far from the rotation axis; beta and gamma are less precise")
+    extra = {"alpha_zh": float(alpha), "measured_rotation_deg": [s.measured_rotation_deg for _, s in sols],
+             "pairs": [[views[i].angle_deg, views[j].angle_deg] for i, j in pairs]}
+    e = _two_view_shift(views, coefs, view_errors, geometry, center, extra, warns)
+    used = {i for p in pairs for i in p} | {k for k, v in enumerate(views) if v.shift_mm != 0}
+    ignored = [views[k].angle_deg for k in range(len(views)) if k not in used]
+    if ignored:
+        warns.append(f"views at {ignored} deg have no partner 180 deg apart and were not used by the two-view method")
+    points = ph.points_mm(center, A)
+    res = reprojection_residuals(geometry, points, views, e)
+    return CalibrationResult(geometry=geometry, method="two-view", phantom_center_mm=center, R_phantom2scanner=A,
+                             points_mm=points, shift_direction=e, residuals=res,
+                             rms_mm=summarize_residuals(res)["rms_mm"], spread=spread,
+                             poses=[p for p in poses if p is not None], warnings=warns,
+                             extra=extra)
+
+
+def _view_poses(ph, views):
+    """The coefficients and single-view pose of every view (None where degenerate) and the errors by view index."""
     coefs, poses, view_errors = [], [], {}
     for k, v in enumerate(views):
         try:
@@ -213,7 +245,12 @@ def _calibrate_two_view(meas: Measurements) -> CalibrationResult:
             coefs.append(None)
             poses.append(None)
             view_errors[k] = exc
-    sols, warns, failures = [], [], []
+    return coefs, poses, view_errors
+
+
+def _pair_solutions(views, pairs, poses, view_errors):
+    """The two-view solution of each pair as (angle of its first view, solution), and the failed pairs with their errors."""
+    sols, failures = [], []
     for i, j in pairs:
         try:
             for k in (i, j):
@@ -229,13 +266,11 @@ def _calibrate_two_view(meas: Measurements) -> CalibrationResult:
             failures.append(((i, j), exc))
             continue
         sols.append((views[i].angle_rad, s))
-    # with many pairs a few may fail (outlier markers); most must agree
-    if failures and (len(pairs) < 3 or len(failures) > len(pairs) // 2):
-        raise failures[0][1]
-    if failures:
-        warns.append(f"{len(failures)} of {len(pairs)} pairs of views were inconsistent and left out: "
-                     + "; ".join(f"{views[i].angle_deg:g}/{views[j].angle_deg:g} deg" for (i, j), _ in failures[:5]))
-        pairs = [p for p in pairs if p not in {f[0] for f in failures}]
+    return sols, failures
+
+
+def _combine_pairs(sols):
+    """The geometry, phantom centre and rotation combined over the pairs, and the spread over them."""
     omegas = np.array([s.geometry.omega for _, s in sols])
     centers = np.array([rot_z(-a) @ s.center_mm for a, s in sols])
     # one pair: the paper's formulas; several: the median over pairs, robust to a bad pair
@@ -251,12 +286,12 @@ def _calibrate_two_view(meas: Measurements) -> CalibrationResult:
         names = ("beta_deg", "gamma_deg", "Fx_mm", "Fy_mm", "D_pairs_mm", "Pu_pairs_mm", "Pv_pairs_mm")
         for n, col in zip(names, omegas.T):
             spread[n] = np.degrees(col).tolist() if n.endswith("_deg") else col.tolist()
-    alpha = min(abs(s.alpha_zh) for _, s in sols)
-    if alpha < 0.3:
-        warns.append(f"alpha_zh = {alpha:.2f}: the phantom's h axis is far from the rotation axis; beta and gamma are less precise")
+    return geometry, center, A, spread
+
+
+def _two_view_shift(views, coefs, view_errors, geometry, center, extra, warns):
+    """The shift direction e from the shifted views (None without any); adds its scale and residuals to ``extra``."""
     e = None
-    extra = {"alpha_zh": float(alpha), "measured_rotation_deg": [s.measured_rotation_deg for _, s in sols],
-             "pairs": [[views[i].angle_deg, views[j].angle_deg] for i, j in pairs]}
     shifted = [(v.angle_rad, v.shift_mm, coefs[k]) for k, v in enumerate(views) if v.shift_mm != 0 and coefs[k] is not None]
     if any(v.shift_mm != 0 for v in views) and not shifted:
         raise next(iter(view_errors.values()))
@@ -269,17 +304,7 @@ def _calibrate_two_view(meas: Measurements) -> CalibrationResult:
             warns.append(
                 f"the phantom moved {sd['scale']:.3f} times the declared shift_mm: check the shift values and their unit (mm)"
             )
-    used = {i for p in pairs for i in p} | {k for k, v in enumerate(views) if v.shift_mm != 0}
-    ignored = [views[k].angle_deg for k in range(len(views)) if k not in used]
-    if ignored:
-        warns.append(f"views at {ignored} deg have no partner 180 deg apart and were not used by the two-view method")
-    points = ph.points_mm(center, A)
-    res = reprojection_residuals(geometry, points, views, e)
-    return CalibrationResult(geometry=geometry, method="two-view", phantom_center_mm=center, R_phantom2scanner=A,
-                             points_mm=points, shift_direction=e, residuals=res,
-                             rms_mm=summarize_residuals(res)["rms_mm"], spread=spread,
-                             poses=[p for p in poses if p is not None], warnings=warns,
-                             extra=extra)
+    return e
 
 
 def _calibrate_beta_zero(meas: Measurements) -> CalibrationResult:

@@ -77,6 +77,21 @@ def refine(meas: Measurements, *, init: dict | None = None, fixed=(), fixed_valu
     if init is None:
         init, start_name, _ = analytic_start(meas)
     init = dict(init)
+    model, n_par = _build_model(meas, init, fixed, fixed_values, bundle, known_distance)
+    x = model.x_all0[model.idx_free]
+    mask = np.ones(len(model.obs), dtype=bool)
+    outliers = []
+    if robust:
+        x, mask, outliers = _robust_pass(model, meas, x, n_par, outlier_sigma, max_nfev)
+    sol, mask = _final_fit(model, x, mask, n_par, outlier_sigma, max_nfev)
+    if outliers:
+        kept = {(int(model.vk[i]), model.labels[model.pj[i]]) for i in np.flatnonzero(~mask)}
+        outliers = [o for o in outliers if (o["view"], o["label"]) in kept]
+    return _assemble_result(meas, model, init, sol, mask, n_par, outliers, outlier_sigma, start_name)
+
+
+def _build_model(meas, init, fixed, fixed_values, bundle, known_distance):
+    """The joint model (``init`` gains the fixed values) and its number of free parameters; raises without redundancy."""
     fixed = tuple(fixed)
     if isinstance(meas.phantom, PointPhantom) and "beta_rad" not in fixed:
         fixed = fixed + ("beta_rad",)
@@ -91,39 +106,49 @@ def refine(meas: Measurements, *, init: dict | None = None, fixed=(), fixed_valu
         raise NoRedundancyError(
             f"{n_obs} marker coordinates for {n_par} free parameters: add views or hold parameters fixed"
         )
-    mask = np.ones(len(model.obs), dtype=bool)
-    warnings = []
-    outliers = []
+    return model, n_par
 
-    x = x0
-    if robust:
-        r0 = (model.predict(model.full(x)) - model.obs)
-        s0 = max(1.4826 * float(np.median(np.abs(r0))), 1e-6)
-        if model.unknown:
-            sol = _levenberg_marquardt(model, x, None, loss="soft_l1", f_scale=s0, max_nfev=max_nfev, ftol=1e-8)
-        else:
-            sol = least_squares(lambda z: model.residuals(z), x, loss="soft_l1", f_scale=s0, x_scale="jac",
-                                max_nfev=max_nfev, method="trf")
-        x = sol.x
-        r = (model.predict(model.full(x)) - model.obs)
-        # standardise by the leverage: with few views the fit absorbs much of each residual
-        Jn = model.jacobian(x) if model.unknown else numeric_jacobian(lambda z: model.residuals(z), x)
-        try:
-            lev = np.einsum("ij,ji->i", Jn, np.linalg.solve(Jn.T @ Jn, Jn.T))[: r.size].reshape(r.shape)
-        except np.linalg.LinAlgError:
-            lev = np.zeros_like(r)
-        rs = r / np.sqrt(np.clip(1.0 - lev, 1e-3, None))
-        s_rob = max(1.4826 * float(np.median(np.abs(rs))), NOISE_FLOOR_MM)  # noiseless data: no false outliers
-        norm = np.linalg.norm(r, axis=1)
-        mask = np.linalg.norm(rs, axis=1) <= outlier_sigma * s_rob
-        if mask.sum() < len(mask):
-            for i in np.flatnonzero(~mask):
-                k = int(model.vk[i])
-                outliers.append({"view": k, "angle_deg": float(meas.views[k].angle_deg), "label": model.labels[model.pj[i]],
-                                 "residual_mm": float(norm[i]),
-                                 "residual_sigma": float(np.linalg.norm(rs[i]) / s_rob)})
-        if model.obs[mask].size <= n_par:
-            raise DegenerateConfigurationError("too many markers look like outliers; check the labels and the angles")
+
+def _model_jacobian(model, x):
+    """The Jacobian of the model's residuals at ``x`` (analytic for unknown points, else numeric)."""
+    return model.jacobian(x) if model.unknown else numeric_jacobian(lambda z: model.residuals(z), x)
+
+
+def _robust_pass(model, meas, x, n_par, outlier_sigma, max_nfev):
+    """The soft-L1 pass: its estimate, the inlier mask and the outlier reports."""
+    outliers = []
+    r0 = (model.predict(model.full(x)) - model.obs)
+    s0 = max(1.4826 * float(np.median(np.abs(r0))), 1e-6)
+    if model.unknown:
+        sol = _levenberg_marquardt(model, x, None, loss="soft_l1", f_scale=s0, max_nfev=max_nfev, ftol=1e-8)
+    else:
+        sol = least_squares(lambda z: model.residuals(z), x, loss="soft_l1", f_scale=s0, x_scale="jac",
+                            max_nfev=max_nfev, method="trf")
+    x = sol.x
+    r = (model.predict(model.full(x)) - model.obs)
+    # standardise by the leverage: with few views the fit absorbs much of each residual
+    Jn = _model_jacobian(model, x)
+    try:
+        lev = np.einsum("ij,ji->i", Jn, np.linalg.solve(Jn.T @ Jn, Jn.T))[: r.size].reshape(r.shape)
+    except np.linalg.LinAlgError:
+        lev = np.zeros_like(r)
+    rs = r / np.sqrt(np.clip(1.0 - lev, 1e-3, None))
+    s_rob = max(1.4826 * float(np.median(np.abs(rs))), NOISE_FLOOR_MM)  # noiseless data: no false outliers
+    norm = np.linalg.norm(r, axis=1)
+    mask = np.linalg.norm(rs, axis=1) <= outlier_sigma * s_rob
+    if mask.sum() < len(mask):
+        for i in np.flatnonzero(~mask):
+            k = int(model.vk[i])
+            outliers.append({"view": k, "angle_deg": float(meas.views[k].angle_deg), "label": model.labels[model.pj[i]],
+                             "residual_mm": float(norm[i]),
+                             "residual_sigma": float(np.linalg.norm(rs[i]) / s_rob)})
+    if model.obs[mask].size <= n_par:
+        raise DegenerateConfigurationError("too many markers look like outliers; check the labels and the angles")
+    return x, mask, outliers
+
+
+def _final_fit(model, x, mask, n_par, outlier_sigma, max_nfev):
+    """The plain least-squares pass over the inliers, re-admitting explained markers (up to three rounds)."""
     for _ in range(3):
         if model.unknown:
             sol = _levenberg_marquardt(model, x, mask, max_nfev=max_nfev)
@@ -133,25 +158,56 @@ def refine(meas: Measurements, *, init: dict | None = None, fixed=(), fixed_valu
         x = sol.x
         if mask.all():
             break
-        # re-admit markers that the plain fit of the others explains (the robust pass, with few
-        # views, can leave a good marker with a large residual)
-        r_all = model.predict(model.full(x)) - model.obs
-        r_in = r_all[mask]
-        s_hat = max(math.sqrt((r_in**2).sum() / max(r_in.size - n_par, 1)), NOISE_FLOOR_MM)
-        # prediction residual of a left-out marker: variance s^2 (1 + j^T (J^T J)^-1 j)
-        Jall = model.jacobian(x) if model.unknown else numeric_jacobian(lambda z: model.residuals(z), x)
-        Jin = sol.jac
-        Nin = np.linalg.pinv(Jin.T @ Jin)
-        Jout = Jall[: r_all.size].reshape(len(r_all), 2, -1)
-        h_out = np.einsum("mcp,pq,mcq->mc", Jout, Nin, Jout)
-        z = r_all / (s_hat * np.sqrt(1.0 + h_out))
-        back = (~mask) & (np.linalg.norm(z, axis=1) <= outlier_sigma)
+        back = _readmitted(model, x, sol.jac, mask, n_par, outlier_sigma)
         if not back.any():
             break
         mask = mask | back
-    if outliers:
-        kept = {(int(model.vk[i]), model.labels[model.pj[i]]) for i in np.flatnonzero(~mask)}
-        outliers = [o for o in outliers if (o["view"], o["label"]) in kept]
+    return sol, mask
+
+
+def _readmitted(model, x, jac_in, mask, n_par, outlier_sigma):
+    """The left-out markers that the plain fit of the others explains."""
+    # re-admit markers that the plain fit of the others explains (the robust pass, with few
+    # views, can leave a good marker with a large residual)
+    r_all = model.predict(model.full(x)) - model.obs
+    r_in = r_all[mask]
+    s_hat = max(math.sqrt((r_in**2).sum() / max(r_in.size - n_par, 1)), NOISE_FLOOR_MM)
+    # prediction residual of a left-out marker: variance s^2 (1 + j^T (J^T J)^-1 j)
+    Jall = _model_jacobian(model, x)
+    Jin = jac_in
+    Nin = np.linalg.pinv(Jin.T @ Jin)
+    Jout = Jall[: r_all.size].reshape(len(r_all), 2, -1)
+    h_out = np.einsum("mcp,pq,mcq->mc", Jout, Nin, Jout)
+    z = r_all / (s_hat * np.sqrt(1.0 + h_out))
+    return (~mask) & (np.linalg.norm(z, axis=1) <= outlier_sigma)
+
+
+def _view_residuals(meas, model, rfull):
+    """Residual dicts per view: label -> measured - predicted."""
+    res = [dict() for _ in meas.views]
+    for i, (k, j) in enumerate(zip(model.vk, model.pj)):
+        res[k][model.labels[j]] = -rfull[i]  # measured - predicted
+    return res
+
+
+def _bundle_points(meas, model, q, par_std):
+    """The fitted phantom points, their standard deviations and their deviation from the drawing (or guess)."""
+    pp, pp_std, dev = None, None, None
+    if model.bundle:
+        pp = {lab: q[i] for i, lab in enumerate(model.labels)}
+        pp_std = {lab: [par_std.get(f"q[{lab}][{c}]", 0.0) for c in "tsh"] for lab in model.labels}
+        if not model.unknown:
+            dev = _deviation_from_drawing(model.q0, q, model.labels)
+        elif meas.phantom.points and len(meas.phantom.points) >= 3:  # the rough guess, if any
+            guess = np.array([meas.phantom.points[k] for k in model.labels])
+            dev = _deviation_from_drawing(guess, q, model.labels)
+    return pp, pp_std, dev
+
+
+def _assemble_result(meas, model, init, sol, mask, n_par, outliers, outlier_sigma, start_name):
+    """The noise level, covariances, diagnostics and warnings of the final fit, as a RefinementResult."""
+    warnings = []
+    x = sol.x
     rfull = model.predict(model.full(x)) - model.obs
     rin = rfull[mask]
     dof = int(rin.size - n_par)
@@ -169,21 +225,10 @@ def refine(meas: Measurements, *, init: dict | None = None, fixed=(), fixed_valu
         warnings.append(_degeneracy_warning(degenerate, P))
     geometry = ScannerGeometry.from_omega_vector(om)
     std_out = np.sqrt(np.clip(np.diag(cov_out), 0, None))
-    # residual dicts per view
-    res = [dict() for _ in meas.views]
-    for i, (k, j) in enumerate(zip(model.vk, model.pj)):
-        res[k][model.labels[j]] = -rfull[i]  # measured - predicted
+    res = _view_residuals(meas, model, rfull)
     rms = float(np.sqrt((rin**2).sum(1).mean()))
     par_std = {n: float(s) for n, s in zip(model.free, np.sqrt(np.clip(np.diag(cov_x), 0, None)))}
-    pp, pp_std, dev = None, None, None
-    if model.bundle:
-        pp = {lab: q[i] for i, lab in enumerate(model.labels)}
-        pp_std = {lab: [par_std.get(f"q[{lab}][{c}]", 0.0) for c in "tsh"] for lab in model.labels}
-        if not model.unknown:
-            dev = _deviation_from_drawing(model.q0, q, model.labels)
-        elif meas.phantom.points and len(meas.phantom.points) >= 3:  # the rough guess, if any
-            guess = np.array([meas.phantom.points[k] for k in model.labels])
-            dev = _deviation_from_drawing(guess, q, model.labels)
+    pp, pp_std, dev = _bundle_points(meas, model, q, par_std)
     if outliers:
         warnings.append(f"{len(outliers)} marker(s) left out as outliers (residual > {outlier_sigma:g} robust sigmas)")
     if not sol.success:

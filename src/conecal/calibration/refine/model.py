@@ -51,6 +51,24 @@ class JointModel:
         #: (pose held at p0 = 0, A = I) and its one scale is a constraint row
         self.unknown = not getattr(ph, "coordinates_known", True)
         self.gauge_fixed = ()
+        init, fixed, bundle = self._init_points(meas, init, fixed, bundle)
+        lab_index = self._init_observations(meas)
+        self.init = init
+        names = self._parameter_names(bundle)
+        fixed = self._init_rotation_basis(init, fixed)
+        bad = [f for f in fixed if f not in names]
+        if bad:
+            raise ConecalError(f"cannot hold {bad} fixed; parameters are {', '.join(names)}")
+        self.all_names = names
+        self.fixed = tuple(fixed)
+        self.free = [n for n in names if n not in self.fixed]
+        self._init_start_vector(init, names)
+        self.idx_free = np.array([names.index(n) for n in self.free])
+        self._init_known_distance(known_distance, lab_index)
+
+    def _init_points(self, meas, init, fixed, bundle):
+        """Set the labels and the nominal points ``q0``; for unknown points also the gauge (returns init, fixed, bundle)."""
+        ph = meas.phantom
         if self.unknown:
             if "points_mm" not in init:
                 raise ConecalError("a phantom of unknown coordinates needs start points (init['points_mm']); "
@@ -73,6 +91,10 @@ class JointModel:
         else:
             self.labels = list(ph.labels)
             self.q0 = np.asarray(ph.offsets_mm, dtype=float)
+        return init, fixed, bundle
+
+    def _init_observations(self, meas):
+        """Set the observations (view, point index, measured u v), the angles and the shifts; returns label -> index."""
         lab_index = {k: i for i, k in enumerate(self.labels)}
         vk, pj, obs = [], [], []
         for k, v in enumerate(meas.views):
@@ -85,7 +107,10 @@ class JointModel:
         self.theta = meas.angles_rad
         self.shift = meas.shifts_mm
         self.has_shift = bool(np.any(self.shift != 0))
-        self.init = init
+        return lab_index
+
+    def _parameter_names(self, bundle):
+        """The names of all fit parameters (sets ``self.bundle``)."""
         names = list(OMEGA_NAMES)
         if self.is_point:
             names += list(POINT_POSE_NAMES)
@@ -96,6 +121,10 @@ class JointModel:
         self.bundle = bool(bundle) and not self.is_point
         if self.bundle:
             names += [f"q[{lab}][{c}]" for lab in self.labels for c in "tsh"]
+        return names
+
+    def _init_rotation_basis(self, init, fixed):
+        """Set the basis ``Bmat`` of the rotation parameters; returns ``fixed`` (with rot_z for collinear points)."""
         # rotations are parametrised in a basis; for points on one line the turn about it is not seen
         self.Bmat = np.eye(3)
         if not self.is_point and not self.unknown:
@@ -106,19 +135,17 @@ class JointModel:
                 _, n1, n2 = tangent_basis(line)
                 self.Bmat = np.stack([n1, n2, line], 1)
                 fixed = tuple(fixed) + (("rot_z",) if "rot_z" not in fixed else ())
-        bad = [f for f in fixed if f not in names]
-        if bad:
-            raise ConecalError(f"cannot hold {bad} fixed; parameters are {', '.join(names)}")
-        self.all_names = names
-        self.fixed = tuple(fixed)
-        self.free = [n for n in names if n not in self.fixed]
+        return fixed
+
+    def _init_start_vector(self, init, names):
+        """Set the start vector ``x_all0`` (with the fixed values) and the references of the pose and the shift."""
         x_all = np.zeros(len(names))
         om = init["geometry"].omega
         x_all[:7] = om
         if self.is_point:
             p = init["point_mm"]
             x_all[7], x_all[8] = math.atan2(p[1], p[0]), p[2]
-            self.radius = ph.radius_mm
+            self.radius = self.phantom.radius_mm
         else:
             x_all[7:10] = init["center_mm"]
             self.A0 = np.asarray(init["R_phantom2scanner"], dtype=float)
@@ -131,7 +158,9 @@ class JointModel:
         for n, val in init.get("fixed_values", {}).items():
             if n in names:
                 x_all[names.index(n)] = val
-        self.idx_free = np.array([names.index(n) for n in self.free])
+
+    def _init_known_distance(self, known_distance, lab_index):
+        """Set the distance that fixes the scale of a bundle adjustment (none for unknown points: a constraint row)."""
         self.known_distance = known_distance
         if self.unknown:
             self.known_distance = None

@@ -117,6 +117,39 @@ def scan_from_bruker(path, *, phantom=None, manifest_dir=None) -> dict:
         raise VendorFormatError(f"{src}: Object to Source = {sod:g} mm is not less than Camera to Source = {sdd:g} "
                                 "mm; fix the keys")
     notes = []
+    pr, pc, bx, by, ratio = _pitch(ini, src, sod, sdd, notes)
+    step, start, sign, direction = _rotation(ini, src, notes)
+    files, shape = _projection_files(ini, p, n_files, n_rows, n_cols)
+    axis_row = _opt(ini, "Optical Axis (line)", default=None)
+    ref = ((n_rows - 1) / 2, (n_cols - 1) / 2)
+    if axis_row is None:
+        axis_row = ref[0]
+        notes.append("no Optical Axis (line): the central ray meets the detector at its centre row")
+    elif not (0 <= axis_row <= n_rows - 1):
+        raise VendorFormatError(f"{src}: Optical Axis (line) = {axis_row:g} is outside the {n_rows} rows; fix it")
+    image_rotation = _opt(ini, "Image Rotation", default=0.0)
+    if image_rotation:
+        notes.append(f"Image Rotation = {image_rotation:g} deg (an in-plane detector rotation) is not in the nominal "
+                     "geometry: its sign convention is not documented; calibrate gamma instead")
+    nominal = _nominal_geometry(sod, sdd, ref, axis_row, pr, pc)
+    mdir = Path(manifest_dir) if manifest_dir is not None else p.parent
+    angles = [sign * (start + k * step) for k in range(n_files)]
+    images = [{"file": relative_path(f, mdir), "angle_deg": float(a), "shift_mm": 0.0} for f, a in zip(files, angles)]
+    acq = _acquisition(ini, notes)
+    vendor = {"kind": "bruker", "file": relative_path(p, mdir), "mirrored": False,
+              "angle_rule": f"angle_deg = {'+' if sign > 0 else '-'}(Scanning Start Angle + k Rotation Step), "
+                            f"Rotation Direction = {direction or 'CC (assumed)'}",
+              "frame": "images taken as the view from the source, row 0 on top (assumed; see docs/vendors.md)",
+              "values": {"Object to Source (mm)": sod, "Camera to Source (mm)": sdd, "Optical Axis (line)": axis_row,
+                         "Rotation Step (deg)": step, "Camera binning": [bx, by], "Camera X/Y Ratio": ratio,
+                         "Image Rotation": image_rotation},
+              "notes": notes}
+    return build_manifest(shape=(n_rows, n_cols), pitch_rc=(pr, pc), reference_px=ref, images=images, phantom=phantom,
+                     nominal=nominal, vendor=vendor, acquisition=acq)
+
+
+def _pitch(ini, src, sod, sdd, notes):
+    """The detector pitch (rows, columns) in mm, the binning and the X/Y ratio; appends to ``notes``."""
     bx, by = _binning(_get(ini, "Camera binning")[1], src)
     ratio = _opt(ini, "Camera X/Y Ratio", "CameraXYRatio", default=1.0, positive=True)
     cam_um = _opt(ini, "Camera Pixel Size (um)", default=None, positive=True)
@@ -136,6 +169,11 @@ def scan_from_bruker(path, *, phantom=None, manifest_dir=None) -> dict:
     else:
         raise VendorFormatError(f"{src}: key 'Camera Pixel Size (um)' (or 'Image Pixel Size (um)') is missing; "
                                 "add it")
+    return pr, pc, bx, by, ratio
+
+
+def _rotation(ini, src, notes):
+    """The rotation step, start angle, sign and the ``Rotation Direction`` text; appends to ``notes``."""
     step = _req(ini, "Rotation Step (deg)")
     if step == 0:
         raise VendorFormatError(f"{src}: Rotation Step (deg) is 0; fix the key")
@@ -150,6 +188,12 @@ def scan_from_bruker(path, *, phantom=None, manifest_dir=None) -> dict:
         notes.append("no Rotation Direction: CC (anticlockwise seen from above) assumed")
     else:
         raise VendorFormatError(f"{src}: Rotation Direction = {direction!r}; expected CC or CW")
+    return step, start, sign, direction
+
+
+def _projection_files(ini, p, n_files, n_rows, n_cols):
+    """The projection TIFFs beside the log file and their shape (checked against the rows and columns)."""
+    src = p
     prefix = _get(ini, "Filename Prefix")[1]
     if not prefix:
         raise VendorFormatError(f"{src}: key 'Filename Prefix' is missing; add it (the projections' name before "
@@ -164,17 +208,11 @@ def scan_from_bruker(path, *, phantom=None, manifest_dir=None) -> dict:
     if shape != (n_rows, n_cols):
         raise VendorFormatError(f"{src}: Number Of Rows x Columns = {n_rows} x {n_cols} but {files[0].name} is "
                                 f"{' x '.join(map(str, shape))}; fix the keys")
-    axis_row = _opt(ini, "Optical Axis (line)", default=None)
-    ref = ((n_rows - 1) / 2, (n_cols - 1) / 2)
-    if axis_row is None:
-        axis_row = ref[0]
-        notes.append("no Optical Axis (line): the central ray meets the detector at its centre row")
-    elif not (0 <= axis_row <= n_rows - 1):
-        raise VendorFormatError(f"{src}: Optical Axis (line) = {axis_row:g} is outside the {n_rows} rows; fix it")
-    image_rotation = _opt(ini, "Image Rotation", default=0.0)
-    if image_rotation:
-        notes.append(f"Image Rotation = {image_rotation:g} deg (an in-plane detector rotation) is not in the nominal "
-                     "geometry: its sign convention is not documented; calibrate gamma instead")
+    return files, shape
+
+
+def _nominal_geometry(sod, sdd, ref, axis_row, pr, pc):
+    """The nominal geometry: source at the origin, the principal point on the centre column and row ``axis_row``."""
     # nominal: source at the origin, beam along +Z, Y up, u = +X (to the right seen from the source
     # with a right-handed frame X = Y x Z ... see docs): u = (-1,0,0), v = (0,1,0), xi = (0,0,-1)
     u = np.array([-1.0, 0.0, 0.0])
@@ -182,11 +220,12 @@ def scan_from_bruker(path, *, phantom=None, manifest_dir=None) -> dict:
     # the principal point (on the central ray, X = Y = 0) is at the centre column, row axis_row
     pp = np.array([0.0, 0.0, sdd])
     R = pp + (ref[1] - ref[1]) * pc * u + (axis_row - ref[0]) * pr * v
-    nominal = geometry_from_vectors(np.zeros(3), R, u, v, np.array([0.0, 0.0, sod]), v,
-                                    method="nominal (Bruker SkyScan .log)")
-    mdir = Path(manifest_dir) if manifest_dir is not None else p.parent
-    angles = [sign * (start + k * step) for k in range(n_files)]
-    images = [{"file": relative_path(f, mdir), "angle_deg": float(a), "shift_mm": 0.0} for f, a in zip(files, angles)]
+    return geometry_from_vectors(np.zeros(3), R, u, v, np.array([0.0, 0.0, sod]), v,
+                                 method="nominal (Bruker SkyScan .log)")
+
+
+def _acquisition(ini, notes):
+    """The manifest's ``acquisition`` block (``I0`` from Reference Intensity); notes a flat-field correction."""
     acq = {}
     i0 = _opt(ini, "Reference Intensity", default=None, positive=True)
     if i0 is not None:
@@ -195,13 +234,4 @@ def scan_from_bruker(path, *, phantom=None, manifest_dir=None) -> dict:
     if ffc.startswith("ON"):
         notes.append("Flat Field Correction=ON: the projections are flat-field corrected by the scanner; no flat "
                      "image is referenced")
-    vendor = {"kind": "bruker", "file": relative_path(p, mdir), "mirrored": False,
-              "angle_rule": f"angle_deg = {'+' if sign > 0 else '-'}(Scanning Start Angle + k Rotation Step), "
-                            f"Rotation Direction = {direction or 'CC (assumed)'}",
-              "frame": "images taken as the view from the source, row 0 on top (assumed; see docs/vendors.md)",
-              "values": {"Object to Source (mm)": sod, "Camera to Source (mm)": sdd, "Optical Axis (line)": axis_row,
-                         "Rotation Step (deg)": step, "Camera binning": [bx, by], "Camera X/Y Ratio": ratio,
-                         "Image Rotation": image_rotation},
-              "notes": notes}
-    return build_manifest(shape=(n_rows, n_cols), pitch_rc=(pr, pc), reference_px=ref, images=images, phantom=phantom,
-                     nominal=nominal, vendor=vendor, acquisition=acq)
+    return acq

@@ -311,10 +311,7 @@ def scan_from_nikon(path, *, phantom=None, manifest_dir=None) -> dict:
     p = Path(path)
     ini = read_xtekct(p)
     src = p
-    units = ini.get("Units", _SECTION)
-    if units is not None and units.strip().lower() not in ("", "mm", "millimetre", "millimeter", "millimetres",
-                                                            "millimeters"):
-        raise VendorFormatError(f"{src}: Units = {units!r}; conecal reads xtekct geometry in mm only")
+    _check_units(ini, src)
     n_x = integer(_req(ini, "DetectorPixelsX"), "DetectorPixelsX", src, hi=1 << 20)
     n_y = integer(_req(ini, "DetectorPixelsY"), "DetectorPixelsY", src, hi=1 << 20)
     px = _req(ini, "DetectorPixelSizeX", positive=True)
@@ -326,14 +323,53 @@ def scan_from_nikon(path, *, phantom=None, manifest_dir=None) -> dict:
                                 "the object must lie between source and detector: fix the keys")
     det_dx = _opt(ini, "DetectorOffsetX", 0.0)
     det_dy = _opt(ini, "DetectorOffsetY", 0.0)
+    keys_used = ["DetectorPixelsX", "DetectorPixelsY", "DetectorPixelSizeX", "DetectorPixelSizeY", "SrcToObject",
+                 "SrcToDetector", "DetectorOffsetX", "DetectorOffsetY"]
+    notes = []
+    obj_x, roll, tilt = _axis_pose(ini, src, sod, sdd, n_y * py, keys_used, notes)
+    n_proj = integer(_req(ini, "Projections"), "Projections", src, hi=MAX_VIEWS)
+    check_views(n_proj, src, "Projections")
+    step = _opt(ini, "AngularStep", None)
+    init = _opt(ini, "InitialAngle", 0.0)
+    name = ini.get("Name", _SECTION) or p.stem
+    sep = ini.get("InputSeparator", _SECTION)
+    sep = "_" if sep is None else sep
+    digits = integer(_opt(ini, "InputDigits", 4), "InputDigits", src, hi=12)
+    folders = _projection_folders(ini, p, notes)
+    files = _locate_projections(folders, name, sep, digits, n_proj, src)
+    shape = tiff_shape(files[0], src)
+    if shape != (n_y, n_x):
+        raise VendorFormatError(f"{src}: DetectorPixelsY x DetectorPixelsX = {n_y} x {n_x} but {files[0].name} is "
+                                f"{' x '.join(map(str, shape))}; fix the keys (binned scan?)")
+    angles, rule, angle_source = _stage_angles(folders, name, n_proj, step, init, src)
+    mdir = Path(manifest_dir) if manifest_dir is not None else p.parent
+    shape_rc = (n_y, n_x)
+    pitch = (py, px)
+    ref = ((n_y - 1) / 2, (n_x - 1) / 2)
+    nominal = nikon_geometry(src_to_object=sod, src_to_detector=sdd, detector_offset_mm=(det_dx, det_dy),
+                             object_offset_x=obj_x, object_tilt_deg=tilt, object_roll_deg=roll, shape=shape_rc,
+                             pixel_pitch_rc=pitch, reference_px=ref)
+    images = [{"file": relative_path(f, mdir), "angle_deg": float(a), "shift_mm": 0.0} for f, a in zip(files, angles)]
+    acq = _acquisition(ini)
+    values = {"SrcToObject": sod, "SrcToDetector": sdd, "DetectorOffsetX": det_dx, "DetectorOffsetY": det_dy,
+              "ObjectOffsetX": obj_x, "ObjectTilt": tilt, "ObjectRoll": roll, "InitialAngle": init,
+              "AngularStep": step, "Projections": n_proj}
+    vendor = _vendor_block(p, mdir, angle_source, rule, keys_used, values, notes)
+    return build_manifest(shape=shape_rc, pitch_rc=pitch, reference_px=ref, images=images, phantom=phantom,
+                     nominal=nominal, vendor=vendor, acquisition=acq)
+
+
+def _axis_pose(ini, src, sod, sdd, height_mm, keys_used, notes):
+    """The axis offset ``ObjectOffsetX``, roll and tilt, derived from the centres of rotation when not given.
+
+    ``height_mm`` is the detector height (DetectorPixelsY DetectorPixelSizeY); appends to
+    ``keys_used`` and ``notes``.
+    """
     cor_top = _opt(ini, "CentreOfRotationTop", None)
     cor_bot = _opt(ini, "CentreOfRotationBottom", None)
     obj_x = _opt(ini, "ObjectOffsetX", None)
     roll = _opt(ini, "ObjectRoll", None)
     tilt = _opt(ini, "ObjectTilt", 0.0)
-    keys_used = ["DetectorPixelsX", "DetectorPixelsY", "DetectorPixelSizeX", "DetectorPixelSizeY", "SrcToObject",
-                 "SrcToDetector", "DetectorOffsetX", "DetectorOffsetY"]
-    notes = []
     if obj_x is None:
         t, b = cor_top or 0.0, cor_bot or 0.0
         obj_x = 0.5 * (t + b) * sod / sdd
@@ -344,7 +380,7 @@ def scan_from_nikon(path, *, phantom=None, manifest_dir=None) -> dict:
         keys_used.append("ObjectOffsetX")
     if roll is None:
         t, b = cor_top or 0.0, cor_bot or 0.0
-        roll = -math.degrees(math.atan2(t - b, n_y * py))
+        roll = -math.degrees(math.atan2(t - b, height_mm))
         if "CentreOfRotationTop" not in keys_used:
             keys_used += ["CentreOfRotationTop", "CentreOfRotationBottom"]
         notes.append("no ObjectRoll: the roll is -atan((CentreOfRotationTop - CentreOfRotationBottom) / "
@@ -355,14 +391,11 @@ def scan_from_nikon(path, *, phantom=None, manifest_dir=None) -> dict:
     if abs(tilt) >= 45 or abs(roll) >= 45:
         raise VendorFormatError(f"{src}: ObjectTilt = {tilt:g} / ObjectRoll = {roll:g} deg: conecal supports "
                                 "axis tilts below 45 deg; check the keys")
-    n_proj = integer(_req(ini, "Projections"), "Projections", src, hi=MAX_VIEWS)
-    check_views(n_proj, src, "Projections")
-    step = _opt(ini, "AngularStep", None)
-    init = _opt(ini, "InitialAngle", 0.0)
-    name = ini.get("Name", _SECTION) or p.stem
-    sep = ini.get("InputSeparator", _SECTION)
-    sep = "_" if sep is None else sep
-    digits = integer(_opt(ini, "InputDigits", 4), "InputDigits", src, hi=12)
+    return obj_x, roll, tilt
+
+
+def _projection_folders(ini, p: Path, notes) -> list[Path]:
+    """The folders to look for the projections in: ``InputFolderName`` (if it is one), then beside the file."""
     folders = [p.parent]
     in_folder = ini.get("InputFolderName", _SECTION)
     if in_folder:
@@ -371,6 +404,11 @@ def scan_from_nikon(path, *, phantom=None, manifest_dir=None) -> dict:
             folders.insert(0, cand)
         else:
             notes.append(f"InputFolderName {in_folder!r} is not a folder here: images looked for beside the file")
+    return folders
+
+
+def _locate_projections(folders, name, sep, digits, n_proj, src) -> list[Path]:
+    """The projection files from the first folder that holds them all (else the last folder's error)."""
     files = None
     last_err = None
     for folder in folders:
@@ -381,10 +419,11 @@ def scan_from_nikon(path, *, phantom=None, manifest_dir=None) -> dict:
             last_err = exc
     if files is None:
         raise last_err
-    shape = tiff_shape(files[0], src)
-    if shape != (n_y, n_x):
-        raise VendorFormatError(f"{src}: DetectorPixelsY x DetectorPixelsX = {n_y} x {n_x} but {files[0].name} is "
-                                f"{' x '.join(map(str, shape))}; fix the keys (binned scan?)")
+    return files
+
+
+def _stage_angles(folders, name, n_proj, step, init, src):
+    """The stage angles, their rule and the angle file (None: from InitialAngle and AngularStep)."""
     angle_file, kind = _find_angle_file(folders, name)
     if angle_file is not None:
         angles, rule = _angles_from_file(angle_file, kind, n_proj, step, src)
@@ -396,27 +435,33 @@ def scan_from_nikon(path, *, phantom=None, manifest_dir=None) -> dict:
         angles = [init + k * step for k in range(n_proj)]
         rule = "angle_deg = InitialAngle + k AngularStep (k = 0, 1, ...)"
         angle_source = None
-    mdir = Path(manifest_dir) if manifest_dir is not None else p.parent
-    shape_rc = (n_y, n_x)
-    pitch = (py, px)
-    ref = ((n_y - 1) / 2, (n_x - 1) / 2)
-    nominal = nikon_geometry(src_to_object=sod, src_to_detector=sdd, detector_offset_mm=(det_dx, det_dy),
-                             object_offset_x=obj_x, object_tilt_deg=tilt, object_roll_deg=roll, shape=shape_rc,
-                             pixel_pitch_rc=pitch, reference_px=ref)
-    images = [{"file": relative_path(f, mdir), "angle_deg": float(a), "shift_mm": 0.0} for f, a in zip(files, angles)]
+    return angles, rule, angle_source
+
+
+def _acquisition(ini) -> dict:
+    """The manifest's ``acquisition`` block: ``I0`` = ``WhiteLevel`` when given."""
     acq = {}
     wl = _opt(ini, "WhiteLevel", None, positive=True)
     if wl is not None:
         acq["I0"] = wl
-    vendor = {"kind": "nikon", "file": relative_path(p, mdir), "mirrored": True,
-              "angle_source": relative_path(angle_source, mdir) if angle_source is not None else "InitialAngle/AngularStep",
-              "angle_rule": rule,
-              "frame": "conecal works in the mirror image (X -> -X) of Nikon's frame, in which the images as "
-                       "stored are the view from the source; see docs/vendors.md",
-              "keys_used": keys_used,
-              "values": {"SrcToObject": sod, "SrcToDetector": sdd, "DetectorOffsetX": det_dx,
-                         "DetectorOffsetY": det_dy, "ObjectOffsetX": obj_x, "ObjectTilt": tilt, "ObjectRoll": roll,
-                         "InitialAngle": init, "AngularStep": step, "Projections": n_proj},
-              "notes": notes}
-    return build_manifest(shape=shape_rc, pitch_rc=pitch, reference_px=ref, images=images, phantom=phantom,
-                     nominal=nominal, vendor=vendor, acquisition=acq)
+    return acq
+
+
+def _vendor_block(p: Path, mdir: Path, angle_source, rule, keys_used, values, notes) -> dict:
+    """The manifest's ``vendor`` block: the file, the frame, the angle rule and the keys and values used."""
+    return {"kind": "nikon", "file": relative_path(p, mdir), "mirrored": True,
+            "angle_source": relative_path(angle_source, mdir) if angle_source is not None else "InitialAngle/AngularStep",
+            "angle_rule": rule,
+            "frame": "conecal works in the mirror image (X -> -X) of Nikon's frame, in which the images as "
+                     "stored are the view from the source; see docs/vendors.md",
+            "keys_used": keys_used,
+            "values": values,
+            "notes": notes}
+
+
+def _check_units(ini, src) -> None:
+    """Refuse a file whose ``Units`` are not mm."""
+    units = ini.get("Units", _SECTION)
+    if units is not None and units.strip().lower() not in ("", "mm", "millimetre", "millimeter", "millimetres",
+                                                            "millimeters"):
+        raise VendorFormatError(f"{src}: Units = {units!r}; conecal reads xtekct geometry in mm only")

@@ -105,94 +105,29 @@ def scan_from_nxtomo(path, *, entry: str | None = None, phantom=None, manifest_d
         and frames differ).
     """
     NXtomo = _require_nxtomo()
-    import h5py
+    import h5py  # noqa: F401 - fail early without h5py
 
     p = Path(path)
     src = p
-    entries = nxtomo_entries(p)
-    if entry is None:
-        if len(entries) != 1:
-            raise VendorFormatError(f"{src}: {len(entries)} NXtomo entries ({', '.join(entries) or 'none'}); "
-                                    "name one with entry=")
-        entry = entries[0]
-    elif entry not in entries:
-        raise VendorFormatError(f"{src}: no NXtomo entry {entry!r} (entries: {', '.join(entries) or 'none'})")
+    entry = _pick_entry(p, entry)
     try:
         nx = NXtomo().load(str(p), entry, detector_data_as="as_data_url")
     except Exception as exc:  # noqa: BLE001 - any nxtomo / h5py error
         raise VendorFormatError(f"{src}: nxtomo cannot load entry {entry!r} ({type(exc).__name__}: {exc})") from None
     det = nx.instrument.detector
     dataset = f"/{entry}/{_DATA}"
-    with h5py.File(p, "r") as f:
-        if dataset not in f:
-            raise VendorFormatError(f"{src}: no dataset {dataset}; the NXtomo entry holds no frames")
-        dshape = tuple(int(x) for x in f[dataset].shape)
-    if len(dshape) != 3:
-        raise VendorFormatError(f"{src}: {dataset} has shape {dshape}; expected (frames, rows, columns)")
-    n_frames, n_rows, n_cols = dshape
-    check_views(n_frames, src, "number of frames")
-    keys = det.image_key_control
-    if keys is None:
-        raise VendorFormatError(f"{src}: instrument/detector/image_key_control (or image_key) is missing; add it")
-    keys = np.array([int(getattr(k, "value", k)) for k in keys])
-    if keys.shape != (n_frames,):
-        raise VendorFormatError(f"{src}: image_key_control has {keys.size} values for {n_frames} frames; they must "
-                                "agree")
-    rot = nx.sample.rotation_angle
-    if rot is None:
-        raise VendorFormatError(f"{src}: sample/rotation_angle is missing; add it (degrees, one per frame)")
-    angles = np.asarray(rot.to("degree").magnitude, dtype=float).ravel()
-    if angles.size != n_frames:
-        raise VendorFormatError(f"{src}: sample/rotation_angle has {angles.size} values for {n_frames} frames; they "
-                                "must agree")
-    proj = np.flatnonzero(keys == 0)
-    if proj.size == 0:
-        raise VendorFormatError(f"{src}: no projection (image_key 0) in {dataset}")
-    if not np.all(np.isfinite(angles[proj])):
-        raise VendorFormatError(f"{src}: sample/rotation_angle holds NaN or infinite values for projections")
-    px = _mm(det.x_pixel_size, "instrument/detector/x_pixel_size", src)
-    py = _mm(det.y_pixel_size, "instrument/detector/y_pixel_size", src)
-    if px is None or py is None:
-        raise VendorFormatError(f"{src}: instrument/detector/x_pixel_size and y_pixel_size are needed; add them")
-    odd = _mm(det.distance, "instrument/detector/distance", src)
-    sod = nx.instrument.source.distance
-    sod = None if sod is None else abs(_mm(sod, "instrument/source/distance", src, positive=False))
-    if odd is None:
-        raise VendorFormatError(f"{src}: instrument/detector/distance (sample to detector) is missing; add it")
-    if not sod:
-        raise VendorFormatError(f"{src}: instrument/source/distance is missing or zero: a parallel-beam scan; "
-                                "conecal calibrates cone-beam scanners only")
+    n_frames, n_rows, n_cols = _frame_shape(p, dataset)
+    keys, angles, proj = _keys_and_angles(nx, det, src, n_frames, dataset)
+    px, py, odd, sod = _pixel_sizes_and_distances(nx, det, src)
     notes = []
-    from nxtomo.utils.transformation import get_lr_flip, get_ud_flip  # noqa: PLC0415
-
-    tr = tuple(det.transformations.transformations) if det.transformations is not None else ()
-    def _deg(t) -> float:
-        val = t.transformation_values
-        val = val.to("degree").magnitude if hasattr(val, "to") else val
-        return float(np.asarray(val, dtype=float).ravel()[0])
-
-    lr = any(abs(_deg(t) % 360 - 180) < 1e-6 for t in get_lr_flip(tr))
-    ud = any(abs(_deg(t) % 360 - 180) < 1e-6 for t in get_ud_flip(tr))
-    # a left-right flip mirrors the world in a plane holding the axis: the angle changes sign;
-    # an up-down flip mirrors it in a plane across the axis: the angle keeps its sign, but the
-    # v axis runs down the stored image, which conecal cannot express without flipping: refuse.
-    if ud:
-        raise VendorFormatError(f"{src}: the detector is flipped up-down (transformations); conecal uses the "
-                                "frames as stored with row 0 on top: unsupported")
+    lr = _left_right_flipped(det, src)
     sign = -1.0 if lr else 1.0
     if lr:
         notes.append("left-right flipped detector: conecal works in the mirror world, angle_deg = -rotation_angle")
     cor = det.x_rotation_axis_pixel_position
     cor = 0.0 if cor is None else number(cor, "x_rotation_axis_pixel_position", src)
     ref = ((n_rows - 1) / 2, (n_cols - 1) / 2)
-    # frame: source at the origin, beam along +Z, Y up, u = -X, v = +Y (images seen from the source)
-    u = np.array([-1.0, 0.0, 0.0])
-    v = np.array([0.0, 1.0, 0.0])
-    sdd = sod + odd
-    R = np.array([0.0, 0.0, sdd])
-    # the axis projects onto column c_centre + cor: it lies cor * pitch * sod / sdd along u at the axis
-    A0 = np.array([0.0, 0.0, sod]) + (cor * px * sod / sdd) * u
-    nominal = geometry_from_vectors(np.zeros(3), R, u, v, A0, v, method="nominal (NXtomo)")
+    nominal = _nominal_geometry(sod, odd, cor, px)
     mdir = Path(manifest_dir) if manifest_dir is not None else p.parent
     rel = relative_path(p, mdir)
     images = [{"file": rel, "dataset": dataset, "frame": int(i), "angle_deg": float(sign * angles[i]),
@@ -215,3 +150,108 @@ def scan_from_nxtomo(path, *, entry: str | None = None, phantom=None, manifest_d
         raise VendorFormatError(f"{src}: a pixel size is zero")
     return build_manifest(shape=(n_rows, n_cols), pitch_rc=(py, px), reference_px=ref, images=images, phantom=phantom,
                      nominal=nominal, vendor=vendor, flat=flat, dark=dark)
+
+
+def _pick_entry(p: Path, entry):
+    """The NXtomo entry to read: ``entry`` if the file has it, else the file's only one."""
+    src = p
+    entries = nxtomo_entries(p)
+    if entry is None:
+        if len(entries) != 1:
+            raise VendorFormatError(f"{src}: {len(entries)} NXtomo entries ({', '.join(entries) or 'none'}); "
+                                    "name one with entry=")
+        entry = entries[0]
+    elif entry not in entries:
+        raise VendorFormatError(f"{src}: no NXtomo entry {entry!r} (entries: {', '.join(entries) or 'none'})")
+    return entry
+
+
+def _frame_shape(p: Path, dataset: str) -> tuple[int, int, int]:
+    """The (frames, rows, columns) of the detector dataset; checks the number of frames."""
+    import h5py
+
+    src = p
+    with h5py.File(p, "r") as f:
+        if dataset not in f:
+            raise VendorFormatError(f"{src}: no dataset {dataset}; the NXtomo entry holds no frames")
+        dshape = tuple(int(x) for x in f[dataset].shape)
+    if len(dshape) != 3:
+        raise VendorFormatError(f"{src}: {dataset} has shape {dshape}; expected (frames, rows, columns)")
+    n_frames, n_rows, n_cols = dshape
+    check_views(n_frames, src, "number of frames")
+    return n_frames, n_rows, n_cols
+
+
+def _keys_and_angles(nx, det, src, n_frames: int, dataset: str):
+    """The image keys, the rotation angles (degrees) of every frame and the indices of the projections."""
+    keys = det.image_key_control
+    if keys is None:
+        raise VendorFormatError(f"{src}: instrument/detector/image_key_control (or image_key) is missing; add it")
+    keys = np.array([int(getattr(k, "value", k)) for k in keys])
+    if keys.shape != (n_frames,):
+        raise VendorFormatError(f"{src}: image_key_control has {keys.size} values for {n_frames} frames; they must "
+                                "agree")
+    rot = nx.sample.rotation_angle
+    if rot is None:
+        raise VendorFormatError(f"{src}: sample/rotation_angle is missing; add it (degrees, one per frame)")
+    angles = np.asarray(rot.to("degree").magnitude, dtype=float).ravel()
+    if angles.size != n_frames:
+        raise VendorFormatError(f"{src}: sample/rotation_angle has {angles.size} values for {n_frames} frames; they "
+                                "must agree")
+    proj = np.flatnonzero(keys == 0)
+    if proj.size == 0:
+        raise VendorFormatError(f"{src}: no projection (image_key 0) in {dataset}")
+    if not np.all(np.isfinite(angles[proj])):
+        raise VendorFormatError(f"{src}: sample/rotation_angle holds NaN or infinite values for projections")
+    return keys, angles, proj
+
+
+def _pixel_sizes_and_distances(nx, det, src):
+    """The pixel sizes (x, y) and the sample-detector and source-sample distances, in mm."""
+    px = _mm(det.x_pixel_size, "instrument/detector/x_pixel_size", src)
+    py = _mm(det.y_pixel_size, "instrument/detector/y_pixel_size", src)
+    if px is None or py is None:
+        raise VendorFormatError(f"{src}: instrument/detector/x_pixel_size and y_pixel_size are needed; add them")
+    odd = _mm(det.distance, "instrument/detector/distance", src)
+    sod = nx.instrument.source.distance
+    sod = None if sod is None else abs(_mm(sod, "instrument/source/distance", src, positive=False))
+    if odd is None:
+        raise VendorFormatError(f"{src}: instrument/detector/distance (sample to detector) is missing; add it")
+    if not sod:
+        raise VendorFormatError(f"{src}: instrument/source/distance is missing or zero: a parallel-beam scan; "
+                                "conecal calibrates cone-beam scanners only")
+    return px, py, odd, sod
+
+
+def _transformation_deg(t) -> float:
+    val = t.transformation_values
+    val = val.to("degree").magnitude if hasattr(val, "to") else val
+    return float(np.asarray(val, dtype=float).ravel()[0])
+
+
+def _left_right_flipped(det, src) -> bool:
+    """Whether the detector's transformations flip it left-right; refuses an up-down flip."""
+    from nxtomo.utils.transformation import get_lr_flip, get_ud_flip  # noqa: PLC0415
+
+    tr = tuple(det.transformations.transformations) if det.transformations is not None else ()
+    lr = any(abs(_transformation_deg(t) % 360 - 180) < 1e-6 for t in get_lr_flip(tr))
+    ud = any(abs(_transformation_deg(t) % 360 - 180) < 1e-6 for t in get_ud_flip(tr))
+    # a left-right flip mirrors the world in a plane holding the axis: the angle changes sign;
+    # an up-down flip mirrors it in a plane across the axis: the angle keeps its sign, but the
+    # v axis runs down the stored image, which conecal cannot express without flipping: refuse.
+    if ud:
+        raise VendorFormatError(f"{src}: the detector is flipped up-down (transformations); conecal uses the "
+                                "frames as stored with row 0 on top: unsupported")
+    return lr
+
+
+def _nominal_geometry(sod, odd, cor, px):
+    """The nominal geometry: the central ray on the detector centre, the axis at column offset ``cor``."""
+    # frame: source at the origin, beam along +Z, Y up, u = -X, v = +Y (images seen from the source)
+    u = np.array([-1.0, 0.0, 0.0])
+    v = np.array([0.0, 1.0, 0.0])
+    sdd = sod + odd
+    R = np.array([0.0, 0.0, sdd])
+    # the axis projects onto column c_centre + cor: it lies cor * pitch * sod / sdd along u at the axis
+    A0 = np.array([0.0, 0.0, sod]) + (cor * px * sod / sdd) * u
+    return geometry_from_vectors(np.zeros(3), R, u, v, A0, v, method="nominal (NXtomo)")
