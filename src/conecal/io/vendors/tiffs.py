@@ -10,6 +10,7 @@ import re
 from pathlib import Path
 
 import numpy as np
+import tifffile
 
 from conecal.io.vendors.common import MAX_VIEWS, VendorFormatError, build_manifest, check_views, number, relative_path
 
@@ -108,76 +109,22 @@ def scan_from_tiffs(source, *, angles_deg, pixel_pitch_mm, reference_px=None, ph
     VendorFormatError
         No images, images of different sizes, or as many angles as images not given.
     """
-    import tifffile
-
     p = Path(source)
     src = p
     angles = parse_angles(angles_deg)
     pitch = _pitch(pixel_pitch_mm)
     flat = dark = None
     if p.is_dir():
-        files = sorted((q for q in p.iterdir() if q.is_file() and q.suffix.lower() in (".tif", ".tiff")),
-                       key=_natural_key)
-        flats = [q for q in files if q.stem.lower().startswith(("flat", "white", "open"))]
-        darks = [q for q in files if q.stem.lower().startswith(("dark", "black"))]
-        files = [q for q in files if q not in flats and q not in darks]
-        if len(flats) > 1 or len(darks) > 1:
-            raise VendorFormatError(f"{src}: several flat or dark images ({', '.join(q.name for q in flats + darks)}); "
-                                    "keep one of each (average them first)")
-        if not files:
-            raise VendorFormatError(f"{src}: no TIFF files in the folder")
-        check_views(len(files), src, "number of TIFF files")
-        shapes = {}
-        for q in files + flats + darks:
-            try:
-                with tifffile.TiffFile(q) as tf:
-                    shapes[q] = tuple(int(x) for x in tf.pages[0].shape)
-                    if len(tf.pages) > 1:
-                        raise VendorFormatError(f"{q}: has {len(tf.pages)} pages in a folder of projections; "
-                                                "pass the multi-page file alone")
-            except VendorFormatError:
-                raise
-            except Exception as exc:  # noqa: BLE001
-                raise VendorFormatError(f"{q}: cannot read the TIFF header ({type(exc).__name__})") from None
-        shape = shapes[files[0]]
-        bad = [q.name for q in shapes if shapes[q] != shape]
-        if bad:
-            raise VendorFormatError(f"{src}: images of different sizes ({bad[0]} is {shapes[Path(p / bad[0])]}, "
-                                    f"{files[0].name} is {shape}); all must match")
-        mdir = Path(manifest_dir) if manifest_dir is not None else p
-        entries = [{"file": relative_path(q, mdir)} for q in files]
-        flat = relative_path(flats[0], mdir) if flats else None
-        dark = relative_path(darks[0], mdir) if darks else None
+        shape, entries, flat, dark = _folder_entries(p, src, manifest_dir)
     elif p.is_file():
-        try:
-            with tifffile.TiffFile(p) as tf:
-                n_pages = len(tf.pages)
-                shapes = {tuple(int(x) for x in pg.shape) for pg in tf.pages}
-        except Exception as exc:  # noqa: BLE001
-            raise VendorFormatError(f"{p}: cannot read the TIFF ({type(exc).__name__}); is it a TIFF?") from None
-        if len(shapes) != 1:
-            raise VendorFormatError(f"{p}: pages of different sizes {sorted(shapes)}; all must match")
-        shape = shapes.pop()
-        if len(shape) == 3 and n_pages == 1:
-            raise VendorFormatError(f"{p}: one page holding a {shape} volume; write one projection per page")
-        check_views(n_pages, src, "number of pages")
-        mdir = Path(manifest_dir) if manifest_dir is not None else p.parent
-        rel = relative_path(p, mdir)
-        entries = [{"file": rel, "page": k} for k in range(n_pages)] if n_pages > 1 else [{"file": rel}]
+        shape, entries = _multipage_entries(p, src, manifest_dir)
     else:
         raise VendorFormatError(f"{p}: no such file or folder")
     if len(shape) != 2:
         raise VendorFormatError(f"{src}: the images have shape {shape}; 2D grey-level images are needed")
     if len(angles) != len(entries):
         raise VendorFormatError(f"{src}: {len(angles)} angles for {len(entries)} images; give one angle per image")
-    if reference_px is None:
-        ref = ((shape[0] - 1) / 2, (shape[1] - 1) / 2)
-    else:
-        if isinstance(reference_px, str):
-            reference_px = [x for x in re.split(r"[,\s]+", reference_px.strip()) if x]
-        if len(reference_px) != 2:
-            raise VendorFormatError("reference_px: give two numbers, row and column")
-        ref = (number(reference_px[0], "reference_px[0]", src), number(reference_px[1], "reference_px[1]", src))
+    ref = _reference(reference_px, shape, src)
     for e, a in zip(entries, angles):
         e["angle_deg"] = float(a)
         e["shift_mm"] = 0.0
@@ -186,3 +133,71 @@ def scan_from_tiffs(source, *, angles_deg, pixel_pitch_mm, reference_px=None, ph
               "frame": "images taken as the view from the source, row 0 on top", "notes": []}
     return build_manifest(shape=shape, pitch_rc=pitch, reference_px=ref, images=entries, phantom=phantom, nominal=None,
                      vendor=vendor, flat=flat, dark=dark)
+
+
+def _folder_entries(p: Path, src, manifest_dir):
+    """A folder of one-page TIFFs: (shape, image entries, flat, dark), the headers checked."""
+    files = sorted((q for q in p.iterdir() if q.is_file() and q.suffix.lower() in (".tif", ".tiff")),
+                   key=_natural_key)
+    flats = [q for q in files if q.stem.lower().startswith(("flat", "white", "open"))]
+    darks = [q for q in files if q.stem.lower().startswith(("dark", "black"))]
+    files = [q for q in files if q not in flats and q not in darks]
+    if len(flats) > 1 or len(darks) > 1:
+        raise VendorFormatError(f"{src}: several flat or dark images ({', '.join(q.name for q in flats + darks)}); "
+                                "keep one of each (average them first)")
+    if not files:
+        raise VendorFormatError(f"{src}: no TIFF files in the folder")
+    check_views(len(files), src, "number of TIFF files")
+    shapes = {}
+    for q in files + flats + darks:
+        try:
+            with tifffile.TiffFile(q) as tf:
+                shapes[q] = tuple(int(x) for x in tf.pages[0].shape)
+                if len(tf.pages) > 1:
+                    raise VendorFormatError(f"{q}: has {len(tf.pages)} pages in a folder of projections; "
+                                            "pass the multi-page file alone")
+        except VendorFormatError:
+            raise
+        except Exception as exc:  # noqa: BLE001
+            raise VendorFormatError(f"{q}: cannot read the TIFF header ({type(exc).__name__})") from None
+    shape = shapes[files[0]]
+    bad = [q.name for q in shapes if shapes[q] != shape]
+    if bad:
+        raise VendorFormatError(f"{src}: images of different sizes ({bad[0]} is {shapes[Path(p / bad[0])]}, "
+                                f"{files[0].name} is {shape}); all must match")
+    mdir = Path(manifest_dir) if manifest_dir is not None else p
+    entries = [{"file": relative_path(q, mdir)} for q in files]
+    flat = relative_path(flats[0], mdir) if flats else None
+    dark = relative_path(darks[0], mdir) if darks else None
+    return shape, entries, flat, dark
+
+
+def _multipage_entries(p: Path, src, manifest_dir):
+    """One multi-page TIFF: (shape, image entries with their page)."""
+    try:
+        with tifffile.TiffFile(p) as tf:
+            n_pages = len(tf.pages)
+            shapes = {tuple(int(x) for x in pg.shape) for pg in tf.pages}
+    except Exception as exc:  # noqa: BLE001
+        raise VendorFormatError(f"{p}: cannot read the TIFF ({type(exc).__name__}); is it a TIFF?") from None
+    if len(shapes) != 1:
+        raise VendorFormatError(f"{p}: pages of different sizes {sorted(shapes)}; all must match")
+    shape = shapes.pop()
+    if len(shape) == 3 and n_pages == 1:
+        raise VendorFormatError(f"{p}: one page holding a {shape} volume; write one projection per page")
+    check_views(n_pages, src, "number of pages")
+    mdir = Path(manifest_dir) if manifest_dir is not None else p.parent
+    rel = relative_path(p, mdir)
+    entries = [{"file": rel, "page": k} for k in range(n_pages)] if n_pages > 1 else [{"file": rel}]
+    return shape, entries
+
+
+def _reference(reference_px, shape, src):
+    """The reference pixel (row, col): given, or the centre of the pixel array."""
+    if reference_px is None:
+        return ((shape[0] - 1) / 2, (shape[1] - 1) / 2)
+    if isinstance(reference_px, str):
+        reference_px = [x for x in re.split(r"[,\s]+", reference_px.strip()) if x]
+    if len(reference_px) != 2:
+        raise VendorFormatError("reference_px: give two numbers, row and column")
+    return (number(reference_px[0], "reference_px[0]", src), number(reference_px[1], "reference_px[1]", src))
