@@ -36,6 +36,8 @@ COMMAND_GROUPS = (demo, phantoms, simulate, scans, calibrate, geometry, uncertai
 EPILOG = """\
 typical session:
   conecal demo                                   # the paper's section 7, simulated end to end
+  conecal phantom helix --n 12 -o phantom.json   # your phantom (helix, column, ring, two-balls)
+  conecal scan-from SCAN.xtekct --phantom phantom.json -o scan.json   # Nikon, Bruker .log, NXtomo, TIFFs
   conecal detect SCAN -o meas.json               # markers from a folder of TIFFs + scan.json
   conecal calibrate meas.json -o geometry.json   # analytic start, least-squares refinement, std
   conecal export geometry.json --to rtk --scan SCAN -o geometry.xml

@@ -262,7 +262,7 @@ def _add_project_export(sub) -> None:
     s.add_argument("-o", "--output", help="also write the projections as JSON")
     s.set_defaults(func=cmd_project)
 
-    s = sub.add_parser("export", help="write a geometry for RTK, ASTRA, TIGRE, CIL or as projection matrices",
+    s = sub.add_parser("export", help="write a geometry for RTK, ASTRA, TIGRE, CIL, the Nikon file or as projection matrices",
                        description="Export a conecal geometry for a reconstruction toolkit, for the projection images as "
                                    "stored (row 0 first; no flipping needed). See docs/interop.md.",
                        epilog="example: conecal export geometry.json --to rtk --scan scan.json -o geometry.xml")
