@@ -30,7 +30,7 @@ from conecal.model.designs import helix, holder
 from conecal.model.detector import DetectorGrid
 from conecal.model.geometry import ScannerGeometry
 from conecal.model.markers import ImageSettings
-from conecal.model.parameters import STD_KEYS, std_by_parameter
+from conecal.model.parameters import std_by_parameter
 from conecal.parallel import default_workers
 
 TRUTH = ScannerGeometry.from_deg(beta_deg=0.3, gamma_deg=-0.6, source_mm=(250.0, 0.8), detector_ref_mm=(-450.0, 0.4, -0.3))
@@ -80,7 +80,7 @@ def run(n_views: int, folder: Path, with_holder: bool, workers: int) -> None:
             err_px.append(d)
             if rng.random() < min(1.0, 200 / max(n_markers, 1)):
                 b = marker_crlb(pose, det, scan.marker, P, SETTINGS.I0, blur_px=SETTINGS.blur_px)
-                crlb_px.append([b["col_px"], b["row_px"]] if "col_px" in b else list(b.values())[:2])
+                crlb_px.append([b["col_px"], b["row_px"]])
     err = np.array(err_px)
     rms = np.sqrt((err**2).mean(0))
     bound = np.sqrt((np.array(crlb_px, dtype=float) ** 2).mean(0))
@@ -94,7 +94,6 @@ def run(n_views: int, folder: Path, with_holder: bool, workers: int) -> None:
         print(f"  {k:10s} {true[k]:11.4f} {est[k]:11.4f} {e:+9.4f} {sd[k]:8.4f} {e / sd[k]:+9.2f}")
     if res.warnings:
         print("  warnings:", "; ".join(res.warnings[:3]))
-    assert set(STD_KEYS) >= set(SHOWN)
 
 
 def main() -> None:

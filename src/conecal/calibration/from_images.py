@@ -47,7 +47,7 @@ from conecal.model.phantoms import Octahedron, PointPhantom, UnknownPointSet
 from conecal.parallel import default_workers, map_ordered
 
 __all__ = ["DetectionResult", "detect_scan", "nominal_from_tracks", "ideal_tracks",
-           "smooth_background", "find_shadows"]
+           "find_shadows"]
 
 
 @dataclass
@@ -131,33 +131,12 @@ def _attenuation_fast(img, flat, dark):
     return ratio, I0
 
 
-def smooth_background(p: np.ndarray, shadow_diameter_px: float, factor: int = 4) -> np.ndarray:
-    """The smooth background of an attenuation image (a plastic holder), without the markers' shadows.
+def _reduced_background(p: np.ndarray, shadow_diameter_px: float, f: int) -> np.ndarray:
+    """The smooth background of an attenuation image (a plastic holder) on an ``f``-times reduced grid.
 
     A grey opening (erosion then dilation) removes every bright feature narrower than its
-    window, here 1.5 shadow diameters, and keeps what is broader: the holder's projection. It
-    runs on a ``factor``-times smaller image and is interpolated back, so it costs little.
-
-    Parameters
-    ----------
-    p : ndarray
-        Attenuation image.
-    shadow_diameter_px : float
-        The largest marker shadow's diameter.
-    factor : int
-        Block size of the reduction.
-
-    Returns
-    -------
-    ndarray, the shape of ``p``
+    window, here 1.5 shadow diameters, and keeps what is broader: the holder's projection.
     """
-    nr, nc = p.shape
-    f = max(1, int(factor))
-    small = _reduced_background(p, shadow_diameter_px, f)
-    return _expand(small, f, p.shape)
-
-
-def _reduced_background(p: np.ndarray, shadow_diameter_px: float, f: int) -> np.ndarray:
     nr, nc = p.shape
     small = p[: nr - nr % f, : nc - nc % f].reshape(nr // f, f, nc // f, f).mean(axis=(1, 3))
     size = int(math.ceil(1.5 * shadow_diameter_px / f)) + 2
@@ -179,32 +158,25 @@ def _shadow_diameter_px(scan, nominal) -> float:
     return 2.0 * size * mag / min(scan.detector.pitch_row, scan.detector.pitch_col)
 
 
-def find_shadows(p: np.ndarray, I0: float, min_pixels: int = 6, factor: int = 1) -> list[dict]:
-    """Connected shadows in an attenuation image, found on a ``factor``-times reduced copy.
+def find_shadows(p: np.ndarray, I0: float, min_pixels: int = 6) -> list[dict]:
+    """Connected shadows in an attenuation image: bounding box, area, peak, centroid (pixels).
 
-    The blobs of :func:`conecal.imaging.localise.find_blobs` (bounding box, area, peak,
-    centroid, in full-resolution pixels) at a fraction of its cost: the noise level from a
-    sample of the pixels, the threshold max(3 noise, 15 % of the peak) on the image smoothed by
-    a 3 x 3 box (reduced ``factor`` times first, if asked), boxes scaled back and grown by one
-    reduced pixel.
+    The blobs of :func:`conecal.imaging.localise.find_blobs` at a fraction of its cost: the
+    noise level from a sample of the pixels, the threshold max(3 noise, 15 % of the peak) on the
+    image (smoothed by a 3 x 3 box only when the threshold is near the noise), components found
+    on a 2 x 2 pooled mask and split again at full resolution inside each component's box.
     """
-    f = max(1, int(factor))
-    nr, nc = p.shape
-    small = p[: nr - nr % f, : nc - nc % f].reshape(nr // f, f, nc // f, f).mean(axis=(1, 3)) if f > 1 else p
-    sample = small.ravel()[:: max(1, small.size // 65_536)]
+    sample = p.ravel()[:: max(1, p.size // 65_536)]
     med = float(np.median(sample))
     noise = 1.4826 * float(np.median(np.abs(sample - med))) or 1.0 / math.sqrt(max(I0, 1.0))
-    peak = float(small.max())
-    # smoothing for the segmentation only, and only where the noise is within 8 sigma of the threshold
-    sm = small if 0.15 * peak > 8 * noise else ndimage.uniform_filter(small, 3)
+    peak = float(p.max())
+    sm = p if 0.15 * peak > 8 * noise else ndimage.uniform_filter(p, 3)
     peak = float(sm.max())
     thr = max(3 * noise, 0.15 * peak) if peak > 0 else np.inf
     mask = sm > thr
-    # components on a 2 x 2 pooled mask (a quarter of the work), then split at full resolution in each box
     g = 2 if min(mask.shape) >= 64 else 1
-    mr, mc = mask.shape[0] - mask.shape[0] % g, mask.shape[1] - mask.shape[1] % g
     if g > 1:
-        mm = mask[:mr, :mc]
+        mm = mask[: mask.shape[0] - mask.shape[0] % 2, : mask.shape[1] - mask.shape[1] % 2]
         pooled = mm[0::2, 0::2] | mm[1::2, 0::2] | mm[0::2, 1::2] | mm[1::2, 1::2]
     else:
         pooled = mask
@@ -216,12 +188,9 @@ def find_shadows(p: np.ndarray, I0: float, min_pixels: int = 6, factor: int = 1)
         s0, s1 = max(sl[0].start - 1, 0), min(sl[0].stop + 1, lab.shape[0])
         t0, t1 = max(sl[1].start - 1, 0), min(sl[1].stop + 1, lab.shape[1])
         own = np.repeat(np.repeat(lab[s0:s1, t0:t1] == idx, g, axis=0), g, axis=1)  # this component only
-        b0, a0 = s0 * g * f, t0 * g * f
-        w_all = p[b0:b0 + own.shape[0] * f, a0:a0 + own.shape[1] * f]
-        m_all = (w_all > thr) if f > 1 else mask[b0:b0 + own.shape[0], a0:a0 + own.shape[1]]
-        if f > 1:
-            own = np.repeat(np.repeat(own, f, axis=0), f, axis=1)
-        m_all = m_all & own[: m_all.shape[0], : m_all.shape[1]]
+        b0, a0 = s0 * g, t0 * g
+        w_all = p[b0:b0 + own.shape[0], a0:a0 + own.shape[1]]
+        m_all = mask[b0:b0 + own.shape[0], a0:a0 + own.shape[1]] & own[: w_all.shape[0], : w_all.shape[1]]
         parts, n_parts = ndimage.label(m_all)  # shadows that the pooling joined, apart again
         for k in range(1, n_parts + 1):
             m = parts == k
