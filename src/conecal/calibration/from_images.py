@@ -97,31 +97,44 @@ def _fields(scan):
     return _CACHE["flat"], _CACHE["dark"]
 
 
-def _load(scan, im, with_raw: bool = True):
-    """(image, attenuation, I0, intensities with the flat field divided out or None) of one image."""
+def _load(scan, im):
+    """(image, attenuation, I0) of one image, for finding its shadows."""
     flat, dark = _fields(scan)
     img = read_image(im.file, scan.detector.shape)
     if isinstance(scan.phantom, Octahedron):  # as in earlier versions (same results)
         p, I0 = attenuation(img, flat=flat, dark=dark)
     else:
-        p, I0 = _attenuation_fast(img, flat, dark)
-    if not with_raw:
-        return img, p, I0, None
-    raw = img - (dark if dark is not None else 0.0)
+        p, I0 = _attenuation_fast(img, flat, dark, _flat_I0(scan, flat, dark))
+    return img, p, I0
+
+
+def _load_raw(scan, im):
+    """One image's intensities, dark subtracted and flat divided out (times the flat's I0), for the model fit."""
+    flat, dark = _fields(scan)
+    raw = read_image(im.file, scan.detector.shape) - (dark if dark is not None else 0.0)
     if flat is not None:
-        raw = raw / np.maximum(flat - (dark if dark is not None else 0.0), 1e-9) * I0
-    return img, p, I0, raw
+        raw = raw / np.maximum(flat - (dark if dark is not None else 0.0), 1e-9) * _flat_I0(scan, flat, dark)
+    return raw
 
 
-def _attenuation_fast(img, flat, dark):
-    """-log(I / I0) in single precision, I0 the median of a sample (of the flat field when given)."""
+def _flat_I0(scan, flat, dark) -> float | None:
+    """The flat field's unattenuated intensity, once per scan and process (None without a flat)."""
+    if flat is None:
+        return None
+    if "I0" not in _CACHE:
+        f = flat - (dark if dark is not None else 0.0)
+        # the octahedron's estimate as in earlier versions; a sample's median for other phantoms
+        _CACHE["I0"] = float(np.median(f if isinstance(scan.phantom, Octahedron) else f.ravel()[:: max(1, f.size // 65_536)]))
+    return _CACHE["I0"]
+
+
+def _attenuation_fast(img, flat, dark, flat_I0):
+    """-log(I / I0) in single precision, I0 the median of a sample (the flat's ``flat_I0`` when given)."""
     if flat is not None:
         if "gain" not in _CACHE:
-            f = flat - (dark if dark is not None else 0.0)
-            _CACHE["I0"] = float(np.median(f.ravel()[:: max(1, f.size // 65_536)]))
-            _CACHE["gain"] = (1.0 / np.maximum(f, 1e-9)).astype(np.float32)
+            _CACHE["gain"] = (1.0 / np.maximum(flat - (dark if dark is not None else 0.0), 1e-9)).astype(np.float32)
         ratio = (img - (dark if dark is not None else 0.0)).astype(np.float32) * _CACHE["gain"]
-        I0 = _CACHE["I0"]
+        I0 = flat_I0
     else:
         I0 = float(np.median(img.ravel()[:: max(1, img.size // 65_536)]))
         ratio = img.astype(np.float32) * np.float32(1.0 / max(I0, 1e-9))
@@ -224,7 +237,7 @@ def _find_in_image(args):
     """Stage 1 for one image: blobs and their geometry-free localisations."""
     scan, im, nominal = args
     t0 = time.perf_counter()
-    img, p, I0, _ = _load(scan, im, with_raw=False)
+    img, p, I0 = _load(scan, im)
     t_read = time.perf_counter() - t0
     saturated = bool(img.max() >= 65535)
     del img
@@ -256,7 +269,7 @@ def _find_in_image(args):
 def _fit_in_image(args):
     """Stage 4 for one image: the model fit of each of its markers at the given geometry."""
     scan, im, jobs = args
-    raw = _load(scan, im)[3]
+    raw = _load_raw(scan, im)
     out = []
     for lab, loc, I0, pose, depth, others in jobs:
         try:
