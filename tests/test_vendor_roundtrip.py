@@ -20,8 +20,11 @@ must be the geometry written into the vendor file. A wrong angle sign makes the 
 or the geometry mirrored: both caught here (a negated-angle control shows it).
 """
 
+import contextlib
 import json
 import math
+import os
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -117,16 +120,58 @@ def sim(tmp_path_factory):
             "angles": [im["angle_deg"] for im in man["images"]], "folder": out}
 
 
-def _calibrate(manifest: dict, folder, name="scan.json"):
-    path = folder / name
-    path.write_text(json.dumps(manifest, allow_nan=False))
-    res = detect_scan(path, workers=1)
-    return res, calibrate_best(res.measurements)
+def _tree(folder: Path) -> dict:
+    """Every file and folder under ``folder`` with its size and modification time (to see that nothing changed)."""
+    out = {}
+    for root, dirs, files in os.walk(folder):
+        for n in dirs + files:
+            st = os.lstat(os.path.join(root, n))
+            out[os.path.relpath(os.path.join(root, n), folder)] = (st.st_size, st.st_mtime_ns)
+    return out
 
 
-def _check_against_truth(r, expected: dict, what: str):
-    sd = std_by_parameter(r.std)
-    got = _params(r.geometry)
+@contextlib.contextmanager
+def _read_only(folder: Path):
+    """The folder and its files read-only (a read-only share), restored afterwards."""
+    paths = [Path(r) / n for r, ds, fs in os.walk(folder) for n in ds + fs] + [folder]
+    modes = {q: os.lstat(q).st_mode for q in paths}
+    try:
+        for q in paths:
+            os.chmod(q, modes[q] & ~0o222)
+        yield
+    finally:
+        for q in reversed(paths):
+            os.chmod(q, modes[q])
+
+
+def chain(source, tmp: Path, *options) -> tuple[dict, dict]:
+    """``conecal scan-from SOURCE -o elsewhere/scan.json && conecal calibrate elsewhere/scan.json``.
+
+    The data's folder is read-only during both commands (and must be left unchanged); the manifest is
+    written in another folder. Returns the manifest and the calibrated geometry file.
+    """
+    from conecal.cli import main
+
+    source = Path(source)
+    data = source if source.is_dir() else source.parent
+    elsewhere = tmp / "elsewhere"
+    elsewhere.mkdir()
+    (elsewhere / "phantom.json").write_text(json.dumps(PHANTOM))
+    before = _tree(data)
+    with _read_only(data):
+        assert main(["scan-from", str(source), "-o", str(elsewhere / "scan.json"), "--phantom",
+                     str(elsewhere / "phantom.json"), "--quiet", *options]) == 0
+        assert main(["calibrate", str(elsewhere / "scan.json"), "-o", str(elsewhere / "geometry.json"),
+                     "--quiet"]) == 0
+    assert _tree(data) == before, "the data's folder changed"
+    manifest = json.loads((elsewhere / "scan.json").read_text())
+    assert manifest["data_root"] == str(data.resolve())
+    return manifest, json.loads((elsewhere / "geometry.json").read_text())
+
+
+def _check_against_truth(geometry: dict, expected: dict, what: str):
+    sd = std_by_parameter(geometry["std"])
+    got = _params(geometry_from_dict(geometry, what))
     # the source-axis distance's std: Fx's (the source is at (Fx, Fy) with |Fy| << Fx)
     sd["SAD_mm"] = sd["Fx_mm"]
     for k, slack in SLACK.items():
@@ -195,32 +240,35 @@ def write_nikon(folder, sim, angle_file="ctdata"):
 
 @pytest.fixture(scope="module")
 def nikon(sim, tmp_path_factory):
-    folder = tmp_path_factory.mktemp("nikon") / "scan"
+    tmp = tmp_path_factory.mktemp("nikon")
+    folder = tmp / "scan"
     xtekct = write_nikon(folder, sim)
-    m = scan_from(xtekct, phantom=PHANTOM)  # the helix's real coordinates: the reader mirrors them
-    res, r = _calibrate(m, folder)
-    return {"manifest": m, "detection": res, "result": r, "folder": folder, "xtekct": xtekct}
+    # the helix's real coordinates: the reader mirrors them
+    m, geometry = chain(xtekct, tmp)
+    return {"manifest": m, "geometry": geometry, "folder": folder, "xtekct": xtekct, "scan": tmp / "elsewhere"}
 
 
 def test_nikon_scan_calibrates_to_the_truth_in_the_mirror_world(sim, nikon):
     """Nikon: mirrored images + Nikon's clockwise angles -> the truth with Pu and gamma negated."""
-    m, r = nikon["manifest"], nikon["result"]
+    m = nikon["manifest"]
     assert m["vendor"]["mirrored"] is True and m["vendor"]["phantom_mirrored"] is True
     assert m["phantom"]["points_mm"]["b01"] == [-PHANTOM["points_mm"]["b01"][0]] + PHANTOM["points_mm"]["b01"][1:]
     # conecal's angle is the Nikon angle: in the mirror world the image content turns the other way
     _angles_match_content([im["angle_deg"] for im in m["images"]], sim["angles"], -1.0)
     expected = mirrored(sim["params"])
-    _check_against_truth(r, expected, "Nikon")
+    _check_against_truth(nikon["geometry"], expected, "Nikon")
     # the nominal geometry is the truth written into the .xtekct, mapped the same way
     _check_nominal(m["nominal"], expected, SLACK, "Nikon")
     assert m["acquisition"]["I0"] == SETTINGS.I0
     # control: the same markers with the angles negated (what a reader with the wrong sign gives) admit no
     # scanner: the fit fails, or ends far from the noise level
+    res = detect_scan(nikon["scan"] / "scan.json", workers=1)
     try:
-        wrong = calibrate_best(negate_angles(nikon["detection"].measurements), robust=False, max_nfev=300)
+        wrong = calibrate_best(negate_angles(res.measurements), robust=False, max_nfev=300)
     except ConecalError:
         return
-    assert wrong.rms_mm > 10 * r.rms_mm, "negated angles fit as well: the test would not catch a wrong angle sign"
+    assert wrong.rms_mm > 10 * nikon["geometry"]["rms_reprojection_mm"], \
+        "negated angles fit as well: the test would not catch a wrong angle sign"
 
 
 def test_nikon_ang_file_and_nominal_angles_give_the_same_angles(sim, nikon, tmp_path):
@@ -240,21 +288,19 @@ def test_nikon_export_round_trip_of_the_calibrated_geometry(sim, nikon, tmp_path
     from conecal.cli import main
     from conecal.io.jsonfile import write_json_atomic
 
-    r = nikon["result"]
-    d = r.to_dict()
-    d["format"] = "conecal/geometry@1"
+    d = nikon["geometry"]
     write_json_atomic(tmp_path / "calibrated.json", d)
     out = nikon["folder"] / "corrected.xtekct"
     assert main(["export", str(tmp_path / "calibrated.json"), "--to", "nikon", "--template", str(nikon["xtekct"]),
-                 "--scan", str(nikon["folder"] / "scan.json"), "-o", str(out)]) == 0
+                 "--scan", str(nikon["scan"] / "scan.json"), "-o", str(out)]) == 0
     capsys.readouterr()
     back = geometry_from_dict(scan_from(out)["nominal"], "read back")
-    assert back.isclose(r.geometry, atol_mm=1e-6, atol_rad=1e-9)
+    assert back.isclose(geometry_from_dict(d), atol_mm=1e-6, atol_rad=1e-9)
     # the written keys against the keys the scan was made with
     from conecal.io.vendors.nikon import read_xtekct
 
     ini = read_xtekct(out)
-    sd = std_by_parameter(r.std)
+    sd = std_by_parameter(d["std"])
     tol = {"SrcToDetector": 4 * sd["D_mm"] + 0.1, "DetectorOffsetX": 4 * sd["Pu_mm"] + 0.1,
            "DetectorOffsetY": 4 * sd["Pv_mm"] + 0.1, "ObjectTilt": 4 * sd["beta_deg"] + 0.01,
            "ObjectRoll": 4 * sd["gamma_deg"] + 0.005, "SrcToObject": 4 * sd["Fx_mm"] + 0.1,
@@ -318,8 +364,8 @@ def test_bruker_cw_scan_calibrates_to_the_truth(sim, tmp_path):
     m = scan_from(log, phantom=PHANTOM)
     assert m["vendor"]["mirrored"] is False
     _angles_match_content([im["angle_deg"] for im in m["images"]], [sim["angles"][k] for k in order], 1.0)
-    _, r = _calibrate(m, tmp_path / "cw")
-    _check_against_truth(r, sim["params"], "Bruker CW")
+    _, geometry = chain(log, tmp_path)
+    _check_against_truth(geometry, sim["params"], "Bruker CW")
     # the .log holds the distances and the central ray's row (not the tilts nor the axis's column)
     _check_nominal(m["nominal"], sim["params"], ("D_mm", "SAD_mm", "Pv_mm"), "Bruker", tol=1e-5)
     assert m["detector"]["pixel_pitch_mm"] == pytest.approx([PITCH, PITCH])
@@ -346,8 +392,9 @@ def test_tiff_folder_scan_calibrates_to_the_truth(sim, tmp_path):
                   pixel_pitch_mm=PITCH)
     assert m["flat"] == "flat.tif" and m["nominal"] is None
     assert [im["file"] for im in m["images"]] == [f"proj{k}.tif" for k in range(N_VIEWS)]
-    _, r = _calibrate(m, folder)
-    _check_against_truth(r, sim["params"], "TIFF folder")
+    _, geometry = chain(folder, tmp_path, "--angles-deg=" + ",".join(f"{a:g}" for a in sim["angles"]),
+                        f"--pixel-pitch-mm={PITCH}")
+    _check_against_truth(geometry, sim["params"], "TIFF folder")
 
 
 # --------------------------------------------------------------------------------------------- NXtomo
@@ -400,8 +447,8 @@ def test_nxtomo_scan_calibrates_to_the_truth(sim, tmp_path):
     nom = geometry_from_dict(m["nominal"], "nominal")
     assert nom.project(np.zeros((1, 3)), 0.0)[0][0] == pytest.approx(
         sim["geometry"].project(np.zeros((1, 3)), 0.0)[0][0], abs=1e-6)
-    _, r = _calibrate(m, folder)
-    _check_against_truth(r, sim["params"], "NXtomo")
+    _, geometry = chain(path, tmp_path)
+    _check_against_truth(geometry, sim["params"], "NXtomo")
 
 
 def test_nxtomo_lr_flipped_detector_is_the_mirror_world(sim, tmp_path):

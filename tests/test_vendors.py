@@ -421,15 +421,17 @@ def test_tiff_folder_and_stack(tmp_path):
         scan_from(nikon_scan(tmp_path / "nk"), angles_deg=[0])
 
 
-@given(st.lists(st.floats(-1e6, 1e6), min_size=1, max_size=50))
+@given(st.lists(st.floats(-36000, 36000), min_size=1, max_size=50))
 def test_parse_angles_lists(values):
     assert parse_angles(",".join(repr(v) for v in values)) == pytest.approx(values)
+    assert parse_angles(" ".join(repr(v) for v in values)) == pytest.approx(values)
 
 
-@given(st.sampled_from(["nan", "inf", "1e999", "abc", ""]))
+@pytest.mark.parametrize("bad", ["nan", "inf", "1e999", "abc", "", " ", "1_80", "0x10", "36001"])
 def test_parse_angles_refuses_non_numbers(bad):
-    with pytest.raises(VendorFormatError):
-        parse_angles(f"1,{bad},2" if bad else "1,,2" + "x")
+    """Every bad entry, the empty one ("1,,2": not two views) included, is refused with a message naming it."""
+    with pytest.raises(VendorFormatError, match=r"angles_deg\[1\]|beyond"):
+        parse_angles(f"1,{bad},2")
 
 
 def test_nikon_export_through_the_cli(tmp_path, capsys):

@@ -17,6 +17,8 @@ flat and dark where the vendor stores them, and the vendor's nominal geometry un
 (a start for the calibration, and a reference for `conecal compare` and the report).
 SOURCE is a Nikon/Waygate .xtekct file, a Bruker SkyScan .log file, an NXtomo file, a folder
 of TIFFs or one multi-page TIFF (then --angles-deg and --pixel-pitch-mm are needed).
+The manifest may be written anywhere: written outside the data's folder (data on a read-only
+share) it records that folder as "data_root" and names the images relative to it.
 docs/vendors.md states which keys are read and how each vendor's frame maps to conecal's."""
 
 
@@ -31,6 +33,10 @@ def cmd_scan_from(args) -> int:
     if not args.quiet:
         n = len(manifest.get("images", []))
         print(f"wrote {out}: {n} images" + ("" if phantom else "; add the phantom (--phantom) before detection"))
+        if "data_root" in manifest:
+            print(f"note: the images are named relative to data_root {manifest['data_root']} (the data's folder)")
+        for note in (manifest.get("vendor") or {}).get("notes", []):
+            print(f"note: {note}")
     return 0
 
 

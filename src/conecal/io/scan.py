@@ -22,7 +22,7 @@ from conecal.model.detector import DetectorGrid
 from conecal.model.markers import Marker
 
 __all__ = ["SCAN_FORMAT", "Scan", "ScanImage", "ImageRef", "load_scan", "load_scan_header", "detector_from_spec", "read_image",
-           "write_tiff"]
+           "write_tiff", "files_folder", "hdf5_outside_links"]
 
 SCAN_FORMAT = "conecal/scan@1"
 #: The range of a pixel pitch (mm) and of the reference point's pixel position.
@@ -159,7 +159,7 @@ MAX_BLUR_PX = 100.0
 
 
 def _relative_file(name, what: str, src: str, folder: Path, allow_outside: bool) -> Path:
-    """A manifest's file entry: a non-empty string naming a file inside the manifest's folder."""
+    """A manifest's file entry: a non-empty string naming a file inside the scan's folder (``folder``)."""
     if not isinstance(name, str) or not name.strip():
         raise FormatError(f"{src}: {what} must be a file name (a non-empty string), got {json.dumps(name)[:60]}")
     if "\x00" in name:
@@ -169,10 +169,53 @@ def _relative_file(name, what: str, src: str, folder: Path, allow_outside: bool)
         root = folder.resolve()
         try:
             f.resolve().relative_to(root)
-        except ValueError:
-            raise FormatError(f"{src}: {what} {name!r} lies outside the manifest's folder {folder}; move the images "
-                              "next to scan.json or allow it (--allow-outside)") from None
+        except (ValueError, OSError, RuntimeError):
+            raise FormatError(f"{src}: {what} {name!r} lies outside the scan's folder {root} (the manifest's folder "
+                              "or its data_root); move the images there or allow it (--allow-outside)") from None
     return f
+
+
+#: folders a manifest's ``data_root`` may not name (the whole file system, system folders)
+_NOT_A_DATA_ROOT = ("/", "/etc", "/proc", "/sys", "/dev", "/boot", "/root", "/usr", "/bin", "/sbin", "/lib", "/var")
+
+
+def files_folder(obj: dict, manifest: Path) -> Path:
+    """The folder a manifest's ``file`` entries are relative to, and confined to.
+
+    The manifest's own folder, or its ``data_root``: the absolute path of the scan data's folder that
+    ``conecal scan-from`` records when it writes the manifest elsewhere (docs/formats.md). A
+    ``data_root`` must name an existing folder that is neither the file system's root, a system
+    folder nor the home folder (a manifest cannot widen its own confinement to everything).
+
+    Parameters
+    ----------
+    obj : dict
+        The manifest.
+    manifest : Path
+        The manifest file.
+
+    Returns
+    -------
+    Path
+    """
+    src = str(manifest)
+    if "data_root" not in obj:
+        return manifest.parent
+    root = obj["data_root"]
+    if not isinstance(root, str) or not root.strip() or "\x00" in root or not Path(root).is_absolute():
+        raise FormatError(f"{src}: data_root must be the absolute path of the scan data's folder, got "
+                          f"{json.dumps(root)[:60]}")
+    try:
+        real = Path(root).resolve()
+        home = Path.home().resolve()
+    except (OSError, RuntimeError):
+        raise FormatError(f"{src}: data_root {root!r} cannot be resolved; name the scan data's folder") from None
+    if not real.is_dir():
+        raise FormatError(f"{src}: data_root {root!r} is not a folder; name the folder holding the scan data")
+    if str(real) in _NOT_A_DATA_ROOT or real == home or real in home.parents:
+        raise FormatError(f"{src}: data_root {root!r} is not a scan folder (the file system, a system folder or the "
+                          "home folder); name the folder holding the scan data")
+    return real
 
 
 def _index(x, what: str, src: str) -> int:
@@ -310,12 +353,13 @@ def _load_scan(p: Path, allow_outside: bool) -> Scan:
     if len(images) > MAX_IMAGES:
         raise FormatError(f"{src}: {len(images)} images listed; at most {MAX_IMAGES} are read")
     labels = set(phantom.labels)
-    out = [_image_entry(im, i, src, p.parent, labels, phantom.kind, allow_outside) for i, im in enumerate(images)]
+    folder = files_folder(obj, p)
+    out = [_image_entry(im, i, src, folder, labels, phantom.kind, allow_outside) for i, im in enumerate(images)]
     missing = [str(im.file) for im in out if not im.file.is_file()]
     if missing:
         raise FormatError(f"{src}: {len(missing)} image file(s) missing, e.g. {missing[0]}; check the 'file' entries")
-    flat = _optional_file(obj, "flat", src, p.parent, allow_outside)
-    dark = _optional_file(obj, "dark", src, p.parent, allow_outside)
+    flat = _optional_file(obj, "flat", src, folder, allow_outside)
+    dark = _optional_file(obj, "dark", src, folder, allow_outside)
     for f in (flat, dark):
         if f is not None and not f.is_file():
             raise FormatError(f"{src}: flat/dark image {f} is missing")
@@ -391,6 +435,10 @@ def _read_frames(ref: ImageRef, shape) -> np.ndarray:
                            "pip install 'conecal[nxtomo]'") from None
     try:
         with h5py.File(ref.path, "r") as f:
+            bad = hdf5_outside_links(f, ref.path.parent)
+            if bad:
+                raise ConecalError(f"{ref}: the HDF5 file reads data from outside its folder ({bad[0]}); copy the "
+                                   "data into the file or its folder")
             ds = f.get(ref.dataset)
             if not isinstance(ds, h5py.Dataset):
                 raise ConecalError(f"{ref}: the file has no dataset {ref.dataset}")
@@ -417,6 +465,63 @@ def _read_frames(ref: ImageRef, shape) -> np.ndarray:
         raise
     except Exception as exc:  # noqa: BLE001 - any HDF5 error
         raise ConecalError(f"{ref}: cannot read the frames ({type(exc).__name__}); is it an HDF5 file?") from None
+
+
+def hdf5_outside_links(f, folder: Path) -> list[str]:
+    """What in an open HDF5 file reads data from outside ``folder``: external links, virtual datasets and
+    external raw storage whose files lie elsewhere (resolved against the file's own folder).
+
+    Parameters
+    ----------
+    f : h5py.File
+        The file, open for reading.
+    folder : Path
+        The scan's folder.
+
+    Returns
+    -------
+    list of str
+        One entry per offending object (``/entry/data -> /elsewhere/x.h5``); empty when all is inside.
+    """
+    import h5py
+
+    root = Path(folder).resolve()
+    here = Path(f.filename).resolve().parent
+    bad, seen = [], set()
+
+    def outside(name) -> bool:
+        name = name.decode() if isinstance(name, bytes) else str(name)
+        if name in (".", ""):
+            return False
+        try:
+            (here / name).resolve().relative_to(root)
+            return False
+        except (ValueError, OSError, RuntimeError):
+            return True
+
+    def walk(group, prefix):
+        for key in group:
+            path = f"{prefix}/{key}"
+            link = group.get(key, getlink=True)
+            if isinstance(link, h5py.ExternalLink):
+                if outside(link.filename):
+                    bad.append(f"{path} -> {link.filename}")
+                continue
+            if isinstance(link, h5py.SoftLink):
+                continue
+            obj = group.get(key)
+            if obj is None or obj.id in seen:
+                continue
+            seen.add(obj.id)
+            if isinstance(obj, h5py.Group):
+                walk(obj, path)
+            elif isinstance(obj, h5py.Dataset):
+                if obj.is_virtual:
+                    bad.extend(f"{path} -> {v.file_name}" for v in obj.virtual_sources() if outside(v.file_name))
+                bad.extend(f"{path} -> {e[0]}" for e in (obj.external or []) if outside(e[0]))
+
+    walk(f, "")
+    return bad
 
 
 def read_image(path, shape, allow_constant: bool = False) -> np.ndarray:

@@ -26,9 +26,9 @@ pixels of 0.2 mm, a 1 deg ObjectTilt costs 28 px and a 1 deg ObjectRoll 51 px (t
 from __future__ import annotations
 
 import math
-import os
 from pathlib import Path
 
+from conecal.io.safe import write_bytes_atomic
 from conecal.io.vendors.common import VendorFormatError, number
 from conecal.io.vendors.frames import check_geometry, edge_displacement_px
 from conecal.io.vendors.ini import IniFile
@@ -211,15 +211,19 @@ def _costs(geometry: dict, values: dict, present: set, not_held: list, cor_pair:
 
 
 def _write_copy(template, out: Path, written: dict, added: list) -> None:
-    """Write (atomically) the template with the ``written`` values, the ``added`` keys appended to [XTekCT]."""
-    text = Path(template).read_text(encoding="utf-8", errors="replace")
-    newline = "\r\n" if "\r\n" in text else "\n"
-    lines = text.splitlines()
+    """Write (atomically) the template with the ``written`` values, the ``added`` keys appended to [XTekCT].
+
+    Byte for byte: every byte of a line that is not a geometry key's value is copied (the encoding, e.g.
+    Latin-1 names, and the line ends, CRLF or LF, stay as they are).
+    """
+    lines = Path(template).read_bytes().splitlines(keepends=True)
+    newline = next((ln[len(ln.rstrip(b"\r\n")):] for ln in lines if ln.endswith(b"\n")), b"\r\n")
     section = ""
     insert_at = None
     norm = {IniFile.norm(k): k for k in written}
     for i, line in enumerate(lines):
-        s = line.strip()
+        body = line.rstrip(b"\r\n")
+        s = body.decode("latin-1").strip()
         if s.startswith("[") and s.endswith("]"):
             if section == "xtekct" and insert_at is None:
                 insert_at = i
@@ -227,17 +231,16 @@ def _write_copy(template, out: Path, written: dict, added: list) -> None:
             continue
         if section != "xtekct" or "=" not in s:
             continue
-        key = s.split("=", 1)[0].strip()
-        k = norm.get(IniFile.norm(key))
+        k = norm.get(IniFile.norm(s.split("=", 1)[0]))
         if k is not None:
-            lead = line[: len(line) - len(line.lstrip())]
-            lines[i] = f"{lead}{key}={_fmt(written[k])}"
+            key_part = body.split(b"=", 1)[0]
+            lines[i] = key_part + b"=" + _fmt(written[k]).encode("ascii") + line[len(body):]
     if section == "xtekct" and insert_at is None:
         insert_at = len(lines)
     if added:
         while insert_at > 0 and not lines[insert_at - 1].strip():
             insert_at -= 1
-        lines[insert_at:insert_at] = [f"{k}={_fmt(written[k])}" for k in added]
-    tmp = out.with_name(f".{out.name}.tmp")
-    tmp.write_text(newline.join(lines) + newline, encoding="utf-8", newline="")
-    os.replace(tmp, out)
+        if insert_at > 0 and not lines[insert_at - 1].endswith(b"\n"):
+            lines[insert_at - 1] += newline
+        lines[insert_at:insert_at] = [f"{k}={_fmt(written[k])}".encode("ascii") + newline for k in added]
+    write_bytes_atomic(out, b"".join(lines))

@@ -21,7 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from conecal.io.vendors.common import MAX_VIEWS, VendorFormatError, build_manifest, check_views, integer, number, relative_path, tiff_shape
+from conecal.io.vendors.common import (MAX_VIEWS, VendorFormatError, build_manifest, check_views, data_anchor,
+                                      inside_folder, integer, number, relative_path, tiff_shape)
 from conecal.io.vendors.frames import geometry_from_vectors
 from conecal.io.vendors.ini import IniFile
 
@@ -132,11 +133,11 @@ def scan_from_bruker(path, *, phantom=None, manifest_dir=None) -> dict:
         notes.append(f"Image Rotation = {image_rotation:g} deg (an in-plane detector rotation) is not in the nominal "
                      "geometry: its sign convention is not documented; calibrate gamma instead")
     nominal = _nominal_geometry(sod, sdd, ref, axis_row, pr, pc)
-    mdir = Path(manifest_dir) if manifest_dir is not None else p.parent
+    base, data_root = data_anchor(p.parent, manifest_dir if manifest_dir is not None else p.parent)
     angles = [sign * (start + k * step) for k in range(n_files)]
-    images = [{"file": relative_path(f, mdir), "angle_deg": float(a), "shift_mm": 0.0} for f, a in zip(files, angles)]
+    images = [{"file": relative_path(f, base), "angle_deg": float(a), "shift_mm": 0.0} for f, a in zip(files, angles)]
     acq = _acquisition(ini, notes)
-    vendor = {"kind": "bruker", "file": relative_path(p, mdir), "mirrored": False,
+    vendor = {"kind": "bruker", "file": relative_path(p, base), "mirrored": False,
               "angle_rule": f"angle_deg = {'+' if sign > 0 else '-'}(Scanning Start Angle + k Rotation Step), "
                             f"Rotation Direction = {direction or 'CC (assumed)'}",
               "frame": "images taken as the view from the source, row 0 on top (assumed; see docs/vendors.md)",
@@ -145,7 +146,7 @@ def scan_from_bruker(path, *, phantom=None, manifest_dir=None) -> dict:
                          "Image Rotation": image_rotation},
               "notes": notes}
     return build_manifest(shape=(n_rows, n_cols), pitch_rc=(pr, pc), reference_px=ref, images=images, phantom=phantom,
-                     nominal=nominal, vendor=vendor, acquisition=acq)
+                          nominal=nominal, vendor=vendor, acquisition=acq, data_root=data_root)
 
 
 def _pitch(ini, src, sod, sdd, notes):
@@ -203,7 +204,8 @@ def _projection_files(ini, p, n_files, n_rows, n_cols):
     fmt = (_get(ini, "Image Format")[1] or "TIFF").strip().upper()
     if fmt not in ("TIFF", "TIF"):
         raise VendorFormatError(f"{src}: Image Format = {fmt!r}; conecal reads TIFF projections only")
-    files = _find_files(p.parent, prefix, digits, n_files, ".tif", src)
+    files = [inside_folder(f, p.parent, src, "the projection") for f in _find_files(p.parent, prefix, digits, n_files,
+                                                                                  ".tif", src)]
     shape = tiff_shape(files[0], src)
     if shape != (n_rows, n_cols):
         raise VendorFormatError(f"{src}: Number Of Rows x Columns = {n_rows} x {n_cols} but {files[0].name} is "

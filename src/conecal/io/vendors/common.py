@@ -5,12 +5,15 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 from pathlib import Path
 
 from conecal.errors import FormatError
+from conecal.io.formats import MAX_ANGLE_DEG
 
-__all__ = ["SCAN_FORMAT", "MAX_VIEWS", "VendorFormatError", "where", "number", "integer", "relative_path",
-           "check_views", "check_angles", "tiff_shape", "mirror_phantom", "build_manifest"]
+__all__ = ["SCAN_FORMAT", "MAX_VIEWS", "MAX_ANGLE_DEG", "check_turn", "VendorFormatError", "where", "number", "integer", "relative_path",
+           "check_views", "check_angles", "tiff_shape", "mirror_phantom", "build_manifest", "data_anchor",
+           "inside_folder"]
 
 SCAN_FORMAT = "conecal/scan@1"
 #: the largest number of views a reader accepts
@@ -29,13 +32,23 @@ def where(path) -> str:
     return str(path)
 
 
+#: a decimal number as vendors write it (no ``1_80``, no hexadecimal); nan and inf are refused as not finite
+_DECIMAL = re.compile(r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?|[-+]?(?:nan|inf|infinity)", re.IGNORECASE)
+
+
 def number(value, key: str, src, *, positive: bool = False, nonneg: bool = False) -> float:
-    """A finite float from a vendor value (a string or a number), named by its key in errors."""
+    """A finite float from a vendor value (a string, its first word, or a number), named by its key in errors."""
     if isinstance(value, bool):
         raise VendorFormatError(f"{src}: {key} must be a number, got {value!r}; fix the value in the file")
     try:
-        x = float(str(value).strip().split()[0]) if isinstance(value, str) else float(value)
-    except (ValueError, IndexError, TypeError):
+        if isinstance(value, str):
+            word = value.strip().split()[0]
+            if not _DECIMAL.fullmatch(word):
+                raise ValueError(word)
+            x = float(word)
+        else:
+            x = float(value)
+    except (ValueError, IndexError, TypeError, OverflowError):
         raise VendorFormatError(f"{src}: {key} must be a number, got {value!r}; fix the value in the file") from None
     if not math.isfinite(x):
         raise VendorFormatError(f"{src}: {key} must be finite, got {x}; fix the value in the file")
@@ -62,12 +75,57 @@ def relative_path(path, manifest_dir) -> str:
     return Path(os.path.relpath(Path(path).resolve(), Path(manifest_dir).resolve())).as_posix()
 
 
+def data_anchor(data_dir, manifest_dir) -> tuple[Path, str | None]:
+    """The folder a manifest's file entries are written relative to, and its ``data_root`` (or None).
+
+    A manifest written in the data's folder, or in a folder above it, names the files relative to
+    itself (the folder moves as a whole). A manifest written elsewhere (the data on a read-only
+    share) records the data's folder as ``data_root`` (absolute) and names the files relative to it.
+
+    Parameters
+    ----------
+    data_dir : str or path
+        The folder of the scanner's files (the key file's folder, or the folder of TIFFs).
+    manifest_dir : str or path
+        The folder the manifest will be written to.
+
+    Returns
+    -------
+    (Path, str or None)
+        The base folder of the ``file`` entries and the ``data_root`` to record.
+    """
+    data = Path(data_dir).resolve()
+    mdir = Path(manifest_dir).resolve()
+    if data == mdir or mdir in data.parents:
+        return mdir, None
+    return data, str(data)
+
+
+def inside_folder(path, folder, src, what: str = "the file") -> Path:
+    """``path`` itself, refused when it resolves (through ``..`` or a symlink) outside ``folder``."""
+    root = Path(folder).resolve()
+    try:
+        Path(path).resolve().relative_to(root)
+    except (ValueError, OSError, RuntimeError):
+        raise VendorFormatError(f"{src}: {what} {path} lies outside the scan's folder {root} (through '..' or a "
+                                "symlink); copy the data into the folder") from None
+    return Path(path)
+
+
 def check_views(n: int, src, key: str = "number of views") -> int:
     if n < 1:
         raise VendorFormatError(f"{src}: {key} is {n}: no projection to use; point at a scan with images")
     if n > MAX_VIEWS:
         raise VendorFormatError(f"{src}: {key} is {n}, more than conecal accepts ({MAX_VIEWS}); select fewer views")
     return n
+
+
+def check_turn(start: float, step: float, n: int, src, key: str) -> None:
+    """Refuse ``start + k step`` (k < n) that leaves +-MAX_ANGLE_DEG (100 turns): a step of 1e308 is a typo."""
+    end = abs(start) + abs(step) * max(n - 1, 0)
+    if not end <= MAX_ANGLE_DEG:
+        raise VendorFormatError(f"{src}: {key} = {step:g} deg over {n} projections turns the stage to {end:.4g} deg, "
+                                f"beyond {MAX_ANGLE_DEG:g} deg (100 turns); fix {key}")
 
 
 def check_angles(angles, src, key: str) -> list[float]:
@@ -118,8 +176,11 @@ def mirror_phantom(phantom: dict) -> dict:
 
 
 def build_manifest(*, shape, pitch_rc, reference_px, images, phantom, nominal, vendor: dict,
-              flat=None, dark=None, acquisition: dict | None = None) -> dict:
-    """Assemble a scan@1 manifest dict (validated numbers); a mirrored scan gets its point set mirrored."""
+                   flat=None, dark=None, acquisition: dict | None = None, data_root: str | None = None) -> dict:
+    """Assemble a scan@1 manifest dict (validated numbers); a mirrored scan gets its point set mirrored.
+
+    ``data_root`` (from :func:`data_anchor`) is recorded when the file entries are relative to it.
+    """
     if phantom is not None and not isinstance(phantom, dict):
         raise VendorFormatError("phantom: a phantom description (a JSON object as written by 'conecal phantom') "
                                 f"is needed, got {type(phantom).__name__}")
@@ -129,8 +190,10 @@ def build_manifest(*, shape, pitch_rc, reference_px, images, phantom, nominal, v
                   "notes": list(vendor.get("notes", [])) + [
                       "mirrored scan: the phantom's points_mm are written mirrored (t -> -t), as the images show "
                       "them; give the phantom's real coordinates"]}
-    obj = {"format": SCAN_FORMAT,
-           "detector": {"shape": [int(shape[0]), int(shape[1])],
+    obj = {"format": SCAN_FORMAT}
+    if data_root is not None:
+        obj["data_root"] = data_root
+    obj |= {"detector": {"shape": [int(shape[0]), int(shape[1])],
                         "pixel_pitch_mm": [float(pitch_rc[0]), float(pitch_rc[1])],
                         "reference_px": [float(reference_px[0]), float(reference_px[1])]},
            "phantom": phantom,

@@ -6,6 +6,22 @@ from pathlib import Path
 
 from conecal.io.vendors.common import VendorFormatError
 
+__all__ = ["IniFile", "read_vendor_text"]
+
+
+def read_vendor_text(path) -> str:
+    """A vendor's text file: UTF-8 when it is valid UTF-8, else Latin-1 (Windows software writes its code page).
+
+    Raises
+    ------
+    OSError
+    """
+    data = Path(path).read_bytes()
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError:
+        return data.decode("latin-1")
+
 
 class IniFile:
     """Sections of ``key=value`` lines; keys looked up case- and space-insensitively.
@@ -17,7 +33,7 @@ class IniFile:
     def __init__(self, path):
         self.path = Path(path)
         try:
-            text = self.path.read_text(encoding="utf-8", errors="replace")
+            text = read_vendor_text(self.path)
         except OSError as exc:
             raise VendorFormatError(f"{self.path}: cannot read the file ({exc.strerror}); check the path") from None
         self.sections: dict[str, dict[str, tuple[str, str]]] = {}

@@ -27,9 +27,11 @@ from pathlib import Path
 
 import numpy as np
 
-from conecal.io.vendors.common import MAX_VIEWS, VendorFormatError, build_manifest, check_views, integer, number, relative_path, tiff_shape
+from conecal.io.vendors.common import (MAX_ANGLE_DEG, MAX_VIEWS, VendorFormatError, build_manifest, check_turn,
+                                      check_views, data_anchor, inside_folder, integer, number, relative_path,
+                                      tiff_shape)
 from conecal.io.vendors.frames import geometry_from_vectors, rot_x, rot_z, vectors_from_geometry
-from conecal.io.vendors.ini import IniFile
+from conecal.io.vendors.ini import IniFile, read_vendor_text
 
 __all__ = ["scan_from_nikon", "nikon_geometry", "nikon_keys_from_geometry", "read_xtekct", "MIRROR"]
 
@@ -173,54 +175,87 @@ def nikon_keys_from_geometry(g: dict, *, shape, pixel_pitch_rc, reference_px=Non
 _NUM = re.compile(r"[-+]?(?:\d+\.?\d*|\.\d+)(?:[eE][-+]?\d+)?")
 
 
+def _row(line: str, kind: str):
+    """(projection number, angle) of one data line, or None: ``n angle ...`` (ctdata) or ``n: angle`` (.ang)."""
+    s = line.strip()
+    if kind == "ang" and ":" in s:
+        head, rest = s.split(":", 1)
+        nums = _NUM.findall(rest)
+        toks = [head.strip()] + nums[:1]
+    else:
+        toks = s.replace(",", " ").split()
+        toks = [t.rstrip(":") for t in toks[:2]]
+    if len(toks) < 2 or not re.fullmatch(r"\d+", toks[0]) or not _NUM.fullmatch(toks[1]):
+        return None
+    return int(toks[0]), float(toks[1])
+
+
 def _parse_angle_rows(path: Path, kind: str) -> list[tuple[int, float]]:
-    """(projection number, angle) rows of a ``_ctdata.txt`` (index, angle, ...) or ``.ang`` file
-    (``N: angle`` after a header line); lines that do not start with two numbers are headers."""
-    rows = []
+    """(projection number, angle) rows of a ``_ctdata.txt`` or ``.ang`` file.
+
+    The rows follow the last column-header line (a line naming the angle: ``Projection\tAngle(deg)\t...``).
+    Nikon's XT software writes ``_ctdata.txt`` with three header lines, the second of them numbers
+    (``Projections Frames Exposure`` / ``1570 1 708.00`` / ``Projection Angle(deg) Time(s)``), which
+    are therefore never taken as a row.
+    """
     try:
-        text = path.read_text(encoding="utf-8", errors="replace")
+        text = read_vendor_text(path)
     except OSError as exc:
         raise VendorFormatError(f"{path}: cannot read the angle file ({exc.strerror})") from None
-    for line in text.splitlines():
-        s = line.strip()
-        if not s:
-            continue
-        head = s.split(":")[0] if kind == "ang" and ":" in s else None
-        if head is not None:
-            try:
-                idx = int(float(head.strip()))
-            except ValueError:
-                continue
-            rest = _NUM.findall(s.split(":", 1)[1])
-            if not rest:
-                continue
-            rows.append((idx, float(rest[0])))
-            continue
-        toks = s.replace(",", " ").split()
-        if len(toks) < 2:
-            continue
-        try:
-            idx = int(float(toks[0]))
-            ang = float(toks[1].rstrip(":"))
-        except ValueError:
-            continue
-        rows.append((idx, ang))
+    lines = text.splitlines()
+    headers = [i for i, line in enumerate(lines) if "angle" in line.lower()]
+    start = headers[-1] + 1 if headers else 0
+    return [r for r in (_row(line, kind) for line in lines[start:] if line.strip()) if r is not None]
+
+
+def _drop_repeat(rows, n: int, path: Path, notes) -> list[tuple[int, float]]:
+    """The rows without a last one that repeats the first at +-360 deg (Projections + 1 rows), noted."""
+    if len(rows) != n + 1 or n < 2:
+        return rows
+    a = np.degrees(np.unwrap(np.radians([r[1] for r in rows])))
+    step = (a[-2] - a[0]) / (n - 1)
+    if abs(abs(a[-1] - a[0]) - 360.0) <= 0.5 * abs(step):
+        notes.append(f"{path.name}: row {rows[-1][0]} ({rows[-1][1]:g} deg) repeats the first view 360 deg on: "
+                     "left out (a duplicate view would count twice)")
+        return rows[:-1]
     return rows
 
 
-def _angles_from_file(path: Path, kind: str, n: int, step, src) -> tuple[list[float], str]:
+def _check_steady(rows, path: Path) -> None:
+    """Refuse angles that do not advance steadily (two rows swapped, a wrong row): each step within 50 % of the median."""
+    if len(rows) < 3:
+        return
+    a = np.degrees(np.unwrap(np.radians([r[1] for r in rows])))
+    d = np.diff(a)
+    med = float(np.median(d))
+    if med == 0:
+        raise VendorFormatError(f"{path}: the angles do not advance (median step 0); fix or remove the angle file")
+    bad = np.flatnonzero(np.abs(d - med) > 0.5 * abs(med))
+    if bad.size:
+        k = int(bad[0])
+        raise VendorFormatError(f"{path}: projection {rows[k][0]} ({rows[k][1]:g} deg) to {rows[k + 1][0]} "
+                                f"({rows[k + 1][1]:g} deg) steps {d[k]:.4g} deg where the angles step {med:.4g} deg "
+                                "(rows swapped or wrong?); fix or remove the angle file")
+
+
+def _angles_from_file(path: Path, kind: str, n: int, step, src, notes) -> tuple[list[float], str]:
     rows = _parse_angle_rows(path, kind)
     if not rows:
         raise VendorFormatError(f"{path}: no 'number angle' rows found; fix or remove the angle file")
     idx = [r[0] for r in rows]
     if len(set(idx)) != len(idx):
-        raise VendorFormatError(f"{path}: a projection number appears twice; fix or remove the angle file")
+        dup = next(i for i in idx if idx.count(i) > 1)
+        raise VendorFormatError(f"{path}: projection number {dup} appears twice; fix or remove the angle file")
+    big = [r for r in rows if not abs(r[1]) <= MAX_ANGLE_DEG]
+    if big:
+        raise VendorFormatError(f"{path}: projection {big[0][0]} has the angle {big[0][1]:g} deg, beyond "
+                                f"{MAX_ANGLE_DEG:g} deg; fix the angle file")
+    rows = _drop_repeat(sorted(rows), n, path, notes)
     if len(rows) != n:
         raise VendorFormatError(f"{path}: lists {len(rows)} angles but Projections = {n} in {src}; "
                                 "they must agree (fix Projections or remove the angle file)")
-    angles = np.array([a for _, a in sorted(rows)], dtype=float)
-    if not np.all(np.isfinite(angles)):
-        raise VendorFormatError(f"{path}: an angle is not finite; fix the angle file")
+    _check_steady(rows, path)
+    angles = np.array([a for _, a in rows], dtype=float)
     # direction: the file's angles against AngularStep (when given) or the documented default
     default_sign = 1.0 if kind == "ctdata" else -1.0
     sign, note = default_sign, ""
@@ -261,21 +296,47 @@ def _find_angle_file(folders, name: str):
 # ---------------------------------------------------------------------------------------------
 # images
 
-def _find_projections(folder: Path, name: str, sep: str, digits: int, n: int, src) -> list[Path]:
-    expected = [folder / f"{name}{sep}{k:0{digits}d}.tif" for k in range(1, n + 1)]
-    if all(p.is_file() for p in expected):
-        return expected
+def _listing(folder: Path, src) -> list[Path]:
+    try:
+        return list(folder.iterdir()) if folder.is_dir() else []
+    except OSError as exc:
+        raise VendorFormatError(f"{src}: cannot list {folder} ({exc.strerror}); check its permissions") from None
+
+
+def _find_projections(folder: Path, name: str, sep: str, n: int, src) -> tuple[list[Path], dict]:
+    """The TIFFs ``<name><sep><k>.tif`` numbered 1 to n, and those numbered otherwise (number -> path)."""
     pat = re.compile(rf"^{re.escape(name)}{re.escape(sep)}(\d+)\.tiff?$", re.IGNORECASE)
-    found = []
-    for p in folder.iterdir() if folder.is_dir() else []:
-        m = pat.match(p.name)
-        if m and p.is_file():
-            found.append((int(m.group(1)), p))
-    found.sort()
-    if len(found) != n:
-        raise VendorFormatError(f"{src}: Projections = {n} but {len(found)} TIFF files named "
-                                f"'{name}{sep}NNNN.tif' are in {folder}; fix Projections, Name or InputSeparator")
-    return [p for _, p in found]
+    found, others = {}, []
+    for q in _listing(folder, src):
+        m = pat.match(q.name)
+        if m and q.is_file():
+            k = int(m.group(1))
+            if k in found:
+                raise VendorFormatError(f"{src}: two projections numbered {k} in {folder} ({found[k].name}, {q.name}); "
+                                        "remove one")
+            found[k] = q
+        elif q.suffix.lower() in (".tif", ".tiff"):
+            others.append(q.name)
+    have = sum(1 for k in range(1, n + 1) if k in found)
+    if have != n:
+        other = f" (and {len(others)} other TIFF file(s), e.g. {sorted(others)[0]})" if others else ""
+        raise VendorFormatError(f"{src}: Projections = {n} but {have} of the TIFF files '{name}{sep}NNNN.tif' "
+                                f"numbered 1 to {n} are in {folder}{other}; fix Projections, Name or InputSeparator, "
+                                "or add the projections")
+    return [found[k] for k in range(1, n + 1)], {k: q for k, q in found.items() if not 1 <= k <= n}
+
+
+def _note_extra_tiffs(extra: dict, n: int, repeat_dropped: bool, init: float, step, notes) -> None:
+    """A note for the TIFFs numbered beyond ``Projections`` (never dropped silently)."""
+    if not extra:
+        return
+    ks = sorted(extra)
+    if ks == [n + 1] and (repeat_dropped or (step is not None and abs(abs(n * step) - 360.0) <= 0.5 * abs(step))):
+        notes.append(f"{extra[n + 1].name} (projection {n + 1}, one more than Projections = {n}) repeats the first "
+                     "view 360 deg on: left out")
+        return
+    notes.append(f"{len(ks)} TIFF file(s) numbered outside 1..Projections = {n} ({extra[ks[0]].name}"
+                 f"{', ...' if len(ks) > 1 else ''}) left out; fix Projections if they belong to the scan")
 
 
 def scan_from_nikon(path, *, phantom=None, manifest_dir=None) -> dict:
@@ -285,7 +346,7 @@ def scan_from_nikon(path, *, phantom=None, manifest_dir=None) -> dict:
     ----------
     path : str or path
         The ``.xtekct`` file. The projections ``<Name><InputSeparator><NNNN>.tif`` (numbered from 1,
-        ``InputDigits`` digits, default 4) are looked for in ``InputFolderName`` (relative to the
+        any number of digits) are looked for in ``InputFolderName`` (relative to the
         file) and else beside it.
     phantom : dict, optional
         The phantom description to put in the manifest.
@@ -331,32 +392,58 @@ def scan_from_nikon(path, *, phantom=None, manifest_dir=None) -> dict:
     check_views(n_proj, src, "Projections")
     step = _opt(ini, "AngularStep", None)
     init = _opt(ini, "InitialAngle", 0.0)
-    name = ini.get("Name", _SECTION) or p.stem
+    check_turn(init, step or 0.0, n_proj, src, "AngularStep")
+    name = _name(ini, p)
     sep = ini.get("InputSeparator", _SECTION)
     sep = "_" if sep is None else sep
-    digits = integer(_opt(ini, "InputDigits", 4), "InputDigits", src, hi=12)
+    if "/" in sep or "\\" in sep:
+        raise VendorFormatError(f"{src}: InputSeparator = {sep!r} holds a path separator; fix it")
     folders = _projection_folders(ini, p, notes)
-    files = _locate_projections(folders, name, sep, digits, n_proj, src)
+    files, extra = _locate_projections(folders, name, sep, n_proj, src)
+    files = [inside_folder(f, p.parent, src, "the projection") for f in files]
     shape = tiff_shape(files[0], src)
     if shape != (n_y, n_x):
         raise VendorFormatError(f"{src}: DetectorPixelsY x DetectorPixelsX = {n_y} x {n_x} but {files[0].name} is "
                                 f"{' x '.join(map(str, shape))}; fix the keys (binned scan?)")
-    angles, rule, angle_source = _stage_angles(folders, name, n_proj, step, init, src)
-    mdir = Path(manifest_dir) if manifest_dir is not None else p.parent
+    _note_float_images(files[0], ini, notes)
+    n_notes = len(notes)
+    angles, rule, angle_source = _stage_angles(folders, name, n_proj, step, init, src, notes)
+    _note_extra_tiffs(extra, n_proj, len(notes) > n_notes, init, step, notes)
+    base, data_root = data_anchor(p.parent, manifest_dir if manifest_dir is not None else p.parent)
     shape_rc = (n_y, n_x)
     pitch = (py, px)
     ref = ((n_y - 1) / 2, (n_x - 1) / 2)
     nominal = nikon_geometry(src_to_object=sod, src_to_detector=sdd, detector_offset_mm=(det_dx, det_dy),
                              object_offset_x=obj_x, object_tilt_deg=tilt, object_roll_deg=roll, shape=shape_rc,
                              pixel_pitch_rc=pitch, reference_px=ref)
-    images = [{"file": relative_path(f, mdir), "angle_deg": float(a), "shift_mm": 0.0} for f, a in zip(files, angles)]
+    images = [{"file": relative_path(f, base), "angle_deg": float(a), "shift_mm": 0.0} for f, a in zip(files, angles)]
     acq = _acquisition(ini)
     values = {"SrcToObject": sod, "SrcToDetector": sdd, "DetectorOffsetX": det_dx, "DetectorOffsetY": det_dy,
               "ObjectOffsetX": obj_x, "ObjectTilt": tilt, "ObjectRoll": roll, "InitialAngle": init,
               "AngularStep": step, "Projections": n_proj}
-    vendor = _vendor_block(p, mdir, angle_source, rule, keys_used, values, notes)
+    vendor = _vendor_block(p, base, angle_source, rule, keys_used, values, notes)
     return build_manifest(shape=shape_rc, pitch_rc=pitch, reference_px=ref, images=images, phantom=phantom,
-                     nominal=nominal, vendor=vendor, acquisition=acq)
+                          nominal=nominal, vendor=vendor, acquisition=acq, data_root=data_root)
+
+
+def _name(ini, p: Path) -> str:
+    """The projections' base name (``Name``, default the file's stem); a name that holds a path is refused."""
+    name = ini.get("Name", _SECTION) or p.stem
+    if "/" in name or "\\" in name or name in (".", "..") or "\x00" in name:
+        raise VendorFormatError(f"{p}: Name = {name!r} holds a path; Name is the projections' file name before "
+                                "'_NNNN.tif' (the images must lie beside the file or in InputFolderName)")
+    return name
+
+
+def _note_float_images(first: Path, ini, notes) -> None:
+    """A note when the projections are floating point: already normalised, so WhiteLevel may not be their I0."""
+    import tifffile
+
+    with tifffile.TiffFile(first) as tf:
+        kind = np.dtype(tf.pages[0].dtype).kind if tf.pages[0].dtype is not None else ""
+    if kind == "f":
+        notes.append(f"{first.name} holds floating-point values: projections processed after the scan (flat-field "
+                     "corrected?); acquisition.I0 is WhiteLevel as the file says, check it against the images")
 
 
 def _axis_pose(ini, src, sod, sdd, height_mm, keys_used, notes):
@@ -395,38 +482,39 @@ def _axis_pose(ini, src, sod, sdd, height_mm, keys_used, notes):
 
 
 def _projection_folders(ini, p: Path, notes) -> list[Path]:
-    """The folders to look for the projections in: ``InputFolderName`` (if it is one), then beside the file."""
+    """The folders to look for the projections in: ``InputFolderName`` (if it is one), then beside the file.
+
+    ``InputFolderName`` must lie inside the file's folder (``..`` or a symlink out of it is refused).
+    """
     folders = [p.parent]
     in_folder = ini.get("InputFolderName", _SECTION)
     if in_folder:
         cand = p.parent / in_folder.replace("\\", "/")
         if cand.is_dir():
-            folders.insert(0, cand)
+            folders.insert(0, inside_folder(cand, p.parent, p, "InputFolderName"))
         else:
             notes.append(f"InputFolderName {in_folder!r} is not a folder here: images looked for beside the file")
     return folders
 
 
-def _locate_projections(folders, name, sep, digits, n_proj, src) -> list[Path]:
-    """The projection files from the first folder that holds them all (else the last folder's error)."""
-    files = None
+def _locate_projections(folders, name, sep, n_proj, src):
+    """The projection files from the first folder that holds them all (else the last folder's error), and the
+    TIFFs of that folder numbered outside 1..n_proj."""
     last_err = None
     for folder in folders:
         try:
-            files = _find_projections(folder, name, sep, digits, n_proj, src)
-            break
+            return _find_projections(folder, name, sep, n_proj, src)
         except VendorFormatError as exc:
             last_err = exc
-    if files is None:
-        raise last_err
-    return files
+    raise last_err
 
 
-def _stage_angles(folders, name, n_proj, step, init, src):
-    """The stage angles, their rule and the angle file (None: from InitialAngle and AngularStep)."""
+def _stage_angles(folders, name, n_proj, step, init, src, notes):
+    """The stage angles, their rule and the angle file (None: from InitialAngle and AngularStep); appends to notes."""
     angle_file, kind = _find_angle_file(folders, name)
     if angle_file is not None:
-        angles, rule = _angles_from_file(angle_file, kind, n_proj, step, src)
+        inside_folder(angle_file, src.parent, src, "the angle file")
+        angles, rule = _angles_from_file(angle_file, kind, n_proj, step, src, notes)
         angle_source = angle_file
     else:
         if step is None:
@@ -447,10 +535,10 @@ def _acquisition(ini) -> dict:
     return acq
 
 
-def _vendor_block(p: Path, mdir: Path, angle_source, rule, keys_used, values, notes) -> dict:
+def _vendor_block(p: Path, base: Path, angle_source, rule, keys_used, values, notes) -> dict:
     """The manifest's ``vendor`` block: the file, the frame, the angle rule and the keys and values used."""
-    return {"kind": "nikon", "file": relative_path(p, mdir), "mirrored": True,
-            "angle_source": relative_path(angle_source, mdir) if angle_source is not None else "InitialAngle/AngularStep",
+    return {"kind": "nikon", "file": relative_path(p, base), "mirrored": True,
+            "angle_source": relative_path(angle_source, base) if angle_source is not None else "InitialAngle/AngularStep",
             "angle_rule": rule,
             "frame": "conecal works in the mirror image (X -> -X) of Nikon's frame, in which the images as "
                      "stored are the view from the source; see docs/vendors.md",

@@ -14,12 +14,15 @@ entries that conecal's image loader must accept (docs/vendors.md).
 
 from __future__ import annotations
 
+import contextlib
+import logging
 import math
 from pathlib import Path
 
 import numpy as np
 
-from conecal.io.vendors.common import VendorFormatError, build_manifest, check_views, number, relative_path
+from conecal.io.vendors.common import VendorFormatError, build_manifest, check_views, data_anchor, number, relative_path
+from conecal.io.scan import hdf5_outside_links
 from conecal.io.vendors.frames import geometry_from_vectors
 
 __all__ = ["scan_from_nxtomo", "nxtomo_entries"]
@@ -54,6 +57,10 @@ def nxtomo_entries(path) -> list[str]:
     out = []
     try:
         with h5py.File(path, "r") as f:
+            bad = hdf5_outside_links(f, Path(path).parent)
+            if bad:
+                raise VendorFormatError(f"{path}: the HDF5 file reads data from outside its folder ({bad[0]}: an "
+                                        "external link or virtual dataset); copy the data into the file or its folder")
             for name, grp in f.items():
                 if not isinstance(grp, h5py.Group):
                     continue
@@ -110,8 +117,10 @@ def scan_from_nxtomo(path, *, entry: str | None = None, phantom=None, manifest_d
     p = Path(path)
     src = p
     entry = _pick_entry(p, entry)
+    notes = []
     try:
-        nx = NXtomo().load(str(p), entry, detector_data_as="as_data_url")
+        with _package_log(notes):
+            nx = NXtomo().load(str(p), entry, detector_data_as="as_data_url")
     except Exception as exc:  # noqa: BLE001 - any nxtomo / h5py error
         raise VendorFormatError(f"{src}: nxtomo cannot load entry {entry!r} ({type(exc).__name__}: {exc})") from None
     det = nx.instrument.detector
@@ -119,7 +128,6 @@ def scan_from_nxtomo(path, *, entry: str | None = None, phantom=None, manifest_d
     n_frames, n_rows, n_cols = _frame_shape(p, dataset)
     keys, angles, proj = _keys_and_angles(nx, det, src, n_frames, dataset)
     px, py, odd, sod = _pixel_sizes_and_distances(nx, det, src)
-    notes = []
     lr = _left_right_flipped(det, src)
     sign = -1.0 if lr else 1.0
     if lr:
@@ -128,8 +136,8 @@ def scan_from_nxtomo(path, *, entry: str | None = None, phantom=None, manifest_d
     cor = 0.0 if cor is None else number(cor, "x_rotation_axis_pixel_position", src)
     ref = ((n_rows - 1) / 2, (n_cols - 1) / 2)
     nominal = _nominal_geometry(sod, odd, cor, px)
-    mdir = Path(manifest_dir) if manifest_dir is not None else p.parent
-    rel = relative_path(p, mdir)
+    base, data_root = data_anchor(p.parent, manifest_dir if manifest_dir is not None else p.parent)
+    rel = relative_path(p, base)
     images = [{"file": rel, "dataset": dataset, "frame": int(i), "angle_deg": float(sign * angles[i]),
                "shift_mm": 0.0} for i in proj]
     flats = np.flatnonzero(keys == 1)
@@ -149,7 +157,29 @@ def scan_from_nxtomo(path, *, entry: str | None = None, phantom=None, manifest_d
     if math.isclose(px, 0.0) or math.isclose(py, 0.0):
         raise VendorFormatError(f"{src}: a pixel size is zero")
     return build_manifest(shape=(n_rows, n_cols), pitch_rc=(py, px), reference_px=ref, images=images, phantom=phantom,
-                     nominal=nominal, vendor=vendor, flat=flat, dark=dark)
+                          nominal=nominal, vendor=vendor, flat=flat, dark=dark, data_root=data_root)
+
+
+@contextlib.contextmanager
+def _package_log(notes: list):
+    """The nxtomo package's log records (e.g. "Unable to find nexus version ...") as notes, not on stderr."""
+    logger = logging.getLogger("nxtomo")
+    records = []
+
+    class _Collect(logging.Handler):
+        def emit(self, record):
+            records.append(record.getMessage())
+
+    handler = _Collect(logging.WARNING)
+    old = logger.propagate
+    logger.addHandler(handler)
+    logger.propagate = False
+    try:
+        yield
+    finally:
+        logger.removeHandler(handler)
+        logger.propagate = old
+        notes += [f"nxtomo: {m}" for m in records]
 
 
 def _pick_entry(p: Path, entry):

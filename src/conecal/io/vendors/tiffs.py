@@ -12,7 +12,8 @@ from pathlib import Path
 import numpy as np
 import tifffile
 
-from conecal.io.vendors.common import MAX_VIEWS, VendorFormatError, build_manifest, check_views, number, relative_path
+from conecal.io.vendors.common import (MAX_ANGLE_DEG, MAX_VIEWS, VendorFormatError, build_manifest, check_views, data_anchor,
+                                      inside_folder, number, relative_path)
 
 __all__ = ["scan_from_tiffs", "parse_angles"]
 
@@ -37,25 +38,41 @@ def parse_angles(spec, src="angles_deg") -> list[float]:
     if isinstance(spec, str):
         s = spec.strip()
         if ":" in s:
-            parts = s.split(":")
-            if len(parts) != 3:
-                raise VendorFormatError(f"{src}: {spec!r}: use start:stop:step")
-            a, b, st = (number(x, src, src) for x in parts)
-            if st == 0:
-                raise VendorFormatError(f"{src}: {spec!r}: the step must not be 0")
-            n = int(np.floor((b - a) / st - 1e-9)) + 1
-            if n < 1:
-                raise VendorFormatError(f"{src}: {spec!r} gives no angle; check start, stop and step")
-            check_views(n, src)
-            return [a + k * st for k in range(n)]
-        spec = [x for x in re.split(r"[,\s]+", s) if x]
+            return _angle_range(s, spec, src)
+        # commas or blanks between the angles; an empty entry ("0,,90") is an error, not a skipped view
+        spec = re.split(r"\s*,\s*|\s+", s) if s else [""]
     try:
         vals = list(spec)
     except TypeError:
         raise VendorFormatError(f"{src}: give a list of numbers or a string, got {type(spec).__name__}") from None
     if len(vals) > MAX_VIEWS:
         check_views(len(vals), src)
-    return [number(x, f"{src}[{i}]", src) for i, x in enumerate(vals)]
+    out = [number(x, f"{src}[{i}]", src) for i, x in enumerate(vals)]
+    big = [a for a in out if not abs(a) <= MAX_ANGLE_DEG]
+    if big:
+        raise VendorFormatError(f"{src}: the angle {big[0]:g} deg is beyond {MAX_ANGLE_DEG:g} deg (100 turns); "
+                                "give stage angles in degrees")
+    return out
+
+
+def _angle_range(s: str, spec: str, src) -> list[float]:
+    """The angles of ``start:stop:step`` (stop excluded), each within +-MAX_ANGLE_DEG."""
+    parts = s.split(":")
+    if len(parts) != 3:
+        raise VendorFormatError(f"{src}: {spec!r}: use start:stop:step")
+    a, b, st = (number(x, src, src) for x in parts)
+    if st == 0:
+        raise VendorFormatError(f"{src}: {spec!r}: the step must not be 0")
+    if not (abs(a) <= MAX_ANGLE_DEG and abs(b) <= MAX_ANGLE_DEG):
+        raise VendorFormatError(f"{src}: {spec!r}: start and stop must lie within {MAX_ANGLE_DEG:g} deg (100 turns)")
+    count = (b - a) / st
+    if not count < MAX_VIEWS + 1:
+        raise VendorFormatError(f"{src}: {spec!r} gives {count:.3g} views; at most {MAX_VIEWS} (check the step)")
+    n = int(np.floor(count - 1e-9)) + 1
+    if n < 1:
+        raise VendorFormatError(f"{src}: {spec!r} gives no angle; check start, stop and step")
+    check_views(n, src)
+    return [a + k * st for k in range(n)]
 
 
 def _pitch(p, src="pixel_pitch_mm") -> tuple[float, float]:
@@ -115,9 +132,11 @@ def scan_from_tiffs(source, *, angles_deg, pixel_pitch_mm, reference_px=None, ph
     pitch = _pitch(pixel_pitch_mm)
     flat = dark = None
     if p.is_dir():
-        shape, entries, flat, dark = _folder_entries(p, src, manifest_dir)
+        base, data_root = data_anchor(p, manifest_dir if manifest_dir is not None else p)
+        shape, entries, flat, dark = _folder_entries(p, src, base)
     elif p.is_file():
-        shape, entries = _multipage_entries(p, src, manifest_dir)
+        base, data_root = data_anchor(p.parent, manifest_dir if manifest_dir is not None else p.parent)
+        shape, entries = _multipage_entries(p, src, base)
     else:
         raise VendorFormatError(f"{p}: no such file or folder")
     if len(shape) != 2:
@@ -132,13 +151,12 @@ def scan_from_tiffs(source, *, angles_deg, pixel_pitch_mm, reference_px=None, ph
               "angle_rule": "angle_deg as given (conecal's convention)",
               "frame": "images taken as the view from the source, row 0 on top", "notes": []}
     return build_manifest(shape=shape, pitch_rc=pitch, reference_px=ref, images=entries, phantom=phantom, nominal=None,
-                     vendor=vendor, flat=flat, dark=dark)
+                          vendor=vendor, flat=flat, dark=dark, data_root=data_root)
 
 
-def _folder_entries(p: Path, src, manifest_dir):
-    """A folder of one-page TIFFs: (shape, image entries, flat, dark), the headers checked."""
-    files = sorted((q for q in p.iterdir() if q.is_file() and q.suffix.lower() in (".tif", ".tiff")),
-                   key=_natural_key)
+def _folder_entries(p: Path, src, base: Path):
+    """A folder of one-page TIFFs: (shape, image entries relative to ``base``, flat, dark), the headers checked."""
+    files = sorted((inside_folder(q, p, src, "the TIFF") for q in _tiff_files(p, src)), key=_natural_key)
     flats = [q for q in files if q.stem.lower().startswith(("flat", "white", "open"))]
     darks = [q for q in files if q.stem.lower().startswith(("dark", "black"))]
     files = [q for q in files if q not in flats and q not in darks]
@@ -165,15 +183,22 @@ def _folder_entries(p: Path, src, manifest_dir):
     if bad:
         raise VendorFormatError(f"{src}: images of different sizes ({bad[0]} is {shapes[Path(p / bad[0])]}, "
                                 f"{files[0].name} is {shape}); all must match")
-    mdir = Path(manifest_dir) if manifest_dir is not None else p
-    entries = [{"file": relative_path(q, mdir)} for q in files]
-    flat = relative_path(flats[0], mdir) if flats else None
-    dark = relative_path(darks[0], mdir) if darks else None
+    entries = [{"file": relative_path(q, base)} for q in files]
+    flat = relative_path(flats[0], base) if flats else None
+    dark = relative_path(darks[0], base) if darks else None
     return shape, entries, flat, dark
 
 
-def _multipage_entries(p: Path, src, manifest_dir):
-    """One multi-page TIFF: (shape, image entries with their page)."""
+def _tiff_files(p: Path, src) -> list[Path]:
+    """The TIFF files of a folder (a symlink loop or an unreadable entry named in one line)."""
+    try:
+        return [q for q in p.iterdir() if q.suffix.lower() in (".tif", ".tiff") and q.is_file()]
+    except OSError as exc:
+        raise VendorFormatError(f"{src}: cannot list the folder ({exc.strerror}); check its permissions") from None
+
+
+def _multipage_entries(p: Path, src, base: Path):
+    """One multi-page TIFF: (shape, image entries with their page, relative to ``base``)."""
     try:
         with tifffile.TiffFile(p) as tf:
             n_pages = len(tf.pages)
@@ -186,8 +211,7 @@ def _multipage_entries(p: Path, src, manifest_dir):
     if len(shape) == 3 and n_pages == 1:
         raise VendorFormatError(f"{p}: one page holding a {shape} volume; write one projection per page")
     check_views(n_pages, src, "number of pages")
-    mdir = Path(manifest_dir) if manifest_dir is not None else p.parent
-    rel = relative_path(p, mdir)
+    rel = relative_path(p, base)
     entries = [{"file": rel, "page": k} for k in range(n_pages)] if n_pages > 1 else [{"file": rel}]
     return shape, entries
 
