@@ -6,8 +6,12 @@ package for NXtomo). The angle direction and the mirror of the Nikon mapping are
 CIL's own geometry model, written out independently below.
 """
 
+import hashlib
 import json
 import math
+import os
+from pathlib import Path
+import shutil
 
 import numpy as np
 import pytest
@@ -16,7 +20,8 @@ from hypothesis import given, settings, strategies as st
 
 from conecal.io.vendors import VendorFormatError, scan_from, scan_from_bruker, scan_from_nikon, scan_from_tiffs
 from conecal.io.vendors.frames import edge_displacement_px, project_px
-from conecal.io.vendors.nikon import nikon_geometry, nikon_keys_from_geometry
+from conecal.io.scan import load_scan, read_image
+from conecal.io.vendors.nikon import nikon_geometry, nikon_keys_from_geometry, read_xtekct
 from conecal.io.vendors.tiffs import parse_angles
 from conecal.toolkits.nikon import export_nikon
 
@@ -62,7 +67,7 @@ XraykV=120
 
 def nikon_scan(folder, *, n=4, sod=100.0, sdd=800.0, dx=0.0, dy=0.0, ox=0.0, tilt=0.0, roll=0.0, init=0.0,
                step=90.0, pr=0.2, pc=0.2, text=None):
-    folder.mkdir(exist_ok=True)
+    folder.mkdir(parents=True, exist_ok=True)
     p = folder / "part.xtekct"
     p.write_text(text or XTEKCT.format(sod=sod, sdd=sdd, cols=COLS, rows=ROWS, pc=pc, pr=pr, dx=dx, dy=dy, n=n,
                                        init=init, step=step, ox=ox, tilt=tilt, roll=roll))
@@ -454,3 +459,299 @@ def test_nikon_export_through_the_cli(tmp_path, capsys):
     assert geometry_from_dict(back).isclose(geometry_from_dict(man["nominal"]), atol_mm=1e-6, atol_rad=1e-9)
     # the template itself is never the output
     assert main(["export", str(tmp_path / "geo.json"), "--to", "nikon", "--template", str(p), "-o", str(p)]) == 2
+
+
+# --------------------------------------------------------------------------------------------- real layouts
+
+def ctdata(angles, n_header=None, newline="\r\n"):
+    """A ``_ctdata.txt`` as Nikon's XT software writes it: three header lines (the second of them numbers),
+    then ``number<TAB>angle<TAB>time`` rows with zero-padded angles."""
+    n_header = len(angles) if n_header is None else n_header
+    head = ["Projections\tFrames\tExposure(ms)", f"{n_header}\t1\t708.00", "Projection\tAngle(deg)\tTime(s)"]
+    rows = [f"{k + 1}\t{a:08.4f}\t{2.8319 + 0.708 * k:08.4f}" for k, a in enumerate(angles)]
+    return newline.join(head + rows) + newline
+
+
+def test_nikon_ctdata_as_the_xt_software_writes_it(tmp_path):
+    """The header's number line is no projection row; one more row and TIFF than Projections (the 360 deg
+    repeat) are accepted, left out and noted."""
+    p = nikon_scan(tmp_path, n=4, step=90.0)
+    _tifs(tmp_path, ["part_0005.tif"])
+    (tmp_path / "part_ctdata.txt").write_bytes(ctdata([0.0342, 90.0342, 180.0342, 270.0342, 360.0342],
+                                                      n_header=4).encode())
+    m = scan_from_nikon(p)
+    assert [im["angle_deg"] for im in m["images"]] == pytest.approx([0.0342, 90.0342, 180.0342, 270.0342])
+    assert [im["file"] for im in m["images"]] == [f"part_{k:04d}.tif" for k in range(1, 5)]
+    notes = " | ".join(m["vendor"]["notes"])
+    assert "row 5 (360.034 deg) repeats the first view" in notes and "part_0005.tif (projection 5" in notes
+
+
+def test_nikon_tiffs_beyond_projections_are_noted(tmp_path):
+    p = nikon_scan(tmp_path, n=4, step=45.0)  # no full turn: the 5th TIFF is no repeat
+    _tifs(tmp_path, ["part_0005.tif", "part_0006.tif"])
+    m = scan_from_nikon(p)
+    assert len(m["images"]) == 4
+    assert any("2 TIFF file(s) numbered outside 1..Projections = 4 (part_0005.tif, ...) left out" in n
+               for n in m["vendor"]["notes"])
+
+
+def test_nikon_latin1_name_is_read(tmp_path):
+    """Windows software writes its code page: Name=pr\xe9 names the projections pr\xe9_NNNN.tif."""
+    text = XTEKCT.format(sod=100.0, sdd=800.0, cols=COLS, rows=ROWS, pc=0.2, pr=0.2, dx=0, dy=0, n=4, init=0.0,
+                         step=90.0, ox=0, tilt=0, roll=0).replace("Name=part", "Name=pr\xe9")
+    (tmp_path / "s.xtekct").write_bytes(text.encode("latin-1"))
+    _tifs(tmp_path, [f"pr\xe9_{k:04d}.tif" for k in range(1, 5)])
+    assert scan_from_nikon(tmp_path / "s.xtekct")["images"][0]["file"] == "pr\xe9_0001.tif"
+
+
+AXITOM = Path(__file__).parent / "data" / "axitom"
+
+
+def test_axitom_fixture_is_the_published_file():
+    notice = (AXITOM / "LICENSE").read_text()
+    assert "MIT License" in notice
+    for name in ("radiogram.xtekct", "radiogram.tif"):
+        digest = hashlib.sha256((AXITOM / name).read_bytes()).hexdigest()
+        assert f"{name:<17}{digest}" in notice.replace("sha256 ", "")
+
+
+def test_axitom_nikon_xth_key_file(tmp_path):
+    """The real .xtekct of a Nikon XT H (axitom): its folder holds one projection of 3142 (renamed by axitom):
+    one line naming the count, the expected names and the TIFF that is there. With the 3142 projections
+    present (here links to a copy of the one image) the manifest has the detector of DetectorPixelsX/Y (RegionPixelsX
+    is the reconstruction region: 2000 > 1500 columns) and the key file's geometry and angles."""
+    with pytest.raises(VendorFormatError) as exc:
+        scan_from(AXITOM / "radiogram.xtekct", manifest_dir=tmp_path)
+    msg = str(exc.value)
+    assert "Projections = 3142 but 0 of the TIFF files 'SNO20160626_R20_00_025Cu_NNNN.tif'" in msg
+    assert "radiogram.tif" in msg and "\n" not in msg
+    shutil.copy(AXITOM / "radiogram.xtekct", tmp_path / "radiogram.xtekct")
+    shutil.copy(AXITOM / "radiogram.tif", tmp_path / "image.tif")
+    for k in range(1, 3143):
+        os.symlink("image.tif", tmp_path / f"SNO20160626_R20_00_025Cu_{k:04d}.tif")
+    m = scan_from(tmp_path / "radiogram.xtekct")
+    assert m["detector"]["shape"] == [2000, 1500] and m["detector"]["pixel_pitch_mm"] == [0.2, 0.2]
+    assert len(m["images"]) == 3142
+    assert m["images"][1]["angle_deg"] == pytest.approx(3.36500000953674 + 0.11457670273711)
+    assert m["images"][-1]["angle_deg"] - m["images"][0]["angle_deg"] == pytest.approx(360.0 - 0.11457670273711,
+                                                                                        abs=1e-6)
+    g = m["nominal"]
+    assert g["sdd_mm"] == pytest.approx(1127.464) and g["source_mm"] == pytest.approx([76.7511959075928, 0, 0])
+    assert any("floating-point" in n for n in m["vendor"]["notes"])
+    # the one real image reads through the manifest
+    (tmp_path / "scan.json").write_text(json.dumps({**m, "phantom": {"kind": "octahedron", "delta_mm": 20.0}}))
+    scan = load_scan(tmp_path / "scan.json")
+    img = read_image(scan.images[0].file, (2000, 1500))
+    assert 0.6 < img.min() and img.max() <= 1.0
+
+
+# --------------------------------------------------------------------------------------------- Nikon export bytes
+
+def test_nikon_export_copies_every_byte_it_does_not_change(tmp_path):
+    """A Latin-1, CRLF template comes back byte for byte except the values of the geometry keys."""
+    text = XTEKCT.format(sod=100.0, sdd=800.0, cols=COLS, rows=ROWS, pc=0.2, pr=0.2, dx=0, dy=0, n=4, init=0.0,
+                         step=90.0, ox=0, tilt=0, roll=0).replace("Name=part", "Name=pr\xe9")
+    raw = text.replace("\n", "\r\n").encode("latin-1")
+    (tmp_path / "t.xtekct").write_bytes(raw)
+    keys = {"SrcToObject": 101.5, "SrcToDetector": 799.0, "DetectorOffsetX": 0.4, "DetectorOffsetY": -0.2,
+            "ObjectOffsetX": 0.3, "ObjectTilt": 0.5, "ObjectRoll": -0.25}
+    export_nikon(_geometry_of(keys), tmp_path / "t.xtekct", tmp_path / "out.xtekct")
+    out = (tmp_path / "out.xtekct").read_bytes()
+    a, b = raw.split(b"\r\n"), out.split(b"\r\n")
+    assert len(a) == len(b) and b"\n" not in out.replace(b"\r\n", b"")
+    changed = {x.split(b"=")[0].decode() for x, y in zip(a, b) if x != y}
+    assert changed <= set(keys) | {"CentreOfRotationTop", "CentreOfRotationBottom"} and "SrcToObject" in changed
+    assert b"Name=pr\xe9\r\n" in out
+    back = read_xtekct(tmp_path / "out.xtekct")
+    for k, v in keys.items():
+        assert float(back.get(k, "xtekct")) == pytest.approx(v, abs=1e-9)
+
+
+def test_nikon_export_never_writes_through_a_planted_symlink(tmp_path):
+    p = nikon_scan(tmp_path / "scan")
+    victim = tmp_path / "victim"
+    victim.write_text("keep me")
+    os.symlink(victim, tmp_path / ".out.xtekct.tmp")
+    export_nikon(_geometry_of(_random_nikon_keys(np.random.default_rng(1))), p, tmp_path / "out.xtekct")
+    assert victim.read_text() == "keep me" and not (tmp_path / "out.xtekct").is_symlink()
+    assert read_xtekct(tmp_path / "out.xtekct").get("SrcToObject", "xtekct") is not None
+
+
+# --------------------------------------------------------------------------------------------- manifests written elsewhere
+
+def test_manifest_written_elsewhere_records_the_data_root(tmp_path):
+    p = nikon_scan(tmp_path / "share" / "scan")
+    (tmp_path / "work").mkdir()
+    m = scan_from(p, phantom={"kind": "octahedron", "delta_mm": 20.0}, manifest_dir=tmp_path / "work")
+    assert m["data_root"] == str((tmp_path / "share" / "scan").resolve())
+    assert m["images"][0]["file"] == "part_0001.tif" and m["vendor"]["file"] == "part.xtekct"
+    (tmp_path / "work" / "scan.json").write_text(json.dumps(m))
+    scan = load_scan(tmp_path / "work" / "scan.json")
+    assert scan.images[3].file == tmp_path.resolve() / "share" / "scan" / "part_0004.tif"
+    # a manifest in the data's folder, or above it, names the files relative to itself (no data_root)
+    assert "data_root" not in scan_from(p, manifest_dir=tmp_path)
+    assert scan_from(p, manifest_dir=tmp_path)["images"][0]["file"] == "share/scan/part_0001.tif"
+
+
+# --------------------------------------------------------------------------------------------- the contract table
+
+def _xtekct(tmp, edit=lambda t: t, n=4, step=90.0):
+    text = XTEKCT.format(sod=100.0, sdd=800.0, cols=COLS, rows=ROWS, pc=0.2, pr=0.2, dx=0, dy=0, n=n, init=0.0,
+                         step=step, ox=0, tilt=0, roll=0)
+    return nikon_scan(tmp / "scan", n=n, text=edit(text))
+
+
+def _with(path, name, data):
+    (path.parent / name).write_bytes(data if isinstance(data, bytes) else data.encode())
+    return path
+
+
+def _outside_link(tmp):
+    p = _xtekct(tmp)
+    (tmp / "secret").mkdir()
+    tifffile.imwrite(tmp / "secret" / "x.tif", np.ones((ROWS, COLS), np.uint16))
+    os.remove(p.parent / "part_0002.tif")
+    os.symlink(tmp / "secret" / "x.tif", p.parent / "part_0002.tif")
+    return p
+
+
+def _name_outside(tmp):
+    p = _xtekct(tmp, lambda t: t.replace("Name=part", "Name=../outside"))
+    (tmp / "outside_0001.tif").write_bytes(b"")
+    return p
+
+
+def _input_folder_outside(tmp):
+    p = _xtekct(tmp, lambda t: t.replace("InputFolderName=", "InputFolderName=../other"))
+    (tmp / "other").mkdir()
+    _tifs(tmp / "other", [f"part_{k:04d}.tif" for k in range(1, 5)])
+    return p
+
+
+def _manifest(tmp, **top):
+    """A scan manifest in tmp/work naming the TIFFs of tmp/data through ``top`` keys (data_root, images)."""
+    (tmp / "data").mkdir()
+    _tifs(tmp / "data", ["a.tif", "b.tif"])
+    (tmp / "work").mkdir()
+    man = {"format": "conecal/scan@1", "detector": {"shape": [ROWS, COLS], "pixel_pitch_mm": 0.1,
+                                                      "reference_px": [2.5, 3.5]},
+           "phantom": {"kind": "octahedron", "delta_mm": 20.0},
+           "images": [{"file": "a.tif", "angle_deg": 0.0}, {"file": "b.tif", "angle_deg": 180.0}]}
+    man.update(top)
+    (tmp / "work" / "scan.json").write_text(json.dumps(man))
+    return ["calibrate", str(tmp / "work" / "scan.json")]
+
+
+def _hdf5_escape(tmp, how):
+    """An NXtomo file whose detector data is an external link or a virtual dataset into a file elsewhere."""
+    import h5py
+
+    (tmp / "scan").mkdir()
+    p = nxtomo_scan(tmp / "scan" / "scan.nx")
+    with h5py.File(tmp / "elsewhere.h5", "w") as g:
+        g["data"] = np.ones((7, ROWS, COLS), np.uint16)
+    with h5py.File(p, "a") as f:
+        grp = f["entry0000/instrument/detector"]
+        del grp["data"]
+        if how == "external":
+            grp["data"] = h5py.ExternalLink("../elsewhere.h5", "/data")
+        else:
+            layout = h5py.VirtualLayout(shape=(7, ROWS, COLS), dtype=np.uint16)
+            layout[:] = h5py.VirtualSource(str(tmp / "elsewhere.h5"), "data", shape=(7, ROWS, COLS))
+            grp.create_virtual_dataset("data", layout)
+    return ["scan-from", str(p), "-o", str(tmp / "scan.json")]
+
+
+def _loop(tmp):
+    d = tmp / "tiffs"
+    d.mkdir()
+    _tifs(d, ["p1.tif", "p2.tif"])
+    os.symlink("loop.tif", d / "loop.tif")
+    return _manifest(tmp, images=[{"file": "../tiffs/loop.tif", "angle_deg": 0.0},
+                                  {"file": "../tiffs/p2.tif", "angle_deg": 90.0}])
+
+
+# name: (setup(tmp) -> argv, text expected in the one stderr line)
+VENDOR_ROWS = {
+    "AngularStep=1e308": (lambda t: ["scan-from", str(_xtekct(t, step=1e308)), "-o", str(t / "s.json")],
+                          "AngularStep = 1e+308"),
+    "Rotation Step 1e308": (lambda t: ["scan-from", str(_with(bruker_scan(t / "b"), "grain.log", LOG.format(
+        n=3, rows=ROWS, cols=COLS, binning="2x2", axis=2, direction="CC").replace("=0.600", "=1e308"))),
+        "-o", str(t / "s.json")], "Rotation Step (deg) = 1e+308"),
+    "--angles-deg huge range": (lambda t: (_tifs(t, ["a.tif"]), ["scan-from", str(t), "--pixel-pitch-mm", "0.1",
+                                                                 "--angles-deg=-1e308:1e308:1e306", "-o",
+                                                                 str(t / "s.json")])[1], "within 36000"),
+    "--angles-deg 0,,90": (lambda t: (_tifs(t, ["a.tif", "b.tif"]), ["scan-from", str(t), "--pixel-pitch-mm", "0.1",
+                                                                     "--angles-deg", "0,,90", "-o",
+                                                                     str(t / "s.json")])[1], "angles_deg[1]"),
+    "--angles-deg 1_80": (lambda t: (_tifs(t, ["a.tif"]), ["scan-from", str(t), "--pixel-pitch-mm", "0.1",
+                                                           "--angles-deg", "1_80", "-o", str(t / "s.json")])[1],
+                          "'1_80'"),
+    "Name=../outside": (lambda t: ["scan-from", str(_name_outside(t)), "-o", str(t / "s.json")], "holds a path"),
+    "projection symlinked outside": (lambda t: ["scan-from", str(_outside_link(t)), "-o", str(t / "s.json")],
+                                     "lies outside the scan's folder"),
+    "InputFolderName=../other": (lambda t: ["scan-from", str(_input_folder_outside(t)), "-o", str(t / "s.json")],
+                                 "InputFolderName"),
+    "_ctdata.txt two angles swapped": (lambda t: ["scan-from", str(_with(_xtekct(t, n=6, step=60.0), "part_ctdata.txt",
+                                                                         ctdata([0, 60, 180, 120, 240, 300]))),
+                                                  "-o", str(t / "s.json")], "rows swapped"),
+    "_ctdata.txt one more row, no repeat": (lambda t: ["scan-from", str(_with(_xtekct(t), "part_ctdata.txt",
+                                                                              ctdata([0, 90, 180, 270, 300]))),
+                                                       "-o", str(t / "s.json")], "lists 5 angles but Projections = 4"),
+    "axitom key file, one image of 3142": (lambda t: ["scan-from", str(AXITOM / "radiogram.xtekct"), "-o",
+                                                      str(t / "s.json")], "Projections = 3142 but 0"),
+    "data_root /": (lambda t: _manifest(t, data_root="/"), "not a scan folder"),
+    "data_root relative": (lambda t: _manifest(t, data_root="data"), "absolute path"),
+    "data_root escaped with ..": (lambda t: _manifest(t, data_root=str(t / "data"), images=[
+        {"file": "../work/scan.json", "angle_deg": 0.0}, {"file": "b.tif", "angle_deg": 90.0}]),
+        "outside the manifest's folder (or its data_root)"),
+    "no data_root: ../ refused": (lambda t: _manifest(t, images=[{"file": "../data/a.tif", "angle_deg": 0.0},
+                                                                 {"file": "../data/b.tif", "angle_deg": 90.0}]),
+                                  "outside the manifest's folder (or its data_root)"),
+    "symlink loop": (lambda t: _loop(t), "cannot be resolved"),
+    "HDF5 external link outside": (lambda t: _hdf5_escape(t, "external"), "outside its folder"),
+    "HDF5 virtual dataset outside": (lambda t: _hdf5_escape(t, "virtual"), "outside its folder"),
+}
+
+
+def _files(tmp):
+    return {os.path.relpath(os.path.join(r, f), tmp): os.lstat(os.path.join(r, f)).st_mtime_ns
+            for r, ds, fs in os.walk(tmp) for f in fs}
+
+
+@pytest.mark.parametrize("case", list(VENDOR_ROWS))
+def test_vendor_contract(tmp_path, capsys, case):
+    """Each hostile or mistaken scanner file: exit 2, one line naming the problem, no traceback, nothing written."""
+    from conecal.cli import main
+
+    setup, text = VENDOR_ROWS[case]
+    argv = setup(tmp_path)
+    before = _files(tmp_path)
+    capsys.readouterr()
+    code = main(argv)
+    err = capsys.readouterr().err
+    lines = err.strip().splitlines()
+    assert code == 2 and len(lines) == 1, (case, err)
+    assert lines[0].startswith("conecal: ") and text in lines[0], (case, lines[0])
+    assert _files(tmp_path) == before, case
+
+
+def test_nxtomo_package_log_stays_off_stderr(tmp_path, capsys):
+    """A file without a NeXus version: the nxtomo package logs "Unable to find nexus version"; conecal keeps that
+    off stderr (a note in the manifest), and an error after it is still the one line."""
+    import h5py
+
+    from conecal.cli import main
+
+    p = nxtomo_scan(tmp_path / "scan.nx")
+    with h5py.File(p, "a") as f:
+        f["entry0000"].attrs.pop("version", None)
+    capsys.readouterr()
+    assert main(["scan-from", str(p), "-o", str(tmp_path / "scan.json")]) == 0
+    out, err = capsys.readouterr()
+    assert err == "" and "note: nxtomo: Unable to find nexus version" in out
+    with h5py.File(p, "a") as f:
+        del f["entry0000/instrument/source/distance"]
+    assert main(["scan-from", str(p), "-o", str(tmp_path / "scan2.json")]) == 2
+    err = capsys.readouterr().err
+    assert len(err.strip().splitlines()) == 1 and "parallel-beam" in err

@@ -165,13 +165,17 @@ def _relative_file(name, what: str, src: str, folder: Path, allow_outside: bool)
     if "\x00" in name:
         raise FormatError(f"{src}: {what} {name!r} holds a NUL character")
     f = folder / name
+    try:
+        real = f.resolve()
+    except (OSError, RuntimeError):
+        raise FormatError(f"{src}: {what} {name!r} cannot be resolved (a symlink loop?); fix the link") from None
     if not allow_outside:
         root = folder.resolve()
         try:
-            f.resolve().relative_to(root)
-        except (ValueError, OSError, RuntimeError):
-            raise FormatError(f"{src}: {what} {name!r} lies outside the scan's folder {root} (the manifest's folder "
-                              "or its data_root); move the images there or allow it (--allow-outside)") from None
+            real.relative_to(root)
+        except ValueError:
+            raise FormatError(f"{src}: {what} {name!r} lies outside the manifest's folder (or its data_root) {root}; "
+                              "move the images there or allow it (--allow-outside)") from None
     return f
 
 

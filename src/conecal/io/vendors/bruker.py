@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from conecal.io.vendors.common import (MAX_VIEWS, VendorFormatError, build_manifest, check_views, data_anchor,
+from conecal.io.vendors.common import (MAX_VIEWS, VendorFormatError, build_manifest, check_turn, check_views, data_anchor,
                                       inside_folder, integer, number, relative_path, tiff_shape)
 from conecal.io.vendors.frames import geometry_from_vectors
 from conecal.io.vendors.ini import IniFile
@@ -120,6 +120,7 @@ def scan_from_bruker(path, *, phantom=None, manifest_dir=None) -> dict:
     notes = []
     pr, pc, bx, by, ratio = _pitch(ini, src, sod, sdd, notes)
     step, start, sign, direction = _rotation(ini, src, notes)
+    check_turn(start, step, n_files, src, "Rotation Step (deg)")
     files, shape = _projection_files(ini, p, n_files, n_rows, n_cols)
     axis_row = _opt(ini, "Optical Axis (line)", default=None)
     ref = ((n_rows - 1) / 2, (n_cols - 1) / 2)

@@ -124,8 +124,8 @@ def check_turn(start: float, step: float, n: int, src, key: str) -> None:
     """Refuse ``start + k step`` (k < n) that leaves +-MAX_ANGLE_DEG (100 turns): a step of 1e308 is a typo."""
     end = abs(start) + abs(step) * max(n - 1, 0)
     if not end <= MAX_ANGLE_DEG:
-        raise VendorFormatError(f"{src}: {key} = {step:g} deg over {n} projections turns the stage to {end:.4g} deg, "
-                                f"beyond {MAX_ANGLE_DEG:g} deg (100 turns); fix {key}")
+        raise VendorFormatError(f"{src}: {key} = {step:g} deg over {n} projections turns the stage beyond "
+                                f"{MAX_ANGLE_DEG:g} deg (100 turns); fix {key}")
 
 
 def check_angles(angles, src, key: str) -> list[float]:

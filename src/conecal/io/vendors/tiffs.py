@@ -47,12 +47,21 @@ def parse_angles(spec, src="angles_deg") -> list[float]:
         raise VendorFormatError(f"{src}: give a list of numbers or a string, got {type(spec).__name__}") from None
     if len(vals) > MAX_VIEWS:
         check_views(len(vals), src)
-    out = [number(x, f"{src}[{i}]", src) for i, x in enumerate(vals)]
+    out = [_angle(x, i, src) for i, x in enumerate(vals)]
     big = [a for a in out if not abs(a) <= MAX_ANGLE_DEG]
     if big:
         raise VendorFormatError(f"{src}: the angle {big[0]:g} deg is beyond {MAX_ANGLE_DEG:g} deg (100 turns); "
                                 "give stage angles in degrees")
     return out
+
+
+def _angle(x, i: int, src) -> float:
+    """One angle of a list, finite; an empty entry or a word is named by its place."""
+    try:
+        return number(x, f"{src}[{i}]", src)
+    except VendorFormatError:
+        raise VendorFormatError(f"{src}[{i}] = {x!r} is not a finite number; give the angles as numbers in degrees, "
+                                "separated by commas") from None
 
 
 def _angle_range(s: str, spec: str, src) -> list[float]:
