@@ -1,13 +1,16 @@
-"""The input contract of the command line: every failure class of issue 8, one row each.
+"""The input contract of the command line: every failure class of issues 8 and 13, one row each.
 
 Each row runs ``main(argv)`` in-process and checks: a non-zero exit status (the row's), exactly
-one line on stderr naming the problem, no traceback, and no file written.
+one line on stderr naming the problem, no traceback, no file written and every input untouched
+(same bytes, same mode).
 """
 
+import hashlib
 import json
 import math
 import os
 import signal
+import stat
 import time
 import warnings
 
@@ -215,6 +218,22 @@ ROWS = {
         lambda t, mp: ["project", str(_write(t, "g.json", json.dumps({**geometry_to_dict(G),
                                                                       "principal_point_mm": [9.0, 9.0]}))),
                        "--points", "0,0,0"], "contradicts", 2),
+    # -- numbers as typed (issue 13) -------------------------------------------------------------------------
+    "--angles-deg a huge range (OverflowError)": (
+        lambda t, mp: ["project", str(_geom(t)), "--points", "0,0,0", "--angles-deg=-1e308:1e308:1e306"], "36000 deg", 2),
+    "--angles-deg a step of 1e-320": (
+        lambda t, mp: ["project", str(_geom(t)), "--points", "0,0,0", "--angles-deg", "0:360:1e-320"], "at most 100000", 2),
+    "--angles-deg 1e308": (lambda t, mp: ["project", str(_geom(t)), "--points", "0,0,0", "--angles-deg", "1e308"],
+                           "36000 deg", 2),
+    "--angles-deg 1_80 (float() reads 180)": (
+        lambda t, mp: ["project", str(_geom(t)), "--points", "0,0,0", "--angles-deg", "1_80"], "'1_80'", 2),
+    "--angles-deg 0,,90 (an empty entry)": (
+        lambda t, mp: ["project", str(_geom(t)), "--points", "0,0,0", "--angles-deg", "0,,90"], "empty entry", 2),
+    "--angles-deg 0,90, (a trailing comma)": (
+        lambda t, mp: ["project", str(_geom(t)), "--points", "0,0,0", "--angles-deg", "0,90,"], "empty entry", 2),
+    "--points 1_0,0,0": (lambda t, mp: ["project", str(_geom(t)), "--points", "1_0,0,0"], "'1_0'", 2),
+    "--seed 1_0": (lambda t, mp: ["simulate-markers", "-o", str(t / "m.json"), "--seed", "1_0"], "whole number", 2),
+    "--i0 0x10": (lambda t, mp: ["simulate-scan", "-o", str(t / "s"), "--i0", "0x10"], "'0x10'", 2),
     # -- compare's readers --------------------------------------------------------------------------------
     "compare garbage .npy": (lambda t, mp: ["compare", str(_write(t, "v.npy", b"\x93NUMPY garbage")), str(_geom(t)),
                                             "--shape", "8,8"], "cannot read ASTRA vectors", 2),
@@ -242,7 +261,20 @@ ROWS = {
 
 
 def _files(tmp):
-    return {os.path.relpath(os.path.join(r, f), tmp) for r, ds, fs in os.walk(tmp) for f in fs + ds}
+    """Every entry under ``tmp``: a file's mode and SHA-256, a link's target, a folder's mode."""
+    out = {}
+    for r, ds, fs in os.walk(tmp):
+        for name in fs + ds:
+            p = os.path.join(r, name)
+            st = os.lstat(p)
+            if stat.S_ISLNK(st.st_mode):
+                out[os.path.relpath(p, tmp)] = ("link", os.readlink(p))
+            elif stat.S_ISREG(st.st_mode):
+                with open(p, "rb") as f:
+                    out[os.path.relpath(p, tmp)] = (st.st_mode, hashlib.sha256(f.read()).hexdigest())
+            else:
+                out[os.path.relpath(p, tmp)] = (st.st_mode,)
+    return out
 
 
 @pytest.mark.parametrize("case", list(ROWS))
@@ -258,7 +290,8 @@ def test_contract(tmp_path, monkeypatch, capsys, case):
     assert len(lines) == 1, (case, err)
     assert lines[0].startswith("conecal: ") and "Traceback" not in err
     assert text in lines[0], (case, lines[0])
-    assert _files(tmp_path) == before, (case, _files(tmp_path) - before)
+    after = _files(tmp_path)
+    assert after == before, (case, {k for k in before.keys() | after.keys() if before.get(k) != after.get(k)})
 
 
 # -- what must work ---------------------------------------------------------------------------------------------
@@ -392,6 +425,22 @@ def test_scan_reader_total(tmp_path_factory, mutation):
         load_scan(scan)
     except FormatError:
         pass
+
+
+@pytest.mark.parametrize("text", ["1,,2", "1,2,", ",1", "1_80", "0x1p3", "1e308", "-1e308:1e308:1e306", "0:1:0"])
+def test_parse_angles_refuses(text):
+    from conecal.cli.common import parse_angles
+
+    with pytest.raises(ConecalError):
+        parse_angles(text)
+
+
+def test_parse_angles_reads():
+    from conecal.cli.common import parse_angles
+
+    assert parse_angles(" 0, 90 ,180").tolist() == [0.0, 90.0, 180.0]
+    assert parse_angles("-36000:36000:36000").tolist() == [-36000.0, 0.0]
+    assert parse_angles("1e2, .5, -2.").tolist() == [100.0, 0.5, -2.0]
 
 
 def test_json_text_reader_total():

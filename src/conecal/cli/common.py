@@ -17,19 +17,20 @@ from __future__ import annotations
 
 import argparse
 import math
+import re
 import sys
 
 import numpy as np
 
 from conecal.errors import ConecalError
-from conecal.io.formats import load_geometry
+from conecal.io.formats import MAX_ANGLE_DEG, load_geometry
 from conecal.io.safe import check_outputs
 from conecal.io.scan import load_scan_header
 from conecal.model.detector import DetectorGrid
 from conecal.model.geometry import ScannerGeometry
 from conecal.model.phantoms import rotation_h_then_t
 
-__all__ = ["MAX_VIEWS", "parse_floats", "parse_angles", "float_list", "angles", "int_range", "positive_float",
+__all__ = ["MAX_VIEWS", "read_number", "parse_floats", "parse_angles", "float_list", "angles", "int_range", "positive_float",
            "finite_float", "nonnegative_float", "seed", "shape", "add_geometry_options", "add_placement_options",
            "add_detector_options", "geometry_from_args", "detector_from_args", "orientation_matrix",
            "refuse_overwrite", "warn"]
@@ -38,8 +39,37 @@ __all__ = ["MAX_VIEWS", "parse_floats", "parse_angles", "float_list", "angles", 
 MAX_VIEWS = 100_000
 
 
+#: A decimal number as people write it: no digit separators ("1_80" is not 180), no hexadecimal.
+#: ``nan`` and ``inf`` are read so that the message can say "finite".
+_NUMBER = re.compile(r"[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?|[+-]?(nan|inf|infinity)", re.IGNORECASE)
+
+
+def read_number(text: str, what: str = "value") -> float:
+    """One finite decimal number, strictly: ``float()`` also takes ``1_80`` (as 180), which is refused.
+
+    Raises
+    ------
+    ConecalError
+        For text that is not a decimal number, or NaN / infinite values.
+
+    Examples
+    --------
+    >>> from conecal.cli.common import read_number
+    >>> read_number(" -1.5e2 ")
+    -150.0
+    """
+    s = str(text).strip()
+    if not _NUMBER.fullmatch(s):
+        raise ConecalError(f"{what}: cannot read {s!r} as a number; write digits with a decimal point, e.g. 180 or "
+                           "-0.5 (no '_' separators)")
+    x = float(s)
+    if not math.isfinite(x):
+        raise ConecalError(f"{what} must be a finite number, got {text!r}")
+    return x
+
+
 def parse_floats(text: str, n: int | None = None, what: str = "value") -> list[float]:
-    """Comma- (or semicolon-) separated finite numbers.
+    """Comma- (or semicolon-) separated finite numbers; every entry must hold a number.
 
     Parameters
     ----------
@@ -56,28 +86,35 @@ def parse_floats(text: str, n: int | None = None, what: str = "value") -> list[f
     Raises
     ------
     ConecalError
-        For text that is not numbers, the wrong count, or NaN / infinite values.
+        For text that is not numbers (:func:`read_number`), an empty entry (``0,,90``), the
+        wrong count, or NaN / infinite values.
     """
-    try:
-        vals = [float(x) for x in str(text).replace(";", ",").split(",") if x.strip()]
-    except ValueError:
-        raise ConecalError(f"cannot read {what} {text!r}: give comma-separated numbers") from None
+    entries = str(text).replace(";", ",").split(",")
+    if any(not e.strip() for e in entries) and str(text).strip():
+        raise ConecalError(f"{what} {text!r} has an empty entry; give one number between each pair of commas")
+    vals = [read_number(e, what) for e in entries if e.strip()]
     if n is not None and len(vals) != n:
         raise ConecalError(f"{what} needs {n} comma-separated numbers, got {text!r}")
-    if not all(math.isfinite(v) for v in vals):
-        raise ConecalError(f"{what} must be finite numbers, got {text!r}")
     return vals
+
+
+def _check_angles(vals, what: str, text: str) -> None:
+    if any(abs(v) > MAX_ANGLE_DEG for v in vals):
+        raise ConecalError(f"{what} {text!r}: stage angles lie within +/-{MAX_ANGLE_DEG:g} deg (100 turns); "
+                           "give angles in degrees")
 
 
 def parse_angles(text: str, what: str = "angles") -> np.ndarray:
     """Angles in degrees: a comma list ``0,90,180`` or ``start:stop:step`` (stop excluded).
 
-    At most :data:`MAX_VIEWS` angles; the count is checked before any array is made.
+    At most :data:`MAX_VIEWS` angles, each within +/- ``MAX_ANGLE_DEG`` (100 turns); the count
+    is checked before any array is made.
 
     Raises
     ------
     ConecalError
-        For unreadable text, no views, or more than :data:`MAX_VIEWS` of them.
+        For unreadable text, an empty entry, angles out of range, no views, or more than
+        :data:`MAX_VIEWS` of them.
 
     Examples
     --------
@@ -90,17 +127,21 @@ def parse_angles(text: str, what: str = "angles") -> np.ndarray:
         if len(parts) != 3:
             raise ConecalError(f"cannot read {what} {text!r}: use start:stop:step, e.g. 0:360:10")
         a, b, s = parse_floats(",".join(parts), 3, what)
+        _check_angles((a, b, s), what, text)
         if s == 0 or (b - a) / s <= 0:
             raise ConecalError(f"{what} {text!r} give no views: the step must go from start towards stop")
-        count = math.ceil((b - a) / s - 1e-9)
-        if count > MAX_VIEWS:
-            raise ConecalError(f"{what} {text!r} give {count} views; at most {MAX_VIEWS} are allowed: use a larger step")
+        views = (b - a) / s
+        if views > MAX_VIEWS:
+            raise ConecalError(f"{what} {text!r} give {views:.0f} views; at most {MAX_VIEWS} are allowed: use a "
+                               "larger step")
+        count = math.ceil(views - 1e-9)
         return np.arange(a, b - 1e-9 * s, s)[:count]
     if text.count(",") >= MAX_VIEWS:
         raise ConecalError(f"{what}: more than {MAX_VIEWS} angles given; at most {MAX_VIEWS} are allowed")
     vals = np.array(parse_floats(text, None, what))
     if vals.size == 0:
         raise ConecalError(f"no {what} given")
+    _check_angles(vals, what, text)
     return vals
 
 
@@ -127,21 +168,11 @@ def angles(what: str = "--angles-deg"):
     return _typed(lambda t: parse_angles(t, what), "angles")
 
 
-def _number(text: str, what: str) -> float:
-    try:
-        x = float(text)
-    except ValueError:
-        raise ConecalError(f"{what} needs a number, got {text!r}") from None
-    if not math.isfinite(x):
-        raise ConecalError(f"{what} must be a finite number, got {text!r}")
-    return x
-
-
 def finite_float(what: str, lo: float = -math.inf, hi: float = math.inf, lo_open: bool = False):
     """A ``type=`` parser of one finite number in [lo, hi] (or (lo, hi] with ``lo_open``)."""
 
     def check(text):
-        x = _number(text, what)
+        x = read_number(text, what)
         if lo_open and lo == 0 and x <= 0:
             raise ConecalError(f"{what} must be positive, got {text!r}")
         if (x <= lo if lo_open else x < lo) or x > hi:
@@ -163,10 +194,10 @@ def nonnegative_float(what: str, hi: float = math.inf):
 
 
 def _integer(text: str, what: str) -> int:
-    try:
-        return int(text)
-    except ValueError:
-        raise ConecalError(f"{what} needs a whole number, got {text!r}") from None
+    s = str(text).strip()
+    if not re.fullmatch(r"[+-]?\d+", s):
+        raise ConecalError(f"{what} needs a whole number (digits only, no '_' separators), got {text!r}")
+    return int(s)
 
 
 def int_range(what: str, lo: int, hi: int):
