@@ -230,3 +230,17 @@ def test_refuses_to_write_nan(tmp_path):
     with pytest.raises(ConecalError, match="non-finite"):
         write_json_atomic(tmp_path / "x.json", {"a": [1.0, math.nan]})
     assert not list(tmp_path.iterdir())
+
+
+def test_python_m_conecal_and_a_closed_pipe(tmp_path):
+    """``python -m conecal`` is the console script; ``conecal ... | head`` ends quietly (status 1, empty stderr)."""
+    r = subprocess.run([sys.executable, "-m", "conecal", "--version"], capture_output=True, text=True)
+    assert r.returncode == 0 and r.stdout.startswith("conecal ") and r.stderr == ""
+    geo = tmp_path / "g.json"
+    save_geometry(geo, section7_geometry())
+    with subprocess.Popen([sys.executable, "-m", "conecal", "project", str(geo), "--points", "0,0,0", "--angles-deg",
+                           "0:360:0.01"], stdout=subprocess.PIPE, stderr=subprocess.PIPE) as p:
+        assert p.stdout.readline().split()[0] == b"angle_deg"
+        p.stdout.close()  # the reader goes away after one line of 36000 (more than a pipe holds)
+        err = p.stderr.read()
+        assert p.wait(timeout=120) == 1 and err == b"", err

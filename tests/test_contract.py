@@ -235,6 +235,10 @@ ROWS = {
     "--seed 1_0": (lambda t, mp: ["simulate-markers", "-o", str(t / "m.json"), "--seed", "1_0"], "whole number", 2),
     "--i0 0x10": (lambda t, mp: ["simulate-scan", "-o", str(t / "s"), "--i0", "0x10"], "'0x10'", 2),
     # -- compare's readers --------------------------------------------------------------------------------
+    "compare an RTK XML of version 4": (
+        lambda t, mp: ["compare", str(_write(t, "g.xml", '<?xml version="1.0"?>\n<RTKThreeDCircularGeometry version="4">'
+                                                       '</RTKThreeDCircularGeometry>\n')), str(_geom(t)), "--shape", "8,8"],
+        "versions 2 and 3", 2),
     "compare garbage .npy": (lambda t, mp: ["compare", str(_write(t, "v.npy", b"\x93NUMPY garbage")), str(_geom(t)),
                                             "--shape", "8,8"], "cannot read ASTRA vectors", 2),
     "compare empty .npy": (lambda t, mp: ["compare", str(_write(t, "v.npy", b"")), str(_geom(t)), "--shape", "8,8"],

@@ -177,3 +177,92 @@ def test_export_files_and_errors(tmp_path):
         export(g, det, [0], "octave", tmp_path / "x")
     with pytest.raises(ConecalError, match="no stage angles"):
         export(g, det, [], "astra", tmp_path / "x")
+
+
+# -- RTK's XML read without itk (compare was > 60 s, loading itk-rtk; issue 13) -----------------------------------
+def test_rtk_matrix_is_rtks(rng):
+    """conecal's reading of RTK's parameters gives RTK's own matrices, offsets and tilts included."""
+    from conecal.toolkits._itk import load_itk_rtk
+    from conecal.toolkits.export import rtk_matrix
+
+    itk, rtk = load_itk_rtk()
+    geo = rtk.ThreeDCircularProjectionGeometry.New()
+    params = [dict(sid=rng.uniform(50, 1000), sdd=rng.uniform(100, 2000) * rng.choice([-1, 1]),
+                   gantry=rng.uniform(-400, 400), projection_x=rng.uniform(-20, 20), projection_y=rng.uniform(-20, 20),
+                   out_of_plane=rng.uniform(-30, 30), in_plane=rng.uniform(-30, 30), source_x=rng.uniform(-20, 20),
+                   source_y=rng.uniform(-20, 20)) for _ in range(12)]
+    for d in params:
+        geo.AddProjection(d["sid"], d["sdd"], d["gantry"], d["projection_x"], d["projection_y"], d["out_of_plane"],
+                          d["in_plane"], d["source_x"], d["source_y"])
+    for k, d in enumerate(params):
+        np.testing.assert_allclose(rtk_matrix(**d), np.array(itk.array_from_matrix(geo.GetMatrix(k))), atol=1e-9)
+
+
+_RTK_HEAD = '<?xml version="1.0"?>\n<RTKThreeDCircularGeometry version="{v}">\n'
+_RTK_ONE = ("<SourceToIsocenterDistance>1000</SourceToIsocenterDistance>"
+            "<SourceToDetectorDistance>{sdd}</SourceToDetectorDistance><Projection><GantryAngle>{a}</GantryAngle>"
+            "{extra}<Matrix>{m}</Matrix></Projection>\n")
+
+
+def _rtk_file(tmp_path, v="3", sdd=1500.0, a="10", extra="", matrix=None):
+    from conecal.toolkits.export import rtk_matrix
+
+    m = rtk_matrix(sid=1000.0, sdd=sdd, gantry=10.0) if matrix is None else matrix
+    text = _RTK_HEAD.format(v=v) + _RTK_ONE.format(sdd=sdd, a=a, extra=extra, m=" ".join(f"{x:.15g}" for x in
+                                                                                         np.ravel(m)))
+    p = tmp_path / "g.xml"
+    p.write_text(text + "</RTKThreeDCircularGeometry>\n")
+    return p
+
+
+def test_rtk_xml_read_as_rtk_reads_it(tmp_path):
+    from conecal.toolkits.export import rtk_matrix, rtk_xml_matrices
+
+    np.testing.assert_allclose(rtk_xml_matrices(_rtk_file(tmp_path))[0], rtk_matrix(sid=1000, sdd=1500, gantry=10))
+    np.testing.assert_allclose(rtk_xml_matrices(_rtk_file(tmp_path, v="2"))[0], rtk_matrix(sid=1000, sdd=1500, gantry=10))
+
+
+@pytest.mark.parametrize("kw, text", [
+    ({"v": "4"}, "versions 2 and 3"),
+    ({"sdd": 0.0}, "parallel-beam"),
+    ({"extra": "<RadiusCylindricalDetector>800</RadiusCylindricalDetector>"}, "cylindrical"),
+    ({"a": "1_0"}, "not a finite number"),
+    ({"a": "nan"}, "not a finite number"),
+    ({"matrix": np.zeros((3, 4))}, "disagree"),
+    ({"matrix": np.zeros(11)}, "12 finite numbers"),
+])
+def test_rtk_xml_refused(tmp_path, kw, text):
+    from conecal.errors import ConecalError
+    from conecal.toolkits.export import rtk_xml_matrices
+
+    with pytest.raises(ConecalError, match=text):
+        rtk_xml_matrices(_rtk_file(tmp_path, **kw))
+
+
+def test_swig_warning_at_shutdown_is_silenced(tmp_path):
+    """itk's SWIG modules warn when the interpreter shuts down (``sys:1: DeprecationWarning: builtin type
+    swigvarlink ...``), after the CLI's catch_warnings has set "always": the filter load_itk_rtk installs
+    holds then. The shutdown warning is played by an object destroyed at exit (itk itself loads for a minute)."""
+    import subprocess
+    import sys
+
+    script = tmp_path / "late.py"
+    script.write_text(
+        "import sys, types, warnings, _warnings\n"
+        "fake = types.ModuleType('itk')\n"
+        "fake.RTK = types.ModuleType('itk.RTK')\n"
+        "sys.modules['itk'], sys.modules['itk.RTK'] = fake, fake.RTK\n"
+        "class Late:\n"
+        "    def __del__(self, warn=_warnings.warn):\n"
+        "        warn('builtin type swigvarlink has no __module__ attribute', DeprecationWarning)\n"
+        "fake.late = Late()\n"
+        "from conecal.toolkits._itk import load_itk_rtk\n"
+        "with warnings.catch_warnings(record=True):\n"
+        "    warnings.simplefilter('always')\n"
+        "    if sys.argv[1] == 'load':\n"
+        "        load_itk_rtk()\n"
+        "    warnings.warn('seen', UserWarning)\n")
+    runs = {how: subprocess.run([sys.executable, str(script), how], capture_output=True, text=True)
+            for how in ("load", "without")}
+    assert runs["load"].returncode == 0 and runs["load"].stderr == ""
+    assert "swigvarlink" in runs["without"].stderr  # the play shows the warning when the filter is missing

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import os
 import re
 import signal
 import sys
@@ -119,6 +120,14 @@ def _error_line(exc: BaseException) -> str:
     return " ".join(str(exc).split())
 
 
+def _quiet_stdout() -> None:
+    """Point stdout at /dev/null so that the interpreter's last flush does not fail again on the closed pipe."""
+    with contextlib.suppress(OSError, ValueError, AttributeError):
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+
+
 def _run(argv) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
@@ -140,16 +149,22 @@ def main(argv: list[str] | None = None) -> int:
     Returns
     -------
     int
-        0 on success, 2 for bad input (one line on stderr), 130 after Ctrl-C, 143 after SIGTERM.
+        0 on success, 2 for bad input (one line on stderr), 130 after Ctrl-C, 143 after SIGTERM,
+        1 when the reader of the output went away (``conecal ... | head``): quietly, as the Python
+        docs advise for SIGPIPE.
     """
     try:
         with _signals(), warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
             code = _run(argv)  # warnings are shown after a success only: never before an error line
+            sys.stdout.flush()  # a closed pipe shows here, not at the interpreter's exit
         for w in caught:
             if not issubclass(w.category, DeprecationWarning):
                 print(f"warning: {w.message}", file=sys.stderr)
         return code
+    except BrokenPipeError:
+        _quiet_stdout()
+        return 1
     except (ConecalError, OSError) as exc:
         print(f"conecal: error: {_error_line(exc)}", file=sys.stderr)
         return 2

@@ -31,7 +31,7 @@ from conecal.model.geometry import ScannerGeometry, ViewPose
 
 __all__ = ["TARGETS", "R_conecal2rtk", "pixel_matrices", "pose_from_pixel_matrix", "astra_vectors", "cil_vectors",
            "tigre_parameters", "rtk_geometry", "export", "read_rtk_xml", "geometry_from_poses_fixed_axis",
-           "import_rtk", "import_astra"]
+           "import_rtk", "import_astra", "rtk_matrix", "rtk_xml_matrices", "check_rtk_xml"]
 
 TARGETS = ("rtk", "astra", "tigre", "cil", "matrices")
 
@@ -266,13 +266,19 @@ def _txt_writer(arr: np.ndarray):
 MAX_XML_BYTES = 256 * 1024 * 1024
 
 
-def check_rtk_xml(path) -> None:
-    """Parse an XML file safely first: no entity declarations (billion laughs), no external references.
+def check_rtk_xml(path):
+    """Parse an XML file safely: no entity declarations (billion laughs), no external references.
+
+    Returns
+    -------
+    xml.etree.ElementTree.Element
+        The root element, ``<RTKThreeDCircularGeometry>``.
 
     Raises
     ------
     ConecalError
-        For a file that is too large, not well-formed, or declares a DTD or entities.
+        For a file that is too large, not well-formed, declares a DTD or entities, or whose root
+        is not an RTK geometry.
     """
     p = Path(path)
     size = p.stat().st_size
@@ -288,10 +294,11 @@ def check_rtk_xml(path) -> None:
     if root.tag != "RTKThreeDCircularGeometry":
         raise ConecalError(f"{p}: the XML's root is <{root.tag[:40]}>, not <RTKThreeDCircularGeometry>; "
                            "give an RTK geometry file")
+    return root
 
 
 def read_rtk_xml(path):
-    """Read an RTK geometry XML file with itk-rtk."""
+    """Read an RTK geometry XML file with itk-rtk (an ``rtk.ThreeDCircularProjectionGeometry``)."""
     _, rtk = load_itk_rtk()
 
     p = Path(path)
@@ -305,6 +312,123 @@ def read_rtk_xml(path):
     except RuntimeError as exc:
         raise ConecalError(f"{p}: not a readable RTK geometry ({str(exc).splitlines()[-1][:120]})") from None
     return r.GetOutputObject()
+
+
+#: The per-projection parameters of an RTK geometry file (lower case; RTK compares names without
+#: case). A value given at the top level, or in an earlier projection, holds until it is given again.
+_RTK_PARAMETERS = {"gantryangle": "gantry", "angle": "gantry", "outofplaneangle": "out_of_plane",
+                   "inplaneangle": "in_plane", "sourcetoisocenterdistance": "sid", "sourcetodetectordistance": "sdd",
+                   "sourceoffsetx": "source_x", "sourceoffsety": "source_y", "projectionoffsetx": "projection_x",
+                   "projectionoffsety": "projection_y"}
+#: RTK's tolerance between a file's <Matrix> and the one its parameters give.
+_RTK_MATRIX_TOL = 0.001
+
+
+def _rtk_number(elem, src) -> float:
+    text = (elem.text or "").strip()
+    try:
+        x = float(text)
+    except ValueError:
+        x = math.nan
+    if not math.isfinite(x) or "_" in text:
+        raise ConecalError(f"{src}: <{elem.tag}> holds {text[:40]!r}, not a finite number; fix the RTK geometry file")
+    return x
+
+
+def rtk_matrix(*, sid, sdd, gantry, out_of_plane=0.0, in_plane=0.0, source_x=0.0, source_y=0.0, projection_x=0.0,
+               projection_y=0.0) -> np.ndarray:
+    """The 3x4 projection matrix RTK makes of one projection's parameters (angles in degrees, lengths in mm).
+
+    As ``rtk::ThreeDCircularProjectionGeometry::AddProjection``: the detector offset, the
+    magnification by the source to detector distance, the source offset and the rotation
+    ``Rz(-in_plane) Rx(-out_of_plane) Ry(-gantry)``, in RTK's fixed frame (axis along Y).
+    """
+    def rot(axis, a):
+        c, s = math.cos(a), math.sin(a)
+        i, j = [(1, 2), (2, 0), (0, 1)][axis]
+        R = np.eye(3)
+        R[i, i] = R[j, j] = c
+        R[i, j], R[j, i] = -s, s
+        return R
+
+    R = np.eye(4)
+    R[:3, :3] = rot(2, -math.radians(in_plane)) @ rot(0, -math.radians(out_of_plane)) @ rot(1, -math.radians(gantry))
+    source = np.eye(4)
+    source[:2, 3] = -source_x, -source_y
+    magnify = np.array([[-sdd, 0.0, 0.0, 0.0], [0.0, -sdd, 0.0, 0.0], [0.0, 0.0, 1.0, -sid]])
+    shift = np.array([[1.0, 0.0, source_x - projection_x], [0.0, 1.0, source_y - projection_y], [0.0, 0.0, 1.0]])
+    return shift @ magnify @ source @ R
+
+
+def rtk_xml_matrices(path) -> np.ndarray:
+    """The projection matrices of an RTK geometry XML file, as RTK computes them, without loading itk.
+
+    Reads the file as ``rtk::ThreeDCircularProjectionGeometryXMLFileReader`` does: version 2 or
+    3; values and the ``<Matrix>`` carried over from the top level and earlier projections (the
+    matrix starts as zeros); each projection's parameters must give its matrix within RTK's
+    0.001. It refuses what conecal cannot model: a parallel-beam projection and a cylindrical
+    detector.
+
+    Returns
+    -------
+    ndarray of shape (n_projections, 3, 4)
+        RTK fixed-frame points (mm) -> homogeneous detector coordinates (mm).
+
+    Raises
+    ------
+    ConecalError
+        One line naming the file, the element and the fix.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise ConecalError(f"{p}: no such RTK geometry file")
+    root = check_rtk_xml(p)
+    if root.get("version") not in ("2", "3"):
+        raise ConecalError(f"{p}: RTK geometry version {root.get('version')!r}; RTK and conecal read versions 2 and 3 "
+                           "(write the file again with a current RTK)")
+    values = dict.fromkeys(_RTK_PARAMETERS.values(), 0.0)
+    given = [np.zeros((3, 4)), False]  # the last <Matrix>, and whether the current projection has its own
+    matrices = []
+
+    def visit(elem):
+        for child in elem:
+            visit(child)
+        tag = elem.tag.lower()
+        if tag in _RTK_PARAMETERS:
+            values[_RTK_PARAMETERS[tag]] = _rtk_number(elem, p)
+        elif tag == "radiuscylindricaldetector" and _rtk_number(elem, p) != 0:
+            raise ConecalError(f"{p}: a cylindrical detector (RadiusCylindricalDetector); conecal models flat detectors")
+        elif tag == "matrix":
+            given[:] = _rtk_given_matrix(elem, p), True
+        elif tag == "projection":
+            matrices.append(_rtk_projection(values, given, p, len(matrices)))
+            given[1] = False
+
+    visit(root)
+    return np.array(matrices).reshape(-1, 3, 4)
+
+
+def _rtk_given_matrix(elem, src) -> np.ndarray:
+    try:
+        m = np.array([float(x) for x in (elem.text or "").split()])
+    except ValueError:
+        m = np.zeros(0)
+    if m.size != 12 or not np.all(np.isfinite(m)):
+        raise ConecalError(f"{src}: a <Matrix> that is not 12 finite numbers; fix the RTK geometry file")
+    return m.reshape(3, 4)
+
+
+def _rtk_projection(values: dict, given: list, src, k: int) -> np.ndarray:
+    if values["sdd"] == 0:
+        raise ConecalError(f"{src}: projection {k} is parallel-beam (SourceToDetectorDistance 0); conecal models cone "
+                           "beams")
+    M = rtk_matrix(**values)
+    off = float(np.max(np.abs(given[0] - M)))
+    if off > _RTK_MATRIX_TOL:
+        which = "its <Matrix>" if given[1] else "the last <Matrix> given (it has none of its own)"
+        raise ConecalError(f"{src}: projection {k}: its parameters and {which} disagree by {off:.3g}; RTK refuses "
+                           "this file too: write it again with RTK or conecal export")
+    return M
 
 
 def geometry_from_poses_fixed_axis(poses: list[ViewPose]) -> tuple[ScannerGeometry, np.ndarray, dict]:
@@ -332,20 +456,21 @@ def geometry_from_poses_fixed_axis(poses: list[ViewPose]) -> tuple[ScannerGeomet
 
 
 def import_rtk(path, det: DetectorGrid):
-    """Read an RTK XML geometry into conecal's model (for the projections' frame of :func:`rtk_projection_frame`)."""
-    geo = read_rtk_xml(path)
-    n = len(geo.GetGantryAngles())
-    if n == 0:
+    """Read an RTK XML geometry into conecal's model (for the projections' frame of :func:`rtk_projection_frame`).
+
+    The file is read by :func:`rtk_xml_matrices`, without itk: loading itk-rtk takes longer
+    than the whole comparison.
+    """
+    matrices = rtk_xml_matrices(path)
+    if len(matrices) == 0:
         raise ConecalError(f"{path}: the RTK geometry has no projections")
-    itk, _ = load_itk_rtk()
     cr, cc = det.center_px
     # RTK physical (x, y) -> pixel (col, row) with the centred origin
     K = np.array([[1 / det.pitch_col, 0, cc], [0, 1 / det.pitch_row, cr], [0, 0, 1.0]])
     T = np.eye(4)
     T[:3, :3] = R_conecal2rtk
     poses = []
-    for i in range(n):
-        M = np.array(itk.array_from_matrix(geo.GetMatrix(i)))
+    for M in matrices:
         P_px = K @ M @ T  # conecal object point -> pixel
         poses.append(pose_from_pixel_matrix(P_px, det))
     return geometry_from_poses_fixed_axis(poses)
