@@ -402,7 +402,6 @@ def test_tiff_folder_scan_calibrates_to_the_truth(sim, tmp_path):
 
 def write_nxtomo(path, sim, *, lr_flipped=False):
     """An NXtomo file (written with the nxtomo package): a dark, a flat, then the projections."""
-    pytest.importorskip("nxtomo")
     import pint
     from nxtomo.application.nxtomo import NXtomo
     from nxtomo.nxobject.nxdetector import ImageKey
@@ -433,7 +432,6 @@ def write_nxtomo(path, sim, *, lr_flipped=False):
 
 def test_nxtomo_scan_calibrates_to_the_truth(sim, tmp_path):
     """NXtomo: frames as seen from the source, rotation_angle right-handed; the frames read inside the file."""
-    pytest.importorskip("nxtomo")
     folder = tmp_path / "nx"
     folder.mkdir()
     path = write_nxtomo(folder / "scan.nx", sim)
@@ -453,7 +451,6 @@ def test_nxtomo_scan_calibrates_to_the_truth(sim, tmp_path):
 
 def test_nxtomo_lr_flipped_detector_is_the_mirror_world(sim, tmp_path):
     """A left-right flipped detector: conecal negates rotation_angle and works in the mirror world."""
-    pytest.importorskip("nxtomo")
     path = write_nxtomo(tmp_path / "flipped.nx", sim, lr_flipped=True)
     m = scan_from(path)
     assert m["vendor"]["mirrored"] is True
@@ -497,7 +494,6 @@ def test_multipage_tiff_pages_are_read_as_the_images(sim, tmp_path):
 
 def test_hdf5_frames_are_read_and_bad_entries_refused(sim, tmp_path):
     """{file, dataset, frame} entries: the frame read; flat {frames} averaged; bad entries named in one line."""
-    pytest.importorskip("nxtomo")
     from conecal.io.scan import ImageRef, load_scan, read_image
 
     path = write_nxtomo(tmp_path / "scan.nx", sim)

@@ -367,10 +367,11 @@ def test_bruker_errors_name_the_key(tmp_path, edit, key):
 
 
 def nxtomo_scan(path, *, lr=False):
-    pint = pytest.importorskip("pint")
-    nxtomo = pytest.importorskip("nxtomo.application.nxtomo")
+    import pint
+    from nxtomo.application.nxtomo import NXtomo
+
     ureg = pint.get_application_registry()
-    nx = nxtomo.NXtomo()
+    nx = NXtomo()
     keys = [2, 1, 0, 0, 0, 0, 1]
     nx.instrument.detector.data = np.arange(len(keys) * ROWS * COLS, dtype=np.uint16).reshape(len(keys), ROWS, COLS)
     nx.instrument.detector.image_key_control = keys
