@@ -8,8 +8,9 @@ in reverse (docs/vendors.md):
 
 * Nikon ``.xtekct`` + ``_ctdata.txt`` (or ``.ang``): images flipped left-right (CIL's panel origin
   is top-right), angles in Nikon's sense (CIL's anticlockwise angle is ``180 - angle``);
-* Bruker SkyScan ``.log``: images as seen from the source, ``Rotation Direction`` CW (and CC, by
-  reordering the same images);
+* Bruker SkyScan ``.log``: images as seen from the source, ``Rotation Direction`` CC in the sense of
+  TIGRE's and ASTRA's readers (and CW, by reordering the same images; and a CC scan of the other
+  sense, which ``conecal calibrate`` must find and say);
 * a folder of TIFFs with the angles in conecal's convention;
 * NXtomo: frames as seen from the source, ``rotation_angle`` right-handed about the up axis.
 
@@ -229,9 +230,14 @@ def write_nikon(folder, sim, angle_file="ctdata"):
                                                       n=N_VIEWS, step=STEP, **NIKON))
     for k, img in enumerate(sim["images"]):
         tifffile.imwrite(folder / f"part_{k + 1:04d}.tif", np.ascontiguousarray(img[:, ::-1]))
-    if angle_file == "ctdata":  # measured angles, as TIGRE's reader expects: header lines, then 'n angle ...'
-        rows = "".join(f"{k + 1}\t{a:.4f}\t120\t100\n" for k, a in enumerate(NIKON_ANGLES))
-        (folder / "part_ctdata.txt").write_text("CT data\nProjections\t24\nProjection\tAngle(deg)\tkV\tuA\n" + rows)
+    if angle_file == "ctdata":
+        # as the XT software writes it: three header lines (the second of them numbers), 'n angle time' rows, and
+        # one more view than Projections, the first again at 360 deg (its image too)
+        tifffile.imwrite(folder / f"part_{N_VIEWS + 1:04d}.tif", np.ascontiguousarray(sim["images"][0][:, ::-1]))
+        angles = list(NIKON_ANGLES) + [360.0]
+        rows = "".join(f"{k + 1}\t{a:08.4f}\t{2.8 + 0.7 * k:08.4f}\r\n" for k, a in enumerate(angles))
+        (folder / "part_ctdata.txt").write_bytes((f"Projections\tFrames\tExposure(ms)\r\n{N_VIEWS}\t1\t708.00\r\n"
+                                                  "Projection\tAngle(deg)\tTime(s)\r\n" + rows).encode())
     elif angle_file == "ang":  # an .ang file counting the other way (as CIL's old reader has it)
         rows = "".join(f"{k + 1}:\t{-a:.4f}\n" for k, a in enumerate(NIKON_ANGLES))
         (folder / "part.ang").write_text("Projection\tAngle(deg)\n" + rows)
@@ -251,6 +257,7 @@ def nikon(sim, tmp_path_factory):
 def test_nikon_scan_calibrates_to_the_truth_in_the_mirror_world(sim, nikon):
     """Nikon: mirrored images + Nikon's clockwise angles -> the truth with Pu and gamma negated."""
     m = nikon["manifest"]
+    assert len(m["images"]) == N_VIEWS and any("repeats the first view" in n for n in m["vendor"]["notes"])
     assert m["vendor"]["mirrored"] is True and m["vendor"]["phantom_mirrored"] is True
     assert m["phantom"]["points_mm"]["b01"] == [-PHANTOM["points_mm"]["b01"][0]] + PHANTOM["points_mm"]["b01"][1:]
     # conecal's angle is the Nikon angle: in the mirror world the image content turns the other way
@@ -335,11 +342,13 @@ Flat Field Correction=ON
 """
 
 
-def write_bruker(folder, sim, direction):
+def write_bruker(folder, sim, direction, sense=1):
     """The files SkyScan writes: images as seen from the source, angles start + k step turning ``direction``.
 
-    The simulated physical angles are ``180 - 15 k``: clockwise, so CW files are the images in order
-    and CC files the same images in the order that turns anticlockwise.
+    As TIGRE's and ASTRA's readers take them, a CC scan puts the source at +k step: the object turns by
+    -k step. The simulated physical angles are ``180 - 15 k``: a CC scan is the images in order, a CW scan
+    the same images in the order that turns the other way. ``sense=-1`` writes the images of the other
+    sense (what a scanner whose convention is not the readers' would give).
     """
     folder.mkdir()
     g = sim["geometry"]
@@ -352,30 +361,44 @@ def write_bruker(folder, sim, direction):
                                                img_um=PITCH * 1000 * sod / sdd, step=STEP, direction=direction,
                                                i0=SETTINGS.I0))
     assert g.D_mm == pytest.approx(sdd)
-    order = list(range(N_VIEWS)) if direction == "CW" else [(12 - j) % N_VIEWS for j in range(N_VIEWS)]
+    in_order = (direction == "CC") == (sense == 1)
+    order = list(range(N_VIEWS)) if in_order else [(12 - j) % N_VIEWS for j in range(N_VIEWS)]
     for j, k in enumerate(order):
         tifffile.imwrite(folder / f"cal_{j:04d}.tif", sim["images"][k])
     return folder / "cal.log", order
 
 
-def test_bruker_cw_scan_calibrates_to_the_truth(sim, tmp_path):
-    """Bruker: images as seen from the source, CW -> negated angles; the truth itself (no mirror)."""
-    log, order = write_bruker(tmp_path / "cw", sim, "CW")
+def test_bruker_cc_scan_calibrates_to_the_truth(sim, tmp_path):
+    """Bruker: images as seen from the source, CC -> angle_deg = -(start + k step); the truth itself (no mirror)."""
+    log, order = write_bruker(tmp_path / "cc", sim, "CC")
     m = scan_from(log, phantom=PHANTOM)
-    assert m["vendor"]["mirrored"] is False
+    assert m["vendor"]["mirrored"] is False and m["vendor"]["sense_assumed"] is True
+    assert [im["angle_deg"] for im in m["images"][:3]] == pytest.approx([0.0, -STEP, -2 * STEP])
     _angles_match_content([im["angle_deg"] for im in m["images"]], [sim["angles"][k] for k in order], 1.0)
     _, geometry = chain(log, tmp_path)
-    _check_against_truth(geometry, sim["params"], "Bruker CW")
+    _check_against_truth(geometry, sim["params"], "Bruker CC")
+    assert not any("other rotation sense" in w for w in geometry.get("warnings", []))
     # the .log holds the distances and the central ray's row (not the tilts nor the axis's column)
     _check_nominal(m["nominal"], sim["params"], ("D_mm", "SAD_mm", "Pv_mm"), "Bruker", tol=1e-5)
     assert m["detector"]["pixel_pitch_mm"] == pytest.approx([PITCH, PITCH])
 
 
-def test_bruker_cc_gives_each_image_its_physical_angle(sim, tmp_path):
-    """CC: the same images, reordered to turn anticlockwise: every image keeps its physical angle."""
-    log, order = write_bruker(tmp_path / "cc", sim, "CC")
+def test_bruker_cw_gives_each_image_its_physical_angle(sim, tmp_path):
+    """CW: the same images, reordered to turn the other way: every image keeps its physical angle."""
+    log, order = write_bruker(tmp_path / "cw", sim, "CW")
     m = scan_from(log, phantom=PHANTOM)
     _angles_match_content([im["angle_deg"] for im in m["images"]], [sim["angles"][k] for k in order], 1.0)
+
+
+def test_bruker_scan_of_the_other_sense_fits_with_a_warning(sim, tmp_path, capsys):
+    """A CC scan whose images turn the other way than the readers' convention: the assumed sense does not fit,
+    conecal calibrate tries the other, which fits, and says so in the geometry's warnings and on stderr."""
+    log, _ = write_bruker(tmp_path / "other", sim, "CC", sense=-1)
+    capsys.readouterr()
+    _, geometry = chain(log, tmp_path)
+    assert "other rotation sense" in capsys.readouterr().err
+    assert any("the bruker scan fits in the other rotation sense" in w for w in geometry["warnings"])
+    _check_against_truth(geometry, sim["params"], "Bruker, the other sense")
 
 
 # --------------------------------------------------------------------------------------------- TIFFs

@@ -339,14 +339,16 @@ def test_bruker_manifest(tmp_path):
     m = scan_from_bruker(bruker_scan(tmp_path))
     assert m["detector"]["pixel_pitch_mm"] == pytest.approx([0.15, 0.15])  # 75 um x binning 2
     assert [im["file"] for im in m["images"]] == ["grain0000.tif", "grain0001.tif", "grain0002.tif"]
-    assert [im["angle_deg"] for im in m["images"]] == pytest.approx([0.0, 0.6, 1.2])
+    # CC: the source at +k step (TIGRE's and ASTRA's readers), the object at -k step
+    assert [im["angle_deg"] for im in m["images"]] == pytest.approx([0.0, -0.6, -1.2])
+    assert m["vendor"]["sense_assumed"] is True
     assert m["acquisition"]["I0"] == 58000
     g = m["nominal"]
     assert g["sdd_mm"] == pytest.approx(250.0) and g["source_mm"] == pytest.approx([50.0, 0.0, 0.0])
     # the central ray meets row 2 (Optical Axis); the reference (centre) row is 2.5: Pv = +0.5 pitch
     assert g["principal_point_mm"] == pytest.approx([0.0, 0.5 * 0.15])
     cw = scan_from_bruker(bruker_scan(tmp_path / "cw", direction="CW"))
-    assert [im["angle_deg"] for im in cw["images"]] == pytest.approx([0.0, -0.6, -1.2])
+    assert [im["angle_deg"] for im in cw["images"]] == pytest.approx([0.0, 0.6, 1.2])
 
 
 @pytest.mark.parametrize("edit,key", [

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
+import warnings
 
 import numpy as np
 
@@ -14,7 +15,8 @@ from conecal.errors import ConecalError, InconsistentDataError
 from conecal.io.formats import load_measurements
 from conecal.io.jsonfile import read_json, to_json_text
 from conecal.io.safe import OutputSet
-from conecal.io.scan import SCAN_FORMAT, load_scan, load_scan_header
+from conecal.io.scan import SCAN_FORMAT, load_scan, load_scan_header, negated_scan
+from conecal.io.vendors import sense_assumed
 from conecal.model.parameters import fix_parameter
 from conecal.report.summary import format_summary
 from conecal.cli.report import add_history_options, calibrate_command, check_report_name, record_calibration, report_writer
@@ -44,15 +46,18 @@ def _is_scan(p: Path) -> bool:
     return False
 
 
-def measurements_or_scan(path, progress: bool = True, allow_outside: bool = False, refine_options=None):
+def measurements_or_scan(path, progress: bool = True, allow_outside: bool = False, refine_options=None,
+                         negate_scan: bool = False):
     """A measurements file, or a scan manifest (or its folder) whose markers are detected first.
 
-    ``refine_options`` (``fixed``, ``fixed_values``) also hold for the detection's first calibration.
+    ``refine_options`` (``fixed``, ``fixed_values``) also hold for the detection's first calibration;
+    ``negate_scan`` detects a scan with its stage angles negated (the other rotation sense).
     """
     p = Path(path)
     if _is_scan(p):
         opts = {k: v for k, v in (refine_options or {}).items() if k in ("fixed", "fixed_values")}
-        res = detect_scan(load_scan(p, allow_outside=allow_outside), progress=progress, refine_options=opts or None)
+        scan = load_scan(p, allow_outside=allow_outside)
+        res = detect_scan(negated_scan(scan) if negate_scan else scan, progress=progress, refine_options=opts or None)
         for w in res.warnings:
             warn(w)
         return res.measurements
@@ -122,6 +127,51 @@ def _refuse_bad_fit(args, m, r, opts) -> None:
         warn(f"{problem}; written anyway (--force)")
 
 
+def _measure_and_calibrate(args, opts):
+    """The measurements (detected first for a scan) and their calibration, and a warning or None.
+
+    A scan whose vendor's rotation sense is an assumption (Bruker, NXtomo; docs/vendors.md) that fails
+    in that sense (the detection stops, or the fit is far above the noise) is tried with its stage
+    angles negated; when that fits, it is used and the warning says so.
+    """
+    def run(negate):
+        m = measurements_or_scan(args.measurements, progress=not args.quiet, allow_outside=args.allow_outside,
+                                 refine_options=opts, negate_scan=negate)
+        if args.negate_angles:
+            m = negate_angles(m)
+        _check_known_distance(opts, m)
+        return m, calibrate_best(m, args.method, **opts)
+
+    def fits(m, r):
+        return isinstance(r, list) or diagnose_bad_fit(m, r, max_rms_mm=args.max_rms_mm, method=args.method,
+                                                      **opts) is None
+
+    p = Path(args.measurements)
+    kind = sense_assumed(load_scan_header(p)["object"]) if not args.negate_angles and _is_scan(p) else None
+    if kind is None:
+        return (*run(False), None)
+    try:
+        m, r = run(False)
+        if fits(m, r):
+            return m, r, None
+        first = None
+    except ConecalError as exc:
+        first = exc
+    try:
+        m2, r2 = run(True)
+        other_fits = fits(m2, r2)
+    except ConecalError:
+        other_fits = False
+    if not other_fits:
+        if first is not None:
+            raise first
+        return m, r, None
+    note = (f"the {kind} scan fits in the other rotation sense: the sense conecal assumes for {kind} "
+            "(docs/vendors.md) did not fit, so the geometry uses the stage angles negated (as --negate-angles)")
+    warnings.warn(note, RuntimeWarning, stacklevel=1)  # shown after a success only (conecal.cli.main)
+    return m2, r2, note
+
+
 def _per_view_dict(r) -> dict:
     for k, p in enumerate(r):
         print(f"view {k} ({p['angle_deg']:g} deg): D = {p['sdd_mm']:.4f} +/- {p['std']['sdd_mm']:.4f} mm, "
@@ -145,12 +195,7 @@ def cmd_calibrate(args) -> int:
     if bool(args.history) != bool(args.scanner):
         raise ConecalError("--history DB and --scanner NAME go together: the history is kept per scanner")
     opts = _refine_options(args)
-    m = measurements_or_scan(args.measurements, progress=not args.quiet, allow_outside=args.allow_outside,
-                             refine_options=opts)
-    if args.negate_angles:
-        m = negate_angles(m)
-    _check_known_distance(opts, m)
-    r = calibrate_best(m, args.method, **opts)
+    m, r, sense_note = _measure_and_calibrate(args, opts)
     per_view = isinstance(r, list)
     if per_view and (args.report or args.history):
         raise ConecalError("--report and --history need a calibrated geometry; the per-view method has none")
@@ -158,6 +203,8 @@ def cmd_calibrate(args) -> int:
         d = _per_view_dict(r)
     else:
         d = r.to_dict()
+        if sense_note:
+            d["warnings"] = list(d.get("warnings") or []) + [sense_note]
         print(format_summary(r))
         _refuse_bad_fit(args, m, r, opts)
     d["source_measurements"] = str(args.measurements)

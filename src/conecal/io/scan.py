@@ -6,6 +6,7 @@ checks it; :func:`write_tiff` writes one atomically.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 import json
 from pathlib import Path
@@ -22,7 +23,7 @@ from conecal.model.detector import DetectorGrid
 from conecal.model.markers import Marker
 
 __all__ = ["SCAN_FORMAT", "Scan", "ScanImage", "ImageRef", "load_scan", "load_scan_header", "detector_from_spec", "read_image",
-           "write_tiff", "files_folder", "hdf5_outside_links"]
+           "write_tiff", "files_folder", "hdf5_outside_links", "negated_scan"]
 
 SCAN_FORMAT = "conecal/scan@1"
 #: The range of a pixel pitch (mm) and of the reference point's pixel position.
@@ -370,6 +371,12 @@ def _load_scan(p: Path, allow_outside: bool) -> Scan:
     size_known = "marker_radius_mm" in ph_spec and (marker.kind == "ball" or "marker_height_mm" in ph_spec)
     return Scan(path=p, detector=det, phantom=phantom, marker=marker, images=tuple(out), flat=flat, dark=dark,
                 blur_px=_blur_of(obj, src), marker_size_known=size_known, raw=obj)
+
+
+def negated_scan(scan: Scan) -> Scan:
+    """The same scan with every stage angle negated (the other rotation sense)."""
+    images = tuple(dataclasses.replace(im, angle_deg=-im.angle_deg) for im in scan.images)
+    return dataclasses.replace(scan, images=images)
 
 
 def write_tiff(path: Path, img: np.ndarray) -> str:

@@ -21,14 +21,14 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from conecal.io.vendors.common import MAX_VIEWS, SCAN_FORMAT, VendorFormatError, mirror_phantom
+from conecal.io.vendors.common import MAX_VIEWS, SCAN_FORMAT, VendorFormatError, mirror_phantom, sense_assumed
 from conecal.io.vendors.bruker import scan_from_bruker
 from conecal.io.vendors.nikon import scan_from_nikon
 from conecal.io.vendors.nxtomo import scan_from_nxtomo
 from conecal.io.vendors.tiffs import scan_from_tiffs
 
 __all__ = ["VendorFormatError", "scan_from", "scan_from_nikon", "scan_from_bruker", "scan_from_nxtomo",
-           "scan_from_tiffs", "mirror_phantom", "SCAN_FORMAT", "MAX_VIEWS"]
+           "scan_from_tiffs", "mirror_phantom", "SCAN_FORMAT", "MAX_VIEWS", "sense_assumed"]
 
 _NXTOMO_SUFFIXES = (".nx", ".nxs", ".h5", ".hdf5", ".hdf", ".nexus")
 _TIFF_SUFFIXES = (".tif", ".tiff")

@@ -8,10 +8,13 @@ Keys read (case- and space-insensitive; section ``[System]`` or ``[Acquisition]`
 ``Filename Prefix``, ``Filename Index Length``, ``Image Format``, ``Reference Intensity``,
 ``Flat Field Correction``.
 
-Frame: the images are taken as the view from the source (row 0 on top), and ``Rotation
-Direction=CC`` as an anticlockwise turn of the object seen from above, so that conecal's
-``angle_deg = Scanning Start Angle + k Rotation Step`` (negated for ``CW``). Neither is stated
-by a public Bruker document; see docs/vendors.md.
+Frame: the images are taken as the view from the source (row 0 on top), and the angles as the
+public readers used with real SkyScan data take them (TIGRE's ``BrukerDataLoader``, ASTRA's
+``astra_parse_skyscan_log``): the source at ``+k Rotation Step`` about the axis with the images as
+stored, i.e. the object turned by ``-k Rotation Step``. So for ``Rotation Direction=CC``
+conecal's ``angle_deg = -(Scanning Start Angle + k Rotation Step)`` (``+`` for ``CW``). No public
+Bruker document states it: the manifest says ``"sense_assumed": true`` and ``conecal calibrate``
+tries the other sense when the fit fails (docs/vendors.md).
 """
 
 from __future__ import annotations
@@ -138,7 +141,7 @@ def scan_from_bruker(path, *, phantom=None, manifest_dir=None) -> dict:
     angles = [sign * (start + k * step) for k in range(n_files)]
     images = [{"file": relative_path(f, base), "angle_deg": float(a), "shift_mm": 0.0} for f, a in zip(files, angles)]
     acq = _acquisition(ini, notes)
-    vendor = {"kind": "bruker", "file": relative_path(p, base), "mirrored": False,
+    vendor = {"kind": "bruker", "file": relative_path(p, base), "mirrored": False, "sense_assumed": True,
               "angle_rule": f"angle_deg = {'+' if sign > 0 else '-'}(Scanning Start Angle + k Rotation Step), "
                             f"Rotation Direction = {direction or 'CC (assumed)'}",
               "frame": "images taken as the view from the source, row 0 on top (assumed; see docs/vendors.md)",
@@ -181,13 +184,14 @@ def _rotation(ini, src, notes):
         raise VendorFormatError(f"{src}: Rotation Step (deg) is 0; fix the key")
     start = _opt(ini, "Scanning Start Angle", default=0.0)
     direction = (_get(ini, "Rotation Direction")[1] or "").strip().upper()
+    # TIGRE's and ASTRA's readers: the source at +k step, images as stored -> the object at -k step (CC)
     if direction in ("CC", "CCW"):
-        sign = 1.0
-    elif direction == "CW":
         sign = -1.0
-    elif direction == "":
+    elif direction == "CW":
         sign = 1.0
-        notes.append("no Rotation Direction: CC (anticlockwise seen from above) assumed")
+    elif direction == "":
+        sign = -1.0
+        notes.append("no Rotation Direction: CC assumed (as for a CC scan, angle_deg = -(start + k step))")
     else:
         raise VendorFormatError(f"{src}: Rotation Direction = {direction!r}; expected CC or CW")
     return step, start, sign, direction

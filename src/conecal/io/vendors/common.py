@@ -13,7 +13,7 @@ from conecal.io.formats import MAX_ANGLE_DEG
 
 __all__ = ["SCAN_FORMAT", "MAX_VIEWS", "MAX_ANGLE_DEG", "check_turn", "VendorFormatError", "where", "number", "integer", "relative_path",
            "check_views", "check_angles", "tiff_shape", "mirror_phantom", "build_manifest", "data_anchor",
-           "inside_folder"]
+           "inside_folder", "sense_assumed"]
 
 SCAN_FORMAT = "conecal/scan@1"
 #: the largest number of views a reader accepts
@@ -173,6 +173,24 @@ def mirror_phantom(phantom: dict) -> dict:
             raise VendorFormatError(f"phantom: points_mm[{bad[0]!r}] must be [t, s, h]; fix the phantom description")
         out["points_mm"] = {k: [-number(v[0], f"points_mm[{k!r}][0]", "phantom"), v[1], v[2]] for k, v in pts.items()}
     return out
+
+
+def sense_assumed(manifest: dict) -> str | None:
+    """The vendor's kind when a manifest's rotation sense is an assumption (``vendor.sense_assumed``), else None.
+
+    Bruker and NXtomo: no vendor document states the sense; conecal follows the public readers
+    (docs/vendors.md), and ``conecal calibrate`` tries the other sense when the fit fails.
+
+    Examples
+    --------
+    >>> from conecal.io.vendors.common import sense_assumed
+    >>> sense_assumed({"vendor": {"kind": "bruker", "sense_assumed": True}}), sense_assumed({"vendor": None})
+    ('bruker', None)
+    """
+    vendor = manifest.get("vendor") if isinstance(manifest, dict) else None
+    if isinstance(vendor, dict) and vendor.get("sense_assumed") is True:
+        return str(vendor.get("kind", "vendor"))
+    return None
 
 
 def build_manifest(*, shape, pitch_rc, reference_px, images, phantom, nominal, vendor: dict,

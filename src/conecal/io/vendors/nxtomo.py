@@ -146,7 +146,7 @@ def scan_from_nxtomo(path, *, entry: str | None = None, phantom=None, manifest_d
     dark = {"file": rel, "dataset": dataset, "frames": [int(i) for i in darks]} if darks.size else None
     if int(np.sum(keys == 3)):
         notes.append(f"{int(np.sum(keys == 3))} frame(s) with image_key 3 (invalid) left out")
-    vendor = {"kind": "nxtomo", "file": rel, "entry": entry, "mirrored": bool(lr),
+    vendor = {"kind": "nxtomo", "file": rel, "entry": entry, "mirrored": bool(lr), "sense_assumed": True,
               "angle_rule": f"angle_deg = {'-' if lr else '+'}sample/rotation_angle",
               "frame": "frames taken as the view from the source, row 0 on top, rotation_angle right-handed about "
                        "the up axis (assumed; see docs/vendors.md)",
