@@ -468,3 +468,21 @@ def test_every_subcommand_bad_input_one_line(tmp_path, capsys, command):
         err = capsys.readouterr().err
         assert code == 2 and len(err.strip().splitlines()) == 1 and "Traceback" not in err, (argv, err)
     assert sorted(os.listdir(tmp_path)) == ["bad.json"]
+
+
+def test_single_ball_reports_beta_held_not_measured(tmp_path, capsys):
+    """Issue 13: one ball, a detector tilted by -5 deg: beta is held by section 5, said, never 0 +/- 0."""
+    out = tmp_path / "g.json"
+    assert main(["simulate-markers", "--phantom", "point", "--angles-deg", "0:360:10", "--noise-mm", "0.005",
+                 "--seed", "1", "-o", str(tmp_path / "pt.json")]) == 0
+    assert main(["calibrate", str(tmp_path / "pt.json"), "-o", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "beta  =    0.00000 (held, not measured) deg" in printed and "+/- 0.0000 deg" not in printed
+    d = json.loads(out.read_text())
+    assert d["fixed_parameters"] == ["beta_deg"] and d["std"]["beta_deg"] is None
+    assert d["held_parameters"][0]["held_by"] == "method"
+    assert any(w.startswith("beta_deg is held at 0 deg") for w in d["warnings"])
+    # what the held beta costs, per degree, explains the principal point's error (truth: beta -5 deg, Pv -13.2 mm)
+    per_deg = d["held_parameters"][0]["effect_per_unit"]["Pv_mm"]
+    assert abs(d["principal_point_mm"][1] - (G.Pv_mm + 5.0 * per_deg)) < 0.5
+    assert main(["adjust", str(out), "--shape", "1536,1536"]) == 0  # a held std (null) is read back

@@ -155,7 +155,13 @@ def test_fixed_parameters():
     ph = Octahedron(40.0)
     m = simulate_markers(g, ph, ph.points_mm(c, A), np.arange(0, 360, 45.0), noise_mm=0.01, rng=2)
     r = refine(m, fixed=("beta_rad",), fixed_values={"beta_rad": 0.0})
-    assert r.geometry.beta_rad == 0.0 and r.std["beta_deg"] == 0.0
+    assert r.geometry.beta_rad == 0.0 and r.std["beta_deg"] is None  # held, not measured with std 0
+    d = r.to_dict()
+    assert d["fixed_parameters"] == ["beta_deg"] and d["std"]["beta_deg"] is None and d["ci95_halfwidth"]["beta_deg"] is None
+    (h,) = r.held
+    assert h["parameter"] == "beta_deg" and h["held_by"] == "caller" and h["testable"] and not h["contradicted"]
+    assert abs(h["freed_value"]) < 4 * h["freed_std"]  # the truth is 0: the data agree
+    assert not any("beta_deg" in w for w in r.warnings)  # the caller's own hold, not contradicted: nothing to say
     free = refine(m)
     assert r.std["sdd_mm"] / r.sigma_mm <= free.std["sdd_mm"] / free.sigma_mm * 1.0001  # a constraint only helps
     with pytest.raises(ConecalError, match="cannot hold"):
@@ -189,3 +195,31 @@ def test_too_few_observations():
     m = simulate_markers(g0, ph, ph.points_mm(12.0, 0.4), [0, 90, 180, 270])
     with pytest.raises(ConecalError, match="free parameters"):
         refine(m, robust=False)
+
+
+def test_held_parameter_contradicted_by_the_data_is_said():
+    """Holding beta at 0 on a scanner tilted by -5 deg: the data contradict it, and the warning says so."""
+    c, A = section7_octahedron_pose()
+    ph = Octahedron(40.0)
+    m = simulate_markers(section7_geometry(), ph, ph.points_mm(c, A), np.arange(0, 360, 45.0), noise_mm=0.01, rng=2)
+    r = refine(m, fixed=("beta_rad",), fixed_values={"beta_rad": 0.0})
+    (h,) = r.held
+    assert h["contradicted"] and abs(h["freed_value"] - (-5.0)) < 0.5
+    assert any("beta_deg" in w and "contradict" in w for w in r.warnings)
+
+
+def test_point_phantom_holds_beta_and_says_what_it_costs():
+    """Section 5 on a scanner tilted by -5 deg: beta is reported held (no std), the warning names it, and the
+    price it gives (Pv per degree) explains the error of Pv."""
+    g = section7_geometry()
+    pp = PointPhantom(20.0)
+    m = simulate_markers(g, pp, pp.points_mm(10.0, 0.3), np.arange(0, 360, 10.0), noise_mm=0.005, rng=1)
+    r = calibrate_best(m)
+    d = r.to_dict()
+    assert d["fixed_parameters"] == ["beta_deg"] and d["std"]["beta_deg"] is None
+    (h,) = d["held_parameters"]
+    assert h["held_by"] == "method" and not h["testable"] and "section 5" in h["reason"]
+    assert any(w.startswith("beta_deg is held at 0") and "cannot test" in w for w in r.warnings)
+    # the error of Pv is what a wrong beta costs: effect per degree times the true beta
+    predicted = h["effect_per_unit"]["Pv_mm"] * (0.0 - g.beta_deg)
+    assert abs((r.geometry.Pv_mm - g.Pv_mm) - predicted) < 0.15 * abs(predicted)

@@ -31,7 +31,7 @@ from conecal.model.phantoms import Octahedron, PointPhantom
 from conecal.calibration.quality import reprojection_residuals, result_dict, spread_summary, summarize_residuals
 from conecal.calibration.coefficients import Coefficients, octahedron_coefficients, linear_coefficients
 from conecal.calibration.section3 import ANGLE_TOLERANCE_DEG, _orthonormalize, single_view_pose, two_view_geometry, shift_direction
-from conecal.calibration.section5 import beta_zero_geometry, quarter_turn_coefficients, rational_fit_coefficients
+from conecal.calibration.section5 import BETA_ZERO_REASON, beta_zero_geometry, quarter_turn_coefficients, rational_fit_coefficients
 
 __all__ = ["CalibrationResult", "calibrate", "ANALYTIC_METHODS", "pi_pairs", "view_coefficients", "Coefficients", "single_view_pose",
            "two_view_geometry", "octahedron_coefficients", "linear_coefficients", "beta_zero_geometry"]
@@ -335,11 +335,15 @@ def _calibrate_beta_zero(meas: Measurements) -> CalibrationResult:
     sol = beta_zero_geometry(coef, ph.radius_mm, ref)
     points = {"p": sol.point_mm}
     res = reprojection_residuals(sol.geometry, points, views)
-    warns = ["section 5 assumes beta = 0 exactly; one circle of one point cannot confirm it (on the paper's section 7 "
-             "scanner beta = 0.1 deg biases Pv by -0.26 mm); use an octahedron if the detector tilt is unknown"]
+    warns = ["beta_deg is held at 0 deg, not measured (section 5 assumes beta = 0 exactly; one circle of one point "
+             "cannot confirm it: on the paper's section 7 scanner beta = 0.1 deg biases Pv by -0.26 mm); use an "
+             "octahedron or two balls at different heights if the detector tilt is unknown"]
+    held = [{"parameter": "beta_deg", "value": 0.0, "unit": "deg", "held_by": "method", "reason": BETA_ZERO_REASON,
+             "freed_value": None, "freed_std": None, "testable": False, "contradicted": False, "effect_per_unit": {}}]
     if abs(sol.point_mm[2]) < 0.05 * ph.radius_mm:
         warns.append(f"z0 = {sol.point_mm[2]:.3f} mm is small: the point is close to the central plane and the result is unstable")
     return CalibrationResult(geometry=sol.geometry, method=f"beta-zero: {sub}", phantom_center_mm=sol.center_mm,
                              R_phantom2scanner=None, points_mm=points, shift_direction=None, residuals=res,
                              rms_mm=summarize_residuals(res)["rms_mm"], spread={}, warnings=warns,
-                             extra={"point_mm": sol.point_mm.tolist(), **sol.diagnostics})
+                             extra={"point_mm": sol.point_mm.tolist(), **sol.diagnostics,
+                                    "fixed_parameters": ["beta_deg"], "held_parameters": held})

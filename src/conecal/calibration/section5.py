@@ -33,7 +33,13 @@ from conecal.errors import DegenerateConfigurationError, InconsistentDataError
 from conecal.model.geometry import ScannerGeometry
 from conecal.calibration.coefficients import Coefficients, octahedron_coefficients
 
-__all__ = ["BetaZeroSolution", "quarter_turn_coefficients", "rational_fit_coefficients", "beta_zero_geometry"]
+__all__ = ["BetaZeroSolution", "quarter_turn_coefficients", "rational_fit_coefficients", "beta_zero_geometry",
+           "BETA_ZERO_REASON"]
+
+#: Why section 5 holds beta at 0: the reason every result of one point gives for it.
+BETA_ZERO_REASON = ("the method's assumption: section 5 takes the detector parallel to the rotation axis, since one "
+                    "point's circle cannot measure its tilt; use an octahedron or two balls at different heights to "
+                    "measure beta")
 
 
 @dataclass(frozen=True)

@@ -31,7 +31,8 @@ import numpy as np
 from conecal.errors import ConecalError
 
 __all__ = ["OMEGA_NAMES", "POSE_NAMES", "POINT_POSE_NAMES", "PARAMETERS", "OUTPUT_KEYS", "STD_KEYS", "output_names",
-           "parameter_vector", "std_by_parameter", "std_vector", "fix_parameter", "FIXABLE"]
+           "parameter_vector", "std_by_parameter", "std_vector", "fix_parameter", "FIXABLE", "reported_name",
+           "held_std"]
 
 #: Omega of eq. (7), the scanner's seven parameters as the fit sees them.
 OMEGA_NAMES = ("beta_rad", "gamma_rad", "Fx_mm", "Fy_mm", "D_mm", "Pu_mm", "Pv_mm")
@@ -64,6 +65,51 @@ FIXABLE = {"beta_deg": ("beta_rad", math.pi / 180), "gamma_deg": ("gamma_rad", m
            "beta_rad": ("beta_rad", 1.0), "gamma_rad": ("gamma_rad", 1.0)}
 
 
+def reported_name(fit_name: str) -> str:
+    """A fit parameter's name in the geometry file's units (``beta_rad`` -> ``beta_deg``).
+
+    Examples
+    --------
+    >>> from conecal.model.parameters import reported_name
+    >>> reported_name("beta_rad"), reported_name("D_mm")
+    ('beta_deg', 'D_mm')
+    """
+    return {"beta_rad": "beta_deg", "gamma_rad": "gamma_deg", "alpha0_rad": "alpha0_deg"}.get(fit_name, fit_name)
+
+
+def held_std(std: dict, held_fit_names) -> dict:
+    """A ``std`` block with the entries of held parameters set to None (held, not measured).
+
+    A parameter held at a value (by the caller or by the method's assumption) has no standard
+    deviation: writing 0 would claim it was measured exactly.
+
+    Parameters
+    ----------
+    std : dict
+        File keys -> standard deviations (:func:`std_dict`).
+    held_fit_names : iterable of str
+        Fit names (``beta_rad``, ``D_mm``, ``z0_mm``, ...); names with no place among the file
+        keys (``rot_z``, ``alpha0_rad``) are ignored.
+
+    Examples
+    --------
+    >>> from conecal.model.parameters import held_std
+    >>> held_std({"beta_deg": 0.0, "sdd_mm": 0.01, "principal_point_mm": [0.1, 0.2]}, ["beta_rad", "Pv_mm"])
+    {'beta_deg': None, 'sdd_mm': 0.01, 'principal_point_mm': [0.1, None]}
+    """
+    out = {k: (list(v) if isinstance(v, (list, tuple)) else v) for k, v in std.items()}
+    for name in held_fit_names:
+        place = STD_KEYS.get(reported_name(name))
+        if place is None or place[0] not in out:
+            continue
+        key, i = place
+        if i is None:
+            out[key] = None
+        else:
+            out[key][i] = None
+    return out
+
+
 def output_names(with_shift: bool = False) -> list[str]:
     """Order of a geometry file's covariance matrix: each key of :data:`OUTPUT_KEYS` expanded.
 
@@ -94,8 +140,12 @@ def parameter_vector(geometry, center_mm) -> np.ndarray:
 
 
 def std_by_parameter(std: dict) -> dict:
-    """A ``std`` block (file keys, as from the refinement or the CRLB) by reported parameter name."""
-    return {p: float(std[k] if i is None else std[k][i]) for p, (k, i) in STD_KEYS.items()}
+    """A ``std`` block (file keys, as from the refinement or the CRLB) by reported parameter name (NaN where held)."""
+    out = {}
+    for p, (k, i) in STD_KEYS.items():
+        v = std[k] if i is None else std[k][i]
+        out[p] = float("nan") if v is None else float(v)
+    return out
 
 
 def std_vector(std: dict) -> np.ndarray:

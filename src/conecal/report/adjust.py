@@ -71,7 +71,8 @@ def _check_tolerance(tolerance_px) -> float:
 
 
 def _check_std(std) -> dict | None:
-    """The ``std`` block of a geometry file: beta_deg and gamma_deg, when present, must be numbers >= 0."""
+    """The ``std`` block of a geometry file: beta_deg and gamma_deg, when present, must be numbers >= 0 (or null:
+    held, not measured)."""
     if std is None:
         return None
     if not isinstance(std, dict):
@@ -79,6 +80,8 @@ def _check_std(std) -> dict | None:
     for key in ("beta_deg", "gamma_deg"):
         if key in std:
             v = std[key]
+            if v is None:
+                continue
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
                 raise ConecalError(f"the geometry's std.{key} must be a finite number >= 0, got {str(v)[:40]!r}")
     return std
@@ -150,7 +153,7 @@ def adjustment_plan(g: ScannerGeometry, det: DetectorGrid, tolerance_px: float =
     for s in steps:
         s["matters"] = bool(s["effect_px"] >= tolerance_px)
         key = {"beta_deg": "beta_deg", "gamma_deg": "gamma_deg"}.get(s["parameter"])
-        if key and key in std:
+        if key and std.get(key) is not None:
             s["std"] = float(std[key])
     steps.append({"parameter": "total", "effect_px": edge_displacement_px(g, ideal, det)["max_px"]})
     return steps

@@ -230,7 +230,7 @@ def _report_parameter_panel(ax, result, out: list) -> None:
             if k not in std:
                 return ""
             v = std[k] if i is None else std[k][i]
-            return f" +/- {v:.4f}"
+            return " (held)" if v is None else f" +/- {v:.4f}"
 
         F, R = g.source, g.detector_ref
         lines += [f"beta   {g.beta_deg:10.4f}{pm('beta_deg')} deg", f"gamma  {g.gamma_deg:10.4f}{pm('gamma_deg')} deg",

@@ -20,10 +20,11 @@ __all__ = ["format_summary"]
 
 
 def _pm(std, key, i=None) -> str:
-    if not std:
+    """`` +/- std``, `` (held)`` for a held parameter (std None), nothing without a std block."""
+    if not std or key not in std:
         return ""
     v = std[key] if i is None else std[key][i]
-    return f" +/- {v:.4f}"
+    return " (held, not measured)" if v is None else f" +/- {v:.4f}"
 
 
 def _geometry_lines(r, std) -> list[str]:

@@ -9,7 +9,7 @@ import numpy as np
 from conecal.calibration.refine.model import JointModel, correlation_analysis, covariances, report_name
 from conecal.measurements import Measurements, View
 from conecal.model.geometry import ScannerGeometry
-from conecal.model.parameters import output_names, std_dict
+from conecal.model.parameters import held_std, output_names, std_dict
 from conecal.model.phantoms import PointPhantom
 from conecal.numerics import numeric_jacobian
 
@@ -23,7 +23,9 @@ def crlb(geometry: ScannerGeometry, phantom, *, angles_deg, noise_mm: float, cen
     Gaussian noise of standard deviation ``noise_mm`` on u and v of every marker. Returns
     ``{"std": {key: ...}, "covariance": ..., "covariance_order": [...], "correlation": ...}``;
     ``correlation`` is :func:`conecal.calibration.refine.model.correlation_analysis` of the free
-    fit parameters (its ``pairs`` name those nearly inseparable, |corr| > 0.999).
+    fit parameters (its ``pairs`` name those nearly inseparable, |corr| > 0.999). Held parameters
+    (``fixed``, and beta for the point phantom, section 5) have no bound: their ``std`` entries are
+    None and ``fixed_parameters`` names them.
 
     For a phantom of unknown coordinates (:class:`conecal.model.phantoms.UnknownPointSet`)
     give the points as ``point_mm`` (label -> point in the object frame at stage angle 0): the
@@ -56,6 +58,8 @@ def crlb(geometry: ScannerGeometry, phantom, *, angles_deg, noise_mm: float, cen
     J = numeric_jacobian(lambda z: model.residuals(z), x)
     cov_x, cov_out, _ = covariances(model, x, J, noise_mm)
     e = shift_direction is not None and np.any(shifts != 0)
-    return {"std": std_dict(np.sqrt(np.clip(np.diag(cov_out), 0, None)), bool(e)), "covariance": cov_out,
+    std = held_std(std_dict(np.sqrt(np.clip(np.diag(cov_out), 0, None)), bool(e)),
+                   [f for f in model.fixed if f not in model.gauge_fixed])
+    return {"std": std, "covariance": cov_out, "fixed_parameters": [report_name(f) for f in model.fixed],
             "covariance_order": output_names(bool(e)),
             "correlation": correlation_analysis(cov_x, [report_name(n) for n in model.free])}

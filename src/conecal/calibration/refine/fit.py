@@ -26,14 +26,16 @@ import math
 import numpy as np
 from scipy.optimize import least_squares
 
+from conecal.calibration.refine.held import held_parameter_report, held_warning
 from conecal.calibration.refine.model import JointModel, correlation_analysis, covariances, report_name
 from conecal.calibration.refine.result import RefinementResult
+from conecal.calibration.section5 import BETA_ZERO_REASON
 from conecal.calibration.start import analytic_start
 from conecal.errors import DegenerateConfigurationError, NoRedundancyError
 from conecal.io.formats import geometry_to_dict
 from conecal.measurements import Measurements
 from conecal.model.geometry import ScannerGeometry
-from conecal.model.parameters import output_names, std_dict
+from conecal.model.parameters import held_std, output_names, std_dict
 from conecal.model.phantoms import PointPhantom
 from conecal.numerics import kabsch, numeric_jacobian
 
@@ -77,7 +79,7 @@ def refine(meas: Measurements, *, init: dict | None = None, fixed=(), fixed_valu
     if init is None:
         init, start_name, _ = analytic_start(meas)
     init = dict(init)
-    model, n_par = _build_model(meas, init, fixed, fixed_values, bundle, known_distance)
+    model, n_par, reasons = _build_model(meas, init, fixed, fixed_values, bundle, known_distance)
     x = model.x_all0[model.idx_free]
     mask = np.ones(len(model.obs), dtype=bool)
     outliers = []
@@ -87,15 +89,18 @@ def refine(meas: Measurements, *, init: dict | None = None, fixed=(), fixed_valu
     if outliers:
         kept = {(int(model.vk[i]), model.labels[model.pj[i]]) for i in np.flatnonzero(~mask)}
         outliers = [o for o in outliers if (o["view"], o["label"]) in kept]
-    return _assemble_result(meas, model, init, sol, mask, n_par, outliers, outlier_sigma, start_name)
+    return _assemble_result(meas, model, init, sol, mask, n_par, outliers, outlier_sigma, start_name, reasons)
 
 
 def _build_model(meas, init, fixed, fixed_values, bundle, known_distance):
-    """The joint model (``init`` gains the fixed values) and its number of free parameters; raises without redundancy."""
+    """The joint model (``init`` gains the fixed values), its number of free parameters and why the method holds
+    parameters the caller did not (fit name -> reason); raises without redundancy."""
     fixed = tuple(fixed)
+    reasons = {}
     if isinstance(meas.phantom, PointPhantom) and "beta_rad" not in fixed:
         fixed = fixed + ("beta_rad",)
         fixed_values = {"beta_rad": 0.0, **(fixed_values or {})}
+        reasons["beta_rad"] = BETA_ZERO_REASON
     if fixed_values:
         init["fixed_values"] = fixed_values
     model = JointModel(meas, init, fixed, bundle, known_distance)
@@ -106,7 +111,7 @@ def _build_model(meas, init, fixed, fixed_values, bundle, known_distance):
         raise NoRedundancyError(
             f"{n_obs} marker coordinates for {n_par} free parameters: add views or hold parameters fixed"
         )
-    return model, n_par
+    return model, n_par, reasons
 
 
 def _model_jacobian(model, x):
@@ -204,7 +209,7 @@ def _bundle_points(meas, model, q, par_std):
     return pp, pp_std, dev
 
 
-def _assemble_result(meas, model, init, sol, mask, n_par, outliers, outlier_sigma, start_name):
+def _assemble_result(meas, model, init, sol, mask, n_par, outliers, outlier_sigma, start_name, reasons):
     """The noise level, covariances, diagnostics and warnings of the final fit, as a RefinementResult."""
     warnings = []
     x = sol.x
@@ -229,6 +234,8 @@ def _assemble_result(meas, model, init, sol, mask, n_par, outliers, outlier_sigm
     rms = float(np.sqrt((rin**2).sum(1).mean()))
     par_std = {n: float(s) for n, s in zip(model.free, np.sqrt(np.clip(np.diag(cov_x), 0, None)))}
     pp, pp_std, dev = _bundle_points(meas, model, q, par_std)
+    held = held_parameter_report(model, x, sol.jac, mask, sigma, reasons)
+    warnings += [w for w in (held_warning(h) for h in held) if w]
     if outliers:
         warnings.append(f"{len(outliers)} marker(s) left out as outliers (residual > {outlier_sigma:g} robust sigmas)")
     if not sol.success:
@@ -238,10 +245,10 @@ def _assemble_result(meas, model, init, sol, mask, n_par, outliers, outlier_sigm
     return RefinementResult(
         geometry=geometry, method=f"{method} (start: {start_name})", phantom_center_mm=np.asarray(c),
         R_phantom2scanner=A, shift_direction=e, point_mm=P[0] if model.is_point else None, residuals=res, rms_mm=rms,
-        sigma_mm=sigma, std=std_dict(std_out, e is not None), covariance=cov_out,
+        sigma_mm=sigma, std=held_std(std_dict(std_out, e is not None), [f for f in model.fixed if f not in model.gauge_fixed]), covariance=cov_out,
         covariance_order=output_names(e is not None), parameter_std=par_std, outliers=outliers,
         converged=bool(sol.success), message=str(sol.message), dof=dof,
-        fixed=tuple(f for f in model.fixed if f not in model.gauge_fixed), phantom_points_mm=pp,
+        fixed=tuple(f for f in model.fixed if f not in model.gauge_fixed), held=held, phantom_points_mm=pp,
         phantom_points_std_mm=pp_std, phantom_deviation_mm=dev, warnings=warnings,
         correlation={"order": corr["order"], "matrix": corr["matrix"]}, degenerate_parameters=degenerate,
         start={"method": start_name, "geometry": geometry_to_dict(init["geometry"]), "spread": init.get("spread", {})})

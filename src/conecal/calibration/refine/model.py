@@ -17,7 +17,7 @@ from scipy.spatial.transform import Rotation
 from conecal.errors import ConecalError, DegenerateConfigurationError
 from conecal.measurements import Measurements
 from conecal.model.geometry import ScannerGeometry, project_omega
-from conecal.model.parameters import OMEGA_NAMES, POINT_POSE_NAMES, POSE_NAMES
+from conecal.model.parameters import OMEGA_NAMES, POINT_POSE_NAMES, POSE_NAMES, reported_name
 from conecal.model.phantoms import PointPhantom
 from conecal.numerics import numeric_jacobian, tangent_basis
 
@@ -318,7 +318,7 @@ def covariances(model: JointModel, x_free, J, sigma):
 
 def report_name(fit_name: str) -> str:
     """A fit parameter's name in the geometry file's units (``beta_rad`` -> ``beta_deg``)."""
-    return {"beta_rad": "beta_deg", "gamma_rad": "gamma_deg", "alpha0_rad": "alpha0_deg"}.get(fit_name, fit_name)
+    return reported_name(fit_name)
 
 
 def correlation_analysis(cov, names, limit: float = CORRELATION_LIMIT) -> dict:

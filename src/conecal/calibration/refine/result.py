@@ -9,6 +9,7 @@ from scipy.stats import t as student_t
 
 from conecal.calibration.quality import result_dict, spread_summary
 from conecal.model.geometry import ScannerGeometry
+from conecal.model.parameters import reported_name
 
 __all__ = ["RefinementResult"]
 
@@ -39,6 +40,12 @@ class RefinementResult:
     correlation : dict
         ``order`` (free fit parameters, in the file's units: ``beta_deg``, ``Pv_mm``, ...) and
         ``matrix``, their correlation.
+    fixed : tuple of str
+        Fit parameters held (fit names: ``beta_rad``, ``rot_z``, ...), by the caller or the method.
+    held : list of dict
+        The held scanner and pose parameters as reported (see
+        :func:`conecal.calibration.refine.held.held_parameter_report`): value, who holds them and
+        why, what the data say when freed. Their ``std`` entries are None: held, not measured.
     degenerate_parameters : list of dict
         Sets of nearly inseparable parameters (|corr| > 0.999 or a multiple correlation above
         0.999): ``parameters`` (scanner), ``others`` (phantom), ``max_abs_correlation``, ``std``,
@@ -70,6 +77,7 @@ class RefinementResult:
     phantom_points_std_mm: dict | None = None
     correlation: dict | None = None
     degenerate_parameters: list = field(default_factory=list)
+    held: list = field(default_factory=list)
 
     @property
     def t95(self) -> float:
@@ -79,7 +87,8 @@ class RefinementResult:
     def interval95(self, key: str):
         """(low, high) of the 95 % confidence interval of a reported key."""
         v = np.asarray(_value_of(self, key), dtype=float)
-        h = self.t95 * np.asarray(self.std[key], dtype=float)
+        h = self.t95 * np.asarray([np.nan if s is None else s for s in np.atleast_1d(self.std[key])], dtype=float)
+        h = h.reshape(np.shape(v))
         return v - h, v + h
 
     def to_dict(self) -> dict:
@@ -88,13 +97,14 @@ class RefinementResult:
         if self.point_mm is not None:
             d["point_mm"] = [float(x) for x in self.point_mm]
         d["std"] = {k: v for k, v in self.std.items()}
-        d["ci95_halfwidth"] = {k: (np.asarray(v) * self.t95).tolist() for k, v in self.std.items()}
+        d["ci95_halfwidth"] = {k: _scaled(v, self.t95) for k, v in self.std.items()}
         d["covariance"] = self.covariance.tolist()
         d["covariance_order"] = list(self.covariance_order)
         d["noise_sigma_mm"] = self.sigma_mm
         d["degrees_of_freedom"] = self.dof
         d["outliers"] = self.outliers
-        d["fixed_parameters"] = list(self.fixed)
+        d["fixed_parameters"] = [reported_name(f) for f in self.fixed]
+        d["held_parameters"] = [dict(h) for h in self.held]
         d["converged"] = self.converged
         if self.phantom_points_mm is not None:
             d["phantom_points_mm"] = {k: [float(x) for x in v] for k, v in self.phantom_points_mm.items()}
@@ -112,6 +122,13 @@ class RefinementResult:
             d["start"] = {k: v for k, v in self.start.items() if k != "spread"}
             d["spread"] = spread_summary(self.start.get("spread", {}))
         return d
+
+
+def _scaled(v, factor: float):
+    """A std entry (number, list, None for held) times ``factor``, None kept."""
+    if isinstance(v, (list, tuple)):
+        return [None if x is None else float(x) * factor for x in v]
+    return None if v is None else float(v) * factor
 
 
 def _value_of(res, key: str):
