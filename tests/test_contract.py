@@ -102,6 +102,18 @@ def _sigterm(*a, **k):
     time.sleep(5)
 
 
+def _read_only(monkeypatch):
+    """The folders refuse new files (as a read-only folder does for a user who is not root)."""
+    real_open = os.open
+
+    def refuse(path, flags, *a, **k):
+        if flags & os.O_CREAT:
+            raise PermissionError(13, "Permission denied", str(path))
+        return real_open(path, flags, *a, **k)
+
+    monkeypatch.setattr(os, "open", refuse)
+
+
 def _warn_then_fail(*a, **k):
     warnings.warn("a library warning", RuntimeWarning)
     raise FormatError("meas.json: bad")
@@ -174,6 +186,18 @@ ROWS = {
     "-o onto a device node": (lambda t, mp: ["simulate-markers", "-o", "/dev/null"], "not a regular file", 2),
     "-o onto a folder": (lambda t, mp: (os.mkdir(t / "d.json"), ["simulate-markers", "-o", str(t / "d.json")])[1],
                          "not a regular file", 2),
+    "-o into /proc": (lambda t, mp: ["simulate-markers", "-o", "/proc/m.json"], "cannot write /proc/m.json", 2),
+    "-o into /sys": (lambda t, mp: ["simulate-markers", "-o", "/sys/m.json"], "cannot write /sys/m.json", 2),
+    "-o a name too long": (lambda t, mp: ["simulate-markers", "-o", str(t / ("a" * 300 + ".json"))], "too long", 2),
+    "-o into a read-only folder": (lambda t, mp: (_read_only(mp), ["simulate-markers", "-o", str(t / "m.json")])[1],
+                                   "the folder", 2),
+    "export into a read-only folder": (
+        lambda t, mp: (g := _geom(t), _read_only(mp), ["export", str(g), "--to", "astra", "-o", str(t / "x.npy"),
+                                                       "--shape", "8,8", "--angles-deg", "0,90"])[2], "cannot write", 2),
+    "report into a read-only folder": (
+        lambda t, mp: (g := _geom(t), _read_only(mp), ["report", str(g), "-o", str(t / "r.html")])[2], "cannot write", 2),
+    "figure into a read-only folder": (
+        lambda t, mp: (_read_only(mp), ["conventions-figure", "-o", str(t / "c.png")])[1], "cannot write", 2),
     "all outputs or none": (lambda t, mp: ["calibrate", str(_meas(t)), "-o", str(t / "out.json"), "--report",
                                            str(t / "nodir" / "r.png")], "does not exist", 2),
     "simulate-scan interrupted": (
@@ -293,6 +317,7 @@ def test_contract(tmp_path, monkeypatch, capsys, case):
     lines = err.strip().splitlines()
     assert len(lines) == 1, (case, err)
     assert lines[0].startswith("conecal: ") and "Traceback" not in err
+    assert ".tmp" not in lines[0], ("names an internal temporary file", lines[0])
     assert text in lines[0], (case, lines[0])
     after = _files(tmp_path)
     assert after == before, (case, {k for k in before.keys() | after.keys() if before.get(k) != after.get(k)})
@@ -333,6 +358,25 @@ def test_symlink_at_a_temporary_name_is_not_followed(tmp_path, capsys):
     umask = os.umask(0)
     os.umask(umask)
     assert mode == 0o666 & ~umask
+
+
+def test_hard_link_at_the_output_is_broken_not_written_through(tmp_path, capsys):
+    """``-o`` onto a hard link: the output is a new file, the other name keeps its bytes (every writer renames)."""
+    geo = _geom(tmp_path)
+    for argv, name in ((["simulate-markers", "-o"], "m.json"), (["report", str(geo), "-o"], "r.html"),
+                       (["export", str(geo), "--to", "matrices", "--shape", "8,8", "--angles-deg", "0", "-o"], "x.npy")):
+        other = _write(tmp_path, f"other-{name}", "keep me")
+        os.link(other, tmp_path / name)
+        assert main([*argv, str(tmp_path / name)]) == 0, capsys.readouterr().err
+        assert other.read_text() == "keep me" and os.stat(other).st_nlink == 1
+        assert (tmp_path / name).read_bytes() != b"keep me"
+
+
+def test_a_long_name_that_fits_is_written(tmp_path, capsys):
+    """The temporary name is shortened where the output's name is near the file system's limit."""
+    out = tmp_path / ("a" * 245 + ".json")
+    assert main(["simulate-markers", "-o", str(out)]) == 0 and out.is_file()
+    assert sorted(os.listdir(tmp_path)) == [out.name]
 
 
 def test_allow_outside(tmp_path, capsys):

@@ -8,6 +8,10 @@
   every one of them is written, so that an error or Ctrl-C leaves none of them on disk.
 * :func:`check_outputs` refuses outputs that would overwrite an input or each other.
 
+A failure to write names the user's file, never the temporary one: ``cannot write out.json:
+the folder ro is not writable ...``. A target that is a hard link to another name is replaced
+by a new file (the rename breaks the link): the other name keeps its content.
+
 Examples
 --------
 >>> import tempfile, pathlib
@@ -20,6 +24,7 @@ Examples
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 from pathlib import Path
 import secrets
@@ -28,7 +33,7 @@ import stat
 from conecal.errors import ConecalError
 
 __all__ = ["write_atomic", "write_text_atomic", "write_bytes_atomic", "check_outputs", "OutputSet",
-           "check_target"]
+           "check_target", "write_error"]
 
 
 def _umask_mode() -> int:
@@ -53,6 +58,8 @@ def check_target(path) -> Path:
         st = os.lstat(p)
     except FileNotFoundError:
         return p
+    except OSError as exc:  # a name too long, a folder that cannot be searched
+        raise write_error(p, exc) from None
     if stat.S_ISLNK(st.st_mode):
         raise ConecalError(f"cannot write {p}: it is a symbolic link; remove it or choose another name")
     if not stat.S_ISREG(st.st_mode):
@@ -60,13 +67,41 @@ def check_target(path) -> Path:
     return p
 
 
+#: The longest file name most file systems take (bytes).
+_NAME_MAX = 255
+
+
 def _temp_path(p: Path) -> Path:
-    return p.with_name(f".{p.name}.{secrets.token_hex(6)}.tmp")
+    """A new name next to ``p``: ``.NAME.RANDOM.tmp``, NAME shortened so that it fits where ``p`` fits."""
+    token = secrets.token_hex(6)
+    room = _NAME_MAX - len(f"..{token}.tmp".encode())
+    name = os.fsencode(p.name)[:room].decode("utf-8", "ignore")
+    return p.with_name(f".{name}.{token}.tmp")
+
+
+_REASONS = {errno.EACCES: "the folder {d} is not writable; choose another folder or fix its permissions",
+            errno.EPERM: "the folder {d} is not writable; choose another folder or fix its permissions",
+            errno.EROFS: "the folder {d} is on a read-only file system; choose another folder",
+            errno.ENOENT: "the folder {d} does not take new files; choose another folder",
+            errno.ENAMETOOLONG: "the name is too long for the file system; choose a shorter name",
+            errno.ENOSPC: "no space left on the device of {d}; free some space or choose another folder",
+            errno.EDQUOT: "the disk quota is used up on {d}; free some space or choose another folder"}
+
+
+def write_error(path, exc: OSError) -> ConecalError:
+    """The one-line error for an OSError met while writing ``path``: the user's path, the reason and the fix."""
+    p = Path(path)
+    d = p.parent if str(p.parent) else Path(".")
+    reason = _REASONS.get(exc.errno, "{e}; check the folder {d}").format(d=d, e=exc.strerror or type(exc).__name__)
+    return ConecalError(f"cannot write {p}: {reason}")
 
 
 @contextlib.contextmanager
 def _temporary(p: Path):
-    """Create a new temporary file next to ``p`` (exclusively, no symlink followed); yield its path."""
+    """Create a new temporary file next to ``p`` (exclusively, no symlink followed); yield its path.
+
+    OSErrors while it exists (creating, writing, renaming) are raised as :func:`write_error` for ``p``.
+    """
     for _ in range(16):
         tmp = _temp_path(p)
         try:
@@ -74,14 +109,18 @@ def _temporary(p: Path):
             break
         except FileExistsError:
             continue
+        except OSError as exc:
+            raise write_error(p, exc) from None
     else:  # pragma: no cover - 16 collisions of 48 random bits
         raise ConecalError(f"cannot create a temporary file next to {p}")
     os.close(fd)
     try:
         yield tmp
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
+    except BaseException as exc:
+        with contextlib.suppress(OSError):
             os.unlink(tmp)
+        if isinstance(exc, OSError):
+            raise write_error(p, exc) from None
         raise
 
 
@@ -90,7 +129,10 @@ def _commit(tmp: Path, p: Path) -> None:
     if not stat.S_ISREG(st.st_mode):  # a writer replaced our file by something else
         raise ConecalError(f"cannot write {p}: the temporary output is not a regular file")
     check_target(p)
-    os.replace(tmp, p)
+    try:
+        os.replace(tmp, p)
+    except OSError as exc:
+        raise write_error(p, exc) from None
 
 
 def write_atomic(path, writer) -> Path:
