@@ -114,6 +114,50 @@ def _read_only(monkeypatch):
     monkeypatch.setattr(os, "open", refuse)
 
 
+def _history(tmp, sql=None, journal="DELETE"):
+    """A history with one record, changed by ``sql`` (as another program might), in rollback-journal mode."""
+    import sqlite3
+
+    from conecal.report.history import record
+
+    db = tmp / "calib.sqlite"
+    record(db, "ct", geometry_to_dict(G))
+    con = sqlite3.connect(db)
+    con.execute(f"PRAGMA journal_mode = {journal}")
+    if sql:
+        con.execute(sql)
+    con.commit()
+    con.close()
+    return db
+
+
+def _other_schema(tmp):
+    import sqlite3
+
+    db = tmp / "photos.sqlite"
+    con = sqlite3.connect(db)
+    con.execute("CREATE TABLE photos (id INTEGER PRIMARY KEY, name TEXT)")
+    con.commit()
+    con.close()
+    return db
+
+
+_HELD = []  # connections holding a lock until the test ends
+
+
+def _locked_history(tmp, mp):
+    import sqlite3
+
+    from conecal.report import history
+
+    db = _history(tmp, journal="WAL")
+    mp.setattr(history, "BUSY_TIMEOUT_S", 0.1)
+    holder = sqlite3.connect(db, isolation_level=None)
+    holder.execute("BEGIN IMMEDIATE")
+    _HELD.append(holder)
+    return db
+
+
 def _warn_then_fail(*a, **k):
     warnings.warn("a library warning", RuntimeWarning)
     raise FormatError("meas.json: bad")
@@ -276,6 +320,28 @@ ROWS = {
                                                  "--shape", "8,8"], "rows of 12", 2),
     "ragged --points-file": (lambda t, mp: ["project", str(_geom(t)), "--points-file",
                                             str(_write(t, "p.csv", "1,2,3\n4,5\n"))], "line 2", 2),
+    # -- the calibration history (issue 13) -------------------------------------------------------------------
+    "history of a newer schema (left unchanged)": (
+        lambda t, mp: ["history", str(_history(t, "UPDATE meta SET value = '99' WHERE key = 'schema_version'"))],
+        "newer", 2),
+    "calibrate --history of a newer schema: nothing written": (
+        lambda t, mp: ["calibrate", str(_meas(t)), "-o", str(t / "g.json"), "--history",
+                       str(_history(t, "UPDATE meta SET value = '99' WHERE key = 'schema_version'")), "--scanner", "ct"],
+        "newer", 2),
+    "history of another schema": (lambda t, mp: ["history", str(_other_schema(t))], "not a conecal calibration history",
+                                  2),
+    "calibrate --history of another schema": (
+        lambda t, mp: ["calibrate", str(_meas(t)), "--history", str(_other_schema(t)), "--scanner", "ct"],
+        "not a conecal calibration history", 2),
+    "history row geometry_json not JSON": (
+        lambda t, mp: ["history", str(_history(t, "UPDATE calibrations SET geometry_json = '{x'"))], "not JSON", 2),
+    "history text in a REAL column": (
+        lambda t, mp: ["history", str(_history(t, "UPDATE calibrations SET D_mm = 'far'"))], "not a finite number", 2),
+    "history lock held past the busy timeout": (
+        lambda t, mp: ["calibrate", str(_meas(t)), "-o", str(t / "g.json"), "--history", str(_locked_history(t, mp)),
+                       "--scanner", "ct"], "locked by another process", 2),
+    "history is a folder": (lambda t, mp: (os.mkdir(t / "h.sqlite"), ["history", str(t / "h.sqlite")])[1],
+                            "not a file", 2),
     # -- the command line itself --------------------------------------------------------------------------
     "unknown option": (lambda t, mp: ["calibrate", "x.json", "--bogus"], "unrecognized arguments", 2),
     "missing value": (lambda t, mp: ["simulate-markers"], "required", 2),

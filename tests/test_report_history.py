@@ -329,3 +329,95 @@ def test_cli_calibrate_report_history(calibration, tmp_path, capsys):
     assert "not judged: no detector" in capsys.readouterr().out
     assert main(["report", str(geo), "-o", str(tmp_path / "r.docx")]) == 2
     assert main(["report", str(geo), "--scanner", "lab-ct", "-o", str(tmp_path / "r.html")]) == 2  # no --history
+
+
+# -- a database conecal did not write, or cannot write (issue 13) -------------------------------------------------
+def _bytes(folder):
+    return {p.name: p.read_bytes() for p in sorted(folder.iterdir())}
+
+
+def _newer(db):
+    H.record(db, "ct", _geometry())
+    con = sqlite3.connect(db)
+    con.execute("PRAGMA journal_mode = DELETE")  # as a newer conecal might leave it
+    con.execute("UPDATE meta SET value = '99' WHERE key = 'schema_version'")
+    con.commit()
+    con.close()
+
+
+def _other_schema(db):
+    con = sqlite3.connect(db)
+    con.execute("CREATE TABLE photos (id INTEGER PRIMARY KEY, name TEXT)")
+    con.commit()
+    con.close()
+
+
+@pytest.mark.parametrize("make, text", [(_newer, "newer"), (_other_schema, "not a conecal calibration history")])
+def test_a_refused_database_is_left_as_it_was(tmp_path, make, text):
+    """Refusing a database writes nothing to it: not a table, not the switch to WAL, no -wal or -shm file."""
+    db = tmp_path / "calib.sqlite"
+    make(db)
+    before = _bytes(tmp_path)
+    for call in (lambda: H.record(db, "ct", _geometry()), lambda: H.list_calibrations(db),
+                 lambda: H.check_history(db)):
+        with pytest.raises(ConecalError, match=text):
+            call()
+        assert _bytes(tmp_path) == before
+
+
+def _edit(db, sql):
+    H.record(db, "ct", _geometry())
+    con = sqlite3.connect(db)
+    con.execute(sql)
+    con.commit()
+    con.close()
+
+
+@pytest.mark.parametrize("sql, text", [
+    ("UPDATE calibrations SET geometry_json = '{not json'", "geometry_json is not JSON"),
+    ("UPDATE calibrations SET geometry_json = '[1, 2]'", "geometry_json holds a JSON list"),
+    ("UPDATE calibrations SET beta_deg = 'abc'", "beta_deg holds 'abc'"),
+    ("UPDATE calibrations SET std_D_mm = 'x'", "std_D_mm holds 'x'"),
+    ("UPDATE calibrations SET time_utc = x'41'", "time_utc holds b'A'"),
+    ("ALTER TABLE calibrations DROP COLUMN command", "no column 'command'"),
+])
+def test_a_row_changed_outside_conecal_is_one_line(tmp_path, sql, text):
+    db = tmp_path / "calib.sqlite"
+    _edit(db, sql)
+    with pytest.raises(ConecalError, match=text) as exc:
+        H.list_calibrations(db)
+    assert "\n" not in str(exc.value)
+
+
+def test_a_lock_held_past_the_timeout_is_one_line(tmp_path, monkeypatch):
+    db = tmp_path / "calib.sqlite"
+    H.record(db, "ct", _geometry())
+    monkeypatch.setattr(H, "BUSY_TIMEOUT_S", 0.1)
+    holder = sqlite3.connect(db, isolation_level=None)
+    holder.execute("BEGIN EXCLUSIVE")
+    try:
+        t0 = time.time()
+        with pytest.raises(ConecalError, match="locked by another process for more than 0.1 s"):
+            H.record(db, "ct", _geometry())
+        assert time.time() - t0 < 10
+    finally:
+        holder.execute("ROLLBACK")
+        holder.close()
+    assert len(H.list_calibrations(db)) == 1
+
+
+def test_a_read_only_database_is_named_read_only(tmp_path, monkeypatch):
+    """SQLite opens a file it may not write read-only; the write then fails as "readonly" (root may write
+    anything, so the test opens the file the way SQLite does for another user)."""
+    db = tmp_path / "calib.sqlite"
+    H.record(db, "ct", _geometry())
+    con = sqlite3.connect(db)
+    con.execute("PRAGMA journal_mode = DELETE")
+    con.close()
+    real = sqlite3.connect
+    monkeypatch.setattr(H.sqlite3, "connect", lambda path, **kw: real(f"file:{path}?mode=ro", uri=True, **kw))
+    before = _bytes(tmp_path)
+    with pytest.raises(ConecalError, match="read-only") as exc:
+        H.record(db, "ct", _geometry())
+    assert "damaged" not in str(exc.value) and _bytes(tmp_path) == before
+    assert len(H.list_calibrations(db)) == 1  # reading needs no write

@@ -19,6 +19,7 @@ from conecal.io.scan import SCAN_FORMAT, load_scan, load_scan_header, negated_sc
 from conecal.io.vendors import sense_assumed
 from conecal.model.parameters import fix_parameter
 from conecal.report.summary import format_summary
+from conecal.report.history import check_history
 from conecal.cli.report import add_history_options, calibrate_command, check_report_name, record_calibration, report_writer
 
 __all__ = ["register", "cmd_calibrate", "cmd_detect", "parse_fix", "measurements_or_scan"]
@@ -194,6 +195,8 @@ def cmd_calibrate(args) -> int:
         check_report_name(args.report, "--report")
     if bool(args.history) != bool(args.scanner):
         raise ConecalError("--history DB and --scanner NAME go together: the history is kept per scanner")
+    if args.history:
+        check_history(args.history)  # before the calibration runs: a history it cannot record in stops it here
     opts = _refine_options(args)
     m, r, sense_note = _measure_and_calibrate(args, opts)
     per_view = isinstance(r, list)
@@ -217,12 +220,12 @@ def cmd_calibrate(args) -> int:
             outs.add(args.report, report_writer(args.report, d, result=r, measurements=m, scan=args.measurements,
                                                 detector=det, command=calibrate_command(args),
                                                 inputs=[args.measurements], history=args.history, scanner=args.scanner))
+        if args.history:  # the last step before the outputs are put in place: a failure leaves none of them
+            record_calibration(args, d, inputs=[args.measurements], command=calibrate_command(args),
+                               detector=_detector_of(args.measurements))
     for f in (args.output, args.report):
         if f:
             print(f"wrote {f}")
-    if args.history:
-        record_calibration(args, d, inputs=[args.measurements], command=calibrate_command(args),
-                           detector=_detector_of(args.measurements))
     return 0
 
 

@@ -12,7 +12,10 @@ Safety: the database is in WAL mode, every write is one ``BEGIN IMMEDIATE`` tran
 busy timeout, so two processes may record at once (one waits for the other), and a process
 killed in the middle of a record leaves the database as it was before that record (SQLite's
 journal rolls the unfinished transaction back): never half a row. The schema carries its version
-in the ``meta`` table; a database written by a newer schema is refused with a message.
+in the ``meta`` table. A database is checked before anything is written to it: one of a newer
+or of another schema is refused unchanged (not even switched to WAL), and reading never writes.
+A lock held longer than :data:`BUSY_TIMEOUT_S`, a read-only file and a row changed outside
+conecal (text where a number belongs, a ``geometry_json`` that is not JSON) are one-line errors.
 """
 
 from __future__ import annotations
@@ -21,6 +24,7 @@ import datetime as _dt
 import hashlib
 import json
 import math
+import os
 import sqlite3
 from pathlib import Path
 
@@ -32,8 +36,8 @@ from conecal.model.parameters import STD_KEYS
 from conecal.numerics import finite_or_none
 from conecal.report.adjust import compare_geometries
 
-__all__ = ["SCHEMA_VERSION", "HISTORY_PARAMETERS", "record", "list_calibrations", "drift_flags", "format_history",
-           "file_sha256", "hash_inputs", "connect"]
+__all__ = ["SCHEMA_VERSION", "HISTORY_PARAMETERS", "BUSY_TIMEOUT_S", "record", "list_calibrations", "drift_flags",
+           "format_history", "file_sha256", "hash_inputs", "connect", "check_history"]
 
 #: Version of the database layout, stored in ``meta`` under ``schema_version``.
 SCHEMA_VERSION = 1
@@ -41,19 +45,22 @@ SCHEMA_VERSION = 1
 #: The scanner parameters kept per calibration (:meth:`ScannerGeometry.parameters`).
 HISTORY_PARAMETERS = ("beta_deg", "gamma_deg", "Fx_mm", "Fy_mm", "D_mm", "Pu_mm", "Pv_mm", "Rx_mm", "Ry_mm", "Rz_mm")
 
-_BUSY_TIMEOUT_S = 60.0
+#: How long a writer waits for another process's lock on the database (seconds).
+BUSY_TIMEOUT_S = 60.0
+
+_REAL_COLUMNS = (list(HISTORY_PARAMETERS) + [f"std_{p}" for p in HISTORY_PARAMETERS]
+                 + ["rms_mm", "max_mm", "rms_px"])
+#: The columns of ``calibrations`` after ``id``, with their SQL types.
+_COLUMNS = ([("scanner", "TEXT NOT NULL"), ("time_utc", "TEXT NOT NULL")]
+            + [(p, "REAL NOT NULL") for p in HISTORY_PARAMETERS] + [(f"std_{p}", "REAL") for p in HISTORY_PARAMETERS]
+            + [("rms_mm", "REAL"), ("max_mm", "REAL"), ("rms_px", "REAL"), ("n_outliers", "INTEGER"),
+               ("detector_json", "TEXT"), ("inputs_json", "TEXT NOT NULL"), ("command", "TEXT"),
+               ("conecal_version", "TEXT"), ("geometry_json", "TEXT NOT NULL")])
 
 _SCHEMA = [
     "CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL)",
-    "CREATE TABLE IF NOT EXISTS calibrations ("
-    " id INTEGER PRIMARY KEY AUTOINCREMENT,"
-    " scanner TEXT NOT NULL,"
-    " time_utc TEXT NOT NULL,"
-    + "".join(f" {p} REAL NOT NULL," for p in HISTORY_PARAMETERS)
-    + "".join(f" std_{p} REAL," for p in HISTORY_PARAMETERS)
-    + " rms_mm REAL, max_mm REAL, rms_px REAL, n_outliers INTEGER,"
-    " detector_json TEXT, inputs_json TEXT NOT NULL, command TEXT, conecal_version TEXT,"
-    " geometry_json TEXT NOT NULL)",
+    "CREATE TABLE IF NOT EXISTS calibrations (id INTEGER PRIMARY KEY AUTOINCREMENT, "
+    + ", ".join(f"{c} {t}" for c, t in _COLUMNS) + ")",
     "CREATE INDEX IF NOT EXISTS calibrations_scanner_time ON calibrations (scanner, time_utc, id)",
 ]
 
@@ -98,10 +105,23 @@ def hash_inputs(inputs) -> list[dict]:
 
 
 def connect(db_path, *, create: bool = True) -> sqlite3.Connection:
-    """Open (and create, or check) a history database: WAL mode, busy timeout, autocommit off.
+    """Open a history database, checked before anything is written: WAL mode, busy timeout, autocommit.
+
+    Parameters
+    ----------
+    db_path : str or Path
+    create : bool
+        True for a writer: a missing or empty file gets the schema, and the database is switched
+        to WAL. False for a reader: the database must hold a history, and nothing is written.
 
     The returned connection runs in autocommit mode (``isolation_level=None``): each write below
     opens its own ``BEGIN IMMEDIATE`` transaction.
+
+    Raises
+    ------
+    ConecalError
+        A missing file (reader), a database of another or a newer schema, a damaged file, a
+        read-only file (writer) or a lock held longer than :data:`BUSY_TIMEOUT_S`.
 
     Examples
     --------
@@ -112,36 +132,104 @@ def connect(db_path, *, create: bool = True) -> sqlite3.Connection:
     >>> con.close()
     """
     p = Path(db_path)
+    if p.exists() and not p.is_file():
+        raise ConecalError(f"{p} is not a file; give the history database (an SQLite file)")
     if not create and not p.is_file():
         raise ConecalError(f"{p}: no such history database; `conecal calibrate ... --history {p} --scanner NAME` "
                            "creates it")
     try:
-        con = sqlite3.connect(str(p), timeout=_BUSY_TIMEOUT_S, isolation_level=None)
+        con = sqlite3.connect(str(p), timeout=BUSY_TIMEOUT_S, isolation_level=None)
     except sqlite3.Error as exc:
-        raise ConecalError(f"{p}: cannot open the history database ({exc})") from None
+        raise _sqlite_error(p, exc) from None
     try:
-        con.execute(f"PRAGMA busy_timeout = {int(_BUSY_TIMEOUT_S * 1000)}")
-        mode = con.execute("PRAGMA journal_mode = WAL").fetchone()[0]
-        if str(mode).lower() != "wal":  # e.g. a file system without shared memory: still atomic, with a rollback journal
-            con.execute("PRAGMA journal_mode = DELETE")
-        con.execute("PRAGMA synchronous = FULL")
-        _ensure_schema(con, p)
-    except sqlite3.DatabaseError as exc:
+        con.execute(f"PRAGMA busy_timeout = {int(BUSY_TIMEOUT_S * 1000)}")
+        ours = _check_schema(con, p)  # reads only
+        if not create and not ours:
+            raise ConecalError(f"{p}: holds no calibration history yet; `conecal calibrate ... --history {p} "
+                               "--scanner NAME` records one")
+        if create:
+            mode = con.execute("PRAGMA journal_mode = WAL").fetchone()[0]
+            if str(mode).lower() != "wal":  # e.g. a file system without shared memory: still atomic, with a rollback journal
+                con.execute("PRAGMA journal_mode = DELETE")
+            con.execute("PRAGMA synchronous = FULL")
+            if not ours:
+                _create_schema(con, p)
+    except sqlite3.Error as exc:
         con.close()
-        raise ConecalError(f"{p}: not a conecal history database, or damaged ({exc})") from None
-    except Exception:
+        raise _sqlite_error(p, exc) from None
+    except BaseException:
         con.close()
         raise
     return con
 
 
-def _ensure_schema(con: sqlite3.Connection, p: Path) -> None:
-    has_meta = con.execute("SELECT 1 FROM sqlite_master WHERE type = 'table' AND name = 'meta'").fetchone()
-    if has_meta:
-        row = con.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone()
-        if row is not None:
-            _check_version(row[0], p)
-            return
+def check_history(db_path) -> None:
+    """Refuse, before a command writes anything, a history database it could not record in.
+
+    An existing file is opened and checked as :func:`connect` does for a writer, without
+    writing; a missing one needs a folder that exists.
+
+    Raises
+    ------
+    ConecalError
+    """
+    p = Path(db_path)
+    if not p.exists():
+        folder = p.parent if str(p.parent) else Path(".")
+        if not folder.is_dir():
+            raise ConecalError(f"cannot create the history {p}: the folder {folder} does not exist; create it first")
+        return
+    if not p.is_file():
+        raise ConecalError(f"{p} is not a file; give the history database (an SQLite file)")
+    try:
+        con = sqlite3.connect(str(p), timeout=BUSY_TIMEOUT_S, isolation_level=None)
+    except sqlite3.Error as exc:
+        raise _sqlite_error(p, exc) from None
+    try:
+        _check_schema(con, p)
+    except sqlite3.Error as exc:
+        raise _sqlite_error(p, exc) from None
+    finally:
+        con.close()
+    if not (os.access(p, os.W_OK) and os.access(p.parent if str(p.parent) else ".", os.W_OK)):
+        raise _sqlite_error(p, sqlite3.OperationalError("attempt to write a readonly database"))
+
+
+def _sqlite_error(p: Path, exc: sqlite3.Error) -> ConecalError:
+    """One line for an SQLite failure: what it means for the user, and what to do."""
+    text = str(exc)
+    low = text.lower()
+    if "locked" in low or "busy" in low:
+        return ConecalError(f"{p}: the history database is locked by another process for more than "
+                            f"{BUSY_TIMEOUT_S:g} s; try again when that process has finished")
+    if "readonly" in low or "read-only" in low:
+        return ConecalError(f"{p}: the history database is read-only (its permissions or its file system); make it "
+                            "writable or record in another file")
+    if "unable to open" in low:
+        return ConecalError(f"{p}: cannot open the history database; check the file's and the folder's permissions")
+    return ConecalError(f"{p}: not a conecal history database, or damaged ({text}); give the file `conecal calibrate "
+                        "--history` wrote")
+
+
+def _check_schema(con: sqlite3.Connection, p: Path) -> bool:
+    """True for a conecal history of a version this conecal reads, False for an empty database; raises otherwise."""
+    tables = {r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+    if not tables:
+        return False
+    row = con.execute("SELECT value FROM meta WHERE key = 'schema_version'").fetchone() if "meta" in tables else None
+    if row is None or "calibrations" not in tables:
+        raise ConecalError(f"{p}: an SQLite database, but not a conecal calibration history (tables: "
+                           f"{', '.join(sorted(tables))[:80]}); give the file `conecal calibrate --history` wrote")
+    _check_version(row[0], p)
+    have = {r[1] for r in con.execute("PRAGMA table_info(calibrations)")}
+    missing = [c for c, _ in _COLUMNS if c not in have]
+    if missing:
+        raise ConecalError(f"{p}: the calibrations table has no column {missing[0]!r}: not conecal's history schema "
+                           f"{SCHEMA_VERSION}; give the file `conecal calibrate --history` wrote")
+    return True
+
+
+def _create_schema(con: sqlite3.Connection, p: Path) -> None:
     con.execute("BEGIN IMMEDIATE")
     try:
         for stmt in _SCHEMA:
@@ -151,22 +239,25 @@ def _ensure_schema(con: sqlite3.Connection, p: Path) -> None:
             con.execute("INSERT INTO meta (key, value) VALUES ('schema_version', ?)", (str(SCHEMA_VERSION),))
             con.execute("INSERT INTO meta (key, value) VALUES ('created_utc', ?)", (_now(),))
             con.execute("INSERT INTO meta (key, value) VALUES ('application', 'conecal calibration history')")
-        else:
+        else:  # another process made it meanwhile
             _check_version(row[0], p)
         con.execute("COMMIT")
     except BaseException:
-        con.execute("ROLLBACK")
+        if con.in_transaction:
+            con.execute("ROLLBACK")
         raise
 
 
 def _check_version(value, p: Path) -> None:
     try:
         v = int(value)
-    except ValueError:
-        raise ConecalError(f"{p}: meta.schema_version = {value!r} is not a number") from None
+    except (TypeError, ValueError):
+        raise ConecalError(f"{p}: meta.schema_version = {value!r} is not a number: not a conecal history") from None
     if v > SCHEMA_VERSION:
         raise ConecalError(f"{p}: history schema version {v} is newer than this conecal's ({SCHEMA_VERSION}); "
                            "update conecal to read it")
+    if v < 1:
+        raise ConecalError(f"{p}: history schema version {v} is not one conecal wrote")
 
 
 def _now() -> str:
@@ -250,9 +341,7 @@ def record(db_path, scanner: str, geometry_dict: dict, *, inputs=(), command=Non
         command = shlex.join(str(c) for c in command)
     hashed = hash_inputs(inputs)
     text = json.dumps(geometry_dict, allow_nan=False, sort_keys=False)
-    cols = (["scanner", "time_utc"] + list(HISTORY_PARAMETERS) + [f"std_{p}" for p in HISTORY_PARAMETERS]
-            + ["rms_mm", "max_mm", "rms_px", "n_outliers", "detector_json", "inputs_json", "command", "conecal_version",
-               "geometry_json"])
+    cols = [c for c, _ in _COLUMNS]
     values = ([scanner, time_utc or _now()] + [float(params[p]) for p in HISTORY_PARAMETERS]
               + [std[p] for p in HISTORY_PARAMETERS]
               + [rms_mm, finite_or_none(geometry_dict.get("max_reprojection_mm")), rms_px,
@@ -270,6 +359,8 @@ def record(db_path, scanner: str, geometry_dict: dict, *, inputs=(), command=Non
             if con.in_transaction:
                 con.execute("ROLLBACK")
             raise
+    except sqlite3.Error as exc:
+        raise _sqlite_error(Path(db_path), exc) from None
     finally:
         con.close()
     return rid
@@ -293,7 +384,8 @@ def list_calibrations(db_path, scanner: str | None = None) -> list[dict]:
     >>> [round(r["beta_deg"], 3) for r in list_calibrations(db, "lab-ct")]
     [-5.0]
     """
-    con = connect(db_path, create=False)
+    p = Path(db_path)
+    con = connect(p, create=False)
     try:
         con.row_factory = sqlite3.Row
         q = "SELECT * FROM calibrations"
@@ -302,20 +394,50 @@ def list_calibrations(db_path, scanner: str | None = None) -> list[dict]:
             q += " WHERE scanner = ?"
             args = (scanner,)
         rows = con.execute(q + " ORDER BY scanner, time_utc, id", args).fetchall()
+    except sqlite3.Error as exc:
+        raise _sqlite_error(p, exc) from None
     finally:
         con.close()
-    out = []
-    for r in rows:
-        d = {"id": r["id"], "scanner": r["scanner"], "time_utc": r["time_utc"]}
-        d.update({p: r[p] for p in HISTORY_PARAMETERS})
-        d["std"] = {p: r[f"std_{p}"] for p in HISTORY_PARAMETERS}
-        for k in ("rms_mm", "max_mm", "rms_px", "n_outliers", "command", "conecal_version"):
-            d[k] = r[k]
-        d["detector"] = json.loads(r["detector_json"]) if r["detector_json"] else None
-        d["inputs"] = json.loads(r["inputs_json"])
-        d["geometry"] = json.loads(r["geometry_json"])
-        out.append(d)
-    return out
+    return [_record_of(r, p) for r in rows]
+
+
+def _record_of(r: sqlite3.Row, p: Path) -> dict:
+    """One row as a dict, each value checked: a row changed outside conecal is a one-line error."""
+    where = f"{p}: record {r['id']}"
+
+    def bad(col, why):
+        return ConecalError(f"{where}: {col} {why}; the database was changed outside conecal (restore it from a copy)")
+
+    d = {"id": r["id"]}
+    for col in ("scanner", "time_utc"):
+        if not isinstance(r[col], str):
+            raise bad(col, f"holds {r[col]!r:.40}, not text")
+        d[col] = r[col]
+    real = {}
+    for col in _REAL_COLUMNS:
+        v = r[col]
+        if v is None and col not in HISTORY_PARAMETERS:
+            real[col] = None
+        elif isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise bad(col, f"holds {v!r:.40}, not a finite number")
+        else:
+            real[col] = float(v)
+    d.update({c: real[c] for c in HISTORY_PARAMETERS})
+    d["std"] = {c: real[f"std_{c}"] for c in HISTORY_PARAMETERS}
+    d.update({c: real[c] for c in ("rms_mm", "max_mm", "rms_px")})
+    if r["n_outliers"] is not None and not isinstance(r["n_outliers"], int):
+        raise bad("n_outliers", f"holds {r['n_outliers']!r:.40}, not a whole number")
+    d.update({c: r[c] for c in ("n_outliers", "command", "conecal_version")})
+    for col, key, kind in (("detector_json", "detector", (dict, type(None))), ("inputs_json", "inputs", list),
+                           ("geometry_json", "geometry", dict)):
+        try:
+            v = None if r[col] is None and col == "detector_json" else json.loads(r[col])
+        except (TypeError, ValueError):
+            raise bad(col, "is not JSON") from None
+        if not isinstance(v, kind):
+            raise bad(col, f"holds a JSON {type(v).__name__}, not a{'n object' if kind is dict else ' list'}")
+        d[key] = v
+    return d
 
 
 def _grid(spec):
