@@ -20,6 +20,7 @@ from hypothesis import given, settings, strategies as st
 
 from conecal.io.vendors import VendorFormatError, scan_from, scan_from_bruker, scan_from_nikon, scan_from_tiffs
 from conecal.io.vendors.frames import edge_displacement_px, project_px
+from conecal.errors import FormatError
 from conecal.io.scan import load_scan, read_image
 from conecal.io.vendors.nikon import nikon_geometry, nikon_keys_from_geometry, read_xtekct
 from conecal.io.vendors.tiffs import parse_angles
@@ -489,6 +490,14 @@ def test_nikon_ctdata_as_the_xt_software_writes_it(tmp_path):
     assert "row 5 (360.034 deg) repeats the first view" in notes and "part_0005.tif (projection 5" in notes
 
 
+def test_bruker_360_repeat_is_left_out_with_a_note(tmp_path):
+    p = bruker_scan(tmp_path, n=5)
+    p.write_text(p.read_text().replace("Rotation Step (deg)=0.600", "Rotation Step (deg)=90.0"))
+    m = scan_from_bruker(p)
+    assert [im["angle_deg"] for im in m["images"]] == pytest.approx([0.0, -90.0, -180.0, -270.0])
+    assert any("grain0004.tif (file 4) repeats the first view" in n for n in m["vendor"]["notes"])
+
+
 def test_nikon_tiffs_beyond_projections_are_noted(tmp_path):
     p = nikon_scan(tmp_path, n=4, step=45.0)  # no full turn: the 5th TIFF is no repeat
     _tifs(tmp_path, ["part_0005.tif", "part_0006.tif"])
@@ -541,8 +550,12 @@ def test_axitom_nikon_xth_key_file(tmp_path):
     g = m["nominal"]
     assert g["sdd_mm"] == pytest.approx(1127.464) and g["source_mm"] == pytest.approx([76.7511959075928, 0, 0])
     assert any("floating-point" in n for n in m["vendor"]["notes"])
-    # the one real image reads through the manifest
-    (tmp_path / "scan.json").write_text(json.dumps({**m, "phantom": {"kind": "octahedron", "delta_mm": 20.0}}))
+    # the one real image reads through the manifest (all 3142 are one file here: load_scan refuses that)
+    one = {**m, "phantom": {"kind": "octahedron", "delta_mm": 20.0}}
+    (tmp_path / "scan.json").write_text(json.dumps(one))
+    with pytest.raises(FormatError, match="image 1 is image 0 again"):
+        load_scan(tmp_path / "scan.json")
+    (tmp_path / "scan.json").write_text(json.dumps({**one, "images": m["images"][:1]}))
     scan = load_scan(tmp_path / "scan.json")
     img = read_image(scan.images[0].file, (2000, 1500))
     assert 0.6 < img.min() and img.max() <= 1.0
@@ -674,6 +687,25 @@ def _loop(tmp):
                                   {"file": "../tiffs/p2.tif", "angle_deg": 90.0}])
 
 
+def _twice(tmp, edit):
+    """A manifest of three TIFFs edited by ``edit(manifest)``: an image listed twice, a flat among the images, ..."""
+    argv = _manifest(tmp)
+    tifffile.imwrite(tmp / "data" / "c.tif", np.full((ROWS, COLS), 7, np.uint16))
+    man = json.loads((tmp / "work" / "scan.json").read_text())
+    man["data_root"] = str(tmp / "data")
+    edit(man)
+    (tmp / "work" / "scan.json").write_text(json.dumps(man))
+    return argv
+
+
+def _broken_link_folder(tmp):
+    d = tmp / "tiffs"
+    d.mkdir()
+    _tifs(d, ["p1.tif", "p2.tif"])
+    os.symlink("p3_moved.tif", d / "p3.tif")
+    return ["scan-from", str(d), "--pixel-pitch-mm", "0.1", "--angles-deg", "0,90,180", "-o", str(tmp / "s.json")]
+
+
 # name: (setup(tmp) -> argv, text expected in the one stderr line)
 VENDOR_ROWS = {
     "AngularStep=1e308": (lambda t: ["scan-from", str(_xtekct(t, step=1e308)), "-o", str(t / "s.json")],
@@ -712,6 +744,13 @@ VENDOR_ROWS = {
                                                                  {"file": "../data/b.tif", "angle_deg": 90.0}]),
                                   "outside the manifest's folder (or its data_root)"),
     "symlink loop": (lambda t: _loop(t), "cannot be resolved"),
+    "TIFF folder with a broken link": (_broken_link_folder, "broken symlink"),
+    "an image listed twice": (lambda t: _twice(t, lambda m: m["images"].append({"file": "a.tif", "angle_deg": 90.0})),
+                              "is image 0 again"),
+    "one view in two files": (lambda t: _twice(t, lambda m: m["images"].append({"file": "c.tif", "angle_deg": 180.0})),
+                              "images 1 and 2 are the same view"),
+    "a flat listed as a projection": (lambda t: _twice(t, lambda m: m.update(flat="b.tif")),
+                                      "the flat image"),
     "HDF5 external link outside": (lambda t: _hdf5_escape(t, "external"), "outside its folder"),
     "HDF5 virtual dataset outside": (lambda t: _hdf5_escape(t, "virtual"), "outside its folder"),
 }

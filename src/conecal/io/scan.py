@@ -312,6 +312,38 @@ def _blur_of(obj: dict, src: str) -> float | None:
     return number(blur, "acquisition.blur_px", src, lo=0.0, hi=MAX_BLUR_PX)
 
 
+def _image_keys(f) -> list:
+    """What identifies an image (the real file, and the page or each frame): equal keys, the same image."""
+    if isinstance(f, ImageRef):
+        real = f.path.resolve()
+        if f.dataset is None:
+            return [(real, "page", f.page)]
+        return [(real, f.dataset, k) for k in f.frames]
+    return [(Path(f).resolve(), "page", 0)]
+
+
+def _check_distinct(images, flat, dark, src: str) -> None:
+    """Refuse an image listed twice, two files for one view, and a flat or dark field listed as a projection."""
+    files, views = {}, {}
+    for i, im in enumerate(images):
+        for key in _image_keys(im.file):
+            if key in files:
+                raise FormatError(f"{src}: image {i} is image {files[key]} again ({im.file}); list each image once "
+                                  "(a view counted twice is not two measurements)")
+            files[key] = i
+        view = (im.angle_deg, im.shift_mm, im.marker)
+        if view in views:
+            what = f"angle_deg {im.angle_deg:g}, shift_mm {im.shift_mm:g}" + (f", marker {im.marker}" if im.marker else "")
+            raise FormatError(f"{src}: images {views[view]} and {i} are the same view ({what}) in two files; keep one "
+                              "(or average them into one image first)")
+        views[view] = i
+    for name, f in (("flat", flat), ("dark", dark)):
+        hit = next((files[k] for k in (_image_keys(f) if f is not None else []) if k in files), None)
+        if hit is not None:
+            raise FormatError(f"{src}: the {name} image {f} is also listed as image {hit}; a {name} field is no "
+                              "projection: remove it from 'images'")
+
+
 def load_scan(path, *, allow_outside: bool = False) -> Scan:
     """Read and validate a ``conecal/scan@1`` manifest (a JSON file, or a folder holding scan.json).
 
@@ -368,6 +400,7 @@ def _load_scan(p: Path, allow_outside: bool) -> Scan:
     for f in (flat, dark):
         if f is not None and not f.is_file():
             raise FormatError(f"{src}: flat/dark image {f} is missing")
+    _check_distinct(out, flat, dark, src)
     size_known = "marker_radius_mm" in ph_spec and (marker.kind == "ball" or "marker_height_mm" in ph_spec)
     return Scan(path=p, detector=det, phantom=phantom, marker=marker, images=tuple(out), flat=flat, dark=dark,
                 blur_px=_blur_of(obj, src), marker_size_known=size_known, raw=obj)

@@ -125,6 +125,10 @@ def scan_from_bruker(path, *, phantom=None, manifest_dir=None) -> dict:
     step, start, sign, direction = _rotation(ini, src, notes)
     check_turn(start, step, n_files, src, "Rotation Step (deg)")
     files, shape = _projection_files(ini, p, n_files, n_rows, n_cols)
+    if n_files >= 3 and abs(abs((n_files - 1) * step) - 360.0) <= 0.5 * abs(step):
+        notes.append(f"{files[-1].name} (file {n_files - 1}) repeats the first view 360 deg on: left out (a duplicate "
+                     "view would count twice)")
+        files = files[:-1]
     axis_row = _opt(ini, "Optical Axis (line)", default=None)
     ref = ((n_rows - 1) / 2, (n_cols - 1) / 2)
     if axis_row is None:
@@ -138,7 +142,7 @@ def scan_from_bruker(path, *, phantom=None, manifest_dir=None) -> dict:
                      "geometry: its sign convention is not documented; calibrate gamma instead")
     nominal = _nominal_geometry(sod, sdd, ref, axis_row, pr, pc)
     base, data_root = data_anchor(p.parent, manifest_dir if manifest_dir is not None else p.parent)
-    angles = [sign * (start + k * step) for k in range(n_files)]
+    angles = [sign * (start + k * step) for k in range(len(files))]
     images = [{"file": relative_path(f, base), "angle_deg": float(a), "shift_mm": 0.0} for f, a in zip(files, angles)]
     acq = _acquisition(ini, notes)
     vendor = {"kind": "bruker", "file": relative_path(p, base), "mirrored": False, "sense_assumed": True,

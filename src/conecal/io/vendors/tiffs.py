@@ -201,9 +201,14 @@ def _folder_entries(p: Path, src, base: Path):
 def _tiff_files(p: Path, src) -> list[Path]:
     """The TIFF files of a folder (a symlink loop or an unreadable entry named in one line)."""
     try:
-        return [q for q in p.iterdir() if q.suffix.lower() in (".tif", ".tiff") and q.is_file()]
+        tiffs = [q for q in p.iterdir() if q.suffix.lower() in (".tif", ".tiff")]
     except OSError as exc:
         raise VendorFormatError(f"{src}: cannot list the folder ({exc.strerror}); check its permissions") from None
+    broken = [q for q in tiffs if q.is_symlink() and not q.exists()]
+    if broken:
+        raise VendorFormatError(f"{src}: {broken[0].name} is a broken symlink or a symlink loop; remove it or fix "
+                                "the link (an image is never left out silently)")
+    return [q for q in tiffs if q.is_file()]
 
 
 def _multipage_entries(p: Path, src, base: Path):
