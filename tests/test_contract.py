@@ -342,6 +342,7 @@ ROWS = {
                        "--scanner", "ct"], "locked by another process", 2),
     "history is a folder": (lambda t, mp: (os.mkdir(t / "h.sqlite"), ["history", str(t / "h.sqlite")])[1],
                             "not a file", 2),
+    "a file name with a newline and ESC": (lambda t, mp: ["calibrate", str(t / "a\nb\x1b[31m.json")], "b\\x1b[31m", 2),
     # -- the command line itself --------------------------------------------------------------------------
     "unknown option": (lambda t, mp: ["calibrate", "x.json", "--bogus"], "unrecognized arguments", 2),
     "missing value": (lambda t, mp: ["simulate-markers"], "required", 2),

@@ -6,6 +6,7 @@ import base64
 import copy
 import html.parser
 import json
+import re
 import multiprocessing as mp
 import os
 import signal
@@ -421,3 +422,18 @@ def test_a_read_only_database_is_named_read_only(tmp_path, monkeypatch):
         H.record(db, "ct", _geometry())
     assert "damaged" not in str(exc.value) and _bytes(tmp_path) == before
     assert len(H.list_calibrations(db)) == 1  # reading needs no write
+
+
+def test_control_characters_never_reach_the_html(tmp_path, capsys):
+    """NUL, ESC, BEL from a geometry's warnings, a file name and the command line are shown as \\x00, never raw."""
+    from conecal.cli import main
+
+    gd = _geometry()
+    gd["warnings"] = ["bad\x00byte \x1b[31mred\x1b[0m bell\x07 \x85"]
+    geo = tmp_path / "ge\x1bo.json"
+    geo.write_text(json.dumps(gd))
+    out = tmp_path / "r.html"
+    assert main(["report", str(geo), "-o", str(out)]) == 0, capsys.readouterr().err
+    text = out.read_text(encoding="utf-8")
+    assert not re.search("[\x00-\x08\x0b\x0c\x0e-\x1f\x7f-\x9f]", text)
+    assert "bad\\x00byte \\x1b[31mred" in text and "bell\\x07" in text and "ge\\x1bo.json" in text

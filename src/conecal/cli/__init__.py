@@ -27,6 +27,7 @@ import warnings
 from conecal import __version__
 from conecal.cli import calibrate, demo, figures, geometry, phantoms, report, scans, simulate, uncertainty
 from conecal.errors import ConecalError
+from conecal.io.text import visible_controls
 
 __all__ = ["main", "build_parser", "COMMAND_GROUPS", "OneLineParser", "UsageError"]
 
@@ -114,10 +115,13 @@ def _signals():
 
 
 def _error_line(exc: BaseException) -> str:
+    """The error as one line: whitespace runs (newlines too) become one space, control characters ``\\xNN``."""
     if isinstance(exc, OSError):
         name = getattr(exc, "filename", "") or ""
-        return f"{exc.strerror or exc}: {name}".rstrip(": ")
-    return " ".join(str(exc).split())
+        text = f"{exc.strerror or exc}: {name}".rstrip(": ")
+    else:
+        text = str(exc)
+    return visible_controls(" ".join(text.split()))
 
 
 def _quiet_stdout() -> None:

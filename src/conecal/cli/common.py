@@ -25,47 +25,19 @@ import numpy as np
 from conecal.errors import ConecalError
 from conecal.io.formats import MAX_ANGLE_DEG, load_geometry
 from conecal.io.safe import check_outputs
+from conecal.io.text import read_number
 from conecal.io.scan import load_scan_header
 from conecal.model.detector import DetectorGrid
 from conecal.model.geometry import ScannerGeometry
 from conecal.model.phantoms import rotation_h_then_t
 
-__all__ = ["MAX_VIEWS", "read_number", "parse_floats", "parse_angles", "float_list", "angles", "int_range", "positive_float",
+__all__ = ["MAX_VIEWS", "parse_floats", "parse_angles", "float_list", "angles", "int_range", "positive_float",
            "finite_float", "nonnegative_float", "seed", "shape", "add_geometry_options", "add_placement_options",
            "add_detector_options", "geometry_from_args", "detector_from_args", "orientation_matrix",
            "refuse_overwrite", "warn"]
 
 #: The most views an angle list may hold (a full turn at 0.0036 deg steps).
 MAX_VIEWS = 100_000
-
-
-#: A decimal number as people write it: no digit separators ("1_80" is not 180), no hexadecimal.
-#: ``nan`` and ``inf`` are read so that the message can say "finite".
-_NUMBER = re.compile(r"[+-]?(\d+\.?\d*|\.\d+)([eE][+-]?\d+)?|[+-]?(nan|inf|infinity)", re.IGNORECASE)
-
-
-def read_number(text: str, what: str = "value") -> float:
-    """One finite decimal number, strictly: ``float()`` also takes ``1_80`` (as 180), which is refused.
-
-    Raises
-    ------
-    ConecalError
-        For text that is not a decimal number, or NaN / infinite values.
-
-    Examples
-    --------
-    >>> from conecal.cli.common import read_number
-    >>> read_number(" -1.5e2 ")
-    -150.0
-    """
-    s = str(text).strip()
-    if not _NUMBER.fullmatch(s):
-        raise ConecalError(f"{what}: cannot read {s!r} as a number; write digits with a decimal point, e.g. 180 or "
-                           "-0.5 (no '_' separators)")
-    x = float(s)
-    if not math.isfinite(x):
-        raise ConecalError(f"{what} must be a finite number, got {text!r}")
-    return x
 
 
 def parse_floats(text: str, n: int | None = None, what: str = "value") -> list[float]:

@@ -5,7 +5,8 @@ calibration from a ``conecal/geometry@1`` object (and, when given, the measureme
 a previous calibration and the scanner's history); :func:`write_report` writes it. The HTML
 file holds every figure as an embedded PNG (``data:image/png;base64``), inline CSS and no
 script, and refers to nothing outside itself: it opens in any browser, offline, as an e-mail
-attachment. Every string from the inputs is escaped (:func:`html.escape`).
+attachment. Every string from the inputs is escaped (:func:`html.escape`), and control
+characters (NUL, ESC, BEL, ...: HTML allows none of them) are shown as ``\x1b``.
 
 The verdict
 -----------
@@ -42,6 +43,7 @@ import datetime as _dt
 import html
 import math
 import platform
+import re
 import shlex
 from pathlib import Path
 
@@ -52,6 +54,7 @@ from conecal.errors import ConecalError
 from conecal.io.formats import geometry_from_dict, geometry_to_dict, load_measurements
 from conecal.io.jsonfile import read_json
 from conecal.io.safe import write_atomic, write_text_atomic
+from conecal.io.text import visible_controls
 from conecal.io.scan import detector_from_spec, load_scan, read_image
 from conecal.model.geometry import ScannerGeometry
 from conecal.model.parameters import PARAMETERS, STD_KEYS
@@ -600,7 +603,7 @@ pre{background:#f7f7f7;padding:.6em;overflow-x:auto;font-size:.85em}img{max-widt
 
 
 def _e(x) -> str:
-    return html.escape(str(x), quote=True)
+    return html.escape(visible_controls(str(x)), quote=True)
 
 
 def _n(x, fmt=".4g", none="&mdash;") -> str:
@@ -671,10 +674,10 @@ def render_html(d: dict, *, command=None, inputs=(), figures=None, title: str | 
     parts.append(_section("history", _history_html(d, figs)))
     parts.append(_section("provenance", _provenance_html(command, inputs)))
     title = title or f"conecal calibration report: {status}"
-    return ("<!DOCTYPE html>\n<html lang=\"en\">\n<head>\n<meta charset=\"utf-8\">\n"
-            "<meta name=\"viewport\" content=\"width=device-width, initial-scale=1\">\n"
-            f"<title>{_e(title)}</title>\n<style>{_CSS}</style>\n</head>\n<body>\n<h1>{_e(title)}</h1>\n"
-            + "".join(parts) + "</body>\n</html>\n")
+    return visible_controls("<!DOCTYPE html>\n<html lang=\"en\">\n<head>\n<meta charset=\"utf-8\">\n"
+                             "<meta name=\"viewport\" content=\"width=device-width, initial-scale=1\">\n"
+                             f"<title>{_e(title)}</title>\n<style>{_CSS}</style>\n</head>\n<body>\n<h1>{_e(title)}</h1>\n"
+                             + "".join(parts) + "</body>\n</html>\n")  # and any that reached the page unescaped
 
 
 def _verdict_html(d: dict) -> tuple[str, str]:
@@ -881,8 +884,6 @@ def _provenance_html(command, inputs) -> str:
 
 
 def _summary_lines(d: dict, command=None) -> list[str]:
-    import re
-
     _, sentence = _verdict_sentence(d)
     plain = html.unescape(re.sub("<[^>]+>", "", sentence))
     import textwrap

@@ -27,6 +27,7 @@ from conecal.model.detector import DetectorGrid
 from conecal.errors import ConecalError
 from conecal.io.jsonfile import to_json_text
 from conecal.io.safe import OutputSet, check_outputs
+from conecal.io.text import read_number
 from conecal.model.geometry import ScannerGeometry, ViewPose
 
 __all__ = ["TARGETS", "R_conecal2rtk", "pixel_matrices", "pose_from_pixel_matrix", "astra_vectors", "cil_vectors",
@@ -327,12 +328,9 @@ _RTK_MATRIX_TOL = 0.001
 def _rtk_number(elem, src) -> float:
     text = (elem.text or "").strip()
     try:
-        x = float(text)
-    except ValueError:
-        x = math.nan
-    if not math.isfinite(x) or "_" in text:
-        raise ConecalError(f"{src}: <{elem.tag}> holds {text[:40]!r}, not a finite number; fix the RTK geometry file")
-    return x
+        return read_number(text, elem.tag)
+    except ConecalError:
+        raise ConecalError(f"{src}: <{elem.tag}> holds {text[:40]!r}, not a finite number; fix the RTK geometry file") from None
 
 
 def rtk_matrix(*, sid, sdd, gantry, out_of_plane=0.0, in_plane=0.0, source_x=0.0, source_y=0.0, projection_x=0.0,
