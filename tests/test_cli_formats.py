@@ -244,3 +244,20 @@ def test_python_m_conecal_and_a_closed_pipe(tmp_path):
         p.stdout.close()  # the reader goes away after one line of 36000 (more than a pipe holds)
         err = p.stderr.read()
         assert p.wait(timeout=120) == 1 and err == b"", err
+
+
+def test_readme_python_examples_run(tmp_path, monkeypatch, capsys):
+    """Every ```python block of README.md runs, after the README's own `conecal simulate-markers` line made meas.json."""
+    import re
+    import shlex
+    import textwrap
+    from pathlib import Path
+
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text(encoding="utf-8")
+    blocks = [textwrap.dedent(b) for b in re.findall(r"```python\n(.*?)```", text, re.S)]
+    make = next(line.strip() for line in text.splitlines() if line.strip().startswith("conecal simulate-markers"))
+    assert blocks
+    monkeypatch.chdir(tmp_path)
+    assert main(shlex.split(make)[1:]) == 0
+    for block in blocks:
+        exec(compile(block, "README.md", "exec"), {})
