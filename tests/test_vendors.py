@@ -496,6 +496,10 @@ def test_bruker_360_repeat_is_left_out_with_a_note(tmp_path):
     m = scan_from_bruker(p)
     assert [im["angle_deg"] for im in m["images"]] == pytest.approx([0.0, -90.0, -180.0, -270.0])
     assert any("grain0004.tif (file 4) repeats the first view" in n for n in m["vendor"]["notes"])
+    _tifs(tmp_path, ["grain0005.tif"])
+    m = scan_from_bruker(p)
+    assert len(m["images"]) == 4 and any("1 TIFF file(s) numbered beyond Number Of Files = 5 (grain0005.tif)" in n
+                                         for n in m["vendor"]["notes"])
 
 
 def test_nikon_tiffs_beyond_projections_are_noted(tmp_path):
@@ -505,6 +509,11 @@ def test_nikon_tiffs_beyond_projections_are_noted(tmp_path):
     assert len(m["images"]) == 4
     assert any("2 TIFF file(s) numbered outside 1..Projections = 4 (part_0005.tif, ...) left out" in n
                for n in m["vendor"]["notes"])
+    # a full turn without an angle file: the 5th TIFF is the repeat at 360 deg
+    p = nikon_scan(tmp_path / "turn", n=4, step=90.0)
+    _tifs(tmp_path / "turn", ["part_0005.tif"])
+    assert any("part_0005.tif (projection 5, one more than Projections = 4) repeats the first view" in n
+               for n in scan_from_nikon(p)["vendor"]["notes"])
 
 
 def test_nikon_latin1_name_is_read(tmp_path):

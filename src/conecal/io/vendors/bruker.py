@@ -5,7 +5,7 @@ Keys read (case- and space-insensitive; section ``[System]`` or ``[Acquisition]`
 ``Camera X/Y Ratio`` (or ``CameraXYRatio``), ``Camera binning``, ``Image Pixel Size (um)``,
 ``Object to Source (mm)``, ``Camera to Source (mm)``, ``Optical Axis (line)``,
 ``Rotation Step (deg)``, ``Rotation Direction`` (``CC`` or ``CW``), ``Scanning Start Angle``,
-``Filename Prefix``, ``Filename Index Length``, ``Image Format``, ``Reference Intensity``,
+``Filename Prefix``, ``Image Format``, ``Reference Intensity``,
 ``Flat Field Correction``.
 
 Frame: the images are taken as the view from the source (row 0 on top), and the angles as the
@@ -25,7 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from conecal.io.vendors.common import (MAX_VIEWS, VendorFormatError, build_manifest, check_turn, check_views, data_anchor,
-                                      inside_folder, integer, number, relative_path, tiff_shape)
+                                      inside_folder, integer, number, numbered_tiffs, relative_path, tiff_shape)
 from conecal.io.vendors.frames import geometry_from_vectors
 from conecal.io.vendors.ini import IniFile
 
@@ -64,17 +64,14 @@ def _binning(text, src) -> tuple[int, int]:
     return bx, by
 
 
-def _find_files(folder: Path, prefix: str, digits: int, n: int, ext: str, src) -> list[Path]:
-    for e in (ext, ".tif", ".tiff"):
-        expected = [folder / f"{prefix}{k:0{digits}d}{e}" for k in range(n)]
-        if all(p.is_file() for p in expected):
-            return expected
-    pat = re.compile(rf"^{re.escape(prefix)}(\d+)\.tiff?$", re.IGNORECASE)
-    found = sorted((int(m.group(1)), q) for q in folder.iterdir() if (m := pat.match(q.name)) and q.is_file())
-    if len(found) != n:
-        raise VendorFormatError(f"{src}: Number Of Files = {n} but {len(found)} files '{prefix}NNNN.tif' are in "
-                                f"{folder}; fix Number Of Files or Filename Prefix")
-    return [q for _, q in found]
+def _find_files(folder: Path, prefix: str, n: int, src) -> tuple[list[Path], list[Path]]:
+    """The TIFFs ``<prefix><index>.tif`` numbered 0 to n - 1, and those numbered beyond (to be noted)."""
+    found, _ = numbered_tiffs(folder, prefix, src)
+    have = sum(1 for k in range(n) if k in found)
+    if have != n:
+        raise VendorFormatError(f"{src}: Number Of Files = {n} but {have} of the files '{prefix}NNNN.tif' numbered 0 "
+                                f"to {n - 1} are in {folder}; fix Number Of Files or Filename Prefix")
+    return [found[k] for k in range(n)], [found[k] for k in sorted(found) if k >= n]
 
 
 def scan_from_bruker(path, *, phantom=None, manifest_dir=None) -> dict:
@@ -83,8 +80,8 @@ def scan_from_bruker(path, *, phantom=None, manifest_dir=None) -> dict:
     Parameters
     ----------
     path : str or path
-        The ``.log`` file; the projections ``<Filename Prefix><index>.tif`` (index from 0, ``Filename
-        Index Length`` digits, default 4) lie beside it.
+        The ``.log`` file; the projections ``<Filename Prefix><index>.tif`` (index from 0, any number
+        of digits) lie beside it; files numbered beyond ``Number Of Files`` are left out with a note.
     phantom : dict, optional
         The phantom description to put in the manifest.
     manifest_dir : str or path, optional
@@ -124,7 +121,7 @@ def scan_from_bruker(path, *, phantom=None, manifest_dir=None) -> dict:
     pr, pc, bx, by, ratio = _pitch(ini, src, sod, sdd, notes)
     step, start, sign, direction = _rotation(ini, src, notes)
     check_turn(start, step, n_files, src, "Rotation Step (deg)")
-    files, shape = _projection_files(ini, p, n_files, n_rows, n_cols)
+    files, shape = _projection_files(ini, p, n_files, n_rows, n_cols, notes)
     if n_files >= 3 and abs(abs((n_files - 1) * step) - 360.0) <= 0.5 * abs(step):
         notes.append(f"{files[-1].name} (file {n_files - 1}) repeats the first view 360 deg on: left out (a duplicate "
                      "view would count twice)")
@@ -201,20 +198,23 @@ def _rotation(ini, src, notes):
     return step, start, sign, direction
 
 
-def _projection_files(ini, p, n_files, n_rows, n_cols):
-    """The projection TIFFs beside the log file and their shape (checked against the rows and columns)."""
+def _projection_files(ini, p, n_files, n_rows, n_cols, notes):
+    """The projection TIFFs beside the log file and their shape (checked against the rows and columns); appends to
+    ``notes``."""
     src = p
     prefix = _get(ini, "Filename Prefix")[1]
     if not prefix:
         raise VendorFormatError(f"{src}: key 'Filename Prefix' is missing; add it (the projections' name before "
                                 "the index)")
     prefix = prefix.replace("\\", "/").split("/")[-1]
-    digits = integer(_opt(ini, "Filename Index Length", default=4), "Filename Index Length", src, hi=12)
     fmt = (_get(ini, "Image Format")[1] or "TIFF").strip().upper()
     if fmt not in ("TIFF", "TIF"):
         raise VendorFormatError(f"{src}: Image Format = {fmt!r}; conecal reads TIFF projections only")
-    files = [inside_folder(f, p.parent, src, "the projection") for f in _find_files(p.parent, prefix, digits, n_files,
-                                                                                  ".tif", src)]
+    files, extra = _find_files(p.parent, prefix, n_files, src)
+    files = [inside_folder(f, p.parent, src, "the projection") for f in files]
+    if extra:
+        notes.append(f"{len(extra)} TIFF file(s) numbered beyond Number Of Files = {n_files} ({extra[0].name}"
+                     f"{', ...' if len(extra) > 1 else ''}) left out; fix Number Of Files if they belong to the scan")
     shape = tiff_shape(files[0], src)
     if shape != (n_rows, n_cols):
         raise VendorFormatError(f"{src}: Number Of Rows x Columns = {n_rows} x {n_cols} but {files[0].name} is "

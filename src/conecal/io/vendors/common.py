@@ -13,7 +13,7 @@ from conecal.io.formats import MAX_ANGLE_DEG
 
 __all__ = ["SCAN_FORMAT", "MAX_VIEWS", "MAX_ANGLE_DEG", "check_turn", "VendorFormatError", "where", "number", "integer", "relative_path",
            "check_views", "check_angles", "tiff_shape", "mirror_phantom", "build_manifest", "data_anchor",
-           "inside_folder", "sense_assumed"]
+           "inside_folder", "sense_assumed", "numbered_tiffs"]
 
 SCAN_FORMAT = "conecal/scan@1"
 #: the largest number of views a reader accepts
@@ -110,6 +110,28 @@ def inside_folder(path, folder, src, what: str = "the file") -> Path:
         raise VendorFormatError(f"{src}: {what} {path} lies outside the scan's folder {root} (through '..' or a "
                                 "symlink); copy the data into the folder") from None
     return Path(path)
+
+
+def numbered_tiffs(folder: Path, stem: str, src) -> tuple[dict, list[str]]:
+    """The TIFFs ``<stem><number>.tif`` of a folder (number -> path; a number given twice is refused), and the
+    names of its other TIFFs."""
+    pat = re.compile(rf"^{re.escape(stem)}(\d+)\.tiff?$", re.IGNORECASE)
+    try:
+        listing = list(folder.iterdir()) if folder.is_dir() else []
+    except OSError as exc:
+        raise VendorFormatError(f"{src}: cannot list {folder} ({exc.strerror}); check its permissions") from None
+    found, others = {}, []
+    for q in listing:
+        m = pat.match(q.name)
+        if m and q.is_file():
+            k = int(m.group(1))
+            if k in found:
+                raise VendorFormatError(f"{src}: two projections numbered {k} in {folder} ({found[k].name}, {q.name}); "
+                                        "remove one")
+            found[k] = q
+        elif q.suffix.lower() in (".tif", ".tiff"):
+            others.append(q.name)
+    return found, sorted(others)
 
 
 def check_views(n: int, src, key: str = "number of views") -> int:

@@ -28,8 +28,8 @@ from pathlib import Path
 import numpy as np
 
 from conecal.io.vendors.common import (MAX_ANGLE_DEG, MAX_VIEWS, VendorFormatError, build_manifest, check_turn,
-                                      check_views, data_anchor, inside_folder, integer, number, relative_path,
-                                      tiff_shape)
+                                      check_views, data_anchor, inside_folder, integer, number, numbered_tiffs,
+                                      relative_path, tiff_shape)
 from conecal.io.vendors.frames import geometry_from_vectors, rot_x, rot_z, vectors_from_geometry
 from conecal.io.vendors.ini import IniFile, read_vendor_text
 
@@ -296,30 +296,12 @@ def _find_angle_file(folders, name: str):
 # ---------------------------------------------------------------------------------------------
 # images
 
-def _listing(folder: Path, src) -> list[Path]:
-    try:
-        return list(folder.iterdir()) if folder.is_dir() else []
-    except OSError as exc:
-        raise VendorFormatError(f"{src}: cannot list {folder} ({exc.strerror}); check its permissions") from None
-
-
 def _find_projections(folder: Path, name: str, sep: str, n: int, src) -> tuple[list[Path], dict]:
     """The TIFFs ``<name><sep><k>.tif`` numbered 1 to n, and those numbered otherwise (number -> path)."""
-    pat = re.compile(rf"^{re.escape(name)}{re.escape(sep)}(\d+)\.tiff?$", re.IGNORECASE)
-    found, others = {}, []
-    for q in _listing(folder, src):
-        m = pat.match(q.name)
-        if m and q.is_file():
-            k = int(m.group(1))
-            if k in found:
-                raise VendorFormatError(f"{src}: two projections numbered {k} in {folder} ({found[k].name}, {q.name}); "
-                                        "remove one")
-            found[k] = q
-        elif q.suffix.lower() in (".tif", ".tiff"):
-            others.append(q.name)
+    found, others = numbered_tiffs(folder, f"{name}{sep}", src)
     have = sum(1 for k in range(1, n + 1) if k in found)
     if have != n:
-        other = f" (and {len(others)} other TIFF file(s), e.g. {sorted(others)[0]})" if others else ""
+        other = f" (and {len(others)} other TIFF file(s), e.g. {others[0]})" if others else ""
         raise VendorFormatError(f"{src}: Projections = {n} but {have} of the TIFF files '{name}{sep}NNNN.tif' "
                                 f"numbered 1 to {n} are in {folder}{other}; fix Projections, Name or InputSeparator, "
                                 "or add the projections")
