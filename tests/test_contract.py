@@ -301,6 +301,9 @@ ROWS = {
         lambda t, mp: ["project", str(_geom(t)), "--points", "0,0,0", "--angles-deg", "0,90,"], "empty entry", 2),
     "--points 1_0,0,0": (lambda t, mp: ["project", str(_geom(t)), "--points", "1_0,0,0"], "'1_0'", 2),
     "--seed 1_0": (lambda t, mp: ["simulate-markers", "-o", str(t / "m.json"), "--seed", "1_0"], "whole number", 2),
+    "--fix beta_deg=1_0": (lambda t, mp: ["calibrate", str(_meas(t)), "--fix", "beta_deg=1_0"], "must be a number", 2),
+    "--known-distance +t,-t,8_0": (lambda t, mp: ["calibrate", str(_meas(t)), "--bundle", "--known-distance",
+                                                  "+t,-t,8_0"], "not a distance", 2),
     "--i0 0x10": (lambda t, mp: ["simulate-scan", "-o", str(t / "s"), "--i0", "0x10"], "'0x10'", 2),
     # -- compare's readers --------------------------------------------------------------------------------
     "compare an RTK XML of version 4": (

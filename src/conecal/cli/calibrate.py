@@ -15,6 +15,7 @@ from conecal.errors import ConecalError, InconsistentDataError
 from conecal.io.formats import load_measurements
 from conecal.io.jsonfile import read_json, to_json_text
 from conecal.io.safe import OutputSet
+from conecal.io.text import read_number
 from conecal.io.scan import SCAN_FORMAT, load_scan, load_scan_header, negated_scan
 from conecal.io.vendors import sense_assumed
 from conecal.model.parameters import fix_parameter
@@ -82,8 +83,8 @@ def parse_fix(text: str) -> tuple[tuple[str, ...], dict]:
         value = None
         if eq:
             try:
-                value = float(val)
-            except ValueError:
+                value = read_number(val, f"--fix {name.strip()}")
+            except ConecalError:
                 raise ConecalError(f"--fix {name.strip()}={val}: the value must be a number in the name's units") from None
         fit_name, fit_value = fix_parameter(name.strip(), value)
         fixed.append(fit_name)
@@ -234,8 +235,8 @@ def _known_distance(text: str):
     if len(parts) != 3:
         raise argparse.ArgumentTypeError("--known-distance needs LABEL_A,LABEL_B,DISTANCE_MM, e.g. +t,-t,80")
     try:
-        d = float(parts[2])
-    except ValueError:
+        d = read_number(parts[2], "--known-distance")
+    except ConecalError:
         raise argparse.ArgumentTypeError(f"--known-distance: {parts[2]!r} is not a distance in mm") from None
     if not (np.isfinite(d) and d > 0):
         raise argparse.ArgumentTypeError(f"--known-distance: the distance must be positive and finite, got {parts[2]!r}")
