@@ -110,19 +110,21 @@ def test_crlb_efficiency_and_coverage_small_monte_carlo():
                         [bound["sdd_mm"]], bound["principal_point_mm"], bound["phantom_center_mm"]])
     rng = np.random.default_rng(7)
     truth = truth_values(g, c)
-    errs, inside = [], []
+    errs, inside, inside_D = [], [], []
     for _ in range(120):
         r = refine(simulate_markers(g, ph, ph.points_mm(c, A), angles, noise_mm=0.01, rng=rng))
         err = values(r) - truth
         errs.append(err)
         inside.append(np.abs(err) <= r.t95 * stds(r))
-        lo, hi = r.interval95("sdd_mm")
-        assert lo < r.geometry.D_mm < hi
+        lo, hi = r.interval95("sdd_mm")  # the reported interval, against the true D
+        inside_D.append(lo <= g.D_mm <= hi)
     errs = np.array(errs)
     ratio = errs.std(0) / b
     assert np.all((ratio > 0.8) & (ratio < 1.2)), ratio  # sampling spread of 120 trials: about 6 %
     cover = np.mean(inside)
     assert 0.92 <= cover <= 0.98, cover
+    # 120 trials at 95 % coverage: 108-119 inside but for 1 % of seeds (binomial)
+    assert 108 <= sum(inside_D) <= 119, sum(inside_D)
 
 
 def test_outliers_are_flagged_and_harmless():

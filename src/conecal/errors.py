@@ -6,7 +6,15 @@ to do about it. The command line prints that line and exits non-zero, without a 
 
 
 class ConecalError(Exception):
-    """Base class of every error conecal raises on bad input or untrustworthy data."""
+    """Base class of every error conecal raises on bad input or untrustworthy data.
+
+    Examples
+    --------
+    Catch this one class to catch every refusal (each subclass says what kind it is):
+
+    >>> issubclass(NoRedundancyError, ConecalError), issubclass(FormatError, ValueError)
+    (True, False)
+    """
 
 
 class FormatError(ConecalError):

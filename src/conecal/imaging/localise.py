@@ -59,7 +59,16 @@ class Localisation:
 
 
 def attenuation(image, I0=None, flat=None, dark=None) -> tuple[np.ndarray, float]:
-    """-log(I / I0) of an image, with flat and dark fields when given; returns (p, I0)."""
+    """-log(I / I0) of an image, with flat and dark fields when given; returns (p, I0).
+
+    Examples
+    --------
+    >>> p, I0 = attenuation([[1000.0, 500.0]], I0=1000.0)
+    >>> p.round(4).tolist(), I0
+    ([[-0.0, 0.6931]], 1000.0)
+
+    Without I0 the median of the image is taken (most pixels see the open beam).
+    """
     img = np.asarray(image, dtype=float)
     if dark is not None:
         img = img - dark

@@ -31,7 +31,17 @@ __all__ = ["chord_sphere", "chord_cone", "patch_rays", "render_rays", "render_pa
 
 
 def chord_sphere(F, d, center, radius) -> np.ndarray:
-    """Chord lengths of rays F + t d (d unit, shape (N, 3)) through a sphere."""
+    """Chord lengths of rays F + t d (d unit, shape (N, 3)) through a sphere.
+
+    Examples
+    --------
+    A ray through the centre crosses a diameter; one 0.6 radii off it, 2 sqrt(1 - 0.36) radii:
+
+    >>> F = np.zeros(3)
+    >>> d = np.array([[1.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
+    >>> chord_sphere(F, d, [10.0, 0.0, 0.0], 1.0).tolist(), chord_sphere(F, d[:1], [10.0, 0.6, 0.0], 1.0).round(9).tolist()
+    ([2.0, 2.0], [1.6])
+    """
     w = np.asarray(center) - F
     b = d @ w if d.ndim == 2 else d * w
     disc = radius**2 - (w @ w - b**2)
@@ -43,6 +53,18 @@ def chord_cone(F, d, apex, radius, height) -> np.ndarray:
 
     The cone is {p : apex_z - height <= p_z <= apex_z, |p_xy - apex_xy| <= (apex_z - p_z) tan(alpha)},
     tan(alpha) = radius / height: the lateral surface, the base disk and everything inside.
+
+    Examples
+    --------
+    A ray along the axis crosses the whole height; a horizontal ray at half height, the
+    diameter of the cross-section there (2 x 1 mm for a cone of base radius 2 mm):
+
+    >>> F = np.array([0.0, 0.0, 100.0])
+    >>> float(chord_cone(F, np.array([[0.0, 0.0, -1.0]]), [0.0, 0.0, 0.0], 2.0, 8.0)[0])
+    8.0
+    >>> F = np.array([100.0, 0.0, -4.0])
+    >>> round(float(chord_cone(F, np.array([[-1.0, 0.0, 0.0]]), [0.0, 0.0, 0.0], 2.0, 8.0)[0]), 12)
+    2.0
     """
     F = np.asarray(F, dtype=float)
     A = np.asarray(apex, dtype=float)

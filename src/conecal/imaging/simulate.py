@@ -94,6 +94,16 @@ def cylinder_transmission(pose, det: DetectorGrid, axis_xy_mm, radius_mm: float,
     Returns
     -------
     ndarray, shape (len(rows), len(cols))
+
+    Examples
+    --------
+    A 20 mm PMMA-like cylinder on the axis: the central ray crosses about 20 mm of it:
+
+    >>> from conecal.model.section7 import section7_geometry
+    >>> det = DetectorGrid.centred((64, 64), 0.5)
+    >>> T = cylinder_transmission(section7_geometry().pose(0.0), det, (0.0, 0.0), 10.0, (-20.0, 20.0), 0.02)
+    >>> print(f"{T.min():.3f} {T[0, 0]:.1f}")
+    0.669 1.0
     """
     rows = np.arange(det.shape[0]) if rows is None else np.asarray(rows)
     cols = np.arange(det.shape[1]) if cols is None else np.asarray(cols)

@@ -34,6 +34,18 @@ class DetectorGrid:
     pixel_pitch_mm : float or (pitch_row, pitch_col)
     reference_px : (r_ref, c_ref)
         Pixel position of the detector reference point R (u = v = 0).
+
+    Examples
+    --------
+    Rows count down and v points up; the reference pixel is (u, v) = (0, 0):
+
+    >>> det = DetectorGrid.centred((5, 7), 0.1)
+    >>> det.reference_px
+    (2.0, 3.0)
+    >>> det.px_to_uv(0, 3).round(6).tolist()
+    [0.0, 0.2]
+    >>> det.uv_to_px(det.px_to_uv(1.5, 4.25)).round(9).tolist()
+    [1.5, 4.25]
     """
 
     shape: tuple

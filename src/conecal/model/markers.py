@@ -17,7 +17,19 @@ MAX_MARKER = 1000.0
 
 @dataclass(frozen=True)
 class Marker:
-    """A physical marker: ``kind`` "ball" (radius_mm) or "cone" (radius_mm of the base, height_mm)."""
+    """A physical marker: ``kind`` "ball" (radius_mm) or "cone" (radius_mm of the base, height_mm).
+
+    Examples
+    --------
+    >>> Marker("cone", 2.0, 8.0).to_spec()
+    {'marker': 'cone', 'marker_radius_mm': 2.0, 'marker_mu_per_mm': 0.2, 'marker_height_mm': 8.0}
+    >>> Marker("cone", 2.0, 8.0).bounding_points([0, 0, 0]).shape  # the apex and 16 points of the base
+    (17, 3)
+    >>> Marker("disk")
+    Traceback (most recent call last):
+    ...
+    conecal.errors.ConecalError: unknown marker 'disk'; use 'ball' or 'cone'
+    """
 
     kind: str = "ball"
     radius_mm: float = 1.0

@@ -16,6 +16,12 @@ def section7_geometry() -> ScannerGeometry:
     """The paper's section 7 scanner: F = (101, 1, 0) mm, R = (-50, 0, 0) mm, beta = -5, gamma = 4 deg.
 
     R = (-50, 0, 0) reproduces Table 1's D, Pu, Pv (see the paper notes); Table 3 prints Ry = 1.
+
+    Examples
+    --------
+    >>> g = section7_geometry()
+    >>> round(g.D_mm, 1)
+    150.4
     """
     return ScannerGeometry.from_deg(beta_deg=-5.0, gamma_deg=4.0, source_mm=(101.0, 1.0), detector_ref_mm=(-50.0, 0.0, 0.0))
 

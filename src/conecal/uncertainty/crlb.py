@@ -31,6 +31,19 @@ def crlb(geometry: ScannerGeometry, phantom, *, angles_deg, noise_mm: float, cen
     give the points as ``point_mm`` (label -> point in the object frame at stage angle 0): the
     bound is that of fitting the scanner and the points together, the scale held by the
     phantom's scale.
+
+    Examples
+    --------
+    The section 7 octahedron over 36 views with 0.01 mm of marker noise:
+
+    >>> import numpy as np
+    >>> from conecal.model.phantoms import Octahedron
+    >>> from conecal.model.section7 import section7_geometry, section7_octahedron_pose
+    >>> c, A = section7_octahedron_pose()
+    >>> b = crlb(section7_geometry(), Octahedron(40.0), angles_deg=np.arange(0, 360, 10.0), noise_mm=0.01,
+    ...          center_mm=c, R_phantom2scanner=A)
+    >>> print(f"D: {b['std']['sdd_mm']:.4f} mm")
+    D: 0.0113 mm
     """
 
     ang = np.atleast_1d(np.asarray(angles_deg, dtype=float))

@@ -38,6 +38,17 @@ def two_view_std(geometry: ScannerGeometry, phantom: Octahedron, center_mm, R_ph
     """Standard deviation of the two-view formulas, to first order in the marker noise.
 
     ``noise_mm`` is one standard deviation for u and v, or a pair (sigma_u, sigma_v).
+
+    Examples
+    --------
+    The section 7 setup with 0.01 mm of noise on every marker (in the order of
+    :data:`conecal.model.parameters.PARAMETERS`: D is the fifth):
+
+    >>> from conecal.model.section7 import section7_geometry, section7_octahedron_pose
+    >>> c, A = section7_octahedron_pose()
+    >>> std = two_view_std(section7_geometry(), Octahedron(40.0), c, A, 0.01)
+    >>> print(f"D: {std[4]:.3f} mm")
+    D: 0.067 mm
     """
     pts = phantom.points_mm(center_mm, R_phantom2scanner)
     labels = list(pts)
