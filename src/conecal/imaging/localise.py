@@ -665,6 +665,7 @@ def _k_residuals(Mc, ci0, cj0, base_box, phi_box, obs, I0, rowcol, colsign, icol
 
 _LM_TOL = 1e-2  # Gauss-Newton stops at a step below 0.1 std (taken blind): within 0.01 std of the root
 _GROW_PX = 0.25  # the margin (px) of the fitted marker's edge for its motion during the fit
+_SMOOTH_TOL = {"ball": 0.05, "cone": 0.01}  # a one-ray pixel's error allowed (noise units; see fit_marker)
 _BACKGROUNDS = {"none": 0, "constant": 0, "plane": 2, "quadratic": 5, "cubic": 9}
 
 
@@ -1229,7 +1230,7 @@ def _start_background(obs, phi_box, ring):
 def fit_marker(image: np.ndarray, I0: float, pose: ViewPose, det: DetectorGrid, marker: Marker, start_rc,
                depth_fraction: float, *, blur_px: float | None = 0.5, supersample: int = 4, pad: int = 6,
                fit_depth: bool = True, fit_size: bool = False, others=(), background: str = "quadratic",
-               adaptive: bool = True, smooth_tol: float = 0.05, max_iter: int = 30, origin=(0, 0),
+               adaptive: bool = True, smooth_tol: float | None = None, max_iter: int = 30, origin=(0, 0),
                engine: str = "auto") -> Localisation:
     """Fit the exact shadow model of a marker to the grey values around it.
 
@@ -1271,8 +1272,11 @@ def fit_marker(image: np.ndarray, I0: float, pose: ViewPose, det: DetectorGrid, 
     adaptive : bool
         Supersample only the pixels near an edge (where the transmission is not smooth to within
         ``smooth_tol`` of the pixel's Poisson noise at I0); False supersamples every pixel.
-    smooth_tol : float
-        Largest error of a pixel's one-ray mean allowed, in units of its noise (about).
+    smooth_tol : float or None
+        Largest error of a pixel's one-ray mean allowed, in units of its noise (about); None:
+        0.05 for balls, 0.01 for cones. The error is systematic: over the hundreds of pixels of
+        a cone's shadow 0.05 biased the apex along the axis by 0.005-0.01 px on images the model
+        did not make (``benchmarks/bench_images.py``).
     max_iter : int
         Gauss-Newton iterations at most.
     origin : (row, col)
@@ -1311,6 +1315,8 @@ def fit_marker(image: np.ndarray, I0: float, pose: ViewPose, det: DetectorGrid, 
     free = np.ones(x0.size, dtype=bool)
     if not fit_depth or fit_size:
         free[idx["depth"]] = False
+    if smooth_tol is None:
+        smooth_tol = _SMOOTH_TOL[marker.kind]
     tol = smooth_tol * 3.0 / math.sqrt(max(float(x0[4]), 1.0))  # |T(centre) - mean T(corners)| ~ 3x the error
     shape = _FittedShape(pose, det, marker, model, idx, adaptive, supersample)
     x, r, H, nfev, ok = _fit_with_ray_updates(model, shape, lambda x: model.residuals(x, idx, obs), x0, free,
@@ -1476,7 +1482,8 @@ def fit_markers(image: np.ndarray, I0: float, pose: ViewPose, det: DetectorGrid,
 
 
 def marker_crlb(pose: ViewPose, det: DetectorGrid, marker: Marker, point_mm, I0: float, *, blur_px: float = 0.5,
-                supersample: int = 4, pad: int = 6, background: str = "quadratic", others=(), engine: str = "auto") -> dict:
+                supersample: int = 4, pad: int = 6, background: str = "quadratic", others=(), fit_blur: bool = False,
+                fit_size: bool = False, engine: str = "auto") -> dict:
     """Cramer-Rao bound (px) of the projected marker position under Poisson noise.
 
     Parameters
@@ -1490,6 +1497,10 @@ def marker_crlb(pose: ViewPose, det: DetectorGrid, marker: Marker, point_mm, I0:
     blur_px, supersample, pad, background, others
         The image model and window of :func:`fit_marker` (every pixel supersampled here); with
         ``background="none"`` the bound of a known flat background.
+    fit_blur, fit_size : bool
+        The bound when the blur (``blur_px=None`` in :func:`fit_marker`; its true value
+        ``blur_px``) or the marker's size (``fit_size=True``: the depth held, the sizes free) is
+        estimated too.
 
     Returns
     -------
@@ -1508,21 +1519,28 @@ def marker_crlb(pose: ViewPose, det: DetectorGrid, marker: Marker, point_mm, I0:
     nbg = _BACKGROUNDS.get(background)
     if nbg is None:
         raise ConecalError(f"unknown background {background!r}; use one of {sorted(_BACKGROUNDS)}")
-    model = _ShadowModel(pose, det, marker, box, int(math.ceil(4 * blur_px)) + 1, supersample, background, others,
-                         blur_px, False, s, engine)
+    margin = int(math.ceil(4 * (blur_px + (0.01 if fit_blur else 0.0)))) + 1
+    model = _ShadowModel(pose, det, marker, box, margin, supersample, background, others,
+                         None if fit_blur else blur_px, bool(fit_size), s, engine)
     model.set_rays(np.full(model.shape, int(supersample)))
-    x = np.array([rc[0], rc[1], s, 1.0, float(I0)] + [0.0] * nbg)
-    idx = {"bg": np.arange(5, 5 + nbg)}
+    idx, x = _start_parameters(rc, s, I0, nbg, None if fit_blur else blur_px, fit_size, marker)
+    if fit_blur:
+        x[idx["blur"]] = blur_px
     # central differences of the image model as simulated (every pixel supersampled): the
     # derivative of the expected image itself
     lam = model.evaluate(x, idx, want_jac=False)[0]
+    steps = {"row": 1e-3, "col": 1e-3, "depth": 1e-6, "mu_scale": 1e-5, "I0": 1e-3 * I0, "blur": 1e-3,
+             "radius_scale": 1e-5, "height_scale": 1e-5}
+    keep = [i for n, i in idx.items() if n != "bg" and not (fit_size and n == "depth")]  # row, col first
     J = np.empty((lam.size, x.size))
-    steps = [1e-3, 1e-3, 1e-6, 1e-5, 1e-3 * I0] + [1e-5] * nbg
-    for i, h in enumerate(steps):
+    for i in range(x.size):
+        name = next(n for n, k in idx.items() if n != "bg" and k == i)
+        h = steps.get(name, 1e-5)  # bg0, bg1, ...: 1e-5
         xp, xm = x.copy(), x.copy()
         xp[i] += h
         xm[i] -= h
         J[:, i] = (model.evaluate(xp, idx, want_jac=False)[0] - model.evaluate(xm, idx, want_jac=False)[0]) / (2 * h)
+    J = J[:, sorted(keep)]
     Fi = (J / lam[:, None]).T @ J
     C = np.linalg.inv(Fi)
     return {"row_px": float(math.sqrt(C[0, 0])), "col_px": float(math.sqrt(C[1, 1])),
