@@ -806,3 +806,26 @@ def test_nxtomo_package_log_stays_off_stderr(tmp_path, capsys):
     assert main(["scan-from", str(p), "-o", str(tmp_path / "scan2.json")]) == 2
     err = capsys.readouterr().err
     assert len(err.strip().splitlines()) == 1 and "parallel-beam" in err
+
+
+SKYSCAN = Path(__file__).parent / "data" / "skyscan"
+
+
+def test_bruker_skyscan1278_log_as_written(tmp_path):
+    """A real SkyScan1278 log (Latin-1, CRLF; tests/data/skyscan/NOTICE): 360 projections of 1 deg over a full
+    turn (no repeat to leave out), a cropped detector noted, the distances and pitch as the log says."""
+    shutil.copy(SKYSCAN / "Pup16_6mT_.log", tmp_path / "Pup16_6mT_.log")
+    tifffile.imwrite(tmp_path / "image.tif", np.full((1944, 860), 40000, np.uint16))
+    for k in range(360):
+        os.symlink("image.tif", tmp_path / f"Pup16_6mT_{k:08d}.tif")
+    m = scan_from(tmp_path / "Pup16_6mT_.log")
+    assert m["detector"]["shape"] == [1944, 860] and m["detector"]["pixel_pitch_mm"] == pytest.approx([0.075, 0.075])
+    assert len(m["images"]) == 360 and m["images"][0]["file"] == "Pup16_6mT_00000000.tif"
+    assert m["images"][359]["angle_deg"] == pytest.approx(-359.0)  # CC: the object at -k step
+    g = m["nominal"]
+    assert g["sdd_mm"] == pytest.approx(286.0) and g["source_mm"] == pytest.approx([200.0, 0.0, 0.0])
+    # the central ray on row Optical Axis (line) = 964; the reference row is the centre, 971.5
+    assert g["principal_point_mm"][1] == pytest.approx((971.5 - 964) * 0.075)
+    notes = " | ".join(m["vendor"]["notes"])
+    assert "Partial Width = 56%, Image crop origin X = 338: a cropped detector" in notes
+    assert "repeats the first view" not in notes and "Image Pixel Size" not in notes

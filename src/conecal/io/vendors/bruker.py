@@ -1,6 +1,7 @@
 """Bruker SkyScan scans: the acquisition ``.log`` file and its projection TIFFs.
 
-Keys read (case- and space-insensitive; section ``[System]`` or ``[Acquisition]``):
+Keys read (case- and space-insensitive; from ``[Acquisition]``, else ``[System]``; the sections NRecon
+adds, ``[Reconstruction]`` and ``[File name convention]``, describe its output and are not read):
 ``Number Of Files``, ``Number Of Rows``, ``Number Of Columns``, ``Camera Pixel Size (um)``,
 ``Camera X/Y Ratio`` (or ``CameraXYRatio``), ``Camera binning``, ``Image Pixel Size (um)``,
 ``Object to Source (mm)``, ``Camera to Source (mm)``, ``Optical Axis (line)``,
@@ -32,11 +33,17 @@ from conecal.io.vendors.ini import IniFile
 __all__ = ["scan_from_bruker"]
 
 
+#: the sections the scan's keys live in, in order; [Reconstruction] and [File name convention] describe
+#: NRecon's output (their own Filename Prefix, Pixel Size, ...) and are not read
+_SECTIONS = ("acquisition", "system")
+
+
 def _get(ini: IniFile, *keys):
     for k in keys:
-        v = ini.get(k)
-        if v is not None and v != "":
-            return k, v
+        for section in _SECTIONS:
+            v = ini.get(k, section)
+            if v is not None and v != "":
+                return k, v
     return keys[0], None
 
 
@@ -137,9 +144,10 @@ def scan_from_bruker(path, *, phantom=None, manifest_dir=None) -> dict:
     if image_rotation:
         notes.append(f"Image Rotation = {image_rotation:g} deg (an in-plane detector rotation) is not in the nominal "
                      "geometry: its sign convention is not documented; calibrate gamma instead")
+    _note_crop(ini, notes)
     nominal = _nominal_geometry(sod, sdd, ref, axis_row, pr, pc)
     base, data_root = data_anchor(p.parent, manifest_dir if manifest_dir is not None else p.parent)
-    angles = [sign * (start + k * step) for k in range(len(files))]
+    angles = [sign * (start + k * step) + 0.0 for k in range(len(files))]  # + 0.0: no -0.0
     images = [{"file": relative_path(f, base), "angle_deg": float(a), "shift_mm": 0.0} for f, a in zip(files, angles)]
     acq = _acquisition(ini, notes)
     vendor = {"kind": "bruker", "file": relative_path(p, base), "mirrored": False, "sense_assumed": True,
@@ -152,6 +160,17 @@ def scan_from_bruker(path, *, phantom=None, manifest_dir=None) -> dict:
               "notes": notes}
     return build_manifest(shape=(n_rows, n_cols), pitch_rc=(pr, pc), reference_px=ref, images=images, phantom=phantom,
                           nominal=nominal, vendor=vendor, acquisition=acq, data_root=data_root)
+
+
+def _note_crop(ini, notes) -> None:
+    """A note for a cropped detector (``Partial Width``, ``Image crop origin X``): the central ray's column is
+    then unknown (the log does not give the full width), so the nominal one, the centre column, is a guess."""
+    width = (_get(ini, "Partial Width")[1] or "OFF").strip().upper()
+    crop_x = _get(ini, "Image crop origin X")[1]
+    cropped = width not in ("OFF", "100%") or (crop_x is not None and crop_x.strip() not in ("", "0"))
+    if cropped:
+        notes.append(f"Partial Width = {width}, Image crop origin X = {crop_x}: a cropped detector; the nominal "
+                     "principal point's column (the image's centre column) is a guess: calibrate Pu")
 
 
 def _pitch(ini, src, sod, sdd, notes):

@@ -71,8 +71,9 @@ def integer(value, key: str, src, *, lo: int = 1, hi: int | None = None) -> int:
 
 
 def relative_path(path, manifest_dir) -> str:
-    """``path`` relative to the manifest's folder, with forward slashes."""
-    return Path(os.path.relpath(Path(path).resolve(), Path(manifest_dir).resolve())).as_posix()
+    """``path`` relative to the manifest's folder, with forward slashes (a file that is a link keeps its name)."""
+    p = Path(path)
+    return Path(os.path.relpath(p.parent.resolve() / p.name, Path(manifest_dir).resolve())).as_posix()
 
 
 def data_anchor(data_dir, manifest_dir) -> tuple[Path, str | None]:
