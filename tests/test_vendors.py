@@ -599,6 +599,9 @@ def test_nikon_export_never_writes_through_a_planted_symlink(tmp_path):
     os.symlink(victim, tmp_path / ".out.xtekct.tmp")
     export_nikon(_geometry_of(_random_nikon_keys(np.random.default_rng(1))), p, tmp_path / "out.xtekct")
     assert victim.read_text() == "keep me" and not (tmp_path / "out.xtekct").is_symlink()
+    # the template's own geometry written back: the copy is the template, byte for byte
+    export_nikon(scan_from_nikon(p)["nominal"], p, tmp_path / "same.xtekct")
+    assert (tmp_path / "same.xtekct").read_bytes() == p.read_bytes()
     assert read_xtekct(tmp_path / "out.xtekct").get("SrcToObject", "xtekct") is not None
 
 

@@ -210,11 +210,20 @@ def _costs(geometry: dict, values: dict, present: set, not_held: list, cor_pair:
     return cost, report_missing
 
 
+def _same_value(text: str, value: float) -> bool:
+    """Whether a template's value already says ``value`` (then its bytes are kept as they are)."""
+    try:
+        old = float(text.strip())
+    except ValueError:
+        return False
+    return math.isfinite(old) and abs(old - value) <= 1e-12 * max(1.0, abs(value))
+
+
 def _write_copy(template, out: Path, written: dict, added: list) -> None:
     """Write (atomically) the template with the ``written`` values, the ``added`` keys appended to [XTekCT].
 
-    Byte for byte: every byte of a line that is not a geometry key's value is copied (the encoding, e.g.
-    Latin-1 names, and the line ends, CRLF or LF, stay as they are).
+    Byte for byte: every byte of a line that is not a geometry key's changed value is copied (the encoding,
+    e.g. Latin-1 names, the line ends, CRLF or LF, and a value the geometry does not change stay as they are).
     """
     lines = Path(template).read_bytes().splitlines(keepends=True)
     newline = next((ln[len(ln.rstrip(b"\r\n")):] for ln in lines if ln.endswith(b"\n")), b"\r\n")
@@ -232,7 +241,7 @@ def _write_copy(template, out: Path, written: dict, added: list) -> None:
         if section != "xtekct" or "=" not in s:
             continue
         k = norm.get(IniFile.norm(s.split("=", 1)[0]))
-        if k is not None:
+        if k is not None and not _same_value(s.split("=", 1)[1], written[k]):
             key_part = body.split(b"=", 1)[0]
             lines[i] = key_part + b"=" + _fmt(written[k]).encode("ascii") + line[len(body):]
     if section == "xtekct" and insert_at is None:
