@@ -832,3 +832,24 @@ def test_bruker_skyscan1278_log_as_written(tmp_path):
     notes = " | ".join(m["vendor"]["notes"])
     assert "Partial Width = 56%, Image crop origin X = 338: a cropped detector" in notes
     assert "repeats the first view" not in notes and "Image Pixel Size" not in notes
+
+
+def test_nxtomo_virtual_dataset_inside_the_folder_is_read(tmp_path):
+    """As ESRF's NXtomo files do: the detector data a virtual dataset of frames stored in another file of the
+    scan's folder: accepted, and the frames read through it."""
+    import h5py
+
+    p = nxtomo_scan(tmp_path / "scan.nx")
+    frames = np.arange(7 * ROWS * COLS, dtype=np.uint16).reshape(7, ROWS, COLS) + 100
+    with h5py.File(tmp_path / "frames_0000.h5", "w") as g:
+        g["data"] = frames
+    with h5py.File(p, "a") as f:
+        grp = f["entry0000/instrument/detector"]
+        del grp["data"]
+        layout = h5py.VirtualLayout(shape=frames.shape, dtype=np.uint16)
+        layout[:] = h5py.VirtualSource("frames_0000.h5", "data", shape=frames.shape)
+        grp.create_virtual_dataset("data", layout)
+    m = scan_from(p, phantom={"kind": "octahedron", "delta_mm": 20.0})
+    (tmp_path / "scan.json").write_text(json.dumps(m))
+    scan = load_scan(tmp_path / "scan.json")
+    np.testing.assert_array_equal(read_image(scan.images[1].file, (ROWS, COLS)), frames[3])
