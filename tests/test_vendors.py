@@ -607,7 +607,7 @@ def test_nikon_export_never_writes_through_a_planted_symlink(tmp_path):
 
 # --------------------------------------------------------------------------------------------- manifests written elsewhere
 
-def test_manifest_written_elsewhere_records_the_data_root(tmp_path):
+def test_manifest_written_elsewhere_records_the_data_root(tmp_path, capsys):
     p = nikon_scan(tmp_path / "share" / "scan")
     (tmp_path / "work").mkdir()
     m = scan_from(p, phantom={"kind": "octahedron", "delta_mm": 20.0}, manifest_dir=tmp_path / "work")
@@ -616,6 +616,11 @@ def test_manifest_written_elsewhere_records_the_data_root(tmp_path):
     (tmp_path / "work" / "scan.json").write_text(json.dumps(m))
     scan = load_scan(tmp_path / "work" / "scan.json")
     assert scan.images[3].file == tmp_path.resolve() / "share" / "scan" / "part_0004.tif"
+    # the command says where the files are named from
+    from conecal.cli import main
+
+    assert main(["scan-from", str(p), "-o", str(tmp_path / "work" / "cli.json")]) == 0
+    assert f"note: the images are named relative to data_root {m['data_root']}" in capsys.readouterr().out
     # a manifest in the data's folder, or above it, names the files relative to itself (no data_root)
     assert "data_root" not in scan_from(p, manifest_dir=tmp_path)
     assert scan_from(p, manifest_dir=tmp_path)["images"][0]["file"] == "share/scan/part_0001.tif"
