@@ -41,9 +41,10 @@ from conecal.model.phantoms import Octahedron  # noqa: E402
 from conecal.model.section7 import section7_geometry, section7_octahedron_pose  # noqa: E402
 from conecal.imaging.render import shadow_box  # noqa: E402
 
-PSFS = {"Gaussian 0.5 px": dict(kind="gauss"), "double Gaussian": dict(kind="double"),
-        "Lorentzian": dict(kind="lorentz"), "Gaussian + 5 % scatter": dict(kind="gauss", scatter=0.05,
-                                                                            scatter_gradient=0.5)}
+# one reach (15 px) for every PSF: the rays of each marker are traced once, for all of them
+PSFS = {"Gaussian 0.5 px": dict(kind="gauss", radius_px=15), "double Gaussian": dict(kind="double", radius_px=15),
+        "Lorentzian": dict(kind="lorentz", radius_px=15),
+        "Gaussian + 5 % scatter": dict(kind="gauss", radius_px=15, scatter=0.05, scatter_gradient=0.5)}
 MODES = {"blur given": dict(blur_px=0.5), "blur fitted": dict(blur_px=None),
          "blur, size fitted": dict(blur_px=None, fit_size=True)}
 
@@ -100,10 +101,11 @@ def independent_table(kind, seeds, psfs):
     print(f"{'PSF':>24s} {'fit':>18s} {'bias row':>9s} {'bias col':>9s} {'RMS':>7s} {'CRLB':>7s} {'RMS/CRLB':>8s} "
           f"{'ms/fit':>7s}")
     rows = []
+    fine = [{} for _ in cases]  # the traced rays of each marker, kept for every PSF
     for pname in psfs:
         popts = PSFS[pname]
-        lams = [render(pose, det, [(mk.kind, p, mk.radius_mm, mk.height_mm, mk.mu_per_mm)], box, I0=1e4, **popts)
-                for pose, mk, p, rc, s, box in cases]
+        lams = [render(pose, det, [(mk.kind, p, mk.radius_mm, mk.height_mm, mk.mu_per_mm)], box, I0=1e4, fine=f,
+                       **popts) for f, (pose, mk, p, rc, s, box) in zip(fine, cases)]
         for mname, mopts in MODES.items():
             bias = np.array([_fit(lam, box, det, pose, mk, rc, s, 1e4, mopts)
                              for lam, (pose, mk, p, rc, s, box) in zip(lams, cases)])

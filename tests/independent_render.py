@@ -188,7 +188,7 @@ def transmission(pose, det, markers, box, *, ss=7, margin=0):
 
 
 def render(pose, det, markers, box, *, I0=1e4, kind="gauss", sigma_px=0.5, scatter=0.0, scatter_gradient=0.0,
-           scatter_sigma_px=40.0, background=None, ss=7, rng=None, **psf_options):
+           scatter_sigma_px=40.0, background=None, ss=7, rng=None, fine=None, **psf_options):
     """Expected (or, with ``rng``, Poisson) counts of the pixel box (r0, r1, c0, c1).
 
     I = I0 * bg * box_pixel(T_fine conv PSF) + S,   S = scatter * I0 * (1 + scatter_gradient * x) * blur_wide(.)
@@ -196,10 +196,17 @@ def render(pose, det, markers, box, *, I0=1e4, kind="gauss", sigma_px=0.5, scatt
     x runs from -1 to 1 across the box's columns and blur_wide is a Gaussian of
     ``scatter_sigma_px`` (the object's own scatter, smooth; its mean ``scatter`` of the open
     beam). ``background`` (the box's shape) multiplies the beam: a real flat-corrected projection.
+    ``fine``: a dict in which the fine image of each (box, margin) is kept, to apply other PSFs
+    to the same markers without tracing the rays again.
     """
     k = psf(kind, sigma_px, ss=ss, **psf_options)
     m = (k.shape[0] // 2 + ss - 1) // ss  # the kernel's reach in pixels
-    T = transmission(pose, det, markers, box, ss=ss, margin=m)
+    if fine is not None and m in fine:
+        T = fine[m]
+    else:
+        T = transmission(pose, det, markers, box, ss=ss, margin=m)
+        if fine is not None:
+            fine[m] = T
     Tb = fftconvolve(T - 1.0, k, mode="same") + 1.0  # T = 1 beyond the margin
     nr, nc = T.shape[0] // ss, T.shape[1] // ss
     Tb = Tb.reshape(nr, ss, nc, ss).mean((1, 3))  # each pixel integrates its area
