@@ -3,6 +3,7 @@
 import json
 import math
 import os
+import re
 import shutil
 import subprocess
 import sys
@@ -109,12 +110,60 @@ def test_point_phantom_four_views_falls_back_to_analytic(tmp_path, capsys):
     assert code == 0 and "quarter-turn" in text and "no redundancy" in text
 
 
-def test_demo_runs(capsys):
-    code, text, _ = run(["demo"], capsys)
+_DEMO_ROW = re.compile(r"^\s+(\w+_(?:mm|deg))\s+(-?[\d.]+)\s+(-?[\d.]+)\s+(-?[\d.]+)(?:\s+(-?[\d.]+))?(?:\s+(-?[\d.]+))?\s*$")
+
+
+def _demo_tables(text):
+    """The parameter tables of ``conecal demo``: a list of {name: (true, estimate, residual, std or None)}."""
+    tables, cur = [], None
+    for line in text.splitlines():
+        if line.strip().startswith("parameter "):
+            cur = {}
+            tables.append(cur)
+            has_std = " std " in line
+            continue
+        m = _DEMO_ROW.match(line) if cur is not None else None
+        if m:
+            true, est, res = (float(m.group(k)) for k in (2, 3, 4))
+            cur[m.group(1)] = (true, est, res, float(m.group(5)) if has_std else None)
+        elif cur and not line.strip():  # a blank line after the rows ends the table
+            cur = None
+    return tables
+
+
+def _check_demo_table(table):
+    g = section7_geometry()
+    truth = {"D_mm": g.D_mm, "Pu_mm": g.Pu_mm, "Pv_mm": g.Pv_mm, "beta_deg": -5.0, "gamma_deg": 4.0,
+             "Fx_mm": 101.0, "Fy_mm": 1.0, "Rx_mm": -50.0, "Ry_mm": 0.0, "Rz_mm": 0.0, "x0_mm": 1.0, "y0_mm": -2.0,
+             "z0_mm": 3.0}
+    assert set(table) == set(truth)
+    for name, (true, est, res, _) in table.items():
+        assert true == pytest.approx(truth[name], abs=1e-4), name  # the printed truth is the truth
+        assert res == pytest.approx(est - true, abs=2e-4), name  # the residual is estimate - truth
+
+
+def test_demo_markers_only_values(capsys):
+    """The fast demo: the printed truth, estimate - truth, the refined residuals within 4 of their std."""
+    code, text, _ = run(["demo", "--markers-only", "--quiet"], capsys)
     assert code == 0
-    for name in ("D_mm", "Pu_mm", "Pv_mm", "Fx_mm", "Fy_mm", "beta_deg", "gamma_deg", "Rx_mm", "Ry_mm", "Rz_mm"):
-        assert name in text
-    assert "paper residual" in text
+    tables = _demo_tables(text)
+    assert len(tables) == 2  # the two-view formulas, then the refined fit with std
+    for t in tables:
+        _check_demo_table(t)
+    assert all(std is not None and abs(res) < 4 * std for _, _, res, std in tables[1].values())
+
+
+def test_demo_runs(capsys):
+    """The demo on images: the line fit, the model fit and the refinement, with the values they must have."""
+    code, text, _ = run(["demo", "--quiet"], capsys)
+    assert code == 0
+    line, model, refined = _demo_tables(text)
+    for t in (line, model, refined):
+        _check_demo_table(t)
+    # the model fit is far better than the paper's line fit: its D within 0.02 mm, Pv within 0.05 mm
+    assert abs(model["D_mm"][2]) < 0.02 and abs(model["Pv_mm"][2]) < 0.05
+    assert abs(line["Pv_mm"][2]) > 3 * abs(model["Pv_mm"][2])
+    assert all(abs(res) < 4 * std for _, _, res, std in refined.values())
 
 
 def test_help_and_version(capsys):

@@ -224,29 +224,68 @@ def test_two_concurrent_writers_lose_nothing(tmp_path):
     assert len(H.list_calibrations(db)) == 100
 
 
+def _wal_ends_mid_transaction(wal) -> bool:
+    """True when the write-ahead log ends in frames of a transaction that never committed.
+
+    Frames of the log's current generation carry its salts; a commit frame has the database's
+    size in pages in bytes 4-8 of its header, every other frame 0 there. (Read before any
+    connection opens the database again: the last one to close checkpoints and deletes the log.)
+    """
+    data = wal.read_bytes() if wal.exists() else b""
+    if len(data) < 32:
+        return False
+    page = int.from_bytes(data[8:12], "big")
+    salts = data[16:24]
+    last_commit, n = -1, 0
+    for k, off in enumerate(range(32, len(data) - 24 - page + 1, 24 + page)):
+        if data[off + 8:off + 16] != salts:
+            break
+        n = k + 1
+        if int.from_bytes(data[off + 4:off + 8], "big"):
+            last_commit = k
+    return n > last_commit + 1
+
+
+def _writer_killed_mid_write(db, whole, pad):
+    """Write ``whole`` records, then one that SIGKILLs its own process during the write.
+
+    The kill comes from the connection's progress handler once the open transaction has spilled
+    pages into the write-ahead log: the INSERT has begun writing and nothing has committed.
+    """
+    _writer(db, "k", whole, pad)
+    wal = f"{db}-wal"
+    real = H.connect
+
+    def connect(*args, **kw):
+        con = real(*args, **kw)
+        start = os.path.getsize(wal) if os.path.exists(wal) else 0
+
+        def handler():
+            if con.in_transaction and os.path.exists(wal) and os.path.getsize(wal) > start:
+                os.kill(os.getpid(), signal.SIGKILL)
+            return 0
+
+        con.set_progress_handler(handler, 1)
+        return con
+
+    H.connect = connect  # in this forked process only
+    _writer(db, "dies", 1, pad)
+
+
 def test_killed_writer_leaves_a_valid_database(tmp_path):
     db = tmp_path / "calib.sqlite"
     H.record(db, "ct", _geometry())  # the schema exists before the writer starts
     ctx = mp.get_context("fork")
-    p = ctx.Process(target=_writer, args=(db, "k", 10**6, 3_000_000))  # 3 MB rows: the kill lands mid-write
+    p = ctx.Process(target=_writer_killed_mid_write, args=(db, 3, 3_000_000))  # 3 MB rows spill into the log
     p.start()
-    t0 = time.time()
-    while time.time() - t0 < 20:
-        con = sqlite3.connect(db, timeout=10)
-        n = con.execute("SELECT count(*) FROM calibrations").fetchone()[0]
-        con.close()
-        if n >= 3:
-            break
-        time.sleep(0.02)
-    time.sleep(0.013)
-    os.kill(p.pid, signal.SIGKILL)
-    p.join(10)
+    p.join(60)
     assert p.exitcode == -signal.SIGKILL
+    assert _wal_ends_mid_transaction(tmp_path / "calib.sqlite-wal")  # the kill landed mid-write
     con = sqlite3.connect(db)
     assert con.execute("PRAGMA integrity_check").fetchone()[0] == "ok"
     con.close()
     recs = H.list_calibrations(db)
-    assert len(recs) >= 3
+    assert [r["command"] for r in recs[1:]] == ["k 0", "k 1", "k 2"]  # the killed record is not there
     for r in recs:  # every row whole: its columns agree with its stored geometry
         g = geometry_from_dict(r["geometry"])
         assert r["beta_deg"] == pytest.approx(g.beta_deg) and r["D_mm"] == pytest.approx(g.D_mm)
