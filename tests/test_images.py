@@ -12,6 +12,7 @@ from scipy.ndimage import gaussian_filter
 from conecal.imaging.localise import (attenuation, ball_centroid, cone_line_fit, find_blobs, fit_crop, fit_marker,
                                       fit_markers, fit_window, marker_crlb)
 from conecal.calibration.labelling import label_views
+from conecal.errors import ConecalError
 from conecal.model.detector import DetectorGrid
 from conecal.imaging.render import chord_cone, chord_sphere, render_patch, simulate_image
 from conecal.model.markers import ImageSettings, Marker
@@ -226,7 +227,7 @@ def test_fit_markers_batch_crop_and_pickle():
     jobs = [{"marker": BALL, "start_rc": tuple(rc + 0.05), "depth_fraction": _depth(p, rc)} for p, rc in zip(pts, truth)]
     jobs.append({"marker": BALL, "start_rc": (-500.0, -500.0), "depth_fraction": 0.7})  # off the detector
     out = fit_markers(img, 1e4, POSE, DET, jobs, on_error="return")
-    assert isinstance(out[2], Exception)
+    assert isinstance(out[2], ConecalError) and "off the detector" in str(out[2])
     for f, job, rc in zip(out[:2], jobs, truth):
         assert math.hypot(f.row - rc[0], f.col - rc[1]) < 0.1
         single = fit_marker(img, 1e4, POSE, DET, BALL, job["start_rc"], job["depth_fraction"])
@@ -238,5 +239,5 @@ def test_fit_markers_batch_crop_and_pickle():
         c = fit_marker(*task[:7], origin=task[7])
         assert (c.row, c.col) == (f.row, f.col)
         assert pickle.loads(pickle.dumps(c)).row == c.row
-    with pytest.raises(Exception):
+    with pytest.raises(ConecalError, match="off the detector"):
         fit_markers(img, 1e4, POSE, DET, jobs)

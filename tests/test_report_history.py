@@ -170,7 +170,7 @@ def test_report_data_verdict_comparison_and_correlation(calibration):
     R, names, pairs = correlation_of(gd)
     assert R.shape == (len(names),) * 2 and np.allclose(np.diag(R), 1.0)
     assert "Fz_mm" not in names  # zero variance left out
-    assert all(abs(r) > 0.99 for _, _, r in pairs)
+    assert pairs and all(abs(r) > 0.99 for _, _, r in pairs)  # this fit has such pairs: none would pass vacuously
     given = dict(gd, correlation={"names": ["beta_deg", "gamma_deg"], "matrix": [[1.0, -0.995], [-0.995, 1.0]]})
     assert correlation_of(given)[2] == [("beta_deg", "gamma_deg", -0.995)]
 
