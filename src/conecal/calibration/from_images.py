@@ -34,7 +34,7 @@ from tqdm import tqdm
 from conecal.calibration.labelling import label_views
 from conecal.calibration.pipeline import calibrate_best
 from conecal.calibration.section5 import beta_zero_geometry, rational_fit_coefficients
-from conecal.errors import ConecalError
+from conecal.errors import ConecalError, InconsistentDataError
 from conecal.imaging.label import label_tracks, provisional_points
 from conecal.imaging.localise import attenuation, ball_centroid, cone_line_fit, find_blobs, fit_marker
 from conecal.imaging.track import link_tracks, track_points
@@ -258,6 +258,7 @@ def _find_in_image(args):
         except ConecalError as exc:
             locs.append(str(exc))
             continue
+        loc.info["blob_area_px"] = int(b["area"])  # the shadow's size as found: checks the manifest's marker size
         if (im.marker is None and isinstance(scan.phantom, Octahedron)
                 and len(find_blobs(p[b["box"][0]:b["box"][1] + 1, b["box"][2]:b["box"][3] + 1], I0)) > 1):
             loc.flags.append("overlapping another shadow")
@@ -281,6 +282,110 @@ def _fit_in_image(args):
             loc.flags.append(f"model fit failed: {exc}")
             out.append((lab, loc))
     return out
+
+
+# -- the marker's size: the manifest's against the shadows' ------------------------------------------
+#: The manifest's marker size is refused when the shadows' fitted size differs from it by more than this factor.
+SIZE_TOLERANCE = 1.3
+#: Shadows fitted with their size free to check the manifest's marker size.
+SIZE_PROBES = 6
+
+
+def _blob_scale(loc, depth: float, det: DetectorGrid, mk) -> float | None:
+    """How much larger the shadow found is than the one ``mk`` would cast at ``depth`` (1 for the right size).
+
+    A ball casts a disc of radius R / depth (mm on the detector, depth = 1 / magnification); a
+    cone, seen from the side, about a triangle of base 2 R and height H, area R H / depth^2.
+    """
+    area = loc.info.get("blob_area_px")
+    if not area or depth <= 0:
+        return None
+    pitch2 = det.pitch_row * det.pitch_col
+    pred = (math.pi * mk.radius_mm**2 if mk.kind == "ball" else mk.radius_mm * mk.height_mm) / (depth**2 * pitch2)
+    return math.sqrt(area / pred) if pred > 0 else None
+
+
+def _probe_jobs(jobs, n: int):
+    """Up to ``n`` unflagged markers spread over the images, for the size check."""
+    picks = []
+    stride = max(1, len(jobs) // n)
+    for im, todo in jobs[::stride]:
+        for job in todo:
+            if not job[1].flags and job[1].info.get("blob_area_px"):
+                picks.append((im, job))
+                break
+        if len(picks) >= n:
+            break
+    return picks
+
+
+def _fitted_size(scan, im, job, scale: float):
+    """The marker's (radius, height) from the model fit of one shadow with its size free, started at ``scale``."""
+    lab, loc, I0, pose, depth, others = job
+    mk = scan.marker
+    start = replace(mk, radius_mm=mk.radius_mm * scale, height_mm=mk.height_mm * scale)
+    others = [(replace(o, radius_mm=o.radius_mm * scale, height_mm=o.height_mm * scale), q) for o, q in others]
+    f = fit_marker(_load_raw(scan, im), I0, pose, scan.detector, start, (loc.row, loc.col), depth,
+                   blur_px=scan.blur_px, others=others, fit_size=True)
+    if "the fit did not converge" in f.flags:
+        return None
+    r = start.radius_mm * f.info.get("radius_scale", 1.0)
+    h = start.height_mm * f.info.get("height_scale", 1.0)
+    return r, h
+
+
+def check_marker_size(scan, jobs) -> tuple[float, float, int] | None:
+    """The marker size the shadows suggest: (radius_mm, height_mm, number of shadows), or None.
+
+    A few shadows are fitted with their size free (:func:`conecal.imaging.localise.fit_marker`,
+    ``fit_size``) at the depth of the first calibration, started at the size of the shadow as
+    found (its area against the area the manifest's marker would cast), so that a wrong size
+    in the manifest does not leave the shadow outside the fitted window.
+
+    Parameters
+    ----------
+    scan : Scan
+    jobs : list of (ScanImage, list of model-fit jobs)
+        As :func:`_model_jobs` returns them.
+    """
+    sizes, scales = [], []
+    for im, job in _probe_jobs(jobs, SIZE_PROBES):
+        s0 = _blob_scale(job[1], job[4], scan.detector, scan.marker)
+        if s0 is None:
+            continue
+        scales.append(s0)
+        try:
+            rh = _fitted_size(scan, im, job, min(max(s0, 0.1), 10.0))
+        except ConecalError:
+            rh = None
+        if rh is not None:
+            sizes.append(rh)
+    if sizes:
+        a = np.median(np.array(sizes), axis=0)
+        return float(a[0]), float(a[1]), len(sizes)
+    if scales:  # no fit converged: the shadows' areas alone (rougher)
+        k = float(np.median(scales))
+        return scan.marker.radius_mm * k, scan.marker.height_mm * k, 0
+    return None
+
+
+def _size_problem(scan, size) -> str | None:
+    """One line when the shadows' size contradicts the manifest's marker size."""
+    if size is None or not scan.marker_size_known:
+        return None
+    mk = scan.marker
+    r, h, n = size
+    tol = SIZE_TOLERANCE if n else 2.0 * SIZE_TOLERANCE
+    how = f"the model fit of {n} shadows with their size free" if n else "the areas of the shadows found"
+    if not 1 / tol <= r / mk.radius_mm <= tol:
+        return (f"{scan.path}: the shadows do not fit the manifest's marker size: phantom.marker_radius_mm = "
+                f"{mk.radius_mm:g} mm, but {how} gives {r:.3g} mm; correct marker_radius_mm (or leave it out and "
+                "conecal fits the size)")
+    if mk.kind == "cone" and not 1 / tol <= h / mk.height_mm <= tol:
+        return (f"{scan.path}: the shadows do not fit the manifest's marker size: phantom.marker_height_mm = "
+                f"{mk.height_mm:g} mm, but {how} gives {h:.3g} mm; correct marker_height_mm (or leave it out and "
+                "conecal fits the size)")
+    return None
 
 
 # -- measurements from entries -------------------------------------------------------------------
@@ -631,6 +736,8 @@ def detect_scan(path, *, passes: int | None = None, progress: bool = False, loca
         timings["calibrate_first"] += time.perf_counter() - t0
         t0 = time.perf_counter()
         jobs = _model_jobs(current, r, ph, scan, warnings, left_out)
+        if g1 is r.geometry:  # the first model fit: does the manifest's marker size fit the shadows?
+            scan, jobs = _checked_size(scan, jobs, current, r, ph, warnings, left_out)
         with tqdm(total=len(jobs), desc="localising markers", unit="image", disable=not progress) as bar:
             fitted = list(map_ordered(_fit_in_image, [(scan, im, todo) for im, todo in jobs], workers, bar))
         current = [[im.angle_deg, im.shift_mm, lab, loc, todo[0][2], im]
@@ -640,6 +747,25 @@ def detect_scan(path, *, passes: int | None = None, progress: bool = False, loca
     meas = _with_report(meas, summary, left_out, timings)
     return DetectionResult(measurements=meas, first_pass=first, warnings=list(dict.fromkeys(warnings)),
                            geometry_first_pass=g1, timings=timings, labelling=summary, left_out=left_out)
+
+
+def _checked_size(scan, jobs, current, r, ph, warnings, left_out):
+    """The scan and jobs after the size check: refused when the manifest's size is wrong, the shadows' size
+    taken when the manifest gives none (and it differs from the default by more than the tolerance)."""
+    size = check_marker_size(scan, jobs)
+    problem = _size_problem(scan, size)
+    if problem:
+        raise InconsistentDataError(problem)
+    if size is None or scan.marker_size_known:
+        return scan, jobs
+    rad, hgt, _ = size
+    mk = scan.marker
+    if 1 / SIZE_TOLERANCE <= rad / mk.radius_mm <= SIZE_TOLERANCE:
+        return scan, jobs
+    scan = replace(scan, marker=replace(mk, radius_mm=rad, height_mm=hgt if mk.kind == "cone" else mk.height_mm))
+    warnings.append(f"the manifest gives no marker size; the shadows suggest a radius of {rad:.3g} mm, the fit "
+                    "starts there")
+    return scan, _model_jobs(current, r, ph, scan, [], [])
 
 
 def _with_report(meas: Measurements, summary: dict, left_out: list, timings: dict) -> Measurements:
