@@ -69,6 +69,71 @@ def _scan(tmp, mutate=None, images=None):
     return d
 
 
+_BALLS = {}
+
+
+def _ball_scan(tmp, mutate=None, images=None):
+    """A small real scan (simulated): six balls in eight views, 45 deg apart, with a flat; ``scan/scan.json``.
+
+    Simulated once per session and copied; ``images(folder)`` may rewrite its TIFFs."""
+    import shutil
+    import tempfile
+    from conecal.imaging.simulate import simulate_scan
+    from conecal.model.detector import DetectorGrid
+    from conecal.model.markers import Marker
+
+    if "dir" not in _BALLS:
+        _BALLS["dir"] = os.path.join(tempfile.mkdtemp(prefix="conecal-balls-"), "scan")
+        simulate_scan(_BALLS["dir"], G, DetectorGrid.centred((160, 160), 0.75), 20.0, Marker("ball", 1.5), C, A,
+                      np.arange(0, 360, 45.0), seed=2, flat=True)
+    d = tmp / "scan"
+    shutil.copytree(_BALLS["dir"], d)
+    if images:
+        images(d)
+    if mutate:
+        man = json.loads((d / "scan.json").read_text())
+        mutate(man)
+        (d / "scan.json").write_text(json.dumps(man))
+    return d
+
+
+def _swap_angles(i, j):
+    def mutate(man):
+        a, b = man["images"][i], man["images"][j]
+        a["angle_deg"], b["angle_deg"] = b["angle_deg"], a["angle_deg"]
+    return mutate
+
+
+def _flat_times(factor):
+    def rewrite(d):
+        f = tifffile.imread(d / "flat.tif").astype(np.float32)
+        tifffile.imwrite(d / "flat.tif", (f * factor).astype(np.float32))
+    return rewrite
+
+
+def _bright_dark(d):
+    tifffile.imwrite(d / "dark.tif", np.full((160, 160), 60000, np.uint16))
+
+
+def _nan_flat(d):
+    f = tifffile.imread(d / "flat.tif").astype(np.float32)
+    f[::7, ::5] = np.nan
+    tifffile.imwrite(d / "flat.tif", f)
+
+
+def _views_copied_to_other_angles(tmp):
+    """A measurements file whose last view repeats the first's markers at another angle."""
+    p = _meas(tmp, angles=range(0, 360, 45), noise=0.005)
+    d = json.loads(p.read_text())
+    d["views"].append({**d["views"][0], "angle_deg": 200.0})
+    p.write_text(json.dumps(d))
+    return p
+
+
+def _calibrate_scan(t, scan):
+    return ["calibrate", str(scan), "--quiet", "-o", str(t / "g.json")]
+
+
 def _write(tmp, name, text):
     p = tmp / name
     p.write_text(text) if isinstance(text, str) else p.write_bytes(text)
@@ -355,6 +420,39 @@ ROWS = {
     # -- results that cannot be trusted -------------------------------------------------------------------
     "reversed rotation sense": (lambda t, mp: ["calibrate", str(_meas(t, range(0, 360, 45), negate=True, noise=0.01)),
                                                "-o", str(t / "g.json")], "look reversed", 2),
+    # -- issue 13: no silently wrong answer, no traceback in the calibration path --------------------------------------
+    "manifest marker radius 5x too small": (
+        lambda t, mp: _calibrate_scan(t, _ball_scan(t, _set(["phantom", "marker_radius_mm"], 0.3))),
+        "marker_radius_mm = 0.3 mm, but the model fit of", 2),
+    "manifest marker radius 4x too large": (
+        lambda t, mp: _calibrate_scan(t, _ball_scan(t, _set(["phantom", "marker_radius_mm"], 6.0))),
+        "marker_radius_mm = 6 mm", 2),
+    "two images' angles swapped": (
+        lambda t, mp: _calibrate_scan(t, _ball_scan(t, _swap_angles(2, 3))),
+        "view 2 (v003.tif) is stated at 90 deg but fits 134.9", 2),
+    "one angle, two different images": (
+        lambda t, mp: _calibrate_scan(t, _ball_scan(t, lambda m: m.update(
+            images=[m["images"][0], {**m["images"][4], "angle_deg": 0.0}]))), "at 1 stage angle(s) (0 deg)", 2),
+    "the flat listed as a projection": (
+        lambda t, mp: _calibrate_scan(t, _ball_scan(t, lambda m: m["images"].append(
+            {"file": "flat.tif", "angle_deg": 22.5}))), "image 8 (flat.tif) is the scan's flat field", 2),
+    "the flat as the only other projection": (
+        lambda t, mp: _calibrate_scan(t, _ball_scan(t, lambda m: m.update(
+            images=[m["images"][0], {"file": "flat.tif", "angle_deg": 180.0}]))), "is the scan's flat field", 2),
+    "one image at two angles": (
+        lambda t, mp: _calibrate_scan(t, _ball_scan(t, lambda m: m["images"].append(
+            {"file": m["images"][1]["file"], "angle_deg": 200.0}))), "the same image (v001.tif) at two stage angles", 2),
+    "flat of zeros": (lambda t, mp: _calibrate_scan(t, _ball_scan(t, images=_flat_times(0.0))),
+                      "flat.tif: the flat field is zero or negative at 100 % of the pixels", 2),
+    "flat a million times too dark": (lambda t, mp: _calibrate_scan(t, _ball_scan(t, images=_flat_times(1e-6))),
+                                      "times darker than the projections' open beam", 2),
+    "flat with NaN": (lambda t, mp: _calibrate_scan(t, _ball_scan(t, images=_nan_flat)), "flat.tif: the image holds NaN", 2),
+    "dark brighter than the projections": (
+        lambda t, mp: _calibrate_scan(t, _ball_scan(t, _set(["dark"], "dark.tif"), images=_bright_dark)),
+        "dark.tif: the dark field (median 60000) is as bright as the projections", 2),
+    "a view copied to another angle": (
+        lambda t, mp: ["calibrate", str(_views_copied_to_other_angles(t)), "-o", str(t / "g.json")],
+        "views 0 and 8 hold identical markers at different stage angles (0 and 200 deg)", 2),
 }
 
 
@@ -600,3 +698,33 @@ def test_single_ball_reports_beta_held_not_measured(tmp_path, capsys):
     per_deg = d["held_parameters"][0]["effect_per_unit"]["Pv_mm"]
     assert abs(d["principal_point_mm"][1] - (G.Pv_mm + 5.0 * per_deg)) < 0.5
     assert main(["adjust", str(out), "--shape", "1536,1536"]) == 0  # a held std (null) is read back
+
+
+def test_duplicated_views_counted_once(tmp_path, capsys):
+    """Issue 13: every view listed twice gave std / sqrt(2); a view listed twice is one measurement."""
+    p = _meas(tmp_path, angles=range(0, 360, 45), noise=0.005)
+    d = json.loads(p.read_text())
+    d["views"] = d["views"] + [dict(v) for v in d["views"]]
+    twice = _write(tmp_path, "twice.json", json.dumps(d))
+    assert main(["calibrate", str(p), "-o", str(tmp_path / "once.g.json")]) == 0
+    assert main(["calibrate", str(twice), "-o", str(tmp_path / "twice.g.json")]) == 0
+    once, dup = (json.loads((tmp_path / f"{n}.g.json").read_text()) for n in ("once", "twice"))
+    assert dup["std"]["sdd_mm"] == pytest.approx(once["std"]["sdd_mm"], rel=1e-6)
+    assert dup["degrees_of_freedom"] == once["degrees_of_freedom"]
+    assert any("8 view(s) listed twice" in w for w in dup["warnings"])
+
+
+def test_clipped_images_flagged(tmp_path, capsys):
+    """Issue 13: images clipped at a level below the open beam are said, and the markers they touch flagged."""
+    def clip(d):
+        for f in d.glob("v*.tif"):
+            a = tifffile.imread(f)
+            tifffile.imwrite(f, np.minimum(a, 9500).astype(a.dtype))
+
+    scan = _ball_scan(tmp_path, images=clip)
+    assert main(["detect", str(scan), "--quiet", "-o", str(tmp_path / "m.json")]) == 0
+    err = capsys.readouterr().err
+    assert "8 of 8 image(s) clipped (saturated) at 9500" in err
+    m = json.loads((tmp_path / "m.json").read_text())
+    flags = [f for v in m["views"] for q in v["quality"].values() for f in q["flags"]]
+    assert any(f.startswith("saturated:") for f in flags)

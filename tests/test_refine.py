@@ -225,3 +225,21 @@ def test_point_phantom_holds_beta_and_says_what_it_costs():
     # the error of Pv is what a wrong beta costs: effect per degree times the true beta
     predicted = h["effect_per_unit"]["Pv_mm"] * (0.0 - g.beta_deg)
     assert abs((r.geometry.Pv_mm - g.Pv_mm) - predicted) < 0.15 * abs(predicted)
+
+
+def test_views_at_a_wrong_angle_named_with_the_angle_they_fit():
+    """Two views' angles swapped: both are left out, named, and the angle each fits is the other's."""
+    c, A = section7_octahedron_pose()
+    ph = Octahedron(40.0)
+    angles = np.arange(0, 360, 30.0)
+    m = simulate_markers(section7_geometry(), ph, ph.points_mm(c, A), angles, noise_mm=0.005, rng=3)
+    views = list(m.views)
+    views[2], views[5] = (type(views[2])(angle_deg=views[5].angle_deg, markers=views[2].markers),
+                          type(views[5])(angle_deg=views[2].angle_deg, markers=views[5].markers))
+    r = calibrate_best(type(m)(phantom=ph, views=views))
+    got = {o["view"]: o for o in r.misfit_views}
+    assert set(got) == {2, 5} and got[2]["swapped_with"] == 5 and got[5]["swapped_with"] == 2
+    assert abs(got[2]["fits_angle_deg"] - 60.0) < 0.05 and abs(got[5]["fits_angle_deg"] - 150.0) < 0.05
+    assert r.geometry.isclose(section7_geometry(), atol_mm=0.05, atol_rad=1e-3)  # left out: the rest is right
+    from conecal.calibration.pipeline import diagnose_bad_fit
+    assert "swapped" in diagnose_bad_fit(type(m)(phantom=ph, views=views), r)

@@ -15,7 +15,11 @@ import numpy as np
 from conecal.errors import ConecalError
 from conecal.model.geometry import ScannerGeometry
 
-__all__ = ["MEASUREMENTS_FORMAT", "View", "Measurements", "simulate_markers"]
+__all__ = ["MEASUREMENTS_FORMAT", "View", "Measurements", "simulate_markers", "identical_views", "same_angle",
+           "IDENTICAL_MM"]
+
+#: Two views whose every marker agrees to this (mm) are one measurement, not two: no two exposures agree so well.
+IDENTICAL_MM = 1e-9
 
 MEASUREMENTS_FORMAT = "conecal/measurements@1"
 
@@ -124,6 +128,48 @@ class Measurements:
         return out
 
 
+
+
+def same_angle(a_deg: float, b_deg: float, tol_deg: float = 1e-9) -> bool:
+    """Whether two stage angles are the same position of the stage (equal modulo 360 deg).
+
+    Examples
+    --------
+    >>> from conecal.measurements import same_angle
+    >>> same_angle(0.0, 360.0), same_angle(10.0, 190.0)
+    (True, False)
+    """
+    d = (float(a_deg) - float(b_deg)) % 360.0
+    return min(d, 360.0 - d) <= tol_deg
+
+
+def identical_views(meas: Measurements) -> list[tuple[int, int]]:
+    """Pairs (i, j), i < j, of views with the same shift and the same markers to :data:`IDENTICAL_MM`.
+
+    Two exposures never agree to a nanometre: such views are one image or one measurement
+    listed twice (at the same angle: a duplicate; at another angle: a copy at a wrong angle).
+
+    Examples
+    --------
+    >>> from conecal.measurements import Measurements, View, identical_views
+    >>> from conecal.model.phantoms import PointPhantom
+    >>> v = View(angle_deg=0.0, markers={"p": (1.0, 2.0)})
+    >>> identical_views(Measurements(phantom=PointPhantom(10.0), views=[v, v, View(angle_deg=9.0, markers={"p": (1, 3)})]))
+    [(0, 1)]
+    """
+    seen: dict = {}
+    pairs = []
+    for j, v in enumerate(meas.views):
+        if not v.markers:
+            continue
+        labels = tuple(sorted(v.markers))
+        key = (round(v.shift_mm, 9), labels, tuple(np.round(v.uv(labels).ravel() / (10 * IDENTICAL_MM)).astype(np.int64)))
+        for i in seen.get(key, []):
+            w = meas.views[i]
+            if np.all(np.abs(w.uv(labels) - v.uv(labels)) <= IDENTICAL_MM):
+                pairs.append((i, j))
+        seen.setdefault(key, []).append(j)
+    return pairs
 
 
 def simulate_markers(geometry: ScannerGeometry, phantom, points_mm: dict, angles_deg, *, shifts_mm=None,

@@ -40,7 +40,7 @@ from conecal.imaging.localise import attenuation, ball_centroid, cone_line_fit, 
 from conecal.imaging.track import link_tracks, track_points
 from conecal.io.formats import geometry_from_dict
 from conecal.io.scan import load_scan, read_image
-from conecal.measurements import Measurements, View
+from conecal.measurements import Measurements, View, same_angle
 from conecal.model.detector import DetectorGrid
 from conecal.model.geometry import ScannerGeometry
 from conecal.model.phantoms import Octahedron, PointPhantom, UnknownPointSet
@@ -108,10 +108,11 @@ def _load(scan, im):
     return img, p, I0
 
 
-def _load_raw(scan, im):
-    """One image's intensities, dark subtracted and flat divided out (times the flat's I0), for the model fit."""
+def _load_raw(scan, im, img=None):
+    """One image's intensities (``img`` when read already), dark subtracted and flat divided out (times the
+    flat's I0), for the model fit."""
     flat, dark = _fields(scan)
-    raw = read_image(im.file, scan.detector.shape) - (dark if dark is not None else 0.0)
+    raw = (read_image(im.file, scan.detector.shape) if img is None else img) - (dark if dark is not None else 0.0)
     if flat is not None:
         raw = raw / np.maximum(flat - (dark if dark is not None else 0.0), 1e-9) * _flat_I0(scan, flat, dark)
     return raw
@@ -239,7 +240,7 @@ def _find_in_image(args):
     t0 = time.perf_counter()
     img, p, I0 = _load(scan, im)
     t_read = time.perf_counter() - t0
-    saturated = bool(img.max() >= 65535)
+    saturated = clip_level(img)
     del img
     diameter = _shadow_diameter_px(scan, nominal)
     coarse = _reduced_background(p, diameter, 8)  # is there a background at all? (cheap)
@@ -267,21 +268,162 @@ def _find_in_image(args):
             "seconds_find": time.perf_counter() - t0 - t_read}
 
 
+def _clipped_in_window(img, clip, window) -> str | None:
+    """A flag when the fitted window holds pixels at the image's clipping level."""
+    if clip is None or not window:
+        return None
+    r0, r1, c0, c1 = (max(int(b), 0) for b in window)
+    n = int(np.count_nonzero(img[r0:r1 + 1, c0:c1 + 1] >= clip[0]))
+    return f"saturated: {n} pixel(s) of the fitted window clipped at {clip[0]:g}" if n else None
+
+
 def _fit_in_image(args):
     """Stage 4 for one image: the model fit of each of its markers at the given geometry."""
     scan, im, jobs = args
-    raw = _load_raw(scan, im)
+    img = read_image(im.file, scan.detector.shape)
+    clip = clip_level(img)
+    raw = _load_raw(scan, im, img)
     out = []
     for lab, loc, I0, pose, depth, others in jobs:
         try:
             f = fit_marker(raw, I0, pose, scan.detector, scan.marker, (loc.row, loc.col), depth, blur_px=scan.blur_px,
                            others=others, fit_size=not scan.marker_size_known)
             f.flags = sorted(set(f.flags) | {x for x in loc.flags if not x.startswith(("poor fit", "the fit moved"))})
+            sat = _clipped_in_window(img, clip, f.info.get("window"))
+            if sat:
+                f.flags = sorted(set(f.flags) | {sat})
             out.append((lab, f))
         except ConecalError as exc:
             loc.flags.append(f"model fit failed: {exc}")
             out.append((lab, loc))
     return out
+
+
+# -- the list of images -----------------------------------------------------------------------------
+def checked_images(scan, warnings: list) -> list:
+    """The scan's projections, each image once; refuses the flat or dark listed as a projection.
+
+    The same image (file, page or frame) listed twice at one stage angle (modulo 360 deg) is one
+    exposure: kept once, with a warning (counted twice it would shrink every standard deviation by
+    sqrt(2)). Listed at two different angles it contradicts itself.
+
+    Raises
+    ------
+    InconsistentDataError
+        For the flat or dark field among the projections, or one image at two angles.
+    """
+    fields = {"flat": scan.flat, "dark": scan.dark}
+    out, first = [], {}
+    for k, im in enumerate(scan.images):
+        for what, f in fields.items():
+            if f is not None and str(im.file) == str(f):
+                raise InconsistentDataError(
+                    f"{scan.path}: image {k} ({im.file.name}) is the scan's {what} field: a {what} image has no "
+                    f"marker shadows; list it only as \"{what}\", not among the projections")
+        key = (str(im.file), im.marker, round(im.shift_mm, 9))
+        if key in first:
+            j = first[key]
+            other = scan.images[j]
+            if not same_angle(other.angle_deg, im.angle_deg):
+                raise InconsistentDataError(
+                    f"{scan.path}: images {j} and {k} are the same image ({im.file.name}) at two stage angles "
+                    f"({other.angle_deg:g} and {im.angle_deg:g} deg); one image is one view: correct the angle")
+            warnings.append(f"{im.file.name} is listed twice (images {j} and {k}, {im.angle_deg:g} deg): counted once")
+            continue
+        first[key] = k
+        out.append(im)
+    return out
+
+
+#: An image is clipped when this many pixels or more sit at its largest value, and more than this many times
+#: as many as at the next lower value (a plateau, not a tail of the noise).
+CLIP_MIN_PIXELS = 10
+CLIP_PILE_UP = 3.0
+
+
+def clip_level(img: np.ndarray) -> tuple[float, float] | None:
+    """The level at which an image is clipped (saturated) and the fraction of its pixels there, or None.
+
+    A detector or an export that saturates piles pixels up at one value, the image's largest:
+    at least :data:`CLIP_MIN_PIXELS` of them, and :data:`CLIP_PILE_UP` times as many as at the
+    next lower value (the noise's tail thins out instead). A 16-bit image at 65535 is saturated
+    at any count.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from conecal.calibration.from_images import clip_level
+    >>> rng = np.random.default_rng(0)
+    >>> img = rng.poisson(1e4, (64, 64)).astype(float)
+    >>> clip_level(img) is None, clip_level(np.minimum(img, 1e4))[0]
+    (True, 10000.0)
+    """
+    a = np.asarray(img)
+    top = a.max()
+    n_top = int(np.count_nonzero(a == top))
+    if a.dtype == np.uint16 and top == 65535:
+        return 65535.0, n_top / a.size
+    if n_top < CLIP_MIN_PIXELS:
+        return None
+    below = a[a < top]
+    n_next = int(np.count_nonzero(below == below.max())) if below.size else 0
+    if n_top < CLIP_PILE_UP * max(n_next, 1):
+        return None
+    return float(top), n_top / a.size
+
+
+def check_fields(scan, images) -> None:
+    """Refuses a flat or dark field that cannot be this scan's, naming the file and what is wrong.
+
+    The flat minus the dark must be positive (an open-beam image is brighter than the dark), as
+    bright as the projections' open beam (a flat far darker is another exposure, a unit, or not a
+    flat: every attenuation would be negative), and the dark darker than the projections.
+
+    Raises
+    ------
+    InconsistentDataError
+    """
+    flat, dark = _fields(scan)
+    if flat is None and dark is None:
+        return
+    im = images[len(images) // 2]
+    proj = read_image(im.file, scan.detector.shape)
+    d = dark if dark is not None else 0.0
+    if dark is not None and float(np.median(proj)) <= float(np.median(dark)):
+        raise InconsistentDataError(
+            f"{scan.dark}: the dark field (median {float(np.median(dark)):g}) is as bright as the projections (median "
+            f"{float(np.median(proj)):g} in {im.file.name}): not a dark image; give the detector's dark image or none")
+    if flat is None:
+        return
+    f = flat - d
+    bad = float(np.mean(f <= 0))
+    minus = " minus the dark" if dark is not None else ""
+    if bad > 0.01:
+        raise InconsistentDataError(
+            f"{scan.flat}: the flat field{minus} is zero or negative at {100 * bad:.3g} % of the pixels: a flat is an "
+            "open-beam image, brighter than the dark; give the scan's open-beam image or none")
+    open_beam = float(np.percentile(proj - d, 99.5))
+    level = float(np.median(f))
+    if open_beam > 2.0 * level:
+        raise InconsistentDataError(
+            f"{scan.flat}: the flat field{minus} (median {level:.4g}) is {open_beam / level:.3g} times darker than the "
+            f"projections' open beam ({open_beam:.4g} in {im.file.name}): not this scan's open-beam image (another "
+            "exposure, or another unit?); give the right flat or none")
+
+
+def _usable_views(meas: Measurements, scan, n_images: int, left_out: list) -> None:
+    """Refuses measurements with fewer than two stage angles, naming the images left out and why."""
+    angles = []
+    for v in meas.views:
+        if not any(same_angle(v.angle_deg, a) for a in angles):
+            angles.append(v.angle_deg)
+    if len(angles) >= 2 or (len(meas.views) == 1 and n_images == 1):
+        return
+    why = "; ".join(f"{d['image']}: {d['reason']}" for d in left_out if "label" not in d)[:300]
+    raise ConecalError(
+        f"{scan.path}: of {n_images} image(s), the markers were found at {len(angles)} stage angle(s) "
+        f"({', '.join(f'{a:g}' for a in angles)} deg); a geometry needs views at two or more angles"
+        + (f" (left out: {why})" if why else "") + "; check the images and their angles")
 
 
 # -- the marker's size: the manifest's against the shadows' ------------------------------------------
@@ -397,15 +539,22 @@ def _std_mm(loc, det: DetectorGrid):
 
 
 def _group_views(entries, phantom, det) -> Measurements:
-    """entries: list of [angle, shift, label, Localisation, I0, image]; one View per (angle, shift)."""
+    """entries: list of [angle, shift, label, Localisation, I0, image]; one View per image holding every marker,
+    one per (angle, shift) for images of one marker each (a translation stage); ordered by angle and shift.
+
+    Two images of every marker at one angle are two views (two exposures), never one view whose
+    markers overwrite each other."""
     views = {}
-    for a, s, lab, loc, _, _ in entries:
-        key = (round(a, 9), round(s, 9))
-        v = views.setdefault(key, {"markers": {}, "quality": {}})
+    for a, s, lab, loc, _, im in entries:
+        key = (round(a, 9), round(s, 9), str(im.file) if im.marker is None else None)
+        v = views.setdefault(key, {"markers": {}, "quality": {}, "images": []})
         v["markers"][lab] = np.asarray(det.px_to_uv(loc.row, loc.col), dtype=float)
         v["quality"][lab] = {**loc.to_dict(), "std_mm": _std_mm(loc, det)}
-    out = [View(angle_deg=a, shift_mm=s, markers=v["markers"], extra={"quality": v["quality"]})
-           for (a, s), v in sorted(views.items())]
+        if im.file.name not in v["images"]:
+            v["images"].append(im.file.name)
+    order = sorted(views, key=lambda k: (k[0], k[1], k[2] or ""))
+    out = [View(angle_deg=k[0], shift_mm=k[1], markers=views[k]["markers"],
+                extra={"quality": views[k]["quality"], "images": views[k]["images"]}) for k in order]
     return Measurements(phantom=phantom, views=tuple(out))
 
 
@@ -417,8 +566,10 @@ def _to_meas(entries, ph, det, warnings) -> Measurements:
         views = [v for v in m.views if len(v.markers) == len(ph.labels)]
         for v in m.views:
             if len(v.markers) < len(ph.labels):
-                warnings.append(f"view at {v.angle_deg:g} deg (shift {v.shift_mm:g} mm): "
-                                f"{len(ph.labels) - len(v.markers)} marker(s) missing; view left out")
+                missing = [k for k in ph.labels if k not in v.markers]
+                warnings.append(f"view at {v.angle_deg:g} deg (shift {v.shift_mm:g} mm, {', '.join(v.extra['images'])}): "
+                                f"marker(s) {', '.join(missing)} not localised (see the detection's left_out); the "
+                                f"{ph.kind} needs every marker in a view: view left out")
     if not views:
         raise ConecalError("no view has all the phantom's markers; check the scan (markers off the detector?)")
     return Measurements(phantom=ph, views=tuple(views))
@@ -560,9 +711,15 @@ def _first_pass_entries(scan, images, found, ph, warnings, left_out, nominal):
     """Stage 2: labelled geometry-free localisations as entries [angle, shift, label, loc, I0, image]."""
     det = scan.detector
     entries, multi, summary = [], [], {}
+    clipped = [(im, r["saturated"]) for im, r in zip(images, found) if r["saturated"]]
+    if clipped:
+        names = ", ".join(im.file.name for im, _ in clipped[:4]) + (" ..." if len(clipped) > 4 else "")
+        levels = sorted({lv for _, (lv, _) in clipped})
+        warnings.append(f"{len(clipped)} of {len(images)} image(s) clipped (saturated) at "
+                        f"{', '.join(f'{lv:g}' for lv in levels[:3])} ({names}; up to "
+                        f"{100 * max(f for _, (_, f) in clipped):.3g} % of their pixels): markers whose fitted window "
+                        "reaches the clipped pixels are flagged 'saturated' and may be biased")
     for im, r in zip(images, found):
-        if r["saturated"]:
-            warnings.append(f"{im.file.name}: saturated pixels (65535): the shadows' model fit may be biased")
         locs = [x for x in r["locs"] if not isinstance(x, str)]
         for x in r["locs"]:
             if isinstance(x, str):
@@ -570,6 +727,7 @@ def _first_pass_entries(scan, images, found, ph, warnings, left_out, nominal):
         if im.marker is not None:
             if not locs:
                 warnings.append(f"{im.file.name}: no marker shadow found (off the detector?); marker left out")
+                left_out.append({"image": im.file.name, "angle_deg": im.angle_deg, "reason": "no shadow found"})
                 continue
             loc = locs[0]
             if len(r["blobs"]) > 1:
@@ -578,6 +736,7 @@ def _first_pass_entries(scan, images, found, ph, warnings, left_out, nominal):
         elif isinstance(ph, PointPhantom):
             if not locs:
                 warnings.append(f"{im.file.name}: no shadow of the ball found (off the detector?); view left out")
+                left_out.append({"image": im.file.name, "angle_deg": im.angle_deg, "reason": "no shadow found"})
                 continue
             entries.append([im.angle_deg, im.shift_mm, "p", locs[0], r["I0"], im])
             if len(locs) > 1:
@@ -585,6 +744,8 @@ def _first_pass_entries(scan, images, found, ph, warnings, left_out, nominal):
         elif isinstance(ph, Octahedron):
             if len(locs) != len(ph.labels):
                 warnings.append(f"{im.file.name}: {len(locs)} shadows found, {len(ph.labels)} expected; image left out")
+                left_out.append({"image": im.file.name, "angle_deg": im.angle_deg,
+                                 "reason": f"{len(locs)} shadows found, {len(ph.labels)} expected"})
                 continue
             multi.append((im, locs, r["I0"]))
     if multi:
@@ -704,7 +865,8 @@ def detect_scan(path, *, passes: int | None = None, progress: bool = False, loca
     workers = default_workers() if workers is None else max(1, int(workers))
     nominal = nominal or _nominal_of_manifest(scan.raw)
     warnings, left_out, timings = [], [], {}
-    images = list(scan.images)
+    images = checked_images(scan, warnings)
+    check_fields(scan, images)
     t0 = time.perf_counter()
     with tqdm(total=len(images), desc="finding markers", unit="image", disable=not progress) as bar:
         found = list(map_ordered(_find_in_image, [(scan, im, nominal) for im in images], workers, bar))
@@ -720,6 +882,7 @@ def detect_scan(path, *, passes: int | None = None, progress: bool = False, loca
     if not entries:
         raise ConecalError("no marker could be localised in the scan")
     first = _to_meas(entries, _phantom_for(ph, summary), det, warnings)
+    _usable_views(first, scan, len(images), left_out)
     ph = first.phantom
     if (passes is not None and passes < 2) or localiser == "baseline":
         first = _with_report(first, summary, left_out, timings)
@@ -732,6 +895,9 @@ def detect_scan(path, *, passes: int | None = None, progress: bool = False, loca
     for _ in range(passes - 1):
         t0 = time.perf_counter()
         r = calibrate_best(meas, **(refine_options or {}))
+        if r.geometry is None:  # one view of an octahedron: its pose, no scanner geometry to fit the shadows at
+            raise ConecalError(f"{scan.path}: one view gives the phantom's pose but no scanner geometry, which the "
+                               "model fit of the shadows needs; add views at other angles, or use --localiser baseline")
         g1 = g1 or r.geometry
         timings["calibrate_first"] += time.perf_counter() - t0
         t0 = time.perf_counter()

@@ -14,11 +14,11 @@ from conecal.calibration.analytic import ANALYTIC_METHODS, calibrate
 from conecal.calibration.refine.fit import refine
 from conecal.calibration.refine.per_view import refine_per_view
 from conecal.calibration.start import analytic_start
-from conecal.errors import ConecalError, NoRedundancyError
-from conecal.measurements import Measurements
+from conecal.errors import ConecalError, InconsistentDataError, NoRedundancyError
+from conecal.measurements import Measurements, identical_views, same_angle
 from conecal.model.phantoms import Octahedron
 
-__all__ = ["METHODS", "calibrate_best", "negate_angles", "expected_noise_mm", "diagnose_bad_fit", "BAD_FIT_FACTOR",
+__all__ = ["METHODS", "calibrate_best", "without_duplicate_views", "negate_angles", "expected_noise_mm", "diagnose_bad_fit", "BAD_FIT_FACTOR",
            "DEFAULT_NOISE_MM"]
 
 #: A fit whose RMS reprojection error is more than this many times the expected marker noise has failed.
@@ -54,6 +54,47 @@ def calibrate_best(meas: Measurements, method: str = "auto", **refine_options):
     """
     if method not in METHODS:
         raise ConecalError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
+    meas, notes = without_duplicate_views(meas)
+    r = _calibrate(meas, method, **refine_options)
+    if notes and not isinstance(r, list):
+        r.warnings[:0] = notes
+    return r
+
+
+def without_duplicate_views(meas: Measurements) -> tuple[Measurements, list[str]]:
+    """The measurements with views listed twice kept once, and a warning naming them.
+
+    Views whose every marker agrees to a nanometre (:func:`conecal.measurements.identical_views`)
+    are one image or one measurement, not two independent ones: counted twice they would shrink
+    every standard deviation by sqrt(2). At the same stage angle (modulo 360 deg) the later one is
+    dropped; at different angles the data contradict themselves.
+
+    Raises
+    ------
+    InconsistentDataError
+        For identical views at different stage angles.
+    """
+    pairs = identical_views(meas)
+    if not pairs:
+        return meas, []
+    drop, said = set(), []
+    for i, j in pairs:
+        a, b = meas.views[i], meas.views[j]
+        if not same_angle(a.angle_deg, b.angle_deg):
+            raise InconsistentDataError(
+                f"views {i} and {j} hold identical markers at different stage angles ({a.angle_deg:g} and "
+                f"{b.angle_deg:g} deg): one image or measurement listed at two angles; remove the wrong one")
+        if j not in drop:
+            drop.add(j)
+            said.append(f"{j} ({b.angle_deg:g} deg, the same as view {i})")
+    views = [v for k, v in enumerate(meas.views) if k not in drop]
+    note = (f"{len(drop)} view(s) listed twice (every marker identical to another view at the same angle), counted "
+            f"once: view {', '.join(said[:5])}{' ...' if len(said) > 5 else ''}")
+    return dataclasses.replace(meas, views=tuple(views)), [note]
+
+
+def _calibrate(meas: Measurements, method: str, **refine_options):
+    """:func:`calibrate_best` after the duplicates are gone."""
     if method in ANALYTIC_METHODS:
         return calibrate(meas, method)
     if method == "per-view":
@@ -124,6 +165,13 @@ def diagnose_bad_fit(meas: Measurements, result, *, max_rms_mm: float | None = N
     str or None
         One line: what is wrong and what to do.
     """
+    wrong = [o for o in getattr(result, "misfit_views", []) if o["fits_angle_deg"] is not None]
+    if wrong:
+        return ("the stated stage angles do not fit the images: " + "; ".join(
+            f"view {o['view']} ({', '.join(o['images']) or 'no image name'}) is stated at {o['angle_deg']:g} deg but "
+            f"fits {o['fits_angle_deg']:.2f} deg" + (f" (the angle of view {o['swapped_with']}: swapped?)"
+                                                    if o["swapped_with"] is not None else "") for o in wrong[:4])
+            + (" ..." if len(wrong) > 4 else "") + "; correct the angles (or write it anyway with --force)")
     rms = float(getattr(result, "rms_mm", float("nan")))
     limit = float(max_rms_mm) if max_rms_mm is not None else max(BAD_FIT_FACTOR * expected_noise_mm(meas), MIN_LIMIT_MM)
     if math.isfinite(rms) and rms <= limit:

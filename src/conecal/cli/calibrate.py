@@ -9,7 +9,7 @@ import warnings
 import numpy as np
 
 from conecal.calibration.from_images import detect_scan
-from conecal.calibration.pipeline import calibrate_best, diagnose_bad_fit, negate_angles
+from conecal.calibration.pipeline import calibrate_best, diagnose_bad_fit, negate_angles, without_duplicate_views
 from conecal.cli.common import positive_float, refuse_overwrite, warn
 from conecal.errors import ConecalError, InconsistentDataError
 from conecal.io.formats import load_measurements
@@ -60,8 +60,8 @@ def measurements_or_scan(path, progress: bool = True, allow_outside: bool = Fals
         opts = {k: v for k, v in (refine_options or {}).items() if k in ("fixed", "fixed_values")}
         scan = load_scan(p, allow_outside=allow_outside)
         res = detect_scan(negated_scan(scan) if negate_scan else scan, progress=progress, refine_options=opts or None)
-        for w in res.warnings:
-            warn(w)
+        for w in res.warnings:  # shown after a success only (conecal.cli.main): a failure is one line
+            warnings.warn(w, RuntimeWarning, stacklevel=1)
         return res.measurements
     return load_measurements(p)
 
@@ -142,7 +142,13 @@ def _measure_and_calibrate(args, opts):
         if args.negate_angles:
             m = negate_angles(m)
         _check_known_distance(opts, m)
-        return m, calibrate_best(m, args.method, **opts)
+        m, duplicates = without_duplicate_views(m)  # the views of the result are those of m
+        r = calibrate_best(m, args.method, **opts)
+        if not isinstance(r, list):
+            r.warnings[:0] = duplicates
+        for w in duplicates if isinstance(r, list) else ():
+            warnings.warn(w, RuntimeWarning, stacklevel=1)
+        return m, r
 
     def fits(m, r):
         return isinstance(r, list) or diagnose_bad_fit(m, r, max_rms_mm=args.max_rms_mm, method=args.method,
@@ -294,9 +300,9 @@ def cmd_detect(args) -> int:
     refuse_overwrite([args.output], [args.scan])
     res = detect_scan(load_scan(args.scan, allow_outside=args.allow_outside), progress=not args.quiet,
                       passes=1 if args.localiser == "baseline" else None)
-    for w in res.warnings:
-        warn(w)
     text = to_json_text(res.measurements.to_dict())
+    for w in res.warnings:  # shown after a success only (conecal.cli.main)
+        warnings.warn(w, RuntimeWarning, stacklevel=1)
     with OutputSet() as outs:
         outs.add(args.output, lambda tmp: Path(tmp).write_text(text, encoding="utf-8"))
     _print_detection(args.output, res.measurements)

@@ -29,6 +29,7 @@ from scipy.optimize import least_squares
 from conecal.calibration.refine.held import held_parameter_report, held_warning
 from conecal.calibration.refine.model import JointModel, correlation_analysis, covariances, report_name
 from conecal.calibration.refine.result import RefinementResult
+from conecal.calibration.refine.views import misfit_views, misfit_warning
 from conecal.calibration.section5 import BETA_ZERO_REASON
 from conecal.calibration.start import analytic_start
 from conecal.errors import DegenerateConfigurationError, NoRedundancyError
@@ -236,6 +237,9 @@ def _assemble_result(meas, model, init, sol, mask, n_par, outliers, outlier_sigm
     pp, pp_std, dev = _bundle_points(meas, model, q, par_std)
     held = held_parameter_report(model, x, sol.jac, mask, sigma, reasons)
     warnings += [w for w in (held_warning(h) for h in held) if w]
+    misfits = misfit_views(model, x, mask, meas, sigma)
+    if misfits:
+        warnings.append(misfit_warning(misfits))
     if outliers:
         warnings.append(f"{len(outliers)} marker(s) left out as outliers (residual > {outlier_sigma:g} robust sigmas)")
     if not sol.success:
@@ -248,7 +252,7 @@ def _assemble_result(meas, model, init, sol, mask, n_par, outliers, outlier_sigm
         sigma_mm=sigma, std=held_std(std_dict(std_out, e is not None), [f for f in model.fixed if f not in model.gauge_fixed]), covariance=cov_out,
         covariance_order=output_names(e is not None), parameter_std=par_std, outliers=outliers,
         converged=bool(sol.success), message=str(sol.message), dof=dof,
-        fixed=tuple(f for f in model.fixed if f not in model.gauge_fixed), held=held, phantom_points_mm=pp,
+        fixed=tuple(f for f in model.fixed if f not in model.gauge_fixed), held=held, misfit_views=misfits, phantom_points_mm=pp,
         phantom_points_std_mm=pp_std, phantom_deviation_mm=dev, warnings=warnings,
         correlation={"order": corr["order"], "matrix": corr["matrix"]}, degenerate_parameters=degenerate,
         start={"method": start_name, "geometry": geometry_to_dict(init["geometry"]), "spread": init.get("spread", {})})

@@ -46,6 +46,9 @@ class RefinementResult:
         The held scanner and pose parameters as reported (see
         :func:`conecal.calibration.refine.held.held_parameter_report`): value, who holds them and
         why, what the data say when freed. Their ``std`` entries are None: held, not measured.
+    misfit_views : list of dict
+        Views every marker of which the fit left out, with the stage angle their markers fit
+        (:func:`conecal.calibration.refine.views.misfit_views`): swapped images or angles.
     degenerate_parameters : list of dict
         Sets of nearly inseparable parameters (|corr| > 0.999 or a multiple correlation above
         0.999): ``parameters`` (scanner), ``others`` (phantom), ``max_abs_correlation``, ``std``,
@@ -78,6 +81,7 @@ class RefinementResult:
     correlation: dict | None = None
     degenerate_parameters: list = field(default_factory=list)
     held: list = field(default_factory=list)
+    misfit_views: list = field(default_factory=list)
 
     @property
     def t95(self) -> float:
@@ -105,6 +109,7 @@ class RefinementResult:
         d["outliers"] = self.outliers
         d["fixed_parameters"] = [reported_name(f) for f in self.fixed]
         d["held_parameters"] = [dict(h) for h in self.held]
+        d["misfit_views"] = [dict(v) for v in self.misfit_views]
         d["converged"] = self.converged
         if self.phantom_points_mm is not None:
             d["phantom_points_mm"] = {k: [float(x) for x in v] for k, v in self.phantom_points_mm.items()}
