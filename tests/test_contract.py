@@ -111,6 +111,11 @@ def _flat_times(factor):
     return rewrite
 
 
+def _copy_flat(d):
+    import shutil
+    shutil.copy(d / "flat.tif", d / "flatcopy.tif")
+
+
 def _bright_dark(d):
     tifffile.imwrite(d / "dark.tif", np.full((160, 160), 60000, np.uint16))
 
@@ -432,16 +437,21 @@ ROWS = {
         "view 2 (v003.tif) is stated at 90 deg but fits 134.9", 2),
     "one angle, two different images": (
         lambda t, mp: _calibrate_scan(t, _ball_scan(t, lambda m: m.update(
-            images=[m["images"][0], {**m["images"][4], "angle_deg": 0.0}]))), "at 1 stage angle(s) (0 deg)", 2),
+            images=[m["images"][0], {**m["images"][4], "angle_deg": 0.0}]))), "are the same view (angle_deg 0", 2),
+    "one view and a copy of the flat": (
+        lambda t, mp: _calibrate_scan(t, _ball_scan(t, lambda m: m.update(
+            images=[m["images"][0], {"file": "flatcopy.tif", "angle_deg": 180.0}]), images=_copy_flat)),
+        "the markers were found at 1 stage angle(s) (0 deg); a geometry needs views at two or more angles (left out: "
+        "flatcopy.tif: 0 shadows found, 6 expected)", 2),
     "the flat listed as a projection": (
         lambda t, mp: _calibrate_scan(t, _ball_scan(t, lambda m: m["images"].append(
-            {"file": "flat.tif", "angle_deg": 22.5}))), "image 8 (flat.tif) is the scan's flat field", 2),
+            {"file": "flat.tif", "angle_deg": 22.5}))), "flat.tif is also listed as image 8", 2),
     "the flat as the only other projection": (
         lambda t, mp: _calibrate_scan(t, _ball_scan(t, lambda m: m.update(
-            images=[m["images"][0], {"file": "flat.tif", "angle_deg": 180.0}]))), "is the scan's flat field", 2),
+            images=[m["images"][0], {"file": "flat.tif", "angle_deg": 180.0}]))), "is also listed as image 1", 2),
     "one image at two angles": (
         lambda t, mp: _calibrate_scan(t, _ball_scan(t, lambda m: m["images"].append(
-            {"file": m["images"][1]["file"], "angle_deg": 200.0}))), "the same image (v001.tif) at two stage angles", 2),
+            {"file": m["images"][1]["file"], "angle_deg": 200.0}))), "image 8 is image 1 again", 2),
     "flat of zeros": (lambda t, mp: _calibrate_scan(t, _ball_scan(t, images=_flat_times(0.0))),
                       "flat.tif: the flat field is zero or negative at 100 % of the pixels", 2),
     "flat a million times too dark": (lambda t, mp: _calibrate_scan(t, _ball_scan(t, images=_flat_times(1e-6))),

@@ -299,42 +299,7 @@ def _fit_in_image(args):
     return out
 
 
-# -- the list of images -----------------------------------------------------------------------------
-def checked_images(scan, warnings: list) -> list:
-    """The scan's projections, each image once; refuses the flat or dark listed as a projection.
-
-    The same image (file, page or frame) listed twice at one stage angle (modulo 360 deg) is one
-    exposure: kept once, with a warning (counted twice it would shrink every standard deviation by
-    sqrt(2)). Listed at two different angles it contradicts itself.
-
-    Raises
-    ------
-    InconsistentDataError
-        For the flat or dark field among the projections, or one image at two angles.
-    """
-    fields = {"flat": scan.flat, "dark": scan.dark}
-    out, first = [], {}
-    for k, im in enumerate(scan.images):
-        for what, f in fields.items():
-            if f is not None and str(im.file) == str(f):
-                raise InconsistentDataError(
-                    f"{scan.path}: image {k} ({im.file.name}) is the scan's {what} field: a {what} image has no "
-                    f"marker shadows; list it only as \"{what}\", not among the projections")
-        key = (str(im.file), im.marker, round(im.shift_mm, 9))
-        if key in first:
-            j = first[key]
-            other = scan.images[j]
-            if not same_angle(other.angle_deg, im.angle_deg):
-                raise InconsistentDataError(
-                    f"{scan.path}: images {j} and {k} are the same image ({im.file.name}) at two stage angles "
-                    f"({other.angle_deg:g} and {im.angle_deg:g} deg); one image is one view: correct the angle")
-            warnings.append(f"{im.file.name} is listed twice (images {j} and {k}, {im.angle_deg:g} deg): counted once")
-            continue
-        first[key] = k
-        out.append(im)
-    return out
-
-
+# -- the images and the flat and dark fields --------------------------------------------------------
 #: An image is clipped when this many pixels or more sit at its largest value, and more than this many times
 #: as many as at the next lower value (a plateau, not a tail of the noise).
 CLIP_MIN_PIXELS = 10
@@ -865,7 +830,7 @@ def detect_scan(path, *, passes: int | None = None, progress: bool = False, loca
     workers = default_workers() if workers is None else max(1, int(workers))
     nominal = nominal or _nominal_of_manifest(scan.raw)
     warnings, left_out, timings = [], [], {}
-    images = checked_images(scan, warnings)
+    images = list(scan.images)  # each image once, no flat or dark among them (load_scan)
     check_fields(scan, images)
     t0 = time.perf_counter()
     with tqdm(total=len(images), desc="finding markers", unit="image", disable=not progress) as bar:
