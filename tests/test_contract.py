@@ -139,6 +139,14 @@ def _calibrate_scan(t, scan):
     return ["calibrate", str(scan), "--quiet", "-o", str(t / "g.json")]
 
 
+def _looped_scan(tmp):
+    """The tiny scan with its second image a symbolic link to itself."""
+    d = _scan(tmp)
+    os.unlink(d / "v1.tif")
+    os.symlink("v1.tif", d / "v1.tif")
+    return d
+
+
 def _write(tmp, name, text):
     p = tmp / name
     p.write_text(text) if isinstance(text, str) else p.write_bytes(text)
@@ -276,6 +284,12 @@ ROWS = {
     "manifest absolute path": (
         lambda t, mp: ["detect", str(_scan(t, _set(["images", 0, "file"], "/etc/passwd"))), "-o", str(t / "m.json"), "--quiet"],
         "outside the manifest's folder", 2),
+    "manifest image a symlink loop": (lambda t, mp: ["detect", str(_looped_scan(t)), "-o", str(t / "m.json"), "--quiet"],
+                                      "symlink loop", 2),
+    "scan-from a folder with a symlink loop": (
+        lambda t, mp: (os.unlink(_looped_scan(t) / "scan.json"),
+                       ["scan-from", str(t / "scan"), "--angles-deg", "0,180", "--pixel-pitch-mm", "0.1", "-o",
+                        str(t / "s.json")])[1], "symlink loop", 2),
     # -- images -------------------------------------------------------------------------------------------
     "image complex": (lambda t, mp: ["detect", str(_scan(t, images=[np.ones((8, 8), complex)] * 2)), "-o",
                                      str(t / "m.json"), "--quiet"], "complex", 2),
