@@ -241,14 +241,15 @@ def test_rtk_xml_refused(tmp_path, kw, text):
 
 def test_swig_warning_at_shutdown_is_silenced(tmp_path):
     """itk's SWIG modules warn when the interpreter shuts down (``sys:1: DeprecationWarning: builtin type
-    swigvarlink ...``), after the CLI's catch_warnings has set "always": the filter load_itk_rtk installs
-    holds then. The shutdown warning is played by an object destroyed at exit (itk itself loads for a minute)."""
+    swigvarlink ...``), after a catch_warnings block (the CLI's, pytest's) has set "always": the filter
+    load_itk_rtk installs holds then. The shutdown warning is played by an object destroyed at exit (itk itself
+    takes a minute to load)."""
     import subprocess
     import sys
 
     script = tmp_path / "late.py"
     script.write_text(
-        "import sys, types, warnings, _warnings\n"
+        "import atexit, sys, types, warnings, _warnings\n"
         "fake = types.ModuleType('itk')\n"
         "fake.RTK = types.ModuleType('itk.RTK')\n"
         "sys.modules['itk'], sys.modules['itk.RTK'] = fake, fake.RTK\n"
@@ -256,13 +257,20 @@ def test_swig_warning_at_shutdown_is_silenced(tmp_path):
         "    def __del__(self, warn=_warnings.warn):\n"
         "        warn('builtin type swigvarlink has no __module__ attribute', DeprecationWarning)\n"
         "fake.late = Late()\n"
-        "from conecal.toolkits._itk import load_itk_rtk\n"
+        "import conecal.toolkits._itk as k\n"
+        "warnings.simplefilter('error')\n"
+        "with warnings.catch_warnings(record=True):\n"  # the command line's block: loaded inside it
+        "    warnings.simplefilter('always')\n"
+        "    k.load_itk_rtk()\n"
+        "    warnings.warn('seen', UserWarning)\n"
+        "with warnings.catch_warnings():\n"  # loaded in an inner block, the last list checked lacks the filter
+        "    k.load_itk_rtk()\n"
         "with warnings.catch_warnings(record=True):\n"
         "    warnings.simplefilter('always')\n"
-        "    if sys.argv[1] == 'load':\n"
-        "        load_itk_rtk()\n"
-        "    warnings.warn('seen', UserWarning)\n")
+        "    warnings.warn('seen', UserWarning)\n"
+        "if sys.argv[1] == 'without':\n"
+        "    atexit.unregister(k._ignore_at_shutdown)\n")
     runs = {how: subprocess.run([sys.executable, str(script), how], capture_output=True, text=True)
-            for how in ("load", "without")}
-    assert runs["load"].returncode == 0 and runs["load"].stderr == ""
-    assert "swigvarlink" in runs["without"].stderr  # the play shows the warning when the filter is missing
+            for how in ("with", "without")}
+    assert runs["with"].returncode == 0 and runs["with"].stderr == ""
+    assert "swigvarlink" in runs["without"].stderr  # the play shows the warning when the exit filter is missing
