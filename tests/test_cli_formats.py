@@ -310,3 +310,20 @@ def test_readme_python_examples_run(tmp_path, monkeypatch, capsys):
     assert main(shlex.split(make)[1:]) == 0
     for block in blocks:
         exec(compile(block, "README.md", "exec"), {})
+
+
+def test_readme_command_lines_parse():
+    """Every `conecal ...` line of the README's shell blocks names a real command with real options."""
+    import re
+    import shlex
+    from pathlib import Path
+
+    from conecal.cli import build_parser
+
+    text = (Path(__file__).resolve().parents[1] / "README.md").read_text(encoding="utf-8")
+    lines = [line.split("#")[0].strip() for b in re.findall(r"```sh\n(.*?)```", text, re.S) for line in b.splitlines()]
+    commands = [shlex.split(line)[1:] for line in lines if line.startswith("conecal ")]
+    assert len(commands) >= 10
+    for argv in commands:
+        args = build_parser().parse_args(argv)
+        assert args.func, argv
