@@ -480,6 +480,35 @@ ROWS = {
 }
 
 
+def _points_meas(tmp, phantom, same_markers=()):
+    """A measurements file of a helix of eight balls (12 views); ``phantom`` replaces its phantom block and the
+    markers of the labels ``same_markers`` are set to the first one's."""
+    from conecal.model.phantoms import PointSet
+    helix = {f"b{i}": [15 * math.cos(i), 15 * math.sin(i), -20 + 5 * i] for i in range(8)}
+    ph = PointSet(helix)
+    d = simulate_markers(G, ph, ph.points_mm([1.0, 2.0, 3.0]), np.arange(0, 360, 30.0), noise_mm=0.005, rng=1).to_dict()
+    d["phantom"] = phantom(helix)
+    for v in d["views"]:
+        for k in same_markers:
+            v["markers"][k] = v["markers"]["b0"]
+    return _write(tmp, "pts.json", json.dumps(d))
+
+
+ROWS.update({
+    "point set of identical points": (
+        lambda t, mp: ["calibrate", str(_points_meas(t, lambda h: {"kind": "points", "points_mm": {k: [1, 2, 3] for k in h}})),
+                       "-o", str(t / "g.json")], "points 'b0' and 'b1' of the point set are at the same place", 2),
+    "two labels, one shadow (unknown coordinates)": (
+        lambda t, mp: ["calibrate", str(_points_meas(t, lambda h: {"kind": "points", "coordinates": "unknown",
+                                                                   "scale": {"source_axis_mm": 100.0}}, ["b1"])),
+                       "-o", str(t / "g.json")], "markers 'b0' and 'b1' are at the same place in every view", 2),
+    "per-view pose of unknown coordinates": (
+        lambda t, mp: ["calibrate", str(_points_meas(t, lambda h: {"kind": "points", "coordinates": "unknown",
+                                                                   "scale": {"source_axis_mm": 100.0}})),
+                       "--method", "per-view", "-o", str(t / "g.json")], "needs the phantom's point coordinates", 2),
+})
+
+
 def _files(tmp):
     """Every entry under ``tmp``: a file's mode and SHA-256, a link's target, a folder's mode."""
     out = {}
@@ -752,3 +781,4 @@ def test_clipped_images_flagged(tmp_path, capsys):
     m = json.loads((tmp_path / "m.json").read_text())
     flags = [f for v in m["views"] for q in v["quality"].values() for f in q["flags"]]
     assert any(f.startswith("saturated:") for f in flags)
+

@@ -16,7 +16,7 @@ from conecal.errors import ConecalError
 from conecal.model.geometry import ScannerGeometry
 
 __all__ = ["MEASUREMENTS_FORMAT", "View", "Measurements", "simulate_markers", "identical_views", "same_angle",
-           "IDENTICAL_MM"]
+           "coincident_labels", "IDENTICAL_MM"]
 
 #: Two views whose every marker agrees to this (mm) are one measurement, not two: no two exposures agree so well.
 IDENTICAL_MM = 1e-9
@@ -170,6 +170,34 @@ def identical_views(meas: Measurements) -> list[tuple[int, int]]:
                 pairs.append((i, j))
         seen.setdefault(key, []).append(j)
     return pairs
+
+
+def coincident_labels(meas: Measurements) -> list[tuple[str, str]]:
+    """Pairs of labels seen together in two or more views, at the same place (to :data:`IDENTICAL_MM`) in all.
+
+    Two markers cannot share their shadow in every view: such labels name one marker twice.
+
+    Examples
+    --------
+    >>> from conecal.measurements import Measurements, View, coincident_labels
+    >>> from conecal.model.phantoms import PointSet
+    >>> ph = PointSet({"a": [0, 0, 0], "b": [0, 0, 5]})
+    >>> vs = [View(angle_deg=a, markers={"a": (1.0, a), "b": (1.0, a)}) for a in (0.0, 90.0)]
+    >>> coincident_labels(Measurements(phantom=ph, views=vs))
+    [('a', 'b')]
+    """
+    together: dict = {}
+    for v in meas.views:
+        labs = sorted(v.markers)
+        if len(labs) < 2:
+            continue
+        uv = v.uv(labs)
+        close = np.all(np.abs(uv[:, None, :] - uv[None, :, :]) <= IDENTICAL_MM, axis=-1)
+        for i in range(len(labs)):
+            for j in range(i + 1, len(labs)):
+                n, same = together.get((labs[i], labs[j]), (0, True))
+                together[(labs[i], labs[j])] = (n + 1, same and bool(close[i, j]))
+    return [pair for pair, (n, same) in together.items() if n >= 2 and same]
 
 
 def simulate_markers(geometry: ScannerGeometry, phantom, points_mm: dict, angles_deg, *, shifts_mm=None,

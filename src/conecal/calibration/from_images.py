@@ -523,7 +523,16 @@ def _group_views(entries, phantom, det) -> Measurements:
     return Measurements(phantom=phantom, views=tuple(out))
 
 
-def _to_meas(entries, ph, det, warnings) -> Measurements:
+def _missing_reasons(v, missing, left_out) -> str:
+    """Why the markers ``missing`` of view ``v`` are absent, from the detection's record of what it left out."""
+    out = []
+    for lab in missing:
+        why = next((d["reason"] for d in left_out if d.get("label") == lab and d["image"] in v.extra["images"]), None)
+        out.append(f"{lab} ({why or 'not found or not labelled'})")
+    return ", ".join(out)
+
+
+def _to_meas(entries, ph, det, warnings, left_out=()) -> Measurements:
     m = _group_views(entries, ph, det)
     if _is_point_set(ph):  # a point set's views may omit markers
         views = [v for v in m.views if v.markers]
@@ -532,9 +541,9 @@ def _to_meas(entries, ph, det, warnings) -> Measurements:
         for v in m.views:
             if len(v.markers) < len(ph.labels):
                 missing = [k for k in ph.labels if k not in v.markers]
-                warnings.append(f"view at {v.angle_deg:g} deg (shift {v.shift_mm:g} mm, {', '.join(v.extra['images'])}): "
-                                f"marker(s) {', '.join(missing)} not localised (see the detection's left_out); the "
-                                f"{ph.kind} needs every marker in a view: view left out")
+                warnings.append(f"view at {v.angle_deg:g} deg (shift {v.shift_mm:g} mm, {', '.join(v.extra['images'])}) "
+                                f"left out: marker(s) {_missing_reasons(v, missing, left_out)} missing, and the "
+                                f"{ph.kind} needs every marker in a view")
     if not views:
         raise ConecalError("no view has all the phantom's markers; check the scan (markers off the detector?)")
     return Measurements(phantom=ph, views=tuple(views))
@@ -846,7 +855,7 @@ def detect_scan(path, *, passes: int | None = None, progress: bool = False, loca
         timings["label"] = timings["track_label"] - summary["seconds_track"]
     if not entries:
         raise ConecalError("no marker could be localised in the scan")
-    first = _to_meas(entries, _phantom_for(ph, summary), det, warnings)
+    first = _to_meas(entries, _phantom_for(ph, summary), det, warnings, left_out)
     _usable_views(first, scan, len(images), left_out)
     ph = first.phantom
     if (passes is not None and passes < 2) or localiser == "baseline":
@@ -873,7 +882,7 @@ def detect_scan(path, *, passes: int | None = None, progress: bool = False, loca
             fitted = list(map_ordered(_fit_in_image, [(scan, im, todo) for im, todo in jobs], workers, bar))
         current = [[im.angle_deg, im.shift_mm, lab, loc, todo[0][2], im]
                    for (im, todo), res in zip(jobs, fitted) for lab, loc in res]
-        meas = _to_meas(current, ph, det, warnings)
+        meas = _to_meas(current, ph, det, warnings, left_out)
         timings["localise"] += time.perf_counter() - t0
     meas = _with_report(meas, summary, left_out, timings)
     return DetectionResult(measurements=meas, first_pass=first, warnings=list(dict.fromkeys(warnings)),

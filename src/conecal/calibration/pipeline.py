@@ -14,8 +14,8 @@ from conecal.calibration.analytic import ANALYTIC_METHODS, calibrate
 from conecal.calibration.refine.fit import refine
 from conecal.calibration.refine.per_view import refine_per_view
 from conecal.calibration.start import analytic_start
-from conecal.errors import ConecalError, InconsistentDataError, NoRedundancyError
-from conecal.measurements import Measurements, identical_views, same_angle
+from conecal.errors import ConecalError, DegenerateConfigurationError, InconsistentDataError, NoRedundancyError
+from conecal.measurements import Measurements, coincident_labels, identical_views, same_angle
 from conecal.model.phantoms import Octahedron
 
 __all__ = ["METHODS", "calibrate_best", "without_duplicate_views", "negate_angles", "expected_noise_mm", "diagnose_bad_fit", "BAD_FIT_FACTOR",
@@ -54,6 +54,12 @@ def calibrate_best(meas: Measurements, method: str = "auto", **refine_options):
     """
     if method not in METHODS:
         raise ConecalError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
+    coincident = coincident_labels(meas)
+    if coincident:
+        a, b = coincident[0]
+        raise DegenerateConfigurationError(
+            f"markers {a!r} and {b!r} are at the same place in every view that shows both: one marker under two "
+            "labels (two markers cannot share their shadow at every angle); check the labels")
     meas, notes = without_duplicate_views(meas)
     r = _calibrate(meas, method, **refine_options)
     if notes and not isinstance(r, list):

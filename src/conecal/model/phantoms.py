@@ -120,6 +120,7 @@ class PointSet:
             pts[str(lab)] = a
         if len(pts) < 1:
             raise ConecalError("a point set needs at least one point")
+        _refuse_coincident(pts)
         object.__setattr__(self, "points", pts)
 
     @property
@@ -137,6 +138,21 @@ class PointSet:
 
     def to_spec(self) -> dict:
         return {"kind": "points", "points_mm": {k: [float(x) for x in v] for k, v in self.points.items()}}
+
+
+def _refuse_coincident(pts: dict, tol_mm: float = 1e-6) -> None:
+    """Two labels of one design at the same place are one marker, not two: refused, naming them."""
+    labs = list(pts)
+    if len(labs) < 2:
+        return
+    P = np.array([pts[k] for k in labs])
+    d = np.linalg.norm(P[:, None, :] - P[None, :, :], axis=-1)
+    i, j = np.triu_indices(len(labs), 1)
+    hit = np.flatnonzero(d[i, j] <= tol_mm)
+    if hit.size:
+        a, b = labs[i[hit[0]]], labs[j[hit[0]]]
+        raise ConecalError(f"points {a!r} and {b!r} of the point set are at the same place {P[i[hit[0]]].tolist()}: two "
+                           "markers cannot coincide; give each marker its own coordinates (or one label)")
 
 
 #: The three ways to give the scale of a phantom of unknown coordinates, and what each needs.

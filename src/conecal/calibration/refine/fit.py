@@ -106,6 +106,10 @@ def _build_model(meas, init, fixed, fixed_values, bundle, known_distance):
         init["fixed_values"] = fixed_values
     model = JointModel(meas, init, fixed, bundle, known_distance)
     x0 = model.x_all0[model.idx_free]
+    if not np.all(np.isfinite(model.residuals(x0))):
+        raise DegenerateConfigurationError(
+            "the analytic start puts a marker on the source's plane (its projection is not finite): these views "
+            "and this phantom do not determine the geometry; check the phantom's points, the labels and the angles")
     n_obs = model.obs.size
     n_par = x0.size - model.n_constraints
     if n_obs <= n_par:

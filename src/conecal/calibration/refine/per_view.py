@@ -25,6 +25,9 @@ def refine_per_view(meas: Measurements) -> list[dict]:
     ph = meas.phantom
     if isinstance(ph, PointPhantom):
         raise ConecalError("the per-view pose needs a phantom with six or more points (octahedron or point set)")
+    if not getattr(ph, "coordinates_known", True):
+        raise ConecalError("the per-view pose needs the phantom's point coordinates, which a phantom of unknown "
+                           "coordinates does not give; calibrate without --method per-view (the points are fitted)")
     out = []
     for v in meas.views:
         labels = [k for k in ph.labels if k in v.markers]
@@ -46,6 +49,9 @@ def refine_per_view(meas: Measurements) -> list[dict]:
             return (np.stack([z[7] + y[:, 1] * tau, z[8] + y[:, 2] * tau], 1) - obs).ravel()
 
         z0 = np.concatenate([s0, np.zeros(3), [p.D_mm], p.principal_point_mm])
+        if not np.all(np.isfinite(resid(z0))):
+            raise DegenerateConfigurationError(f"view at {v.angle_deg:g} deg: its analytic pose puts a marker on the "
+                                               "source's plane; check the phantom's points and the labels")
         sol = least_squares(resid, z0, x_scale="jac", xtol=1e-12, ftol=1e-12, gtol=1e-12)
         dof = obs.size - 9
         sig = float(np.sqrt((sol.fun**2).sum() / dof))
