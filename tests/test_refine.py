@@ -243,3 +243,48 @@ def test_views_at_a_wrong_angle_named_with_the_angle_they_fit():
     assert r.geometry.isclose(section7_geometry(), atol_mm=0.05, atol_rad=1e-3)  # left out: the rest is right
     from conecal.calibration.pipeline import diagnose_bad_fit
     assert "swapped" in diagnose_bad_fit(type(m)(phantom=ph, views=views), r)
+
+
+#: Entries of the std block that are 0 by definition, not by a hold: Fz (the central plane holds the source) and,
+#: for the point phantom, the circle's centre on the axis.
+DEFINED_ZERO = {"source_mm[2]"}
+DEFINED_ZERO_POINT = {"source_mm[2]", "phantom_center_mm[0]", "phantom_center_mm[1]"}
+
+
+def _std_entries(std):
+    for k, v in std.items():
+        for i, x in enumerate(v if isinstance(v, list) else [v]):
+            yield (f"{k}[{i}]" if isinstance(v, list) else k), x
+
+
+@pytest.mark.parametrize("phantom, options", [
+    (p, o) for p in ("octahedron", "point", "helix", "two balls", "column")
+    for o in ({}, {"fixed": ("gamma_rad", "D_mm")}, {"bundle": True})
+    if not (p == "point" and o.get("bundle"))])  # one point has no coordinates of its own to fit
+def test_no_parameter_silently_held_with_std_zero(phantom, options):
+    """Every phantom and option: a std of exactly 0 only where 0 is a definition; a held parameter has std None and
+    is named in fixed_parameters (and, when the method holds it, in a warning)."""
+    from conecal.model.parameters import STD_KEYS
+    c, A = section7_octahedron_pose()
+    helix = {f"b{i}": [15 * math.cos(i), 15 * math.sin(i), -20 + 5 * i] for i in range(8)}
+    ph, pts = {"octahedron": lambda: (Octahedron(40.0), Octahedron(40.0).points_mm(c, A)),
+               "point": lambda: (PointPhantom(20.0), PointPhantom(20.0).points_mm(10.0, 0.3)),
+               "helix": lambda: (PointSet(helix), PointSet(helix).points_mm([1, 2, 3])),
+               "two balls": lambda: (PointSet({"a": [0, 0, -12], "b": [3, 0, 12]}),
+                                     PointSet({"a": [0, 0, -12], "b": [3, 0, 12]}).points_mm([10, 5, 1])),
+               "column": lambda: (PointSet({f"b{i}": [10, 0, -20 + 6 * i] for i in range(6)}),
+                                  PointSet({f"b{i}": [10, 0, -20 + 6 * i] for i in range(6)}).points_mm([1, 2, 3]))}[phantom]()
+    m = simulate_markers(section7_geometry(), ph, pts, np.arange(0, 360, 20.0), noise_mm=0.005, rng=1)
+    d = calibrate_best(m, **options).to_dict()
+    held = set(d["fixed_parameters"])
+    defined = DEFINED_ZERO_POINT if phantom == "point" else DEFINED_ZERO
+    where = {(k if i is None else f"{k}[{i}]"): p for p, (k, i) in STD_KEYS.items()}
+    for name, x in _std_entries(d["std"]):
+        if x is None:
+            assert where[name] in held, (name, held)
+        else:
+            assert x > 0 or name in defined, (name, x)
+    for h in d["held_parameters"]:
+        assert h["parameter"] in held
+        if h["held_by"] == "method":
+            assert any(w.startswith(f"{h['parameter']} is held") for w in d.get("warnings", []))

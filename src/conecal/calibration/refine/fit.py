@@ -158,13 +158,16 @@ def _robust_pass(model, meas, x, n_par, outlier_sigma, max_nfev):
 
 
 def _final_fit(model, x, mask, n_par, outlier_sigma, max_nfev):
-    """The plain least-squares pass over the inliers, re-admitting explained markers (up to three rounds)."""
-    for _ in range(3):
+    """The plain least-squares pass over the inliers, re-admitting explained markers (up to three rounds); the
+    solution returned is always that of the mask returned (its Jacobian gives the covariance)."""
+    def solve(x, mask):
         if model.unknown:
-            sol = _levenberg_marquardt(model, x, mask, max_nfev=max_nfev)
-        else:
-            sol = least_squares(lambda z: model.residuals(z, mask), x, x_scale="jac", max_nfev=max_nfev, method="trf",
-                                xtol=1e-12, ftol=1e-12, gtol=1e-12)
+            return _levenberg_marquardt(model, x, mask, max_nfev=max_nfev)
+        return least_squares(lambda z: model.residuals(z, mask), x, x_scale="jac", max_nfev=max_nfev, method="trf",
+                             xtol=1e-12, ftol=1e-12, gtol=1e-12)
+
+    for _ in range(3):
+        sol = solve(x, mask)
         x = sol.x
         if mask.all():
             break
@@ -172,6 +175,8 @@ def _final_fit(model, x, mask, n_par, outlier_sigma, max_nfev):
         if not back.any():
             break
         mask = mask | back
+    else:  # the last round re-admitted markers: fit once more with them
+        sol = solve(x, mask)
     return sol, mask
 
 
@@ -205,7 +210,7 @@ def _bundle_points(meas, model, q, par_std):
     pp, pp_std, dev = None, None, None
     if model.bundle:
         pp = {lab: q[i] for i, lab in enumerate(model.labels)}
-        pp_std = {lab: [par_std.get(f"q[{lab}][{c}]", 0.0) for c in "tsh"] for lab in model.labels}
+        pp_std = {lab: [par_std.get(f"q[{lab}][{c}]") for c in "tsh"] for lab in model.labels}  # None: held
         if not model.unknown:
             dev = _deviation_from_drawing(model.q0, q, model.labels)
         elif meas.phantom.points and len(meas.phantom.points) >= 3:  # the rough guess, if any

@@ -55,7 +55,12 @@ def refine_per_view(meas: Measurements) -> list[dict]:
         sol = least_squares(resid, z0, x_scale="jac", xtol=1e-12, ftol=1e-12, gtol=1e-12)
         dof = obs.size - 9
         sig = float(np.sqrt((sol.fun**2).sum() / dof))
-        cov = sig**2 * np.linalg.pinv(sol.jac.T @ sol.jac)
+        N = sol.jac.T @ sol.jac
+        if not np.isfinite(np.linalg.cond(N)) or np.linalg.cond(N) > 1e14:  # pinv would give 0 where nothing is known
+            raise DegenerateConfigurationError(f"view at {v.angle_deg:g} deg: its markers do not determine the nine pose "
+                                               "parameters (a singular fit); use a phantom of six or more points not "
+                                               "in one plane, or calibrate without --method per-view")
+        cov = sig**2 * np.linalg.inv(N)
         sd = np.sqrt(np.clip(np.diag(cov), 0, None))
         T = Rotation.from_rotvec(sol.x[3:6]).as_matrix() @ T0
         out.append({"angle_deg": v.angle_deg, "source_in_phantom_mm": sol.x[:3].tolist(), "Theta": T.tolist(),

@@ -114,7 +114,8 @@ class RefinementResult:
         if self.phantom_points_mm is not None:
             d["phantom_points_mm"] = {k: [float(x) for x in v] for k, v in self.phantom_points_mm.items()}
             if self.phantom_points_std_mm is not None:
-                d["phantom_points_std_mm"] = {k: [float(x) for x in v] for k, v in self.phantom_points_std_mm.items()}
+                d["phantom_points_std_mm"] = {k: [None if x is None else float(x) for x in v]
+                                              for k, v in self.phantom_points_std_mm.items()}
             if self.phantom_deviation_mm is not None:
                 d["phantom_deviation_mm"] = self.phantom_deviation_mm
         if self.correlation is not None:
