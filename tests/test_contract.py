@@ -430,6 +430,11 @@ ROWS = {
     "history is a folder": (lambda t, mp: (os.mkdir(t / "h.sqlite"), ["history", str(t / "h.sqlite")])[1],
                             "not a file", 2),
     "a file name with a newline and ESC": (lambda t, mp: ["calibrate", str(t / "a\nb\x1b[31m.json")], "b\\x1b[31m", 2),
+    "report --history of a missing file": (
+        lambda t, mp: ["report", str(_geom(t)), "--history", str(t / "nope.sqlite"), "--scanner", "ct", "-o",
+                       str(t / "r.html")], "no such history database", 2),
+    "--points-file /dev/zero (endless)": (lambda t, mp: ["project", str(_geom(t)), "--points-file", "/dev/zero"],
+                                          "not a regular file", 2),
     # -- the command line itself --------------------------------------------------------------------------
     "unknown option": (lambda t, mp: ["calibrate", "x.json", "--bogus"], "unrecognized arguments", 2),
     "missing value": (lambda t, mp: ["simulate-markers"], "required", 2),

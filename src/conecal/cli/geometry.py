@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+import stat
 import warnings
 
 import numpy as np
@@ -53,6 +54,12 @@ def load_points(args) -> np.ndarray:
 def _read_points_file(path) -> np.ndarray:
     p = Path(path)
     try:
+        st = p.stat()
+        if not stat.S_ISREG(st.st_mode):
+            raise ConecalError(f"{p} is not a regular file (a folder, a device or a pipe?); give a CSV text file of "
+                               "points")
+        if st.st_size > MAX_POINTS * 100:
+            raise ConecalError(f"{p}: {st.st_size} bytes is more than {MAX_POINTS} points take; not read")
         text = p.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as exc:
         raise ConecalError(f"{p}: cannot read the points file ({exc.__class__.__name__}); give a CSV text file") from None

@@ -172,6 +172,9 @@ def cmd_report(args) -> int:
     refuse_overwrite([args.output], inputs + ([args.history] if args.history else []))
     if args.scanner and not args.history:
         raise ConecalError("--scanner chooses the scanner of a history: give --history DB too")
+    if args.history and not Path(args.history).is_file():
+        raise ConecalError(f"{args.history}: no such history database; `conecal calibrate ... --history "
+                           f"{args.history} --scanner NAME` creates it")
     det = None if args.scan else detector_from_args(args, required=False)
     command = _command(args, "report", ("geometry",),
                        ("--measurements", "--scan", "--compare", "--history", "--scanner", "--shape", "--pixel-pitch-mm",
