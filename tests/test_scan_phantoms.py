@@ -130,3 +130,22 @@ def test_column_of_unknown_coordinates_from_images(tmp_path):
     for name in ("D_mm", "Pu_mm", "Pv_mm", "gamma_deg"):
         assert abs(r.geometry.parameters()[name] - g.parameters()[name]) < 3 * sd[name] + 1e-3, name
     assert r.phantom_points_mm is not None and len(r.phantom_points_mm) == 6
+
+
+def test_helix_images_with_swapped_angles_are_named(tmp_path):
+    """Issue 13: two images' angles swapped in a helix scan: the tracker leaves all their shadows out, and the
+    warnings name the two images and the likely cause (before: left out silently)."""
+    import json
+    det = DetectorGrid.centred((160, 160), 1.6)
+    truth = simulate_phantom_scan(tmp_path / "s", G, det, helix(8, radius_mm=30.0, height_mm=50.0, ball_radius_mm=1.5),
+                                  (1.0, -0.5, 0.5), np.eye(3), np.arange(0, 360, 15.0), settings=SETTINGS, seed=5)
+    with open(truth["manifest"]) as f:
+        man = json.load(f)
+    a, b = man["images"][5], man["images"][6]
+    a["angle_deg"], b["angle_deg"] = b["angle_deg"], a["angle_deg"]
+    with open(truth["manifest"], "w") as f:
+        json.dump(man, f)
+    res = detect_scan(truth["manifest"], workers=1, passes=1)
+    said = [w for w in res.warnings if w.startswith("no shadow of")]
+    assert said and f"{a['file']} ({a['angle_deg']:g} deg)" in said[0] and f"{b['file']} ({b['angle_deg']:g} deg)" in said[0]
+    assert {v.angle_deg for v in res.measurements.views}.isdisjoint({75.0, 90.0})

@@ -47,7 +47,7 @@ from conecal.model.phantoms import Octahedron, PointPhantom, UnknownPointSet
 from conecal.parallel import default_workers, map_ordered
 
 __all__ = ["DetectionResult", "detect_scan", "nominal_from_tracks", "ideal_tracks",
-           "find_shadows"]
+           "find_shadows", "check_marker_size", "check_fields", "clip_level", "left_out_warnings"]
 
 
 @dataclass
@@ -860,6 +860,7 @@ def detect_scan(path, *, passes: int | None = None, progress: bool = False, loca
     ph = first.phantom
     if (passes is not None and passes < 2) or localiser == "baseline":
         first = _with_report(first, summary, left_out, timings)
+        warnings += left_out_warnings(left_out, images, found)
         return DetectionResult(measurements=first, first_pass=first, warnings=list(dict.fromkeys(warnings)),
                                geometry_first_pass=None, timings=timings, labelling=summary, left_out=left_out)
     if passes is None:
@@ -885,8 +886,43 @@ def detect_scan(path, *, passes: int | None = None, progress: bool = False, loca
         meas = _to_meas(current, ph, det, warnings, left_out)
         timings["localise"] += time.perf_counter() - t0
     meas = _with_report(meas, summary, left_out, timings)
+    warnings += left_out_warnings(left_out, images, found)
     return DetectionResult(measurements=meas, first_pass=first, warnings=list(dict.fromkeys(warnings)),
                            geometry_first_pass=g1, timings=timings, labelling=summary, left_out=left_out)
+
+
+def left_out_warnings(left_out: list, images, found) -> list[str]:
+    """What the detection left out, said: images none of whose shadows was kept, and the count of the others by reason.
+
+    An image every shadow of which fails to join the tracks the other views make is not an
+    image with a few bad shadows: its stated angle does not fit it (two images' angles swapped,
+    a typo) or the image is not of this scan.
+    """
+    if not left_out:
+        return []
+    by_image: dict = {}
+    for d in left_out:
+        by_image.setdefault(d["image"], []).append(d)
+    n_found = {im.file.name: sum(1 for x in r["locs"] if not isinstance(x, str)) for im, r in zip(images, found)}
+    angle = {im.file.name: im.angle_deg for im in images}
+    whole = [name for name, items in by_image.items()
+             if n_found.get(name, 0) >= 2 and sum(1 for d in items if "label" not in d) >= n_found[name]]
+    out = []
+    if whole:
+        reasons = sorted({d["reason"] for name in whole for d in by_image[name]})
+        out.append(f"no shadow of {len(whole)} image(s) was kept ({', '.join(reasons)}): "
+                   + ", ".join(f"{name} ({angle[name]:g} deg)" for name in whole[:6]) + (" ..." if len(whole) > 6 else "")
+                   + "; their views are left out: a wrong stated angle (swapped images or angles?) or an image not "
+                   "of this scan")
+    rest = [d for d in left_out if d["image"] not in whole]
+    if rest:
+        counts: dict = {}
+        for d in rest:
+            counts[d["reason"]] = counts.get(d["reason"], 0) + 1
+        out.append(f"{len(rest)} shadow(s) of {len({d['image'] for d in rest})} image(s) left out: "
+                   + ", ".join(f"{n} {why}" for why, n in sorted(counts.items(), key=lambda kv: -kv[1])[:5])
+                   + " (the measurements' detection.left_out lists each)")
+    return out
 
 
 def _checked_size(scan, jobs, current, r, ph, warnings, left_out):
