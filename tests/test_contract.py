@@ -135,6 +135,16 @@ def _views_copied_to_other_angles(tmp):
     return p
 
 
+def _meas_swapped(tmp):
+    """Eight views 45 deg apart, the angles of views 1 and 2 swapped."""
+    p = _meas(tmp, angles=range(0, 360, 45), noise=0.005)
+    d = json.loads(p.read_text())
+    v = d["views"]
+    v[1]["angle_deg"], v[2]["angle_deg"] = v[2]["angle_deg"], v[1]["angle_deg"]
+    p.write_text(json.dumps(d))
+    return p
+
+
 def _calibrate_scan(t, scan):
     return ["calibrate", str(scan), "--quiet", "-o", str(t / "g.json")]
 
@@ -479,6 +489,9 @@ ROWS = {
     "dark brighter than the projections": (
         lambda t, mp: _calibrate_scan(t, _ball_scan(t, _set(["dark"], "dark.tif"), images=_bright_dark)),
         "dark.tif: the dark field (median 60000) is as bright as the projections", 2),
+    "two views' angles swapped (measurements)": (
+        lambda t, mp: ["calibrate", str(_meas_swapped(t)), "-o", str(t / "g.json")],
+        "view 1 is stated at 90 deg but fits 45.00 deg (the angle of view 2: swapped?)", 2),
     "a view copied to another angle": (
         lambda t, mp: ["calibrate", str(_views_copied_to_other_angles(t)), "-o", str(t / "g.json")],
         "views 0 and 8 hold identical markers at different stage angles (0 and 200 deg)", 2),

@@ -174,7 +174,8 @@ def diagnose_bad_fit(meas: Measurements, result, *, max_rms_mm: float | None = N
     wrong = [o for o in getattr(result, "misfit_views", []) if o["fits_angle_deg"] is not None]
     if wrong:
         return ("the stated stage angles do not fit the images: " + "; ".join(
-            f"view {o['view']} ({', '.join(o['images']) or 'no image name'}) is stated at {o['angle_deg']:g} deg but "
+            f"view {o['view']}{' (' + ', '.join(o['images']) + ')' if o['images'] else ''} is stated at "
+            f"{o['angle_deg']:g} deg but "
             f"fits {o['fits_angle_deg']:.2f} deg" + (f" (the angle of view {o['swapped_with']}: swapped?)"
                                                     if o["swapped_with"] is not None else "") for o in wrong[:4])
             + (" ..." if len(wrong) > 4 else "") + "; correct the angles (or write it anyway with --force)")
