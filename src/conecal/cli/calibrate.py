@@ -11,6 +11,7 @@ import numpy as np
 from conecal.calibration.from_images import detect_scan
 from conecal.calibration.pipeline import calibrate_best, diagnose_bad_fit, negate_angles, without_duplicate_views
 from conecal.cli.common import positive_float, refuse_overwrite, warn
+from conecal.cli.object_scan import cmd_calibrate_object, is_object_scan
 from conecal.errors import ConecalError, InconsistentDataError
 from conecal.io.formats import load_measurements
 from conecal.io.jsonfile import read_json, to_json_text
@@ -26,7 +27,10 @@ from conecal.cli.report import add_history_options, calibrate_command, check_rep
 __all__ = ["register", "cmd_calibrate", "cmd_detect", "parse_fix", "measurements_or_scan"]
 
 CALIBRATE_DESCRIPTION = """\
-Calibrate from a conecal/measurements@1 file.
+Calibrate from a conecal/measurements@1 file, a scan of a phantom, or a scan of an
+ordinary object (a manifest whose phantom is {"kind": "none"}: the detector's position,
+rotation and tilt from the projections' own consistency, the distances held; start from the
+manifest's nominal or --start GEOM; --fix holds more).
 
 By default (--method auto) the paper's analytic solution is refined by least squares
 over every marker of every view, with outlier markers found and left out, and every
@@ -204,6 +208,11 @@ def cmd_calibrate(args) -> int:
         raise ConecalError("--history DB and --scanner NAME go together: the history is kept per scanner")
     if args.history:
         check_history(args.history)  # before the calibration runs: a history it cannot record in stops it here
+    if is_object_scan(args.measurements):  # an ordinary object: the projections' own consistency
+        fixed, values = parse_fix(args.fix) if args.fix else ((), {})
+        return cmd_calibrate_object(args, fix=fixed, fix_values=values)
+    if args.start:
+        raise ConecalError("--start applies to object scans (a manifest whose phantom is {\"kind\": \"none\"})")
     opts = _refine_options(args)
     m, r, sense_note = _measure_and_calibrate(args, opts)
     per_view = isinstance(r, list)
@@ -277,6 +286,8 @@ def _add_calibrate(sub) -> None:
                    "the markers carry no precision)")
     s.add_argument("--allow-outside", action="store_true", help="with a scan: let the manifest name images outside "
                    "its folder")
+    s.add_argument("--start", metavar="GEOM", help="object scans: the starting geometry (a conecal/geometry@1 file, "
+                   "e.g. last week's phantom calibration); default: the manifest's nominal")
     s.set_defaults(func=cmd_calibrate)
 
 

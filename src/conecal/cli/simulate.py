@@ -138,6 +138,8 @@ def cmd_simulate_scan(args) -> int:
     refuse_overwrite([args.output, args.truth], [args.geometry])
     g = geometry_from_args(args)
     det = DetectorGrid.centred(args.shape, tuple(args.pixel_pitch_mm))
+    if args.object:
+        return _simulate_object(args, g, det)
     if det.shape[0] * det.shape[1] * args.supersample ** 2 > MAX_SIMULATED_RAYS:
         raise ConecalError(f"{det.shape[0]} x {det.shape[1]} pixels at --supersample {args.supersample} is more than "
                            f"{MAX_SIMULATED_RAYS:.0e} rays per image; give a smaller --shape or --supersample")
@@ -176,6 +178,51 @@ def cmd_simulate_scan(args) -> int:
     return 0
 
 
+def _nominal_with_error(g, det, err) -> "ScannerGeometry":
+    """The truth moved by (dPu px, dPv px, dbeta deg, dgamma deg): what a user would start from."""
+    from conecal.model.geometry import ScannerGeometry
+
+    du, dv, db, dg = err
+    om = dict(zip(("beta_rad", "gamma_rad", "Fx_mm", "Fy_mm", "D_mm", "Pu_mm", "Pv_mm"), map(float, g.omega)))
+    om["Pu_mm"] += du * det.pitch_col
+    om["Pv_mm"] += dv * det.pitch_row
+    om["beta_rad"] += math.radians(db)
+    om["gamma_rad"] += math.radians(dg)
+    return ScannerGeometry.from_omega(**om)
+
+
+def _simulate_object(args, g, det) -> int:
+    """``simulate-scan --object``: an object of ellipsoids, no markers (a scan for object-scan calibration)."""
+    from conecal.imaging.objects import random_object, shepp_logan_3d, simulate_object_scan
+
+    out = Path(args.output)
+    if out.exists() and (not out.is_dir() or out.is_symlink() or any(out.iterdir())):
+        raise ConecalError(f"{out} exists and is not empty (or not a folder); give a new folder")
+    if not (out.parent if str(out.parent) else Path(".")).is_dir():
+        raise ConecalError(f"cannot write {out}: the folder {out.parent} does not exist; create it first")
+    F = g.source
+    sod = float(math.hypot(F[0], F[1]))
+    half_width = 0.5 * min(det.shape[0] * det.pitch_row, det.shape[1] * det.pitch_col) * sod / g.D_mm
+    radius = args.object_radius_mm or 0.7 * half_width
+    if not 0 < radius < sod:
+        raise ConecalError(f"--object-radius-mm must be positive and below the source-axis distance {sod:.1f} mm")
+    half_height = 0.5 * det.shape[0] * det.pitch_row * sod / g.D_mm
+    obj = (shepp_logan_3d(radius / 0.92, mu_per_mm=0.01) if args.object == "shepp-logan"
+           else random_object(radius, 0.9 * half_height, seed=args.seed))
+    nominal = _nominal_with_error(g, det, args.nominal_error)
+    with OutputSet() as outs:
+        if args.truth:
+            text = _truth_text(g, {"method": "truth (simulation)", "object": [e.to_dict() for e in obj]})
+            outs.add(args.truth, lambda f: Path(f).write_text(text, encoding="utf-8"))
+        truth = simulate_object_scan(out, g, det, obj, args.angles_deg, nominal=nominal, I0=args.i0,
+                                     blur_px=args.blur_px, supersample=min(args.supersample, 2), seed=args.seed,
+                                     progress=not args.quiet, workers=default_workers())
+    print(f"wrote {truth['manifest']} and {len(args.angles_deg) + 1} TIFF images (an object of {len(obj)} ellipsoids)")
+    if args.truth:
+        print(f"wrote {args.truth}: the true geometry")
+    return 0
+
+
 def _add_simulate_scan(sub) -> None:
     s = sub.add_parser("simulate-scan", help="simulate X-ray images of a marker phantom: a scan folder",
                        description="Write a conecal/scan@1 folder (TIFF projections + scan.json) of an octahedron of cones "
@@ -208,6 +255,14 @@ def _add_simulate_scan(sub) -> None:
                    help="relative pixel gain variation (e.g. 0.05); the flat field records it")
     s.add_argument("--seed", type=seed, default=None)
     s.add_argument("--quiet", action="store_true")
+    o = s.add_argument_group("an ordinary object instead of markers (for object-scan calibration)")
+    o.add_argument("--object", choices=("ellipsoids", "shepp-logan"), help="an object of random ellipsoids, or a 3D "
+                   "Shepp-Logan head; the manifest's phantom is {\"kind\": \"none\"}")
+    o.add_argument("--object-radius-mm", type=finite_float("--object-radius-mm"),
+                   help="the object's radius (default: 0.7 of what the detector sees at the axis)")
+    o.add_argument("--nominal-error", type=float_list(4, "--nominal-error"), default="0,0,0,0",
+                   metavar="DPU_PX,DPV_PX,DBETA_DEG,DGAMMA_DEG",
+                   help="the manifest's nominal geometry: the truth moved by this much (default 0,0,0,0)")
     s.set_defaults(func=cmd_simulate_scan)
 
 

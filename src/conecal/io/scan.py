@@ -21,6 +21,7 @@ from conecal.io.jsonfile import MAX_ABS_MM, check_format, number, read_json
 from conecal.io.safe import write_atomic
 from conecal.model.detector import DetectorGrid
 from conecal.model.markers import Marker
+from conecal.model.phantoms import NoPhantom
 
 __all__ = ["SCAN_FORMAT", "Scan", "ScanImage", "ImageRef", "load_scan", "load_scan_header", "detector_from_spec", "read_image",
            "write_tiff", "files_folder", "hdf5_outside_links", "negated_scan"]
@@ -382,8 +383,11 @@ def _load_scan(p: Path, allow_outside: bool) -> Scan:
     check_format(obj, SCAN_FORMAT, src)
     det = detector_from_spec(obj.get("detector"), src)
     ph_spec = obj.get("phantom")
-    phantom = parse_phantom(ph_spec, src)
-    marker = _marker_of(ph_spec, src)
+    if isinstance(ph_spec, dict) and ph_spec.get("kind") == "none":  # an ordinary object: no markers
+        phantom, marker = NoPhantom(), None
+    else:
+        phantom = parse_phantom(ph_spec, src)
+        marker = _marker_of(ph_spec, src)
     images = obj.get("images")
     if not isinstance(images, list) or not images:
         raise FormatError(f"{src}: 'images' must be a non-empty list of {{file, angle_deg, ...}}")
@@ -401,7 +405,8 @@ def _load_scan(p: Path, allow_outside: bool) -> Scan:
         if f is not None and not f.is_file():
             raise FormatError(f"{src}: flat/dark image {f} is missing")
     _check_distinct(out, flat, dark, src)
-    size_known = "marker_radius_mm" in ph_spec and (marker.kind == "ball" or "marker_height_mm" in ph_spec)
+    size_known = marker is not None and "marker_radius_mm" in ph_spec and (marker.kind == "ball"
+                                                                           or "marker_height_mm" in ph_spec)
     return Scan(path=p, detector=det, phantom=phantom, marker=marker, images=tuple(out), flat=flat, dark=dark,
                 blur_px=_blur_of(obj, src), marker_size_known=size_known, raw=obj)
 

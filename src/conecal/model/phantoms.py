@@ -360,3 +360,24 @@ class UnknownPointSet:
         if self.points:
             out["points_mm"] = {k: [float(x) for x in v] for k, v in self.points.items()}
         return out
+
+
+@dataclass(frozen=True)
+class NoPhantom:
+    """An ordinary object, no markers: the scan is calibrated from its projections' consistency.
+
+    A ``conecal/scan@1`` manifest says so with ``"phantom": {"kind": "none"}``
+    (:mod:`conecal.calibration.object_scan`).
+
+    Examples
+    --------
+    >>> from conecal.model.phantoms import NoPhantom
+    >>> NoPhantom().kind, NoPhantom().labels
+    ('none', ())
+    """
+
+    kind: str = "none"
+    labels: tuple = ()
+
+    def to_spec(self) -> dict:
+        return {"kind": "none"}

@@ -1,0 +1,506 @@
+r"""Calibration from an ordinary object's scan: the detector's pose from the projections' own consistency.
+
+A full turn of projections of any object determines where the detector sits relative to the
+rotation axis and the source, without markers: only the right geometry makes the projections
+those of one object. conecal measures that by *reprojection consistency*: the projections,
+resampled onto the canonical detector of an ideal circular scan through the geometry being
+tried (:mod:`conecal.imaging.circular`), are reconstructed (FDK) and reprojected; the
+difference between the data and their reprojection is the residual vector
+
+.. math::
+
+    r(g) = m \odot \bigl(\tilde y(g) - A\,F\,W \tilde y(g)\bigr),
+
+with :math:`\tilde y(g)` the data resampled through the detector pose :math:`g`, :math:`W` the
+redundancy weights (offset detectors), :math:`F` FDK, :math:`A` the forward projector and
+:math:`m` a mask of the rays that pass only through voxels every view sees. :math:`A`, :math:`F`
+and :math:`W` belong to the ideal scan and do not depend on :math:`g`: the pose enters only
+through the resampling, so :math:`r` is smooth in :math:`g` and Gauss-Newton converges in a few
+steps. The Jacobian is taken by differences of the resampling (each column one more
+reconstruct-reproject).
+
+What the data determine: the detector's horizontal position (``Pu``, the centre of rotation on
+the detector), its in-plane rotation ``gamma``, and, from the cone-beam parallax, its vertical
+position ``Pv`` and the tilt ``beta`` (strongly correlated: a tilt about the detector's rows
+moves the central plane's row by about ``D`` times the angle). They cannot give a length: the
+source-to-axis and source-to-detector distances (``Fx``, ``D``) are held at the start, and so
+is the source's sideways offset ``Fy`` (it moves the axis's projection exactly as ``Pu`` does,
+but for a perspective term the data cannot separate from it). Those are named in
+``fixed_parameters`` and ``warnings``.
+
+Uncertainty: the covariance is the sandwich :math:`H^{-1} B H^{-1}` with :math:`H = J^T J` and
+:math:`B` the spread of the gradient contributions of blocks of views (each block a range of
+angles and its opposite range, which share rays): it needs no noise model and holds for the
+correlated residuals a reconstruction makes.
+
+Examples
+--------
+>>> from conecal.calibration.object_scan import FREE_DEFAULT
+>>> FREE_DEFAULT
+('beta_rad', 'gamma_rad', 'Pu_mm', 'Pv_mm')
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+import math
+import time
+
+import numpy as np
+
+from conecal.errors import ConecalError, InconsistentDataError
+from conecal.imaging.circular import Rig, Volume, fan_weights, fdk, forward_project
+from conecal.model.detector import DetectorGrid
+from conecal.model.geometry import R_scanner2det, ScannerGeometry
+from conecal.model.parameters import OMEGA_NAMES, output_names
+
+__all__ = ["FREE_DEFAULT", "ObjectCalibration", "calibrate_object", "downsample"]
+
+#: The fit parameters an object scan determines, by default (``OMEGA_NAMES``).
+FREE_DEFAULT = ("beta_rad", "gamma_rad", "Pu_mm", "Pv_mm")
+#: What the Gauss-Newton steps move instead of Pu and Pv: the point where the central ray (from
+#: the source, perpendicular to the axis, through it) meets the detector. With it held, beta is a
+#: tilt about that point; with Pu and Pv held, beta would also shift the image by D times the angle.
+_SEARCH_NAME = {"Pu_mm": "uc_mm", "Pv_mm": "vc_mm", "beta_rad": "beta_rad", "gamma_rad": "gamma_rad"}
+#: Why each held parameter is held.
+_HELD_WHY = {"Fx_mm": "a length: the projections of an object and of the object scaled about the source are the same",
+             "D_mm": "a length: the projections of an object and of the object scaled about the source are the same",
+             "Fy_mm": "moves the axis's projection as Pu does (Pu is fitted)"}
+#: Difference steps of the Jacobian, in fit units per detector pixel of the level (angles: rad).
+_STEP = {"uc_mm": 0.5, "vc_mm": 0.5, "beta_rad": 1.0 * math.pi / 180, "gamma_rad": 0.1 * math.pi / 180}
+#: Reported names and scales of the fit parameters.
+_REPORTED = {"beta_rad": ("beta_deg", 180 / math.pi), "gamma_rad": ("gamma_deg", 180 / math.pi),
+             "Fx_mm": ("Fx_mm", 1.0), "Fy_mm": ("Fy_mm", 1.0), "D_mm": ("D_mm", 1.0), "Pu_mm": ("Pu_mm", 1.0),
+             "Pv_mm": ("Pv_mm", 1.0)}
+
+
+@dataclass
+class ObjectCalibration:
+    """The geometry found from an object scan, with what was held and how consistent the data became.
+
+    Attributes
+    ----------
+    geometry, start : ScannerGeometry
+    free : tuple of str
+        The fit parameters determined (``OMEGA_NAMES``).
+    fixed : tuple of str
+        The fit parameters held, at the start's value or the one given.
+    std : dict
+        One standard deviation of each free parameter, by reported name (``beta_deg``, ``Pu_mm``, ...).
+    covariance : ndarray
+        Covariance of the free parameters in reported units, rows in the order of ``std``.
+    file_std, file_covariance, file_covariance_order
+        The same propagated to the keys of ``conecal/geometry@1``; keys that depend only on held
+        parameters have no std (None).
+    consistency : list of dict
+        Per resolution level: ``downsample``, ``rms_start``, ``rms_end`` (line-integral residual,
+        attenuation units), ``iterations``.
+    warnings : list of str
+    seconds : dict
+        Time per stage.
+    """
+
+    geometry: ScannerGeometry
+    start: ScannerGeometry
+    free: tuple
+    fixed: tuple
+    std: dict
+    covariance: np.ndarray
+    correlation: np.ndarray
+    file_std: dict
+    file_covariance: np.ndarray
+    file_covariance_order: list
+    consistency: list
+    warnings: list = field(default_factory=list)
+    seconds: dict = field(default_factory=dict)
+    n_views: int = 0
+    central_ray: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        """The ``conecal/geometry@1`` keys of this result (without ``format``)."""
+        from conecal.io.formats import geometry_to_dict  # the io floor sits below; no circle
+
+        d = geometry_to_dict(self.geometry)
+        d["method"] = "object-consistency"
+        d["std"] = self.file_std
+        d["covariance"] = self.file_covariance.tolist()
+        d["covariance_order"] = list(self.file_covariance_order)
+        d["fixed_parameters"] = list(self.fixed)
+        d["free_parameters"] = [_REPORTED[n][0] for n in self.free]
+        d["parameter_std"] = dict(self.std)
+        d["correlation"] = {"order": [_REPORTED[n][0] for n in self.free], "matrix": self.correlation.tolist()}
+        d["consistency"] = [dict(c) for c in self.consistency]
+        d["central_ray_point_mm"] = self.central_ray.get("point_mm")
+        d["central_ray_point_std_mm"] = self.central_ray.get("std_mm")
+        d["converged"] = True
+        d["n_views"] = self.n_views
+        d["seconds"] = {k: round(v, 3) for k, v in self.seconds.items()}
+        if self.warnings:
+            d["warnings"] = list(self.warnings)
+        return d
+
+
+def downsample(images: np.ndarray, det: DetectorGrid, f: int) -> tuple[np.ndarray, DetectorGrid]:
+    """Block means of ``f`` x ``f`` pixels and the detector grid of the result (same physical frame)."""
+    if f == 1:
+        return np.asarray(images, np.float32), det
+    nv, nr, nc = images.shape
+    r, c = nr // f, nc // f
+    small = images[:, :r * f, :c * f].reshape(nv, r, f, c, f).mean(axis=(2, 4), dtype=np.float32)
+    rr, rc = det.reference_px
+    g = DetectorGrid(shape=(r, c), pixel_pitch_mm=(det.pitch_row * f, det.pitch_col * f),
+                     reference_px=((rr + 0.5) / f - 0.5, (rc + 0.5) / f - 0.5))
+    return small, g
+
+
+def _frame(g: ScannerGeometry):
+    """(F, e_s, e_perp, sod): the source, the unit vector from the axis to the source, the canonical u axis."""
+    F = g.source
+    sod = float(np.hypot(F[0], F[1]))
+    e_s = np.array([F[0], F[1], 0.0]) / sod
+    e_p = np.array([-e_s[1], e_s[0], 0.0])
+    return F, e_s, e_p, sod
+
+
+def _canonical_of_pixels(g: ScannerGeometry, det: DetectorGrid, rows, cols):
+    """Canonical (u, v) of real detector pixel positions (stage angle 0)."""
+    F, e_s, e_p, _ = _frame(g)
+    X = det.pixel_position(g.pose(0.0), rows, cols) - F
+    L = -(X @ e_s)
+    return g.D_mm * (X @ e_p) / L, g.D_mm * X[..., 2] / L
+
+
+def _footprint(g: ScannerGeometry, det: DetectorGrid, margin_px: float = 2.0):
+    """Canonical (u, v) of every pixel, and the ranges of u and v every row and column measures."""
+    r, c = np.mgrid[0:det.shape[0], 0:det.shape[1]].astype(float)
+    u, v = _canonical_of_pixels(g, det, r, c)
+    u_lo = u[:, 0].max() + margin_px * det.pitch_col  # u grows with the column (gamma well below 90 deg)
+    u_hi = u[:, -1].min() - margin_px * det.pitch_col
+    v_hi = v[0, :].min() - margin_px * det.pitch_row
+    v_lo = v[-1, :].max() + margin_px * det.pitch_row
+    if not (u_lo < 0 < u_hi):
+        raise InconsistentDataError("the rotation axis does not project onto the detector with the start geometry; "
+                                    "an object scan needs the axis in the field of view (check the start's Pu)")
+    if not v_lo < v_hi:
+        raise InconsistentDataError("the detector is too small for an object scan")
+    return u, v, (u_lo, u_hi), (v_lo, v_hi)
+
+
+@dataclass
+class _Level:
+    """Everything of one resolution level that does not change with the pose."""
+
+    images: np.ndarray
+    det: DetectorGrid
+    volume: Volume
+    u_range: tuple
+    mask: np.ndarray
+    theta: np.ndarray
+    residual_views: np.ndarray
+    downsample: int
+    tick: object = None
+
+
+def _level(images, det, g, angles_rad, f, max_residual_views, z_oversample: int = 1) -> _Level:
+    small, d = downsample(images, det, f)
+    u, v, (u_lo, u_hi), (v_lo, v_hi) = _footprint(g, d)
+    sod = _frame(g)[3]
+    D = g.D_mm
+    s = d.pitch_col * sod / D  # a pixel at the axis
+    radius = sod * math.sin(math.atan(max(-u_lo, u_hi) / D))
+    sz = s / z_oversample
+    nz = int(round((v_hi - v_lo) * sod / D / sz)) + 1
+    z0 = 0.5 * (v_hi + v_lo) * sod / D
+    n_xy = 2 * int(math.ceil(radius / s)) + 1
+    vol = Volume(shape=(nz, n_xy, n_xy), voxel_mm=s, radius_mm=radius, z0_mm=z0, voxel_z_mm=sz)
+    # rays that cross only voxels every view sees: |v| shrinks by (sod - R) / (sod + R)
+    shrink = (sod - radius) / (sod + radius)
+    mask = ((v <= v_hi * shrink) & (v >= v_lo * shrink) & (u >= u_lo) & (u <= u_hi)).astype(np.float32)
+    if mask.sum() < 100:
+        raise InconsistentDataError("too few detector rows see the whole object in every view; an object scan "
+                                    "needs a cone angle the object leaves rows for (or a taller detector)")
+    theta = np.asarray(angles_rad, float)
+    step = max(1, int(math.ceil(theta.size / max_residual_views)))
+    return _Level(small, d, vol, (u_lo, u_hi), mask, theta, np.arange(0, theta.size, step), f)
+
+
+def _pixel_weights(lv: _Level, g: ScannerGeometry) -> np.ndarray:
+    """FDK's cosine weight times the redundancy weight of every pixel, for geometry ``g``."""
+    r, c = np.mgrid[0:lv.det.shape[0], 0:lv.det.shape[1]].astype(float)
+    u, v = _canonical_of_pixels(g, lv.det, r, c)
+    D = g.D_mm
+    return (D / np.sqrt(D * D + u * u + v * v) * fan_weights(u, lv.u_range, lv.det.pitch_col)).astype(np.float32)
+
+
+def _central_ray_offset(om: dict) -> np.ndarray:
+    """(u, v) of the central ray's point on the detector minus the principal point (Pu, Pv)."""
+    e_s = np.array([om["Fx_mm"], om["Fy_mm"], 0.0]) / math.hypot(om["Fx_mm"], om["Fy_mm"])
+    d = R_scanner2det(om["beta_rad"], om["gamma_rad"]) @ (-e_s)  # towards the axis, detector components
+    return om["D_mm"] * d[1:] / (-d[0])  # eqs. (5)-(6) for a point on the ray
+
+
+def _search_start(start_omega: dict, names) -> np.ndarray:
+    """The search vector of the start: beta, gamma and the central ray's point (uc, vc) for Pu, Pv."""
+    off = _central_ray_offset(start_omega)
+    val = {"uc_mm": start_omega["Pu_mm"] + off[0], "vc_mm": start_omega["Pv_mm"] + off[1],
+           "beta_rad": start_omega["beta_rad"], "gamma_rad": start_omega["gamma_rad"]}
+    return np.array([val[n] for n in names], float)
+
+
+def _omega(start_omega: dict, names, x) -> dict:
+    """Omega of a search vector (names from ``_SEARCH_NAME``; Pu, Pv held stay as they are)."""
+    om = dict(start_omega)
+    q = dict(zip(names, (float(v) for v in x)))
+    om.update({n: q[n] for n in ("beta_rad", "gamma_rad") if n in q})
+    off = _central_ray_offset(om)
+    if "uc_mm" in q:
+        om["Pu_mm"] = q["uc_mm"] - off[0]
+    if "vc_mm" in q:
+        om["Pv_mm"] = q["vc_mm"] - off[1]
+    return om
+
+
+def _geometry(start_omega: dict, names, x) -> ScannerGeometry:
+    return ScannerGeometry.from_omega(**_omega(start_omega, names, x))
+
+
+def _residual(lv: _Level, g: ScannerGeometry) -> np.ndarray:
+    """m * (y - A F W y) on the residual views: the reconstruct-reproject inconsistency for geometry ``g``."""
+    rig = Rig.of(g, lv.det)
+    x = fdk(lv.images, rig, lv.theta, lv.volume, _pixel_weights(lv, g))
+    k = lv.residual_views
+    yh = forward_project(x, lv.volume, rig, lv.det.shape, lv.theta[k])
+    if lv.tick is not None:
+        lv.tick()
+    return (lv.images[k] - yh) * lv.mask
+
+
+def _jacobian(lv, start_omega, names, x, r0):
+    cols = []
+    for i, n in enumerate(names):
+        h = _STEP[n] * (lv.det.pitch_col if n.endswith("_mm") else 1.0)
+        xi = np.array(x, float)
+        xi[i] += h
+        cols.append(((_residual(lv, _geometry(start_omega, names, xi)) - r0) / h).ravel())
+    return np.stack(cols, 1)
+
+
+def _gauss_newton(lv, start_omega, names, x, iterations, tol_px=0.002):
+    """Gauss-Newton on one level; the Jacobian at the first step is kept (the pose enters only through a resampling)."""
+    r = _residual(lv, _geometry(start_omega, names, x))
+    rms0 = float(np.sqrt(np.mean(r[:, lv.mask > 0] ** 2)))
+    J = _jacobian(lv, start_omega, names, x, r)
+    cost = float(np.sum(r * r))
+    it = 0
+    for it in range(1, iterations + 1):
+        step = np.linalg.lstsq(J, -r.ravel(), rcond=None)[0]
+        for _ in range(6):
+            xn = np.asarray(x) + step
+            rn = _residual(lv, _geometry(start_omega, names, xn))
+            cn = float(np.sum(rn * rn))
+            if cn <= cost:
+                break
+            step = 0.5 * step
+        else:
+            break
+        x, r, cost = xn, rn, cn
+        scale = np.array([lv.det.pitch_col if n.endswith("_mm") else lv.det.pitch_col / lv.volume.radius_mm for n in names])
+        if np.max(np.abs(step) / scale) < tol_px:
+            break
+    rms1 = float(np.sqrt(np.mean(r[:, lv.mask > 0] ** 2)))
+    return np.asarray(x, float), r, J, {"downsample": lv.downsample, "rms_start": rms0, "rms_end": rms1,
+                                        "iterations": it, "views_reprojected": int(lv.residual_views.size)}
+
+
+def _blocks(psi_residual: np.ndarray, n_blocks: int = 12) -> np.ndarray:
+    """Block index of each residual view: its angle modulo 180 deg in ``n_blocks`` ranges (a range and its opposite)."""
+    a = np.mod(psi_residual, math.pi)
+    return np.minimum((a / math.pi * n_blocks).astype(int), n_blocks - 1)
+
+
+def _sandwich(J: np.ndarray, r: np.ndarray, lv: _Level) -> np.ndarray:
+    """H^-1 B H^-1 with B from blocks of views (see the module's docstring)."""
+    nv = r.shape[0]
+    Jv = J.reshape(nv, -1, J.shape[1])
+    rv = r.reshape(nv, -1)
+    blk = _blocks(lv.theta[lv.residual_views])
+    nb = int(blk.max()) + 1
+    scores = np.zeros((nb, J.shape[1]))
+    for k in range(nv):
+        scores[blk[k]] += Jv[k].T @ rv[k]
+    scores -= scores.mean(axis=0)
+    B = scores.T @ scores * nb / max(nb - 1, 1)
+    Hinv = np.linalg.pinv(J.T @ J)
+    return Hinv @ B @ Hinv
+
+
+def _file_values(g: ScannerGeometry) -> np.ndarray:
+    from conecal.io.formats import geometry_to_dict
+
+    d = geometry_to_dict(g)
+    vals = []
+    for name in output_names()[:-3]:  # no phantom centre for an object scan
+        key, _, idx = name.partition("[")
+        v = d[key]
+        vals.append(float(v[int(idx[:-1])] if idx else v))
+    return np.array(vals)
+
+
+def _propagate(start_omega, names, x, cov) -> tuple[dict, np.ndarray, list]:
+    """Std and covariance of the geometry file's keys from the free parameters' covariance."""
+    order = output_names()[:-3]
+    base = _file_values(_geometry(start_omega, names, x))
+    G = np.zeros((len(order), len(names)))
+    for i in range(len(names)):
+        h = 1e-6
+        xi = np.array(x, float)
+        xi[i] += h
+        G[:, i] = (_file_values(_geometry(start_omega, names, xi)) - base) / h
+    C = G @ cov @ G.T
+    sd = np.sqrt(np.clip(np.diag(C), 0, None))
+    depends = np.any(np.abs(G) > 1e-9, axis=1)
+    std: dict = {}
+    i = 0
+    from conecal.model.parameters import OUTPUT_KEYS
+
+    for key, n in OUTPUT_KEYS:
+        if key == "phantom_center_mm":
+            continue
+        vals = [float(sd[i + j]) if depends[i + j] else None for j in range(n)]
+        std[key] = vals[0] if n == 1 else vals
+        i += n
+    return std, C, order
+
+
+def calibrate_object(images: np.ndarray, angles_deg, det: DetectorGrid, start: ScannerGeometry, *,
+                     fixed=(), fixed_values=None, levels=(4, 2), iterations=(4, 3), max_residual_views: int = 60,
+                     progress=None) -> ObjectCalibration:
+    """The detector's pose from the projections of any object over a full turn.
+
+    Parameters
+    ----------
+    images : ndarray (n_views, n_rows, n_cols)
+        Line integrals (``-log(I / I0)``), one image per stage angle, as stored (row 0 on top).
+    angles_deg : array_like (n_views,)
+        Stage angles, covering a full turn evenly (a constant offset does not matter).
+    det : DetectorGrid
+    start : ScannerGeometry
+        The starting geometry (the scanner's nominal values, or an earlier calibration).
+    fixed : sequence of str
+        Fit parameters to hold as well (``OMEGA_NAMES``), e.g. ``("beta_rad",)``.
+    fixed_values : dict, optional
+        Values for held parameters (fit units); held parameters without one keep the start's.
+    levels : sequence of int
+        Downsampling factors, coarse to fine.
+    iterations : sequence of int
+        Gauss-Newton steps at most per level.
+    max_residual_views : int
+        Views reprojected for the residual (all views are reconstructed).
+    progress : tqdm-like, optional
+        Its ``update(1)`` is called after every reconstruct-reproject (its ``total`` is set to
+        the expected number).
+
+    Returns
+    -------
+    ObjectCalibration
+    """
+    t_all = time.perf_counter()
+    images = np.asarray(images)
+    angles = np.asarray(angles_deg, float)
+    _check_inputs(images, angles, det)
+    start_omega = {n: float(v) for n, v in zip(OMEGA_NAMES, start.omega)}
+    fixed_values = dict(fixed_values or {})
+    start_omega.update(fixed_values)
+    names = tuple(n for n in FREE_DEFAULT if n not in fixed and n not in fixed_values)
+    if not names:
+        raise ConecalError("every parameter an object scan determines is held; free one of beta, gamma, Pu, Pv")
+    held = tuple(n for n in OMEGA_NAMES if n not in names)
+    search = tuple(_SEARCH_NAME[n] for n in names)
+    x = _search_start(start_omega, search)
+    g_start = ScannerGeometry.from_omega(**start_omega)
+    seconds, consistency = {}, []
+    lv = None
+    if progress is not None and hasattr(progress, "total"):
+        progress.total = sum(2 + len(search) + n for n in iterations[:len(levels)])  # a Jacobian, then the steps
+        progress.refresh()
+    for f, n_it in zip(levels, iterations):
+        t0 = time.perf_counter()
+        lv = _level(images, det, _geometry(start_omega, search, x), np.radians(angles), f, max_residual_views)
+        lv.tick = (lambda: progress.update(1)) if progress is not None else None
+        x, r, J, info = _gauss_newton(lv, start_omega, search, x, n_it)
+        consistency.append(info)
+        seconds[f"level_{f}"] = time.perf_counter() - t0
+    # the search vector's covariance, then that of the free Omega parameters (a linear map near x)
+    cov_search = _sandwich(J, r, lv)
+    T = _search_to_omega_jacobian(start_omega, search, x, names)
+    cov_fit = T @ cov_search @ T.T
+    scale = np.array([_REPORTED[n][1] for n in names])
+    cov = cov_fit * np.outer(scale, scale)
+    sd = np.sqrt(np.clip(np.diag(cov), 0, None))
+    corr = cov / np.where(np.outer(sd, sd) > 0, np.outer(sd, sd), 1.0)
+    om = _omega(start_omega, search, x)
+    x_omega = np.array([om[n] for n in names])
+    file_std, file_cov, order = _propagate(om, names, x_omega, cov_fit)
+    g = ScannerGeometry.from_omega(**om)
+    sd_search = np.sqrt(np.clip(np.diag(cov_search), 0, None))
+    warnings = _warnings(held, names, corr, sd, consistency, fixed, fixed_values)
+    seconds["total"] = time.perf_counter() - t_all
+    res = ObjectCalibration(geometry=g, start=g_start, free=names, fixed=held,
+                            std={_REPORTED[n][0]: float(s) for n, s in zip(names, sd)}, covariance=cov,
+                            correlation=corr, file_std=file_std, file_covariance=file_cov, file_covariance_order=order,
+                            consistency=consistency, warnings=warnings, seconds=seconds, n_views=int(angles.size))
+    res.central_ray = {"point_mm": [float(v) for v in _search_start(om, ("uc_mm", "vc_mm"))],
+                       "std_mm": [float(sd_search[search.index(n)]) if n in search else None for n in ("uc_mm", "vc_mm")]}
+    return res
+
+
+def _search_to_omega_jacobian(start_omega, search, x, names) -> np.ndarray:
+    """d(free Omega values)/d(search vector), by differences."""
+    def values(v):
+        om = _omega(start_omega, search, v)
+        return np.array([om[n] for n in names])
+
+    base = values(x)
+    T = np.zeros((len(names), len(search)))
+    for j in range(len(search)):
+        xj = np.array(x, float)
+        xj[j] += 1e-7
+        T[:, j] = (values(xj) - base) / 1e-7
+    return T
+
+
+def _check_inputs(images, angles, det):
+    if images.ndim != 3 or images.shape[1:] != tuple(det.shape):
+        raise ConecalError(f"images must have shape (n_views, {det.shape[0]}, {det.shape[1]}), got {images.shape}")
+    if angles.shape != (images.shape[0],):
+        raise ConecalError(f"{images.shape[0]} images but {angles.size} angles")
+    if angles.size < 36:
+        raise InconsistentDataError(f"an object scan needs a full turn of views (at least 36), got {angles.size}")
+    if not np.all(np.isfinite(images)):
+        raise ConecalError("the images hold NaN or infinite values")
+    a = np.sort(np.mod(angles, 360.0))
+    gaps = np.diff(np.concatenate([a, a[:1] + 360.0]))
+    if gaps.max() > 20.0:
+        raise InconsistentDataError(f"an object scan needs a full turn: the stage angles leave a gap of {gaps.max():.1f} "
+                                    "deg (a short scan cannot give the detector's pose this way)")
+
+
+def _warnings(held, names, corr, sd, consistency, fixed, fixed_values) -> list[str]:
+    out = []
+    by_data = [n for n in held if n in _HELD_WHY and n not in fixed and n not in fixed_values]
+    if by_data:
+        out.append("held at the start (an object scan cannot give them): "
+                   + "; ".join(f"{_REPORTED[n][0]} ({_HELD_WHY[n]})" for n in by_data))
+    user = [n for n in held if n in fixed or n in fixed_values]
+    if user:
+        out.append("held as asked: " + ", ".join(_REPORTED[n][0] for n in user))
+    for i in range(len(names)):
+        for j in range(i + 1, len(names)):
+            if abs(corr[i, j]) > 0.99:
+                out.append(f"{_REPORTED[names[i]][0]} and {_REPORTED[names[j]][0]} are nearly inseparable here "
+                           f"(correlation {corr[i, j]:+.3f}); their combination is well determined, each alone less so")
+    last = consistency[-1]
+    if last["rms_end"] > 0.9 * last["rms_start"] and last["rms_start"] > 0:
+        out.append(f"the consistency improved little ({last['rms_start']:.4g} -> {last['rms_end']:.4g}): the start may "
+                   "already be right, or the object gives little to go on")
+    return out

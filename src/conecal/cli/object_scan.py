@@ -1,0 +1,92 @@
+"""``conecal calibrate`` on an object scan (a manifest whose phantom is ``{"kind": "none"}``)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from tqdm import tqdm
+
+from conecal.calibration.object_scan import calibrate_object
+from conecal.cli.common import warn
+from conecal.errors import ConecalError
+from conecal.imaging.projections import scan_line_integrals
+from conecal.io.formats import GEOMETRY_FORMAT, geometry_from_dict, load_geometry
+from conecal.io.jsonfile import read_json, to_json_text
+from conecal.io.safe import OutputSet
+from conecal.io.scan import SCAN_FORMAT, load_scan
+
+__all__ = ["is_object_scan", "cmd_calibrate_object", "start_geometry", "format_object_summary"]
+
+
+def is_object_scan(path) -> bool:
+    """Whether ``path`` is a scan manifest (or its folder) of an object without markers."""
+    p = Path(path)
+    if p.is_dir():
+        p = p / "scan.json"
+    if not (p.is_file() and p.suffix == ".json"):
+        return False
+    try:
+        obj = read_json(p)
+    except ConecalError:
+        return False
+    ph = obj.get("phantom") if isinstance(obj, dict) else None
+    return obj.get("format") == SCAN_FORMAT and isinstance(ph, dict) and ph.get("kind") == "none"
+
+
+def start_geometry(scan, start_path=None):
+    """The start of an object scan's calibration: ``--start GEOM``, else the manifest's ``nominal``."""
+    if start_path:
+        return load_geometry(start_path)[0]
+    nom = scan.raw.get("nominal")
+    if not isinstance(nom, dict):
+        raise ConecalError(f"{scan.path}: an object scan needs a starting geometry: the manifest's 'nominal' (scan-from "
+                           "writes it from the scanner's file) or --start GEOM (e.g. a phantom calibration)")
+    return geometry_from_dict(nom, f"{scan.path}: nominal")
+
+
+def format_object_summary(res) -> str:
+    """The parameters found, their std, the start, and what was held (one line each)."""
+    start = res.start.parameters()
+    end = res.geometry.parameters()
+    lines = [f"object scan: {res.n_views} views, consistency (RMS of data minus reprojection) "
+             + ", ".join(f"{c['rms_start']:.4g} -> {c['rms_end']:.4g} at 1/{c['downsample']}" for c in res.consistency)]
+    for name, sd in res.std.items():
+        lines.append(f"  {name:10s} {end[name]:+11.4f} +/- {sd:.4f}   (start {start[name]:+.4f})")
+    held = {"beta_rad": "beta_deg", "gamma_rad": "gamma_deg"}
+    for n in res.fixed:
+        k = held.get(n, n)
+        lines.append(f"  {k:10s} {end[k]:+11.4f}   held")
+    return "\n".join(lines)
+
+
+def cmd_calibrate_object(args, fix: tuple = (), fix_values=None) -> int:
+    """Run ``conecal calibrate`` on an object scan (see :mod:`conecal.calibration.object_scan`)."""
+    scan = load_scan(args.measurements, allow_outside=args.allow_outside)
+    start = start_geometry(scan, args.start)
+    images, angles = scan_line_integrals(scan, progress=not args.quiet)
+    if args.negate_angles:
+        angles = -angles
+    with tqdm(desc="reconstruct-reproject", unit="step", disable=args.quiet) as bar:
+        res = calibrate_object(images, angles, scan.detector, start, fixed=fix, fixed_values=fix_values, progress=bar)
+    del images
+    for w in res.warnings:
+        warn(w)
+    print(format_object_summary(res))
+    d = {"format": GEOMETRY_FORMAT, **res.to_dict(), "source_measurements": str(args.measurements)}
+    from conecal.cli.report import calibrate_command, record_calibration  # the report floor's writers
+
+    with OutputSet() as outs:
+        if args.output:
+            text = to_json_text(d)
+            outs.add(args.output, lambda tmp: Path(tmp).write_text(text, encoding="utf-8"))
+        if args.report:
+            from conecal.report.object_scan import object_report_writer
+
+            outs.add(args.report, object_report_writer(args.report, res, scan, angles, command=calibrate_command(args)))
+    for f in (args.output, args.report):
+        if f:
+            print(f"wrote {f}")
+    if args.history:
+        record_calibration(args, d, inputs=[args.measurements], command=calibrate_command(args),
+                           detector=scan.detector)
+    return 0

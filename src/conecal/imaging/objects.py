@@ -1,0 +1,227 @@
+"""Objects without markers: ellipsoids and their exact line integrals through any scanner geometry.
+
+For object scans (calibration from an ordinary object's projections) the test data are
+projections of a sum of ellipsoids, each a solid of constant attenuation. The line integral of a
+ray through an ellipsoid is its chord length times the attenuation, computed exactly (a
+quadratic per ray and ellipsoid), on the real, tilted detector of a :class:`ScannerGeometry`:
+no voxels, no interpolation, nothing the calibration's own reconstruct-and-reproject model
+shares.
+
+Examples
+--------
+>>> import numpy as np
+>>> from conecal.imaging.objects import Ellipsoid, line_integrals
+>>> ball = Ellipsoid(center_mm=(0, 0, 0), semi_axes_mm=(10, 10, 10), mu_per_mm=0.02)
+>>> p = line_integrals([ball], np.array([[100.0, 0, 0]]), np.array([[-1.0, 0, 0]]))
+>>> round(float(p[0]), 6)  # 20 mm of chord at 0.02 /mm
+0.4
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+import math
+
+import numpy as np
+
+from conecal.model.detector import DetectorGrid
+from conecal.model.geometry import ScannerGeometry
+
+__all__ = ["Ellipsoid", "line_integrals", "project_object", "random_object", "shepp_logan_3d", "simulate_object_scan"]
+
+
+@dataclass(frozen=True)
+class Ellipsoid:
+    """A solid ellipsoid of constant attenuation, in the object frame (the scanner frame at stage angle 0).
+
+    Parameters
+    ----------
+    center_mm : (3,)
+    semi_axes_mm : (3,)
+    mu_per_mm : float
+        Attenuation added inside (negative for a cavity in another ellipsoid).
+    rotation : (3, 3), optional
+        Columns are the ellipsoid's axes in the object frame (default: the frame's own).
+    """
+
+    center_mm: tuple
+    semi_axes_mm: tuple
+    mu_per_mm: float
+    rotation: np.ndarray = field(default_factory=lambda: np.eye(3))
+
+    def to_dict(self) -> dict:
+        return {"center_mm": [float(x) for x in self.center_mm], "semi_axes_mm": [float(x) for x in self.semi_axes_mm],
+                "mu_per_mm": float(self.mu_per_mm), "rotation": np.asarray(self.rotation, float).tolist()}
+
+
+def line_integrals(ellipsoids, origins: np.ndarray, directions: np.ndarray) -> np.ndarray:
+    """Exact line integrals of rays through a sum of ellipsoids.
+
+    Parameters
+    ----------
+    ellipsoids : sequence of Ellipsoid
+    origins, directions : ndarray (n, 3)
+        Ray origins (outside every ellipsoid, e.g. the source) and unit directions.
+
+    Returns
+    -------
+    ndarray (n,): the sum over ellipsoids of chord length times attenuation.
+    """
+    o = np.asarray(origins, float)
+    d = np.asarray(directions, float)
+    total = np.zeros(len(o))
+    for e in ellipsoids:
+        M = np.asarray(e.rotation, float).T / np.asarray(e.semi_axes_mm, float)[:, None]  # to the unit sphere
+        q0 = (o - np.asarray(e.center_mm, float)) @ M.T
+        q1 = d @ M.T
+        a = np.einsum("ij,ij->i", q1, q1)
+        b = np.einsum("ij,ij->i", q0, q1)
+        c = np.einsum("ij,ij->i", q0, q0) - 1.0
+        disc = b * b - a * c
+        hit = disc > 0
+        total[hit] += e.mu_per_mm * 2.0 * np.sqrt(disc[hit]) / a[hit]
+    return total
+
+
+def project_object(ellipsoids, geometry: ScannerGeometry, det: DetectorGrid, angle_deg: float,
+                   supersample: int = 2) -> np.ndarray:
+    """Transmission of one view, exp(-line integral) averaged over ``supersample``^2 rays per pixel.
+
+    The rays go from the source to points spread evenly over each pixel of the (tilted,
+    shifted) detector of ``geometry`` at stage angle ``angle_deg``.
+    """
+    pose = geometry.pose(math.radians(angle_deg))
+    n = int(supersample)
+    offs = (np.arange(n) + 0.5) / n - 0.5
+    rows, cols = np.mgrid[0:det.shape[0], 0:det.shape[1]].astype(float)
+    acc = np.zeros(det.shape)
+    for dr in offs:
+        for dc in offs:
+            pts = det.pixel_position(pose, rows + dr, cols + dc).reshape(-1, 3)
+            d = pts - pose.source_mm
+            d /= np.linalg.norm(d, axis=1)[:, None]
+            p = line_integrals(ellipsoids, np.broadcast_to(pose.source_mm, d.shape), d)
+            acc += np.exp(-p).reshape(det.shape)
+    return acc / (n * n)
+
+
+def _rotation(rng) -> np.ndarray:
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    w, x, y, z = q
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+def random_object(radius_mm: float, half_height_mm: float, *, n_inner: int = 12, mu_per_mm: float = 0.02,
+                  center_xy_mm=(0.0, 0.0), seed=None) -> list[Ellipsoid]:
+    """An object of ellipsoids: an outer body of radius ``radius_mm`` and inner features of any size.
+
+    The body is an upright ellipsoid (semi-axes radius, radius * 0.85, ``half_height_mm``); the inner
+    ellipsoids, denser or hollow, have random centres, sizes from a tenth to a third of the
+    radius and random orientations, all inside the body.
+    """
+    rng = np.random.default_rng(seed)
+    cx, cy = center_xy_mm
+    body = [Ellipsoid((cx, cy, 0.0), (radius_mm, 0.85 * radius_mm, half_height_mm), mu_per_mm)]
+    out = []
+    while len(out) < n_inner:
+        size = rng.uniform(0.1, 0.33, 3) * radius_mm
+        r = rng.uniform(0, 0.85 * radius_mm - size.max())
+        phi = rng.uniform(0, 2 * math.pi)
+        z = rng.uniform(-1, 1) * max(half_height_mm - size.max(), 0.0) * 0.9
+        c = (cx + r * math.cos(phi), cy + 0.85 * r * math.sin(phi), z)
+        mu = mu_per_mm * rng.choice([-0.5, 0.5, 1.0, 2.0])
+        out.append(Ellipsoid(c, tuple(size), mu, _rotation(rng)))
+    return body + out
+
+
+#: A 3D Shepp-Logan head after Kak and Slaney's table (the third axis along the rotation axis): centre, semi-axes,
+#: rotation about z (deg), density, all relative to a scale of 1.
+_SHEPP_LOGAN = (
+    ((0, 0, 0), (0.69, 0.92, 0.9), 0, 2.0),
+    ((0, 0, 0), (0.6624, 0.874, 0.88), 0, -0.98),
+    ((-0.22, 0, -0.25), (0.41, 0.16, 0.21), 108, -0.02),
+    ((0.22, 0, -0.25), (0.31, 0.11, 0.22), 72, -0.02),
+    ((0, 0.1, -0.25), (0.046, 0.046, 0.046), 0, 0.02),
+    ((0, 0.1, -0.25), (0.046, 0.046, 0.046), 0, 0.02),
+    ((-0.08, -0.65, -0.25), (0.046, 0.023, 0.02), 0, 0.01),
+    ((0.06, -0.065, -0.25), (0.046, 0.023, 0.02), 90, 0.01),
+    ((0.06, -0.105, 0.625), (0.56, 0.04, 0.1), 90, 0.02),
+    ((0, 0.1, 0.625), (0.056, 0.056, 0.1), 0, -0.02),
+)
+
+
+def shepp_logan_3d(scale_mm: float, mu_per_mm: float = 0.01) -> list[Ellipsoid]:
+    """The 3D Shepp-Logan phantom scaled to ``scale_mm`` (its body's semi-axes 0.69, 0.92, 0.9 of it),
+    upright along the rotation axis, the densities times ``mu_per_mm``."""
+    out = []
+    for c, ax, rot_deg, rho in _SHEPP_LOGAN:
+        t = math.radians(rot_deg)
+        R = np.array([[math.cos(t), -math.sin(t), 0.0], [math.sin(t), math.cos(t), 0.0], [0.0, 0.0, 1.0]])
+        out.append(Ellipsoid(tuple(scale_mm * np.asarray(c, float)), tuple(scale_mm * np.asarray(ax, float)),
+                             rho * mu_per_mm, R))
+    return out
+
+
+def _render_view(job):
+    ellipsoids, geometry, det, angle, supersample, blur_px, I0, seed = job
+    from scipy import ndimage
+
+    t = project_object(ellipsoids, geometry, det, angle, supersample)
+    if blur_px > 0:
+        t = ndimage.gaussian_filter(t, blur_px, mode="nearest")
+    rng = np.random.default_rng(seed)
+    return rng.poisson(I0 * t).astype(float) if I0 > 0 else t * 65000.0
+
+
+def simulate_object_scan(out_dir, geometry: ScannerGeometry, det: DetectorGrid, ellipsoids, angles_deg, *,
+                         nominal: ScannerGeometry | None = None, I0: float = 1e4, blur_px: float = 0.5,
+                         supersample: int = 2, seed=None, progress: bool = False, workers: int = 1) -> dict:
+    """Write a simulated scan of an object without markers (a ``conecal/scan@1`` folder, phantom ``none``).
+
+    Each view is the exact transmission of the ellipsoids (:func:`project_object`), blurred by a
+    Gaussian of ``blur_px`` and drawn with Poisson noise at ``I0`` photons per open pixel; the flat
+    is the mean of 16 open frames. ``nominal`` (the geometry a user would start from) goes into
+    the manifest's ``nominal``; the true ``geometry`` is returned, never written into the scan.
+    The folder is written beside its final name and renamed into place when complete.
+    """
+    import secrets
+    import shutil
+    from pathlib import Path
+
+    from tqdm import tqdm
+
+    from conecal.io.formats import geometry_to_dict
+    from conecal.io.jsonfile import write_json_atomic
+    from conecal.io.scan import SCAN_FORMAT, write_tiff
+    from conecal.parallel import map_ordered
+
+    out = Path(out_dir)
+    angles = [float(a) for a in np.atleast_1d(np.asarray(angles_deg, float))]
+    rng = np.random.default_rng(seed)
+    seeds = rng.integers(1 << 62, size=len(angles) + 1)
+    tmp = out.parent / f".{out.name}.{secrets.token_hex(6)}.tmp"
+    tmp.mkdir()
+    try:
+        jobs = [(list(ellipsoids), geometry, det, a, supersample, blur_px, I0, int(s)) for a, s in zip(angles, seeds)]
+        images = []
+        it = map_ordered(_render_view, jobs, workers=workers)
+        for k, img in enumerate(tqdm(it, total=len(jobs), desc="simulate", disable=not progress, unit="view")):
+            images.append({"file": write_tiff(tmp / f"proj_{k:04d}.tif", img), "angle_deg": angles[k]})
+        f = np.random.default_rng(int(seeds[-1])).poisson(16 * I0, size=det.shape).astype(float) / 16
+        manifest = {"format": SCAN_FORMAT, "detector": det.to_spec(), "phantom": {"kind": "none"},
+                    "acquisition": {"I0": I0, "blur_px": blur_px, "supersample": supersample, "simulated": True},
+                    "flat": write_tiff(tmp / "flat.tif", f), "dark": None, "images": images}
+        if nominal is not None:
+            manifest["nominal"] = geometry_to_dict(nominal)
+        write_json_atomic(tmp / "scan.json", manifest)
+        if out.exists():
+            out.rmdir()
+        tmp.rename(out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return {"manifest": str(out / "scan.json"), "geometry": geometry,
+            "object": [e.to_dict() for e in ellipsoids]}
