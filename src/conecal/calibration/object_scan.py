@@ -20,9 +20,14 @@ steps. The Jacobian is taken by differences of the resampling (each column one m
 reconstruct-reproject).
 
 What the data determine: the detector's horizontal position (``Pu``, the centre of rotation on
-the detector), its in-plane rotation ``gamma``, and, from the cone-beam parallax, its vertical
-position ``Pv`` and the tilt ``beta`` (strongly correlated: a tilt about the detector's rows
-moves the central plane's row by about ``D`` times the angle). They cannot give a length: the
+the detector) and its in-plane rotation ``gamma``, strongly: a shift of a pixel moves
+opposite views' shadows apart by two. The vertical position ``Pv`` (the central plane's row)
+and the tilt ``beta`` show only through the cone-beam parallax (a shift of the central plane by
+``d`` moves a point at radius ``r`` by ``d r / R_s`` between opposite views): this method's own
+discretisation and FDK's cone-beam error bias them by more than their noise, so they are held
+at the start unless asked for (``free``), see docs/object-scans.md. (The Gauss-Newton steps
+move, instead of ``Pu`` and ``Pv``, the point where the central ray meets the detector, so that
+``beta`` is a tilt about it.) The data cannot give a length: the
 source-to-axis and source-to-detector distances (``Fx``, ``D``) are held at the start, and so
 is the source's sideways offset ``Fy`` (it moves the axis's projection exactly as ``Pu`` does,
 but for a perspective term the data cannot separate from it). Those are named in
@@ -31,13 +36,15 @@ but for a perspective term the data cannot separate from it). Those are named in
 Uncertainty: the covariance is the sandwich :math:`H^{-1} B H^{-1}` with :math:`H = J^T J` and
 :math:`B` the spread of the gradient contributions of blocks of views (each block a range of
 angles and its opposite range, which share rays): it needs no noise model and holds for the
-correlated residuals a reconstruction makes.
+correlated residuals a reconstruction makes. The noise is not the only error: the discrete
+reconstruction biases the optimum by a fraction of the level's pixel, so the square of the
+change between the last two levels is added to each variance.
 
 Examples
 --------
->>> from conecal.calibration.object_scan import FREE_DEFAULT
->>> FREE_DEFAULT
-('beta_rad', 'gamma_rad', 'Pu_mm', 'Pv_mm')
+>>> from conecal.calibration.object_scan import FREE_DEFAULT, FREE_OPTIONAL
+>>> FREE_DEFAULT, FREE_OPTIONAL
+(('gamma_rad', 'Pu_mm'), ('beta_rad', 'Pv_mm'))
 """
 
 from __future__ import annotations
@@ -54,16 +61,21 @@ from conecal.model.detector import DetectorGrid
 from conecal.model.geometry import R_scanner2det, ScannerGeometry
 from conecal.model.parameters import OMEGA_NAMES, output_names
 
-__all__ = ["FREE_DEFAULT", "ObjectCalibration", "calibrate_object", "downsample"]
+__all__ = ["FREE_DEFAULT", "FREE_OPTIONAL", "ObjectCalibration", "calibrate_object", "downsample", "preview_slices"]
 
-#: The fit parameters an object scan determines, by default (``OMEGA_NAMES``).
-FREE_DEFAULT = ("beta_rad", "gamma_rad", "Pu_mm", "Pv_mm")
+#: The fit parameters an object scan determines by default (``OMEGA_NAMES``), and those it can try.
+FREE_DEFAULT = ("gamma_rad", "Pu_mm")
+FREE_OPTIONAL = ("beta_rad", "Pv_mm")
 #: What the Gauss-Newton steps move instead of Pu and Pv: the point where the central ray (from
 #: the source, perpendicular to the axis, through it) meets the detector. With it held, beta is a
 #: tilt about that point; with Pu and Pv held, beta would also shift the image by D times the angle.
 _SEARCH_NAME = {"Pu_mm": "uc_mm", "Pv_mm": "vc_mm", "beta_rad": "beta_rad", "gamma_rad": "gamma_rad"}
 #: Why each held parameter is held.
-_HELD_WHY = {"Fx_mm": "a length: the projections of an object and of the object scaled about the source are the same",
+_HELD_WHY = {"beta_rad": "seen only through the cone-beam parallax; this method's own error at the resolution it "
+                         "works at exceeds what the data give (free it with --free beta_deg)",
+             "Pv_mm": "the central plane's row is seen only through the cone-beam parallax (a shift moves points by "
+                      "the object's radius over the source-axis distance of it); free it with --free Pv_mm",
+             "Fx_mm": "a length: the projections of an object and of the object scaled about the source are the same",
              "D_mm": "a length: the projections of an object and of the object scaled about the source are the same",
              "Fy_mm": "moves the axis's projection as Pu does (Pu is fitted)"}
 #: Difference steps of the Jacobian, in fit units per detector pixel of the level (angles: rad).
@@ -201,7 +213,7 @@ class _Level:
     tick: object = None
 
 
-def _level(images, det, g, angles_rad, f, max_residual_views, z_oversample: int = 1) -> _Level:
+def _level(images, det, g, angles_rad, f, max_residual_views, z_oversample: int = 2) -> _Level:
     small, d = downsample(images, det, f)
     u, v, (u_lo, u_hi), (v_lo, v_hi) = _footprint(g, d)
     sod = _frame(g)[3]
@@ -213,6 +225,8 @@ def _level(images, det, g, angles_rad, f, max_residual_views, z_oversample: int 
     z0 = 0.5 * (v_hi + v_lo) * sod / D
     n_xy = 2 * int(math.ceil(radius / s)) + 1
     vol = Volume(shape=(nz, n_xy, n_xy), voxel_mm=s, radius_mm=radius, z0_mm=z0, voxel_z_mm=sz)
+    # (voxels half a pixel high: horizontal rays would otherwise see a blur that depends on where
+    # the central plane falls between two slices, enough to mislead the vertical position)
     # rays that cross only voxels every view sees: |v| shrinks by (sod - R) / (sod + R)
     shrink = (sod - radius) / (sod + radius)
     mask = ((v <= v_hi * shrink) & (v >= v_lo * shrink) & (u >= u_lo) & (u <= u_hi)).astype(np.float32)
@@ -248,15 +262,18 @@ def _search_start(start_omega: dict, names) -> np.ndarray:
 
 
 def _omega(start_omega: dict, names, x) -> dict:
-    """Omega of a search vector (names from ``_SEARCH_NAME``; Pu, Pv held stay as they are)."""
+    """Omega of a search vector (Omega names, or ``uc_mm``/``vc_mm`` for the central ray's point)."""
     om = dict(start_omega)
     q = dict(zip(names, (float(v) for v in x)))
-    om.update({n: q[n] for n in ("beta_rad", "gamma_rad") if n in q})
+    om.update({n: q[n] for n in OMEGA_NAMES if n in q})  # Omega's own names as they are
     off = _central_ray_offset(om)
     if "uc_mm" in q:
         om["Pu_mm"] = q["uc_mm"] - off[0]
     if "vc_mm" in q:
         om["Pv_mm"] = q["vc_mm"] - off[1]
+    elif "vc_hold_mm" in om:  # Pv held by default: the central plane's row stays where the start has it
+        om["Pv_mm"] = om["vc_hold_mm"] - off[1]
+    om.pop("vc_hold_mm", None)
     return om
 
 
@@ -269,7 +286,7 @@ def _residual(lv: _Level, g: ScannerGeometry) -> np.ndarray:
     rig = Rig.of(g, lv.det)
     x = fdk(lv.images, rig, lv.theta, lv.volume, _pixel_weights(lv, g))
     k = lv.residual_views
-    yh = forward_project(x, lv.volume, rig, lv.det.shape, lv.theta[k])
+    yh = forward_project(x, lv.volume, rig, lv.det.shape, lv.theta[k], step_voxels=0.5)
     if lv.tick is not None:
         lv.tick()
     return (lv.images[k] - yh) * lv.mask
@@ -358,7 +375,7 @@ def _propagate(start_omega, names, x, cov) -> tuple[dict, np.ndarray, list]:
         G[:, i] = (_file_values(_geometry(start_omega, names, xi)) - base) / h
     C = G @ cov @ G.T
     sd = np.sqrt(np.clip(np.diag(C), 0, None))
-    depends = np.any(np.abs(G) > 1e-9, axis=1)
+    depends = np.any(np.abs(G) > 1e-5, axis=1)  # numerical noise of the differences is ~1e-8
     std: dict = {}
     i = 0
     from conecal.model.parameters import OUTPUT_KEYS
@@ -373,7 +390,7 @@ def _propagate(start_omega, names, x, cov) -> tuple[dict, np.ndarray, list]:
 
 
 def calibrate_object(images: np.ndarray, angles_deg, det: DetectorGrid, start: ScannerGeometry, *,
-                     fixed=(), fixed_values=None, levels=(4, 2), iterations=(4, 3), max_residual_views: int = 60,
+                     fixed=(), fixed_values=None, free=(), levels=None, iterations=(4, 3), max_residual_views: int = 60,
                      progress=None) -> ObjectCalibration:
     """The detector's pose from the projections of any object over a full turn.
 
@@ -390,8 +407,12 @@ def calibrate_object(images: np.ndarray, angles_deg, det: DetectorGrid, start: S
         Fit parameters to hold as well (``OMEGA_NAMES``), e.g. ``("beta_rad",)``.
     fixed_values : dict, optional
         Values for held parameters (fit units); held parameters without one keep the start's.
-    levels : sequence of int
-        Downsampling factors, coarse to fine.
+    free : sequence of str
+        Of :data:`FREE_OPTIONAL` (``beta_rad``, ``Pv_mm``): also fitted (by default held: the
+        data give them only through the cone-beam parallax, see docs/object-scans.md).
+    levels : sequence of int, optional
+        Downsampling factors, coarse to fine (default: the finest about 128 pixels across the
+        shorter side, the coarse one half that).
     iterations : sequence of int
         Gauss-Newton steps at most per level.
     max_residual_views : int
@@ -406,32 +427,47 @@ def calibrate_object(images: np.ndarray, angles_deg, det: DetectorGrid, start: S
     """
     t_all = time.perf_counter()
     images = np.asarray(images)
+    if levels is None:
+        fine = max(1, int(round(min(images.shape[1:]) / 128)))
+        levels = (2 * fine, fine)
     angles = np.asarray(angles_deg, float)
     _check_inputs(images, angles, det)
     start_omega = {n: float(v) for n, v in zip(OMEGA_NAMES, start.omega)}
     fixed_values = dict(fixed_values or {})
     start_omega.update(fixed_values)
-    names = tuple(n for n in FREE_DEFAULT if n not in fixed and n not in fixed_values)
+    free = tuple(free or ())
+    bad = [n for n in free if n not in FREE_OPTIONAL + FREE_DEFAULT]
+    if bad:
+        raise ConecalError(f"an object scan cannot determine {', '.join(_REPORTED.get(n, (n,))[0] for n in bad)}; "
+                           "it can free beta_deg and Pv_mm besides gamma_deg and Pu_mm")
+    names = tuple(n for n in FREE_DEFAULT + FREE_OPTIONAL
+                  if (n in FREE_DEFAULT or n in free) and n not in fixed and n not in fixed_values)
     if not names:
-        raise ConecalError("every parameter an object scan determines is held; free one of beta, gamma, Pu, Pv")
+        raise ConecalError("every parameter an object scan determines is held; leave gamma_deg or Pu_mm free")
     held = tuple(n for n in OMEGA_NAMES if n not in names)
     search = tuple(_SEARCH_NAME[n] for n in names)
+    if "Pv_mm" in held and "Pv_mm" not in fixed and "Pv_mm" not in fixed_values:
+        start_omega["vc_hold_mm"] = float(_search_start(start_omega, ("vc_mm",))[0])
     x = _search_start(start_omega, search)
-    g_start = ScannerGeometry.from_omega(**start_omega)
-    seconds, consistency = {}, []
+    g_start = ScannerGeometry.from_omega(**{k: v for k, v in start_omega.items() if k in OMEGA_NAMES})
+    seconds, consistency, per_level = {}, [], []
     lv = None
     if progress is not None and hasattr(progress, "total"):
-        progress.total = sum(2 + len(search) + n for n in iterations[:len(levels)])  # a Jacobian, then the steps
+        progress.total = sum(1 + len(search) + 2 * n for n in iterations[:len(levels)])  # a Jacobian, then the steps
         progress.refresh()
     for f, n_it in zip(levels, iterations):
         t0 = time.perf_counter()
-        lv = _level(images, det, _geometry(start_omega, search, x), np.radians(angles), f, max_residual_views)
+        lv = _level(images, det, _geometry(start_omega, search, x), np.radians(angles), f, max_residual_views,
+                    z_oversample=2 if "vc_mm" in search else 1)
         lv.tick = (lambda: progress.update(1)) if progress is not None else None
         x, r, J, info = _gauss_newton(lv, start_omega, search, x, n_it)
+        per_level.append(np.array(x, float))
         consistency.append(info)
         seconds[f"level_{f}"] = time.perf_counter() - t0
     # the search vector's covariance, then that of the free Omega parameters (a linear map near x)
     cov_search = _sandwich(J, r, lv)
+    if len(per_level) > 1:  # the change from the coarser level: the discretisation's error, added as a variance
+        cov_search = cov_search + np.diag((per_level[-1] - per_level[-2]) ** 2)
     T = _search_to_omega_jacobian(start_omega, search, x, names)
     cov_fit = T @ cov_search @ T.T
     scale = np.array([_REPORTED[n][1] for n in names])
@@ -488,6 +524,7 @@ def _check_inputs(images, angles, det):
 def _warnings(held, names, corr, sd, consistency, fixed, fixed_values) -> list[str]:
     out = []
     by_data = [n for n in held if n in _HELD_WHY and n not in fixed and n not in fixed_values]
+    by_data = [n for n in by_data if n not in ("beta_rad", "Pv_mm")] + [n for n in by_data if n in ("beta_rad", "Pv_mm")]
     if by_data:
         out.append("held at the start (an object scan cannot give them): "
                    + "; ".join(f"{_REPORTED[n][0]} ({_HELD_WHY[n]})" for n in by_data))
@@ -504,3 +541,23 @@ def _warnings(held, names, corr, sd, consistency, fixed, fixed_values) -> list[s
         out.append(f"the consistency improved little ({last['rms_start']:.4g} -> {last['rms_end']:.4g}): the start may "
                    "already be right, or the object gives little to go on")
     return out
+
+
+def preview_slices(images: np.ndarray, angles_deg, det: DetectorGrid, geometry: ScannerGeometry,
+                   downsample_by: int = 2) -> dict:
+    """FDK of the scan with ``geometry``: the central axial slice and the vertical slice through the axis.
+
+    For the report: the same scan reconstructed with the start and with the result shows what the
+    calibration changed (a wrong centre of rotation draws arcs, a wrong in-plane rotation
+    doubles edges away from the central slice).
+
+    Returns
+    -------
+    dict with ``axial`` (y, x) at z = 0 (or the nearest slice), ``vertical`` (z, x) at y = 0, and
+    ``voxel_mm``.
+    """
+    lv = _level(np.asarray(images), det, geometry, np.radians(np.asarray(angles_deg, float)), downsample_by, 1 << 30)
+    x = fdk(lv.images, Rig.of(geometry, lv.det), lv.theta, lv.volume, _pixel_weights(lv, geometry))
+    zs, ys, _ = lv.volume.axes()
+    iz = int(np.argmin(np.abs(zs)))
+    return {"axial": x[iz], "vertical": x[:, ys.size // 2, :], "voxel_mm": lv.volume.voxel_mm}

@@ -210,9 +210,10 @@ def cmd_calibrate(args) -> int:
         check_history(args.history)  # before the calibration runs: a history it cannot record in stops it here
     if is_object_scan(args.measurements):  # an ordinary object: the projections' own consistency
         fixed, values = parse_fix(args.fix) if args.fix else ((), {})
-        return cmd_calibrate_object(args, fix=fixed, fix_values=values)
-    if args.start:
-        raise ConecalError("--start applies to object scans (a manifest whose phantom is {\"kind\": \"none\"})")
+        free = tuple(n for n, v in (fix_parameter(x.strip()) for x in (args.free or "").split(",") if x.strip()))
+        return cmd_calibrate_object(args, fix=fixed, fix_values=values, free=free)
+    if args.start or args.free:
+        raise ConecalError("--start and --free apply to object scans (a manifest whose phantom is {\"kind\": \"none\"})")
     opts = _refine_options(args)
     m, r, sense_note = _measure_and_calibrate(args, opts)
     per_view = isinstance(r, list)
@@ -288,6 +289,8 @@ def _add_calibrate(sub) -> None:
                    "its folder")
     s.add_argument("--start", metavar="GEOM", help="object scans: the starting geometry (a conecal/geometry@1 file, "
                    "e.g. last week's phantom calibration); default: the manifest's nominal")
+    s.add_argument("--free", metavar="NAME,...", help="object scans: also fit beta_deg and/or Pv_mm (held by default: an "
+                   "object's projections give them only through the cone-beam parallax; see docs/object-scans.md)")
     s.set_defaults(func=cmd_calibrate)
 
 

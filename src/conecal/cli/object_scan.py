@@ -59,7 +59,7 @@ def format_object_summary(res) -> str:
     return "\n".join(lines)
 
 
-def cmd_calibrate_object(args, fix: tuple = (), fix_values=None) -> int:
+def cmd_calibrate_object(args, fix: tuple = (), fix_values=None, free: tuple = ()) -> int:
     """Run ``conecal calibrate`` on an object scan (see :mod:`conecal.calibration.object_scan`)."""
     scan = load_scan(args.measurements, allow_outside=args.allow_outside)
     start = start_geometry(scan, args.start)
@@ -67,8 +67,8 @@ def cmd_calibrate_object(args, fix: tuple = (), fix_values=None) -> int:
     if args.negate_angles:
         angles = -angles
     with tqdm(desc="reconstruct-reproject", unit="step", disable=args.quiet) as bar:
-        res = calibrate_object(images, angles, scan.detector, start, fixed=fix, fixed_values=fix_values, progress=bar)
-    del images
+        res = calibrate_object(images, angles, scan.detector, start, fixed=fix, fixed_values=fix_values, free=free,
+                               progress=bar)
     for w in res.warnings:
         warn(w)
     print(format_object_summary(res))
@@ -82,7 +82,8 @@ def cmd_calibrate_object(args, fix: tuple = (), fix_values=None) -> int:
         if args.report:
             from conecal.report.object_scan import object_report_writer
 
-            outs.add(args.report, object_report_writer(args.report, res, scan, angles, command=calibrate_command(args)))
+            outs.add(args.report, object_report_writer(args.report, res, scan, angles, command=calibrate_command(args),
+                                                        images=images))
     for f in (args.output, args.report):
         if f:
             print(f"wrote {f}")

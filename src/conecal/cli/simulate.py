@@ -216,7 +216,7 @@ def _simulate_object(args, g, det) -> int:
             outs.add(args.truth, lambda f: Path(f).write_text(text, encoding="utf-8"))
         truth = simulate_object_scan(out, g, det, obj, args.angles_deg, nominal=nominal, I0=args.i0,
                                      blur_px=args.blur_px, supersample=min(args.supersample, 2), seed=args.seed,
-                                     progress=not args.quiet, workers=default_workers())
+                                     progress=not args.quiet)  # one process: the projector uses both cores
     print(f"wrote {truth['manifest']} and {len(args.angles_deg) + 1} TIFF images (an object of {len(obj)} ellipsoids)")
     if args.truth:
         print(f"wrote {args.truth}: the true geometry")

@@ -140,7 +140,7 @@ class Rig:
 
 
 def ramp_filter(images: np.ndarray, pitch_axis_mm: float, weights: np.ndarray | None = None,
-                pad_taper_px: int = 32) -> np.ndarray:
+                pad_taper_px: int = 32, margin_px: int = 0) -> np.ndarray:
     """FDK's ramp filter along the detector rows (Kak and Slaney, eq. 3.186), after pixel weights.
 
     Parameters
@@ -154,14 +154,19 @@ def ramp_filter(images: np.ndarray, pitch_axis_mm: float, weights: np.ndarray | 
     pad_taper_px : int
         Each row is extended at both ends by its end value tapered to 0 over this many pixels, so
         that an object reaching past the detector's edge rings little.
+    margin_px : int
+        Columns of the filtered rows kept beyond each edge of the detector: the ramp filter
+        spreads every row beyond its support, and on an offset detector the voxels that project
+        past the short edge need those tails (without them a ring of too high values appears).
 
     Returns
     -------
-    ndarray of float32, same shape.
+    ndarray of float32, shape (n_views, n_rows, n_cols + 2 * margin_px); column ``margin_px`` is
+    the detector's first.
     """
     nv, nr, nc = images.shape
     tau = float(pitch_axis_mm)
-    pad = pad_taper_px
+    pad = max(pad_taper_px, margin_px)
     n = 1 << int(math.ceil(math.log2(2 * (nc + 2 * pad))))
     k = np.arange(n)
     k = np.where(k > n // 2, k - n, k)
@@ -170,21 +175,22 @@ def ramp_filter(images: np.ndarray, pitch_axis_mm: float, weights: np.ndarray | 
     odd = k % 2 == 1
     h[odd] = -1 / (np.pi * np.pi * tau * tau * k[odd] ** 2)
     H = np.real(np.fft.rfft(h)) * tau
-    taper = 0.5 * (1 + np.cos(np.pi * np.arange(1, pad + 1) / (pad + 1)))
-    out = np.empty(images.shape, np.float32)
+    nt = pad_taper_px
+    taper = 0.5 * (1 + np.cos(np.pi * np.arange(1, nt + 1) / (nt + 1)))
+    out = np.empty((nv, nr, nc + 2 * margin_px), np.float32)
     ext = np.zeros((nr, n), np.float64)
     for i in range(nv):
         g = images[i] if weights is None else images[i] * weights
         ext[:] = 0.0
         ext[:, pad:pad + nc] = g
-        ext[:, :pad] = g[:, :1] * taper[::-1]
-        ext[:, pad + nc:2 * pad + nc] = g[:, -1:] * taper
-        out[i] = np.fft.irfft(np.fft.rfft(ext, axis=1) * H, n, axis=1)[:, pad:pad + nc]
+        ext[:, pad - nt:pad] = g[:, :1] * taper[::-1]
+        ext[:, pad + nc:pad + nc + nt] = g[:, -1:] * taper
+        out[i] = np.fft.irfft(np.fft.rfft(ext, axis=1) * H, n, axis=1)[:, pad - margin_px:pad + nc + margin_px]
     return out
 
 
 @numba.njit(parallel=True, fastmath=True, cache=True)
-def _backproject(q, cos_a, sin_a, P, e_s, sod, zs, ys, xs, radius, scale, out):
+def _backproject(q, cos_a, sin_a, P, e_s, sod, zs, ys, xs, radius, scale, c_shift, out):
     nv, nr, nc = q.shape
     nz, ny, nx = out.shape
     for iz in numba.prange(nz):  # one slice per task; within it view by view, row by row (cache friendly)
@@ -201,7 +207,7 @@ def _backproject(q, cos_a, sin_a, P, e_s, sod, zs, ys, xs, radius, scale, out):
                     xr = ca * x - sa * y  # the voxel in the scanner frame at this view
                     yr = sa * x + ca * y
                     w = P[2, 0] * xr + P[2, 1] * yr + P[2, 2] * z + P[2, 3]
-                    col = (P[0, 0] * xr + P[0, 1] * yr + P[0, 2] * z + P[0, 3]) / w
+                    col = (P[0, 0] * xr + P[0, 1] * yr + P[0, 2] * z + P[0, 3]) / w + c_shift
                     row = (P[1, 0] * xr + P[1, 1] * yr + P[1, 2] * z + P[1, 3]) / w
                     c = int(math.floor(col))
                     r = int(math.floor(row))
@@ -243,11 +249,13 @@ def fdk(images: np.ndarray, rig: Rig, angles_rad, volume: Volume, weights: np.nd
     e_s = np.array([F[0], F[1]]) / sod
     D = float(abs(np.linalg.det(np.stack([rig.col_step_mm, rig.row_step_mm, rig.pixel0_mm - F], 1)))
               / np.linalg.norm(np.cross(rig.col_step_mm, rig.row_step_mm)))
-    q = ramp_filter(images, float(np.linalg.norm(rig.col_step_mm)) * sod / D, weights)
+    margin = images.shape[2]  # the filtered rows' tails, as far as any voxel can project
+    q = ramp_filter(images, float(np.linalg.norm(rig.col_step_mm)) * sod / D, weights, margin_px=margin)
     zs, ys, xs = volume.axes()
     out = np.empty(volume.shape, np.float32)
     scale = 0.5 * 2 * math.pi / th.size  # eq. (3.186): (1/2) * dtheta over a full turn
-    _backproject(q, np.cos(th), np.sin(th), rig.pixel_matrix(), e_s, sod, zs, ys, xs, volume.radius_mm, scale, out)
+    _backproject(q, np.cos(th), np.sin(th), rig.pixel_matrix(), e_s, sod, zs, ys, xs, volume.radius_mm, scale,
+                 float(margin), out)
     return out
 
 

@@ -9,7 +9,8 @@ shares.
 
 Examples
 --------
->>> import numpy as np
+>>> import numba
+import numpy as np
 >>> from conecal.imaging.objects import Ellipsoid, line_integrals
 >>> ball = Ellipsoid(center_mm=(0, 0, 0), semi_axes_mm=(10, 10, 10), mu_per_mm=0.02)
 >>> p = line_integrals([ball], np.array([[100.0, 0, 0]]), np.array([[-1.0, 0, 0]]))
@@ -22,6 +23,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 import math
 
+import numba
 import numpy as np
 
 from conecal.model.detector import DetectorGrid
@@ -83,26 +85,58 @@ def line_integrals(ellipsoids, origins: np.ndarray, directions: np.ndarray) -> n
     return total
 
 
+@numba.njit(parallel=True, fastmath=False, cache=True)
+def _transmission(S, P0, ec, er, n_rows, n_cols, n_sub, M, c, mu, out):
+    nk = mu.size
+    q0 = np.empty((nk, 3))  # the source in each ellipsoid's unit-sphere frame
+    for k in range(nk):
+        for i in range(3):
+            q0[k, i] = M[k, i, 0] * (S[0] - c[k, 0]) + M[k, i, 1] * (S[1] - c[k, 1]) + M[k, i, 2] * (S[2] - c[k, 2])
+    for r in numba.prange(n_rows):
+        for col in range(n_cols):
+            acc = 0.0
+            for i_r in range(n_sub):
+                dr = (i_r + 0.5) / n_sub - 0.5
+                for i_c in range(n_sub):
+                    dc = (i_c + 0.5) / n_sub - 0.5
+                    x0 = P0[0] + (col + dc) * ec[0] + (r + dr) * er[0] - S[0]
+                    x1 = P0[1] + (col + dc) * ec[1] + (r + dr) * er[1] - S[1]
+                    x2 = P0[2] + (col + dc) * ec[2] + (r + dr) * er[2] - S[2]
+                    nrm = math.sqrt(x0 * x0 + x1 * x1 + x2 * x2)
+                    x0 /= nrm
+                    x1 /= nrm
+                    x2 /= nrm
+                    p = 0.0
+                    for k in range(nk):
+                        e0 = M[k, 0, 0] * x0 + M[k, 0, 1] * x1 + M[k, 0, 2] * x2
+                        e1 = M[k, 1, 0] * x0 + M[k, 1, 1] * x1 + M[k, 1, 2] * x2
+                        e2 = M[k, 2, 0] * x0 + M[k, 2, 1] * x1 + M[k, 2, 2] * x2
+                        a = e0 * e0 + e1 * e1 + e2 * e2
+                        b = q0[k, 0] * e0 + q0[k, 1] * e1 + q0[k, 2] * e2
+                        cc = q0[k, 0] * q0[k, 0] + q0[k, 1] * q0[k, 1] + q0[k, 2] * q0[k, 2] - 1.0
+                        disc = b * b - a * cc
+                        if disc > 0:
+                            p += mu[k] * 2.0 * math.sqrt(disc) / a
+                    acc += math.exp(-p)
+            out[r, col] = acc / (n_sub * n_sub)
+
+
 def project_object(ellipsoids, geometry: ScannerGeometry, det: DetectorGrid, angle_deg: float,
                    supersample: int = 2) -> np.ndarray:
     """Transmission of one view, exp(-line integral) averaged over ``supersample``^2 rays per pixel.
 
     The rays go from the source to points spread evenly over each pixel of the (tilted,
-    shifted) detector of ``geometry`` at stage angle ``angle_deg``.
+    shifted) detector of ``geometry`` at stage angle ``angle_deg``; each ray's line integral is
+    the exact sum of chord lengths (as :func:`line_integrals`).
     """
     pose = geometry.pose(math.radians(angle_deg))
-    n = int(supersample)
-    offs = (np.arange(n) + 0.5) / n - 0.5
-    rows, cols = np.mgrid[0:det.shape[0], 0:det.shape[1]].astype(float)
-    acc = np.zeros(det.shape)
-    for dr in offs:
-        for dc in offs:
-            pts = det.pixel_position(pose, rows + dr, cols + dc).reshape(-1, 3)
-            d = pts - pose.source_mm
-            d /= np.linalg.norm(d, axis=1)[:, None]
-            p = line_integrals(ellipsoids, np.broadcast_to(pose.source_mm, d.shape), d)
-            acc += np.exp(-p).reshape(det.shape)
-    return acc / (n * n)
+    M = np.stack([np.asarray(e.rotation, float).T / np.asarray(e.semi_axes_mm, float)[:, None] for e in ellipsoids])
+    c = np.array([e.center_mm for e in ellipsoids], float)
+    mu = np.array([e.mu_per_mm for e in ellipsoids], float)
+    out = np.empty(det.shape)
+    _transmission(np.asarray(pose.source_mm, float), det.pixel_position(pose, 0.0, 0.0), det.column_step(pose),
+                  det.row_step(pose), det.shape[0], det.shape[1], int(supersample), M, c, mu, out)
+    return out
 
 
 def _rotation(rng) -> np.ndarray:

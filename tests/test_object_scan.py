@@ -1,0 +1,175 @@
+"""Object scans: exact ellipsoid projections, FDK on any detector, and the geometry from an object's own projections.
+
+The data come from exact chord lengths through ellipsoids on the real, tilted detector
+(conecal.imaging.objects); the calibration reconstructs and reprojects with voxels
+(conecal.imaging.circular): the two share no model.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from conecal.calibration.object_scan import _omega, _search_start, calibrate_object
+from conecal.cli import main
+from conecal.errors import ConecalError, InconsistentDataError
+from conecal.imaging.circular import Rig, Volume, fdk, forward_project
+from conecal.imaging.objects import Ellipsoid, line_integrals, project_object, random_object
+from conecal.io.formats import save_geometry
+from conecal.model.detector import DetectorGrid
+from conecal.model.geometry import ScannerGeometry
+from conecal.model.parameters import OMEGA_NAMES
+
+SEARCH = ("beta_rad", "gamma_rad", "uc_mm", "vc_mm")
+
+
+def _geometry(Pu_mm=0.6, gamma_deg=0.8, beta_deg=-0.7):
+    return ScannerGeometry.from_omega(beta_rad=math.radians(beta_deg), gamma_rad=math.radians(gamma_deg), Fx_mm=300.0,
+                                      Fy_mm=1.0, D_mm=600.0, Pu_mm=Pu_mm, Pv_mm=-0.9)
+
+
+def _moved(g, du_mm=0.0, dgamma_deg=0.0, dbeta_deg=0.0):
+    """``g`` with the central ray's point moved sideways and the detector turned (a user's start)."""
+    om = {k: float(v) for k, v in zip(OMEGA_NAMES, g.omega)}
+    q = _search_start(om, SEARCH) + [math.radians(dbeta_deg), math.radians(dgamma_deg), du_mm, 0.0]
+    return ScannerGeometry.from_omega(**_omega(om, SEARCH, q))
+
+
+def _scan(g, det, obj, n_views, seed=0, I0=1e4):
+    angles = np.arange(n_views) * 360.0 / n_views
+    rng = np.random.default_rng(seed)
+    t = np.stack([project_object(obj, g, det, a, 2) for a in angles])
+    return (-np.log(np.maximum(rng.poisson(I0 * t) / I0, 1e-4))).astype(np.float32), angles
+
+
+def _projection_rms_px(g1, g2, det, radius_mm, half_height_mm, angles):
+    pts = np.random.default_rng(1).uniform(-1, 1, (2000, 3)) * [radius_mm, radius_mm, half_height_mm]
+    e = np.concatenate([det.uv_to_px(g1.project(pts, math.radians(a))) - det.uv_to_px(g2.project(pts, math.radians(a)))
+                        for a in angles[::8]])
+    return float(np.sqrt(np.mean(np.sum(e ** 2, axis=1))))
+
+
+def test_chord_of_a_ball_is_exact():
+    ball = Ellipsoid(center_mm=(0, 0, 0), semi_axes_mm=(10, 10, 10), mu_per_mm=1.0)
+    d = np.array([0.0, 3.0, 6.0, 9.9, 10.5])
+    o = np.stack([np.full_like(d, 50.0), d, np.zeros_like(d)], 1)
+    p = line_integrals([ball], o, np.tile([-1.0, 0, 0], (d.size, 1)))
+    np.testing.assert_allclose(p, 2 * np.sqrt(np.clip(100 - d ** 2, 0, None)), atol=1e-12)
+
+
+def test_numba_projector_matches_the_chord_formula_on_a_tilted_detector():
+    det = DetectorGrid.centred((24, 20), 1.6)
+    g = _geometry(Pu_mm=2.0, gamma_deg=3.0, beta_deg=-4.0)
+    obj = random_object(15.0, 20.0, seed=2)
+    img = project_object(obj, g, det, 37.0, supersample=1)
+    pose = g.pose(math.radians(37.0))
+    r, c = np.mgrid[0:24, 0:20].astype(float)
+    d = det.pixel_position(pose, r, c).reshape(-1, 3) - pose.source_mm
+    d /= np.linalg.norm(d, axis=1)[:, None]
+    ref = np.exp(-line_integrals(obj, np.broadcast_to(pose.source_mm, d.shape), d)).reshape(det.shape)
+    np.testing.assert_allclose(img, ref, atol=1e-10)
+
+
+def test_fdk_gives_the_density_and_its_reprojection_the_data():
+    det = DetectorGrid.centred((48, 48), 1.6)
+    g = _geometry(Pu_mm=0.0, gamma_deg=0.0, beta_deg=0.0)
+    ball = [Ellipsoid((3.0, -2.0, 1.0), (12.0, 12.0, 12.0), 0.02)]
+    angles = np.arange(90) * 4.0
+    y = np.stack([-np.log(project_object(ball, g, det, a, 2)) for a in angles]).astype(np.float32)
+    vol = Volume(shape=(40, 41, 41), voxel_mm=0.8, radius_mm=16.0)
+    r, c = np.mgrid[0:48, 0:48].astype(float)
+    u, v = det.px_to_uv(r, c)[..., 0], det.px_to_uv(r, c)[..., 1]
+    w = (600 / np.sqrt(600 ** 2 + u ** 2 + v ** 2)).astype(np.float32)
+    rig = Rig.of(g, det)
+    x = fdk(y, rig, np.radians(angles), vol, w)
+    zs, ys, xs = vol.axes()
+    inside = x[np.ix_(np.abs(zs - 1.0) < 6, np.abs(ys + 2.0) < 6, np.abs(xs - 3.0) < 6)]
+    assert abs(float(np.median(inside)) - 0.02) < 0.02 * 0.04
+    yh = forward_project(x, vol, rig, det.shape, np.radians(angles[::9]), step_voxels=0.5)
+    central = slice(12, 36)
+    ratio = yh[:, central, central].sum() / y[::9, central, central].sum()
+    assert abs(ratio - 1.0) < 0.02
+
+
+@pytest.fixture(scope="module")
+def full_fan():
+    det = DetectorGrid.centred((64, 64), 1.6)
+    truth = _geometry()
+    obj = random_object(22.0, 25.0, seed=4)
+    y, angles = _scan(truth, det, obj, 90, seed=5)
+    return det, truth, y, angles
+
+
+def test_object_scan_finds_the_centre_of_rotation_and_the_in_plane_rotation(full_fan):
+    det, truth, y, angles = full_fan
+    start = _moved(truth, du_mm=2.5 * 1.6, dgamma_deg=-0.6)
+    res = calibrate_object(y, angles, det, start)
+    t, e = truth.parameters(), res.geometry.parameters()
+    assert _projection_rms_px(truth, start, det, 15, 20, angles) > 2.0
+    assert _projection_rms_px(truth, res.geometry, det, 15, 20, angles) < 0.15
+    assert abs(e["gamma_deg"] - t["gamma_deg"]) < 0.1
+    for name in ("gamma_deg", "Pu_mm"):  # honest std: the error within 4 of them
+        assert abs(e[name] - t[name]) < 4 * res.std[name] + 1e-9, (name, e[name] - t[name], res.std[name])
+    assert set(res.fixed) == {"beta_rad", "Fx_mm", "Fy_mm", "D_mm", "Pv_mm"}
+    d = res.to_dict()
+    assert d["std"]["sdd_mm"] is None and d["std"]["source_mm"] == [None, None, None]
+    assert d["std"]["gamma_deg"] > 0 and "beta_deg" in " ".join(d["warnings"])
+    assert d["consistency"][-1]["rms_end"] < d["consistency"][0]["rms_start"]
+
+
+def test_object_scan_on_an_offset_detector():
+    """Half fan: the axis projects near the left edge, the object is cut off on the right."""
+    det = DetectorGrid.centred((48, 64), 1.6)
+    truth = _geometry(Pu_mm=-30.0)
+    obj = random_object(35.0, 18.0, seed=6)
+    y, angles = _scan(truth, det, obj, 120, seed=7)
+    start = _moved(truth, du_mm=-2.5 * 1.6, dgamma_deg=0.6)
+    res = calibrate_object(y, angles, det, start)
+    assert _projection_rms_px(truth, res.geometry, det, 25, 12, angles) < 0.3
+    assert abs(res.geometry.gamma_deg - truth.gamma_deg) < 0.15
+
+
+def test_object_scan_refuses_what_it_cannot_use(full_fan):
+    det, truth, y, angles = full_fan
+    with pytest.raises(InconsistentDataError, match="full turn"):
+        calibrate_object(y[:45], angles[:45], det, truth)
+    with pytest.raises(ConecalError, match="cannot determine"):
+        calibrate_object(y, angles, det, truth, free=("D_mm",))
+    with pytest.raises(ConecalError, match="angles"):
+        calibrate_object(y, angles[:-1], det, truth)
+
+
+def test_object_scan_command_chain(tmp_path, capsys):
+    """simulate-scan --object, then calibrate with the output and the report in another folder."""
+    geo = tmp_path / "truth_in.json"
+    save_geometry(geo, _geometry())
+    assert main(["simulate-scan", "--object", "ellipsoids", "--geometry", str(geo), "--shape", "48,48",
+                 "--pixel-pitch-mm", "1.6", "--angles-deg", "0:360:5", "--supersample", "1", "--seed", "3",
+                 "--nominal-error", "2,0,0,-0.5", "-o", str(tmp_path / "obj"), "--truth", str(tmp_path / "t.json"),
+                 "--quiet"]) == 0
+    manifest = json.loads((tmp_path / "obj" / "scan.json").read_text())
+    assert manifest["phantom"] == {"kind": "none"} and "nominal" in manifest
+    out = tmp_path / "elsewhere"
+    out.mkdir()
+    assert main(["calibrate", str(tmp_path / "obj"), "-o", str(out / "g.json"), "--report", str(out / "r.html"),
+                 "--quiet"]) == 0
+    d = json.loads((out / "g.json").read_text())
+    assert d["format"] == "conecal/geometry@1" and d["method"] == "object-consistency"
+    assert "Fx_mm" in d["fixed_parameters"] and d["free_parameters"] == ["gamma_deg", "Pu_mm"]
+    html = (out / "r.html").read_text()
+    assert "held" in html and "data:image/png;base64," in html
+    # no nominal and no --start: one line, nothing written
+    del manifest["nominal"]
+    (tmp_path / "obj" / "scan.json").write_text(json.dumps(manifest))
+    capsys.readouterr()
+    assert main(["calibrate", str(tmp_path / "obj"), "-o", str(out / "g2.json"), "--quiet"]) != 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--start GEOM" in err[0] and not (out / "g2.json").exists()
+    # with --start: the phantom calibration of last week
+    assert main(["calibrate", str(tmp_path / "obj"), "-o", str(out / "g3.json"), "--start", str(geo),
+                 "--fix", "gamma_deg", "--quiet"]) == 0
+    d3 = json.loads((out / "g3.json").read_text())
+    assert "gamma_rad" in d3["fixed_parameters"] and d3["free_parameters"] == ["Pu_mm"]
