@@ -9,8 +9,7 @@ shares.
 
 Examples
 --------
->>> import numba
-import numpy as np
+>>> import numpy as np
 >>> from conecal.imaging.objects import Ellipsoid, line_integrals
 >>> ball = Ellipsoid(center_mm=(0, 0, 0), semi_axes_mm=(10, 10, 10), mu_per_mm=0.02)
 >>> p = line_integrals([ball], np.array([[100.0, 0, 0]]), np.array([[-1.0, 0, 0]]))

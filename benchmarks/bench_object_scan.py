@@ -1,0 +1,149 @@
+"""Object scans: the geometry from an ordinary object's projections, against the truth and a baseline.
+
+Scans of an object of ellipsoids (exact chord lengths on the real, tilted detector, 2 x 2 rays
+per pixel, Poisson noise at I0 = 1e4) through a misaligned scanner; the start is the truth
+moved as issue 14 says (the centre of rotation 2.5 px, gamma 0.6 deg, beta 0.8 deg as a tilt
+about the central ray's point). For each seed and geometry (full fan; half fan: the axis 10 %
+of the width from the left edge, the object cut off on that side) it prints the projection
+error over the object's volume (RMS and worst, in pixels), the parameter errors with their
+std, and the time per stage; then the same for the baseline users have today: the centre of
+rotation from the registration of each view with its opposite view mirrored (phase
+correlation, rows near the central plane), and gamma from how that centre changes with the row.
+
+    python benchmarks/bench_object_scan.py [--seeds 3] [--views 180] [--size 256] [--pitch-mm 0.4]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import platform
+import subprocess
+import time
+
+import numpy as np
+
+from conecal.calibration.object_scan import _omega, _search_start, calibrate_object
+from conecal.imaging.objects import project_object, random_object
+from conecal.model.detector import DetectorGrid
+from conecal.model.geometry import ScannerGeometry
+from conecal.model.parameters import OMEGA_NAMES
+
+SEARCH = ("beta_rad", "gamma_rad", "uc_mm", "vc_mm")
+
+
+def truth_and_start(kind: str, det: DetectorGrid, rng):
+    width = det.shape[1] * det.pitch_col
+    Pu = -0.4 * width if kind == "half" else rng.uniform(-1, 1) * 5 * det.pitch_col
+    g = ScannerGeometry.from_omega(beta_rad=math.radians(rng.uniform(-1, 1)), gamma_rad=math.radians(rng.uniform(-1, 1)),
+                                   Fx_mm=300.0, Fy_mm=rng.uniform(-2, 2), D_mm=600.0, Pu_mm=Pu,
+                                   Pv_mm=rng.uniform(-1, 1) * 5 * det.pitch_row)
+    om = {k: float(v) for k, v in zip(OMEGA_NAMES, g.omega)}
+    s = rng.choice([-1.0, 1.0], 3)
+    q = _search_start(om, SEARCH) + [math.radians(0.8) * s[0], math.radians(0.6) * s[1], 2.5 * det.pitch_col * s[2], 0.0]
+    return g, ScannerGeometry.from_omega(**_omega(om, SEARCH, q))
+
+
+def simulate(g, det, obj, angles, rng, I0=1e4):
+    t = np.stack([project_object(obj, g, det, a, 2) for a in angles])
+    return (-np.log(np.maximum(rng.poisson(I0 * t) / I0, 1e-4))).astype(np.float32)
+
+
+def projection_error_px(g_true, g, det, radius_mm, half_height_mm, angles):
+    """RMS and worst distance (px) between where the two geometries project points of the object's volume."""
+    pts = np.random.default_rng(1).uniform(-1, 1, (4000, 3)) * [radius_mm, radius_mm, half_height_mm]
+    pts = pts[np.hypot(pts[:, 0], pts[:, 1]) <= radius_mm]
+    d = np.concatenate([np.linalg.norm(det.uv_to_px(g_true.project(pts, math.radians(a)))
+                                       - det.uv_to_px(g.project(pts, math.radians(a))), axis=1) for a in angles[::6]])
+    return float(np.sqrt(np.mean(d ** 2))), float(d.max())
+
+
+def _shift_1d(a, b):
+    """Sub-pixel shift s with b(x) ~ a(x - s), by phase correlation and a parabola through the peak."""
+    n = a.size
+    A, B = np.fft.rfft(a - a.mean(), 2 * n), np.fft.rfft(b - b.mean(), 2 * n)
+    c = np.fft.irfft(B * np.conj(A) / np.maximum(np.abs(B * np.conj(A)), 1e-12), 2 * n)
+    k = int(np.argmax(c))
+    y0, y1, y2 = c[k - 1], c[k], c[(k + 1) % (2 * n)]
+    s = k + 0.5 * (y0 - y2) / (y0 - 2 * y1 + y2 + 1e-30)
+    return s - 2 * n if s > n else s
+
+
+def baseline(y, angles, det, start):
+    """Opposite views: the centre of rotation per band of rows, Pu from it, gamma from its slope with the row."""
+    nv = len(angles)
+    half = nv // 2
+    rows = np.arange(det.shape[0])
+    bands = np.array_split(rows[det.shape[0] // 6: 5 * det.shape[0] // 6], 4)
+    cors, centres = [], []
+    for b in bands:
+        shifts = []
+        for k in range(half):
+            a = y[k, b].mean(axis=0)
+            m = y[k + half, b].mean(axis=0)[::-1]
+            shifts.append(_shift_1d(m, a))
+        cors.append(0.5 * (det.shape[1] - 1 + np.median(shifts)))  # the column the mirror turns about
+        centres.append(b.mean())
+    cors, centres = np.array(cors), np.array(centres)
+    slope, cor0 = np.polyfit(centres - det.reference_px[0], cors, 1)
+    om = {k: float(v) for k, v in zip(OMEGA_NAMES, start.omega)}
+    q = _search_start(om, SEARCH)
+    q[2] = (cor0 - det.reference_px[1]) * det.pitch_col  # where the axis meets the central row
+    q[1] = math.atan(-slope * det.pitch_col / det.pitch_row)  # columns per row down: the axis's tilt
+    return ScannerGeometry.from_omega(**_omega(om, SEARCH, q))
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--views", type=int, default=180)
+    ap.add_argument("--size", type=int, default=256)
+    ap.add_argument("--pitch-mm", type=float, default=0.4)
+    ap.add_argument("--kinds", default="full,half")
+    args = ap.parse_args(argv)
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    print(f"$ python benchmarks/bench_object_scan.py --seeds {args.seeds} --views {args.views} --size {args.size}")
+    print(f"commit {commit}, {platform.machine()}, {platform.python_version()}, 2 cores (shared with other work)")
+    det = DetectorGrid.centred((args.size, args.size), args.pitch_mm)
+    angles = np.arange(args.views) * 360.0 / args.views
+    rows = []
+    for kind in args.kinds.split(","):
+        print(f"\n== {kind} fan, {args.views} views of {args.size} x {args.size}, {args.pitch_mm} mm pixels")
+        print("seed  start px   conecal RMS / max px   baseline RMS / max px   ratio   gamma err/std    Pu err/std"
+              "      time s (levels)")
+        for seed in range(args.seeds):
+            rng = np.random.default_rng(seed)
+            g, start = truth_and_start(kind, det, rng)
+            sod = 300.0
+            fov = 0.5 * args.size * args.pitch_mm * sod / g.D_mm
+            R = (1.6 if kind == "half" else 0.8) * fov
+            obj = random_object(R, 1.2 * fov, seed=seed)
+            t0 = time.perf_counter()
+            y = simulate(g, det, obj, angles, rng)
+            t_sim = time.perf_counter() - t0
+            res = calibrate_object(y, angles, det, start)
+            r0 = projection_error_px(g, start, det, 0.9 * R, fov, angles)
+            r1 = projection_error_px(g, res.geometry, det, 0.9 * R, fov, angles)
+            rb = projection_error_px(g, baseline(y, angles, det, start), det, 0.9 * R, fov, angles)
+            t, e = g.parameters(), res.geometry.parameters()
+            ge, pe = e["gamma_deg"] - t["gamma_deg"], e["Pu_mm"] - t["Pu_mm"]
+            gs, ps = res.std["gamma_deg"], res.std["Pu_mm"]
+            lv = " + ".join(f"{v:.0f}" for k, v in res.seconds.items() if k.startswith("level"))
+            print(f"{seed:4d}  {r0[0]:7.2f}   {r1[0]:8.3f} / {r1[1]:6.3f}       {rb[0]:8.3f} / {rb[1]:6.3f}       "
+                  f"{r1[0] / rb[0]:5.2f}   {ge:+.4f}/{gs:.4f}  {pe:+.4f}/{ps:.4f}   {res.seconds['total']:5.1f} ({lv}); "
+                  f"simulation {t_sim:.0f} s not counted")
+            rows.append((kind, r1[0], r1[1], rb[0], abs(ge) < 3 * gs, abs(pe) < 3 * ps, abs(ge), res.seconds["total"]))
+    print("\nsummary")
+    for kind in args.kinds.split(","):
+        sel = [r for r in rows if r[0] == kind]
+        if not sel:
+            continue
+        a = np.array([r[1:4] + (r[6], r[7]) for r in sel], float)
+        cover = np.mean([r[4] and r[5] for r in sel])
+        print(f"  {kind} fan: projection RMS median {np.median(a[:, 0]):.3f} px (worst of all {a[:, 1].max():.3f}), "
+              f"baseline {np.median(a[:, 2]):.3f} px, ratio {np.median(a[:, 0] / a[:, 2]):.2f}; |gamma err| max "
+              f"{a[:, 3].max():.4f} deg; within 3 std: {100 * cover:.0f} %; time median {np.median(a[:, 4]):.0f} s")
+
+
+if __name__ == "__main__":
+    main()
