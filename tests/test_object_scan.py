@@ -121,17 +121,18 @@ def test_object_scan_finds_the_centre_of_rotation_and_the_in_plane_rotation(full
 
 
 def test_object_scan_on_an_offset_detector():
-    """Half fan: the axis projects near the left edge, the object is cut off on the right."""
+    """Half fan: the axis projects near the left edge, the object is cut off there; gamma held, said so."""
     det = DetectorGrid.centred((48, 64), 1.6)
     truth = _geometry(Pu_mm=-30.0)
     obj = random_object(35.0, 18.0, seed=6)
     y, angles = _scan(truth, det, obj, 120, seed=7)
-    start = _moved(truth, du_mm=-2.5 * 1.6, dgamma_deg=0.6)
+    start = _moved(truth, du_mm=-2.5 * 1.6)
     res = calibrate_object(y, angles, det, start)
+    assert "gamma_rad" in res.fixed and "offset detector" in res.warnings[0]
+    assert _projection_rms_px(truth, start, det, 25, 12, angles) > 2.0
     assert _projection_rms_px(truth, res.geometry, det, 25, 12, angles) < 0.3
-    # on this small detector (48 rows) the in-plane rotation of an offset detector is weakly given (see
-    # docs/object-scans.md): its error must lie within its std, and the projections match
-    assert abs(res.geometry.gamma_deg - truth.gamma_deg) < 4 * res.std["gamma_deg"]
+    err = res.geometry.parameters()["Pu_mm"] - truth.parameters()["Pu_mm"]
+    assert abs(err) < 4 * res.std["Pu_mm"] + 1e-9
 
 
 def test_object_scan_refuses_what_it_cannot_use(full_fan):
