@@ -492,6 +492,9 @@ ROWS = {
     "two views' angles swapped (measurements)": (
         lambda t, mp: ["calibrate", str(_meas_swapped(t)), "-o", str(t / "g.json")],
         "view 1 is stated at 90 deg but fits 45.00 deg (the angle of view 2: swapped?)", 2),
+    "a held beta that the data contradict": (
+        lambda t, mp: ["calibrate", str(_meas(t, angles=range(0, 360, 30), noise=0.005)), "--fix", "beta_deg=0", "-o",
+                       str(t / "g.json")], "the held beta_deg = 0 deg contradicts the data (freed: -5", 2),
     "a view copied to another angle": (
         lambda t, mp: ["calibrate", str(_views_copied_to_other_angles(t)), "-o", str(t / "g.json")],
         "views 0 and 8 hold identical markers at different stage angles (0 and 200 deg)", 2),

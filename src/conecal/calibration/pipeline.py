@@ -185,6 +185,12 @@ def diagnose_bad_fit(meas: Measurements, result, *, max_rms_mm: float | None = N
         return None
     text = (f"the fit failed: the RMS reprojection error {rms:.4g} mm is far above the marker noise (limit "
             f"{limit:.3g} mm), so the geometry cannot be trusted")
+    wrong_hold = [h for h in getattr(result, "held", []) if h["contradicted"]]
+    if wrong_hold:
+        h = wrong_hold[0]
+        return (f"{text}; the held {h['parameter']} = {h['value']:.6g} {h['unit']} contradicts the data (freed: "
+                f"{h['freed_value']:.4g} +/- {h['freed_std']:.2g} {h['unit']}): free it or correct its value (or write "
+                "it anyway with --force)")
     try:
         flipped = calibrate_best(negate_angles(meas), method, **refine_options)
         flipped_rms = float(getattr(flipped, "rms_mm", float("nan")))
