@@ -477,7 +477,8 @@ def _parameter_rows(gd: dict, g, refs: list) -> list:
         v = _param_value(gd, g, p)
         if v is None:
             continue
-        row = {"parameter": p, "value": v, "std": _block_value(std, p), "ci95": _block_value(ci, p), "refs": []}
+        row = {"parameter": p, "value": v, "std": _block_value(std, p), "ci95": _block_value(ci, p), "refs": [],
+               "held": p in (gd.get("fixed_parameters") or [])}  # held, not measured: no std
         for ref in refs:
             rv = _param_value(ref["dict"], ref["geometry"], p)
             row["refs"].append({"value": rv, "difference": v - rv if rv is not None else None,
@@ -717,7 +718,7 @@ def _parameters_html(d: dict) -> str:
     for r in d["parameters"]:
         lo_hi = (f"[{_n(r['value'] - r['ci95'], '.5f')}, {_n(r['value'] + r['ci95'], '.5f')}]"
                  if r["ci95"] is not None else "&mdash;")
-        row = [_e(r["parameter"]), _n(r["value"], ".5f"), _n(r["std"], ".2g"), lo_hi]
+        row = [_e(r["parameter"]), _n(r["value"], ".5f"), "held" if r.get("held") else _n(r["std"], ".2g"), lo_hi]
         for x in r["refs"]:
             row += [_n(x["value"], ".5f"), _n(x["difference"], "+.5f"), _n(x["effect_px"], ".3f")]
         rows.append(row)
