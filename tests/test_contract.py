@@ -116,6 +116,11 @@ def _copy_flat(d):
     shutil.copy(d / "flat.tif", d / "flatcopy.tif")
 
 
+def _copy_first_image(d):
+    import shutil
+    shutil.copy(d / "v000.tif", d / "copy.tif")
+
+
 def _bright_dark(d):
     tifffile.imwrite(d / "dark.tif", np.full((160, 160), 60000, np.uint16))
 
@@ -495,6 +500,10 @@ ROWS = {
     "a held beta that the data contradict": (
         lambda t, mp: ["calibrate", str(_meas(t, angles=range(0, 360, 30), noise=0.005)), "--fix", "beta_deg=0", "-o",
                        str(t / "g.json")], "the held beta_deg = 0 deg contradicts the data (freed: -5", 2),
+    "an image copied to another angle": (
+        lambda t, mp: _calibrate_scan(t, _ball_scan(t, lambda m: m["images"].append(
+            {"file": "copy.tif", "angle_deg": 200.0}), images=_copy_first_image)),
+        "view 5 (copy.tif) is stated at 200 deg but fits", 2),
     "a view copied to another angle": (
         lambda t, mp: ["calibrate", str(_views_copied_to_other_angles(t)), "-o", str(t / "g.json")],
         "views 0 and 8 hold identical markers at different stage angles (0 and 200 deg)", 2),

@@ -87,9 +87,11 @@ def without_duplicate_views(meas: Measurements) -> tuple[Measurements, list[str]
     for i, j in pairs:
         a, b = meas.views[i], meas.views[j]
         if not same_angle(a.angle_deg, b.angle_deg):
+            images = ", ".join(a.extra.get("images", []) + b.extra.get("images", []))
             raise InconsistentDataError(
-                f"views {i} and {j} hold identical markers at different stage angles ({a.angle_deg:g} and "
-                f"{b.angle_deg:g} deg): one image or measurement listed at two angles; remove the wrong one")
+                f"views {i} and {j}{f' ({images})' if images else ''} hold identical markers at different stage angles "
+                f"({a.angle_deg:g} and {b.angle_deg:g} deg): one image or measurement listed at two angles (a copied "
+                "file?); remove the wrong one")
         if j not in drop:
             drop.add(j)
             said.append(f"{j} ({b.angle_deg:g} deg, the same as view {i})")
