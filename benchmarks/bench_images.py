@@ -20,9 +20,6 @@ Run: python benchmarks/bench_images.py [--seeds 10] [--radiograph PATH] [--quick
 
 import argparse
 import math
-import os
-import platform
-import subprocess
 import sys
 import time
 from pathlib import Path
@@ -33,6 +30,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))
 
 from independent_render import render  # noqa: E402
+from provenance import describe  # noqa: E402
 
 from conecal.imaging.localise import fit_marker, fit_window, marker_crlb  # noqa: E402
 from conecal.model.detector import DetectorGrid  # noqa: E402
@@ -47,18 +45,6 @@ PSFS = {"Gaussian 0.5 px": dict(kind="gauss", radius_px=15), "double Gaussian": 
         "Gaussian + 5 % scatter": dict(kind="gauss", radius_px=15, scatter=0.05, scatter_gradient=0.5)}
 MODES = {"blur given": dict(blur_px=0.5), "blur fitted": dict(blur_px=None),
          "blur, size fitted": dict(blur_px=None, fit_size=True)}
-
-
-def provenance():
-    try:
-        commit = subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"], capture_output=True,
-                                text=True).stdout.strip()
-        dirty = subprocess.run(["git", "-C", str(ROOT), "status", "--porcelain", "--untracked-files=no"],
-                               capture_output=True, text=True).stdout.strip()
-    except OSError:
-        commit, dirty = "?", ""
-    return (f"commit {commit}{' (with local changes)' if dirty else ''}; {platform.machine()}, "
-            f"{os.cpu_count()} cores, Python {platform.python_version()}, numpy {np.__version__}")
 
 
 def _depth(pose, det, p, rc):
@@ -183,7 +169,7 @@ def main():
     ap.add_argument("--radiograph", default=str(ROOT / "tests" / "data" / "axitom" / "radiogram.tif"))
     ap.add_argument("--quick", action="store_true", help="the Gaussian PSF only, and 3 x 3 radiograph positions")
     a = ap.parse_args()
-    print("bench_images.py:", provenance())
+    print("bench_images.py:", describe())
     t0 = time.perf_counter()
     psfs = ["Gaussian 0.5 px"] if a.quick else list(PSFS)
     independent_table("cone", a.seeds, psfs)

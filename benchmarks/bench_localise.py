@@ -13,6 +13,8 @@ import time
 
 import numpy as np
 
+from provenance import describe
+
 from scipy.ndimage import gaussian_filter
 
 from conecal.imaging.localise import (attenuation, ball_centroid, cone_line_fit, find_blobs, fit_marker, fit_window,
@@ -192,6 +194,7 @@ def main():
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--no-background", action="store_true", help="leave out the background table")
     a = ap.parse_args()
+    print("bench_localise.py:", describe())
     if a.trials > 0:
         localiser_table(a.trials)
     if not a.no_background:

@@ -20,6 +20,7 @@ import tempfile
 import time
 
 import numpy as np
+from provenance import describe
 
 from conecal.calibration.from_images import detect_scan
 from conecal.calibration.pipeline import calibrate_best
@@ -106,7 +107,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(args.folder) if args.folder else Path(tmp)
         folder.mkdir(parents=True, exist_ok=True)
-        print(f"conecal scan benchmark, {os.cpu_count()} cores")
+        print(f"conecal scan benchmark, {os.cpu_count()} cores; bench_scan.py: {describe()}")
         for n in args.views:
             run(n, folder, args.holder, args.workers)
 

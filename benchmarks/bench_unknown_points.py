@@ -1,0 +1,82 @@
+"""A phantom whose coordinates are not known: a column of balls, beta free and beta held.
+
+The section 7 scanner, 360 views over a full turn, Gaussian marker noise 0.005 mm; a column of
+8 balls on a line parallel to the rotation axis at 15 mm from it, 6 mm apart (z = -21 ... 21 mm);
+the one scale: the distance of the end balls (42 mm). Over ``--seeds`` noise seeds: the std the
+fit reports (mean over the seeds) beside the Monte Carlo spread of its estimates, and the time
+per fit. Output: docs/benchmarks/unknown_points.txt.
+
+Run: python benchmarks/bench_unknown_points.py [--seeds 20]
+"""
+
+import argparse
+import math
+import time
+
+import numpy as np
+
+from provenance import describe
+
+from conecal.calibration.pipeline import calibrate_best
+from conecal.measurements import simulate_markers
+from conecal.model.parameters import std_by_parameter
+from conecal.model.phantoms import UnknownPointSet
+from conecal.model.section7 import section7_geometry
+
+ROWS = ("beta_deg", "gamma_deg", "Fx_mm", "Fy_mm", "D_mm", "Pu_mm", "Pv_mm")
+
+
+def column(n=8, radius=15.0, azimuth=0.3, z_first=-21.0, step=6.0):
+    return {f"b{k}": np.array([radius * math.cos(azimuth), radius * math.sin(azimuth), z_first + step * k])
+            for k in range(n)}
+
+
+def study(seeds):
+    g = section7_geometry()
+    pts = column()
+    a, b = "b0", "b7"
+    ph = UnknownPointSet({"distance_mm": float(np.linalg.norm(pts[a] - pts[b])), "labels": [a, b]}, labels=list(pts))
+    truth = g.parameters()
+    truth["source_axis_mm"] = math.hypot(*g.source_mm[:2])
+    out = {}
+    for case, kw in (("beta free", {}), ("beta held", dict(fixed=("beta_rad",), fixed_values={"beta_rad": g.beta_rad}))):
+        est, std, times = [], [], []
+        for seed in range(seeds):
+            m = simulate_markers(g, ph, pts, np.arange(0, 360, 1.0), noise_mm=0.005, rng=100 + seed)
+            t0 = time.process_time()
+            r = calibrate_best(m, **kw)
+            times.append(time.process_time() - t0)
+            p = r.geometry.parameters()
+            s = std_by_parameter(r.std)
+            F = np.asarray(r.geometry.source_mm[:2])
+            p["source_axis_mm"] = float(np.hypot(*F))
+            # its std to first order; the Fx-Fy covariance enters with weight Fy / |F| ~ 0.01, left out
+            s["source_axis_mm"] = float(np.hypot(F[0] * s["Fx_mm"], F[1] * s["Fy_mm"]) / p["source_axis_mm"])
+            est.append({k: p[k] - truth[k] for k in (*ROWS, "source_axis_mm")})
+            std.append(s)
+        out[case] = (est, std, times)
+    return out
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--seeds", type=int, default=20)
+    a = ap.parse_args()
+    print("bench_unknown_points.py:", describe())
+    out = study(a.seeds)
+    print(f"column of 8 balls (15 mm from the axis, 6 mm apart), coordinates unknown, scale: the end balls' distance; "
+          f"360 views, noise 0.005 mm, {a.seeds} seeds")
+    print(f"{'parameter':>16s} " + " ".join(f"{c + ': ' + w:>22s}" for c in out for w in ("reported std", "MC")))
+    for k in (*ROWS, "source_axis_mm"):
+        cells = []
+        for case, (est, std, _) in out.items():
+            sd = float(np.mean([s[k] for s in std]))
+            mc = float(np.std([e[k] for e in est], ddof=1)) if len(est) > 1 else float("nan")
+            cells += ["held" if sd == 0 else f"{sd:.2g}", "held" if sd == 0 else f"{mc:.2g}"]
+        print(f"{k:>16s} " + " ".join(f"{c:>22s}" for c in cells))
+    for case, (_, _, times) in out.items():
+        print(f"time per fit, {case}: {np.median(times):.1f} s (median CPU, {min(times):.1f}-{max(times):.1f} s)")
+
+
+if __name__ == "__main__":
+    main()
