@@ -3,7 +3,7 @@
 Simulates one cone image of the section 7 setup (I0 = 1e4, blur 0.5 px), localises the apex by
 the paper's line fit (eqs. 58-59) and by conecal's model fit, and saves docs/cone_localisation.png.
 
-Run: python examples/plot_cone_localisation.py
+Run: python examples/plot_cone_localisation.py (its output: docs/benchmarks/cone_localisation.txt)
 """
 
 import matplotlib
@@ -12,10 +12,11 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
-from conecal.detect import attenuation, cone_line_fit, find_blobs, fit_marker  # noqa: E402
-from conecal.detector import DetectorGrid  # noqa: E402
-from conecal.images import ImageSettings, Marker, simulate_image  # noqa: E402
-from conecal.simulate import section7_geometry  # noqa: E402
+from conecal.imaging.localise import attenuation, cone_line_fit, find_blobs, fit_marker  # noqa: E402
+from conecal.imaging.render import simulate_image  # noqa: E402
+from conecal.model.detector import DetectorGrid  # noqa: E402
+from conecal.model.markers import ImageSettings, Marker  # noqa: E402
+from conecal.model.section7 import section7_geometry  # noqa: E402
 
 g = section7_geometry()
 det = DetectorGrid.centred((1536, 1536), 0.1)
