@@ -14,7 +14,7 @@ from conecal.imaging.localise import (attenuation, ball_centroid, cone_line_fit,
 from conecal.calibration.labelling import label_views
 from conecal.errors import ConecalError
 from conecal.model.detector import DetectorGrid
-from conecal.imaging.render import chord_cone, chord_sphere, render_patch, simulate_image
+from conecal.imaging.render import chord_cone, chord_sphere, render_patch, shadow_box, simulate_image
 from conecal.model.markers import ImageSettings, Marker
 from conecal.model.section7 import section7_geometry
 
@@ -241,3 +241,84 @@ def test_fit_markers_batch_crop_and_pickle():
         assert pickle.loads(pickle.dumps(c)).row == c.row
     with pytest.raises(ConecalError, match="off the detector"):
         fit_markers(img, 1e4, POSE, DET, jobs)
+
+
+# -- images that the fit's own model did not make (tests/independent_render.py) -------------------
+
+def _independent_cone(**psf):
+    """One cone of the section 7 field rendered apart from the fit's model (5 x 5 point rays)."""
+    from independent_render import render
+
+    cone = Marker("cone", 2.0, 8.0, 0.2)
+    p = np.array([3.0, -2.0, 4.0])
+    rc = DET.uv_to_px(POSE.project(p[None])[0])
+    s = _depth(p, rc)
+    r0, r1, c0, c1 = fit_window(POSE, DET, cone, rc, s)
+    box = (r0 - 3, r1 + 3, c0 - 3, c1 + 3)
+    lam = render(POSE, DET, [("cone", p, 2.0, 8.0, 0.2)], box, I0=1e4, ss=5, **psf)
+    return cone, p, rc, s, lam, (box[0], box[2])
+
+
+def test_cone_on_images_of_another_renderer():
+    """Chords searched along each ray, the PSF before the pixels integrate: the fit's bias on the
+    noise-free image is below 0.001 px with the blur fitted (0.005 px with 0.5 px given: the
+    fit's sampled Gaussian is narrower than the continuous one), and noisy images stay near the
+    bound (benchmarks/bench_images.py has the whole study)."""
+    cone, p, rc, s, lam, origin = _independent_cone()
+    given = fit_marker(lam, 1e4, POSE, DET, cone, rc + 0.2, s * 1.002, origin=origin, blur_px=0.5)
+    fitted = fit_marker(lam, 1e4, POSE, DET, cone, rc + 0.2, s * 1.002, origin=origin, blur_px=None)
+    assert math.hypot(fitted.row - rc[0], fitted.col - rc[1]) < 0.002
+    assert math.hypot(given.row - rc[0], given.col - rc[1]) < 0.01
+    assert 0.5 < fitted.info["blur"] < 0.6
+    rng = np.random.default_rng(0)
+    err = [(f.row - rc[0], f.col - rc[1]) for f in
+           (fit_marker(rng.poisson(lam).astype(float), 1e4, POSE, DET, cone, rc + 0.2, s * 1.002, origin=origin,
+                       blur_px=None) for _ in range(8))]
+    bound = marker_crlb(POSE, DET, cone, p, 1e4, fit_blur=True)["radial_px"]
+    assert np.sqrt(np.mean(np.sum(np.square(err), 1))) < 1.5 * bound  # 8 fits: the ratio scatters by 25 %
+
+
+def test_independent_renderer_agrees_with_the_exact_chords():
+    from independent_render import chords
+
+    rng = np.random.default_rng(1)
+    F = np.array([100.0, 1.0, 0.0])
+    d = rng.uniform(-1, 1, (3000, 3)) * np.array([3, 3, 10]) + np.array([0.0, 0.0, -4.0]) - F
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    apex = np.array([0.0, 0.5, 0.0])
+    assert np.abs(chords(F, d, "cone", apex, 2.0, 8.0) - chord_cone(F, d, apex, 2.0, 8.0)).max() < 1e-7
+    assert np.abs(chords(F, d, "ball", apex, 1.0, 0.0) - chord_sphere(F, d, apex, 1.0)).max() < 1e-7
+
+
+def test_balls_on_a_real_radiograph():
+    """Ball shadows multiplied onto axitom's flat-corrected Nikon projection (tests/data/axitom:
+    real noise, the shadow of a polymer bar behind them, its notch and its edges): within 0.03 px
+    where the background is smooth over the window; across the bar's steep edge the fit says it
+    is poor instead of passing a biased centre as good."""
+    import tifffile
+    from pathlib import Path
+
+    from independent_render import render
+
+    rad = tifffile.imread(Path(__file__).parent / "data" / "axitom" / "radiogram.tif").astype(float)
+    flat = rad[100:1900, 20:300]
+    I0 = float(flat.mean() / (np.diff(flat, axis=1) / math.sqrt(2)).var())  # its noise: Poisson at I0 ~ 1.2e5
+    det = DetectorGrid.centred(rad.shape, 0.1)
+    pose = G.pose(0.0)
+    F = np.asarray(pose.source_mm)
+    rng = np.random.default_rng(3)
+    for rc0, smooth in (((300.3, 750.6), True), ((1000.4, 420.7), True), ((1000.2, 1090.3), True),
+                        ((300.3, 385.4), False)):
+        p = F + 0.66 * (det.pixel_position(pose, *rc0) - F)
+        rc = det.uv_to_px(pose.project(p[None])[0])
+        r0, r1, c0, c1 = shadow_box(pose, det, BALL, p, pad_px=20)
+        bg = rad[r0:r1 + 1, c0:c1 + 1]
+        lam = render(pose, det, [("ball", p, 1.0, 0.0, 0.2)], (r0, r1, c0, c1), I0=I0, background=bg, ss=5)
+        T = lam / (I0 * bg)  # the radiograph's noise scaled by T, topped up to Poisson
+        img = lam + rng.normal(0.0, 1.0, lam.shape) * np.sqrt(np.clip(I0 * bg * T * (1 - T), 0, None))
+        f = fit_marker(img, I0 * float(np.median(bg)), pose, det, BALL, rc + 0.2, _depth(p, rc) * 1.002,
+                       origin=(r0, c0), blur_px=None)
+        if smooth:
+            assert not f.flags and math.hypot(f.row - rc[0], f.col - rc[1]) < 0.03, (rc0, f.row - rc[0], f.col - rc[1])
+        else:
+            assert any(fl.startswith("poor fit") for fl in f.flags), f.flags
