@@ -14,8 +14,10 @@
    edges behind the markers): a grid of ball shadows over the whole image, the radiograph's
    noise topped up to Poisson at its own level.
 
-Run: python benchmarks/bench_images.py [--seeds 10] [--radiograph PATH] [--quick]
-(PATH defaults to tests/data/axitom/radiogram.tif.)
+Run: python benchmarks/bench_images.py [--seeds 10] [--radiograph PATH] [--quick] [--modes "M1;M2"] [--kinds cone]
+(PATH defaults to tests/data/axitom/radiogram.tif.) Output: docs/benchmarks/images.txt; the fits
+with an additive offset (scatter): docs/benchmarks/images_offset.txt (``--kinds cone --modes
+"blur fitted;blur, offset fitted;blur, offset plane" --seeds 5 --no-radiograph``).
 """
 
 import argparse
@@ -44,7 +46,9 @@ PSFS = {"Gaussian 0.5 px": dict(kind="gauss", radius_px=15), "double Gaussian": 
         "Lorentzian": dict(kind="lorentz", radius_px=15),
         "Gaussian + 5 % scatter": dict(kind="gauss", radius_px=15, scatter=0.05, scatter_gradient=0.5)}
 MODES = {"blur given": dict(blur_px=0.5), "blur fitted": dict(blur_px=None),
-         "blur, size fitted": dict(blur_px=None, fit_size=True)}
+         "blur, size fitted": dict(blur_px=None, fit_size=True),
+         "blur, offset fitted": dict(blur_px=None, offset=True), "blur, offset plane": dict(blur_px=None, offset="plane")}
+DEFAULT_MODES = ("blur given", "blur fitted", "blur, size fitted")
 
 
 def _depth(pose, det, p, rc):
@@ -75,14 +79,15 @@ def _fit(img, box, det, pose, mk, rc, s, I0, opts):
     return f.row - rc[0], f.col - rc[1]
 
 
-def independent_table(kind, seeds, psfs):
+def independent_table(kind, seeds, psfs, modes=DEFAULT_MODES):
     det, cases = section7_cases(kind)
     print(f"\n{kind}s of the section 7 scan ({len(cases)} markers), independent renderer, I0 = 1e4; "
           f"bias (px, row along the cone's axis, col) of the noise-free image; RMS (px) over {seeds} seeds")
     crlb = {}
-    for name, opts in MODES.items():
-        b = [marker_crlb(pose, det, mk, p, 1e4, fit_blur=opts["blur_px"] is None, fit_size=opts.get("fit_size", False))
-             ["radial_px"] for pose, mk, p, *_ in cases]
+    for name in modes:
+        opts = MODES[name]
+        b = [marker_crlb(pose, det, mk, p, 1e4, fit_blur=opts["blur_px"] is None, fit_size=opts.get("fit_size", False),
+                         offset=opts.get("offset", False))["radial_px"] for pose, mk, p, *_ in cases]
         crlb[name] = float(np.sqrt(np.mean(np.square(b))))
     print(f"{'PSF':>24s} {'fit':>18s} {'bias row':>9s} {'bias col':>9s} {'RMS':>7s} {'CRLB':>7s} {'RMS/CRLB':>8s} "
           f"{'ms/fit':>7s}")
@@ -92,7 +97,8 @@ def independent_table(kind, seeds, psfs):
         popts = PSFS[pname]
         lams = [render(pose, det, [(mk.kind, p, mk.radius_mm, mk.height_mm, mk.mu_per_mm)], box, I0=1e4, fine=f,
                        **popts) for f, (pose, mk, p, rc, s, box) in zip(fine, cases)]
-        for mname, mopts in MODES.items():
+        for mname in modes:
+            mopts = MODES[mname]
             bias = np.array([_fit(lam, box, det, pose, mk, rc, s, 1e4, mopts)
                              for lam, (pose, mk, p, rc, s, box) in zip(lams, cases)])
             err = []
@@ -168,13 +174,19 @@ def main():
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--radiograph", default=str(ROOT / "tests" / "data" / "axitom" / "radiogram.tif"))
     ap.add_argument("--quick", action="store_true", help="the Gaussian PSF only, and 3 x 3 radiograph positions")
+    ap.add_argument("--modes", default=";".join(DEFAULT_MODES), help=f"fits, separated by ;, of: {'; '.join(MODES)}")
+    ap.add_argument("--kinds", default="cone,ball")
+    ap.add_argument("--no-radiograph", action="store_true")
     a = ap.parse_args()
+    modes = [m.strip() for m in a.modes.split(";")]
     print("bench_images.py:", describe())
     t0 = time.perf_counter()
     psfs = ["Gaussian 0.5 px"] if a.quick else list(PSFS)
-    independent_table("cone", a.seeds, psfs)
-    independent_table("ball", a.seeds, psfs)
-    if Path(a.radiograph).exists():
+    for kind in a.kinds.split(","):
+        independent_table(kind, a.seeds, psfs, modes)
+    if a.no_radiograph:
+        pass
+    elif Path(a.radiograph).exists():
         radiograph_table(a.radiograph, max(1, a.seeds // 5), (3, 3) if a.quick else (6, 5))
     else:
         print(f"\n(no radiograph at {a.radiograph}: give --radiograph PATH)")

@@ -245,8 +245,9 @@ def test_fit_markers_batch_crop_and_pickle():
 
 # -- images that the fit's own model did not make (tests/independent_render.py) -------------------
 
-def _independent_cone(**psf):
-    """One cone of the section 7 field rendered apart from the fit's model (5 x 5 point rays)."""
+def _independent_cone(fine=None, **psf):
+    """One cone of the section 7 field rendered apart from the fit's model (5 x 5 point rays);
+    ``fine`` keeps the traced rays for another PSF (see independent_render.render)."""
     from independent_render import render
 
     cone = Marker("cone", 2.0, 8.0, 0.2)
@@ -255,7 +256,7 @@ def _independent_cone(**psf):
     s = _depth(p, rc)
     r0, r1, c0, c1 = fit_window(POSE, DET, cone, rc, s)
     box = (r0 - 3, r1 + 3, c0 - 3, c1 + 3)
-    lam = render(POSE, DET, [("cone", p, 2.0, 8.0, 0.2)], box, I0=1e4, ss=5, **psf)
+    lam = render(POSE, DET, [("cone", p, 2.0, 8.0, 0.2)], box, I0=1e4, ss=5, fine=fine, radius_px=15, **psf)
     return cone, p, rc, s, lam, (box[0], box[2])
 
 
@@ -264,7 +265,8 @@ def test_cone_on_images_of_another_renderer():
     noise-free image is below 0.001 px with the blur fitted (0.005 px with 0.5 px given: the
     fit's sampled Gaussian is narrower than the continuous one), and noisy images stay near the
     bound (benchmarks/bench_images.py has the whole study)."""
-    cone, p, rc, s, lam, origin = _independent_cone()
+    fine = {}
+    cone, p, rc, s, lam, origin = _independent_cone(fine)
     given = fit_marker(lam, 1e4, POSE, DET, cone, rc + 0.2, s * 1.002, origin=origin, blur_px=0.5)
     fitted = fit_marker(lam, 1e4, POSE, DET, cone, rc + 0.2, s * 1.002, origin=origin, blur_px=None)
     assert math.hypot(fitted.row - rc[0], fitted.col - rc[1]) < 0.002
@@ -276,6 +278,15 @@ def test_cone_on_images_of_another_renderer():
                        blur_px=None) for _ in range(8))]
     bound = marker_crlb(POSE, DET, cone, p, 1e4, fit_blur=True)["radial_px"]
     assert np.sqrt(np.mean(np.sum(np.square(err), 1))) < 1.5 * bound  # 8 fits: the ratio scatters by 25 %
+    # 5 % scatter with a gradient fills the shadow in: a multiplicative background cannot follow
+    # it; an additive plane can
+    lam = _independent_cone(fine, scatter=0.05, scatter_gradient=0.5)[4]
+    plain = fit_marker(lam, 1e4, POSE, DET, cone, rc + 0.2, s * 1.002, origin=origin, blur_px=None)
+    plane = fit_marker(lam, 1e4, POSE, DET, cone, rc + 0.2, s * 1.002, origin=origin, blur_px=None, offset="plane")
+    assert math.hypot(plain.row - rc[0], plain.col - rc[1]) > 0.05
+    assert math.hypot(plane.row - rc[0], plane.col - rc[1]) < 0.01 and 0.03 < plane.info["offset0"] < 0.07
+    with pytest.raises(ConecalError, match="offset must be"):
+        fit_marker(lam, 1e4, POSE, DET, cone, rc, s, origin=origin, offset="plane", background="none")
 
 
 def test_independent_renderer_agrees_with_the_exact_chords():

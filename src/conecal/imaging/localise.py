@@ -623,11 +623,14 @@ def _k_rays(level, rows, cols, r, c, w, starts):
 
 
 @_jit
-def _k_residuals(Mc, ci0, cj0, base_box, phi_box, obs, I0, rowcol, colsign, icol_I0, icol_bg, r, J):
+def _k_residuals(Mc, ci0, cj0, base_box, phi_box, obs, I0, rowcol, colsign, icol_I0, icol_bg, off, icol_off, r, J):
     """Pearson residuals (o - m) / sqrt(m) of the box and their Jacobian (n_pix, n_params).
 
     Mc (k, ., .) is the blurred core of the window at rows ci0.., columns cj0.. of the box (rows of
     _k_model_ball; rowcol maps them to parameters, -1 for none); outside it the model is I0 b.
+    I0 (off[0] + off[1] u + off[2] v) is added to every pixel (scatter: a plane in the window's
+    coordinates u, v, the background's first two columns; ``off`` of size 1 or 3; its columns
+    from ``icol_off``, -1 when not fitted).
     The background's derivatives are -phi_k m (the blur of a smooth b commutes with it to
     ~ sigma^2 |grad log b| / window, below 1e-4).
     """
@@ -652,6 +655,13 @@ def _k_residuals(Mc, ci0, cj0, base_box, phi_box, obs, I0, rowcol, colsign, icol
                 m0 = base_box[p]
             for k in range(nbg):
                 J[p, icol_bg + k] = -phi_box[p, k] * m0
+            if icol_off >= 0:
+                m0 += I0 * off[0]
+                J[p, icol_off] = I0
+                if off.size == 3:
+                    m0 += I0 * (off[1] * phi_box[p, 0] + off[2] * phi_box[p, 1])
+                    J[p, icol_off + 1] = I0 * phi_box[p, 0]
+                    J[p, icol_off + 2] = I0 * phi_box[p, 1]
             J[p, icol_I0] = m0 / I0
             mm = m0 if m0 > 1.0 else 1.0
             sq = math.sqrt(mm)
@@ -1105,25 +1115,39 @@ class _ShadowModel:
         r = np.empty(obs.size)
         J = np.empty((obs.size, len(x)))
         nbg = phi_box.shape[1]
+        io = idx.get("offset")
+        off = np.ascontiguousarray(x[io], dtype=float) if io is not None else np.zeros(1)
         _k_residuals(Mc, i0, j0, base_box, phi_box, np.ascontiguousarray(obs), float(x[4]), rowcol, colsign, 4,
-                     5 if nbg else 0, r, J)
+                     5 if nbg else 0, off, int(io[0]) if io is not None else -1, r, J)
         return r, J
+
+    def _additive(self, x, idx):
+        """The additive part (a constant, or a plane in the window's u, v) of each box pixel, in I0."""
+        io = idx["offset"]
+        a = np.full(self.phi.shape[0], float(x[io[0]]))
+        if io.size == 3:
+            a = a + x[io[1]] * self.phi[:, 0] + x[io[2]] * self.phi[:, 1]
+        nr, nc = self.shape
+        m = self.margin
+        return a.reshape(nr, nc)[m:nr - m, m:nc - m].ravel()
 
     def evaluate(self, x, idx, want_jac=True):
         """Model of the box (flattened) and, unless want_jac is False, its Jacobian (n_pix, n_params).
 
         Outside the core (farther than the blur from every pixel with rays) the model is I0 b;
-        the background's derivatives are -phi_k m (see :func:`_k_residuals`).
+        the background's derivatives are -phi_k m (see :func:`_k_residuals`); a fitted
+        ``offset`` adds offset I0 to every pixel.
         """
         Mc, base_box, b, Ac = self._core(x, idx)
         nr, nc = self.shape
         m = self.margin
         nbr, nbc = nr - 2 * m, nc - 2 * m
-        model = base_box.reshape(nbr, nbc).copy()
+        shadow = base_box.reshape(nbr, nbc).copy()
         if Mc is not None:
             i0, j0 = self.core[0], self.core[2]
-            model[i0:i0 + Mc.shape[1], j0:j0 + Mc.shape[2]] = Mc[0]
-        model = model.ravel()
+            shadow[i0:i0 + Mc.shape[1], j0:j0 + Mc.shape[2]] = Mc[0]
+        shadow = shadow.ravel()
+        model = shadow + x[4] * self._additive(x, idx) if "offset" in idx else shadow
         if not want_jac:
             return model, None
         J = np.zeros((len(x), nbr, nbc))
@@ -1143,9 +1167,16 @@ class _ShadowModel:
                 J[idx[name]] *= -1.0
         J[4] = model / x[4]
         nbg = self.phi.shape[1]
+        if "offset" in idx:
+            io = idx["offset"]
+            J[io[0]] = x[4]
+            if io.size == 3:
+                phi_box = self.phi.reshape(nr, nc, nbg)[m:nr - m, m:nc - m].reshape(-1, nbg)
+                J[io[1]] = x[4] * phi_box[:, 0]
+                J[io[2]] = x[4] * phi_box[:, 1]
         if nbg:
             phi_box = self.phi.reshape(nr, nc, nbg)[m:nr - m, m:nc - m].reshape(-1, nbg)
-            J[idx["bg"]] = -phi_box.T * model
+            J[idx["bg"]] = -phi_box.T * shadow
         return model, J.T
 
 
@@ -1231,7 +1262,7 @@ def fit_marker(image: np.ndarray, I0: float, pose: ViewPose, det: DetectorGrid, 
                depth_fraction: float, *, blur_px: float | None = 0.5, supersample: int = 4, pad: int = 6,
                fit_depth: bool = True, fit_size: bool = False, others=(), background: str = "quadratic",
                adaptive: bool = True, smooth_tol: float | None = None, max_iter: int = 30, origin=(0, 0),
-               engine: str = "auto") -> Localisation:
+               offset: bool | str = False, engine: str = "auto") -> Localisation:
     """Fit the exact shadow model of a marker to the grey values around it.
 
     Parameters
@@ -1281,6 +1312,12 @@ def fit_marker(image: np.ndarray, I0: float, pose: ViewPose, det: DetectorGrid, 
         Gauss-Newton iterations at most.
     origin : (row, col)
         Detector pixel of ``image[0, 0]`` when ``image`` is a crop.
+    offset : {False, True, "plane"}
+        Fit an additive intensity on every pixel of the window: I0 offset0 (True), or
+        I0 (offset0 + offset1 u + offset2 v), u and v the window's normalised coordinates
+        ("plane"). Scatter fills the shadow in, which no multiplicative background can model
+        (5 % of the open beam moved a cone's apex by 0.09 px; ``benchmarks/bench_images.py``
+        has what each choice does with scatter and with a PSF's tails).
     engine : {"auto", "numba", "numpy"}
         The model's kernels: compiled by numba (cached on disk after the first compilation), or
         plain numpy (slower; the reference).
@@ -1310,7 +1347,7 @@ def fit_marker(image: np.ndarray, I0: float, pose: ViewPose, det: DetectorGrid, 
     model = _ShadowModel(pose, det, marker, box, margin, supersample, background, others, blur_px, size_cols,
                          depth_fraction, engine)
     nbg = _BACKGROUNDS[background]
-    idx, x0 = _start_parameters(start_rc, depth_fraction, I0, nbg, blur_px, fit_size, marker)
+    idx, x0 = _start_parameters(start_rc, depth_fraction, I0, nbg, blur_px, fit_size, marker, offset)
     _start_background_from_border(x0, idx, model, obs, margin, nbg, pad)
     free = np.ones(x0.size, dtype=bool)
     if not fit_depth or fit_size:
@@ -1330,7 +1367,7 @@ def fit_marker(image: np.ndarray, I0: float, pose: ViewPose, det: DetectorGrid, 
     except (np.linalg.LinAlgError, ValueError):
         std = (float("nan"), float("nan"))
     flags = _fit_flags(box, det, chi2, counts, x, start_rc, ok)
-    info = {n: float(x[i]) for n, i in idx.items() if n not in ("row", "col", "bg") and not n.startswith("bg")}
+    info = {n: float(x[i]) for n, i in idx.items() if n not in ("row", "col", "bg", "offset") and not n.startswith("bg")}
     info["bg"] = [float(v) for v in x[idx["bg"]]]
     info.update(chi2_reduced=chi2, nfev=int(nfev), n_rays=int(model.n_rays), window=tuple(int(b) for b in box))
     return Localisation(row=float(x[0]), col=float(x[1]), std_px=std, flags=flags, method=f"{marker.kind} model fit",
@@ -1347,7 +1384,7 @@ def _window_values(image, origin, box):
     return np.asarray(img[r0 - o[0]:r1 + 1 - o[0], c0 - o[1]:c1 + 1 - o[1]], dtype=float)
 
 
-def _start_parameters(start_rc, depth_fraction, I0, nbg, blur_px, fit_size, marker):
+def _start_parameters(start_rc, depth_fraction, I0, nbg, blur_px, fit_size, marker, offset=False):
     """Index of each fitted parameter by name (``"bg"``: the background's), and the start vector."""
     names = ["row", "col", "depth", "mu_scale", "I0"]
     names += [f"bg{k}" for k in range(nbg)]
@@ -1361,7 +1398,15 @@ def _start_parameters(start_rc, depth_fraction, I0, nbg, blur_px, fit_size, mark
         if marker.kind == "cone":
             names.append("height_scale")
             x0.append(1.0)
+    if offset not in (False, True, "constant", "plane") or (offset == "plane" and nbg < 2):
+        raise ConecalError(f"offset must be False, True (a constant) or 'plane' (with a background of at least a "
+                           f"plane), not {offset!r}")
+    n_off = 3 if offset == "plane" else (1 if offset else 0)
+    names += [f"offset{k}" for k in range(n_off)]
+    x0 += [0.0] * n_off
     idx = {n: i for i, n in enumerate(names)}
+    if n_off:
+        idx["offset"] = np.arange(len(names) - n_off, len(names))
     idx["bg"] = np.arange(5, 5 + nbg)
     return idx, np.array(x0, dtype=float)
 
@@ -1483,7 +1528,7 @@ def fit_markers(image: np.ndarray, I0: float, pose: ViewPose, det: DetectorGrid,
 
 def marker_crlb(pose: ViewPose, det: DetectorGrid, marker: Marker, point_mm, I0: float, *, blur_px: float = 0.5,
                 supersample: int = 4, pad: int = 6, background: str = "quadratic", others=(), fit_blur: bool = False,
-                fit_size: bool = False, engine: str = "auto") -> dict:
+                fit_size: bool = False, offset: bool | str = False, engine: str = "auto") -> dict:
     """Cramer-Rao bound (px) of the projected marker position under Poisson noise.
 
     Parameters
@@ -1497,10 +1542,10 @@ def marker_crlb(pose: ViewPose, det: DetectorGrid, marker: Marker, point_mm, I0:
     blur_px, supersample, pad, background, others
         The image model and window of :func:`fit_marker` (every pixel supersampled here); with
         ``background="none"`` the bound of a known flat background.
-    fit_blur, fit_size : bool
+    fit_blur, fit_size, offset
         The bound when the blur (``blur_px=None`` in :func:`fit_marker`; its true value
-        ``blur_px``) or the marker's size (``fit_size=True``: the depth held, the sizes free) is
-        estimated too.
+        ``blur_px``), the marker's size (``fit_size=True``: the depth held, the sizes free) or an
+        additive offset (``offset`` of :func:`fit_marker`, true value 0) is estimated too.
 
     Returns
     -------
@@ -1523,7 +1568,7 @@ def marker_crlb(pose: ViewPose, det: DetectorGrid, marker: Marker, point_mm, I0:
     model = _ShadowModel(pose, det, marker, box, margin, supersample, background, others,
                          None if fit_blur else blur_px, bool(fit_size), s, engine)
     model.set_rays(np.full(model.shape, int(supersample)))
-    idx, x = _start_parameters(rc, s, I0, nbg, None if fit_blur else blur_px, fit_size, marker)
+    idx, x = _start_parameters(rc, s, I0, nbg, None if fit_blur else blur_px, fit_size, marker, offset)
     if fit_blur:
         x[idx["blur"]] = blur_px
     # central differences of the image model as simulated (every pixel supersampled): the
@@ -1531,10 +1576,10 @@ def marker_crlb(pose: ViewPose, det: DetectorGrid, marker: Marker, point_mm, I0:
     lam = model.evaluate(x, idx, want_jac=False)[0]
     steps = {"row": 1e-3, "col": 1e-3, "depth": 1e-6, "mu_scale": 1e-5, "I0": 1e-3 * I0, "blur": 1e-3,
              "radius_scale": 1e-5, "height_scale": 1e-5}
-    keep = [i for n, i in idx.items() if n != "bg" and not (fit_size and n == "depth")]  # row, col first
+    keep = [i for n, i in idx.items() if n not in ("bg", "offset") and not (fit_size and n == "depth")]
     J = np.empty((lam.size, x.size))
     for i in range(x.size):
-        name = next(n for n, k in idx.items() if n != "bg" and k == i)
+        name = next(n for n, k in idx.items() if n not in ("bg", "offset") and k == i)
         h = steps.get(name, 1e-5)  # bg0, bg1, ...: 1e-5
         xp, xm = x.copy(), x.copy()
         xp[i] += h
