@@ -72,7 +72,8 @@ def main():
         for case, (est, std, _) in out.items():
             sd = float(np.mean([s[k] for s in std]))
             mc = float(np.std([e[k] for e in est], ddof=1)) if len(est) > 1 else float("nan")
-            cells += ["held" if sd == 0 else f"{sd:.2g}", "held" if sd == 0 else f"{mc:.2g}"]
+            held = not (math.isfinite(sd) and sd > 0)  # a held parameter has no std
+            cells += ["held" if held else f"{sd:.2g}", "held" if held else f"{mc:.2g}"]
         print(f"{k:>16s} " + " ".join(f"{c:>22s}" for c in cells))
     for case, (_, _, times) in out.items():
         print(f"time per fit, {case}: {np.median(times):.1f} s (median CPU, {min(times):.1f}-{max(times):.1f} s)")
