@@ -76,6 +76,10 @@ def refine(meas: Measurements, *, init: dict | None = None, fixed=(), fixed_valu
     Returns
     -------
     RefinementResult
+        With ``held`` (each held parameter: who holds it, why, what the data say when it is freed;
+        :mod:`conecal.calibration.refine.held`) and ``misfit_views`` (views every marker of which was
+        left out, with the angle they fit; :mod:`conecal.calibration.refine.views`), both said in
+        ``warnings``.
     """
     if init is None:
         init, start_name, _ = analytic_start(meas)
