@@ -17,7 +17,9 @@
 Run: python benchmarks/bench_images.py [--seeds 10] [--radiograph PATH] [--quick] [--modes "M1;M2"] [--kinds cone]
 (PATH defaults to tests/data/axitom/radiogram.tif.) Output: docs/benchmarks/images.txt; the fits
 with an additive offset (scatter): docs/benchmarks/images_offset.txt (``--kinds cone --modes
-"blur fitted;blur, offset fitted;blur, offset plane" --seeds 5 --no-radiograph``).
+"blur fitted;blur, offset fitted;blur, offset plane" --seeds 5 --no-radiograph``); a cone's size
+by one scale: docs/benchmarks/images_scale.txt (``--kinds cone --modes "blur, scale fitted"
+--seeds 5 --no-radiograph``).
 """
 
 import argparse
@@ -47,6 +49,7 @@ PSFS = {"Gaussian 0.5 px": dict(kind="gauss", radius_px=15), "double Gaussian": 
         "Gaussian + 5 % scatter": dict(kind="gauss", radius_px=15, scatter=0.05, scatter_gradient=0.5)}
 MODES = {"blur given": dict(blur_px=0.5), "blur fitted": dict(blur_px=None),
          "blur, size fitted": dict(blur_px=None, fit_size=True),
+         "blur, scale fitted": dict(blur_px=None, fit_size="scale"),
          "blur, offset fitted": dict(blur_px=None, offset=True), "blur, offset plane": dict(blur_px=None, offset="plane")}
 DEFAULT_MODES = ("blur given", "blur fitted", "blur, size fitted")
 

@@ -333,3 +333,20 @@ def test_balls_on_a_real_radiograph():
             assert not f.flags and math.hypot(f.row - rc[0], f.col - rc[1]) < 0.03, (rc0, f.row - rc[0], f.col - rc[1])
         else:
             assert any(fl.startswith("poor fit") for fl in f.flags), f.flags
+
+
+def test_cone_size_by_one_scale():
+    """A cone 10 % larger than declared: with one scale for its radius and height the apex comes
+    out as precisely as with the size known, with the two apart 2.5 times less precisely."""
+    cone = Marker("cone", 2.0, 8.0, 0.2)
+    big = Marker("cone", 2.2, 8.8, 0.2)
+    p = np.array([3.0, -2.0, 4.0])
+    img, rc = _patch_image(p, 1e4, rng=np.random.default_rng(5), mk=big, half=110, below=70)
+    one = fit_marker(img, 1e4, POSE, DET, cone, rc + 0.1, _depth(p, rc), fit_size="scale")
+    two = fit_marker(img, 1e4, POSE, DET, cone, rc + 0.1, _depth(p, rc), fit_size=True)
+    assert one.info["radius_scale"] == pytest.approx(1.1, abs=0.01) and "height_scale" not in one.info
+    assert math.hypot(one.row - rc[0], one.col - rc[1]) < 4 * math.hypot(*one.std_px)
+    bound = marker_crlb(POSE, DET, big, p, 1e4)["radial_px"]
+    assert math.hypot(*one.std_px) < 1.3 * bound < 0.6 * math.hypot(*two.std_px)
+    with pytest.raises(ConecalError, match="fit_size must be"):
+        fit_marker(img, 1e4, POSE, DET, cone, rc, _depth(p, rc), fit_size="shape")

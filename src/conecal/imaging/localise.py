@@ -650,7 +650,7 @@ def _k_residuals(Mc, ci0, cj0, base_box, phi_box, obs, I0, rowcol, colsign, icol
                 for k in range(1, nk):
                     c = rowcol[k]
                     if c >= 0:
-                        J[p, c] = Mc[k, ii, jj] * colsign[c]
+                        J[p, c] += Mc[k, ii, jj] * colsign[c]  # += : one scale takes two rows
             else:
                 m0 = base_box[p]
             for k in range(nbg):
@@ -864,6 +864,7 @@ class _ShadowModel:
         self.others = list(others)
         self.blur = blur_px
         self.size_cols = size_cols
+        self.one_scale = size_cols == "scale"  # a cone's radius and height by one factor
         # a pixel's width in the object at the marker (for the derivatives at a ball's edge)
         self.cell = min(det.pitch_row, det.pitch_col) * abs(depth)
         self.level = None
@@ -996,7 +997,7 @@ class _ShadowModel:
         row, col, s, ms = x[0], x[1], x[2], x[3]
         ball = self.marker.kind == "ball"
         rs = abs(x[idx["radius_scale"]]) if "radius_scale" in idx else 1.0
-        hs = abs(x[idx["height_scale"]]) if "height_scale" in idx else (rs if ball else 1.0)
+        hs = abs(x[idx["height_scale"]]) if "height_scale" in idx else (rs if ball or self.one_scale else 1.0)
         Qc = self.Q00 + row * self.er + col * self.ec
         V = np.empty((3, 3))
         V[:, 0] = s * self.er
@@ -1080,7 +1081,7 @@ class _ShadowModel:
         if n_size:
             rowcol[4] = idx["radius_scale"]
             if n_size == 2:
-                rowcol[5] = idx["height_scale"]
+                rowcol[5] = idx["radius_scale"] if self.one_scale else idx["height_scale"]
         rowcol[4 + n_size] = 3
         return rowcol
 
@@ -1155,7 +1156,7 @@ class _ShadowModel:
             sl = (slice(i0, i0 + Mc.shape[1]), slice(j0, j0 + Mc.shape[2]))
             for k, c in enumerate(self._rowcol(idx, len(x))):
                 if c >= 0:
-                    J[c][sl] = Mc[k]
+                    J[c][sl] += Mc[k]
             if "blur" in idx:
                 h = 1e-3
                 lo = max(b - h, 0.0)
@@ -1260,7 +1261,7 @@ def _start_background(obs, phi_box, ring):
 
 def fit_marker(image: np.ndarray, I0: float, pose: ViewPose, det: DetectorGrid, marker: Marker, start_rc,
                depth_fraction: float, *, blur_px: float | None = 0.5, supersample: int = 4, pad: int = 6,
-               fit_depth: bool = True, fit_size: bool = False, others=(), background: str = "quadratic",
+               fit_depth: bool = True, fit_size: bool | str = False, others=(), background: str = "quadratic",
                adaptive: bool = True, smooth_tol: float | None = None, max_iter: int = 30, origin=(0, 0),
                offset: bool | str = False, engine: str = "auto") -> Localisation:
     """Fit the exact shadow model of a marker to the grey values around it.
@@ -1289,9 +1290,12 @@ def fit_marker(image: np.ndarray, I0: float, pose: ViewPose, det: DetectorGrid, 
         Pixels of background around the shadow in the fitted window (:func:`fit_window`).
     fit_depth : bool
         Fit the depth s (else hold it at ``depth_fraction``).
-    fit_size : bool
-        Marker size unknown: fit the ball radius (cone base radius and height) and hold the
-        depth at ``depth_fraction`` (size and depth are nearly interchangeable in a shadow).
+    fit_size : {False, True, "scale"}
+        Marker size unknown: fit the ball radius (cone base radius and height apart; "scale":
+        both by one factor, the cone's shape known) and hold the depth at ``depth_fraction``
+        (size and depth are nearly interchangeable in a shadow). A cone's height free costs a
+        factor 2.5 in the apex's bound along its axis; one scale costs nothing
+        (``benchmarks/bench_images.py``).
     others : list of (Marker, point_mm)
         Neighbouring markers whose shadows reach into the window (modelled, not fitted).
     background : {"quadratic", "plane", "cubic", "none"}
@@ -1343,7 +1347,7 @@ def fit_marker(image: np.ndarray, I0: float, pose: ViewPose, det: DetectorGrid, 
         raise ConecalError("the marker's shadow is off the detector")
     obs = _window_values(image, origin, box)
     margin = int(math.ceil(4 * blur_px)) + 1 if blur_px is not None else 9  # a fitted blur up to 2 px
-    size_cols = bool(fit_size)
+    size_cols = _size_columns(fit_size, marker)
     model = _ShadowModel(pose, det, marker, box, margin, supersample, background, others, blur_px, size_cols,
                          depth_fraction, engine)
     nbg = _BACKGROUNDS[background]
@@ -1384,6 +1388,13 @@ def _window_values(image, origin, box):
     return np.asarray(img[r0 - o[0]:r1 + 1 - o[0], c0 - o[1]:c1 + 1 - o[1]], dtype=float)
 
 
+def _size_columns(fit_size, marker):
+    """The model's size columns: False, True (each size), or "scale" (a cone's two sizes by one factor)."""
+    if fit_size not in (False, True, "scale"):
+        raise ConecalError(f"fit_size must be False, True or 'scale', not {fit_size!r}")
+    return fit_size if fit_size == "scale" and marker.kind == "cone" else bool(fit_size)
+
+
 def _start_parameters(start_rc, depth_fraction, I0, nbg, blur_px, fit_size, marker, offset=False):
     """Index of each fitted parameter by name (``"bg"``: the background's), and the start vector."""
     names = ["row", "col", "depth", "mu_scale", "I0"]
@@ -1395,7 +1406,7 @@ def _start_parameters(start_rc, depth_fraction, I0, nbg, blur_px, fit_size, mark
     if fit_size:
         names.append("radius_scale")
         x0.append(1.0)
-        if marker.kind == "cone":
+        if marker.kind == "cone" and fit_size != "scale":
             names.append("height_scale")
             x0.append(1.0)
     if offset not in (False, True, "constant", "plane") or (offset == "plane" and nbg < 2):
@@ -1435,7 +1446,8 @@ class _FittedShape:
         """The marker's point (mm), radius and height at ``x``."""
         idx, marker = self.idx, self.marker
         rs = abs(x[idx["radius_scale"]]) if "radius_scale" in idx else 1.0
-        hs = abs(x[idx["height_scale"]]) if "height_scale" in idx else (rs if marker.kind == "ball" else 1.0)
+        hs = abs(x[idx["height_scale"]]) if "height_scale" in idx else (
+            rs if marker.kind == "ball" or self.model.one_scale else 1.0)
         return _point_from_uv(self.pose, self.det, (x[0], x[1]), x[2]), marker.radius_mm * rs, marker.height_mm * hs
 
     def levels(self, x, tol_, grow_px):
@@ -1528,7 +1540,7 @@ def fit_markers(image: np.ndarray, I0: float, pose: ViewPose, det: DetectorGrid,
 
 def marker_crlb(pose: ViewPose, det: DetectorGrid, marker: Marker, point_mm, I0: float, *, blur_px: float = 0.5,
                 supersample: int = 4, pad: int = 6, background: str = "quadratic", others=(), fit_blur: bool = False,
-                fit_size: bool = False, offset: bool | str = False, engine: str = "auto") -> dict:
+                fit_size: bool | str = False, offset: bool | str = False, engine: str = "auto") -> dict:
     """Cramer-Rao bound (px) of the projected marker position under Poisson noise.
 
     Parameters
@@ -1544,7 +1556,7 @@ def marker_crlb(pose: ViewPose, det: DetectorGrid, marker: Marker, point_mm, I0:
         ``background="none"`` the bound of a known flat background.
     fit_blur, fit_size, offset
         The bound when the blur (``blur_px=None`` in :func:`fit_marker`; its true value
-        ``blur_px``), the marker's size (``fit_size=True``: the depth held, the sizes free) or an
+        ``blur_px``), the marker's size (``fit_size`` True or "scale": the depth held) or an
         additive offset (``offset`` of :func:`fit_marker`, true value 0) is estimated too.
 
     Returns
@@ -1566,7 +1578,7 @@ def marker_crlb(pose: ViewPose, det: DetectorGrid, marker: Marker, point_mm, I0:
         raise ConecalError(f"unknown background {background!r}; use one of {sorted(_BACKGROUNDS)}")
     margin = int(math.ceil(4 * (blur_px + (0.01 if fit_blur else 0.0)))) + 1
     model = _ShadowModel(pose, det, marker, box, margin, supersample, background, others,
-                         None if fit_blur else blur_px, bool(fit_size), s, engine)
+                         None if fit_blur else blur_px, _size_columns(fit_size, marker), s, engine)
     model.set_rays(np.full(model.shape, int(supersample)))
     idx, x = _start_parameters(rc, s, I0, nbg, None if fit_blur else blur_px, fit_size, marker, offset)
     if fit_blur:
