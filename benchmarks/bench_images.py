@@ -18,7 +18,7 @@ Run: python benchmarks/bench_images.py [--seeds 10] [--radiograph PATH] [--quick
 (PATH defaults to tests/data/axitom/radiogram.tif.) Output: docs/benchmarks/images.txt; the fits
 with an additive offset (scatter): docs/benchmarks/images_offset.txt (``--kinds cone --modes
 "blur fitted;blur, offset fitted;blur, offset plane" --seeds 5 --no-radiograph``); a cone's size
-by one scale: docs/benchmarks/images_scale.txt (``--kinds cone --modes "blur, scale fitted"
+by one scale: docs/benchmarks/images_scale.txt (``--kinds cone --modes "blur, size fitted;blur, scale fitted"
 --seeds 5 --no-radiograph``).
 """
 

@@ -1306,7 +1306,8 @@ def fit_marker(image: np.ndarray, I0: float, pose: ViewPose, det: DetectorGrid, 
         centre of a flat-background fit (a 20 % gradient over the window: 1.5 px).
     adaptive : bool
         Supersample only the pixels near an edge (where the transmission is not smooth to within
-        ``smooth_tol`` of the pixel's Poisson noise at I0); False supersamples every pixel.
+        ``smooth_tol`` of the pixel's Poisson noise at I0); False supersamples every pixel, as
+        does any fit of the size.
     smooth_tol : float or None
         Largest error of a pixel's one-ray mean allowed, in units of its noise (about); None:
         0.05 for balls, 0.01 for cones. The error is systematic: over the hundreds of pixels of
@@ -1359,6 +1360,9 @@ def fit_marker(image: np.ndarray, I0: float, pose: ViewPose, det: DetectorGrid, 
     if smooth_tol is None:
         smooth_tol = _SMOOTH_TOL[marker.kind]
     tol = smooth_tol * 3.0 / math.sqrt(max(float(x0[4]), 1.0))  # |T(centre) - mean T(corners)| ~ 3x the error
+    # a size fitted may grow the shadow far beyond the rays' margin (a cone 10 % larger than
+    # declared made the adaptive fit diverge): every pixel is supersampled then
+    adaptive = adaptive and not fit_size
     shape = _FittedShape(pose, det, marker, model, idx, adaptive, supersample)
     x, r, H, nfev, ok = _fit_with_ray_updates(model, shape, lambda x: model.residuals(x, idx, obs), x0, free,
                                              tol, max_iter, adaptive)
