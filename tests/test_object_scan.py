@@ -176,3 +176,23 @@ def test_object_scan_command_chain(tmp_path, capsys):
                  "--fix", "gamma_deg", "--quiet"]) == 0
     d3 = json.loads((out / "g3.json").read_text())
     assert "gamma_rad" in d3["fixed_parameters"] and d3["free_parameters"] == ["Pu_mm"]
+
+
+def test_scan_from_without_a_phantom_is_an_object_scan(tmp_path):
+    """A folder of TIFFs, scan-from into another folder (no --phantom), then calibrate with --start."""
+    geo = tmp_path / "truth_in.json"
+    save_geometry(geo, _geometry())
+    assert main(["simulate-scan", "--object", "ellipsoids", "--geometry", str(geo), "--shape", "40,40",
+                 "--pixel-pitch-mm", "1.6", "--angles-deg", "0:360:6", "--supersample", "1", "--seed", "4",
+                 "-o", str(tmp_path / "sim"), "--quiet"]) == 0
+    data = tmp_path / "share"
+    data.mkdir()
+    for f in sorted((tmp_path / "sim").glob("proj_*.tif")):
+        (data / f.name).write_bytes(f.read_bytes())
+    out = tmp_path / "work"
+    out.mkdir()
+    assert main(["scan-from", str(data), "-o", str(out / "scan.json"), "--angles-deg", "0:360:6",
+                 "--pixel-pitch-mm", "1.6"]) == 0
+    assert json.loads((out / "scan.json").read_text())["phantom"] == {"kind": "none"}
+    assert main(["calibrate", str(out / "scan.json"), "-o", str(out / "g.json"), "--start", str(geo), "--quiet"]) == 0
+    assert json.loads((out / "g.json").read_text())["method"] == "object-consistency"

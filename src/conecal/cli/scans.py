@@ -32,7 +32,8 @@ def cmd_scan_from(args) -> int:
     write_json_atomic(out, manifest)
     if not args.quiet:
         n = len(manifest.get("images", []))
-        print(f"wrote {out}: {n} images" + ("" if phantom else "; add the phantom (--phantom) before detection"))
+        print(f"wrote {out}: {n} images" + ("" if phantom else "; no --phantom: an object scan (calibrate takes "
+                                                   "the detector's pose from the projections; a phantom scan needs --phantom)"))
         if "data_root" in manifest:
             print(f"note: the images are named relative to data_root {manifest['data_root']} (the data's folder)")
         for note in (manifest.get("vendor") or {}).get("notes", []):

@@ -45,7 +45,8 @@ def scan_from(source, *, phantom=None, angles_deg=None, pixel_pitch_mm=None, ref
         (``.nx``, ``.nxs``, ``.h5``, ``.hdf5``), a folder of TIFFs or one (multi-page) TIFF.
     phantom : dict, optional
         The phantom description (the ``phantom`` object of a manifest); without it the manifest's
-        ``phantom`` is null and must be filled in before ``conecal detect``.
+        ``phantom`` is ``{"kind": "none"}``: an object scan, which ``conecal calibrate`` calibrates
+        from the projections' own consistency (give the phantom for ``conecal detect``).
     angles_deg : sequence of float or str, optional
         TIFF sources only (required there): one stage angle per image, in conecal's convention, or a
         string ``"a,b,c"`` or ``"start:stop:step"`` (stop excluded).

@@ -237,7 +237,7 @@ def build_manifest(*, shape, pitch_rc, reference_px, images, phantom, nominal, v
     obj |= {"detector": {"shape": [int(shape[0]), int(shape[1])],
                         "pixel_pitch_mm": [float(pitch_rc[0]), float(pitch_rc[1])],
                         "reference_px": [float(reference_px[0]), float(reference_px[1])]},
-           "phantom": phantom,
+           "phantom": phantom if phantom is not None else {"kind": "none"},  # no phantom: an object scan
            "flat": flat, "dark": dark,
            "images": images}
     if acquisition:
