@@ -59,10 +59,10 @@ def projection_error_px(g_true, g, det, radius_mm, half_height_mm, angles):
 
 
 def _shift_1d(a, b):
-    """Sub-pixel shift s with b(x) ~ a(x - s), by phase correlation and a parabola through the peak."""
-    n = a.size
-    A, B = np.fft.rfft(a - a.mean(), 2 * n), np.fft.rfft(b - b.mean(), 2 * n)
-    c = np.fft.irfft(B * np.conj(A) / np.maximum(np.abs(B * np.conj(A)), 1e-12), 2 * n)
+    """Sub-pixel shift s with b(x) ~ a(x - s): cross-correlation of the profiles' slopes, a parabola through the peak."""
+    da, db = np.diff(a), np.diff(b)
+    n = da.size
+    c = np.fft.irfft(np.fft.rfft(db, 2 * n) * np.conj(np.fft.rfft(da, 2 * n)), 2 * n)
     k = int(np.argmax(c))
     y0, y1, y2 = c[k - 1], c[k], c[(k + 1) % (2 * n)]
     s = k + 0.5 * (y0 - y2) / (y0 - 2 * y1 + y2 + 1e-30)
