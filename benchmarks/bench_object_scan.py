@@ -10,7 +10,7 @@ std, and the time per stage; then the same for the baseline users have today: th
 rotation from the registration of each view with its opposite view mirrored (phase
 correlation, rows near the central plane), and gamma from how that centre changes with the row.
 
-    python benchmarks/bench_object_scan.py [--seeds 3] [--views 180] [--size 256] [--pitch-mm 0.4]
+    python benchmarks/bench_object_scan.py [--seeds 3] [--views 180] [--size 256] [--pitch-mm 0.4] [--kernels]
 """
 
 from __future__ import annotations
@@ -93,6 +93,66 @@ def baseline(y, angles, det, start):
     return ScannerGeometry.from_omega(**_omega(om, SEARCH, q))
 
 
+def kernel_timing(n: int = 128, n_views: int = 180) -> None:
+    """One FDK and one forward projection of every view, conecal's kernels against RTK's CPU filters."""
+    from conecal.imaging.circular import Rig, Volume, fdk, forward_project
+    from conecal.toolkits._itk import load_itk_rtk
+    from conecal.toolkits.export import rtk_geometry, rtk_projection_frame
+
+    det = DetectorGrid.centred((n, n), 0.4 * 256 / n)
+    g = ScannerGeometry.from_omega(beta_rad=0.01, gamma_rad=0.01, Fx_mm=300, Fy_mm=0.5, D_mm=600, Pu_mm=0.3, Pv_mm=-0.2)
+    angles = np.arange(n_views) * 360.0 / n_views
+    y = np.random.default_rng(0).random((n_views, n, n), dtype=np.float32)
+    s = det.pitch_col * 300 / 600
+    vol = Volume((n, n, n), s, 0.5 * (n - 1) * s)
+    w = np.ones(det.shape, np.float32)
+    fdk(y[:2], Rig.of(g, det), np.radians(angles[:2]), vol, w)  # compile
+    t0 = time.perf_counter()
+    x = fdk(y, Rig.of(g, det), np.radians(angles), vol, w)
+    t_fdk = time.perf_counter() - t0
+    forward_project(x, vol, Rig.of(g, det), det.shape, np.radians(angles[:2]))
+    t0 = time.perf_counter()
+    forward_project(x, vol, Rig.of(g, det), det.shape, np.radians(angles), step_voxels=0.5)
+    t_fp = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    itk, rtk = load_itk_rtk()
+    geo = rtk_geometry(g, det, angles)
+    t_load = time.perf_counter() - t0
+    IT = itk.Image[itk.F, 3]
+
+    def source(origin, spacing, size):
+        c = rtk.ConstantImageSource[IT].New()
+        c.SetOrigin([float(v) for v in origin])
+        c.SetSpacing([float(v) for v in spacing])
+        c.SetSize([int(v) for v in size])
+        c.SetConstant(0.0)
+        c.Update()
+        return c.GetOutput()
+
+    pf = rtk_projection_frame(det)
+    proj = itk.image_from_array(np.ascontiguousarray(y))
+    proj.SetOrigin(pf["origin"])
+    proj.SetSpacing(pf["spacing"])
+    f = rtk.FDKConeBeamReconstructionFilter[IT].New()
+    f.SetInput(0, source([-(n - 1) / 2 * s] * 3, [s] * 3, [n] * 3))
+    f.SetInput(1, proj)
+    f.SetGeometry(geo)
+    t0 = time.perf_counter()
+    f.Update()
+    r_fdk = time.perf_counter() - t0
+    fp = rtk.JosephForwardProjectionImageFilter[IT, IT].New()
+    fp.SetInput(0, source(pf["origin"], pf["spacing"], [n, n, n_views]))
+    fp.SetInput(1, f.GetOutput())
+    fp.SetGeometry(geo)
+    t0 = time.perf_counter()
+    fp.Update()
+    r_fp = time.perf_counter() - t0
+    print(f"\n== kernels: {n_views} views of {n} x {n} -> {n}^3 voxels (one each; RTK's import {t_load:.1f} s not counted)")
+    print(f"  FDK                 conecal {t_fdk:6.2f} s   RTK {r_fdk:6.2f} s   ratio {r_fdk / t_fdk:5.2f}")
+    print(f"  forward projection  conecal {t_fp:6.2f} s   RTK {r_fp:6.2f} s   ratio {r_fp / t_fp:5.2f}"
+          "   (conecal: samples half a voxel apart; RTK: Joseph)")
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--seeds", type=int, default=3)
@@ -100,17 +160,20 @@ def main(argv=None):
     ap.add_argument("--size", type=int, default=256)
     ap.add_argument("--pitch-mm", type=float, default=0.4)
     ap.add_argument("--kinds", default="full,half")
+    ap.add_argument("--kernels", action="store_true", help="also time the kernels against RTK's")
     args = ap.parse_args(argv)
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
     print(f"$ python benchmarks/bench_object_scan.py --seeds {args.seeds} --views {args.views} --size {args.size}")
     print(f"commit {commit}, {platform.machine()}, {platform.python_version()}, 2 cores (shared with other work)")
     det = DetectorGrid.centred((args.size, args.size), args.pitch_mm)
     angles = np.arange(args.views) * 360.0 / args.views
+    if args.kernels:
+        kernel_timing()
     rows = []
-    for kind in args.kinds.split(","):
+    for kind in [k for k in args.kinds.split(",") if k]:
         print(f"\n== {kind} fan, {args.views} views of {args.size} x {args.size}, {args.pitch_mm} mm pixels")
-        print("seed  start px   conecal RMS / max px   baseline RMS / max px   ratio   gamma err/std    Pu err/std"
-              "      time s (levels)")
+        print("seed  start px   conecal RMS / max px   baseline RMS / max px   ratio   gamma err/std    COR err/std mm"
+              "  time s (levels)")
         for seed in range(args.seeds):
             rng = np.random.default_rng(seed)
             g, start = truth_and_start(kind, det, rng)
@@ -126,15 +189,20 @@ def main(argv=None):
             r1 = projection_error_px(g, res.geometry, det, 0.9 * R, fov, angles)
             rb = projection_error_px(g, baseline(y, angles, det, start), det, 0.9 * R, fov, angles)
             t, e = g.parameters(), res.geometry.parameters()
-            ge, pe = e["gamma_deg"] - t["gamma_deg"], e["Pu_mm"] - t["Pu_mm"]
-            gs, ps = res.std["gamma_deg"], res.std["Pu_mm"]
+            ge = e["gamma_deg"] - t["gamma_deg"] if "gamma_deg" in res.std else float("nan")
+            gs = res.std.get("gamma_deg", float("nan"))
+            # the centre of rotation: where the central ray meets the detector (Pu itself moves with the held beta)
+            om = {k: float(v) for k, v in zip(OMEGA_NAMES, g.omega)}
+            pe = res.central_ray["point_mm"][0] - _search_start(om, ("uc_mm",))[0]
+            ps = res.central_ray["std_mm"][0]
             lv = " + ".join(f"{v:.0f}" for k, v in res.seconds.items() if k.startswith("level"))
             print(f"{seed:4d}  {r0[0]:7.2f}   {r1[0]:8.3f} / {r1[1]:6.3f}       {rb[0]:8.3f} / {rb[1]:6.3f}       "
                   f"{r1[0] / rb[0]:5.2f}   {ge:+.4f}/{gs:.4f}  {pe:+.4f}/{ps:.4f}   {res.seconds['total']:5.1f} ({lv}); "
                   f"simulation {t_sim:.0f} s not counted")
-            rows.append((kind, r1[0], r1[1], rb[0], abs(ge) < 3 * gs, abs(pe) < 3 * ps, abs(ge), res.seconds["total"]))
+            rows.append((kind, r1[0], r1[1], rb[0], not abs(ge) > 3 * gs, abs(pe) < 3 * ps, abs(ge) if ge == ge else 0.0,
+                         res.seconds["total"]))
     print("\nsummary")
-    for kind in args.kinds.split(","):
+    for kind in [k for k in args.kinds.split(",") if k]:
         sel = [r for r in rows if r[0] == kind]
         if not sel:
             continue
@@ -142,7 +210,8 @@ def main(argv=None):
         cover = np.mean([r[4] and r[5] for r in sel])
         print(f"  {kind} fan: projection RMS median {np.median(a[:, 0]):.3f} px (worst of all {a[:, 1].max():.3f}), "
               f"baseline {np.median(a[:, 2]):.3f} px, ratio {np.median(a[:, 0] / a[:, 2]):.2f}; |gamma err| max "
-              f"{a[:, 3].max():.4f} deg; within 3 std: {100 * cover:.0f} %; time median {np.median(a[:, 4]):.0f} s")
+              f"{a[:, 3].max():.4f} deg (nan: held); free parameters within 3 std: {100 * cover:.0f} %; time median "
+              f"{np.median(a[:, 4]):.0f} s")
 
 
 if __name__ == "__main__":
