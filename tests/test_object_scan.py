@@ -128,7 +128,7 @@ def test_object_scan_on_an_offset_detector():
     y, angles = _scan(truth, det, obj, 120, seed=7)
     start = _moved(truth, du_mm=-2.5 * 1.6)
     res = calibrate_object(y, angles, det, start)
-    assert "gamma_rad" in res.fixed and "offset detector" in res.warnings[0]
+    assert "gamma_rad" in res.fixed and "not reliable" in res.warnings[0] and "gamma_deg held" in res.warnings[1]
     assert _projection_rms_px(truth, start, det, 25, 12, angles) > 2.0
     assert _projection_rms_px(truth, res.geometry, det, 25, 12, angles) < 0.3
     err = res.geometry.parameters()["Pu_mm"] - truth.parameters()["Pu_mm"]
@@ -175,7 +175,7 @@ def test_object_scan_command_chain(tmp_path, capsys):
     assert main(["calibrate", str(tmp_path / "obj"), "-o", str(out / "g3.json"), "--start", str(geo),
                  "--fix", "gamma_deg", "--quiet"]) == 0
     d3 = json.loads((out / "g3.json").read_text())
-    assert "gamma_rad" in d3["fixed_parameters"] and d3["free_parameters"] == ["Pu_mm"]
+    assert "gamma_deg" in d3["fixed_parameters"] and d3["free_parameters"] == ["Pu_mm"]
 
 
 def test_scan_from_without_a_phantom_is_an_object_scan(tmp_path):
@@ -196,3 +196,19 @@ def test_scan_from_without_a_phantom_is_an_object_scan(tmp_path):
     assert json.loads((out / "scan.json").read_text())["phantom"] == {"kind": "none"}
     assert main(["calibrate", str(out / "scan.json"), "-o", str(out / "g.json"), "--start", str(geo), "--quiet"]) == 0
     assert json.loads((out / "g.json").read_text())["method"] == "object-consistency"
+
+
+def test_offset_detector_object_scan_is_refused_unless_forced(tmp_path, capsys):
+    """The method is not reliable on half-fan scans yet: one line and nothing written, or --force."""
+    geo = tmp_path / "g.json"
+    save_geometry(geo, _geometry(Pu_mm=-30.0))
+    assert main(["simulate-scan", "--object", "ellipsoids", "--geometry", str(geo), "--shape", "40,64",
+                 "--pixel-pitch-mm", "1.6", "--angles-deg", "0:360:6", "--supersample", "1", "--seed", "5",
+                 "--object-radius-mm", "30", "-o", str(tmp_path / "half"), "--quiet"]) == 0
+    capsys.readouterr()
+    assert main(["calibrate", str(tmp_path / "half"), "-o", str(tmp_path / "out.json"), "--quiet"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "offset detector" in err[0] and "--force" in err[0]
+    assert not (tmp_path / "out.json").exists()
+    assert main(["calibrate", str(tmp_path / "half"), "-o", str(tmp_path / "out.json"), "--force", "--quiet"]) == 0
+    assert "not reliable" in json.loads((tmp_path / "out.json").read_text())["warnings"][0]

@@ -59,9 +59,9 @@ from conecal.errors import ConecalError, InconsistentDataError
 from conecal.imaging.circular import Rig, Volume, fan_weights, fdk, forward_project
 from conecal.model.detector import DetectorGrid
 from conecal.model.geometry import R_scanner2det, ScannerGeometry
-from conecal.model.parameters import OMEGA_NAMES, output_names
+from conecal.model.parameters import OMEGA_NAMES, output_names, reported_name
 
-__all__ = ["FREE_DEFAULT", "FREE_OPTIONAL", "ObjectCalibration", "calibrate_object", "downsample", "preview_slices"]
+__all__ = ["FREE_DEFAULT", "FREE_OPTIONAL", "OFFSET_UNRELIABLE", "ObjectCalibration", "calibrate_object", "downsample", "preview_slices"]
 
 #: The fit parameters an object scan determines by default (``OMEGA_NAMES``), and those it can try.
 FREE_DEFAULT = ("gamma_rad", "Pu_mm")
@@ -70,6 +70,10 @@ FREE_OPTIONAL = ("beta_rad", "Pv_mm")
 #: the source, perpendicular to the axis, through it) meets the detector. With it held, beta is a
 #: tilt about that point; with Pu and Pv held, beta would also shift the image by D times the angle.
 _SEARCH_NAME = {"Pu_mm": "uc_mm", "Pv_mm": "vc_mm", "beta_rad": "beta_rad", "gamma_rad": "gamma_rad"}
+#: The warning on an offset detector (the command line refuses to write such a result without --force).
+OFFSET_UNRELIABLE = ("offset detector (half fan): not reliable yet: on simulated half-fan scans this method's centre of "
+                     "rotation was off by 10 times its std and the geometry projected 1.3 px RMS from the truth, worse "
+                     "than the opposite-view registration (docs/object-scans.md); calibrate with a phantom")
 #: Why each held parameter is held.
 _HELD_WHY = {"gamma_rad": "held on an offset detector (see the warning)",
              "beta_rad": "seen only through the cone-beam parallax; this method's own error at the resolution it "
@@ -81,10 +85,8 @@ _HELD_WHY = {"gamma_rad": "held on an offset detector (see the warning)",
              "Fy_mm": "moves the axis's projection as Pu does (Pu is fitted)"}
 #: Difference steps of the Jacobian, in fit units per detector pixel of the level (angles: rad).
 _STEP = {"uc_mm": 0.5, "vc_mm": 0.5, "beta_rad": 1.0 * math.pi / 180, "gamma_rad": 0.1 * math.pi / 180}
-#: Reported names and scales of the fit parameters.
-_REPORTED = {"beta_rad": ("beta_deg", 180 / math.pi), "gamma_rad": ("gamma_deg", 180 / math.pi),
-             "Fx_mm": ("Fx_mm", 1.0), "Fy_mm": ("Fy_mm", 1.0), "D_mm": ("D_mm", 1.0), "Pu_mm": ("Pu_mm", 1.0),
-             "Pv_mm": ("Pv_mm", 1.0)}
+#: Reported names and scales of the fit parameters (names from the one vocabulary).
+_REPORTED = {n: (reported_name(n), 180 / math.pi if n.endswith("_rad") else 1.0) for n in OMEGA_NAMES}
 
 
 @dataclass
@@ -138,7 +140,7 @@ class ObjectCalibration:
         d["std"] = self.file_std
         d["covariance"] = self.file_covariance.tolist()
         d["covariance_order"] = list(self.file_covariance_order)
-        d["fixed_parameters"] = list(self.fixed)
+        d["fixed_parameters"] = [reported_name(n) for n in self.fixed]
         d["free_parameters"] = [_REPORTED[n][0] for n in self.free]
         d["parameter_std"] = dict(self.std)
         d["correlation"] = {"order": [_REPORTED[n][0] for n in self.free], "matrix": self.correlation.tolist()}
@@ -487,6 +489,8 @@ def calibrate_object(images: np.ndarray, angles_deg, det: DetectorGrid, start: S
         warnings.insert(0, "offset detector (half fan): gamma_deg held at the start; on such scans this method's "
                            "reconstruction pulls the in-plane rotation towards 0 (docs/object-scans.md); --free gamma_deg "
                            "fits it anyway")
+    if half_fan:
+        warnings.insert(0, OFFSET_UNRELIABLE)
     seconds["total"] = time.perf_counter() - t_all
     res = ObjectCalibration(geometry=g, start=g_start, free=names, fixed=held,
                             std={_REPORTED[n][0]: float(s) for n, s in zip(names, sd)}, covariance=cov,

@@ -6,9 +6,10 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from conecal.calibration.object_scan import calibrate_object
+from conecal.model.parameters import reported_name
+from conecal.calibration.object_scan import OFFSET_UNRELIABLE, calibrate_object
 from conecal.cli.common import warn
-from conecal.errors import ConecalError
+from conecal.errors import ConecalError, InconsistentDataError
 from conecal.imaging.projections import scan_line_integrals
 from conecal.io.formats import GEOMETRY_FORMAT, geometry_from_dict, load_geometry
 from conecal.io.jsonfile import read_json, to_json_text
@@ -52,9 +53,8 @@ def format_object_summary(res) -> str:
              + ", ".join(f"{c['rms_start']:.4g} -> {c['rms_end']:.4g} at 1/{c['downsample']}" for c in res.consistency)]
     for name, sd in res.std.items():
         lines.append(f"  {name:10s} {end[name]:+11.4f} +/- {sd:.4f}   (start {start[name]:+.4f})")
-    held = {"beta_rad": "beta_deg", "gamma_rad": "gamma_deg"}
     for n in res.fixed:
-        k = held.get(n, n)
+        k = reported_name(n)
         lines.append(f"  {k:10s} {end[k]:+11.4f}   held")
     return "\n".join(lines)
 
@@ -69,6 +69,8 @@ def cmd_calibrate_object(args, fix: tuple = (), fix_values=None, free: tuple = (
     with tqdm(desc="reconstruct-reproject", unit="step", disable=args.quiet) as bar:
         res = calibrate_object(images, angles, scan.detector, start, fixed=fix, fixed_values=fix_values, free=free,
                                progress=bar)
+    if OFFSET_UNRELIABLE in res.warnings and not args.force:
+        raise InconsistentDataError(f"{OFFSET_UNRELIABLE}; --force writes it anyway")
     for w in res.warnings:
         warn(w)
     print(format_object_summary(res))

@@ -16,6 +16,7 @@ from pathlib import Path
 
 import numpy as np
 
+from conecal.model.parameters import reported_name
 from conecal.calibration.object_scan import preview_slices
 
 __all__ = ["object_report_figure", "object_report_html", "object_report_writer"]
@@ -66,9 +67,8 @@ def object_report_html(res, figure_b64: str, *, command: str | None = None) -> s
     for name, sd in res.std.items():
         rows.append(f"<tr><td>{name}</td><td>{start[name]:+.4f}</td><td>{end[name]:+.4f}</td><td>{sd:.4f}</td>"
                     "<td>fitted</td></tr>")
-    alias = {"beta_rad": "beta_deg", "gamma_rad": "gamma_deg"}
     for n in res.fixed:
-        k = alias.get(n, n)
+        k = reported_name(n)
         rows.append(f"<tr><td>{k}</td><td>{start[k]:+.4f}</td><td>{end[k]:+.4f}</td><td>-</td><td>held</td></tr>")
     levels = "".join(f"<tr><td>1/{c['downsample']}</td><td>{c['rms_start']:.5g}</td><td>{c['rms_end']:.5g}</td>"
                      f"<td>{c['iterations']}</td></tr>" for c in res.consistency)
