@@ -6,6 +6,7 @@ Run: python benchmarks/bench_solve.py
 import time
 
 import numpy as np
+from provenance import describe
 
 from conecal.model.phantoms import Octahedron, PointPhantom
 from conecal.model.geometry import ScannerGeometry
@@ -25,6 +26,7 @@ def best_time(fn, repeat=5, number=200):
 
 
 def main():
+    print("bench_solve.py:", describe())
     g = section7_geometry()
     c, A = section7_octahedron_pose()
     ph = Octahedron(40.0)
