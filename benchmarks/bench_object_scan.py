@@ -162,10 +162,11 @@ def main(argv=None):
     ap.add_argument("--kinds", default="full,half")
     ap.add_argument("--kernels", action="store_true", help="also time the kernels against RTK's")
     ap.add_argument("--free", default="", help="fit parameters to free besides the defaults, e.g. beta_rad")
+    ap.add_argument("--levels", default="", help="downsampling factors, coarse to fine, e.g. 8,4 (default: conecal's)")
     args = ap.parse_args(argv)
     commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
     print(f"$ python benchmarks/bench_object_scan.py --seeds {args.seeds} --views {args.views} --size {args.size}"
-          + (f" --kinds {args.kinds}" if args.kinds != "full,half" else "") + (f" --free {args.free}" if args.free else ""))
+          + (f" --kinds {args.kinds}" if args.kinds != "full,half" else "") + (f" --free {args.free}" if args.free else "") + (f" --levels {args.levels}" if args.levels else ""))
     print(f"commit {commit}, {platform.machine()}, {platform.python_version()}, 2 cores (shared with other work)")
     det = DetectorGrid.centred((args.size, args.size), args.pitch_mm)
     angles = np.arange(args.views) * 360.0 / args.views
@@ -186,7 +187,8 @@ def main(argv=None):
             t0 = time.perf_counter()
             y = simulate(g, det, obj, angles, rng)
             t_sim = time.perf_counter() - t0
-            res = calibrate_object(y, angles, det, start, free=tuple(x for x in args.free.split(",") if x))
+            res = calibrate_object(y, angles, det, start, free=tuple(x for x in args.free.split(",") if x),
+                                   levels=tuple(int(x) for x in args.levels.split(",")) if args.levels else None)
             r0 = projection_error_px(g, start, det, 0.9 * R, fov, angles)
             r1 = projection_error_px(g, res.geometry, det, 0.9 * R, fov, angles)
             rb = projection_error_px(g, baseline(y, angles, det, start), det, 0.9 * R, fov, angles)

@@ -57,9 +57,10 @@ import numpy as np
 
 from conecal.errors import ConecalError, InconsistentDataError
 from conecal.imaging.circular import Rig, Volume, fan_weights, fdk, forward_project
+from conecal.io.formats import geometry_to_dict
 from conecal.model.detector import DetectorGrid
 from conecal.model.geometry import R_scanner2det, ScannerGeometry
-from conecal.model.parameters import OMEGA_NAMES, output_names, reported_name
+from conecal.model.parameters import OMEGA_NAMES, OUTPUT_KEYS, output_names, reported_name
 
 __all__ = ["FREE_DEFAULT", "FREE_OPTIONAL", "OFFSET_UNRELIABLE", "ObjectCalibration", "calibrate_object", "downsample", "preview_slices"]
 
@@ -133,8 +134,6 @@ class ObjectCalibration:
 
     def to_dict(self) -> dict:
         """The ``conecal/geometry@1`` keys of this result (without ``format``)."""
-        from conecal.io.formats import geometry_to_dict  # the io floor sits below; no circle
-
         d = geometry_to_dict(self.geometry)
         d["method"] = "object-consistency"
         d["std"] = self.file_std
@@ -355,8 +354,6 @@ def _sandwich(J: np.ndarray, r: np.ndarray, lv: _Level) -> np.ndarray:
 
 
 def _file_values(g: ScannerGeometry) -> np.ndarray:
-    from conecal.io.formats import geometry_to_dict
-
     d = geometry_to_dict(g)
     vals = []
     for name in output_names()[:-3]:  # no phantom centre for an object scan
@@ -381,8 +378,6 @@ def _propagate(start_omega, names, x, cov) -> tuple[dict, np.ndarray, list]:
     depends = np.any(np.abs(G) > 1e-5, axis=1)  # numerical noise of the differences is ~1e-8
     std: dict = {}
     i = 0
-    from conecal.model.parameters import OUTPUT_KEYS
-
     for key, n in OUTPUT_KEYS:
         if key == "phantom_center_mm":
             continue
