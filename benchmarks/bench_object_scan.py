@@ -17,8 +17,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import platform
-import subprocess
 import time
 
 import numpy as np
@@ -28,6 +26,7 @@ from conecal.imaging.objects import project_object, random_object
 from conecal.model.detector import DetectorGrid
 from conecal.model.geometry import ScannerGeometry
 from conecal.model.parameters import OMEGA_NAMES
+from provenance import describe
 
 SEARCH = ("beta_rad", "gamma_rad", "uc_mm", "vc_mm")
 
@@ -164,10 +163,9 @@ def main(argv=None):
     ap.add_argument("--free", default="", help="fit parameters to free besides the defaults, e.g. beta_rad")
     ap.add_argument("--levels", default="", help="downsampling factors, coarse to fine, e.g. 8,4 (default: conecal's)")
     args = ap.parse_args(argv)
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
     print(f"$ python benchmarks/bench_object_scan.py --seeds {args.seeds} --views {args.views} --size {args.size}"
           + (f" --kinds {args.kinds}" if args.kinds != "full,half" else "") + (f" --free {args.free}" if args.free else "") + (f" --levels {args.levels}" if args.levels else ""))
-    print(f"commit {commit}, {platform.machine()}, {platform.python_version()}, 2 cores (shared with other work)")
+    print(describe())
     det = DetectorGrid.centred((args.size, args.size), args.pitch_mm)
     angles = np.arange(args.views) * 360.0 / args.views
     if args.kernels:
