@@ -13,9 +13,10 @@ from conecal.errors import ConecalError
 from conecal.imaging.simulate import phantom_points, simulate_phantom_scan, simulate_scan
 from conecal.io.formats import geometry_to_dict
 from conecal.io.jsonfile import read_json, to_json_text
-from conecal.io.safe import OutputSet
+from conecal.io.safe import OutputSet, new_folder
 from conecal.measurements import simulate_markers
 from conecal.model.detector import DetectorGrid
+from conecal.model.geometry import ScannerGeometry
 from conecal.model.markers import ImageSettings, Marker
 from conecal.model.phantoms import Octahedron, PointPhantom
 from conecal.parallel import default_workers
@@ -147,11 +148,7 @@ def cmd_simulate_scan(args) -> int:
     if args.delta_mm <= 0:
         raise ConecalError("--delta-mm must be positive")
     A, c = orientation_matrix(args), list(args.center_mm)
-    out = Path(args.output)
-    if out.exists() and (not out.is_dir() or out.is_symlink() or any(out.iterdir())):
-        raise ConecalError(f"{out} exists and is not empty (or not a folder); give a new folder")
-    if not (out.parent if str(out.parent) else Path(".")).is_dir():
-        raise ConecalError(f"cannot write {out}: the folder {out.parent} does not exist; create it first")
+    out = new_folder(args.output)
     layout = None if args.layout == "auto" else args.layout == "one-per-image"
     flat = args.flat or args.dark > 0 or args.gain_sigma > 0
     if args.phantom:  # any phantom from its description (conecal phantom ... -o PHANTOM.json)
@@ -178,10 +175,8 @@ def cmd_simulate_scan(args) -> int:
     return 0
 
 
-def _nominal_with_error(g, det, err) -> "ScannerGeometry":
+def _nominal_with_error(g, det, err) -> ScannerGeometry:
     """The truth moved by (dPu px, dPv px, dbeta deg, dgamma deg): what a user would start from."""
-    from conecal.model.geometry import ScannerGeometry
-
     du, dv, db, dg = err
     om = dict(zip(("beta_rad", "gamma_rad", "Fx_mm", "Fy_mm", "D_mm", "Pu_mm", "Pv_mm"), map(float, g.omega)))
     om["Pu_mm"] += du * det.pitch_col
@@ -195,11 +190,7 @@ def _simulate_object(args, g, det) -> int:
     """``simulate-scan --object``: an object of ellipsoids, no markers (a scan for object-scan calibration)."""
     from conecal.imaging.objects import random_object, shepp_logan_3d, simulate_object_scan
 
-    out = Path(args.output)
-    if out.exists() and (not out.is_dir() or out.is_symlink() or any(out.iterdir())):
-        raise ConecalError(f"{out} exists and is not empty (or not a folder); give a new folder")
-    if not (out.parent if str(out.parent) else Path(".")).is_dir():
-        raise ConecalError(f"cannot write {out}: the folder {out.parent} does not exist; create it first")
+    out = new_folder(args.output)
     F = g.source
     sod = float(math.hypot(F[0], F[1]))
     half_width = 0.5 * min(det.shape[0] * det.pitch_row, det.shape[1] * det.pitch_col) * sod / g.D_mm

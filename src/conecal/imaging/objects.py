@@ -220,14 +220,13 @@ def simulate_object_scan(out_dir, geometry: ScannerGeometry, det: DetectorGrid, 
     the manifest's ``nominal``; the true ``geometry`` is returned, never written into the scan.
     The folder is written beside its final name and renamed into place when complete.
     """
-    import secrets
-    import shutil
     from pathlib import Path
 
     from tqdm import tqdm
 
     from conecal.io.formats import geometry_to_dict
     from conecal.io.jsonfile import write_json_atomic
+    from conecal.io.safe import staged_folder
     from conecal.io.scan import SCAN_FORMAT, write_tiff
     from conecal.parallel import map_ordered
 
@@ -235,9 +234,7 @@ def simulate_object_scan(out_dir, geometry: ScannerGeometry, det: DetectorGrid, 
     angles = [float(a) for a in np.atleast_1d(np.asarray(angles_deg, float))]
     rng = np.random.default_rng(seed)
     seeds = rng.integers(1 << 62, size=len(angles) + 1)
-    tmp = out.parent / f".{out.name}.{secrets.token_hex(6)}.tmp"
-    tmp.mkdir()
-    try:
+    with staged_folder(out) as tmp:
         jobs = [(list(ellipsoids), geometry, det, a, supersample, blur_px, I0, int(s)) for a, s in zip(angles, seeds)]
         images = []
         it = map_ordered(_render_view, jobs, workers=workers)
@@ -250,11 +247,5 @@ def simulate_object_scan(out_dir, geometry: ScannerGeometry, det: DetectorGrid, 
         if nominal is not None:
             manifest["nominal"] = geometry_to_dict(nominal)
         write_json_atomic(tmp / "scan.json", manifest)
-        if out.exists():
-            out.rmdir()
-        tmp.rename(out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return {"manifest": str(out / "scan.json"), "geometry": geometry,
             "object": [e.to_dict() for e in ellipsoids]}

@@ -4,14 +4,13 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-import secrets
-import shutil
 
 import numpy as np
 from tqdm import tqdm
 
 from conecal.errors import ConecalError
 from conecal.io.jsonfile import write_json_atomic
+from conecal.io.safe import staged_folder
 from conecal.io.scan import SCAN_FORMAT, write_tiff
 from conecal.model.detector import DetectorGrid
 from conecal.model.geometry import ScannerGeometry
@@ -236,9 +235,7 @@ def simulate_phantom_scan(out_dir, geometry: ScannerGeometry, det: DetectorGrid,
     for k, (a, s) in enumerate(zip(angles, shifts)):
         jobs += [(k, a, s, lab) for lab in pts] if single else [(k, a, s, None)]
     seeds = np.random.SeedSequence(rng.integers(1 << 63)).spawn(len(jobs)) if not _one_stream else None
-    tmp = out.parent / f".{out.name}.{secrets.token_hex(6)}.tmp"
-    tmp.mkdir()
-    try:
+    with staged_folder(out) as tmp:
         images = _write_images(tmp, geometry, det, pts, marker, jobs, shift_direction, settings, rng, seeds, gain,
                                hold, progress, workers)
         flat_name = dark_name = None
@@ -259,12 +256,6 @@ def simulate_phantom_scan(out_dir, geometry: ScannerGeometry, det: DetectorGrid,
             "flat": flat_name, "dark": dark_name, "images": images,
         }
         write_json_atomic(tmp / "scan.json", manifest)
-        if out.exists():
-            out.rmdir()
-        tmp.rename(out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return {"manifest": str(out / "scan.json"), "geometry": geometry, "center_mm": np.asarray(center_mm, float).tolist(),
             "R_phantom2scanner": np.asarray(R_phantom2scanner).tolist(),
             "points_mm": {lab: p.tolist() for lab, p in pts.items()},

@@ -7,6 +7,8 @@
 * :class:`OutputSet` collects all the outputs of one command and puts them in place only when
   every one of them is written, so that an error or Ctrl-C leaves none of them on disk.
 * :func:`check_outputs` refuses outputs that would overwrite an input or each other.
+* :func:`new_folder` checks that a folder to create is new (or empty); :func:`staged_folder`
+  fills a folder beside it and renames it into place only when complete.
 
 A failure to write names the user's file, never the temporary one: ``cannot write out.json:
 the folder ro is not writable ...``. A target that is a hard link to another name is replaced
@@ -33,7 +35,7 @@ import stat
 from conecal.errors import ConecalError
 
 __all__ = ["write_atomic", "write_text_atomic", "write_bytes_atomic", "check_outputs", "OutputSet",
-           "check_target", "write_error"]
+           "check_target", "write_error", "new_folder", "staged_folder"]
 
 
 def _umask_mode() -> int:
@@ -244,3 +246,35 @@ class OutputSet:
             self._stack.close()
             return False
         return self._stack.__exit__(exc_type, exc, tb)
+
+
+def new_folder(path) -> Path:
+    """``path`` as a folder to create: refused when it exists and is not an empty folder, or its parent is missing."""
+    out = Path(path)
+    if out.exists() and (not out.is_dir() or out.is_symlink() or any(out.iterdir())):
+        raise ConecalError(f"{out} exists and is not empty (or not a folder); give a new folder")
+    if not (out.parent if str(out.parent) else Path(".")).is_dir():
+        raise ConecalError(f"cannot write {out}: the folder {out.parent} does not exist; create it first")
+    return out
+
+
+@contextlib.contextmanager
+def staged_folder(path):
+    """Yield a new hidden folder beside ``path``; on success it is renamed to ``path``, on any error removed.
+
+    An error or Ctrl-C while the folder is filled leaves nothing at ``path`` (an empty folder
+    already there is replaced).
+    """
+    import shutil
+
+    out = Path(path)
+    tmp = out.parent / f".{out.name}.{secrets.token_hex(6)}.tmp"
+    tmp.mkdir()
+    try:
+        yield tmp
+        if out.exists():
+            out.rmdir()
+        tmp.rename(out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
