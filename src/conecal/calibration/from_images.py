@@ -37,6 +37,7 @@ from conecal.calibration.section5 import beta_zero_geometry, rational_fit_coeffi
 from conecal.errors import ConecalError, InconsistentDataError
 from conecal.imaging.label import label_tracks, provisional_points
 from conecal.imaging.localise import attenuation, ball_centroid, cone_line_fit, find_blobs, fit_marker
+from conecal.imaging.projections import check_fields
 from conecal.imaging.track import link_tracks, track_points
 from conecal.io.formats import geometry_from_dict
 from conecal.io.scan import load_scan, read_image
@@ -47,7 +48,7 @@ from conecal.model.phantoms import Octahedron, PointPhantom, UnknownPointSet
 from conecal.parallel import default_workers, map_ordered
 
 __all__ = ["DetectionResult", "detect_scan", "nominal_from_tracks", "ideal_tracks",
-           "find_shadows", "check_marker_size", "check_fields", "clip_level", "left_out_warnings"]
+           "find_shadows", "check_marker_size", "clip_level", "left_out_warnings"]
 
 
 @dataclass
@@ -335,45 +336,6 @@ def clip_level(img: np.ndarray) -> tuple[float, float] | None:
     if n_top < CLIP_PILE_UP * max(n_next, 1):
         return None
     return float(top), n_top / a.size
-
-
-def check_fields(scan, images) -> None:
-    """Refuses a flat or dark field that cannot be this scan's, naming the file and what is wrong.
-
-    The flat minus the dark must be positive (an open-beam image is brighter than the dark), as
-    bright as the projections' open beam (a flat far darker is another exposure, a unit, or not a
-    flat: every attenuation would be negative), and the dark darker than the projections.
-
-    Raises
-    ------
-    InconsistentDataError
-    """
-    flat, dark = _fields(scan)
-    if flat is None and dark is None:
-        return
-    im = images[len(images) // 2]
-    proj = read_image(im.file, scan.detector.shape)
-    d = dark if dark is not None else 0.0
-    if dark is not None and float(np.median(proj)) <= float(np.median(dark)):
-        raise InconsistentDataError(
-            f"{scan.dark}: the dark field (median {float(np.median(dark)):g}) is as bright as the projections (median "
-            f"{float(np.median(proj)):g} in {im.file.name}): not a dark image; give the detector's dark image or none")
-    if flat is None:
-        return
-    f = flat - d
-    bad = float(np.mean(f <= 0))
-    minus = " minus the dark" if dark is not None else ""
-    if bad > 0.01:
-        raise InconsistentDataError(
-            f"{scan.flat}: the flat field{minus} is zero or negative at {100 * bad:.3g} % of the pixels: a flat is an "
-            "open-beam image, brighter than the dark; give the scan's open-beam image or none")
-    open_beam = float(np.percentile(proj - d, 99.5))
-    level = float(np.median(f))
-    if open_beam > 2.0 * level:
-        raise InconsistentDataError(
-            f"{scan.flat}: the flat field{minus} (median {level:.4g}) is {open_beam / level:.3g} times darker than the "
-            f"projections' open beam ({open_beam:.4g} in {im.file.name}): not this scan's open-beam image (another "
-            "exposure, or another unit?); give the right flat or none")
 
 
 def _usable_views(meas: Measurements, scan, n_images: int, left_out: list) -> None:
@@ -840,7 +802,7 @@ def detect_scan(path, *, passes: int | None = None, progress: bool = False, loca
     nominal = nominal or _nominal_of_manifest(scan.raw)
     warnings, left_out, timings = [], [], {}
     images = list(scan.images)  # each image once, no flat or dark among them (load_scan)
-    check_fields(scan, images)
+    check_fields(scan, images, *_fields(scan))
     t0 = time.perf_counter()
     with tqdm(total=len(images), desc="finding markers", unit="image", disable=not progress) as bar:
         found = list(map_ordered(_find_in_image, [(scan, im, nominal) for im in images], workers, bar))
