@@ -479,7 +479,7 @@ def calibrate_object(images: np.ndarray, angles_deg, det: DetectorGrid, start: S
     file_std, file_cov, order = _propagate(om, names, x_omega, cov_fit)
     g = ScannerGeometry.from_omega(**om)
     sd_search = np.sqrt(np.clip(np.diag(cov_search), 0, None))
-    warnings = _warnings(held, names, corr, sd, consistency, fixed, fixed_values)
+    warnings = _warnings(held, names, corr, consistency, fixed, fixed_values)
     if half_fan and "gamma_rad" in held and "gamma_rad" not in fixed and "gamma_rad" not in fixed_values:
         warnings.insert(0, "offset detector (half fan): gamma_deg held at the start; on such scans this method's "
                            "reconstruction pulls the in-plane rotation towards 0 (docs/object-scans.md); --free gamma_deg "
@@ -535,10 +535,9 @@ def _check_inputs(images, angles, det):
                                     "deg (a short scan cannot give the detector's pose this way)")
 
 
-def _warnings(held, names, corr, sd, consistency, fixed, fixed_values) -> list[str]:
+def _warnings(held, names, corr, consistency, fixed, fixed_values) -> list[str]:
     out = []
     by_data = [n for n in held if n in _HELD_WHY and n not in fixed and n not in fixed_values]
-    by_data = [n for n in by_data if n not in ("beta_rad", "Pv_mm")] + [n for n in by_data if n in ("beta_rad", "Pv_mm")]
     if by_data:
         out.append("held at the start (an object scan cannot give them): "
                    + "; ".join(f"{_REPORTED[n][0]} ({_HELD_WHY[n]})" for n in by_data))
