@@ -1,4 +1,21 @@
-"""A scan's images as line integrals, flat and dark applied and checked, in one array."""
+"""A scan's images as line integrals, flat and dark applied and checked, in one array.
+
+Examples
+--------
+A flat field that is zero cannot be the scan's open-beam image:
+
+>>> import pathlib, tempfile, types
+>>> import numpy as np, tifffile
+>>> from conecal.imaging.projections import check_fields
+>>> from conecal.model.detector import DetectorGrid
+>>> proj = pathlib.Path(tempfile.mkdtemp()) / "proj.tif"
+>>> tifffile.imwrite(proj, np.random.default_rng(0).uniform(400, 600, (4, 4)).astype(np.float32))
+>>> scan = types.SimpleNamespace(detector=DetectorGrid.centred((4, 4), 1.0), flat="flat.tif", dark=None)
+>>> check_fields(scan, [types.SimpleNamespace(file=proj)], np.zeros((4, 4)), None)
+Traceback (most recent call last):
+...
+conecal.errors.InconsistentDataError: flat.tif: the flat field is zero or negative at 100 % of the pixels: a flat is an open-beam image, brighter than the dark; give the scan's open-beam image or none
+"""
 
 from __future__ import annotations
 
