@@ -1,7 +1,7 @@
 """Tracking and labelling of marker shadows, on an independent forward model.
 
 The forward model here is written from docs/conventions.md alone (beta = gamma = 0): the object
-turns actively about +z, the source is at (sod, 0, 0), the detector is the plane x = sod - sdd
+turns actively about +z, the source is at (Fx, 0, 0), the detector is the plane x = Fx - D
 with u along +y and v along +z, and the source projects to the principal point. It is a
 projection matrix applied to homogeneous points, not the formula used by the package.
 """
@@ -144,7 +144,7 @@ def test_track_points_triangulate_in_the_object_frame():
     pts = np.array([[18.0, -7.0, 12.0], [-5.0, 20.0, -9.0]])
     ang = np.arange(0, 180, 15.0)
     uv = project(pts, ang)
-    X = track_points(uv, ang, sod_mm=SOD, sdd_mm=SDD, principal_point_mm=PP)
+    X = track_points(uv, ang, Fx_mm=SOD, D_mm=SDD, principal_point_mm=PP)
     assert np.allclose(X, pts, atol=1e-9)
 
 
@@ -154,7 +154,7 @@ def test_helix_360_views_crossings_edges_merges_shuffled_views():
     ang = rng.permutation(np.arange(0.0, 360.0, 1.0))
     names, dets, flags, truth = scenario(design, ang, rng, R=rot_x(15.0), half_width=55.0, merge_mm=3.5)
     tr = link_tracks(dets, ang, flags=flags)
-    lab = label_tracks(tr, ang, design, sod_mm=SOD, sdd_mm=SDD, principal_point_mm=PP, max_tilt_deg=45.0)
+    lab = label_tracks(tr, ang, design, Fx_mm=SOD, D_mm=SDD, principal_point_mm=PP, max_tilt_deg=45.0)
     owner, wrong_links = track_markers(tr, truth)
     assert sum(f.count("merged") for f in flags) > 50
     assert wrong_links == 0
@@ -177,7 +177,7 @@ def test_helix_36_views_10_deg_and_30_deg_steps():
         tr = link_tracks(dets, ang, flags=flags)
         owner, wrong_links = track_markers(tr, truth)
         assert wrong_links == 0
-        lab = label_tracks(tr, ang, design, sod_mm=SOD, sdd_mm=SDD, principal_point_mm=PP, max_tilt_deg=45.0)
+        lab = label_tracks(tr, ang, design, Fx_mm=SOD, D_mm=SDD, principal_point_mm=PP, max_tilt_deg=45.0)
         assert check_labels(lab, owner, names) == 0
         assert len(lab.label_of_track) == 12
 
@@ -191,7 +191,7 @@ def test_half_turn_and_rough_nominal_geometry():
     owner, wrong_links = track_markers(tr, truth)
     assert wrong_links == 0
     # nominal geometry 3 % off in magnification and distance, principal point 0.5 mm off
-    lab = label_tracks(tr, ang, design, sod_mm=SOD * 1.03, sdd_mm=SDD * 0.99,
+    lab = label_tracks(tr, ang, design, Fx_mm=SOD * 1.03, D_mm=SDD * 0.99,
                        principal_point_mm=(PP[0] + 0.5, PP[1] - 0.5), max_tilt_deg=45.0)
     assert check_labels(lab, owner, names) == 0
     assert len(lab.label_of_track) == 12
@@ -205,14 +205,14 @@ def test_ring_equivalent_labellings():
     tr = link_tracks(dets, ang, flags=flags)
     owner, wrong_links = track_markers(tr, truth)
     assert wrong_links == 0 and sorted(owner) == list(range(8))  # all shadows cross each other
-    lab = label_tracks(tr, ang, design, sod_mm=SOD, sdd_mm=SDD, principal_point_mm=PP, max_tilt_deg=30.0)
+    lab = label_tracks(tr, ang, design, Fx_mm=SOD, D_mm=SDD, principal_point_mm=PP, max_tilt_deg=30.0)
     assert len(lab.equivalent) == 8  # the 8 rotations of the ring
     truth_map = {i: names[owner[i]] for i in range(tr.n_tracks)}
     assert truth_map in lab.equivalent
     assert lab.equivalent[0] == lab.label_of_track
     assert any("equivalent" in n for n in lab.notes)
     # without the upright prior the flips are equivalent too
-    lab2 = label_tracks(tr, ang, design, sod_mm=SOD, sdd_mm=SDD, principal_point_mm=PP)
+    lab2 = label_tracks(tr, ang, design, Fx_mm=SOD, D_mm=SDD, principal_point_mm=PP)
     assert len(lab2.equivalent) == 16
 
 
@@ -224,7 +224,7 @@ def test_column_and_two_balls():
     tr = link_tracks(dets, ang, flags=flags)
     owner, wrong_links = track_markers(tr, truth)
     assert wrong_links == 0
-    lab = label_tracks(tr, ang, design, sod_mm=SOD, sdd_mm=SDD, principal_point_mm=PP, max_tilt_deg=30.0)
+    lab = label_tracks(tr, ang, design, Fx_mm=SOD, D_mm=SDD, principal_point_mm=PP, max_tilt_deg=30.0)
     assert check_labels(lab, owner, names) == 0 and len(lab.label_of_track) == 6
     assert len(lab.equivalent) == 1
 
@@ -233,9 +233,9 @@ def test_column_and_two_balls():
     tr = link_tracks(dets, ang, flags=flags)
     owner, wrong_links = track_markers(tr, truth)
     assert wrong_links == 0 and tr.n_tracks == 2
-    lab = label_tracks(tr, ang, two, sod_mm=SOD, sdd_mm=SDD, principal_point_mm=PP, max_tilt_deg=45.0)
+    lab = label_tracks(tr, ang, two, Fx_mm=SOD, D_mm=SDD, principal_point_mm=PP, max_tilt_deg=45.0)
     assert check_labels(lab, owner, names) == 0 and len(lab.label_of_track) == 2
-    lab = label_tracks(tr, ang, two, sod_mm=SOD, sdd_mm=SDD, principal_point_mm=PP)
+    lab = label_tracks(tr, ang, two, Fx_mm=SOD, D_mm=SDD, principal_point_mm=PP)
     assert len(lab.equivalent) == 2  # upside down is as good without the prior
 
 
@@ -251,7 +251,7 @@ def test_unflagged_merges_are_left_out_not_guessed():
     n_merged = sum(int(np.sum(t < 0)) for t in truth)
     assert n_merged > 0
     assert len(tr.unassigned) >= n_merged
-    lab = label_tracks(tr, ang, design, sod_mm=SOD, sdd_mm=SDD, principal_point_mm=PP, max_tilt_deg=30.0)
+    lab = label_tracks(tr, ang, design, Fx_mm=SOD, D_mm=SDD, principal_point_mm=PP, max_tilt_deg=30.0)
     assert {i: names[owner[i]] for i in lab.label_of_track} in [
         {i: e[i] for i in lab.label_of_track} for e in lab.equivalent]
 
@@ -269,7 +269,7 @@ def test_extra_and_missing_markers_are_not_forced(missing):
     tr = link_tracks(dets, ang, flags=flags)
     owner, wrong_links = track_markers(tr, truth)
     assert wrong_links == 0
-    lab = label_tracks(tr, ang, design, sod_mm=SOD, sdd_mm=SDD, principal_point_mm=PP, max_tilt_deg=45.0)
+    lab = label_tracks(tr, ang, design, Fx_mm=SOD, D_mm=SDD, principal_point_mm=PP, max_tilt_deg=45.0)
     true_names = present + ["extra"]
     truth_map = {i: true_names[owner[i]] for i in lab.label_of_track}
     assert [true_names[owner[i]] for i in lab.unlabelled_tracks] == ["extra"]
@@ -288,7 +288,7 @@ def test_provisional_points_for_unknown_coordinates():
     ang = np.arange(0.0, 360.0, 10.0)
     names, dets, flags, truth = scenario(design, ang, rng, center=(12.0, -4.0, 0.0))
     tr = link_tracks(dets, ang, flags=flags)
-    pts, which = provisional_points(tr, ang, sod_mm=SOD, sdd_mm=SDD, principal_point_mm=PP)
+    pts, which = provisional_points(tr, ang, Fx_mm=SOD, D_mm=SDD, principal_point_mm=PP)
     assert len(pts) == 6
     z = [p[2] for p in pts.values()]
     assert z == sorted(z, reverse=True)
@@ -321,6 +321,6 @@ def test_one_ball_four_views_at_any_angles():
         names, dets, flags, truth = scenario(one, ang, rng, center=(30.0, 0.0, 10.0))
         tr = link_tracks(dets, ang, flags=flags)
         assert tr.n_tracks == 1 and tr.lengths.tolist() == [4] and tr.unassigned == []
-        lab = label_tracks(tr, ang, one, sod_mm=SOD, sdd_mm=SDD, principal_point_mm=PP)
+        lab = label_tracks(tr, ang, one, Fx_mm=SOD, D_mm=SDD, principal_point_mm=PP)
         assert lab.label_of_track == {0: "p"}
         assert np.allclose(lab.points_mm[0], [30.0, 0.0, 10.0], atol=0.01)

@@ -607,18 +607,18 @@ def _label_point_set(found, images, ph, det, nominal, warnings, left_out):
     ideal = replace(tracks, uv_mm=uv_ideal)
     if nominal is None and known and len(ph.labels) > 1:  # the scene scale from the design's spread
         design = np.array([ph.points[k] for k in ph.labels])
-        X = track_points(ideal, angles, sod_mm=sod, sdd_mm=g_nom.D_mm, refine=False)
+        X = track_points(ideal, angles, Fx_mm=sod, D_mm=g_nom.D_mm, refine=False)
         X = X[np.all(np.isfinite(X), axis=1)]
         spread = float(np.sqrt(((X - X.mean(0)) ** 2).sum(1).mean())) if len(X) > 1 else 0.0
         if spread > 0:
             sod *= float(np.sqrt(((design - design.mean(0)) ** 2).sum(1).mean())) / spread
-    nom = {"sod_mm": sod, "sdd_mm": float(g_nom.D_mm), "principal_point_mm": [0.0, 0.0]}
+    nom = {"Fx_mm": sod, "D_mm": float(g_nom.D_mm), "principal_point_mm": [0.0, 0.0]}  # the ideal scanner
     summary = {"tracks": int(tracks.n_tracks), "nominal": nom, "seconds_track": t_track}
     if known:
         # phantoms stand upright on the stage: first the labellings that keep the design's +h up
-        lab = label_tracks(ideal, angles, ph.points, sod_mm=nom["sod_mm"], sdd_mm=nom["sdd_mm"], max_tilt_deg=60.0)
+        lab = label_tracks(ideal, angles, ph.points, **nom, max_tilt_deg=60.0)
         if not lab.label_of_track:
-            lab = label_tracks(ideal, angles, ph.points, sod_mm=nom["sod_mm"], sdd_mm=nom["sdd_mm"])
+            lab = label_tracks(ideal, angles, ph.points, **nom)
         label_of_track = dict(lab.label_of_track)
         summary.update(notes=list(lab.notes), rms_mm=float(lab.rms_mm), equivalent=len(lab.equivalent),
                        unlabelled_tracks=[int(t) for t in lab.unlabelled_tracks])
@@ -628,7 +628,7 @@ def _label_point_set(found, images, ph, det, nominal, warnings, left_out):
         if lab.unlabelled_tracks:
             warnings.append(f"{len(lab.unlabelled_tracks)} track(s) match no marker of the phantom; left out")
     else:
-        pts, track_of_label = provisional_points(ideal, angles, sod_mm=nom["sod_mm"], sdd_mm=nom["sdd_mm"])
+        pts, track_of_label = provisional_points(ideal, angles, **nom)
         label_of_track = {t: lab for lab, t in track_of_label.items()}
         summary.update(notes=["coordinates unknown: tracks named from the top down"], provisional_points_mm=pts)
     entries = []

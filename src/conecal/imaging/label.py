@@ -173,7 +173,7 @@ def _profiles(X):
     return np.sort(d, axis=1)[:, 1:] / max(med, 1e-12)
 
 
-def label_tracks(tracks, angles_deg, points_mm, *, sod_mm: float, sdd_mm: float,
+def label_tracks(tracks, angles_deg, points_mm, *, Fx_mm: float, D_mm: float,
                  principal_point_mm=(0.0, 0.0), max_tilt_deg: float | None = None,
                  scale_range=(0.5, 2.0), min_views: int = 3, equivalent_tol_mm: float | None = None,
                  max_track_rms_mm: float | None = None, n_base: int = 16) -> Labelling:
@@ -187,8 +187,9 @@ def label_tracks(tracks, angles_deg, points_mm, *, sod_mm: float, sdd_mm: float,
         Stage angles of the views.
     points_mm : dict[str, array_like of shape (3,)]
         The design: label -> coordinates in the phantom's own frame (t, s, h), mm.
-    sod_mm, sdd_mm : float
-        Nominal source-to-axis and source-to-detector distances (rough is fine: a scale is fitted).
+    Fx_mm, D_mm : float
+        Nominal source-to-axis distance (the source at ``(Fx, 0, 0)``) and source-to-detector
+        distance D, named as in :mod:`conecal.model.parameters` (rough is fine: a scale is fitted).
     principal_point_mm : (float, float)
         Nominal projection of the source on the detector ``(Pu, Pv)``.
     max_tilt_deg : float, optional
@@ -221,7 +222,7 @@ def label_tracks(tracks, angles_deg, points_mm, *, sod_mm: float, sdd_mm: float,
     >>> ang = np.arange(0, 360, 10.0)
     >>> uv = _project(np.array(list(design.values()))[[2, 0, 1]], ang, 200.0, 400.0, (0, 0))
     >>> tr = Tracks(uv, np.zeros(uv.shape[:2], int), [], ang)
-    >>> label_tracks(tr, ang, design, sod_mm=200.0, sdd_mm=400.0).label_of_track
+    >>> label_tracks(tr, ang, design, Fx_mm=200.0, D_mm=400.0).label_of_track
     {0: 'c', 1: 'a', 2: 'b'}
     """
     uv = np.asarray(tracks.uv_mm if isinstance(tracks, Tracks) else tracks, dtype=float)
@@ -232,7 +233,7 @@ def label_tracks(tracks, angles_deg, points_mm, *, sod_mm: float, sdd_mm: float,
         raise ValueError("the phantom has no points")
     n_tracks = uv.shape[0]
     notes = []
-    X, ok, pb = _triangulated_problem(uv, angles_deg, labels, D, sod_mm, sdd_mm, principal_point_mm,
+    X, ok, pb = _triangulated_problem(uv, angles_deg, labels, D, Fx_mm, D_mm, principal_point_mm,
                                       min_views, max_track_rms_mm, scale_range, max_tilt_deg, notes)
     cands = _candidate_labellings(pb, n_base)
     if not cands:
@@ -276,13 +277,13 @@ class _Problem:
         return self.P.shape[0]
 
 
-def _triangulated_problem(uv, angles_deg, labels, D, sod_mm, sdd_mm, principal_point_mm,
+def _triangulated_problem(uv, angles_deg, labels, D, Fx_mm, D_mm, principal_point_mm,
                           min_views, max_track_rms_mm, scale_range, max_tilt_deg, notes):
     """Triangulated points of every track, the mask of usable tracks, and the labelling problem."""
     n_tracks = uv.shape[0]
     pp = (float(principal_point_mm[0]), float(principal_point_mm[1]))
-    X = track_points(uv, angles_deg, sod_mm=sod_mm, sdd_mm=sdd_mm, principal_point_mm=pp)
-    rms = track_reprojection_rms(uv, X, angles_deg, sod_mm=sod_mm, sdd_mm=sdd_mm, principal_point_mm=pp)
+    X = track_points(uv, angles_deg, Fx_mm=Fx_mm, D_mm=D_mm, principal_point_mm=pp)
+    rms = track_reprojection_rms(uv, X, angles_deg, Fx_mm=Fx_mm, D_mm=D_mm, principal_point_mm=pp)
     nv, ok = _usable_tracks(uv, X, rms, min_views, max_track_rms_mm, notes)
     use = np.flatnonzero(ok)
     pb = _Problem(
@@ -552,7 +553,7 @@ def _align(a, b):
     return np.eye(3) + K + K @ K / (1 + c)
 
 
-def provisional_points(tracks, angles_deg, *, sod_mm: float, sdd_mm: float,
+def provisional_points(tracks, angles_deg, *, Fx_mm: float, D_mm: float,
                        principal_point_mm=(0.0, 0.0), min_views: int = 3, prefix: str = "m"):
     """Starting coordinates for a phantom whose coordinates are not known.
 
@@ -565,7 +566,7 @@ def provisional_points(tracks, angles_deg, *, sod_mm: float, sdd_mm: float,
     ----------
     tracks : Tracks
     angles_deg : array_like
-    sod_mm, sdd_mm : float
+    Fx_mm, D_mm : float
     principal_point_mm : (float, float)
     min_views : int
     prefix : str
@@ -582,12 +583,12 @@ def provisional_points(tracks, angles_deg, *, sod_mm: float, sdd_mm: float,
     >>> ang = np.arange(0, 360, 30.0)
     >>> uv = _project(np.array([[10.0, 0, -5], [0, 8.0, 5]]), ang, 100.0, 200.0, (0, 0))
     >>> pts, which = provisional_points(Tracks(uv, np.zeros(uv.shape[:2], int)), ang,
-    ...                                 sod_mm=100.0, sdd_mm=200.0)
+    ...                                 Fx_mm=100.0, D_mm=200.0)
     >>> which, np.round(pts["m00"], 6).tolist()
     ({'m00': 1, 'm01': 0}, [0.0, 8.0, 5.0])
     """
     uv = np.asarray(tracks.uv_mm if isinstance(tracks, Tracks) else tracks, dtype=float)
-    X = track_points(uv, angles_deg, sod_mm=sod_mm, sdd_mm=sdd_mm, principal_point_mm=principal_point_mm)
+    X = track_points(uv, angles_deg, Fx_mm=Fx_mm, D_mm=D_mm, principal_point_mm=principal_point_mm)
     nv = np.sum(np.all(np.isfinite(uv), axis=-1), axis=1)
     idx = [i for i in range(uv.shape[0]) if nv[i] >= min_views and np.all(np.isfinite(X[i]))]
     idx.sort(key=lambda i: -X[i, 2])

@@ -747,13 +747,13 @@ def _fill_gaps(pieces, dets, usable, view_t, step, noise_mm, gate_sigmas):
 # ----------------------------------------------------------------------------- triangulation
 
 
-def _rays(tracks_uv, angles_deg, sod_mm, sdd_mm, principal_point_mm):
+def _rays(tracks_uv, angles_deg, Fx_mm, D_mm, principal_point_mm):
     """Source points and unit ray directions in the object frame, shape (V, 3) and (T, V, 3)."""
     th = np.radians(np.asarray(angles_deg, dtype=float))
     c, s = np.cos(th), np.sin(th)
     pu, pv = principal_point_mm
-    # in the scanner frame of a view: F = (sod, 0, 0); detector point (sod - sdd, u - Pu, v - Pv)
-    dx = np.full(tracks_uv.shape[:2], -float(sdd_mm))
+    # in the scanner frame of a view: F = (Fx, 0, 0); detector point (Fx - D, u - Pu, v - Pv)
+    dx = np.full(tracks_uv.shape[:2], -float(D_mm))
     dy = tracks_uv[..., 0] - pu
     dz = tracks_uv[..., 1] - pv
     # object frame = Rz(-theta) applied to scanner-frame vectors
@@ -761,17 +761,17 @@ def _rays(tracks_uv, angles_deg, sod_mm, sdd_mm, principal_point_mm):
     oy = -s * dx + c * dy
     d = np.stack([ox, oy, dz], axis=-1)
     d /= np.linalg.norm(d, axis=-1, keepdims=True)
-    F = np.stack([c * sod_mm, -s * sod_mm, np.zeros_like(c)], axis=-1)
+    F = np.stack([c * Fx_mm, -s * Fx_mm, np.zeros_like(c)], axis=-1)
     return F, d
 
 
-def _project(points, angles_deg, sod_mm, sdd_mm, principal_point_mm):
+def _project(points, angles_deg, Fx_mm, D_mm, principal_point_mm):
     th = np.radians(np.asarray(angles_deg, dtype=float))
     c, s = np.cos(th), np.sin(th)
     x, y, z = points[:, 0:1], points[:, 1:2], points[:, 2:3]
     qx = c * x - s * y
     qy = s * x + c * y
-    m = sdd_mm / (sod_mm - qx)
+    m = D_mm / (Fx_mm - qx)
     return np.stack([principal_point_mm[0] + m * qy, principal_point_mm[1] + m * z], axis=-1)
 
 
@@ -779,16 +779,16 @@ def _as_uv(tracks):
     return np.asarray(tracks.uv_mm if isinstance(tracks, Tracks) else tracks, dtype=float)
 
 
-def track_points(tracks, angles_deg, *, sod_mm: float, sdd_mm: float, principal_point_mm=(0.0, 0.0),
+def track_points(tracks, angles_deg, *, Fx_mm: float, D_mm: float, principal_point_mm=(0.0, 0.0),
                  refine: bool = True) -> np.ndarray:
     """Triangulate each track's marker in the object frame, with a nominal ideal geometry.
 
     Conventions (docs/conventions.md, with beta = gamma = 0): z is the rotation axis, the
     stage angle theta rotates the object actively about +z (``p -> Rz(theta) p``), the source is
-    at ``F = (sod, 0, 0)``, the detector plane is ``x = sod - sdd`` with u along +y and v along +z
+    at ``F = (Fx, 0, 0)``, the detector plane is ``x = Fx - D`` with u along +y and v along +z
     (u right, v up seen from the source) and the source projects to ``(u, v) = principal_point``.
-    A point ``q = Rz(theta) p`` projects to ``u = Pu + sdd q_y / (sod - q_x)``,
-    ``v = Pv + sdd q_z / (sod - q_x)``. The returned points ``p`` are in the object frame
+    A point ``q = Rz(theta) p`` projects to ``u = Pu + D q_y / (Fx - q_x)``,
+    ``v = Pv + D q_z / (Fx - q_x)``. The returned points ``p`` are in the object frame
     (Oxyz at stage angle 0).
 
     The point closest to all rays (linear least squares) is refined by a few Gauss-Newton steps
@@ -800,8 +800,9 @@ def track_points(tracks, angles_deg, *, sod_mm: float, sdd_mm: float, principal_
         Tracks, or their ``uv_mm`` (NaN where absent).
     angles_deg : array_like, shape (n_views,)
         Stage angles.
-    sod_mm, sdd_mm : float
-        Nominal source-to-axis and source-to-detector distances.
+    Fx_mm, D_mm : float
+        Nominal source-to-axis distance (the source at ``(Fx, 0, 0)``) and source-to-detector
+        distance D, named as in :mod:`conecal.model.parameters`.
     principal_point_mm : (float, float)
         Nominal ``(Pu, Pv)``.
     refine : bool
@@ -818,13 +819,13 @@ def track_points(tracks, angles_deg, *, sod_mm: float, sdd_mm: float, principal_
     >>> ang = np.arange(0, 360, 30.0)
     >>> p = np.array([[10.0, -5.0, 3.0]])
     >>> uv = _project(p, ang, 100.0, 300.0, (0.0, 0.0))
-    >>> np.round(track_points(uv, ang, sod_mm=100.0, sdd_mm=300.0), 6).tolist()
+    >>> np.round(track_points(uv, ang, Fx_mm=100.0, D_mm=300.0), 6).tolist()
     [[10.0, -5.0, 3.0]]
     """
     uv = _as_uv(tracks)
     angles_deg = np.asarray(angles_deg, dtype=float)
     pp = (float(principal_point_mm[0]), float(principal_point_mm[1]))
-    F, d = _rays(uv, angles_deg, sod_mm, sdd_mm, pp)
+    F, d = _rays(uv, angles_deg, Fx_mm, D_mm, pp)
     ok = np.all(np.isfinite(d), axis=-1)  # (T, V)
     d = np.where(ok[..., None], d, 0.0)
     eye = np.eye(3)
@@ -837,11 +838,11 @@ def track_points(tracks, angles_deg, *, sod_mm: float, sdd_mm: float, principal_
     if np.any(good):
         out[good] = np.linalg.solve(A[good], b[good][..., None])[..., 0]
     if refine and np.any(good):
-        out[good] = _gauss_newton(out[good], uv[good], angles_deg, sod_mm, sdd_mm, pp)
+        out[good] = _gauss_newton(out[good], uv[good], angles_deg, Fx_mm, D_mm, pp)
     return out
 
 
-def _gauss_newton(p, uv, angles_deg, sod, sdd, pp, iterations: int = 3):
+def _gauss_newton(p, uv, angles_deg, Fx, D, pp, iterations: int = 3):
     th = np.radians(angles_deg)
     c, s = np.cos(th), np.sin(th)
     ok = np.all(np.isfinite(uv), axis=-1)
@@ -849,12 +850,12 @@ def _gauss_newton(p, uv, angles_deg, sod, sdd, pp, iterations: int = 3):
         x, y, z = p[:, 0:1], p[:, 1:2], p[:, 2:3]
         qx = c * x - s * y
         qy = s * x + c * y
-        den = sod - qx
-        m = sdd / den
+        den = Fx - qx
+        m = D / den
         ru = np.where(ok, uv[..., 0] - (pp[0] + m * qy), 0.0)
         rv = np.where(ok, uv[..., 1] - (pp[1] + m * z), 0.0)
         # derivatives of u, v with respect to x, y, z
-        dm_dqx = sdd / den ** 2
+        dm_dqx = D / den ** 2
         du_dx = dm_dqx * c * qy + m * s
         du_dy = -dm_dqx * s * qy + m * c
         dv_dx = dm_dqx * c * z
@@ -872,7 +873,7 @@ def _gauss_newton(p, uv, angles_deg, sod, sdd, pp, iterations: int = 3):
     return p
 
 
-def track_reprojection_rms(tracks, points_mm, angles_deg, *, sod_mm: float, sdd_mm: float,
+def track_reprojection_rms(tracks, points_mm, angles_deg, *, Fx_mm: float, D_mm: float,
                            principal_point_mm=(0.0, 0.0)) -> np.ndarray:
     """Root mean square reprojection residual of each track's triangulated point (mm).
 
@@ -882,7 +883,7 @@ def track_reprojection_rms(tracks, points_mm, angles_deg, *, sod_mm: float, sdd_
     points_mm : array_like, shape (n_tracks, 3)
         From :func:`track_points`.
     angles_deg : array_like, shape (n_views,)
-    sod_mm, sdd_mm : float
+    Fx_mm, D_mm : float
     principal_point_mm : (float, float)
 
     Returns
@@ -894,13 +895,13 @@ def track_reprojection_rms(tracks, points_mm, angles_deg, *, sod_mm: float, sdd_
     >>> import numpy as np
     >>> ang = np.arange(0, 360, 30.0)
     >>> uv = _project(np.array([[10.0, -5.0, 3.0]]), ang, 100.0, 300.0, (0.0, 0.0))
-    >>> p = track_points(uv, ang, sod_mm=100.0, sdd_mm=300.0)
-    >>> bool(track_reprojection_rms(uv, p, ang, sod_mm=100.0, sdd_mm=300.0)[0] < 1e-9)
+    >>> p = track_points(uv, ang, Fx_mm=100.0, D_mm=300.0)
+    >>> bool(track_reprojection_rms(uv, p, ang, Fx_mm=100.0, D_mm=300.0)[0] < 1e-9)
     True
     """
     uv = _as_uv(tracks)
     pp = (float(principal_point_mm[0]), float(principal_point_mm[1]))
-    pred = _project(np.asarray(points_mm, float), angles_deg, sod_mm, sdd_mm, pp)
+    pred = _project(np.asarray(points_mm, float), angles_deg, Fx_mm, D_mm, pp)
     r2 = np.sum((uv - pred) ** 2, axis=-1)
     n = np.sum(np.isfinite(r2), axis=1)
     with np.errstate(invalid="ignore", divide="ignore"):
