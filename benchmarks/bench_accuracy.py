@@ -88,7 +88,7 @@ def main():
                     b = paper_bounds(g, ph, c, A, dm)
                     ge = a.geometry
                     bound_ok.append(all(abs(x) <= b[k] for x, k in (
-                        (ge.D_mm - g.D_mm, "sdd_mm"), (ge.Pu_mm - g.Pu_mm, "Pu_mm"), (ge.Pv_mm - g.Pv_mm, "Pv_mm"),
+                        (ge.D_mm - g.D_mm, "D_mm"), (ge.Pu_mm - g.Pu_mm, "Pu_mm"), (ge.Pv_mm - g.Pv_mm, "Pv_mm"),
                         (ge.beta_deg - g.beta_deg, "beta_deg"), (ge.gamma_deg - g.gamma_deg, "gamma_deg"))))
             rms = {k: np.sqrt(np.mean(np.square(v), 0)) for k, v in err.items()}
             var_ratio = np.var(np.array(err["refined"]), 0) / bound**2

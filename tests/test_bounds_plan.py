@@ -29,7 +29,7 @@ def test_paper_bounds_hold_in_trials(rng):
             r = calibrate(m, "two-view")
             b = paper_bounds(g, ph, c, A, dm)
             e = r.geometry
-            assert abs(e.D_mm - g.D_mm) <= b["sdd_mm"]
+            assert abs(e.D_mm - g.D_mm) <= b["D_mm"]
             assert abs(e.Pu_mm - g.Pu_mm) <= b["Pu_mm"]
             assert abs(e.Pv_mm - g.Pv_mm) <= b["Pv_mm"]
             assert abs(e.gamma_deg - g.gamma_deg) <= b["gamma_deg"]
@@ -43,9 +43,9 @@ def test_bounds_scale_with_delta_m():
     c, A = section7_octahedron_pose()
     b1 = paper_bounds(g, Octahedron(40.0), c, A, 0.01)
     b2 = paper_bounds(g, Octahedron(40.0), c, A, 0.02)
-    assert b2["sdd_mm"] == pytest.approx(2 * b1["sdd_mm"], rel=1e-9)
+    assert b2["D_mm"] == pytest.approx(2 * b1["D_mm"], rel=1e-9)
     # a bigger phantom gives smaller bounds (the paper's delta / Delta)
-    assert paper_bounds(g, Octahedron(20.0), c, A, 0.01)["sdd_mm"] > b1["sdd_mm"]
+    assert paper_bounds(g, Octahedron(20.0), c, A, 0.01)["D_mm"] > b1["D_mm"]
 
 
 def test_predicted_two_view_std_matches_monte_carlo():

@@ -32,7 +32,7 @@ from conecal.errors import ConecalError
 
 __all__ = ["OMEGA_NAMES", "POSE_NAMES", "POINT_POSE_NAMES", "PARAMETERS", "OUTPUT_KEYS", "STD_KEYS", "output_names",
            "parameter_vector", "std_by_parameter", "std_vector", "fix_parameter", "FIXABLE", "reported_name",
-           "held_std"]
+           "held_std", "entry_name", "ENTRY_NAMES", "unit", "symbol", "block_value", "file_values"]
 
 #: Omega of eq. (7), the scanner's seven parameters as the fit sees them.
 OMEGA_NAMES = ("beta_rad", "gamma_rad", "Fx_mm", "Fy_mm", "D_mm", "Pu_mm", "Pv_mm")
@@ -55,6 +55,94 @@ STD_KEYS = {"beta_deg": ("beta_deg", None), "gamma_deg": ("gamma_deg", None), "F
             "Pv_mm": ("principal_point_mm", 1), "Rx_mm": ("detector_ref_mm", 0), "Ry_mm": ("detector_ref_mm", 1),
             "Rz_mm": ("detector_ref_mm", 2), "x0_mm": ("phantom_center_mm", 0), "y0_mm": ("phantom_center_mm", 1),
             "z0_mm": ("phantom_center_mm", 2)}
+
+
+
+def entry_name(name: str) -> str:
+    """A reported parameter's entry among the file keys, spelt as in :func:`output_names`.
+
+    Examples
+    --------
+    >>> from conecal.model.parameters import entry_name
+    >>> entry_name("Fy_mm"), entry_name("D_mm")
+    ('source_mm[1]', 'sdd_mm')
+    """
+    key, i = STD_KEYS[name]
+    return key if i is None else f"{key}[{i}]"
+
+
+#: Every entry of :func:`output_names` (with the shift) by the name a report gives it: the reported
+#: parameters, then the source's z (0 by definition) and the shift direction e.
+ENTRY_NAMES = {**{entry_name(p): p for p in PARAMETERS}, "source_mm[2]": "Fz_mm",
+               "shift_direction[0]": "ex", "shift_direction[1]": "ey", "shift_direction[2]": "ez"}
+
+#: The units a name's suffix stands for.
+_UNITS = {"deg": "deg", "rad": "rad", "mm": "mm"}
+
+
+def unit(name: str) -> str:
+    """The unit of a parameter, from its name's suffix (``''`` for none).
+
+    Examples
+    --------
+    >>> from conecal.model.parameters import unit
+    >>> unit("beta_deg"), unit("D_mm"), unit("rot_x")
+    ('deg', 'mm', '')
+    """
+    head, _, tail = name.rpartition("_")
+    return _UNITS.get(tail, "") if head else ""
+
+
+def symbol(name: str) -> str:
+    """A parameter's name without its unit, as tables print it (``beta_deg`` -> ``beta``, ``Pu_mm`` -> ``Pu``).
+
+    Examples
+    --------
+    >>> from conecal.model.parameters import symbol
+    >>> symbol("gamma_deg"), symbol("Rz_mm"), symbol("rot_x")
+    ('gamma', 'Rz', 'rot_x')
+    """
+    return name.rpartition("_")[0] if unit(name) else name
+
+
+def block_value(block: dict, name: str):
+    """A reported parameter's entry in a block of file keys (``std``, ``ci95_halfwidth``, values).
+
+    Raises KeyError (or IndexError) when the block does not hold it; None stands for a held parameter.
+
+    Examples
+    --------
+    >>> from conecal.model.parameters import block_value
+    >>> block_value({"sdd_mm": 0.04, "source_mm": [0.02, None, 0.0]}, "Fy_mm") is None
+    True
+    """
+    key, i = STD_KEYS[name]
+    return block[key] if i is None else block[key][i]
+
+
+def file_values(geometry, phantom_center_mm=None, shift_direction=None) -> dict:
+    """The values of the file keys of :data:`OUTPUT_KEYS` (and ``shift_direction``) for a geometry.
+
+    Examples
+    --------
+    >>> from conecal.model.parameters import file_values
+    >>> from conecal.model.section7 import section7_geometry
+    >>> v = file_values(section7_geometry(), [0.0, 0.0, 1.0])
+    >>> v["source_mm"], v["phantom_center_mm"]
+    ([101.0, 1.0, 0.0], [0.0, 0.0, 1.0])
+    """
+    p = geometry.parameters()  # F's z is 0 by definition
+    out = {k: (0.0 if n == 1 else [0.0] * n) for k, n in OUTPUT_KEYS if k != "phantom_center_mm"}
+    for name, value in p.items():
+        key, i = STD_KEYS[name]
+        if i is None:
+            out[key] = float(value)
+        else:
+            out[key][i] = float(value)
+    out["phantom_center_mm"] = None if phantom_center_mm is None else [float(x) for x in phantom_center_mm]
+    out["shift_direction"] = None if shift_direction is None else [float(x) for x in shift_direction]
+    return out
+
 
 #: Names ``--fix`` accepts, in the geometry file's units, and the fit parameter each holds with its scale.
 FIXABLE = {"beta_deg": ("beta_rad", math.pi / 180), "gamma_deg": ("gamma_rad", math.pi / 180),
@@ -142,8 +230,8 @@ def parameter_vector(geometry, center_mm) -> np.ndarray:
 def std_by_parameter(std: dict) -> dict:
     """A ``std`` block (file keys, as from the refinement or the CRLB) by reported parameter name (NaN where held)."""
     out = {}
-    for p, (k, i) in STD_KEYS.items():
-        v = std[k] if i is None else std[k][i]
+    for p in STD_KEYS:
+        v = block_value(std, p)
         out[p] = float("nan") if v is None else float(v)
     return out
 

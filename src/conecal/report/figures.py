@@ -6,10 +6,12 @@ import numpy as np
 
 from conecal.io.safe import write_atomic
 from conecal.model.geometry import ScannerGeometry
+from conecal.model.parameters import symbol, unit
 from conecal.report.history import HISTORY_PARAMETERS
+from conecal.report.summary import plus_minus
 
 __all__ = ["conventions_figure", "parameter_table", "PAPER_RESIDUALS", "calibration_report", "residual_arrows_figure",
-           "per_view_figure", "correlation_figure", "tracks_figure", "history_figure", "figure_png", "save_figure"]
+           "per_view_figure", "correlation_figure", "tracks_figure", "history_figure", "figure_png", "save_figure", "pyplot"]
 
 #: The paper's Tables 1-3 (residuum = estimate - truth, single noisy run from GEANT4 images).
 PAPER_RESIDUALS = {
@@ -218,6 +220,10 @@ def _report_histogram_panel(ax, norm) -> None:
     ax.set_ylabel("markers")
 
 
+#: The parameters of the calibration figure's text panel, in its order.
+_PANEL_ORDER = ("beta_deg", "gamma_deg", "D_mm", "Pu_mm", "Pv_mm", "Fx_mm", "Fy_mm", "Rx_mm", "Ry_mm", "Rz_mm")
+
+
 def _report_parameter_panel(ax, result, out: list) -> None:
     """The text panel: method, parameters with their standard deviations, noise and warnings."""
     ax.axis("off")
@@ -225,19 +231,8 @@ def _report_parameter_panel(ax, result, out: list) -> None:
     g = result.geometry
     if g is not None:
         std = getattr(result, "std", None) or {}
-
-        def pm(k, i=None):
-            if k not in std:
-                return ""
-            v = std[k] if i is None else std[k][i]
-            return " (held)" if v is None else f" +/- {v:.4f}"
-
-        F, R = g.source, g.detector_ref
-        lines += [f"beta   {g.beta_deg:10.4f}{pm('beta_deg')} deg", f"gamma  {g.gamma_deg:10.4f}{pm('gamma_deg')} deg",
-                  f"D      {g.D_mm:10.4f}{pm('sdd_mm')} mm", f"Pu     {g.Pu_mm:10.4f}{pm('principal_point_mm', 0)} mm",
-                  f"Pv     {g.Pv_mm:10.4f}{pm('principal_point_mm', 1)} mm", f"Fx     {F[0]:10.4f}{pm('source_mm', 0)} mm",
-                  f"Fy     {F[1]:10.4f}{pm('source_mm', 1)} mm", f"Rx     {R[0]:10.4f}{pm('detector_ref_mm', 0)} mm",
-                  f"Ry     {R[1]:10.4f}{pm('detector_ref_mm', 1)} mm", f"Rz     {R[2]:10.4f}{pm('detector_ref_mm', 2)} mm"]
+        p = g.parameters()
+        lines += [f"{symbol(n):6s} {p[n]:10.4f}{plus_minus(std, n, ' (held)')} {unit(n)}" for n in _PANEL_ORDER]
         if getattr(result, "sigma_mm", None):
             lines += ["", f"noise from residuals: {result.sigma_mm * 1e3:.2f} um", f"outliers left out: {len(out)}"]
     import textwrap
@@ -252,7 +247,15 @@ def _report_parameter_panel(ax, result, out: list) -> None:
 # the PNG page and the PDF pages share them; each ``*_figure`` wraps one in its own figure.
 
 
-def _pyplot():
+def pyplot():
+    """matplotlib.pyplot on the Agg backend (no display needed), imported when first asked for.
+
+    Examples
+    --------
+    >>> from conecal.report.figures import pyplot
+    >>> fig = pyplot().figure(figsize=(1, 1))
+    >>> pyplot().close(fig)
+    """
     import matplotlib
 
     matplotlib.use("Agg", force=False)
@@ -266,15 +269,15 @@ def figure_png(fig, dpi: int = 100) -> bytes:
 
     Examples
     --------
-    >>> from conecal.report.figures import figure_png, _pyplot
-    >>> figure_png(_pyplot().figure(figsize=(1, 1)))[:4]
+    >>> from conecal.report.figures import figure_png, pyplot
+    >>> figure_png(pyplot().figure(figsize=(1, 1)))[:4]
     b'\\x89PNG'
     """
     import io
 
     buf = io.BytesIO()
     fig.savefig(buf, format="png", dpi=dpi, bbox_inches=None if getattr(fig, "_conecal_laid_out", False) else "tight")
-    _pyplot().close(fig)
+    pyplot().close(fig)
     return buf.getvalue()
 
 
@@ -346,7 +349,7 @@ def draw_residual_arrows(ax, positions, residuals, angles=None, outlier_position
 
 def residual_arrows_figure(*args, **kwargs):
     """:func:`draw_residual_arrows` in a figure of its own (returned)."""
-    fig, ax = _pyplot().subplots(figsize=(7.5, 6.5))
+    fig, ax = pyplot().subplots(figsize=(7.5, 6.5))
     draw_residual_arrows(ax, *args, **kwargs)
     return _laid_out(fig, left=0.1, right=0.97, bottom=0.08, top=0.9)
 
@@ -370,7 +373,7 @@ def draw_per_view(ax, angles, per_view_rms, outlier_angles=(), *, unit="px", thr
 
 def per_view_figure(*args, **kwargs):
     """:func:`draw_per_view` in a figure of its own (returned)."""
-    fig, ax = _pyplot().subplots(figsize=(7.5, 3.6))
+    fig, ax = pyplot().subplots(figsize=(7.5, 3.6))
     draw_per_view(ax, *args, **kwargs)
     return _laid_out(fig, left=0.1, right=0.98, bottom=0.14, top=0.9)
 
@@ -388,13 +391,13 @@ def draw_correlation(ax, matrix, names, threshold: float = 0.99) -> None:
     for i in range(n):
         for j in range(n):
             if i != j and abs(R[i, j]) > threshold:
-                ax.add_patch(_pyplot().Rectangle((j - 0.5, i - 0.5), 1, 1, fill=False, ec="k", lw=1.5))
+                ax.add_patch(pyplot().Rectangle((j - 0.5, i - 0.5), 1, 1, fill=False, ec="k", lw=1.5))
     ax.set_title(f"parameter correlation (boxed: |r| > {threshold:g})", fontsize=10)
 
 
 def correlation_figure(*args, **kwargs):
     """:func:`draw_correlation` in a figure of its own (returned)."""
-    fig, ax = _pyplot().subplots(figsize=(7, 6))
+    fig, ax = pyplot().subplots(figsize=(7, 6))
     draw_correlation(ax, *args, **kwargs)
     return _laid_out(fig, left=0.14, right=0.97, bottom=0.16, top=0.93)
 
@@ -407,7 +410,7 @@ def draw_tracks(ax, image, measured=None, predicted=None, title="") -> None:
     img = np.asarray(image, dtype=float)
     lo, hi = np.percentile(img, [0.5, 99.5])
     ax.imshow(img, cmap="gray", vmin=lo, vmax=hi if hi > lo else lo + 1, interpolation="nearest")
-    colours = _pyplot().rcParams["axes.prop_cycle"].by_key()["color"]
+    colours = pyplot().rcParams["axes.prop_cycle"].by_key()["color"]
     labels = sorted(set(measured or {}) | set(predicted or {}))
     for k, lab in enumerate(labels):
         col = colours[k % len(colours)]
@@ -428,7 +431,7 @@ def draw_tracks(ax, image, measured=None, predicted=None, title="") -> None:
 
 def tracks_figure(*args, **kwargs):
     """:func:`draw_tracks` in a figure of its own (returned)."""
-    fig, ax = _pyplot().subplots(figsize=(7.5, 7))
+    fig, ax = pyplot().subplots(figsize=(7.5, 7))
     draw_tracks(ax, *args, **kwargs)
     return _laid_out(fig, left=0.1, right=0.97, bottom=0.08, top=0.93)
 
@@ -462,7 +465,7 @@ def history_figure(records, flags=None, path=None, parameters=None):
     import datetime as dt
 
 
-    plt = _pyplot()
+    plt = pyplot()
     names = tuple(parameters or HISTORY_PARAMETERS)
     ncol = 2
     nrow = (len(names) + ncol - 1) // ncol
@@ -511,8 +514,8 @@ def save_figure(fig, path, dpi: int = 100):
     Examples
     --------
     >>> import tempfile, os
-    >>> from conecal.report.figures import save_figure, _pyplot
-    >>> p = save_figure(_pyplot().figure(figsize=(1, 1)), os.path.join(tempfile.mkdtemp(), "f.png"))
+    >>> from conecal.report.figures import save_figure, pyplot
+    >>> p = save_figure(pyplot().figure(figsize=(1, 1)), os.path.join(tempfile.mkdtemp(), "f.png"))
     >>> p.suffix
     '.png'
     """
@@ -523,4 +526,4 @@ def save_figure(fig, path, dpi: int = 100):
     try:
         return write_atomic(path, lambda tmp: fig.savefig(tmp, format=fmt, dpi=dpi))
     finally:
-        _pyplot().close(fig)
+        pyplot().close(fig)

@@ -911,7 +911,7 @@ def _summary_lines(d: dict, command=None) -> list[str]:
 
 def _write_png(path, d, command):
 
-    plt = F._pyplot()
+    plt = F.pyplot()
     fig = plt.figure(figsize=(17, 10), layout="constrained")
     gs = fig.add_gridspec(2, 3, width_ratios=[1.3, 1.0, 1.0])
     r = d["residuals"]
@@ -949,7 +949,7 @@ def _write_pdf(path, d, command, inputs):
     from matplotlib.backends.backend_pdf import PdfPages
 
 
-    plt = F._pyplot()
+    plt = F.pyplot()
     figs = _figures(d)
 
     def text_page(lines, title):

@@ -16,28 +16,37 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["format_summary"]
+from conecal.model.parameters import STD_KEYS, block_value, symbol, unit
+
+__all__ = ["format_summary", "plus_minus"]
 
 
-def _pm(std, key, i=None) -> str:
-    """`` +/- std``, `` (held)`` for a held parameter (std None), nothing without a std block."""
-    if not std or key not in std:
+def plus_minus(std, name: str, held: str = " (held, not measured)") -> str:
+    """`` +/- std`` of a reported parameter, ``held`` for a held one (std None), nothing without a std block.
+
+    Examples
+    --------
+    >>> from conecal.report.summary import plus_minus
+    >>> plus_minus({"sdd_mm": 0.0429}, "D_mm"), plus_minus({"sdd_mm": None}, "D_mm"), plus_minus(None, "D_mm")
+    (' +/- 0.0429', ' (held, not measured)', '')
+    """
+    if not std or STD_KEYS[name][0] not in std:
         return ""
-    v = std[key] if i is None else std[key][i]
-    return " (held, not measured)" if v is None else f" +/- {v:.4f}"
+    v = block_value(std, name)
+    return held if v is None else f" +/- {v:.4f}"
 
 
 def _geometry_lines(r, std) -> list[str]:
-    g = r.geometry
-    F, R = g.source, g.detector_ref
-    lines = [f"  beta  = {g.beta_deg:10.5f}{_pm(std, 'beta_deg')} deg",
-             f"  gamma = {g.gamma_deg:10.5f}{_pm(std, 'gamma_deg')} deg",
-             f"  D     = {g.D_mm:10.4f}{_pm(std, 'sdd_mm')} mm",
-             f"  Pu    = {g.Pu_mm:10.4f}{_pm(std, 'principal_point_mm', 0)} mm   "
-             f"Pv = {g.Pv_mm:10.4f}{_pm(std, 'principal_point_mm', 1)} mm",
-             f"  F     = ({F[0]:.4f}{_pm(std, 'source_mm', 0)}, {F[1]:.4f}{_pm(std, 'source_mm', 1)}, 0) mm",
-             f"  R     = ({R[0]:.4f}{_pm(std, 'detector_ref_mm', 0)}, {R[1]:.4f}{_pm(std, 'detector_ref_mm', 1)}, "
-             f"{R[2]:.4f}{_pm(std, 'detector_ref_mm', 2)}) mm"]
+    p = r.geometry.parameters()
+
+    def value(name, fmt=".4f"):
+        return f"{p[name]:{fmt}}{plus_minus(std, name)}"
+
+    lines = [f"  {symbol(n):5s} = {value(n, '10.5f' if unit(n) == 'deg' else '10.4f')} {unit(n)}"
+             for n in ("beta_deg", "gamma_deg", "D_mm")]
+    lines += [f"  Pu    = {value('Pu_mm', '10.4f')} mm   Pv = {value('Pv_mm', '10.4f')} mm",
+              f"  F     = ({value('Fx_mm')}, {value('Fy_mm')}, 0) mm",
+              f"  R     = ({value('Rx_mm')}, {value('Ry_mm')}, {value('Rz_mm')}) mm"]
     c = r.phantom_center_mm
     lines.append(f"  phantom centre p0 = ({c[0]:.4f}, {c[1]:.4f}, {c[2]:.4f}) mm")
     if r.shift_direction is not None:

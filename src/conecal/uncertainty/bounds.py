@@ -80,8 +80,8 @@ def paper_bounds(geometry: ScannerGeometry, phantom: Octahedron, center_mm, R_ph
 
     Returns
     -------
-    dict with the bounds of ``|dD|``, ``|dPu|``, ``|dPv|`` (mm) and ``|dgamma|``, ``|dbeta|`` (deg),
-    and the per-view terms.
+    dict with the bounds of ``|dD|``, ``|dPu|``, ``|dPv|`` (mm) and ``|dgamma|``, ``|dbeta|`` (deg)
+    under their names of :data:`conecal.model.parameters.PARAMETERS`, and the per-view terms.
     """
     g, ph = geometry, phantom
     A = np.asarray(R_phantom2scanner, dtype=float)
@@ -101,5 +101,5 @@ def paper_bounds(geometry: ScannerGeometry, phantom: Octahedron, center_mm, R_ph
     dR = D * dw_xi + nu1 * bD / D + dr  # (80) to first order, |1 - mu| <= |dD| / D
     bgamma = math.degrees(math.atan((eps * a_yh + dr) / (2 * a_zh * math.cos(g.beta_rad))))  # eq. (51)
     bbeta = math.degrees(math.atan((eps * a_xh + dR) / (2 * a_zh)))  # eq. (51), nu = 2
-    return {"delta_m_mm": float(delta_m_mm), "sdd_mm": bD, "Pu_mm": bPu, "Pv_mm": bPv, "gamma_deg": bgamma,
+    return {"delta_m_mm": float(delta_m_mm), "D_mm": bD, "Pu_mm": bPu, "Pv_mm": bPv, "gamma_deg": bgamma,
             "beta_deg": bbeta, "per_view": views, "alpha_h": [float(a_xh), float(a_yh), float(a_zh)]}

@@ -30,9 +30,6 @@ from conecal.uncertainty.crlb import crlb
 
 __all__ = ["predict_accuracy", "suggest_placement", "format_plan"]
 
-_BOUND_KEYS = {"D_mm": "sdd_mm", "Pu_mm": "Pu_mm", "Pv_mm": "Pv_mm", "beta_deg": "beta_deg", "gamma_deg": "gamma_deg"}
-
-
 def two_view_std(geometry: ScannerGeometry, phantom: Octahedron, center_mm, R_phantom2scanner, noise_mm: float,
                  angles_deg=(0.0, 180.0)) -> np.ndarray:
     """Standard deviation of the two-view formulas, to first order in the marker noise.
@@ -87,7 +84,7 @@ def predict_accuracy(geometry: ScannerGeometry, delta_mm: float, center_mm, R_ph
     angles = np.atleast_1d(np.asarray(angles_deg, dtype=float))
     tv = two_view_std(geometry, ph, c, A, noise_mm)
     b = paper_bounds(geometry, ph, c, A, 3 * noise_mm)
-    bound = np.array([b[_BOUND_KEYS[p]] if p in _BOUND_KEYS else np.nan for p in PARAMETERS])
+    bound = np.array([b.get(p, np.nan) for p in PARAMETERS])
     c2 = std_vector(crlb(geometry, ph, angles_deg=[0.0, 180.0], noise_mm=noise_mm, center_mm=c, R_phantom2scanner=A)["std"])
     cn = std_vector(crlb(geometry, ph, angles_deg=angles, noise_mm=noise_mm, center_mm=c, R_phantom2scanner=A)["std"])
     return {"parameters": PARAMETERS, "two_view_std": tv, "paper_bound": bound, "crlb_two_views": c2,

@@ -9,7 +9,7 @@ from scipy.stats import t as student_t
 
 from conecal.calibration.quality import result_dict, spread_summary
 from conecal.model.geometry import ScannerGeometry
-from conecal.model.parameters import reported_name
+from conecal.model.parameters import file_values, reported_name
 
 __all__ = ["RefinementResult"]
 
@@ -90,7 +90,7 @@ class RefinementResult:
 
     def interval95(self, key: str):
         """(low, high) of the 95 % confidence interval of a reported key."""
-        v = np.asarray(_value_of(self, key), dtype=float)
+        v = np.asarray(file_values(self.geometry, self.phantom_center_mm, self.shift_direction)[key], dtype=float)
         h = self.t95 * np.asarray([np.nan if s is None else s for s in np.atleast_1d(self.std[key])], dtype=float)
         h = h.reshape(np.shape(v))
         return v - h, v + h
@@ -135,10 +135,3 @@ def _scaled(v, factor: float):
     if isinstance(v, (list, tuple)):
         return [None if x is None else float(x) * factor for x in v]
     return None if v is None else float(v) * factor
-
-
-def _value_of(res, key: str):
-    g = res.geometry
-    return {"beta_deg": g.beta_deg, "gamma_deg": g.gamma_deg, "source_mm": g.source, "detector_ref_mm": g.detector_ref,
-            "sdd_mm": g.D_mm, "principal_point_mm": g.principal_point_mm, "phantom_center_mm": res.phantom_center_mm,
-            "shift_direction": res.shift_direction}[key]
