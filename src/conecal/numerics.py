@@ -18,8 +18,8 @@ import math
 
 import numpy as np
 
-__all__ = ["finite_or_none", "numeric_jacobian", "wrap_angle", "angle_distance", "rotation_angle", "rotation_axis", "kabsch",
-           "tangent_basis"]
+__all__ = ["finite_or_none", "numeric_jacobian", "wrap_angle", "angle_distance", "rotation_angle", "rotation_axis",
+           "nearest_orthogonal", "kabsch", "similarity_fit", "tangent_basis"]
 
 
 def numeric_jacobian(f, x, rel_step: float = 1e-6) -> np.ndarray:
@@ -79,6 +79,29 @@ def rotation_axis(Q: np.ndarray) -> np.ndarray:
     return w / np.linalg.norm(w)
 
 
+def nearest_orthogonal(T: np.ndarray) -> np.ndarray:
+    """The orthogonal matrix nearest to T (polar decomposition); the sign of the determinant is kept.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from conecal.numerics import nearest_orthogonal
+    >>> np.allclose(nearest_orthogonal(2 * np.eye(3)), np.eye(3))
+    True
+    """
+    U, _, Vt = np.linalg.svd(T)
+    return U @ Vt
+
+
+def _proper_rotation(S: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The rotation R maximising trace(R^T S) (never a reflection), S's singular values and their signs."""
+    U, dd, Vt = np.linalg.svd(S)
+    E = np.ones(3)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+        E[2] = -1.0
+    return (U * E) @ Vt, dd, E
+
+
 def kabsch(source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The proper rigid motion (R, t) minimising sum |R source_i + t - target_i|^2 (Kabsch).
 
@@ -105,10 +128,46 @@ def kabsch(source: np.ndarray, target: np.ndarray) -> tuple[np.ndarray, np.ndarr
     a = np.asarray(source, dtype=float)
     b = np.asarray(target, dtype=float)
     ca, cb = a.mean(0), b.mean(0)
-    U, _, Vt = np.linalg.svd((b - cb).T @ (a - ca))
-    d = np.sign(np.linalg.det(U @ Vt)) or 1.0
-    R = U @ np.diag([1.0, 1.0, d]) @ Vt
+    R = _proper_rotation((b - cb).T @ (a - ca))[0]
     return R, cb - R @ ca
+
+
+def similarity_fit(design, target):
+    """The similarity (scale s, rotation R, translation t) with target ~ s R design + t: a scaled Kabsch.
+
+    Least squares over the point pairs (Umeyama 1991); R is a proper rotation.
+
+    Parameters
+    ----------
+    design, target : array_like, shape (n, 3)
+        Corresponding points.
+
+    Returns
+    -------
+    s : float
+    R : ndarray, shape (3, 3)
+    t : ndarray, shape (3,)
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from conecal.numerics import similarity_fit
+    >>> d = np.array([[0, 0, 0], [1, 0, 0], [0, 2, 0], [0, 0, 3.0]])
+    >>> R0 = np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1.0]])
+    >>> s, R, t = similarity_fit(d, 2 * d @ R0.T + 5)
+    >>> round(s, 9), bool(np.allclose(R, R0)), np.round(t, 9).tolist()
+    (2.0, True, [5.0, 5.0, 5.0])
+    """
+    X = np.asarray(design, dtype=float)
+    Y = np.asarray(target, dtype=float)
+    mx, my = X.mean(axis=0), Y.mean(axis=0)
+    Xc, Yc = X - mx, Y - my
+    var = np.mean(np.sum(Xc * Xc, axis=1))
+    if var <= 0:
+        return 1.0, np.eye(3), my - mx
+    R, dd, E = _proper_rotation(Yc.T @ Xc / X.shape[0])
+    s = float(np.sum(dd * E) / var)
+    return s, R, my - s * (R @ mx)
 
 
 def tangent_basis(e: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -28,9 +28,10 @@ from conecal.errors import ConecalError, DegenerateConfigurationError, Inconsist
 from conecal.measurements import Measurements
 from conecal.model.geometry import ScannerGeometry, rot_z
 from conecal.model.phantoms import Octahedron, PointPhantom
+from conecal.numerics import angle_distance, nearest_orthogonal
 from conecal.calibration.quality import reprojection_residuals, result_dict, spread_summary, summarize_residuals
 from conecal.calibration.coefficients import Coefficients, octahedron_coefficients, linear_coefficients
-from conecal.calibration.section3 import ANGLE_TOLERANCE_DEG, _orthonormalize, single_view_pose, two_view_geometry, shift_direction
+from conecal.calibration.section3 import ANGLE_TOLERANCE_DEG, single_view_pose, two_view_geometry, shift_direction
 from conecal.calibration.section5 import BETA_ZERO_REASON, beta_zero_geometry, quarter_turn_coefficients, rational_fit_coefficients
 
 __all__ = ["CalibrationResult", "calibrate", "ANALYTIC_METHODS", "pi_pairs", "view_coefficients", "Coefficients", "single_view_pose",
@@ -117,12 +118,6 @@ def view_coefficients(phantom, view) -> Coefficients:
     return linear_coefficients(off, view.uv(labels))
 
 
-def _angle_diff(a, b) -> float:
-    """Signed difference a - b wrapped to (-pi, pi]."""
-    d = (a - b) % (2 * math.pi)
-    return d - 2 * math.pi if d > math.pi else d
-
-
 def pi_pairs(views) -> list[tuple[int, int]]:
     """Pairs of unshifted views whose stage angles differ by pi (the two-view method's input)."""
     idx = [i for i, v in enumerate(views) if v.shift_mm == 0]
@@ -131,7 +126,7 @@ def pi_pairs(views) -> list[tuple[int, int]]:
         if i in used:
             continue
         for j in idx:
-            if j != i and j not in used and abs(abs(_angle_diff(views[j].angle_rad, views[i].angle_rad)) - math.pi) < 1e-7:
+            if j != i and j not in used and abs(angle_distance(views[j].angle_rad, views[i].angle_rad) - math.pi) < 1e-7:
                 pairs.append((i, j))
                 used.update((i, j))
                 break
@@ -277,7 +272,7 @@ def _combine_pairs(sols):
     combine = (lambda x: np.median(x, axis=0)) if len(sols) >= 3 else (lambda x: x.mean(0))
     geometry = ScannerGeometry.from_omega_vector(combine(omegas))
     center = combine(centers)
-    A = _orthonormalize(sum(rot_z(-a) @ s.R_phantom2scanner for a, s in sols))
+    A = nearest_orthogonal(sum(rot_z(-a) @ s.R_phantom2scanner for a, s in sols))
     spread = {}
     for _, s in sols:
         for k, val in s.spread.items():

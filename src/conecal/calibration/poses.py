@@ -23,7 +23,8 @@ import numpy as np
 
 from conecal.errors import DegenerateConfigurationError, InconsistentDataError
 from conecal.model.geometry import ScannerGeometry, rot_z
-from conecal.calibration.section3 import ANGLE_TOLERANCE_DEG, SingleViewPose, _orthonormalize
+from conecal.numerics import angle_distance, nearest_orthogonal, rotation_angle
+from conecal.calibration.section3 import ANGLE_TOLERANCE_DEG, SingleViewPose
 
 __all__ = ["geometry_from_poses"]
 
@@ -46,8 +47,8 @@ def geometry_from_poses(poses: list[SingleViewPose], angles_rad) -> tuple[Scanne
     # check the declared angles against the measured rotations
     for T, a in zip(poses[1:], th[1:]):
         Q = T0.T @ T.Theta
-        ang = math.acos(np.clip((np.trace(Q) - 1) / 2, -1, 1))
-        d = abs((a - th[0] + math.pi) % (2 * math.pi) - math.pi)
+        ang = rotation_angle(Q)
+        d = angle_distance(a, th[0])
         if abs(ang - d) > math.radians(ANGLE_TOLERANCE_DEG):
             raise InconsistentDataError(
                 f"views at {math.degrees(th[0]):g} and {math.degrees(a):g} deg: the phantom turned by "
@@ -71,7 +72,7 @@ def geometry_from_poses(poses: list[SingleViewPose], angles_rad) -> tuple[Scanne
     gamma = math.atan(w[1] / w[2])
     GB = ScannerGeometry.from_omega(beta_rad=beta, gamma_rad=gamma, Fx_mm=1.0, Fy_mm=0.0, D_mm=1.0, Pu_mm=0.0,
                                     Pv_mm=0.0).R_scanner2det
-    A = _orthonormalize(sum(rot_z(-a) @ GB.T @ p.Theta for p, a in zip(poses, th)))
+    A = nearest_orthogonal(sum(rot_z(-a) @ GB.T @ p.Theta for p, a in zip(poses, th)))
     D = float(np.mean([p.D_mm for p in poses]))
     Pu = float(np.mean([p.principal_point_mm[0] for p in poses]))
     Pv = float(np.mean([p.principal_point_mm[1] for p in poses]))

@@ -19,6 +19,7 @@ import math
 import numpy as np
 
 from conecal.errors import DegenerateConfigurationError, InconsistentDataError
+from conecal.numerics import nearest_orthogonal, rotation_angle
 from conecal.model.geometry import R_scanner2det, ScannerGeometry, ViewPose, rot_z
 from conecal.calibration.coefficients import Coefficients
 
@@ -31,12 +32,6 @@ MIN_ALPHA_ZH = 0.1
 #: Declared and measured rotation between two views may differ by this much before conecal
 #: refuses the data (noise gives a few hundredths of a degree).
 ANGLE_TOLERANCE_DEG = 3.0
-
-
-def _orthonormalize(T: np.ndarray) -> np.ndarray:
-    """Nearest orthogonal matrix (polar decomposition), keeping the sign of the determinant."""
-    U, _, Vt = np.linalg.svd(T)
-    return U @ Vt
 
 
 @dataclass(frozen=True)
@@ -103,7 +98,7 @@ def single_view_pose(coef: Coefficients) -> SingleViewPose:
             "v was probably taken from the row index without a flip; use v = (r_ref - r) * pitch "
             "(v up, seen from the source), or check that the labels +t, +s, +h form a right-handed frame"
         )
-    T = _orthonormalize(Traw)
+    T = nearest_orthogonal(Traw)
     F_minus_p0 = np.array([D, Pu - coef.u0, Pv - coef.v0]) / tau0  # eq. (25), detector frame
     return SingleViewPose(D_mm=D, D_values_mm=(D_a, D_b), principal_point_mm=np.array([Pu, Pv]), tau0=tau0,
                           Theta=T, Theta_raw=Traw, source_det_mm=F_minus_p0, coefficients=coef)
@@ -153,7 +148,7 @@ def two_view_geometry(v0: SingleViewPose, v1: SingleViewPose) -> TwoViewSolution
     M = R_scanner2det(beta, gamma)
     # measured rotation between the views: Theta1 Theta0^T = GB Rz(pi) (GB)^T
     Rrel = v1.Theta @ v0.Theta.T
-    ang = math.degrees(math.acos(np.clip((np.trace(Rrel) - 1) / 2, -1, 1)))
+    ang = math.degrees(rotation_angle(Rrel))
     cg, sg, cb, sb = math.cos(gamma), math.sin(gamma), math.cos(beta), math.sin(beta)
     UV = []
     taus = []
@@ -173,7 +168,7 @@ def two_view_geometry(v0: SingleViewPose, v1: SingleViewPose) -> TwoViewSolution
     geometry = ScannerGeometry.from_omega(beta_rad=beta, gamma_rad=gamma, Fx_mm=Fx, Fy_mm=Fy, D_mm=D, Pu_mm=Pu, Pv_mm=Pv)
     A0 = M.T @ v0.Theta  # eq. (9): Theta0 = GB A
     A1 = rot_z(-math.pi) @ M.T @ v1.Theta
-    A = _orthonormalize(A0 + A1)
+    A = nearest_orthogonal(A0 + A1)
     spread = {
         "D_mm": [*v0.D_values_mm, *v1.D_values_mm],
         "Pu_mm": [float(v0.principal_point_mm[0]), float(v1.principal_point_mm[0])],

@@ -23,9 +23,9 @@ import sys
 import numpy as np
 
 from conecal.errors import ConecalError
-from conecal.io.formats import MAX_ANGLE_DEG, load_geometry
+from conecal.io.formats import load_geometry
 from conecal.io.safe import check_outputs
-from conecal.io.text import read_number
+from conecal.io.text import MAX_VIEWS, parse_angles, read_number
 from conecal.io.scan import load_scan_header
 from conecal.model.detector import DetectorGrid
 from conecal.model.geometry import ScannerGeometry
@@ -36,8 +36,6 @@ __all__ = ["MAX_VIEWS", "parse_floats", "parse_angles", "float_list", "angles", 
            "add_detector_options", "geometry_from_args", "detector_from_args", "orientation_matrix",
            "refuse_overwrite", "warn"]
 
-#: The most views an angle list may hold (a full turn at 0.0036 deg steps).
-MAX_VIEWS = 100_000
 
 
 def parse_floats(text: str, n: int | None = None, what: str = "value") -> list[float]:
@@ -67,53 +65,6 @@ def parse_floats(text: str, n: int | None = None, what: str = "value") -> list[f
     vals = [read_number(e, what) for e in entries if e.strip()]
     if n is not None and len(vals) != n:
         raise ConecalError(f"{what} needs {n} comma-separated numbers, got {text!r}")
-    return vals
-
-
-def _check_angles(vals, what: str, text: str) -> None:
-    if any(abs(v) > MAX_ANGLE_DEG for v in vals):
-        raise ConecalError(f"{what} {text!r}: stage angles lie within +/-{MAX_ANGLE_DEG:g} deg (100 turns); "
-                           "give angles in degrees")
-
-
-def parse_angles(text: str, what: str = "angles") -> np.ndarray:
-    """Angles in degrees: a comma list ``0,90,180`` or ``start:stop:step`` (stop excluded).
-
-    At most :data:`MAX_VIEWS` angles, each within +/- ``MAX_ANGLE_DEG`` (100 turns); the count
-    is checked before any array is made.
-
-    Raises
-    ------
-    ConecalError
-        For unreadable text, an empty entry, angles out of range, no views, or more than
-        :data:`MAX_VIEWS` of them.
-
-    Examples
-    --------
-    >>> from conecal.cli.common import parse_angles
-    >>> parse_angles("-90,0,90").tolist()
-    [-90.0, 0.0, 90.0]
-    """
-    if ":" in text:
-        parts = text.split(":")
-        if len(parts) != 3:
-            raise ConecalError(f"cannot read {what} {text!r}: use start:stop:step, e.g. 0:360:10")
-        a, b, s = parse_floats(",".join(parts), 3, what)
-        _check_angles((a, b, s), what, text)
-        if s == 0 or (b - a) / s <= 0:
-            raise ConecalError(f"{what} {text!r} give no views: the step must go from start towards stop")
-        views = (b - a) / s
-        if views > MAX_VIEWS:
-            raise ConecalError(f"{what} {text!r} give {views:.0f} views; at most {MAX_VIEWS} are allowed: use a "
-                               "larger step")
-        count = math.ceil(views - 1e-9)
-        return np.arange(a, b - 1e-9 * s, s)[:count]
-    if text.count(",") >= MAX_VIEWS:
-        raise ConecalError(f"{what}: more than {MAX_VIEWS} angles given; at most {MAX_VIEWS} are allowed")
-    vals = np.array(parse_floats(text, None, what))
-    if vals.size == 0:
-        raise ConecalError(f"no {what} given")
-    _check_angles(vals, what, text)
     return vals
 
 

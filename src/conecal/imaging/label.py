@@ -37,6 +37,8 @@ import math
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
+from conecal.numerics import similarity_fit
+
 from .track import Tracks, track_points, track_reprojection_rms
 
 __all__ = ["Labelling", "label_tracks", "similarity_fit", "provisional_points"]
@@ -116,47 +118,6 @@ class Labelling:
         [None, 'b']
         """
         return [self.label_of_track.get(int(i)) for i in track_indices]
-
-
-def similarity_fit(design, target):
-    """Least-squares similarity ``target = s R design + t`` (Umeyama, proper rotation).
-
-    Parameters
-    ----------
-    design, target : array_like, shape (n, 3)
-        Corresponding points, n >= 2 (the rotation about the line is arbitrary for collinear
-        points).
-
-    Returns
-    -------
-    s : float
-    R : ndarray, shape (3, 3)
-    t : ndarray, shape (3,)
-
-    Examples
-    --------
-    >>> import numpy as np
-    >>> d = np.array([[0, 0, 0], [1, 0, 0], [0, 2, 0], [0, 0, 3.0]])
-    >>> R0 = np.array([[0, -1, 0], [1, 0, 0], [0, 0, 1.0]])
-    >>> s, R, t = similarity_fit(d, 2 * d @ R0.T + 5)
-    >>> round(s, 9), bool(np.allclose(R, R0)), np.round(t, 9).tolist()
-    (2.0, True, [5.0, 5.0, 5.0])
-    """
-    X = np.asarray(design, dtype=float)
-    Y = np.asarray(target, dtype=float)
-    mx, my = X.mean(axis=0), Y.mean(axis=0)
-    Xc, Yc = X - mx, Y - my
-    var = np.mean(np.sum(Xc * Xc, axis=1))
-    if var <= 0:
-        return 1.0, np.eye(3), my - mx
-    S = Yc.T @ Xc / X.shape[0]
-    U, dd, Vt = np.linalg.svd(S)
-    E = np.ones(3)
-    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
-        E[2] = -1.0
-    R = (U * E) @ Vt
-    s = float(np.sum(dd * E) / var)
-    return s, R, my - s * (R @ mx)
 
 
 def _min_spacing(D):

@@ -12,6 +12,7 @@ from conecal.errors import ConecalError
 from conecal.io.jsonfile import write_json_atomic
 from conecal.io.safe import staged_folder
 from conecal.io.scan import SCAN_FORMAT, write_tiff
+from conecal.io.text import MAX_VIEWS
 from conecal.model.detector import DetectorGrid
 from conecal.model.geometry import ScannerGeometry
 from conecal.model.markers import ImageSettings, Marker
@@ -215,8 +216,8 @@ def simulate_phantom_scan(out_dir, geometry: ScannerGeometry, det: DetectorGrid,
     if (settings.gain_sigma > 0 or settings.dark) and not flat:
         raise ConecalError("a detector gain or dark level needs the flat (and dark) images: simulate with flat=True")
     angles = np.atleast_1d(np.asarray(angles_deg, dtype=float))
-    if angles.size > 100_000:
-        raise ConecalError(f"{angles.size} views is more than the 100000 conecal simulates; give fewer angles")
+    if angles.size > MAX_VIEWS:
+        raise ConecalError(f"{angles.size} views is more than the {MAX_VIEWS} conecal simulates; give fewer angles")
     shifts = np.zeros_like(angles) if shifts_mm is None else np.broadcast_to(np.asarray(shifts_mm, float), angles.shape)
     _check_in_field(geometry, pts, angles)
     hold = None

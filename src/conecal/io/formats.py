@@ -14,6 +14,7 @@ import numpy as np
 
 from conecal.errors import ConecalError, FormatError
 from conecal.io.jsonfile import MAX_ABS_MM, check_format, number, read_json, write_json_atomic
+from conecal.io.text import MAX_ANGLE_DEG, MAX_VIEWS
 from conecal.measurements import MEASUREMENTS_FORMAT, Measurements, View
 from conecal.model.geometry import ScannerGeometry
 from conecal.model.phantoms import Octahedron, PointPhantom, PointSet, UnknownPointSet
@@ -33,8 +34,6 @@ __all__ = [
 ]
 
 GEOMETRY_FORMAT = "conecal/geometry@1"
-#: The largest stage angle magnitude in a file (deg): 100 turns.
-MAX_ANGLE_DEG = 36_000.0
 
 
 def parse_phantom(spec, src: str = "phantom", views=None):
@@ -111,10 +110,6 @@ def _unknown_points(spec, src, views):
         return UnknownPointSet(spec["scale"], guess, labels)
     except ConecalError as exc:
         raise FormatError(f"{src}: phantom: {exc}") from None
-
-
-#: The most views a measurements file may hold.
-MAX_VIEWS = 100_000
 
 
 def measurements_from_dict(obj: dict, src: str = "measurements") -> Measurements:

@@ -19,6 +19,7 @@ from conecal.errors import ConecalError, FormatError
 from conecal.io.formats import parse_phantom
 from conecal.io.jsonfile import MAX_ABS_MM, check_format, number, read_json
 from conecal.io.safe import write_atomic
+from conecal.io.text import MAX_ANGLE_DEG
 from conecal.model.detector import DetectorGrid
 from conecal.model.markers import Marker
 from conecal.model.phantoms import NoPhantom
@@ -32,8 +33,6 @@ MIN_PITCH_MM, MAX_PITCH_MM = 1e-4, 100.0
 MAX_REFERENCE_PX = 1e7
 #: The most images a manifest may list.
 MAX_IMAGES = 600_000
-#: The largest stage angle magnitude in a file (deg): 100 turns.
-MAX_ANGLE_DEG = 36_000.0
 #: The largest page or frame index, and the most frames averaged into one flat or dark image.
 MAX_INDEX = 2**31 - 1
 MAX_AVERAGED = 10_000

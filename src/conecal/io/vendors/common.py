@@ -9,15 +9,13 @@ import re
 from pathlib import Path
 
 from conecal.errors import FormatError
-from conecal.io.formats import MAX_ANGLE_DEG
+from conecal.io.text import MAX_ANGLE_DEG, MAX_VIEWS
 
 __all__ = ["SCAN_FORMAT", "MAX_VIEWS", "MAX_ANGLE_DEG", "check_turn", "VendorFormatError", "where", "number", "integer", "relative_path",
            "check_views", "check_angles", "tiff_shape", "mirror_phantom", "build_manifest", "data_anchor",
            "inside_folder", "sense_assumed", "numbered_tiffs"]
 
 SCAN_FORMAT = "conecal/scan@1"
-#: the largest number of views a reader accepts
-MAX_VIEWS = 100_000
 
 
 class VendorFormatError(FormatError, ValueError):

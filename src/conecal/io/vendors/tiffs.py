@@ -12,76 +12,22 @@ from pathlib import Path
 import numpy as np
 import tifffile
 
-from conecal.io.vendors.common import (MAX_ANGLE_DEG, MAX_VIEWS, VendorFormatError, build_manifest, check_views, data_anchor,
-                                      inside_folder, number, relative_path)
+from conecal.io.text import parse_angles as read_angles
+from conecal.io.vendors.common import (VendorFormatError, build_manifest, check_views, data_anchor, inside_folder, number,
+                                      relative_path)
 
 __all__ = ["scan_from_tiffs", "parse_angles"]
 
 
-def parse_angles(spec, src="angles_deg") -> list[float]:
-    """Stage angles from a sequence of numbers or a string ``"a,b,c"`` / ``"start:stop:step"``.
+def parse_angles(spec, src="angles_deg") -> np.ndarray:
+    """Stage angles (deg) from a sequence of numbers or a string ``"a,b,c"`` / ``"start:stop:step"``.
 
-    Parameters
-    ----------
-    spec : sequence of float or str
-        The angles; in the ``start:stop:step`` form ``stop`` is excluded.
-    src : str
-        Named in error messages.
-
-    Returns
-    -------
-    list of float
-        The angles in degrees (at most ``MAX_VIEWS``).
+    :func:`conecal.io.text.parse_angles` (``stop`` excluded, at most ``MAX_VIEWS`` angles), its
+    refusals raised as :class:`VendorFormatError` naming ``src``.
     """
     if spec is None:
         raise VendorFormatError(f"{src}: the stage angles are needed for TIFF sources; give --angles-deg")
-    if isinstance(spec, str):
-        s = spec.strip()
-        if ":" in s:
-            return _angle_range(s, spec, src)
-        # commas or blanks between the angles; an empty entry ("0,,90") is an error, not a skipped view
-        spec = re.split(r"\s*,\s*|\s+", s) if s else [""]
-    try:
-        vals = list(spec)
-    except TypeError:
-        raise VendorFormatError(f"{src}: give a list of numbers or a string, got {type(spec).__name__}") from None
-    if len(vals) > MAX_VIEWS:
-        check_views(len(vals), src)
-    out = [_angle(x, i, src) for i, x in enumerate(vals)]
-    big = [a for a in out if not abs(a) <= MAX_ANGLE_DEG]
-    if big:
-        raise VendorFormatError(f"{src}: the angle {big[0]:g} deg is beyond {MAX_ANGLE_DEG:g} deg (100 turns); "
-                                "give stage angles in degrees")
-    return out
-
-
-def _angle(x, i: int, src) -> float:
-    """One angle of a list, finite; an empty entry or a word is named by its place."""
-    try:
-        return number(x, f"{src}[{i}]", src)
-    except VendorFormatError:
-        raise VendorFormatError(f"{src}[{i}] = {x!r} is not a finite number; give the angles as numbers in degrees, "
-                                "separated by commas") from None
-
-
-def _angle_range(s: str, spec: str, src) -> list[float]:
-    """The angles of ``start:stop:step`` (stop excluded), each within +-MAX_ANGLE_DEG."""
-    parts = s.split(":")
-    if len(parts) != 3:
-        raise VendorFormatError(f"{src}: {spec!r}: use start:stop:step")
-    a, b, st = (number(x, src, src) for x in parts)
-    if st == 0:
-        raise VendorFormatError(f"{src}: {spec!r}: the step must not be 0")
-    if not (abs(a) <= MAX_ANGLE_DEG and abs(b) <= MAX_ANGLE_DEG):
-        raise VendorFormatError(f"{src}: {spec!r}: start and stop must lie within {MAX_ANGLE_DEG:g} deg (100 turns)")
-    count = (b - a) / st
-    if not count < MAX_VIEWS + 1:
-        raise VendorFormatError(f"{src}: {spec!r} gives {count:.3g} views; at most {MAX_VIEWS} (check the step)")
-    n = int(np.floor(count - 1e-9)) + 1
-    if n < 1:
-        raise VendorFormatError(f"{src}: {spec!r} gives no angle; check start, stop and step")
-    check_views(n, src)
-    return [a + k * st for k in range(n)]
+    return read_angles(spec, str(src), error=VendorFormatError)
 
 
 def _pitch(p, src="pixel_pitch_mm") -> tuple[float, float]:
