@@ -1,0 +1,70 @@
+"""The model fit's solver: damped Gauss-Newton (Levenberg-Marquardt) steps on the Pearson residuals."""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = ["levenberg_marquardt"]
+
+
+def levenberg_marquardt(fun, x0, free, max_iter=30, tol=1e-2):
+    """Solve J' r = 0 over the free parameters; fun(x) -> (r, J) with J of all parameters.
+
+    Far from the solution (a Gauss-Newton step longer than one standard deviation,
+    dx' J'J dx > 1) the steps are damped and must lower |r|^2 (Levenberg-Marquardt); near it
+    plain Gauss-Newton steps are taken. J is the smooth derivative of the pixels' means (see
+    :func:`~conecal.imaging.localise.ball.k_model_ball`), not the derivative of the point rays: its root differs from the
+    least-squares minimum of the point-sampled model by a fraction of a standard deviation and is
+    the estimator (an unbiased estimating equation, as E r = 0 at the truth). Converged when the
+    step is below sqrt(tol) standard deviations; that last step is taken without a new evaluation.
+    Returns (x, r, H, nfev, converged) with H = J'J of the free parameters at the last evaluation.
+    """
+    x = x0.copy()
+    all_free = bool(free.all())
+    r, J = fun(x)
+    cost = float(r @ r)
+    lam = 1e-3
+    nfev = 1
+    for _ in range(max_iter):
+        Jf = J if all_free else J[:, free]
+        H = Jf.T @ Jf
+        g = Jf.T @ r
+        try:
+            gn = np.linalg.solve(H, -g)
+            size_gn = float(-(gn @ g))  # gn' H gn
+        except np.linalg.LinAlgError:
+            gn, size_gn = None, np.inf
+        if size_gn < tol:
+            x = x.copy()
+            x[free] += gn
+            return x, r, H, nfev, True
+        if size_gn <= 1.0:  # near the solution: Gauss-Newton
+            x = x.copy()
+            x[free] += gn
+            r, J = fun(x)
+            nfev += 1
+            cost = float(r @ r)
+            continue
+        dg = np.diag(H).copy()
+        dg[dg <= 0] = 1.0
+        while True:
+            try:
+                dx = -np.linalg.solve(H + lam * np.diag(dg), g)
+            except np.linalg.LinAlgError:
+                dx = None
+            if dx is not None:
+                xn = x.copy()
+                xn[free] += dx
+                rn, Jn = fun(xn)
+                nfev += 1
+                cn = float(rn @ rn)
+                if np.isfinite(cn) and cn <= cost:
+                    break
+            lam *= 10
+            if lam > 1e6:
+                return x, r, H, nfev, False
+        x, r, J, cost = xn, rn, Jn, cn
+        lam = max(lam / 10, 1e-6)
+    Jf = J if all_free else J[:, free]
+    return x, r, Jf.T @ Jf, nfev, False
+
