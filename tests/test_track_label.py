@@ -11,7 +11,9 @@ import numpy as np
 import pytest
 
 from conecal.imaging.label import label_tracks, provisional_points, similarity_fit
-from conecal.imaging.track import Tracks, fit_orbit_model, link_tracks, track_points
+from conecal.imaging.orbit import fit_orbit_model
+from conecal.imaging.track import Tracks, link_tracks
+from conecal.imaging.triangulate import track_points
 
 SOD, SDD, PP = 200.0, 500.0, (1.0, -2.0)
 

@@ -38,7 +38,8 @@ from conecal.errors import ConecalError, InconsistentDataError
 from conecal.imaging.label import label_tracks, provisional_points
 from conecal.imaging.localise import attenuation, ball_centroid, cone_line_fit, find_blobs, fit_marker
 from conecal.imaging.projections import check_fields
-from conecal.imaging.track import link_tracks, track_points
+from conecal.imaging.track import link_tracks
+from conecal.imaging.triangulate import track_points
 from conecal.io.formats import geometry_from_dict
 from conecal.io.scan import load_scan, read_image
 from conecal.measurements import Measurements, View, same_angle
@@ -555,7 +556,7 @@ def ideal_tracks(uv_tracks: np.ndarray, geometry: ScannerGeometry) -> tuple[np.n
 
     Each (u, v) defines a ray from the source; the ray meets the plane perpendicular to the
     source-to-axis line at distance D from the source at (u', v'), the coordinates of the ideal
-    scanner of :mod:`conecal.imaging.track` (source on +x, u' along +y, v' along +z, the
+    scanner of :mod:`conecal.imaging.triangulate` (source on +x, u' along +y, v' along +z, the
     principal point at 0) after a turn of the frame about z that puts the source on x (a
     constant offset of the stage angle, which the labelling does not see).
 

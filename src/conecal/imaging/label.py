@@ -3,7 +3,7 @@
 Method
 ------
 1. **Triangulate.** Each track is triangulated with a nominal ideal geometry
-   (:func:`conecal.imaging.track.track_points`); tracks seen in too few views, or whose
+   (:func:`conecal.imaging.triangulate.track_points`); tracks seen in too few views, or whose
    reprojection residual is far beyond the others' (two markers mixed in one track), are left
    out.
 2. **Propose.** The phantom's pose is unknown and the nominal geometry rough, so the design
@@ -39,7 +39,8 @@ from scipy.optimize import linear_sum_assignment
 
 from conecal.numerics import similarity_fit
 
-from .track import Tracks, track_points, track_reprojection_rms
+from .track import Tracks
+from .triangulate import track_points, track_reprojection_rms
 
 __all__ = ["Labelling", "label_tracks", "similarity_fit", "provisional_points"]
 
@@ -178,10 +179,11 @@ def label_tracks(tracks, angles_deg, points_mm, *, Fx_mm: float, D_mm: float,
     Examples
     --------
     >>> import numpy as np
-    >>> from conecal.imaging.track import Tracks, _project
+    >>> from conecal.imaging.track import Tracks
+    >>> from conecal.imaging.triangulate import project_ideal
     >>> design = {"a": [0, 0, -10.0], "b": [20.0, 0, 0], "c": [0, 15.0, 12.0]}
     >>> ang = np.arange(0, 360, 10.0)
-    >>> uv = _project(np.array(list(design.values()))[[2, 0, 1]], ang, 200.0, 400.0, (0, 0))
+    >>> uv = project_ideal(np.array(list(design.values()))[[2, 0, 1]], ang, 200.0, 400.0, (0, 0))
     >>> tr = Tracks(uv, np.zeros(uv.shape[:2], int), [], ang)
     >>> label_tracks(tr, ang, design, Fx_mm=200.0, D_mm=400.0).label_of_track
     {0: 'c', 1: 'a', 2: 'b'}
@@ -519,7 +521,7 @@ def provisional_points(tracks, angles_deg, *, Fx_mm: float, D_mm: float,
     """Starting coordinates for a phantom whose coordinates are not known.
 
     Each track seen in at least ``min_views`` views is triangulated with the nominal geometry
-    (:func:`conecal.imaging.track.track_points`) and named ``m00``, ``m01``, ... from the top
+    (:func:`conecal.imaging.triangulate.track_points`) and named ``m00``, ``m01``, ... from the top
     (largest z) down. The points are in the object frame at stage angle 0; a calibration of the
     scanner and the points together starts from them.
 
@@ -540,9 +542,10 @@ def provisional_points(tracks, angles_deg, *, Fx_mm: float, D_mm: float,
     Examples
     --------
     >>> import numpy as np
-    >>> from conecal.imaging.track import Tracks, _project
+    >>> from conecal.imaging.track import Tracks
+    >>> from conecal.imaging.triangulate import project_ideal
     >>> ang = np.arange(0, 360, 30.0)
-    >>> uv = _project(np.array([[10.0, 0, -5], [0, 8.0, 5]]), ang, 100.0, 200.0, (0, 0))
+    >>> uv = project_ideal(np.array([[10.0, 0, -5], [0, 8.0, 5]]), ang, 100.0, 200.0, (0, 0))
     >>> pts, which = provisional_points(Tracks(uv, np.zeros(uv.shape[:2], int)), ang,
     ...                                 Fx_mm=100.0, D_mm=200.0)
     >>> which, np.round(pts["m00"], 6).tolist()

@@ -1,16 +1,10 @@
-"""Link marker shadows over the views of a rotation into tracks, and triangulate the tracks.
+"""Link marker shadows over the views of a rotation into tracks.
 
 Method
 ------
 Over a rotation each marker turns on a circle about the axis, so its shadow moves on a smooth
-track. For any pinhole geometry (any detector tilt) the projection of a circle about z is the
-*circular-orbit model*
-
-    u(theta) = (a1 cos theta + a2 sin theta + a3) / (1 + c1 cos theta + c2 sin theta)
-    v(theta) = (b1 cos theta + b2 sin theta + b3) / (1 + c1 cos theta + c2 sin theta)
-
-eight numbers per marker, linear in them once multiplied out (the projection matrix applied to
-``Rz(theta) p``). :func:`link_tracks` works in four steps:
+track: the *circular-orbit model* of :mod:`conecal.imaging.orbit`. :func:`link_tracks` works in
+four steps (3 and 4 in :mod:`conecal.imaging.pieces`):
 
 1. **Order.** Views are visited by stage angle (mod 360), starting after the largest angular
    gap, so unsorted views, partial scans and any step are handled alike.
@@ -34,8 +28,7 @@ eight numbers per marker, linear in them once multiplied out (the projection mat
    when the track's orbit model predicts them within a few noise levels and no other track is
    close; pieces still shorter than ``min_length`` are dissolved and reported.
 
-:func:`track_points` triangulates each track with a nominal ideal geometry (no tilts): it gives
-the labelling its 3D points, and an unknown-coordinate phantom its starting coordinates.
+:func:`conecal.imaging.triangulate.track_points` triangulates the tracks.
 
 Only numpy and scipy are used.
 """
@@ -48,7 +41,10 @@ import math
 import numpy as np
 from scipy.optimize import linear_sum_assignment
 
-__all__ = ["Tracks", "link_tracks", "track_points", "fit_orbit_model", "track_reprojection_rms"]
+from conecal.imaging.orbit import fit_orbit_model
+from conecal.imaging.pieces import join_pieces
+
+__all__ = ["Tracks", "link_tracks"]
 
 _BIG = 1e12
 
@@ -105,78 +101,6 @@ class Tracks:
     def lengths(self) -> np.ndarray:
         """Number of views in which each track has a detection."""
         return (self.detection_index >= 0).sum(axis=1)
-
-
-# ----------------------------------------------------------------------------- orbit model
-
-
-def _orbit_design(t, u, v):
-    c, s = np.cos(t), np.sin(t)
-    n = t.size
-    M = np.zeros((2 * n, 8))
-    M[:n, 0], M[:n, 1], M[:n, 2] = c, s, 1.0
-    M[n:, 3], M[n:, 4], M[n:, 5] = c, s, 1.0
-    M[:n, 6], M[:n, 7] = -u * c, -u * s
-    M[n:, 6], M[n:, 7] = -v * c, -v * s
-    return M, np.concatenate([u, v])
-
-
-def _orbit_eval(params, t):
-    a1, a2, a3, b1, b2, b3, c1, c2 = params
-    c, s = np.cos(t), np.sin(t)
-    den = 1.0 + c1 * c + c2 * s
-    return np.stack([(a1 * c + a2 * s + a3) / den, (b1 * c + b2 * s + b3) / den], axis=-1)
-
-
-def fit_orbit_model(angles_rad, uv_mm, iterations: int = 3):
-    """Fit the circular-orbit model to one marker's shadow positions.
-
-    The model ``u = (a1 cos t + a2 sin t + a3) / (1 + c1 cos t + c2 sin t)``, ``v`` likewise with
-    ``b1, b2, b3`` and the same denominator, is the projection of a circle about the rotation
-    axis by any pinhole geometry. It is solved as a linear least-squares problem, reweighted by
-    the denominator so that the residual is the distance on the detector.
-
-    Parameters
-    ----------
-    angles_rad : array_like, shape (n,)
-        Stage angles of the observations (radians).
-    uv_mm : array_like, shape (n, 2)
-        Shadow positions (mm). At least four observations are needed.
-    iterations : int
-        Reweighting iterations.
-
-    Returns
-    -------
-    params : ndarray, shape (8,)
-        ``(a1, a2, a3, b1, b2, b3, c1, c2)``.
-    residual_mm : ndarray, shape (n, 2)
-        Measured minus modelled positions.
-
-    Examples
-    --------
-    >>> import numpy as np
-    >>> t = np.radians(np.arange(0, 360, 10.0))
-    >>> den = 1 - 0.2 * np.cos(t + 0.3)
-    >>> uv = np.stack([60 * np.sin(t + 0.3) / den, 10 / den], axis=1)
-    >>> p, r = fit_orbit_model(t, uv)
-    >>> bool(np.abs(r).max() < 1e-9)
-    True
-    """
-    t = np.asarray(angles_rad, dtype=float)
-    uv = np.asarray(uv_mm, dtype=float)
-    if t.size < 4:
-        raise ValueError("the circular-orbit model needs at least four observations")
-    M, rhs = _orbit_design(t, uv[:, 0], uv[:, 1])
-    w = np.ones(t.size)
-    params = None
-    for _ in range(max(1, iterations)):
-        ww = np.concatenate([w, w])
-        params = np.linalg.lstsq(M * ww[:, None], rhs * ww, rcond=None)[0]
-        den = 1.0 + params[6] * np.cos(t) + params[7] * np.sin(t)
-        if np.any(den <= 0.05):
-            break
-        w = 1.0 / den
-    return params, uv - _orbit_eval(params, t)
 
 
 # ----------------------------------------------------------------------------- prediction
@@ -330,7 +254,7 @@ def link_tracks(detections, angles_deg, *, flags=None, max_missed: int = 3, max_
     view_t = np.empty(n_views)
     view_t[order] = tun
     if join:
-        pieces = _joined_pieces(pieces, dets, usable, view_t, typical, noise_mm, gate_sigmas, unassigned)
+        pieces = join_pieces(pieces, dets, usable, view_t, typical, noise_mm, gate_sigmas, unassigned)
     final = _long_pieces(pieces, min_length, unassigned)
     uv, di, rms = _track_arrays(final, n_views)
     un = _unique_unassigned(unassigned, di)
@@ -349,16 +273,6 @@ def _online_measured(dets, usable, order, tun, speed, remeasure, opts):
             speed = np.maximum(speed, 1.4 * measured)
             tracks, ambiguous = _online(dets, usable, order, tun, speed, **opts)
     return tracks, ambiguous
-
-
-def _joined_pieces(pieces, dets, usable, view_t, typical, noise_mm, gate_sigmas, unassigned):
-    """Pieces cleaned, joined with the circular-orbit model, gap-filled and cleaned again."""
-    sigma = _noise_level(pieces, noise_mm)
-    pieces = _clean_pieces(pieces, sigma, unassigned)
-    pieces = _join_pieces(pieces, sigma)
-    pieces, _ = _fill_gaps(pieces, dets, usable, view_t, typical, sigma, gate_sigmas)
-    pieces = _clean_pieces(pieces, sigma, unassigned)
-    return pieces
 
 
 def _checked_detections(detections, angles_deg, flags):
@@ -590,319 +504,3 @@ def _continuing(live, served, nxt, max_missed, max_coast):
                 continue
         still.append(tr)
     return still
-
-
-def _noise_level(pieces, noise_mm):
-    """Detection noise per coordinate: the median orbit-fit residual of the longer pieces."""
-    r = []
-    for p in pieces:
-        if p[0].size >= 12:
-            _, res = fit_orbit_model(p[1], p[2])
-            r.append(float(np.sqrt(np.mean(res ** 2))))
-    return max(noise_mm, float(np.median(r)) if r else noise_mm)
-
-
-def _clean_pieces(pieces, sigma, unassigned, min_points: int = 8, keep_fraction: float = 0.6):
-    """Remove points off a piece's orbit model (a merged blob linked in, a wrong link).
-
-    Points whose residual exceeds ``10 sigma`` are removed, the worst first, and the model is
-    refitted; a piece that loses more than ``1 - keep_fraction`` of its points is not one
-    marker's track and is dissolved. Pieces too short to be checked are kept as they are.
-    """
-    out = []
-    thr = 10.0 * sigma
-    for p in pieces:
-        n0 = p[0].size
-        if n0 < min_points:
-            out.append(p)
-            continue
-        keep = np.ones(n0, bool)
-        ok = False
-        for _ in range(40):
-            if keep.sum() < max(min_points, keep_fraction * n0):
-                break
-            _, r = fit_orbit_model(p[1][keep], p[2][keep])
-            d = np.linalg.norm(r, axis=1)
-            if d.max() <= thr:
-                ok = True
-                break
-            idx = np.flatnonzero(keep)
-            keep[idx[d > max(thr, 0.5 * d.max())]] = False
-        if not ok:
-            for k, j in zip(p[0], p[3]):
-                unassigned.append((int(k), int(j), "inconsistent track"))
-            continue
-        for k, j in zip(p[0][~keep], p[3][~keep]):
-            unassigned.append((int(k), int(j), "off track"))
-        out.append(tuple(a[keep] for a in p))
-    return out
-
-
-def _join_pieces(pieces, noise_mm, min_points: int = 4):
-    # noise_mm: the noise level found (see _noise_level)
-    """Greedy merging of pieces whose joint circular-orbit fit stays at the noise level."""
-    long_ = [p for p in pieces if p[0].size >= min_points]
-    rest = [p for p in pieces if p[0].size < min_points]
-    if len(long_) < 2:
-        return long_ + rest
-    sigma = noise_mm
-
-    def sub(p, m=60):
-        if p[0].size <= m:
-            return p[1], p[2]
-        i = np.linspace(0, p[0].size - 1, m).round().astype(int)
-        return p[1][i], p[2][i]
-
-    def joint_cost(a, b):
-        if a[0].size + b[0].size < 8 or not set(a[0].tolist()).isdisjoint(b[0].tolist()):
-            return np.inf
-        ta, uva = sub(a)
-        tb, uvb = sub(b)
-        p, r = fit_orbit_model(np.concatenate([ta, tb]), np.concatenate([uva, uvb]))
-        if abs(complex(p[6], p[7])) > 0.9:
-            return np.inf
-        rr = np.sqrt(np.mean(r ** 2))
-        mx = np.abs(r).max()
-        if rr > 3.0 * sigma or mx > 10.0 * sigma:
-            return np.inf
-        return rr / sigma
-
-    alive = list(long_)
-    C = np.full((len(alive), len(alive)), np.inf)
-    for i in range(len(alive)):
-        for j in range(i + 1, len(alive)):
-            C[i, j] = joint_cost(alive[i], alive[j])
-    while len(alive) > 1 and np.isfinite(C).any():
-        i, j = np.unravel_index(np.argmin(C), C.shape)
-        a, b = alive[i], alive[j]
-        merged = tuple(np.concatenate([a[q], b[q]]) for q in range(4))
-        o = np.argsort(merged[1], kind="stable")
-        merged = tuple(m[o] for m in merged)
-        keep = [q for q in range(len(alive)) if q not in (i, j)]
-        alive = [alive[q] for q in keep] + [merged]
-        C = C[np.ix_(keep, keep)]
-        C = np.pad(C, ((0, 1), (0, 1)), constant_values=np.inf)
-        n = len(alive) - 1
-        for q in range(n):
-            C[q, n] = joint_cost(alive[q], alive[n])
-    return alive + rest
-
-
-def _fill_gaps(pieces, dets, usable, view_t, step, noise_mm, gate_sigmas):
-    """Give loose detections (short pieces) to a fitted track that predicts them, if unambiguous."""
-    fitted = [p for p in pieces if p[0].size >= 6]
-    loose = [p for p in pieces if p[0].size < 6]
-    if not fitted or not loose:
-        return pieces, 0
-    models = []
-    for p in fitted:
-        par, r = fit_orbit_model(p[1], p[2])
-        rr = max(float(np.sqrt(np.mean(r ** 2))), noise_mm)
-        models.append((par, rr))
-    n_views = view_t.size
-    # prediction of every fitted track in every view, and whether the view is near its arc
-    pred = np.stack([_orbit_eval(par, view_t) for par, _ in models])  # (T, V, 2)
-    near = np.zeros((len(fitted), n_views), bool)
-    for i, p in enumerate(fitted):
-        ang = np.mod(view_t[:, None] - p[1][None, :] + np.pi, 2 * np.pi) - np.pi
-        near[i] = np.min(np.abs(ang), axis=1) <= 3.5 * step + 1e-9
-        near[i, p[0]] = False  # a view it already has
-    claims = {}
-    for lp in loose:
-        for idx in range(lp[0].size):
-            k, j = int(lp[0][idx]), int(lp[3][idx])
-            x = lp[2][idx]
-            d = np.linalg.norm(pred[:, k, :] - x[None, :], axis=1)
-            tol = np.array([gate_sigmas * m[1] for m in models])
-            hit = np.flatnonzero((d <= tol) & near[:, k])
-            close = np.flatnonzero((d <= 10 * tol) & near[:, k])
-            if hit.size == 1 and close.size == 1:
-                claims.setdefault((int(hit[0]), k), []).append((j, x, lp, idx))
-    used = set()
-    add = {i: [] for i in range(len(fitted))}
-    for (i, k), lst in claims.items():
-        if len(lst) != 1:
-            continue
-        j, x, lp, idx = lst[0]
-        add[i].append((k, view_t[k], x, j))
-        used.add((id(lp), idx))
-    new_fitted = []
-    for i, p in enumerate(fitted):
-        if add[i]:
-            vw = np.concatenate([p[0], [a[0] for a in add[i]]])
-            t = np.concatenate([p[1], [a[1] for a in add[i]]])
-            uv = np.concatenate([p[2], np.array([a[2] for a in add[i]])])
-            de = np.concatenate([p[3], [a[3] for a in add[i]]])
-            o = np.argsort(t, kind="stable")
-            p = (vw[o], t[o], uv[o], de[o])
-        new_fitted.append(p)
-    new_loose = []
-    for lp in loose:
-        keep = [idx for idx in range(lp[0].size) if (id(lp), idx) not in used]
-        if keep:
-            new_loose.append(tuple(a[keep] for a in lp))
-    return new_fitted + new_loose, len(used)
-
-
-# ----------------------------------------------------------------------------- triangulation
-
-
-def _rays(tracks_uv, angles_deg, Fx_mm, D_mm, principal_point_mm):
-    """Source points and unit ray directions in the object frame, shape (V, 3) and (T, V, 3)."""
-    th = np.radians(np.asarray(angles_deg, dtype=float))
-    c, s = np.cos(th), np.sin(th)
-    pu, pv = principal_point_mm
-    # in the scanner frame of a view: F = (Fx, 0, 0); detector point (Fx - D, u - Pu, v - Pv)
-    dx = np.full(tracks_uv.shape[:2], -float(D_mm))
-    dy = tracks_uv[..., 0] - pu
-    dz = tracks_uv[..., 1] - pv
-    # object frame = Rz(-theta) applied to scanner-frame vectors
-    ox = c * dx + s * dy
-    oy = -s * dx + c * dy
-    d = np.stack([ox, oy, dz], axis=-1)
-    d /= np.linalg.norm(d, axis=-1, keepdims=True)
-    F = np.stack([c * Fx_mm, -s * Fx_mm, np.zeros_like(c)], axis=-1)
-    return F, d
-
-
-def _project(points, angles_deg, Fx_mm, D_mm, principal_point_mm):
-    th = np.radians(np.asarray(angles_deg, dtype=float))
-    c, s = np.cos(th), np.sin(th)
-    x, y, z = points[:, 0:1], points[:, 1:2], points[:, 2:3]
-    qx = c * x - s * y
-    qy = s * x + c * y
-    m = D_mm / (Fx_mm - qx)
-    return np.stack([principal_point_mm[0] + m * qy, principal_point_mm[1] + m * z], axis=-1)
-
-
-def _as_uv(tracks):
-    return np.asarray(tracks.uv_mm if isinstance(tracks, Tracks) else tracks, dtype=float)
-
-
-def track_points(tracks, angles_deg, *, Fx_mm: float, D_mm: float, principal_point_mm=(0.0, 0.0),
-                 refine: bool = True) -> np.ndarray:
-    """Triangulate each track's marker in the object frame, with a nominal ideal geometry.
-
-    Conventions (docs/conventions.md, with beta = gamma = 0): z is the rotation axis, the
-    stage angle theta rotates the object actively about +z (``p -> Rz(theta) p``), the source is
-    at ``F = (Fx, 0, 0)``, the detector plane is ``x = Fx - D`` with u along +y and v along +z
-    (u right, v up seen from the source) and the source projects to ``(u, v) = principal_point``.
-    A point ``q = Rz(theta) p`` projects to ``u = Pu + D q_y / (Fx - q_x)``,
-    ``v = Pv + D q_z / (Fx - q_x)``. The returned points ``p`` are in the object frame
-    (Oxyz at stage angle 0).
-
-    The point closest to all rays (linear least squares) is refined by a few Gauss-Newton steps
-    on the reprojection error.
-
-    Parameters
-    ----------
-    tracks : Tracks or array_like, shape (n_tracks, n_views, 2)
-        Tracks, or their ``uv_mm`` (NaN where absent).
-    angles_deg : array_like, shape (n_views,)
-        Stage angles.
-    Fx_mm, D_mm : float
-        Nominal source-to-axis distance (the source at ``(Fx, 0, 0)``) and source-to-detector
-        distance D, named as in :mod:`conecal.model.parameters`.
-    principal_point_mm : (float, float)
-        Nominal ``(Pu, Pv)``.
-    refine : bool
-        Gauss-Newton refinement of the reprojection error after the linear solution.
-
-    Returns
-    -------
-    ndarray, shape (n_tracks, 3)
-        Points in mm; NaN for tracks seen in fewer than two views.
-
-    Examples
-    --------
-    >>> import numpy as np
-    >>> ang = np.arange(0, 360, 30.0)
-    >>> p = np.array([[10.0, -5.0, 3.0]])
-    >>> uv = _project(p, ang, 100.0, 300.0, (0.0, 0.0))
-    >>> np.round(track_points(uv, ang, Fx_mm=100.0, D_mm=300.0), 6).tolist()
-    [[10.0, -5.0, 3.0]]
-    """
-    uv = _as_uv(tracks)
-    angles_deg = np.asarray(angles_deg, dtype=float)
-    pp = (float(principal_point_mm[0]), float(principal_point_mm[1]))
-    F, d = _rays(uv, angles_deg, Fx_mm, D_mm, pp)
-    ok = np.all(np.isfinite(d), axis=-1)  # (T, V)
-    d = np.where(ok[..., None], d, 0.0)
-    eye = np.eye(3)
-    Pm = eye[None, None] - d[..., :, None] * d[..., None, :]  # (T, V, 3, 3)
-    Pm = Pm * ok[..., None, None]
-    A = Pm.sum(axis=1)
-    b = np.einsum("tvij,vj->ti", Pm, F)
-    out = np.full((uv.shape[0], 3), np.nan)
-    good = ok.sum(axis=1) >= 2
-    if np.any(good):
-        out[good] = np.linalg.solve(A[good], b[good][..., None])[..., 0]
-    if refine and np.any(good):
-        out[good] = _gauss_newton(out[good], uv[good], angles_deg, Fx_mm, D_mm, pp)
-    return out
-
-
-def _gauss_newton(p, uv, angles_deg, Fx, D, pp, iterations: int = 3):
-    th = np.radians(angles_deg)
-    c, s = np.cos(th), np.sin(th)
-    ok = np.all(np.isfinite(uv), axis=-1)
-    for _ in range(iterations):
-        x, y, z = p[:, 0:1], p[:, 1:2], p[:, 2:3]
-        qx = c * x - s * y
-        qy = s * x + c * y
-        den = Fx - qx
-        m = D / den
-        ru = np.where(ok, uv[..., 0] - (pp[0] + m * qy), 0.0)
-        rv = np.where(ok, uv[..., 1] - (pp[1] + m * z), 0.0)
-        # derivatives of u, v with respect to x, y, z
-        dm_dqx = D / den ** 2
-        du_dx = dm_dqx * c * qy + m * s
-        du_dy = -dm_dqx * s * qy + m * c
-        dv_dx = dm_dqx * c * z
-        dv_dy = -dm_dqx * s * z
-        dv_dz = m
-        J = np.zeros(ok.shape + (2, 3))
-        J[..., 0, 0], J[..., 0, 1] = du_dx, du_dy
-        J[..., 1, 0], J[..., 1, 1], J[..., 1, 2] = dv_dx, dv_dy, dv_dz
-        J = J * ok[..., None, None]
-        r = np.stack([ru, rv], axis=-1)
-        JTJ = np.einsum("tvki,tvkj->tij", J, J)
-        JTr = np.einsum("tvki,tvk->ti", J, r)
-        step = np.linalg.solve(JTJ + 1e-12 * np.eye(3), JTr[..., None])[..., 0]
-        p = p + step
-    return p
-
-
-def track_reprojection_rms(tracks, points_mm, angles_deg, *, Fx_mm: float, D_mm: float,
-                           principal_point_mm=(0.0, 0.0)) -> np.ndarray:
-    """Root mean square reprojection residual of each track's triangulated point (mm).
-
-    Parameters
-    ----------
-    tracks : Tracks or array_like, shape (n_tracks, n_views, 2)
-    points_mm : array_like, shape (n_tracks, 3)
-        From :func:`track_points`.
-    angles_deg : array_like, shape (n_views,)
-    Fx_mm, D_mm : float
-    principal_point_mm : (float, float)
-
-    Returns
-    -------
-    ndarray, shape (n_tracks,)
-
-    Examples
-    --------
-    >>> import numpy as np
-    >>> ang = np.arange(0, 360, 30.0)
-    >>> uv = _project(np.array([[10.0, -5.0, 3.0]]), ang, 100.0, 300.0, (0.0, 0.0))
-    >>> p = track_points(uv, ang, Fx_mm=100.0, D_mm=300.0)
-    >>> bool(track_reprojection_rms(uv, p, ang, Fx_mm=100.0, D_mm=300.0)[0] < 1e-9)
-    True
-    """
-    uv = _as_uv(tracks)
-    pp = (float(principal_point_mm[0]), float(principal_point_mm[1]))
-    pred = _project(np.asarray(points_mm, float), angles_deg, Fx_mm, D_mm, pp)
-    r2 = np.sum((uv - pred) ** 2, axis=-1)
-    n = np.sum(np.isfinite(r2), axis=1)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        return np.where(n > 0, np.sqrt(np.nansum(r2, axis=1) / np.maximum(n, 1)), np.nan)
