@@ -24,7 +24,9 @@ from conecal.model.geometry import ScannerGeometry
 from conecal.model.phantoms import Octahedron
 from conecal.model.section7 import section7_geometry, section7_octahedron_pose
 from conecal.report import history as H
-from conecal.report.html import SECTIONS, correlation_of, report_data, write_report
+from conecal.report.data import report_data
+from conecal.report.html import SECTIONS, write_report
+from conecal.report.precision import correlation_of
 
 # a 96 x 96 detector of 1.6 mm pixels covers the section 7 scanner's 153.6 mm: small images, fast tests
 DET = DetectorGrid.centred((96, 96), 1.6)

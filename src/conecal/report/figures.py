@@ -7,11 +7,14 @@ import numpy as np
 from conecal.io.safe import write_atomic
 from conecal.model.geometry import ScannerGeometry
 from conecal.model.parameters import symbol, unit
+from conecal.report.data import THRESHOLDS
 from conecal.report.history import HISTORY_PARAMETERS
+from conecal.report.precision import DEGENERATE_R
 from conecal.report.summary import plus_minus
 
 __all__ = ["conventions_figure", "parameter_table", "PAPER_RESIDUALS", "calibration_report", "residual_arrows_figure",
-           "per_view_figure", "correlation_figure", "tracks_figure", "history_figure", "figure_png", "save_figure", "pyplot"]
+           "per_view_figure", "correlation_figure", "tracks_figure", "history_figure", "figure_png", "save_figure", "pyplot", "section_figures",
+           "drawn_principal_point"]
 
 #: The paper's Tables 1-3 (residuum = estimate - truth, single noisy run from GEANT4 images).
 PAPER_RESIDUALS = {
@@ -527,3 +530,44 @@ def save_figure(fig, path, dpi: int = 100):
         return write_atomic(path, lambda tmp: fig.savefig(tmp, format=fmt, dpi=dpi))
     finally:
         pyplot().close(fig)
+
+
+def drawn_principal_point(d: dict):
+    """Where the residual arrows' figure marks the principal point ((col, row) px, or (u, v) mm), or None."""
+    if d["residuals"]["positions"] is None:
+        return None
+    det, ppmm = d["detector"], d["geometry"].principal_point_mm
+    return det.uv_to_px(ppmm)[::-1] if det else ppmm
+
+
+def section_figures(d: dict) -> dict:
+    """The shared report's matplotlib figures by section id, from :func:`conecal.report.data.report_data`.
+
+    Only the sections with data get one: ``residuals``, ``per-view``, ``correlation``, ``tracks``
+    and ``history``.
+    """
+    figs = {}
+    r = d["residuals"]
+    unit = d["unit"]
+    det = d["detector"]
+    pp = drawn_principal_point(d)
+    if len(r["vectors"]):
+        figs["residuals"] = residual_arrows_figure(
+            r["positions"], r["vectors"], r["angles"], r["outlier_positions"] if r["positions"] is not None else None,
+            detector=det, principal_point=pp, unit=unit)
+    pv = d["per_view"]
+    if pv["rms"]:
+        th = {f"RMS threshold {THRESHOLDS['rms_px']:g} px": THRESHOLDS["rms_px"]} if unit == "px" else None
+        figs["per-view"] = per_view_figure(pv["angles"], pv["rms"], pv["outlier_angles"] if pv["angles"] else (),
+                                           unit=unit, thresholds=th)
+    if d["correlation"] is not None:
+        figs["correlation"] = correlation_figure(d["correlation"]["matrix"], d["correlation"]["names"], DEGENERATE_R)
+    t = d["tracks"]
+    if t is not None:
+        figs["tracks"] = tracks_figure(t["image"], t["measured"], t["predicted"],
+                                       f"marker tracks over the minimum-intensity projection of {t['n_images']} of "
+                                       f"{t['n_total']} images")
+    h = d["history"]
+    if h is not None and h["records"]:
+        figs["history"] = history_figure(h["records"], h["flags"])
+    return figs
