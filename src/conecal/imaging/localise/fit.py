@@ -216,20 +216,31 @@ class _FittedShape:
 
 def _fit_with_ray_updates(model, shape, fun, x0, free, tol, max_iter, adaptive):
     """Levenberg-Marquardt fits, the sub-pixel rays set again (up to twice) when the shadow moved
-    or grew out of them; returns x, residuals, H, evaluations, converged."""
+    or grew out of them; returns x, residuals, H, evaluations, converged.
+
+    While the rays may still be set again, a run stops as soon as the shadow has moved out of
+    them: a shadow modelled with too few rays near its edges converges slowly or not at all (a
+    cone's start from the line fit is 0.3-2 px off along its axis).
+    """
     model.set_rays(shape.levels(x0, tol, _GROW_PX))
     x = x_rays = x0
     nfev = 0
-    for _ in range(3):
-        x, r, H, n, ok = levenberg_marquardt(fun, x, free, max_iter=max_iter, tol=_LM_TOL)
+
+    def moved(x, x_rays):
+        return math.hypot(x[0] - x_rays[0], x[1] - x_rays[1]) + abs(shape.size_px(x) - shape.size_px(x_rays))
+
+    for attempt in range(3):
+        last = attempt == 2 or adaptive is False
+        stop = None if last else (lambda x, x_rays=x_rays: moved(x, x_rays) >= 0.8 * _GROW_PX)
+        x, r, H, n, ok = levenberg_marquardt(fun, x, free, max_iter=max_iter, tol=_LM_TOL, stop=stop)
         nfev += n
         # the shadow may have moved or grown out of its sub-pixel rays (their margin is _GROW_PX):
         # check, refit
-        moved = math.hypot(x[0] - x_rays[0], x[1] - x_rays[1]) + abs(shape.size_px(x) - shape.size_px(x_rays))
-        if adaptive is False or moved < 0.8 * _GROW_PX:
-            break
-        need = shape.levels(x, 2 * tol, 0.0)
-        if not np.any(need > model.level):
+        far = moved(x, x_rays) >= 0.8 * _GROW_PX
+        if last or not far or not np.any(shape.levels(x, 2 * tol, 0.0) > model.level):
+            if far and not ok and not last:  # stopped, yet the rays hold the shadow: go on
+                x, r, H, n, ok = levenberg_marquardt(fun, x, free, max_iter=max_iter, tol=_LM_TOL)
+                nfev += n
             break
         model.set_rays(np.maximum(shape.levels(x, tol, _GROW_PX), model.level))
         x_rays = x

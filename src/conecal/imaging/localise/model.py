@@ -26,6 +26,7 @@ from conecal.imaging.localise.cone import cone_chords_and_derivatives, k_model_c
 from conecal.imaging.localise.engine import select_engine
 from conecal.imaging.localise.kernels import k_attenuation, k_blur, k_residuals, others_chord
 from conecal.imaging.localise.rays import k_levels, k_rays
+from conecal.imaging.localise.window import k_reaching
 from conecal.imaging.render import chord_cone, chord_sphere
 from conecal.model.markers import Marker
 
@@ -85,7 +86,6 @@ class ShadowModel:
         half = (max((r1 - r0) / 2, 1.0), max((c1 - c0) / 2, 1.0))
         self.phi = np.ascontiguousarray(
             background_basis(background, rr, cc, centre, half).reshape(rr.size, BACKGROUNDS[background]))
-        self.others = list(others)
         self.blur = blur_px
         self.size_cols = size_cols
         self.one_scale = size_cols == "scale"  # a cone's radius and height by one factor
@@ -93,11 +93,21 @@ class ShadowModel:
         self.cell = min(det.pitch_row, det.pitch_col) * abs(depth)
         self.level = None
         self._kernels = {}
-        kinds = [0 if mk.kind == "ball" else 1 for mk, _ in self.others]
-        self._oth = (np.array(kinds, dtype=np.int64), np.array([p for _, p in self.others], dtype=float).reshape(-1, 3),
-                     np.array([mk.radius_mm for mk, _ in self.others], dtype=float),
-                     np.array([mk.height_mm for mk, _ in self.others], dtype=float),
-                     np.array([mk.mu_per_mm for mk, _ in self.others], dtype=float))
+        self.others, self._oth = self._reaching(list(others))
+
+    def _reaching(self, others):
+        """The others whose shadows may reach the window's rays (the rest add nothing to the model), and
+        their kinds, points, radii, heights and attenuation coefficients as arrays."""
+        kinds = np.array([0 if mk.kind == "ball" else 1 for mk, _ in others], dtype=np.int64)
+        pts = np.array([p for _, p in others], dtype=float).reshape(-1, 3)
+        Rs, Hs = (np.array([getattr(mk, a) for mk, _ in others], dtype=float) for a in ("radius_mm", "height_mm"))
+        if others:
+            keep = k_reaching(self.Q00, self.er, self.ec, self.F, kinds, pts, Rs, Hs, self.rows[0] - 0.5,
+                              self.rows[-1] + 0.5, self.cols[0] - 0.5, self.cols[-1] + 0.5)
+            others = [o for o, k in zip(others, keep) if k]
+            kinds, pts, Rs, Hs = kinds[keep], pts[keep], Rs[keep], Hs[keep]
+        mus = np.array([mk.mu_per_mm for mk, _ in others], dtype=float)
+        return others, (kinds, pts, Rs, Hs, mus)
 
     # rays ----------------------------------------------------------------------------------------
     def _dirs(self, r, c):

@@ -7,7 +7,7 @@ import numpy as np
 __all__ = ["levenberg_marquardt"]
 
 
-def levenberg_marquardt(fun, x0, free, max_iter=30, tol=1e-2):
+def levenberg_marquardt(fun, x0, free, max_iter=30, tol=1e-2, stop=None):
     """Solve J' r = 0 over the free parameters; fun(x) -> (r, J) with J of all parameters.
 
     Far from the solution (a Gauss-Newton step longer than one standard deviation,
@@ -17,6 +17,7 @@ def levenberg_marquardt(fun, x0, free, max_iter=30, tol=1e-2):
     least-squares minimum of the point-sampled model by a fraction of a standard deviation and is
     the estimator (an unbiased estimating equation, as E r = 0 at the truth). Converged when the
     step is below sqrt(tol) standard deviations; that last step is taken without a new evaluation.
+    ``stop(x)``, when given, is asked after every step; True ends the run there (not converged).
     Returns (x, r, H, nfev, converged) with H = J'J of the free parameters at the last evaluation.
     """
     x = x0.copy()
@@ -44,6 +45,8 @@ def levenberg_marquardt(fun, x0, free, max_iter=30, tol=1e-2):
             r, J = fun(x)
             nfev += 1
             cost = float(r @ r)
+            if stop is not None and stop(x):
+                return x, r, H, nfev, False
             continue
         dg = np.diag(H).copy()
         dg[dg <= 0] = 1.0
@@ -65,6 +68,8 @@ def levenberg_marquardt(fun, x0, free, max_iter=30, tol=1e-2):
                 return x, r, H, nfev, False
         x, r, J, cost = xn, rn, Jn, cn
         lam = max(lam / 10, 1e-6)
+        if stop is not None and stop(x):
+            return x, r, H, nfev, False
     Jf = J if all_free else J[:, free]
     return x, r, Jf.T @ Jf, nfev, False
 
