@@ -60,7 +60,7 @@ from conecal.imaging.circular import Rig, Volume, fan_weights, fdk, forward_proj
 from conecal.io.formats import geometry_to_dict
 from conecal.model.detector import DetectorGrid
 from conecal.model.geometry import R_scanner2det, ScannerGeometry
-from conecal.model.parameters import OMEGA_NAMES, OUTPUT_KEYS, output_names, reported_name
+from conecal.model.parameters import OMEGA_NAMES, OUTPUT_KEYS, entry_vector, file_values, output_names, reported_name
 
 __all__ = ["FREE_DEFAULT", "FREE_OPTIONAL", "OFFSET_UNRELIABLE", "ObjectCalibration", "calibrate_object", "downsample", "preview_slices"]
 
@@ -354,13 +354,7 @@ def _sandwich(J: np.ndarray, r: np.ndarray, lv: _Level) -> np.ndarray:
 
 
 def _file_values(g: ScannerGeometry) -> np.ndarray:
-    d = geometry_to_dict(g)
-    vals = []
-    for name in output_names()[:-3]:  # no phantom centre for an object scan
-        key, _, idx = name.partition("[")
-        v = d[key]
-        vals.append(float(v[int(idx[:-1])] if idx else v))
-    return np.array(vals)
+    return entry_vector(file_values(g, np.zeros(3)))[:-3]  # no phantom centre for an object scan
 
 
 def _propagate(start_omega, names, x, cov) -> tuple[dict, np.ndarray, list]:

@@ -32,7 +32,8 @@ from conecal.errors import ConecalError
 
 __all__ = ["OMEGA_NAMES", "POSE_NAMES", "POINT_POSE_NAMES", "PARAMETERS", "OUTPUT_KEYS", "STD_KEYS", "output_names",
            "parameter_vector", "std_by_parameter", "std_vector", "fix_parameter", "FIXABLE", "reported_name",
-           "held_std", "entry_name", "ENTRY_NAMES", "unit", "symbol", "block_value", "file_values"]
+           "held_std", "entry_name", "ENTRY_NAMES", "unit", "symbol", "block_value", "file_values",
+           "entry_vector"]
 
 #: Omega of eq. (7), the scanner's seven parameters as the fit sees them.
 OMEGA_NAMES = ("beta_rad", "gamma_rad", "Fx_mm", "Fy_mm", "D_mm", "Pu_mm", "Pv_mm")
@@ -142,6 +143,23 @@ def file_values(geometry, phantom_center_mm=None, shift_direction=None) -> dict:
     out["phantom_center_mm"] = None if phantom_center_mm is None else [float(x) for x in phantom_center_mm]
     out["shift_direction"] = None if shift_direction is None else [float(x) for x in shift_direction]
     return out
+
+
+def entry_vector(values: dict, with_shift: bool = False) -> np.ndarray:
+    """File keys' values (as from :func:`file_values`) as one vector in the order of :func:`output_names`.
+
+    The inverse of :func:`std_dict`.
+
+    Examples
+    --------
+    >>> from conecal.model.parameters import entry_vector, file_values, output_names
+    >>> from conecal.model.section7 import section7_geometry
+    >>> v = entry_vector(file_values(section7_geometry(), [1.0, 2.0, 3.0]))
+    >>> len(v) == len(output_names()), v[-3:].tolist()
+    (True, [1.0, 2.0, 3.0])
+    """
+    keys = OUTPUT_KEYS + ((("shift_direction", 3),) if with_shift else ())
+    return np.concatenate([np.atleast_1d(np.asarray(values[k], dtype=float)) for k, _ in keys])
 
 
 #: Names ``--fix`` accepts, in the geometry file's units, and the fit parameter each holds with its scale.

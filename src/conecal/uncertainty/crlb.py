@@ -6,10 +6,10 @@ import math
 
 import numpy as np
 
-from conecal.calibration.refine.model import JointModel, correlation_analysis, covariances, report_name
+from conecal.calibration.refine.model import JointModel, correlation_analysis, covariances
 from conecal.measurements import Measurements, View
 from conecal.model.geometry import ScannerGeometry
-from conecal.model.parameters import held_std, output_names, std_dict
+from conecal.model.parameters import held_std, output_names, reported_name, std_dict
 from conecal.model.phantoms import PointPhantom
 from conecal.numerics import numeric_jacobian
 
@@ -73,6 +73,6 @@ def crlb(geometry: ScannerGeometry, phantom, *, angles_deg, noise_mm: float, cen
     e = shift_direction is not None and np.any(shifts != 0)
     std = held_std(std_dict(np.sqrt(np.clip(np.diag(cov_out), 0, None)), bool(e)),
                    [f for f in model.fixed if f not in model.gauge_fixed])
-    return {"std": std, "covariance": cov_out, "fixed_parameters": [report_name(f) for f in model.fixed],
+    return {"std": std, "covariance": cov_out, "fixed_parameters": [reported_name(f) for f in model.fixed],
             "covariance_order": output_names(bool(e)),
-            "correlation": correlation_analysis(cov_x, [report_name(n) for n in model.free])}
+            "correlation": correlation_analysis(cov_x, [reported_name(n) for n in model.free])}

@@ -27,7 +27,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from conecal.calibration.refine.held import held_parameter_report, held_warning
-from conecal.calibration.refine.model import JointModel, correlation_analysis, covariances, report_name
+from conecal.calibration.refine.model import JointModel, correlation_analysis, covariances
 from conecal.calibration.refine.result import RefinementResult
 from conecal.calibration.refine.views import misfit_views, misfit_warning
 from conecal.calibration.section5 import BETA_ZERO_REASON
@@ -36,7 +36,7 @@ from conecal.errors import DegenerateConfigurationError, NoRedundancyError
 from conecal.io.formats import geometry_to_dict
 from conecal.measurements import Measurements
 from conecal.model.geometry import ScannerGeometry
-from conecal.model.parameters import held_std, output_names, std_dict
+from conecal.model.parameters import OMEGA_NAMES, held_std, output_names, reported_name, std_dict, unit
 from conecal.model.phantoms import PointPhantom
 from conecal.numerics import kabsch, numeric_jacobian
 
@@ -238,7 +238,7 @@ def _assemble_result(meas, model, init, sol, mask, n_par, outliers, outlier_sigm
         warnings.append("the fit is nearly singular: some parameters are poorly determined by these views")
     xf = model.full(x)
     om, c, A, e, P, q = model.unpack(xf)
-    corr = correlation_analysis(cov_x, [report_name(n) for n in model.free])
+    corr = correlation_analysis(cov_x, [reported_name(n) for n in model.free])
     degenerate = _degenerate_groups(corr, model, cov_x, sigma, float(om[4]))
     if degenerate:
         warnings.append(_degeneracy_warning(degenerate, P))
@@ -352,7 +352,7 @@ def _deviation_from_drawing(q_nom, q_fit, labels) -> dict:
 
 
 #: Parameters of the scanner (as reported) that a degeneracy warning names first.
-_SCANNER = ("beta_deg", "gamma_deg", "Fx_mm", "Fy_mm", "D_mm", "Pu_mm", "Pv_mm")
+_SCANNER = tuple(reported_name(n) for n in OMEGA_NAMES)
 
 
 #: A nearly inseparable set is reported when one of its scanner parameters is known only to this
@@ -370,7 +370,7 @@ def _degenerate_groups(corr: dict, model: JointModel, cov_x, sigma: float, D: fl
     effect at the detector); that the points of a bundle adjustment are correlated with each
     other says nothing about the geometry.
     """
-    std = {report_name(n): float(np.sqrt(max(cov_x[i, i], 0.0))) for i, n in enumerate(model.free)}
+    std = {reported_name(n): float(np.sqrt(max(cov_x[i, i], 0.0))) for i, n in enumerate(model.free)}
     at_detector = dict(std)
     for n in ("beta_deg", "gamma_deg"):
         if n in std:
@@ -393,8 +393,7 @@ def _degeneracy_warning(groups: list, points) -> str:
     """One warning naming the nearly inseparable parameters and the remedies."""
     names = list(dict.fromkeys(k for g in groups for k in g["parameters"]))
     r = max(g["max_abs_correlation"] for g in groups)
-    unit = {"beta_deg": "deg", "gamma_deg": "deg"}
-    std = ", ".join(f"{k} +/- {g['std'][k]:.3g} {unit.get(k, 'mm')}" for g in groups for k in g["parameters"])
+    std = ", ".join(f"{k} +/- {g['std'][k]:.3g} {unit(k)}" for g in groups for k in g["parameters"])
     what = f"|corr| = {r:.5f}"
     others = [k for g in groups for k in g["others"]]
     msg = (f"near-degenerate: these views barely separate {' and '.join(names)} ({what}; {std})"

@@ -24,7 +24,7 @@ import math
 
 import numpy as np
 
-from conecal.model.parameters import reported_name
+from conecal.model.parameters import OMEGA_NAMES, entry_name, output_names, reported_name
 
 __all__ = ["held_parameter_report", "held_warning", "CONTRADICTION_SIGMAS", "SCANNER_FIT_NAMES"]
 
@@ -33,7 +33,7 @@ CONTRADICTION_SIGMAS = 4.0
 #: Held parameters that a user reads (scanner and phantom pose); pose angles (``rot_z``) are gauges.
 SCANNER_FIT_NAMES = ("beta_rad", "gamma_rad", "Fx_mm", "Fy_mm", "D_mm", "Pu_mm", "Pv_mm", "x0_mm", "y0_mm", "z0_mm")
 #: The output values (in reported units) whose change per unit of a held parameter is reported.
-_EFFECT_OUTPUTS = {"beta_deg": 0, "gamma_deg": 1, "Fx_mm": 2, "Fy_mm": 3, "D_mm": 8, "Pu_mm": 9, "Pv_mm": 10}
+_EFFECT_OUTPUTS = {reported_name(n): output_names().index(entry_name(reported_name(n))) for n in OMEGA_NAMES}
 #: A freed parameter known only this badly (deg for angles, mm otherwise) cannot be tested by the data.
 _UNTESTABLE = {"deg": 5.0, "mm": 50.0}
 

@@ -17,11 +17,11 @@ from scipy.spatial.transform import Rotation
 from conecal.errors import ConecalError, DegenerateConfigurationError
 from conecal.measurements import Measurements
 from conecal.model.geometry import ScannerGeometry, project_omega
-from conecal.model.parameters import OMEGA_NAMES, POINT_POSE_NAMES, POSE_NAMES, reported_name
+from conecal.model.parameters import OMEGA_NAMES, POINT_POSE_NAMES, POSE_NAMES, entry_vector, file_values
 from conecal.model.phantoms import PointPhantom
 from conecal.numerics import numeric_jacobian, tangent_basis
 
-__all__ = ["JointModel", "covariances", "correlation_analysis", "report_name", "CORRELATION_LIMIT"]
+__all__ = ["JointModel", "covariances", "correlation_analysis", "CORRELATION_LIMIT"]
 
 #: |correlation| above which two parameters are called nearly inseparable (issue 9: 0.999).
 CORRELATION_LIMIT = 0.999
@@ -294,10 +294,7 @@ class JointModel:
     def outputs(self, x) -> np.ndarray:
         om, c, A, e, P, q = self.unpack(x)
         g = ScannerGeometry.from_omega_vector(om)
-        v = [math.degrees(om[0]), math.degrees(om[1]), om[2], om[3], 0.0, *g.detector_ref, g.D_mm, g.Pu_mm, g.Pv_mm, *c]
-        if e is not None:
-            v += list(e)
-        return np.array(v)
+        return entry_vector(file_values(g, c, e), e is not None)
 
 
 def output_jacobian(model: JointModel, x_free: np.ndarray) -> np.ndarray:
@@ -314,11 +311,6 @@ def covariances(model: JointModel, x_free, J, sigma):
     G = output_jacobian(model, x_free)
     cov_out = G @ cov_x @ G.T
     return cov_x, cov_out, cond
-
-
-def report_name(fit_name: str) -> str:
-    """A fit parameter's name in the geometry file's units (``beta_rad`` -> ``beta_deg``)."""
-    return reported_name(fit_name)
 
 
 def correlation_analysis(cov, names, limit: float = CORRELATION_LIMIT) -> dict:
