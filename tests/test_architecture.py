@@ -32,3 +32,40 @@ def test_every_room_stands_on_a_floor():
     rooms = {p.stem for p in package.glob("*.py")} | {p.name for p in package.iterdir() if (p / "__init__.py").is_file()}
     rooms -= {"__init__", "__main__"}
     assert rooms == set(_layers())
+
+
+def test_a_new_phantom_kind_is_one_class(monkeypatch):
+    """A class that follows the Phantom protocol, registered, is read from files and placed by the simulation."""
+    from dataclasses import dataclass
+
+    import numpy as np
+
+    from conecal.imaging.simulate import phantom_points
+    from conecal.io.formats import parse_phantom
+    from conecal.model.phantoms import PHANTOM_KINDS, phantom_from_spec
+
+    @dataclass(frozen=True)
+    class Pair:
+        half_mm: float
+        kind = "pair"
+        labels = ("a", "b")
+        coordinates_known = True
+        spec_hint = "'pair' (with half_mm)"
+
+        def placed_points(self, center_mm, R_phantom2scanner):
+            A, c = np.asarray(R_phantom2scanner, float), np.asarray(center_mm, float)
+            return {"a": c + A @ [self.half_mm, 0, 0], "b": c - A @ [self.half_mm, 0, 0]}
+
+        def to_spec(self):
+            return {"kind": "pair", "half_mm": self.half_mm}
+
+        @classmethod
+        def from_spec(cls, spec, src="phantom", labels=()):
+            return cls(float(spec["half_mm"]))
+
+    monkeypatch.setitem(PHANTOM_KINDS, "pair", Pair)
+    assert parse_phantom({"kind": "pair", "half_mm": 5.0}) == Pair(5.0)
+    assert phantom_from_spec(Pair(2.0).to_spec()) == Pair(2.0)
+    ph, pts, marker = phantom_points({"kind": "pair", "half_mm": 5.0, "marker": "ball"}, (0, 0, 3.0), np.eye(3))
+    assert ph == Pair(5.0) and marker.kind == "ball"
+    assert np.allclose(pts["a"], [5, 0, 3]) and np.allclose(pts["b"], [-5, 0, 3])

@@ -17,7 +17,6 @@ from conecal.model.detector import DetectorGrid
 from conecal.model.geometry import ScannerGeometry
 from conecal.model.markers import ImageSettings, Marker
 from conecal.io.formats import parse_phantom
-from conecal.model.phantoms import Octahedron, PointPhantom, PointSet
 from conecal.imaging.render import gain_map, simulate_image
 from conecal.parallel import map_ordered
 
@@ -64,15 +63,7 @@ def phantom_points(spec: dict, center_mm, R_phantom2scanner) -> tuple[object, di
         raise ConecalError(f"the phantom's marker must be 'ball' or 'cone', not {kind!r}")
     marker = Marker(kind, float(spec.get("marker_radius_mm", defaults[kind][0])),
                     float(spec.get("marker_height_mm", defaults[kind][1])), float(spec.get("marker_mu_per_mm", 0.2)))
-    c = np.asarray(center_mm, dtype=float)
-    if isinstance(ph, PointPhantom):
-        if np.hypot(c[0], c[1]) > 1e-9:
-            raise ConecalError("a point phantom's centre is on the rotation axis: give center_mm = (0, 0, z0)")
-        return ph, {"p": c + np.asarray(R_phantom2scanner, float) @ np.array([ph.radius_mm, 0.0, 0.0])}, marker
-    if isinstance(ph, (Octahedron, PointSet)):
-        return ph, ph.points_mm(c, R_phantom2scanner), marker
-    A = np.asarray(R_phantom2scanner, dtype=float)
-    return ph, {k: c + A @ p for k, p in ph.points.items()}, marker
+    return ph, ph.placed_points(center_mm, R_phantom2scanner), marker
 
 
 def cylinder_transmission(pose, det: DetectorGrid, axis_xy_mm, radius_mm: float, z_range_mm, mu_per_mm: float,

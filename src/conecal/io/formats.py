@@ -13,11 +13,12 @@ from pathlib import Path
 import numpy as np
 
 from conecal.errors import ConecalError, FormatError
-from conecal.io.jsonfile import MAX_ABS_MM, check_format, number, read_json, write_json_atomic
+from conecal.io.jsonfile import check_format, read_json, write_json_atomic
+from conecal.model.values import MAX_ABS_MM, number
 from conecal.io.text import MAX_ANGLE_DEG, MAX_VIEWS
 from conecal.measurements import MEASUREMENTS_FORMAT, Measurements, View
 from conecal.model.geometry import ScannerGeometry
-from conecal.model.phantoms import Octahedron, PointPhantom, PointSet, UnknownPointSet
+from conecal.model.phantoms import phantom_from_spec
 
 __all__ = [
     "MEASUREMENTS_FORMAT",
@@ -39,6 +40,8 @@ GEOMETRY_FORMAT = "conecal/geometry@1"
 def parse_phantom(spec, src: str = "phantom", views=None):
     """Build a phantom object from its JSON description (measurements@1 and scan@1).
 
+    :func:`conecal.model.phantoms.phantom_from_spec`, any registered kind.
+
     Parameters
     ----------
     spec : dict
@@ -54,62 +57,11 @@ def parse_phantom(spec, src: str = "phantom", views=None):
     FormatError
         One line naming the problem and the fix.
     """
-    if not isinstance(spec, dict):
-        raise FormatError(f"{src}: 'phantom' must be an object like {{\"kind\": \"octahedron\", \"delta_mm\": 40.0}}")
-    kind = spec.get("kind")
-    if kind == "octahedron":
-        if "delta_mm" not in spec:
-            raise FormatError(f"{src}: an octahedron phantom needs 'delta_mm' (half the distance between opposite vertices)")
-        return Octahedron(number(spec["delta_mm"], "phantom.delta_mm", src, positive=True, hi=MAX_ABS_MM))
-    if kind == "point":
-        if "radius_mm" not in spec:
-            raise FormatError(f"{src}: a point phantom needs 'radius_mm' (its distance from the rotation axis)")
-        return PointPhantom(number(spec["radius_mm"], "phantom.radius_mm", src, positive=True, hi=MAX_ABS_MM))
-    if kind == "points" and spec.get("coordinates", "known") != "known":
-        return _unknown_points(spec, src, views)
-    if kind == "points":
-        pts = spec.get("points_mm")
-        if not isinstance(pts, dict) or not pts:
-            raise FormatError(f"{src}: a 'points' phantom needs 'points_mm': {{label: [t, s, h], ...}}")
-        parsed = {}
-        for lab, p in pts.items():
-            if not isinstance(p, list) or len(p) != 3:
-                raise FormatError(f"{src}: point {lab!r} must be a list of three numbers [t, s, h] in mm")
-            parsed[lab] = [number(x, f"phantom point {lab!r}", src, lo=-MAX_ABS_MM, hi=MAX_ABS_MM) for x in p]
-        return PointSet(parsed)
-    raise FormatError(
-        f"{src}: unknown phantom kind {kind!r}; use 'octahedron' (with delta_mm), 'point' (with radius_mm) "
-        "or 'points' (with points_mm)"
-    )
-
-
-def _unknown_points(spec, src, views):
-    """A ``points`` phantom with ``"coordinates": "unknown"`` and one ``scale`` (docs/formats.md)."""
-    if spec.get("coordinates") != "unknown":
-        raise FormatError(f"{src}: phantom.coordinates must be 'known' or 'unknown', got {spec.get('coordinates')!r}")
-    if "scale" not in spec:
-        raise FormatError(f"{src}: a phantom of unknown coordinates needs one 'scale': {{\"distance_mm\": d, "
-                          "\"labels\": [a, b]}, {\"orbit_radius_mm\": r, \"label\": a} or {\"source_axis_mm\": s}")
-    guess = {}
-    pts = spec.get("points_mm")
-    if pts is not None:
-        if not isinstance(pts, dict) or not pts:
-            raise FormatError(f"{src}: phantom.points_mm (a rough guess) must be {{label: [t, s, h], ...}} or left out")
-        for lab, p in pts.items():
-            if not isinstance(p, list) or len(p) != 3:
-                raise FormatError(f"{src}: guessed point {lab!r} must be a list of three numbers [t, s, h] in mm")
-            guess[lab] = [number(x, f"phantom point {lab!r}", src, lo=-MAX_ABS_MM, hi=MAX_ABS_MM) for x in p]
-    labels = ()
-    if not guess and isinstance(views, list):
-        seen = {}
-        for v in views:
-            if isinstance(v, dict) and isinstance(v.get("markers"), dict):
-                seen.update(dict.fromkeys(v["markers"]))
-        labels = tuple(seen)
-    try:
-        return UnknownPointSet(spec["scale"], guess, labels)
-    except ConecalError as exc:
-        raise FormatError(f"{src}: phantom: {exc}") from None
+    seen = {}
+    for v in views if isinstance(views, list) else ():
+        if isinstance(v, dict) and isinstance(v.get("markers"), dict):
+            seen.update(dict.fromkeys(v["markers"]))
+    return phantom_from_spec(spec, src, tuple(seen))
 
 
 def measurements_from_dict(obj: dict, src: str = "measurements") -> Measurements:

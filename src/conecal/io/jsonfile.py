@@ -16,8 +16,8 @@ import numpy as np
 from conecal.errors import ConecalError, FormatError
 from conecal.io.safe import write_text_atomic
 
-__all__ = ["read_json", "parse_json_text", "write_json_atomic", "to_json_text", "check_format", "number",
-           "MAX_JSON_BYTES", "MAX_JSON_DEPTH", "MAX_ABS_MM"]
+__all__ = ["read_json", "parse_json_text", "write_json_atomic", "to_json_text", "check_format",
+           "MAX_JSON_BYTES", "MAX_JSON_DEPTH"]
 
 
 #: The largest JSON file a reader takes (bytes).
@@ -203,42 +203,3 @@ def check_format(obj: dict, expected: str, src: str) -> None:
             f"{src}: format version {fmt!r} is not supported (this conecal reads {expected!r}); "
             "upgrade conecal or write the file as version " + ever
         )
-
-
-#: The largest magnitude of a length in a file (mm): 1 km.
-MAX_ABS_MM = 1e6
-
-
-def number(x, what: str, src: str, positive: bool = False, lo: float | None = None, hi: float | None = None) -> float:
-    """A finite JSON number (not a boolean), optionally > 0 and within [lo, hi].
-
-    Raises
-    ------
-    FormatError
-        One line naming the value and the allowed range.
-
-    Examples
-    --------
-    >>> from conecal.io.jsonfile import number
-    >>> number(2, "delta_mm", "f.json", positive=True)
-    2.0
-    """
-    if isinstance(x, bool) or not isinstance(x, (int, float)):
-        raise FormatError(f"{src}: {what} must be a number, got {_short(x)}")
-    try:
-        x = float(x)
-    except OverflowError:
-        raise FormatError(f"{src}: {what} is too large a number") from None
-    if not math.isfinite(x):
-        raise FormatError(f"{src}: {what} must be finite, got {x}")
-    if positive and x <= 0:
-        raise FormatError(f"{src}: {what} must be positive, got {x:g}")
-    if (lo is not None and x < lo) or (hi is not None and x > hi):
-        raise FormatError(f"{src}: {what} = {x:g} is out of range [{-math.inf if lo is None else lo:g}, "
-                          f"{math.inf if hi is None else hi:g}]")
-    return x
-
-
-def _short(x) -> str:
-    text = json.dumps(x)
-    return text if len(text) <= 60 else text[:57] + "..."

@@ -17,7 +17,8 @@ import tifffile
 
 from conecal.errors import ConecalError, FormatError
 from conecal.io.formats import parse_phantom
-from conecal.io.jsonfile import MAX_ABS_MM, check_format, number, read_json
+from conecal.io.jsonfile import check_format, read_json
+from conecal.model.values import MAX_ABS_MM, number
 from conecal.io.safe import write_atomic
 from conecal.io.text import MAX_ANGLE_DEG
 from conecal.model.detector import DetectorGrid

@@ -8,19 +8,35 @@ or a helix of balls glued into a cylinder without a drawing): the calibration fi
 and the points together, and one :class:`PhantomScale` fixes the scale that images alone cannot
 give (the whole scene, source and points, may be scaled about the rotation axis without changing
 a single projection).
+
+Every kind follows one protocol, :class:`Phantom`: its ``kind`` and ``labels``, whether its
+coordinates are known, its points placed in the scanner (:meth:`Phantom.placed_points`), and its
+description in files (``to_spec`` / ``from_spec``). The kinds are registered in
+:data:`PHANTOM_KINDS` (:func:`register_phantom`); :func:`phantom_from_spec` reads any of them, so
+that a new kind is one class here.
+
+Examples
+--------
+>>> from conecal.model.phantoms import phantom_from_spec
+>>> ph = phantom_from_spec({"kind": "octahedron", "delta_mm": 40.0})
+>>> ph, sorted(ph.placed_points((0, 0, 0), [[1, 0, 0], [0, 1, 0], [0, 0, 1]]))[:2]
+(Octahedron(delta_mm=40.0), ['+h', '+s'])
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 import math
+from typing import Protocol
 
 import numpy as np
 
-from conecal.errors import ConecalError
+from conecal.errors import ConecalError, FormatError
+from conecal.model.values import MAX_ABS_MM, number
 
-__all__ = ["OCTAHEDRON_LABELS", "Octahedron", "PointPhantom", "PointSet", "PhantomScale", "UnknownPointSet",
-           "SCALE_KINDS", "rotation_h_then_t"]
+__all__ = ["OCTAHEDRON_LABELS", "Phantom", "PHANTOM_KINDS", "register_phantom", "phantom_from_spec", "Octahedron",
+           "PointPhantom", "PointSet", "PhantomScale", "UnknownPointSet", "NoPhantom", "SCALE_KINDS",
+           "rotation_h_then_t"]
 
 #: Vertex labels of the octahedron: +t, +s, +h form a right-handed frame (eq. 30).
 OCTAHEDRON_LABELS = ("+t", "-t", "+s", "-s", "+h", "-h")
@@ -39,6 +55,91 @@ def rotation_h_then_t(alpha1_rad: float, alpha2_rad: float) -> np.ndarray:
     return Rh @ Rt
 
 
+class Phantom(Protocol):
+    """What every kind of calibration phantom provides.
+
+    Attributes
+    ----------
+    kind : str
+        The ``kind`` of its description in files (``conecal/measurements@1``, ``conecal/scan@1``).
+    labels : tuple of str
+        The markers' labels.
+    coordinates_known : bool
+        False when the calibration fits the points too (:class:`UnknownPointSet`).
+    spec_hint : str
+        How its description starts, for the message that lists the kinds.
+    """
+
+    kind: str
+    labels: tuple
+    coordinates_known: bool
+    spec_hint: str
+
+    def placed_points(self, center_mm, R_phantom2scanner) -> dict:
+        """Label -> point in Oxyz at stage angle 0 of the phantom placed at ``(center_mm, R_phantom2scanner)``."""
+
+    def to_spec(self) -> dict:
+        """The description in files (the ``phantom`` object); :meth:`from_spec` reads it back."""
+
+    @classmethod
+    def from_spec(cls, spec: dict, src: str = "phantom", labels=()) -> "Phantom":
+        """The phantom of a description (raises a one-line FormatError naming ``src``)."""
+
+
+#: Kind -> the class of that kind of phantom (see :func:`register_phantom`).
+PHANTOM_KINDS: dict = {}
+
+
+def register_phantom(cls):
+    """Register a class that follows :class:`Phantom` under its ``kind`` (a class decorator)."""
+    PHANTOM_KINDS[cls.kind] = cls
+    return cls
+
+
+def phantom_from_spec(spec, src: str = "phantom", labels=()) -> Phantom:
+    """Build a phantom object from its description, of any registered kind.
+
+    Parameters
+    ----------
+    spec : dict
+        The ``phantom`` object of a file.
+    src : str
+        The file, for messages.
+    labels : sequence of str, optional
+        The labels known from elsewhere (a measurements file's views): a phantom of unknown
+        coordinates without a guess of its points takes them.
+
+    Raises
+    ------
+    FormatError
+        One line naming the problem and the fix.
+    """
+    if not isinstance(spec, dict):
+        raise FormatError(f"{src}: 'phantom' must be an object like {{\"kind\": \"octahedron\", \"delta_mm\": 40.0}}")
+    cls = PHANTOM_KINDS.get(spec.get("kind"))
+    if cls is None:
+        hints = [c.spec_hint for c in PHANTOM_KINDS.values()]
+        raise FormatError(f"{src}: unknown phantom kind {spec.get('kind')!r}; use {', '.join(hints[:-1])} or {hints[-1]}")
+    return cls.from_spec(spec, src, labels)
+
+
+def _spec_length(spec: dict, key: str, src: str, missing: str) -> float:
+    """The positive length ``spec[key]`` (mm); ``missing`` is the message when it is not given."""
+    if key not in spec:
+        raise FormatError(f"{src}: {missing}")
+    return number(spec[key], f"phantom.{key}", src, positive=True, hi=MAX_ABS_MM)
+
+
+def _spec_points(pts, src: str, what: str) -> dict:
+    """Label -> [t, s, h] (mm) of a description's ``points_mm``, each checked."""
+    out = {}
+    for lab, p in pts.items():
+        if not isinstance(p, list) or len(p) != 3:
+            raise FormatError(f"{src}: {what} {lab!r} must be a list of three numbers [t, s, h] in mm")
+        out[lab] = [number(x, f"phantom point {lab!r}", src, lo=-MAX_ABS_MM, hi=MAX_ABS_MM) for x in p]
+    return out
+
+
 def _check_rotation(A) -> np.ndarray:
     A = np.asarray(A, dtype=float)
     if A.shape != (3, 3) or not np.all(np.isfinite(A)):
@@ -48,6 +149,7 @@ def _check_rotation(A) -> np.ndarray:
     return A
 
 
+@register_phantom
 @dataclass(frozen=True)
 class Octahedron:
     """Six points at the vertices of an octahedron, 2 * delta_mm between opposite vertices (eq. 30)."""
@@ -61,6 +163,7 @@ class Octahedron:
     kind = "octahedron"
     labels = OCTAHEDRON_LABELS
     coordinates_known = True
+    spec_hint = "'octahedron' (with delta_mm)"
 
     @property
     def offsets_mm(self) -> np.ndarray:
@@ -76,10 +179,20 @@ class Octahedron:
         c = np.asarray(center_mm, dtype=float)
         return {lab: c + A @ d for lab, d in zip(self.labels, self.offsets_mm)}
 
+    def placed_points(self, center_mm, R_phantom2scanner) -> dict:
+        """The vertices placed in the scanner (:meth:`points_mm`)."""
+        return self.points_mm(center_mm, R_phantom2scanner)
+
     def to_spec(self) -> dict:
         return {"kind": "octahedron", "delta_mm": float(self.delta_mm)}
 
+    @classmethod
+    def from_spec(cls, spec: dict, src: str = "phantom", labels=()) -> "Octahedron":
+        return cls(_spec_length(spec, "delta_mm", src, "an octahedron phantom needs 'delta_mm' (half the distance "
+                                "between opposite vertices)"))
 
+
+@register_phantom
 @dataclass(frozen=True)
 class PointPhantom:
     """A single point on a circle of radius ``radius_mm`` about the rotation axis (section 5)."""
@@ -93,15 +206,29 @@ class PointPhantom:
     kind = "point"
     labels = ("p",)
     coordinates_known = True
+    spec_hint = "'point' (with radius_mm)"
 
     def points_mm(self, z_mm: float = 10.0, angle0_rad: float = 0.0) -> dict:
         """The point at stage angle 0: (r cos a0, r sin a0, z0) (eq. 38)."""
         return {"p": np.array([self.radius_mm * math.cos(angle0_rad), self.radius_mm * math.sin(angle0_rad), z_mm])}
 
+    def placed_points(self, center_mm, R_phantom2scanner) -> dict:
+        """The point at ``center + A (r, 0, 0)``: the centre on the rotation axis, ``(0, 0, z0)``."""
+        c = np.asarray(center_mm, dtype=float)
+        if np.hypot(c[0], c[1]) > 1e-9:
+            raise ConecalError("a point phantom's centre is on the rotation axis: give center_mm = (0, 0, z0)")
+        return {"p": c + np.asarray(R_phantom2scanner, float) @ np.array([self.radius_mm, 0.0, 0.0])}
+
     def to_spec(self) -> dict:
         return {"kind": "point", "radius_mm": float(self.radius_mm)}
 
+    @classmethod
+    def from_spec(cls, spec: dict, src: str = "phantom", labels=()) -> "PointPhantom":
+        return cls(_spec_length(spec, "radius_mm", src, "a point phantom needs 'radius_mm' (its distance from the "
+                                "rotation axis)"))
 
+
+@register_phantom
 @dataclass(frozen=True)
 class PointSet:
     """Any known set of labelled points, coordinates in the phantom's own frame (mm)."""
@@ -110,6 +237,7 @@ class PointSet:
 
     kind = "points"
     coordinates_known = True
+    spec_hint = "'points' (with points_mm)"
 
     def __post_init__(self):
         pts = {}
@@ -136,8 +264,22 @@ class PointSet:
         c = np.asarray(center_mm, dtype=float)
         return {lab: c + A @ p for lab, p in self.points.items()}
 
+    def placed_points(self, center_mm, R_phantom2scanner) -> dict:
+        """The points placed in the scanner (:meth:`points_mm`)."""
+        return self.points_mm(center_mm, R_phantom2scanner)
+
     def to_spec(self) -> dict:
         return {"kind": "points", "points_mm": {k: [float(x) for x in v] for k, v in self.points.items()}}
+
+    @classmethod
+    def from_spec(cls, spec: dict, src: str = "phantom", labels=()):
+        """A known point set, or with ``"coordinates": "unknown"`` an :class:`UnknownPointSet`."""
+        if spec.get("coordinates", "known") != "known":
+            return UnknownPointSet.from_spec(spec, src, labels)
+        pts = spec.get("points_mm")
+        if not isinstance(pts, dict) or not pts:
+            raise FormatError(f"{src}: a 'points' phantom needs 'points_mm': {{label: [t, s, h], ...}}")
+        return cls(_spec_points(pts, src, "point"))
 
 
 def _refuse_coincident(pts: dict, tol_mm: float = 1e-6) -> None:
@@ -360,6 +502,32 @@ class UnknownPointSet:
         if self.points:
             out["points_mm"] = {k: [float(x) for x in v] for k, v in self.points.items()}
         return out
+
+    def placed_points(self, center_mm, R_phantom2scanner) -> dict:
+        """The rough guess placed in the scanner (:meth:`points_mm`)."""
+        return self.points_mm(center_mm, R_phantom2scanner)
+
+    @classmethod
+    def from_spec(cls, spec: dict, src: str = "phantom", labels=()) -> "UnknownPointSet":
+        """A ``points`` description with ``"coordinates": "unknown"`` and one ``scale`` (docs/formats.md).
+
+        Without a guess of the points the phantom takes ``labels``.
+        """
+        if spec.get("coordinates") != "unknown":
+            raise FormatError(f"{src}: phantom.coordinates must be 'known' or 'unknown', got {spec.get('coordinates')!r}")
+        if "scale" not in spec:
+            raise FormatError(f"{src}: a phantom of unknown coordinates needs one 'scale': {{\"distance_mm\": d, "
+                              "\"labels\": [a, b]}, {\"orbit_radius_mm\": r, \"label\": a} or {\"source_axis_mm\": s}")
+        guess = {}
+        pts = spec.get("points_mm")
+        if pts is not None:
+            if not isinstance(pts, dict) or not pts:
+                raise FormatError(f"{src}: phantom.points_mm (a rough guess) must be {{label: [t, s, h], ...}} or left out")
+            guess = _spec_points(pts, src, "guessed point")
+        try:
+            return cls(spec["scale"], guess, () if guess else tuple(labels))
+        except ConecalError as exc:
+            raise FormatError(f"{src}: phantom: {exc}") from None
 
 
 @dataclass(frozen=True)
