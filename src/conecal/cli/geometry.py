@@ -204,9 +204,8 @@ def cmd_compare(args) -> int:
     c = compare_geometries(a, b, det)
     print(f"A: {args.a} ({da})\nB: {args.b} ({db})")
     print(f"{'parameter':>10s} {'A':>12s} {'B':>12s} {'B - A':>12s} {'effect (px)':>12s}")
-    eff = {"beta_deg": "beta_rad", "gamma_deg": "gamma_rad"}
     for k, d in c["difference"].items():
-        e = c["effect_of_each_px"].get(eff.get(k, k))
+        e = c["effect_of_each_px"].get(k)
         print(f"{k:>10s} {c['a'][k]:12.5f} {c['b'][k]:12.5f} {d:12.5f} {(f'{e:12.3f}' if e is not None else '')}")
     t = c["total"]
     print(f"together: points at the detector edge move by up to {t['max_px']:.3f} px (RMS {t['rms_px']:.3f} px) "

@@ -18,6 +18,7 @@ from conecal.measurements import simulate_markers
 from conecal.model.detector import DetectorGrid
 from conecal.model.geometry import ScannerGeometry
 from conecal.model.markers import ImageSettings, Marker
+from conecal.model.parameters import OMEGA_NAMES
 from conecal.model.phantoms import Octahedron, PointPhantom
 from conecal.parallel import default_workers
 
@@ -178,7 +179,7 @@ def cmd_simulate_scan(args) -> int:
 def _nominal_with_error(g, det, err) -> ScannerGeometry:
     """The truth moved by (dPu px, dPv px, dbeta deg, dgamma deg): what a user would start from."""
     du, dv, db, dg = err
-    om = dict(zip(("beta_rad", "gamma_rad", "Fx_mm", "Fy_mm", "D_mm", "Pu_mm", "Pv_mm"), map(float, g.omega)))
+    om = dict(zip(OMEGA_NAMES, map(float, g.omega)))
     om["Pu_mm"] += du * det.pitch_col
     om["Pv_mm"] += dv * det.pitch_row
     om["beta_rad"] += math.radians(db)

@@ -15,6 +15,7 @@ import numpy as np
 from conecal.errors import ConecalError
 from conecal.model.detector import DetectorGrid
 from conecal.model.geometry import ScannerGeometry
+from conecal.model.parameters import OMEGA_NAMES, reported_name
 
 __all__ = ["edge_displacement_px", "compare_geometries", "adjustment_plan", "format_adjustment"]
 
@@ -49,16 +50,19 @@ def edge_displacement_px(a: ScannerGeometry, b: ScannerGeometry, det: DetectorGr
 
 
 def compare_geometries(a: ScannerGeometry, b: ScannerGeometry, det: DetectorGrid, angles_deg=None) -> dict:
-    """Parameter differences (b - a) and their effect in pixels at the detector edge."""
+    """Parameter differences (b - a) and their effect in pixels at the detector edge.
+
+    ``difference`` holds every reported parameter, ``effect_of_each_px`` those of Omega (by their
+    reported names: ``beta_deg``, ..., ``Pv_mm``; R follows from them and has no effect of its own).
+    """
     ra, rb = a.parameters(), b.parameters()
     diff = {k: rb[k] - ra[k] for k in ra}
     effect = {}
     om = a.omega
-    names = ("beta_rad", "gamma_rad", "Fx_mm", "Fy_mm", "D_mm", "Pu_mm", "Pv_mm")
-    for i, n in enumerate(names):
+    for i, n in enumerate(OMEGA_NAMES):
         o = om.copy()
         o[i] = b.omega[i]
-        effect[n] = edge_displacement_px(a, ScannerGeometry.from_omega_vector(o), det, angles_deg)["max_px"]
+        effect[reported_name(n)] = edge_displacement_px(a, ScannerGeometry.from_omega_vector(o), det, angles_deg)["max_px"]
     return {"a": ra, "b": rb, "difference": diff, "total": edge_displacement_px(a, b, det, angles_deg),
             "effect_of_each_px": effect}
 

@@ -35,7 +35,7 @@ from conecal.io.formats import geometry_from_dict, geometry_to_dict, load_measur
 from conecal.io.jsonfile import read_json
 from conecal.io.scan import detector_from_spec, load_scan, read_image
 from conecal.model.geometry import ScannerGeometry
-from conecal.model.parameters import PARAMETERS, block_value, reported_name
+from conecal.model.parameters import PARAMETERS, block_value
 from conecal.numerics import finite_or_none
 from conecal.report.adjust import adjustment_plan, compare_geometries, format_adjustment
 from conecal.report.history import drift_flags, list_calibrations
@@ -201,7 +201,7 @@ def _references(gd: dict, g, det, scan, prev, notes: list) -> list:
         item = {"name": name, "source": src, "geometry": rg, "dict": ref, "effect_px": {}, "total_px": None}
         if det is not None:
             c = compare_geometries(rg, g, det)
-            item["effect_px"] = {reported_name(k): v for k, v in c["effect_of_each_px"].items()}
+            item["effect_px"] = dict(c["effect_of_each_px"])
             item["total_px"] = c["total"]["max_px"]
         refs.append(item)
     return refs

@@ -32,7 +32,7 @@ from conecal import __version__
 from conecal.errors import ConecalError
 from conecal.io.formats import geometry_from_dict
 from conecal.io.scan import detector_from_spec
-from conecal.model.parameters import STD_KEYS
+from conecal.model.parameters import PARAMETERS, STD_KEYS
 from conecal.numerics import finite_or_none
 from conecal.report.adjust import compare_geometries
 
@@ -42,8 +42,8 @@ __all__ = ["SCHEMA_VERSION", "HISTORY_PARAMETERS", "BUSY_TIMEOUT_S", "record", "
 #: Version of the database layout, stored in ``meta`` under ``schema_version``.
 SCHEMA_VERSION = 1
 
-#: The scanner parameters kept per calibration (:meth:`ScannerGeometry.parameters`).
-HISTORY_PARAMETERS = ("beta_deg", "gamma_deg", "Fx_mm", "Fy_mm", "D_mm", "Pu_mm", "Pv_mm", "Rx_mm", "Ry_mm", "Rz_mm")
+#: The scanner parameters kept per calibration (:meth:`ScannerGeometry.parameters`: the reported ones but the phantom centre).
+HISTORY_PARAMETERS = tuple(p for p in PARAMETERS if STD_KEYS[p][0] != "phantom_center_mm")
 
 #: How long a writer waits for another process's lock on the database (seconds).
 BUSY_TIMEOUT_S = 60.0
@@ -483,7 +483,6 @@ def drift_flags(records: list[dict], tolerance_px: float = 0.25, detector=None) 
 
     out = []
     prev = {}
-    names = {"beta_rad": "beta_deg", "gamma_rad": "gamma_deg"}
     for r in records:
         p = prev.get(r["scanner"])
         prev[r["scanner"]] = r
@@ -506,7 +505,7 @@ def drift_flags(records: list[dict], tolerance_px: float = 0.25, detector=None) 
             item["edge_px"] = c["total"]["max_px"]
             item["exceeds"] = bool(c["total"]["max_px"] > tolerance_px)
             k, v = max(c["effect_of_each_px"].items(), key=lambda kv: kv[1])
-            item["largest"] = (names.get(k, k), float(v))
+            item["largest"] = (k, float(v))
         out.append(item)
     return out
 

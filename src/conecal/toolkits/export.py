@@ -29,6 +29,7 @@ from conecal.io.jsonfile import to_json_text
 from conecal.io.safe import OutputSet, check_outputs
 from conecal.io.text import read_number
 from conecal.model.geometry import ScannerGeometry, ViewPose
+from conecal.model.parameters import OMEGA_NAMES
 
 __all__ = ["TARGETS", "R_conecal2rtk", "pixel_matrices", "pose_from_pixel_matrix", "astra_vectors", "cil_vectors",
            "tigre_parameters", "rtk_geometry", "export", "read_rtk_xml", "geometry_from_poses_fixed_axis",
@@ -447,8 +448,7 @@ def geometry_from_poses_fixed_axis(poses: list[ViewPose]) -> tuple[ScannerGeomet
     a = np.unwrap(np.radians(angles))
     a = np.degrees(a - a[0])
     mean = ScannerGeometry.from_omega_vector(om.mean(0))
-    names = ("beta_rad", "gamma_rad", "Fx_mm", "Fy_mm", "D_mm", "Pu_mm", "Pv_mm")
-    spread = {n: float(np.ptp(om[:, i])) for i, n in enumerate(names)}
+    spread = {n: float(np.ptp(om[:, i])) for i, n in enumerate(OMEGA_NAMES)}
     spread["source_height_mm"] = float(np.ptp(heights))
     return mean, a, spread
 
