@@ -12,7 +12,10 @@ nominal geometry under ``"nominal"`` (a ``conecal/geometry@1`` dict):
 * :func:`scan_from_nxtomo` - NXtomo HDF5 (needs the ``nxtomo`` package: ``pip install conecal[nxtomo]``);
 * :func:`scan_from_tiffs` - a folder of TIFFs or one multi-page TIFF, with the angles, the pitch
   and optionally the reference pixel given by the caller;
-* :func:`scan_from` - picks one of these by the type of ``source``.
+* :func:`scan_from` - picks one of these by the type of ``source``: the TIFF reader for TIFFs and
+  folders, otherwise the first of :data:`~conecal.io.vendors.common.READERS` whose suffix or first
+  bytes match (each reader module registers its :class:`~conecal.io.vendors.common.VendorReader`
+  with ``register_reader``; a new scanner is one module and one import here).
 
 How each vendor's frame and angle direction map to conecal's is stated in docs/vendors.md.
 """
@@ -21,17 +24,16 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from conecal.io.vendors.common import MAX_VIEWS, SCAN_FORMAT, VendorFormatError, mirror_phantom, sense_assumed
-from conecal.io.vendors.bruker import scan_from_bruker
-from conecal.io.vendors.nikon import scan_from_nikon
+from conecal.io.vendors.common import (MAX_VIEWS, READERS, SCAN_FORMAT, VendorFormatError, mirror_phantom,
+                                      sense_assumed)
+# each reader registers itself in READERS on import; scan_from tries them in this order
 from conecal.io.vendors.nxtomo import scan_from_nxtomo
-from conecal.io.vendors.tiffs import scan_from_tiffs
+from conecal.io.vendors.nikon import scan_from_nikon
+from conecal.io.vendors.bruker import scan_from_bruker
+from conecal.io.vendors.tiffs import TIFF_SUFFIXES, scan_from_tiffs
 
 __all__ = ["VendorFormatError", "scan_from", "scan_from_nikon", "scan_from_bruker", "scan_from_nxtomo",
            "scan_from_tiffs", "mirror_phantom", "SCAN_FORMAT", "MAX_VIEWS", "sense_assumed"]
-
-_NXTOMO_SUFFIXES = (".nx", ".nxs", ".h5", ".hdf5", ".hdf", ".nexus")
-_TIFF_SUFFIXES = (".tif", ".tiff")
 
 
 def scan_from(source, *, phantom=None, angles_deg=None, pixel_pitch_mm=None, reference_px=None,
@@ -73,27 +75,19 @@ def scan_from(source, *, phantom=None, angles_deg=None, pixel_pitch_mm=None, ref
         raise VendorFormatError(f"{p}: no such file or folder; check the path")
     suffix = p.suffix.lower()
     tiff_only = {"angles_deg": angles_deg, "pixel_pitch_mm": pixel_pitch_mm, "reference_px": reference_px}
-    if p.is_dir() or suffix in _TIFF_SUFFIXES:
+    if p.is_dir() or suffix in TIFF_SUFFIXES:
         return scan_from_tiffs(p, angles_deg=angles_deg, pixel_pitch_mm=pixel_pitch_mm, reference_px=reference_px,
                                phantom=phantom, manifest_dir=manifest_dir)
     given = [k for k, v in tiff_only.items() if v is not None]
     if given:
         raise VendorFormatError(f"{p}: {', '.join(given)} apply to TIFF sources only; the scanner file holds "
                                 "them: drop the option(s)")
-    if suffix == ".xtekct":
-        return scan_from_nikon(p, phantom=phantom, manifest_dir=manifest_dir)
-    if suffix == ".log":
-        return scan_from_bruker(p, phantom=phantom, manifest_dir=manifest_dir)
-    if suffix in _NXTOMO_SUFFIXES:
-        return scan_from_nxtomo(p, phantom=phantom, manifest_dir=manifest_dir)
-    # sniff: HDF5 signature, or an [XTekCT] section
-    with open(p, "rb") as fh:
-        head = fh.read(4096)
-    if head.startswith(b"\x89HDF\r\n\x1a\n"):
-        return scan_from_nxtomo(p, phantom=phantom, manifest_dir=manifest_dir)
-    if b"[xtekct]" in head.lower():
-        return scan_from_nikon(p, phantom=phantom, manifest_dir=manifest_dir)
-    if b"[acquisition]" in head.lower() and b"object to source" in head.lower():
-        return scan_from_bruker(p, phantom=phantom, manifest_dir=manifest_dir)
+    reader = next((r for r in READERS if suffix in r.suffixes), None)
+    if reader is None:  # sniff the first bytes: an HDF5 signature, an [XTekCT] section, ...
+        with open(p, "rb") as fh:
+            head = fh.read(4096).lower()
+        reader = next((r for r in READERS if r.recognises(head)), None)
+    if reader is not None:
+        return reader.read(p, phantom=phantom, manifest_dir=manifest_dir)
     raise VendorFormatError(f"{p}: not a known scanner file (.xtekct, SkyScan .log, NXtomo HDF5, TIFF or a "
                             "folder of TIFFs); pass one of those")

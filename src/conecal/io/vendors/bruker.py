@@ -25,8 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
-from conecal.io.vendors.common import (MAX_VIEWS, VendorFormatError, build_manifest, check_turn, check_views, data_anchor,
-                                      inside_folder, integer, number, numbered_tiffs, relative_path, tiff_shape)
+from conecal.io.vendors.common import (MAX_VIEWS, VendorFormatError, VendorReader, build_manifest, check_turn, check_views,
+                                      data_anchor, inside_folder, integer, number, numbered_tiffs, register_reader,
+                                      relative_path, tiff_shape)
 from conecal.io.vendors.frames import geometry_from_vectors
 from conecal.io.vendors.ini import IniFile
 
@@ -265,3 +266,7 @@ def _acquisition(ini, notes):
         notes.append("Flat Field Correction=ON: the projections are flat-field corrected by the scanner; no flat "
                      "image is referenced")
     return acq
+
+
+register_reader(VendorReader("Bruker SkyScan", scan_from_bruker, (".log",),
+                             lambda head: b"[acquisition]" in head and b"object to source" in head))

@@ -2,16 +2,19 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 import json
 import math
 import os
 import re
 from pathlib import Path
+from typing import Callable
 
 from conecal.errors import FormatError
 from conecal.io.text import MAX_ANGLE_DEG, MAX_VIEWS
 
-__all__ = ["SCAN_FORMAT", "MAX_VIEWS", "MAX_ANGLE_DEG", "check_turn", "VendorFormatError", "where", "number", "integer", "relative_path",
+__all__ = ["SCAN_FORMAT", "MAX_VIEWS", "MAX_ANGLE_DEG", "VendorReader", "READERS", "register_reader", "check_turn",
+           "VendorFormatError", "where", "number", "integer", "relative_path",
            "check_views", "check_angles", "tiff_shape", "mirror_phantom", "build_manifest", "data_anchor",
            "inside_folder", "sense_assumed", "numbered_tiffs"]
 
@@ -24,6 +27,39 @@ class VendorFormatError(FormatError, ValueError):
     The message is one line: the file, the key, what is wrong and how to fix it.
     """
 
+
+
+@dataclass(frozen=True)
+class VendorReader:
+    """One scanner's reader: how its key file is recognised, and the function that reads it.
+
+    Attributes
+    ----------
+    name : str
+        The scanner, for messages.
+    read : callable
+        ``read(path, *, phantom=None, manifest_dir=None) -> dict``: the ``conecal/scan@1`` manifest.
+    suffixes : tuple of str
+        The key file's suffixes (lower case, with the dot).
+    recognises : callable
+        ``recognises(head) -> bool`` on the file's first 4096 bytes (lower-cased): for a key
+        file of another suffix.
+    """
+
+    name: str
+    read: Callable
+    suffixes: tuple = ()
+    recognises: Callable = lambda head: False
+
+
+#: The scanners' readers, in the order :func:`conecal.io.vendors.scan_from` tries them.
+READERS: list = []
+
+
+def register_reader(reader: VendorReader) -> VendorReader:
+    """Add a scanner's reader to :data:`READERS` (each reader module registers its own)."""
+    READERS.append(reader)
+    return reader
 
 
 def where(path) -> str:

@@ -27,9 +27,9 @@ from pathlib import Path
 
 import numpy as np
 
-from conecal.io.vendors.common import (MAX_ANGLE_DEG, MAX_VIEWS, VendorFormatError, build_manifest, check_turn,
-                                      check_views, data_anchor, inside_folder, integer, number, numbered_tiffs,
-                                      relative_path, tiff_shape)
+from conecal.io.vendors.common import (MAX_ANGLE_DEG, MAX_VIEWS, VendorFormatError, VendorReader, build_manifest,
+                                      check_turn, check_views, data_anchor, inside_folder, integer, number, numbered_tiffs,
+                                      register_reader, relative_path, tiff_shape)
 from conecal.io.vendors.frames import geometry_from_vectors, rot_x, rot_z, vectors_from_geometry
 from conecal.io.vendors.ini import IniFile, read_vendor_text
 
@@ -535,3 +535,6 @@ def _check_units(ini, src) -> None:
     if units is not None and units.strip().lower() not in ("", "mm", "millimetre", "millimeter", "millimetres",
                                                             "millimeters"):
         raise VendorFormatError(f"{src}: Units = {units!r}; conecal reads xtekct geometry in mm only")
+
+
+register_reader(VendorReader("Nikon / Waygate", scan_from_nikon, (".xtekct",), lambda head: b"[xtekct]" in head))

@@ -21,7 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
-from conecal.io.vendors.common import VendorFormatError, build_manifest, check_views, data_anchor, number, relative_path
+from conecal.io.vendors.common import (VendorFormatError, VendorReader, build_manifest, check_views, data_anchor, number,
+                                      register_reader, relative_path)
 from conecal.io.scan import hdf5_outside_links
 from conecal.io.vendors.frames import geometry_from_vectors
 
@@ -285,3 +286,7 @@ def _nominal_geometry(sod, odd, cor, px):
     # the axis projects onto column c_centre + cor: it lies cor * pitch * sod / sdd along u at the axis
     A0 = np.array([0.0, 0.0, sod]) + (cor * px * sod / sdd) * u
     return geometry_from_vectors(np.zeros(3), R, u, v, A0, v, method="nominal (NXtomo)")
+
+
+register_reader(VendorReader("NXtomo", scan_from_nxtomo, (".nx", ".nxs", ".h5", ".hdf5", ".hdf", ".nexus"),
+                             lambda head: head.startswith(b"\x89hdf\r\n\x1a\n")))

@@ -16,7 +16,10 @@ from conecal.io.text import parse_angles as read_angles
 from conecal.io.vendors.common import (VendorFormatError, build_manifest, check_views, data_anchor, inside_folder, number,
                                       relative_path)
 
-__all__ = ["scan_from_tiffs", "parse_angles"]
+__all__ = ["scan_from_tiffs", "parse_angles", "TIFF_SUFFIXES"]
+
+#: A TIFF source's suffixes (or a folder of TIFFs); the angles and the pitch are given by the caller.
+TIFF_SUFFIXES = (".tif", ".tiff")
 
 
 def parse_angles(spec, src="angles_deg") -> np.ndarray:
@@ -147,7 +150,7 @@ def _folder_entries(p: Path, src, base: Path):
 def _tiff_files(p: Path, src) -> list[Path]:
     """The TIFF files of a folder (a symlink loop or an unreadable entry named in one line)."""
     try:
-        tiffs = [q for q in p.iterdir() if q.suffix.lower() in (".tif", ".tiff")]
+        tiffs = [q for q in p.iterdir() if q.suffix.lower() in TIFF_SUFFIXES]
     except OSError as exc:
         raise VendorFormatError(f"{src}: cannot list the folder ({exc.strerror}); check its permissions") from None
     broken = [q for q in tiffs if q.is_symlink() and not q.exists()]
