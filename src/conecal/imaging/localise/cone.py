@@ -11,12 +11,15 @@ from conecal.imaging.localise.engine import jit
 from conecal.imaging.localise.window import k_ray_direction
 from conecal.imaging.render import chord_cone
 
-__all__ = ["k_chord_cone", "k_model_cone", "cone_chords_and_derivatives"]
+__all__ = ["k_cone_quadratic", "k_chord_cone", "k_chord_cone_gradient", "k_model_cone", "cone_chord_gradients",
+           "cone_chords_and_derivatives"]
 
 
 @jit
-def k_chord_cone(F, d0, d1, d2, A, R, H):
-    # the scalar form of conecal.imaging.render.chord_cone
+def k_cone_quadratic(F, d0, d1, d2, A, R, H):
+    """The ray F + t d against the cone (apex A, base radius R, height H, axis +z): k^2 = (R/H)^2,
+    w = F - A, the lateral surface's a t^2 + 2 b t + c = 0, its discriminant, and the slab
+    s0 <= t <= s1 between the base and apex planes (NaN: the ray misses the slab)."""
     k2 = (R / H) ** 2
     w0, w1, w2 = F[0] - A[0], F[1] - A[1], F[2] - A[2]
     a = d0 * d0 + d1 * d1 - k2 * d2 * d2
@@ -27,12 +30,21 @@ def k_chord_cone(F, d0, d1, d2, A, R, H):
         t_hi = -w2 / d2
         s0 = min(t_lo, t_hi)
         s1 = max(t_lo, t_hi)
-    else:
-        if not (w2 >= -H and w2 <= 0.0):
-            return 0.0
+    elif w2 >= -H and w2 <= 0.0:
         s0 = -np.inf
         s1 = np.inf
-    disc = b * b - a * c
+    else:
+        s0 = np.nan
+        s1 = np.nan
+    return k2, w0, w1, w2, a, b, b * b - a * c, s0, s1
+
+
+@jit
+def k_chord_cone(F, d0, d1, d2, A, R, H):
+    # the scalar form of conecal.imaging.render.chord_cone
+    k2, w0, w1, w2, a, b, disc, s0, s1 = k_cone_quadratic(F, d0, d1, d2, A, R, H)
+    if math.isnan(s0):
+        return 0.0
     if a > 0.0:
         if disc <= 0.0:
             return 0.0
@@ -60,18 +72,107 @@ def k_chord_cone(F, d0, d1, d2, A, R, H):
 
 
 @jit
-def k_model_cone(rr, cc, wts, starts, T_oth, Q00, er, ec, F, C, R, H, R0, H0, V, mu, mu0, sgn, n_size, hstep, base,
-                 A):
+def k_edge_inverse(disc, G, wc):
+    """1 / sqrt(disc), averaged over a ray's cell ``wc`` wide (mm, in the object) where the cell
+    reaches the silhouette: disc ~ G x (the distance into the shadow) there, as for a ball's
+    edge (:func:`~conecal.imaging.localise.ball.k_model_ball`); 0 where the cell is outside."""
+    dlt = disc / G if G > 0.0 else (np.inf if disc > 0.0 else -np.inf)
+    if dlt >= 2.0 * wc:
+        return 1.0 / math.sqrt(disc)
+    if dlt <= -0.5 * wc:
+        return 0.0
+    lo = dlt - 0.5 * wc
+    return 2.0 * (math.sqrt(dlt + 0.5 * wc) - math.sqrt(lo if lo > 0.0 else 0.0)) / (math.sqrt(G) * wc)
+
+
+@jit
+def k_chord_cone_gradient(F, d0, d1, d2, A, R, H, wc, g):
+    """The chord of a unit ray through the cone (as :func:`k_chord_cone`) and, in ``g``, its
+    gradient in the apex A.
+
+    An end of the chord on the lateral surface, at a root t of a t^2 + 2 b t + c = 0, moves by
+    dt/dA = K q / (a t + b) (q = F + t d - A, K = diag(1, 1, -(R/H)^2)); an end on the base or
+    apex plane by dt/dA = e_z / d_z. Near the silhouette |a t + b| = sqrt(disc) is averaged over
+    the ray's cell ``wc`` (:func:`k_edge_inverse`): the smooth derivative of a pixel's mean.
+    """
+    g[0] = 0.0
+    g[1] = 0.0
+    g[2] = 0.0
+    k2, w0, w1, w2, a, b, disc, s0, s1 = k_cone_quadratic(F, d0, d1, d2, A, R, H)
+    if math.isnan(s0):
+        return 0.0
+    if a > 0.0:
+        gx, gy, gz = b * d0 - a * w0, b * d1 - a * w1, -k2 * (b * d2 - a * w2)
+        inv = k_edge_inverse(disc, 2.0 * math.sqrt(gx * gx + gy * gy + gz * gz), wc)
+        if disc <= 0.0:  # outside the cone; its cell may straddle the silhouette (both ends there)
+            ts = -b / a
+            if inv > 0.0 and s0 <= ts <= s1:
+                g[0] = 2.0 * (w0 + ts * d0) * inv
+                g[1] = 2.0 * (w1 + ts * d1) * inv
+                g[2] = -2.0 * k2 * (w2 + ts * d2) * inv
+            return 0.0
+        sq = math.sqrt(disc)
+        r1 = (-b - sq) / a
+        r2 = (-b + sq) / a
+        t_in = max(r1, s0)
+        t_out = min(r2, s1)
+        L = t_out - t_in
+        if not (L > 0.0) or not math.isfinite(L):
+            return 0.0
+        if r2 <= s1:  # leaves through the lateral surface (a r2 + b = +sqrt(disc))
+            g[0] += (w0 + r2 * d0) * inv
+            g[1] += (w1 + r2 * d1) * inv
+            g[2] -= k2 * (w2 + r2 * d2) * inv
+        else:
+            g[2] += 1.0 / d2
+        if r1 >= s0:  # enters through it (a r1 + b = -sqrt(disc))
+            g[0] += (w0 + r1 * d0) * inv
+            g[1] += (w1 + r1 * d1) * inv
+            g[2] -= k2 * (w2 + r1 * d2) * inv
+        else:
+            g[2] -= 1.0 / d2
+        return L
+    if a < 0.0:  # a ray steeper than the cone's side: inside it outside the roots
+        if disc <= 0.0:
+            L = s1 - s0
+            return L if math.isfinite(L) else 0.0
+        sq = math.sqrt(disc)
+        lo = min((-b - sq) / a, (-b + sq) / a)
+        hi = max((-b - sq) / a, (-b + sq) / a)
+        L = 0.0
+        if min(lo, s1) - s0 > 0.0:  # from s0 to lo (or s1)
+            L += min(lo, s1) - s0
+            if lo < s1:
+                f = 1.0 / (a * lo + b)
+                g[0] += (w0 + lo * d0) * f
+                g[1] += (w1 + lo * d1) * f
+                g[2] += -k2 * (w2 + lo * d2) * f - 1.0 / d2
+        if s1 - max(hi, s0) > 0.0:  # from hi (or s0) to s1
+            L += s1 - max(hi, s0)
+            if hi > s0:
+                f = 1.0 / (a * hi + b)
+                g[0] -= (w0 + hi * d0) * f
+                g[1] -= (w1 + hi * d1) * f
+                g[2] -= -k2 * (w2 + hi * d2) * f - 1.0 / d2
+        if not math.isfinite(L):
+            g[0] = 0.0
+            g[1] = 0.0
+            g[2] = 0.0
+            return 0.0
+        return L
+    return 0.0
+
+
+@jit
+def k_model_cone(rr, cc, wts, starts, T_oth, Q00, er, ec, F, C, R, H, R0, H0, V, mu, mu0, sgn, n_size, cell, base, A):
     """A cone's window before the blur, as :func:`k_model_ball` (n_size 2: radius and height
-    scales); derivatives of the chord by central differences (``hstep`` mm for the apex)."""
+    scales): the derivatives along V from the chord's gradient in the apex
+    (:func:`k_chord_cone_gradient`, smoothed over the ray's cell, ``cell`` sqrt(weight) wide in
+    the object), those of the sizes by central differences."""
     npix = starts.size - 1
     kmu = 4 + n_size
     acc = np.zeros(kmu + 1)
-    Cp = np.empty(3)
-    Cm = np.empty(3)
-    ts = np.empty(3)
-    for k in range(3):
-        ts[k] = hstep / math.sqrt(V[0, k] ** 2 + V[1, k] ** 2 + V[2, k] ** 2)
+    g = np.empty(3)
     e = 1e-4
     for p in range(npix):
         for k in range(kmu + 1):
@@ -80,18 +181,13 @@ def k_model_cone(rr, cc, wts, starts, T_oth, Q00, er, ec, F, C, R, H, R0, H0, V,
             acc[0] = 1.0
         for j in range(starts[p], starts[p + 1]):
             d0, d1, d2 = k_ray_direction(Q00, er, ec, F, rr[j], cc[j])
-            L = k_chord_cone(F, d0, d1, d2, C, R, H)
+            L = k_chord_cone_gradient(F, d0, d1, d2, C, R, H, cell * math.sqrt(wts[j]), g)
             T = math.exp(-mu * L) * T_oth[j] * wts[j]
             acc[0] += T
             acc[kmu] -= mu0 * L * T
-            for k in range(3):
-                for i in range(3):
-                    Cp[i] = C[i] + ts[k] * V[i, k]
-                    Cm[i] = C[i] - ts[k] * V[i, k]
-                Lp = k_chord_cone(F, d0, d1, d2, Cp, R, H)
-                Lm = k_chord_cone(F, d0, d1, d2, Cm, R, H)
-                if Lp != 0.0 or Lm != 0.0:
-                    acc[1 + k] -= mu * T * (Lp - Lm) / (2 * ts[k])
+            if g[0] != 0.0 or g[1] != 0.0 or g[2] != 0.0:
+                for k in range(3):
+                    acc[1 + k] -= mu * T * (g[0] * V[0, k] + g[1] * V[1, k] + g[2] * V[2, k])
             if n_size:
                 dL = (k_chord_cone(F, d0, d1, d2, C, R * (1 + e), H)
                       - k_chord_cone(F, d0, d1, d2, C, R * (1 - e), H)) / (2 * e * R / R0)
@@ -105,19 +201,71 @@ def k_model_cone(rr, cc, wts, starts, T_oth, Q00, er, ec, F, C, R, H, R0, H0, V,
         A[kmu, p] = bp * acc[kmu] * sgn
 
 
-def cone_chords_and_derivatives(F, d, C, R, H, R0, H0, V, size_cols):
+def cone_chord_gradients(F, d, C, R, H, cell):
     """Chords L (N,) of unit rays d (N, 3) from F through the cone (apex C, base radius R, height
-    H) and dL (N, k): along the 3-vectors of V (3, kv), then d/d radius_scale and d/d
-    height_scale (``R0``, ``H0`` the declared sizes) when ``size_cols``; central differences of
-    the exact chord (a thousandth of the declared radius)."""
-    L = chord_cone(F, d, C, R, H)
-    out = []
-    h = 1e-3 * R0
-    for v in V.T:
-        t = h / max(float(np.linalg.norm(v)), 1e-300)
-        out.append((chord_cone(F, d, C + t * v, R, H) - chord_cone(F, d, C - t * v, R, H)) / (2 * t))
+    H) and their gradients (N, 3) in the apex: :func:`k_chord_cone_gradient` for many rays at
+    once (``cell`` (N,) the rays' cells in the object)."""
+    k2 = (R / H) ** 2
+    w = np.asarray(F, dtype=float) - np.asarray(C, dtype=float)
+    d0, d1, d2 = d[:, 0], d[:, 1], d[:, 2]
+    a = d0 * d0 + d1 * d1 - k2 * d2 * d2
+    b = w[0] * d0 + w[1] * d1 - k2 * w[2] * d2
+    c = w[0] ** 2 + w[1] ** 2 - k2 * w[2] ** 2
+    disc = b * b - a * c
+    in_slab = -H <= w[2] <= 0.0
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t_lo, t_hi = (-H - w[2]) / d2, -w[2] / d2
+        flat = d2 == 0.0
+        s0 = np.where(flat, -np.inf if in_slab else np.nan, np.minimum(t_lo, t_hi))
+        s1 = np.where(flat, np.inf if in_slab else np.nan, np.maximum(t_lo, t_hi))
+        ez = np.where(flat, 0.0, 1.0 / d2)
+        G = 2.0 * np.sqrt((b * d0 - a * w[0]) ** 2 + (b * d1 - a * w[1]) ** 2 + (k2 * (b * d2 - a * w[2])) ** 2)
+        dlt = np.where(G > 0, disc / G, np.where(disc > 0, np.inf, -np.inf))
+        near = 2.0 * (np.sqrt(np.maximum(dlt + 0.5 * cell, 0.0)) - np.sqrt(np.maximum(dlt - 0.5 * cell, 0.0))) / (
+            np.sqrt(G) * cell)
+        inv = np.where(dlt >= 2.0 * cell, 1.0 / np.sqrt(np.where(disc > 0, disc, 1.0)),
+                       np.where(dlt > -0.5 * cell, near, 0.0))
+        sq = np.sqrt(np.maximum(disc, 0.0))
+        r_lo, r_hi = (-b - sq) / a, (-b + sq) / a
+    Kq = lambda t: np.stack([w[0] + t * d0, w[1] + t * d1, -k2 * (w[2] + t * d2)], 1)  # noqa: E731
+    zero = np.zeros((len(d), 3))
+    ez3 = np.stack([0.0 * ez, 0.0 * ez, ez], 1)
+    # a > 0: inside between the roots, clipped by the slab
+    t_in, t_out = np.maximum(r_lo, s0), np.minimum(r_hi, s1)
+    L_pos = np.where(disc > 0, t_out - t_in, 0.0)
+    g_out = np.where((r_hi <= s1)[:, None], Kq(r_hi) * inv[:, None], ez3)
+    g_in = np.where((r_lo >= s0)[:, None], -Kq(r_lo) * inv[:, None], ez3)
+    ok = np.isfinite(L_pos) & (L_pos > 0)
+    g_pos = np.where(ok[:, None], g_out - g_in, zero)
+    ts = -b / np.where(a != 0, a, 1.0)
+    edge = (disc <= 0) & (inv > 0) & (s0 <= ts) & (ts <= s1)
+    g_pos = np.where(edge[:, None], 2.0 * Kq(ts) * inv[:, None], g_pos)
+    L_pos = np.where(ok, L_pos, 0.0)
+    # a < 0: inside outside the roots, clipped by the slab
+    with np.errstate(divide="ignore", invalid="ignore"):
+        lo, hi = np.minimum(r_lo, r_hi), np.maximum(r_lo, r_hi)
+        p1, p2 = np.minimum(lo, s1) - s0, s1 - np.maximum(hi, s0)
+        f_lo, f_hi = 1.0 / (a * lo + b), 1.0 / (a * hi + b)
+    L_neg = np.where(disc <= 0, s1 - s0, np.where(p1 > 0, p1, 0.0) + np.where(p2 > 0, p2, 0.0))
+    g_neg = (np.where(((p1 > 0) & (lo < s1) & (disc > 0))[:, None], Kq(lo) * f_lo[:, None] - ez3, zero)
+             - np.where(((p2 > 0) & (hi > s0) & (disc > 0))[:, None], Kq(hi) * f_hi[:, None] - ez3, zero))
+    okn = np.isfinite(L_neg)
+    L_neg, g_neg = np.where(okn, L_neg, 0.0), np.where(okn[:, None], g_neg, zero)
+    L = np.where(a > 0, L_pos, np.where(a < 0, L_neg, 0.0))
+    g = np.where((a > 0)[:, None], g_pos, np.where((a < 0)[:, None], g_neg, zero))
+    valid = ~np.isnan(s0)
+    return np.where(valid, L, 0.0), np.where(valid[:, None], g, zero)
+
+
+def cone_chords_and_derivatives(F, d, C, R, H, R0, H0, V, size_cols, cell):
+    """Chords L (N,) of unit rays d (N, 3) from F through the cone (apex C, base radius R, height
+    H) and dL (N, k): along the 3-vectors of V (3, kv) from the gradient in the apex
+    (:func:`cone_chord_gradients`, ``cell`` (N,) the rays' cells), then d/d radius_scale and d/d
+    height_scale (``R0``, ``H0`` the declared sizes) when ``size_cols`` by central differences."""
+    L, g = cone_chord_gradients(F, d, C, R, H, cell)
+    out = [g @ V]
     if size_cols:
         e = 1e-4
-        out.append((chord_cone(F, d, C, R * (1 + e), H) - chord_cone(F, d, C, R * (1 - e), H)) / (2 * e * R / R0))
-        out.append((chord_cone(F, d, C, R, H * (1 + e)) - chord_cone(F, d, C, R, H * (1 - e))) / (2 * e * H / H0))
-    return L, np.stack(out, 1)
+        out.append(((chord_cone(F, d, C, R * (1 + e), H) - chord_cone(F, d, C, R * (1 - e), H)) / (2 * e * R / R0))[:, None])
+        out.append(((chord_cone(F, d, C, R, H * (1 + e)) - chord_cone(F, d, C, R, H * (1 - e))) / (2 * e * H / H0))[:, None])
+    return L, np.hstack(out)

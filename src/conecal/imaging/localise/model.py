@@ -53,7 +53,7 @@ class _Chords:
         """
         if self.kind == "ball":
             return ball_chords_and_derivatives(self.F, d, C, R, self.R0, V, size_cols, cell)
-        return cone_chords_and_derivatives(self.F, d, C, R, H, self.R0, self.H0, V, size_cols)
+        return cone_chords_and_derivatives(self.F, d, C, R, H, self.R0, self.H0, V, size_cols, cell)
 
 
 class ShadowModel:
@@ -254,8 +254,8 @@ class ShadowModel:
                               self.mk.R0, V, mu, self.marker.mu_per_mm, sgn, n_size, self.cell, base, A)
             else:
                 k_model_cone(self.r, self.c, self.w, self.starts, T_oth, self.Q00, self.er, self.ec, self.F, C, R,
-                              H, self.mk.R0, self.mk.H0, V, mu, self.marker.mu_per_mm, sgn, n_size,
-                              1e-3 * self.mk.R0, base, A)
+                              H, self.mk.R0, self.mk.H0, V, mu, self.marker.mu_per_mm, sgn, n_size, self.cell,
+                              base, A)
             return A
         L, dL = self.mk.chords_and_derivatives(self.d, C, R, H, V, self.size_cols, self.cell * np.sqrt(self.w))
         T = np.exp(-mu * L)
