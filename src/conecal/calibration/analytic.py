@@ -34,10 +34,9 @@ from conecal.calibration.coefficients import Coefficients, octahedron_coefficien
 from conecal.calibration.section3 import ANGLE_TOLERANCE_DEG, single_view_pose, two_view_geometry, shift_direction
 from conecal.calibration.section5 import BETA_ZERO_REASON, beta_zero_geometry, quarter_turn_coefficients, rational_fit_coefficients
 
-__all__ = ["CalibrationResult", "calibrate", "ANALYTIC_METHODS", "pi_pairs", "view_coefficients", "Coefficients", "single_view_pose",
+__all__ = ["CalibrationResult", "calibrate", "AnalyticMethod", "ANALYTIC", "ANALYTIC_METHODS", "pi_pairs",
+           "view_coefficients", "Coefficients", "single_view_pose",
            "two_view_geometry", "octahedron_coefficients", "linear_coefficients", "beta_zero_geometry"]
-
-ANALYTIC_METHODS = ("two-view", "single-view", "beta-zero")
 
 
 @dataclass(frozen=True)
@@ -156,24 +155,16 @@ def calibrate(meas: Measurements, method: str = "auto") -> CalibrationResult:
         raise ConecalError(f"unknown analytic method {method!r}; choose one of auto, {', '.join(ANALYTIC_METHODS)}")
     ph = meas.phantom
     if method == "auto":
-        if isinstance(ph, PointPhantom):
-            method = "beta-zero"
-        elif isinstance(ph, Octahedron):
-            method = "single-view" if len(meas.views) == 1 else "two-view"
-        else:
+        method = next((m.name for m in ANALYTIC.values() if ph.kind in m.kinds and m.auto(len(meas.views))), None)
+        if method is None:
             raise ConecalError(
                 "a 'points' phantom has no closed-form two-view solution in the paper; use the refinement "
                 "(conecal calibrate without --method, or conecal.calibration.refine.fit.refine)"
             )
-    if method == "beta-zero":
-        if not isinstance(ph, PointPhantom):
-            raise ConecalError(f"the beta-zero method (section 5) needs a point phantom, got a {ph.kind} phantom")
-        return _calibrate_beta_zero(meas)
-    if not isinstance(ph, Octahedron):
-        raise ConecalError(f"the {method} method needs an octahedron phantom, got a {ph.kind} phantom")
-    if method == "single-view":
-        return _calibrate_single_view(meas)
-    return _calibrate_two_view(meas)
+    m = ANALYTIC[method]
+    if ph.kind not in m.kinds:
+        raise ConecalError(f"the {m.title} needs {m.needs}, got a {ph.kind} phantom")
+    return m.run(meas)
 
 
 def _calibrate_single_view(meas: Measurements) -> CalibrationResult:
@@ -342,3 +333,42 @@ def _calibrate_beta_zero(meas: Measurements) -> CalibrationResult:
                              rms_mm=summarize_residuals(res)["rms_mm"], spread={}, warnings=warns,
                              extra={"point_mm": sol.point_mm.tolist(), **sol.diagnostics,
                                     "fixed_parameters": ["beta_deg"], "held_parameters": held})
+
+
+@dataclass(frozen=True)
+class AnalyticMethod:
+    """One of the paper's analytic methods: the phantom kinds it serves and when ``auto`` picks it.
+
+    Attributes
+    ----------
+    name : str
+        The ``method`` argument of :func:`calibrate` (and ``conecal calibrate --method``).
+    kinds : tuple of str
+        The ``kind`` of the phantoms it takes (:data:`conecal.model.phantoms.PHANTOM_KINDS`).
+    run : callable
+        ``run(meas) -> CalibrationResult``.
+    auto : callable
+        ``auto(n_views) -> bool``: whether ``method="auto"`` picks it for that many views.
+    title, needs : str
+        For the message that refuses another phantom.
+    """
+
+    name: str
+    kinds: tuple
+    run: object
+    auto: object
+    title: str
+    needs: str
+
+
+#: The analytic methods by name (``auto`` picks the one that serves the phantom's kind and view count).
+ANALYTIC = {m.name: m for m in (
+    AnalyticMethod("two-view", ("octahedron",), _calibrate_two_view, lambda n: n != 1, "two-view method",
+                   "an octahedron phantom"),
+    AnalyticMethod("single-view", ("octahedron",), _calibrate_single_view, lambda n: n == 1, "single-view method",
+                   "an octahedron phantom"),
+    AnalyticMethod("beta-zero", ("point",), _calibrate_beta_zero, lambda n: True, "beta-zero method (section 5)",
+                   "a point phantom"),
+)}
+#: Their names.
+ANALYTIC_METHODS = tuple(ANALYTIC)
