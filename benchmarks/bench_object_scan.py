@@ -161,10 +161,12 @@ def main(argv=None):
     ap.add_argument("--kinds", default="full,half")
     ap.add_argument("--kernels", action="store_true", help="also time the kernels against RTK's")
     ap.add_argument("--free", default="", help="fit parameters to free besides the defaults, e.g. beta_rad")
+    ap.add_argument("--corrections", type=int, default=1, help="iterative-FDK steps per reconstruction (0: FDK alone)")
     ap.add_argument("--levels", default="", help="downsampling factors, coarse to fine, e.g. 8,4 (default: conecal's)")
     args = ap.parse_args(argv)
     print(f"$ python benchmarks/bench_object_scan.py --seeds {args.seeds} --views {args.views} --size {args.size}"
-          + (f" --kinds {args.kinds}" if args.kinds != "full,half" else "") + (f" --free {args.free}" if args.free else "") + (f" --levels {args.levels}" if args.levels else ""))
+          + (f" --kinds {args.kinds}" if args.kinds != "full,half" else "") + (f" --free {args.free}" if args.free else "") + (f" --levels {args.levels}" if args.levels else "")
+          + (f" --corrections {args.corrections}" if args.corrections != 1 else ""))
     print(describe())
     det = DetectorGrid.centred((args.size, args.size), args.pitch_mm)
     angles = np.arange(args.views) * 360.0 / args.views
@@ -186,7 +188,8 @@ def main(argv=None):
             y = simulate(g, det, obj, angles, rng)
             t_sim = time.perf_counter() - t0
             res = calibrate_object(y, angles, det, start, free=tuple(x for x in args.free.split(",") if x),
-                                   levels=tuple(int(x) for x in args.levels.split(",")) if args.levels else None)
+                                   levels=tuple(int(x) for x in args.levels.split(",")) if args.levels else None,
+                                   corrections=args.corrections)
             r0 = projection_error_px(g, start, det, 0.9 * R, fov, angles)
             r1 = projection_error_px(g, res.geometry, det, 0.9 * R, fov, angles)
             rb = projection_error_px(g, baseline(y, angles, det, start), det, 0.9 * R, fov, angles)

@@ -212,6 +212,7 @@ class _Level:
     theta: np.ndarray
     residual_views: np.ndarray
     downsample: int
+    corrections: int = 1
     tick: object = None
 
 
@@ -283,10 +284,25 @@ def _geometry(start_omega: dict, names, x) -> ScannerGeometry:
     return ScannerGeometry.from_omega(**_omega(start_omega, names, x))
 
 
+def _reconstruct(lv: _Level, g: ScannerGeometry, rig: Rig) -> np.ndarray:
+    """FDK of the level's images with geometry ``g``, then ``lv.corrections`` steps x += F W (y - A x).
+
+    FDK alone is exact only in the central plane; its cone-beam error depends on the geometry
+    tried and moves the cost's optimum (on an offset detector gamma by 0.3 deg). Each step
+    reprojects every view and reconstructs the difference (iterative FDK); one removes most of it.
+    """
+    w = _pixel_weights(lv, g)
+    x = fdk(lv.images, rig, lv.theta, lv.volume, w)
+    for _ in range(lv.corrections):
+        x += fdk(lv.images - forward_project(x, lv.volume, rig, lv.det.shape, lv.theta, step_voxels=0.5),
+                 rig, lv.theta, lv.volume, w)
+    return x
+
+
 def _residual(lv: _Level, g: ScannerGeometry) -> np.ndarray:
-    """m * (y - A F W y) on the residual views: the reconstruct-reproject inconsistency for geometry ``g``."""
+    """m * (y - A x) on the residual views, x the reconstruction: the inconsistency for geometry ``g``."""
     rig = Rig.of(g, lv.det)
-    x = fdk(lv.images, rig, lv.theta, lv.volume, _pixel_weights(lv, g))
+    x = _reconstruct(lv, g, rig)
     k = lv.residual_views
     yh = forward_project(x, lv.volume, rig, lv.det.shape, lv.theta[k], step_voxels=0.5)
     if lv.tick is not None:
@@ -383,7 +399,7 @@ def _propagate(start_omega, names, x, cov) -> tuple[dict, np.ndarray, list]:
 
 def calibrate_object(images: np.ndarray, angles_deg, det: DetectorGrid, start: ScannerGeometry, *,
                      fixed=(), fixed_values=None, free=(), levels=None, iterations=(4, 3), max_residual_views: int = 60,
-                     progress=None) -> ObjectCalibration:
+                     corrections: int = 1, progress=None) -> ObjectCalibration:
     """The detector's pose from the projections of any object over a full turn.
 
     Parameters
@@ -409,6 +425,10 @@ def calibrate_object(images: np.ndarray, angles_deg, det: DetectorGrid, start: S
         Gauss-Newton steps at most per level.
     max_residual_views : int
         Views reprojected for the residual (all views are reconstructed).
+    corrections : int
+        Iterative-FDK steps after FDK in every reconstruction (0: FDK alone). Each costs a
+        reprojection of every view and one more FDK; one removes most of FDK's cone-beam error,
+        which otherwise biases the optimum (docs/object-scans.md).
     progress : tqdm-like, optional
         Its ``update(1)`` is called after every reconstruct-reproject (its ``total`` is set to
         the expected number).
@@ -453,6 +473,7 @@ def calibrate_object(images: np.ndarray, angles_deg, det: DetectorGrid, start: S
         t0 = time.perf_counter()
         lv = _level(images, det, _geometry(start_omega, search, x), np.radians(angles), f, max_residual_views,
                     z_oversample=2 if "vc_mm" in search else 1)
+        lv.corrections = int(corrections)
         lv.tick = (lambda: progress.update(1)) if progress is not None else None
         x, r, J, info = _gauss_newton(lv, start_omega, search, x, n_it)
         per_level.append(np.array(x, float))

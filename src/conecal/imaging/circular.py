@@ -32,7 +32,7 @@ import math
 import numba
 import numpy as np
 
-__all__ = ["Volume", "Rig", "fan_weights", "ramp_filter", "fdk", "forward_project"]
+__all__ = ["Volume", "Rig", "fan_weights", "filter_line_slope", "ramp_filter", "fdk", "forward_project"]
 
 
 @dataclass(frozen=True)
@@ -139,8 +139,31 @@ class Rig:
         return np.hstack([Binv, -(Binv @ self.source_mm)[:, None]])
 
 
+def filter_line_slope(rig: Rig, shape) -> np.ndarray:
+    """Rows per column along the lines FDK filters on, at every pixel of a detector at stage angle 0.
+
+    FDK filters along the lines that planes through the source, parallel to the rotation plane,
+    cut from the detector (the rows of the canonical detector, perpendicular to the axis). On a
+    detector turned in its plane they cross its rows; the slope is ``tan(gamma)`` to first order.
+
+    Returns
+    -------
+    ndarray (n_rows, n_cols)
+    """
+    F = np.asarray(rig.source_mm, float)
+    e_p = np.array([-F[1], F[0], 0.0]) / math.hypot(F[0], F[1])  # horizontal, across the central ray
+    r, c = np.mgrid[0:shape[0], 0:shape[1]].astype(float)
+    X = rig.pixel0_mm + c[..., None] * rig.col_step_mm + r[..., None] * rig.row_step_mm
+    m = np.cross(X - F, e_p)  # normal of the plane through the source, the pixel and e_p
+    n = np.cross(rig.col_step_mm, rig.row_step_mm)
+    d = np.cross(m, n)  # along the plane's trace on the detector
+    B = np.stack([rig.col_step_mm, rig.row_step_mm], 1)
+    ab = d @ np.linalg.pinv(B).T  # (columns, rows) per unit along the trace
+    return ab[..., 1] / ab[..., 0]
+
+
 def ramp_filter(images: np.ndarray, pitch_axis_mm: float, weights: np.ndarray | None = None,
-                pad_taper_px: int = 32, margin_px: int = 0) -> np.ndarray:
+                pad_taper_px: int = 32, margin_px: int = 0, row_slope: np.ndarray | None = None) -> np.ndarray:
     """FDK's ramp filter along the detector rows (Kak and Slaney, eq. 3.186), after pixel weights.
 
     Parameters
@@ -159,6 +182,15 @@ def ramp_filter(images: np.ndarray, pitch_axis_mm: float, weights: np.ndarray | 
         spreads every row beyond its support, and on an offset detector the voxels that project
         past the short edge need those tails (without them a ring of too high values appears).
 
+    row_slope : ndarray (n_rows, n_cols), optional
+        Rows per column along the lines FDK must filter on (the lines the planes through the source
+        parallel to the rotation plane cut from the detector; :func:`filter_line_slope`). The rows
+        of a detector turned in its plane by gamma cross those lines at gamma: the filter along the
+        rows is corrected to first order, ``q - s * (k * dY/drow)`` with ``k[m] = m h[m]`` (the ramp
+        kernel times the offset, the Taylor term of the row offset ``m s``), without resampling.
+        Without the correction the error is first order in gamma and the vertical gradient; on a
+        full-fan scan the two sides of the axis cancel it, on an offset detector they do not.
+
     Returns
     -------
     ndarray of float32, shape (n_views, n_rows, n_cols + 2 * margin_px); column ``margin_px`` is
@@ -175,17 +207,27 @@ def ramp_filter(images: np.ndarray, pitch_axis_mm: float, weights: np.ndarray | 
     odd = k % 2 == 1
     h[odd] = -1 / (np.pi * np.pi * tau * tau * k[odd] ** 2)
     H = np.real(np.fft.rfft(h)) * tau
+    K = np.fft.rfft(k * h) * tau  # the first-order term of a row offset growing by s per column
     nt = pad_taper_px
     taper = 0.5 * (1 + np.cos(np.pi * np.arange(1, nt + 1) / (nt + 1)))
+    keep = slice(pad - margin_px, pad + nc + margin_px)
+    if row_slope is not None:
+        slope = np.pad(np.asarray(row_slope, float), ((0, 0), (margin_px, margin_px)), mode="edge")
     out = np.empty((nv, nr, nc + 2 * margin_px), np.float32)
-    ext = np.zeros((nr, n), np.float64)
-    for i in range(nv):
-        g = images[i] if weights is None else images[i] * weights
-        ext[:] = 0.0
+
+    def extended(g):
+        ext = np.zeros((nr, n), np.float64)
         ext[:, pad:pad + nc] = g
         ext[:, pad - nt:pad] = g[:, :1] * taper[::-1]
         ext[:, pad + nc:pad + nc + nt] = g[:, -1:] * taper
-        out[i] = np.fft.irfft(np.fft.rfft(ext, axis=1) * H, n, axis=1)[:, pad - margin_px:pad + nc + margin_px]
+        return np.fft.rfft(ext, axis=1)
+
+    for i in range(nv):
+        g = images[i] if weights is None else images[i] * weights
+        q = np.fft.irfft(extended(g) * H, n, axis=1)[:, keep]
+        if row_slope is not None:
+            q -= slope * np.fft.irfft(extended(np.gradient(g, axis=0)) * K, n, axis=1)[:, keep]
+        out[i] = q
     return out
 
 
@@ -250,7 +292,8 @@ def fdk(images: np.ndarray, rig: Rig, angles_rad, volume: Volume, weights: np.nd
     D = float(abs(np.linalg.det(np.stack([rig.col_step_mm, rig.row_step_mm, rig.pixel0_mm - F], 1)))
               / np.linalg.norm(np.cross(rig.col_step_mm, rig.row_step_mm)))
     margin = images.shape[2]  # the filtered rows' tails, as far as any voxel can project
-    q = ramp_filter(images, float(np.linalg.norm(rig.col_step_mm)) * sod / D, weights, margin_px=margin)
+    q = ramp_filter(images, float(np.linalg.norm(rig.col_step_mm)) * sod / D, weights, margin_px=margin,
+                    row_slope=filter_line_slope(rig, images.shape[1:]))
     zs, ys, xs = volume.axes()
     out = np.empty(volume.shape, np.float32)
     scale = 0.5 * 2 * math.pi / th.size  # eq. (3.186): (1/2) * dtheta over a full turn
