@@ -111,7 +111,7 @@ def kernel_timing(n: int = 128, n_views: int = 180) -> None:
     t_fdk = time.perf_counter() - t0
     forward_project(x, vol, Rig.of(g, det), det.shape, np.radians(angles[:2]))
     t0 = time.perf_counter()
-    forward_project(x, vol, Rig.of(g, det), det.shape, np.radians(angles), step_voxels=0.5)
+    forward_project(x, vol, Rig.of(g, det), det.shape, np.radians(angles))
     t_fp = time.perf_counter() - t0
     t0 = time.perf_counter()
     itk, rtk = load_itk_rtk()
@@ -149,7 +149,7 @@ def kernel_timing(n: int = 128, n_views: int = 180) -> None:
     print(f"\n== kernels: {n_views} views of {n} x {n} -> {n}^3 voxels (one each; RTK's import {t_load:.1f} s not counted)")
     print(f"  FDK                 conecal {t_fdk:6.2f} s   RTK {r_fdk:6.2f} s   ratio {r_fdk / t_fdk:5.2f}")
     print(f"  forward projection  conecal {t_fp:6.2f} s   RTK {r_fp:6.2f} s   ratio {r_fp / t_fp:5.2f}"
-          "   (conecal: samples half a voxel apart; RTK: Joseph)")
+          "   (both Joseph)")
 
 
 def main(argv=None):

@@ -294,7 +294,7 @@ def _reconstruct(lv: _Level, g: ScannerGeometry, rig: Rig) -> np.ndarray:
     w = _pixel_weights(lv, g)
     x = fdk(lv.images, rig, lv.theta, lv.volume, w)
     for _ in range(lv.corrections):
-        x += fdk(lv.images - forward_project(x, lv.volume, rig, lv.det.shape, lv.theta, step_voxels=0.5),
+        x += fdk(lv.images - forward_project(x, lv.volume, rig, lv.det.shape, lv.theta),
                  rig, lv.theta, lv.volume, w)
     return x
 
@@ -304,7 +304,7 @@ def _residual(lv: _Level, g: ScannerGeometry) -> np.ndarray:
     rig = Rig.of(g, lv.det)
     x = _reconstruct(lv, g, rig)
     k = lv.residual_views
-    yh = forward_project(x, lv.volume, rig, lv.det.shape, lv.theta[k], step_voxels=0.5)
+    yh = forward_project(x, lv.volume, rig, lv.det.shape, lv.theta[k])
     if lv.tick is not None:
         lv.tick()
     return (lv.images[k] - yh) * lv.mask

@@ -11,7 +11,8 @@ images can favour one geometry over another.
   detector rows (as RTK does for a tilted detector), a cosine and redundancy weight per pixel
   (:func:`fan_weights` for offset detectors, Wang 2002), voxel-driven bilinear backprojection.
 * :func:`forward_project`: one ray per pixel from the source through the pixel's centre,
-  trilinear samples a voxel apart inside the reconstructed cylinder.
+  inside the reconstructed cylinder: Joseph's method (one bilinear sample per slice crossed, as
+  RTK's) or trilinear samples along the ray.
 
 The kernels are numba loops (both cores); the tests check them against exact line integrals of
 ellipsoids and against RTK's FDK.
@@ -359,16 +360,103 @@ def _project(vol, cos_a, sin_a, F, O, ec, er, z_lo, s, sz, radius, step, out):
             out[k, r, c] = acc * (t1 - t0) / n
 
 
+@numba.njit(parallel=True, fastmath=True, cache=True)
+def _project_joseph(vol, cos_a, sin_a, F, O, ec, er, z_lo, s, sz, radius, out):
+    nv, nr, nc = out.shape
+    nz, ny, nx = vol.shape
+    half_y = (ny - 1) / 2
+    half_x = (nx - 1) / 2
+    for job in numba.prange(nv * nr):
+        k = job // nr
+        r = job % nr
+        ca, sa = cos_a[k], -sin_a[k]  # the scanner turned by minus the stage angle
+        ox = ca * F[0] - sa * F[1]
+        oy = sa * F[0] + ca * F[1]
+        oz = F[2]
+        for c in range(nc):
+            px0 = O[0] + c * ec[0] + r * er[0]
+            py0 = O[1] + c * ec[1] + r * er[1]
+            pz0 = O[2] + c * ec[2] + r * er[2]
+            dx0, dy0, dz = px0 - F[0], py0 - F[1], pz0 - F[2]
+            dx = ca * dx0 - sa * dy0
+            dy = sa * dx0 + ca * dy0
+            norm = math.sqrt(dx * dx + dy * dy + dz * dz)
+            dx /= norm
+            dy /= norm
+            dz /= norm
+            a = dx * dx + dy * dy
+            b = ox * dx + oy * dy
+            cc = ox * ox + oy * oy - radius * radius
+            disc = b * b - a * cc
+            if disc <= 0 or a < 1e-12:
+                out[k, r, c] = 0.0
+                continue
+            sq = math.sqrt(disc)
+            t0 = (-b - sq) / a
+            t1 = (-b + sq) / a
+            # Joseph: one sample per slice across the dominant direction, bilinear in the other two
+            along_x = abs(dx) >= abs(dy)
+            d_main = dx if along_x else dy
+            o_main = ox if along_x else oy
+            half_main = half_x if along_x else half_y
+            n_main = nx if along_x else ny
+            f0 = (o_main + t0 * d_main) / s + half_main
+            f1 = (o_main + t1 * d_main) / s + half_main
+            lo = int(math.ceil(min(f0, f1)))
+            hi = int(math.floor(max(f0, f1)))
+            lo = max(lo, 0)
+            hi = min(hi, n_main - 1)
+            acc = 0.0
+            for i in range(lo, hi + 1):
+                t = ((i - half_main) * s - o_main) / d_main
+                fz_ = (oz + t * dz - z_lo) / sz
+                iz = int(math.floor(fz_))
+                if iz < 0 or iz >= nz - 1:
+                    continue
+                fz = fz_ - iz
+                if along_x:
+                    fo_ = (oy + t * dy) / s + half_y
+                    io = int(math.floor(fo_))
+                    if io < 0 or io >= ny - 1:
+                        continue
+                    fo = fo_ - io
+                    v0 = (1 - fo) * vol[iz, io, i] + fo * vol[iz, io + 1, i]
+                    v1 = (1 - fo) * vol[iz + 1, io, i] + fo * vol[iz + 1, io + 1, i]
+                else:
+                    fo_ = (ox + t * dx) / s + half_x
+                    io = int(math.floor(fo_))
+                    if io < 0 or io >= nx - 1:
+                        continue
+                    fo = fo_ - io
+                    v0 = (1 - fo) * vol[iz, i, io] + fo * vol[iz, i, io + 1]
+                    v1 = (1 - fo) * vol[iz + 1, i, io] + fo * vol[iz + 1, i, io + 1]
+                acc += (1 - fz) * v0 + fz * v1
+            out[k, r, c] = acc * s / abs(d_main)
+
+
 def forward_project(volume_values: np.ndarray, volume: Volume, rig: Rig, shape, angles_rad,
-                    step_voxels: float = 1.0) -> np.ndarray:
-    """Line integrals of a voxel volume onto the detector (trilinear samples along each pixel's ray).
+                    step_voxels: float = 1.0, method: str = "joseph") -> np.ndarray:
+    """Line integrals of a voxel volume onto the detector, one ray per pixel through its centre.
+
+    Parameters
+    ----------
+    method : {"joseph", "trilinear"}
+        ``"joseph"`` (Joseph 1982, as RTK's): one sample where the ray crosses each slice across
+        its main direction, bilinear in that slice. ``"trilinear"``: samples ``step_voxels``
+        apart along the ray, trilinear (slower; ``step_voxels`` is used only here).
 
     Returns float32 of shape (n_views,) + ``shape``.
     """
+    if method not in ("joseph", "trilinear"):
+        raise ValueError(f"method must be 'joseph' or 'trilinear', not {method!r}")
     th = np.asarray(angles_rad, float)
     out = np.empty((th.size,) + tuple(shape), np.float32)
     zs, _, _ = volume.axes()
-    _project(np.ascontiguousarray(volume_values, np.float32), np.cos(th), np.sin(th), np.asarray(rig.source_mm, float),
-             np.asarray(rig.pixel0_mm, float), np.asarray(rig.col_step_mm, float), np.asarray(rig.row_step_mm, float),
-             zs[0], volume.voxel_mm, volume.dz_mm, volume.radius_mm, step_voxels * min(volume.voxel_mm, volume.dz_mm), out)
+    args = (np.ascontiguousarray(volume_values, np.float32), np.cos(th), np.sin(th), np.asarray(rig.source_mm, float),
+            np.asarray(rig.pixel0_mm, float), np.asarray(rig.col_step_mm, float), np.asarray(rig.row_step_mm, float),
+            zs[0], volume.voxel_mm, volume.dz_mm, volume.radius_mm)
+    if method == "joseph":
+        _project_joseph(*args, out)
+    else:
+        _project(*args, step_voxels * min(volume.voxel_mm, volume.dz_mm), out)
     return out
