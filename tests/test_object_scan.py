@@ -16,7 +16,7 @@ import pytest
 from conecal.calibration.object_scan import _omega, _search_start, calibrate_object
 from conecal.cli import main
 from conecal.errors import ConecalError, InconsistentDataError
-from conecal.imaging.circular import Rig, Volume, fdk, forward_project
+from conecal.imaging.circular import Rig, Volume, fdk, filter_line_slope, forward_project, ramp_filter
 from conecal.imaging.objects import Ellipsoid, line_integrals, project_object, random_object
 from conecal.io.formats import save_geometry
 from conecal.model.detector import DetectorGrid
@@ -121,18 +121,63 @@ def test_object_scan_finds_the_centre_of_rotation_and_the_in_plane_rotation(full
 
 
 def test_object_scan_on_an_offset_detector():
-    """Half fan: the axis projects near the left edge, the object is cut off there; gamma held, said so."""
+    """Half fan: the axis projects near the left edge, the object is cut off there; gamma fitted too."""
     det = DetectorGrid.centred((48, 64), 1.6)
     truth = _geometry(Pu_mm=-30.0)
     obj = random_object(35.0, 18.0, seed=6)
     y, angles = _scan(truth, det, obj, 120, seed=7)
-    start = _moved(truth, du_mm=-2.5 * 1.6)
+    start = _moved(truth, du_mm=-2.5 * 1.6, dgamma_deg=0.6)
     res = calibrate_object(y, angles, det, start)
-    assert "gamma_rad" in res.fixed and "not reliable" in res.warnings[0] and "gamma_deg held" in res.warnings[1]
+    assert res.free == ("gamma_rad", "Pu_mm") and not any("offset" in w for w in res.warnings)
     assert _projection_rms_px(truth, start, det, 25, 12, angles) > 2.0
-    assert _projection_rms_px(truth, res.geometry, det, 25, 12, angles) < 0.3
-    err = res.geometry.parameters()["Pu_mm"] - truth.parameters()["Pu_mm"]
-    assert abs(err) < 4 * res.std["Pu_mm"] + 1e-9
+    assert _projection_rms_px(truth, res.geometry, det, 25, 12, angles) < 0.15  # 0.036 measured
+    t, e = truth.parameters(), res.geometry.parameters()
+    for name in ("gamma_deg", "Pu_mm"):
+        assert abs(e[name] - t[name]) < 4 * res.std[name] + 1e-9, (name, e[name] - t[name], res.std[name])
+
+
+def test_ramp_filter_follows_the_canonical_rows_of_a_turned_detector():
+    """Y = f(c) g(r - s c): filtered along the lines of slope s it is g times f filtered; the rows alone miss that."""
+    s = math.tan(math.radians(3.0))
+    r, c = np.mgrid[0:64, 0:96].astype(float)
+    f = np.exp(-0.5 * ((c[0] - 48) / 4.0) ** 2)
+    g = np.exp(-0.5 * ((r - 32 - s * (c - 48)) / 3.0) ** 2)
+    exact = g * ramp_filter(f[None, None].astype(np.float32), 1.0)[0, 0]
+    img = (f * g)[None].astype(np.float32)
+    inner = (slice(16, 48), slice(24, 72))
+    plain = ramp_filter(img, 1.0)[0][inner] - exact[inner]
+    along = ramp_filter(img, 1.0, row_slope=np.full(img.shape[1:], s))[0][inner] - exact[inner]
+    assert np.abs(along).max() < 0.15 * np.abs(plain).max()
+    det = DetectorGrid.centred((64, 96), 1.0)
+    slope = filter_line_slope(Rig.of(_geometry(gamma_deg=3.0, beta_deg=0.0), det), det.shape)
+    assert abs(slope[32, 48] - s) < 1e-3 * s
+
+
+@pytest.mark.parametrize("method", ["joseph", "trilinear"])
+def test_forward_projectors_give_the_line_integrals_of_a_voxel_gaussian(method):
+    det = DetectorGrid.centred((32, 32), 1.6)
+    g = _geometry(Pu_mm=0.0, gamma_deg=1.0, beta_deg=0.5)
+    vol = Volume(shape=(50, 51, 51), voxel_mm=0.8, radius_mm=20.0)
+    zs, ys, xs = vol.axes()
+    Z, Y, X = np.meshgrid(zs, ys, xs, indexing="ij")
+    x = (np.exp(-((X - 2) ** 2 + (Y + 1) ** 2 + Z ** 2) / (2 * 3.0 ** 2))).astype(np.float32)
+    th = np.radians([0.0, 37.0, 90.0, 211.0])
+    p = forward_project(x, vol, Rig.of(g, det), det.shape, th, step_voxels=0.25, method=method)
+    pose = g.pose(0.0)
+    rr, cc = np.mgrid[0:32, 0:32].astype(float)
+    d = det.pixel_position(pose, rr, cc) - pose.source_mm
+    d /= np.linalg.norm(d, axis=-1)[..., None]
+    ref = []
+    for a in th:  # the Gaussian's line integral in closed form, along each pixel's ray (the object turned by a)
+        ca, sa = math.cos(a), math.sin(a)
+        R = np.array([[ca, sa, 0], [-sa, ca, 0], [0, 0, 1.0]])  # scanner frame -> object frame
+        o = R @ pose.source_mm - np.array([2.0, -1.0, 0.0])
+        dd = d @ R.T
+        tmin = -(dd @ o)
+        dist2 = np.sum(o ** 2) - tmin ** 2
+        ref.append(math.sqrt(2 * math.pi) * 3.0 * np.exp(-dist2 / (2 * 3.0 ** 2)))
+    ref = np.array(ref)
+    assert np.abs(p - ref).max() < 0.02 * ref.max()  # 0.011 measured: the voxels' own smoothing
 
 
 def test_object_scan_refuses_what_it_cannot_use(full_fan):
@@ -198,17 +243,14 @@ def test_scan_from_without_a_phantom_is_an_object_scan(tmp_path):
     assert json.loads((out / "g.json").read_text())["method"] == "object-consistency"
 
 
-def test_offset_detector_object_scan_is_refused_unless_forced(tmp_path, capsys):
-    """The method is not reliable on half-fan scans yet: one line and nothing written, or --force."""
+def test_offset_detector_object_scan_command_chain(tmp_path):
+    """A half-fan scan: calibrate writes the geometry with gamma and the centre of rotation fitted."""
     geo = tmp_path / "g.json"
     save_geometry(geo, _geometry(Pu_mm=-30.0))
     assert main(["simulate-scan", "--object", "ellipsoids", "--geometry", str(geo), "--shape", "40,64",
                  "--pixel-pitch-mm", "1.6", "--angles-deg", "0:360:6", "--supersample", "1", "--seed", "5",
-                 "--object-radius-mm", "30", "-o", str(tmp_path / "half"), "--quiet"]) == 0
-    capsys.readouterr()
-    assert main(["calibrate", str(tmp_path / "half"), "-o", str(tmp_path / "out.json"), "--quiet"]) == 2
-    err = capsys.readouterr().err.strip().splitlines()
-    assert len(err) == 1 and "offset detector" in err[0] and "--force" in err[0]
-    assert not (tmp_path / "out.json").exists()
-    assert main(["calibrate", str(tmp_path / "half"), "-o", str(tmp_path / "out.json"), "--force", "--quiet"]) == 0
-    assert "not reliable" in json.loads((tmp_path / "out.json").read_text())["warnings"][0]
+                 "--object-radius-mm", "30", "--nominal-error", "2,0,0,0.5", "-o", str(tmp_path / "half"), "--quiet"]) == 0
+    assert main(["calibrate", str(tmp_path / "half"), "-o", str(tmp_path / "out.json"), "--quiet"]) == 0
+    d = json.loads((tmp_path / "out.json").read_text())
+    assert d["free_parameters"] == ["gamma_deg", "Pu_mm"] and d["std"]["gamma_deg"] > 0
+    assert abs(d["gamma_deg"] - _geometry(Pu_mm=-30.0).parameters()["gamma_deg"]) < 0.3

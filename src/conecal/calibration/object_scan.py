@@ -62,7 +62,7 @@ from conecal.model.detector import DetectorGrid
 from conecal.model.geometry import R_scanner2det, ScannerGeometry
 from conecal.model.parameters import OMEGA_NAMES, OUTPUT_KEYS, entry_vector, file_values, output_names, reported_name
 
-__all__ = ["FREE_DEFAULT", "FREE_OPTIONAL", "OFFSET_UNRELIABLE", "ObjectCalibration", "calibrate_object", "downsample", "preview_slices"]
+__all__ = ["FREE_DEFAULT", "FREE_OPTIONAL", "ObjectCalibration", "calibrate_object", "downsample", "preview_slices"]
 
 #: The fit parameters an object scan determines by default (``OMEGA_NAMES``), and those it can try.
 FREE_DEFAULT = ("gamma_rad", "Pu_mm")
@@ -71,13 +71,8 @@ FREE_OPTIONAL = ("beta_rad", "Pv_mm")
 #: the source, perpendicular to the axis, through it) meets the detector. With it held, beta is a
 #: tilt about that point; with Pu and Pv held, beta would also shift the image by D times the angle.
 _SEARCH_NAME = {"Pu_mm": "uc_mm", "Pv_mm": "vc_mm", "beta_rad": "beta_rad", "gamma_rad": "gamma_rad"}
-#: The warning on an offset detector (the command line refuses to write such a result without --force).
-OFFSET_UNRELIABLE = ("offset detector (half fan): not reliable yet: on simulated half-fan scans this method's centre of "
-                     "rotation was off by 10 times its std and the geometry projected 1.3 px RMS from the truth, worse "
-                     "than the opposite-view registration (docs/object-scans.md); calibrate with a phantom")
 #: Why each held parameter is held.
-_HELD_WHY = {"gamma_rad": "held on an offset detector (see the warning)",
-             "beta_rad": "seen only through the cone-beam parallax; this method's own error at the resolution it "
+_HELD_WHY = {"beta_rad": "seen only through the cone-beam parallax; this method's own error at the resolution it "
                          "works at exceeds what the data give (free it with --free beta_deg)",
              "Pv_mm": "the central plane's row is seen only through the cone-beam parallax (a shift moves points by "
                       "the object's radius over the source-axis distance of it); free it with --free Pv_mm",
@@ -448,14 +443,12 @@ def calibrate_object(images: np.ndarray, angles_deg, det: DetectorGrid, start: S
     fixed_values = dict(fixed_values or {})
     start_omega.update(fixed_values)
     free = tuple(free or ())
-    half_fan = _is_offset(det, start)
-    default = tuple(n for n in FREE_DEFAULT if not (half_fan and n == "gamma_rad"))
     bad = [n for n in free if n not in FREE_OPTIONAL + FREE_DEFAULT]
     if bad:
         raise ConecalError(f"an object scan cannot determine {', '.join(_REPORTED.get(n, (n,))[0] for n in bad)}; "
-                           "it can free beta_deg and Pv_mm (and gamma_deg on an offset detector)")
+                           "it can free beta_deg and Pv_mm")
     names = tuple(n for n in FREE_DEFAULT + FREE_OPTIONAL
-                  if (n in default or n in free) and n not in fixed and n not in fixed_values)
+                  if (n in FREE_DEFAULT or n in free) and n not in fixed and n not in fixed_values)
     if not names:
         raise ConecalError("every parameter an object scan determines is held; leave gamma_deg or Pu_mm free")
     held = tuple(n for n in OMEGA_NAMES if n not in names)
@@ -495,12 +488,6 @@ def calibrate_object(images: np.ndarray, angles_deg, det: DetectorGrid, start: S
     g = ScannerGeometry.from_omega(**om)
     sd_search = np.sqrt(np.clip(np.diag(cov_search), 0, None))
     warnings = _warnings(held, names, corr, consistency, fixed, fixed_values)
-    if half_fan and "gamma_rad" in held and "gamma_rad" not in fixed and "gamma_rad" not in fixed_values:
-        warnings.insert(0, "offset detector (half fan): gamma_deg held at the start; on such scans this method's "
-                           "reconstruction pulls the in-plane rotation towards 0 (docs/object-scans.md); --free gamma_deg "
-                           "fits it anyway")
-    if half_fan:
-        warnings.insert(0, OFFSET_UNRELIABLE)
     seconds["total"] = time.perf_counter() - t_all
     res = ObjectCalibration(geometry=g, start=g_start, free=names, fixed=held,
                             std={_REPORTED[n][0]: float(s) for n, s in zip(names, sd)}, covariance=cov,
@@ -524,14 +511,6 @@ def _search_to_omega_jacobian(start_omega, search, x, names) -> np.ndarray:
         xj[j] += 1e-7
         T[:, j] = (values(xj) - base) / 1e-7
     return T
-
-
-def _is_offset(det: DetectorGrid, g: ScannerGeometry) -> bool:
-    """Whether the axis projects so far off the detector's centre that one side sees less than half the other's width."""
-    r = np.array([det.center_px[0]])
-    u_left = _canonical_of_pixels(g, det, r, np.array([0.0]))[0][0]
-    u_right = _canonical_of_pixels(g, det, r, np.array([det.shape[1] - 1.0]))[0][0]
-    return min(-u_left, u_right) < 0.5 * max(-u_left, u_right)
 
 
 def _check_inputs(images, angles, det):

@@ -7,9 +7,9 @@ from pathlib import Path
 from tqdm import tqdm
 
 from conecal.model.parameters import reported_name
-from conecal.calibration.object_scan import OFFSET_UNRELIABLE, calibrate_object
+from conecal.calibration.object_scan import calibrate_object
 from conecal.cli.common import warn
-from conecal.errors import ConecalError, InconsistentDataError
+from conecal.errors import ConecalError
 from conecal.imaging.projections import scan_line_integrals
 from conecal.io.formats import GEOMETRY_FORMAT, geometry_from_dict, load_geometry
 from conecal.io.jsonfile import read_json, to_json_text
@@ -69,8 +69,6 @@ def cmd_calibrate_object(args, fix: tuple = (), fix_values=None, free: tuple = (
     with tqdm(desc="reconstruct-reproject", unit="step", disable=args.quiet) as bar:
         res = calibrate_object(images, angles, scan.detector, start, fixed=fix, fixed_values=fix_values, free=free,
                                progress=bar)
-    if OFFSET_UNRELIABLE in res.warnings and not args.force:
-        raise InconsistentDataError(f"{OFFSET_UNRELIABLE}; --force writes it anyway")
     for w in res.warnings:
         warn(w)
     print(format_object_summary(res))
