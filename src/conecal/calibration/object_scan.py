@@ -2,29 +2,29 @@ r"""Calibration from an ordinary object's scan: the detector's pose from the pro
 
 A full turn of projections of any object determines where the detector sits relative to the
 rotation axis and the source, without markers: only the right geometry makes the projections
-those of one object. conecal measures that by *reprojection consistency*: the projections,
-resampled onto the canonical detector of an ideal circular scan through the geometry being
-tried (:mod:`conecal.imaging.circular`), are reconstructed (FDK) and reprojected; the
-difference between the data and their reprojection is the residual vector
+those of one object. conecal measures that by *reprojection consistency*: with a trial geometry
+:math:`g` the projections are reconstructed and the reconstruction reprojected, both on the
+detector as :math:`g` places it (:mod:`conecal.imaging.circular`; the data are never resampled);
+the difference between the data and their reprojection is the residual vector
 
 .. math::
 
-    r(g) = m \odot \bigl(\tilde y(g) - A\,F\,W \tilde y(g)\bigr),
+    r(g) = m \odot \bigl(y - A(g)\,R(g)\,y\bigr),
+    \qquad R = F W + F W (I - A F W) \;\text{(one iterative-FDK step)},
 
-with :math:`\tilde y(g)` the data resampled through the detector pose :math:`g`, :math:`W` the
-redundancy weights (offset detectors), :math:`F` FDK, :math:`A` the forward projector and
-:math:`m` a mask of the rays that pass only through voxels every view sees. :math:`A`, :math:`F`
-and :math:`W` belong to the ideal scan and do not depend on :math:`g`: the pose enters only
-through the resampling, so :math:`r` is smooth in :math:`g` and Gauss-Newton converges in a few
-steps. The Jacobian is taken by differences of the resampling (each column one more
-reconstruct-reproject).
+with :math:`W` the cosine and redundancy weights (offset detectors), :math:`F` FDK (its ramp
+filter along the lines the rotation plane's parallels cut from the detector), :math:`A` Joseph's
+forward projector and :math:`m` a mask of the rays that pass only through voxels every view sees.
+FDK alone is exact only in the central plane; its cone-beam error depends on :math:`g` and would
+move the optimum, and the correction step removes most of it. Gauss-Newton on :math:`\sum r^2`,
+coarse to fine, with the Jacobian by differences (each column one more reconstruct-reproject).
 
 What the data determine: the detector's horizontal position (``Pu``, the centre of rotation on
 the detector) and its in-plane rotation ``gamma``, strongly: a shift of a pixel moves
 opposite views' shadows apart by two. The vertical position ``Pv`` (the central plane's row)
 and the tilt ``beta`` show only through the cone-beam parallax (a shift of the central plane by
 ``d`` moves a point at radius ``r`` by ``d r / R_s`` between opposite views): this method's own
-discretisation and FDK's cone-beam error bias them by more than their noise, so they are held
+discretisation biases them by more than their noise (even after the correction step), so they are held
 at the start unless asked for (``free``), see docs/object-scans.md. (The Gauss-Newton steps
 move, instead of ``Pu`` and ``Pv``, the point where the central ray meets the detector, so that
 ``beta`` is a tilt about it.) The data cannot give a length: the
