@@ -1,6 +1,6 @@
 """Object scans: the consistency cost along one parameter at a time, everything else at the truth.
 
-Why conecal holds Pv and beta (and gamma on offset detectors) by default: if the cost's optimum
+Why conecal holds Pv and beta by default, and what FDK's filter direction and one iterative-FDK step do: if the cost's optimum
 along a parameter lies away from the truth by more than the data's noise allows, fitting it
 makes the geometry worse. For each parameter the script prints the cost's rise (RMS of data
 minus reprojection, times 1e4) at a few offsets from the truth and the vertex of the parabola
@@ -26,10 +26,11 @@ from provenance import describe
 SEARCH = ("beta_rad", "gamma_rad", "uc_mm", "vc_mm")
 
 
-def scan_cost(y, angles, det, truth, f, steps, z_oversample):
+def scan_cost(y, angles, det, truth, f, steps, z_oversample, corrections=1, filter_along="canonical", vc_off=0.7):
     om = {k: float(v) for k, v in zip(OMEGA_NAMES, truth.omega)}
     x0 = _search_start(om, SEARCH)
-    lv = _level(y, det, _geometry(om, SEARCH, x0 + [0, 0, 0, 0.7]), np.radians(angles), f, 60, z_oversample)
+    lv = _level(y, det, _geometry(om, SEARCH, x0 + [0, 0, 0, vc_off]), np.radians(angles), f, 60, z_oversample)
+    lv.corrections, lv.filter_along = corrections, filter_along
 
     def cost(x):
         r = _residual(lv, _geometry(om, SEARCH, x))
@@ -45,7 +46,8 @@ def scan_cost(y, angles, det, truth, f, steps, z_oversample):
             rise.append((cost(x) - c0) * 1e4)
         a, b, _ = np.polyfit(np.r_[offsets, 0.0], np.r_[rise, 0.0], 2)
         print(f"  {name:9s} offsets {offsets} {unit}: cost rise x 1e4 {np.round(rise, 3).tolist()}; "
-              f"lowest at {-b / (2 * a):+.3f} {unit}" if a > 0 else f"  {name}: no minimum near the truth")
+              f"lowest at {-b / (2 * a):+.3f} {unit}, curvature {a:.3g}" if a > 0
+              else f"  {name}: no minimum near the truth")
 
 
 def main():
@@ -66,6 +68,23 @@ def main():
     y_h = simulate(half, det_h, random_object(35.0, 18.0, seed=6), angles_h, np.random.default_rng(7))
     print("\n== half fan (axis 14 px from the left edge), 120 views of 48 x 64, 1.6 mm pixels, full resolution")
     scan_cost(y_h, angles_h, det_h, half, 1, {"gamma_rad": ([-0.8, -0.4, 0.4, 0.8], "deg", math.pi / 180)}, 1)
+    # what the filter's direction and the iterative-FDK step each do, on a noise-free half-fan scan
+    n = 96
+    det_n = DetectorGrid.centred((n, n), 0.4 * 256 / n)
+    width = n * det_n.pitch_col
+    fov = 0.25 * width
+    half_n = ScannerGeometry.from_omega(beta_rad=math.radians(-0.5), gamma_rad=math.radians(0.8), Fx_mm=300,
+                                        Fy_mm=1.0, D_mm=600, Pu_mm=-0.4 * width, Pv_mm=-0.9)
+    angles_n = np.arange(180) * 2.0
+    y_n = simulate(half_n, det_n, random_object(1.6 * fov, 1.2 * fov, seed=0), angles_n, np.random.default_rng(0), I0=1e9)
+    for corrections, along, what in ((0, "rows", "FDK filtering along the detector's rows, no correction step"),
+                                     (0, "canonical", "the filter along the canonical rows, no correction step"),
+                                     (1, "canonical", "the filter along the canonical rows and one iterative-FDK step")):
+        print(f"\n== half fan, 180 views of {n} x {n}, {det_n.pitch_col:.2f} mm pixels, no noise, true gamma 0.8 deg: "
+              f"{what}")
+        scan_cost(y_n, angles_n, det_n, half_n, 1, {"gamma_rad": ([-0.6, 0.6], "deg", math.pi / 180),
+                                                    "uc_mm": ([-0.5, 0.5], "px", det_n.pitch_col)}, 1,
+                  corrections=corrections, filter_along=along, vc_off=0.0)
 
 
 if __name__ == "__main__":

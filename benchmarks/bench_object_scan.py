@@ -113,6 +113,10 @@ def kernel_timing(n: int = 128, n_views: int = 180) -> None:
     t0 = time.perf_counter()
     forward_project(x, vol, Rig.of(g, det), det.shape, np.radians(angles))
     t_fp = time.perf_counter() - t0
+    forward_project(x, vol, Rig.of(g, det), det.shape, np.radians(angles[:2]), method="trilinear")
+    t0 = time.perf_counter()
+    forward_project(x, vol, Rig.of(g, det), det.shape, np.radians(angles), step_voxels=0.5, method="trilinear")
+    t_tri = time.perf_counter() - t0
     t0 = time.perf_counter()
     itk, rtk = load_itk_rtk()
     geo = rtk_geometry(g, det, angles)
@@ -150,6 +154,8 @@ def kernel_timing(n: int = 128, n_views: int = 180) -> None:
     print(f"  FDK                 conecal {t_fdk:6.2f} s   RTK {r_fdk:6.2f} s   ratio {r_fdk / t_fdk:5.2f}")
     print(f"  forward projection  conecal {t_fp:6.2f} s   RTK {r_fp:6.2f} s   ratio {r_fp / t_fp:5.2f}"
           "   (both Joseph)")
+    print(f"  conecal's trilinear samples half a voxel apart (before Joseph): {t_tri:6.2f} s, "
+          f"{t_tri / t_fp:.1f} times Joseph's")
 
 
 def main(argv=None):

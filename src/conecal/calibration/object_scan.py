@@ -208,6 +208,7 @@ class _Level:
     residual_views: np.ndarray
     downsample: int
     corrections: int = 1
+    filter_along: str = "canonical"
     tick: object = None
 
 
@@ -287,10 +288,10 @@ def _reconstruct(lv: _Level, g: ScannerGeometry, rig: Rig) -> np.ndarray:
     reprojects every view and reconstructs the difference (iterative FDK); one removes most of it.
     """
     w = _pixel_weights(lv, g)
-    x = fdk(lv.images, rig, lv.theta, lv.volume, w)
+    x = fdk(lv.images, rig, lv.theta, lv.volume, w, lv.filter_along)
     for _ in range(lv.corrections):
         x += fdk(lv.images - forward_project(x, lv.volume, rig, lv.det.shape, lv.theta),
-                 rig, lv.theta, lv.volume, w)
+                 rig, lv.theta, lv.volume, w, lv.filter_along)
     return x
 
 

@@ -8,7 +8,8 @@ The data are never resampled: a geometry changes only where rays go, so no inter
 images can favour one geometry over another.
 
 * :func:`fdk`: Feldkamp-Davis-Kress (Kak and Slaney, eq. 3.186) with the ramp filter along the
-  detector rows (as RTK does for a tilted detector), a cosine and redundancy weight per pixel
+  canonical rows (corrected to first order on a detector turned in its plane; RTK filters along
+  the detector's rows), a cosine and redundancy weight per pixel
   (:func:`fan_weights` for offset detectors, Wang 2002), voxel-driven bilinear backprojection.
 * :func:`forward_project`: one ray per pixel from the source through the pixel's centre,
   inside the reconstructed cylinder: Joseph's method (one bilinear sample per slice crossed, as
@@ -268,7 +269,8 @@ def _backproject(q, cos_a, sin_a, P, e_s, sod, zs, ys, xs, radius, scale, c_shif
                 out[iz, iy, ix] = acc[iy, ix] * scale
 
 
-def fdk(images: np.ndarray, rig: Rig, angles_rad, volume: Volume, weights: np.ndarray) -> np.ndarray:
+def fdk(images: np.ndarray, rig: Rig, angles_rad, volume: Volume, weights: np.ndarray,
+        filter_along: str = "canonical") -> np.ndarray:
     """FDK reconstruction of a full turn on any flat detector.
 
     Parameters
@@ -281,6 +283,10 @@ def fdk(images: np.ndarray, rig: Rig, angles_rad, volume: Volume, weights: np.nd
     volume : Volume
     weights : ndarray (n_rows, n_cols)
         Cosine weight times redundancy weight of each pixel (:func:`pixel_weights`).
+    filter_along : {"canonical", "rows"}
+        The ramp filter along the canonical rows (to first order, :func:`ramp_filter`'s
+        ``row_slope``), or along the detector's own rows (as RTK does; an error of first order in
+        the in-plane rotation).
 
     Returns
     -------
@@ -293,8 +299,11 @@ def fdk(images: np.ndarray, rig: Rig, angles_rad, volume: Volume, weights: np.nd
     D = float(abs(np.linalg.det(np.stack([rig.col_step_mm, rig.row_step_mm, rig.pixel0_mm - F], 1)))
               / np.linalg.norm(np.cross(rig.col_step_mm, rig.row_step_mm)))
     margin = images.shape[2]  # the filtered rows' tails, as far as any voxel can project
+    if filter_along not in ("canonical", "rows"):
+        raise ValueError(f"filter_along must be 'canonical' or 'rows', not {filter_along!r}")
+    slope = filter_line_slope(rig, images.shape[1:]) if filter_along == "canonical" else None
     q = ramp_filter(images, float(np.linalg.norm(rig.col_step_mm)) * sod / D, weights, margin_px=margin,
-                    row_slope=filter_line_slope(rig, images.shape[1:]))
+                    row_slope=slope)
     zs, ys, xs = volume.axes()
     out = np.empty(volume.shape, np.float32)
     scale = 0.5 * 2 * math.pi / th.size  # eq. (3.186): (1/2) * dtheta over a full turn
