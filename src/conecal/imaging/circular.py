@@ -235,24 +235,31 @@ def ramp_filter(images: np.ndarray, pitch_axis_mm: float, weights: np.ndarray | 
 
 @numba.njit(parallel=True, fastmath=True, cache=True)
 def _backproject(q, cos_a, sin_a, P, e_s, sod, zs, ys, xs, radius, scale, c_shift, out):
+    """Voxel-driven bilinear backprojection, a voxel column (all z) at a time: what does not change along z once."""
     nv, nr, nc = q.shape
     nz, ny, nx = out.shape
-    for iz in numba.prange(nz):  # one slice per task; within it view by view, row by row (cache friendly)
-        z = zs[iz]
-        acc = np.zeros((ny, nx), np.float32)
+    for iy in numba.prange(ny):  # one row of columns per task; the accumulator is (x, z) so z runs contiguously
+        y = ys[iy]
+        acc = np.zeros((nx, nz), np.float32)
         for k in range(nv):
             ca, sa = cos_a[k], sin_a[k]
-            for iy in range(ny):
-                y = ys[iy]
-                for ix in range(nx):
-                    x = xs[ix]
-                    if x * x + y * y > radius * radius:
-                        continue
-                    xr = ca * x - sa * y  # the voxel in the scanner frame at this view
-                    yr = sa * x + ca * y
-                    w = P[2, 0] * xr + P[2, 1] * yr + P[2, 2] * z + P[2, 3]
-                    col = (P[0, 0] * xr + P[0, 1] * yr + P[0, 2] * z + P[0, 3]) / w + c_shift
-                    row = (P[1, 0] * xr + P[1, 1] * yr + P[1, 2] * z + P[1, 3]) / w
+            for ix in range(nx):
+                x = xs[ix]
+                if x * x + y * y > radius * radius:
+                    continue
+                xr = ca * x - sa * y  # the voxel in the scanner frame at this view
+                yr = sa * x + ca * y
+                a0 = P[0, 0] * xr + P[0, 1] * yr + P[0, 3]
+                a1 = P[1, 0] * xr + P[1, 1] * yr + P[1, 3]
+                a2 = P[2, 0] * xr + P[2, 1] * yr + P[2, 3]
+                L = sod - (xr * e_s[0] + yr * e_s[1])  # distance from the source along the central ray
+                m = sod / L
+                m2 = m * m
+                for iz in range(nz):
+                    z = zs[iz]
+                    inv = 1.0 / (a2 + P[2, 2] * z)
+                    col = (a0 + P[0, 2] * z) * inv + c_shift
+                    row = (a1 + P[1, 2] * z) * inv
                     c = int(math.floor(col))
                     r = int(math.floor(row))
                     if c < 0 or r < 0 or c >= nc - 1 or r >= nr - 1:
@@ -261,12 +268,10 @@ def _backproject(q, cos_a, sin_a, P, e_s, sod, zs, ys, xs, radius, scale, c_shif
                     fr = row - r
                     val = ((1 - fr) * ((1 - fc) * q[k, r, c] + fc * q[k, r, c + 1])
                            + fr * ((1 - fc) * q[k, r + 1, c] + fc * q[k, r + 1, c + 1]))
-                    L = sod - (xr * e_s[0] + yr * e_s[1])  # distance from the source along the central ray
-                    m = sod / L
-                    acc[iy, ix] += m * m * val
-        for iy in range(ny):
-            for ix in range(nx):
-                out[iz, iy, ix] = acc[iy, ix] * scale
+                    acc[ix, iz] += m2 * val
+        for ix in range(nx):
+            for iz in range(nz):
+                out[iz, iy, ix] = acc[ix, iz] * scale
 
 
 def fdk(images: np.ndarray, rig: Rig, angles_rad, volume: Volume, weights: np.ndarray,
