@@ -111,12 +111,13 @@ def kernel_timing(n: int = 128, n_views: int = 180) -> None:
     t_fdk = time.perf_counter() - t0
     forward_project(x, vol, Rig.of(g, det), det.shape, np.radians(angles[:2]))
     t0 = time.perf_counter()
-    forward_project(x, vol, Rig.of(g, det), det.shape, np.radians(angles))
+    p_joseph = forward_project(x, vol, Rig.of(g, det), det.shape, np.radians(angles))
     t_fp = time.perf_counter() - t0
     forward_project(x, vol, Rig.of(g, det), det.shape, np.radians(angles[:2]), method="trilinear")
     t0 = time.perf_counter()
-    forward_project(x, vol, Rig.of(g, det), det.shape, np.radians(angles), step_voxels=0.5, method="trilinear")
+    p_tri = forward_project(x, vol, Rig.of(g, det), det.shape, np.radians(angles), step_voxels=0.5, method="trilinear")
     t_tri = time.perf_counter() - t0
+    differ = float(np.sqrt(np.mean((p_joseph - p_tri) ** 2)) / np.sqrt(np.mean(p_tri ** 2)))
     t0 = time.perf_counter()
     itk, rtk = load_itk_rtk()
     geo = rtk_geometry(g, det, angles)
@@ -155,7 +156,7 @@ def kernel_timing(n: int = 128, n_views: int = 180) -> None:
     print(f"  forward projection  conecal {t_fp:6.2f} s   RTK {r_fp:6.2f} s   ratio {r_fp / t_fp:5.2f}"
           "   (both Joseph)")
     print(f"  conecal's trilinear samples half a voxel apart (before Joseph): {t_tri:6.2f} s, "
-          f"{t_tri / t_fp:.1f} times Joseph's")
+          f"{t_tri / t_fp:.1f} times Joseph's; the two differ by {100 * differ:.2f} % RMS (of a noise volume)")
 
 
 def main(argv=None):
