@@ -118,6 +118,13 @@ def test_object_scan_finds_the_centre_of_rotation_and_the_in_plane_rotation(full
     assert d["std"]["sdd_mm"] is None and d["std"]["source_mm"] == [None, None, None]
     assert d["std"]["gamma_deg"] > 0 and "beta_deg" in " ".join(d["warnings"])
     assert d["consistency"][-1]["rms_end"] < d["consistency"][0]["rms_start"]
+    held = {h["parameter"]: h for h in d["held_parameters"]}
+    assert set(held) == {"beta_deg", "Fx_mm", "Fy_mm", "D_mm", "Pv_mm"}
+    assert held["D_mm"]["testable"] is False and held["D_mm"]["effect_per_unit"] is None
+    assert held["beta_deg"]["testable"] and set(held["beta_deg"]["effect_per_unit"]) >= {"gamma_deg", "Pu_mm"}
+    # a tilt about the central ray's point: 1 deg of it moves Pu by about D tan(1 deg) along the detector
+    assert abs(held["beta_deg"]["effect_per_unit"]["Pv_mm"]) > 5.0
+    assert any(w.startswith("beta_deg held at") and "1 deg off" in w for w in d["warnings"])
 
 
 def test_object_scan_on_an_offset_detector():

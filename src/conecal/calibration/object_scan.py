@@ -126,6 +126,7 @@ class ObjectCalibration:
     seconds: dict = field(default_factory=dict)
     n_views: int = 0
     central_ray: dict = field(default_factory=dict)
+    held: list = field(default_factory=list)
 
     def to_dict(self) -> dict:
         """The ``conecal/geometry@1`` keys of this result (without ``format``)."""
@@ -135,6 +136,7 @@ class ObjectCalibration:
         d["covariance"] = self.file_covariance.tolist()
         d["covariance_order"] = list(self.file_covariance_order)
         d["fixed_parameters"] = [reported_name(n) for n in self.fixed]
+        d["held_parameters"] = [dict(h) for h in self.held]
         d["free_parameters"] = [_REPORTED[n][0] for n in self.free]
         d["parameter_std"] = dict(self.std)
         d["correlation"] = {"order": [_REPORTED[n][0] for n in self.free], "matrix": self.correlation.tolist()}
@@ -343,6 +345,61 @@ def _gauss_newton(lv, start_omega, names, x, iterations, tol_px=0.002):
                                         "iterations": it, "views_reprojected": int(lv.residual_views.size)}
 
 
+def _held_entry(name: str, om: dict, fixed, fixed_values) -> dict:
+    """The ``held_parameters`` entry of a parameter the data cannot test (a length, or Fy)."""
+    rep, scale = _REPORTED[name]
+    return {"parameter": rep, "value": om[name] * scale, "unit": "deg" if name.endswith("_rad") else "mm",
+            "held_by": "caller" if name in fixed or name in fixed_values else "method", "reason": _HELD_WHY.get(name, ""),
+            "testable": False, "freed_value": None, "freed_std": None, "contradicted": False, "effect_per_unit": None}
+
+
+def _held_effect(lv: _Level, start_omega: dict, search, x, r, J, name: str, fixed, fixed_values) -> dict:
+    """What a held tilt (beta) or central-plane row (Pv) does: how far the fitted parameters move per unit of it
+    (the others refitted, one more reconstruct-reproject), and what the data say of it when freed for one step."""
+    h_name = "vc_mm" if name == "Pv_mm" else name
+    aug = tuple(search) + (h_name,)
+    if h_name == "vc_mm":  # the central plane's row as held (or where a caller's Pv puts it)
+        x_h = float(start_omega.get("vc_hold_mm", _search_start(start_omega, ("vc_mm",))[0]))
+    else:
+        x_h = float(start_omega[name])
+    xa = np.r_[x, x_h]
+    step = _STEP[h_name] * (lv.det.pitch_col if h_name.endswith("_mm") else 1.0)
+    xs = xa.copy()
+    xs[-1] += step
+    j_h = ((_residual(lv, _geometry(start_omega, aug, xs)) - r) / step).ravel()
+    dx = -np.linalg.lstsq(J, j_h, rcond=None)[0]  # the free ones' move per unit of the held one
+    Ja = np.column_stack([J, j_h])
+    freed = xa + np.linalg.lstsq(Ja, -r.ravel(), rcond=None)[0]
+    freed_std = float(np.sqrt(max(_sandwich(Ja, r, lv)[-1, -1], 0.0)))
+    rep, scale = _REPORTED[name]
+    unit = math.pi / 180 if name.endswith("_rad") else 1.0  # one degree or one mm
+    om0 = _omega(start_omega, aug, xa)
+    om1 = _omega(start_omega, aug, np.r_[x + dx * unit * 1e-3, x_h + unit * 1e-3])
+    effect = {_REPORTED[n][0]: (om1[n] - om0[n]) * _REPORTED[n][1] / 1e-3 for n in OMEGA_NAMES
+              if n != name and n in om0 and abs(om1[n] - om0[n]) > 1e-12}
+    if name == "Pv_mm":  # the held quantity is the central plane's row; Pv itself is what moves with it
+        freed_v, held_v, sd = freed[-1] - x_h + om0["Pv_mm"], om0["Pv_mm"], freed_std
+    else:
+        freed_v, held_v, sd = freed[-1] * scale, om0[name] * scale, freed_std * scale
+    return {"parameter": rep, "value": float(held_v), "unit": "deg" if name.endswith("_rad") else "mm",
+            "held_by": "caller" if name in fixed or name in fixed_values else "method", "reason": _HELD_WHY.get(name, ""),
+            "testable": True, "freed_value": float(freed_v), "freed_std": sd,
+            # the noise's std alone: this method's own bias on a tilt or a row exceeds it, so the data
+            # cannot say that the held value is wrong (null: not tested)
+            "contradicted": None, "effect_per_unit": {k: float(v) for k, v in effect.items()}}
+
+
+def _held_warning(h: dict) -> str:
+    """One line on what a held beta or Pv would move if it were off by a unit."""
+    moved = {k: v for k, v in h["effect_per_unit"].items() if k in ("gamma_deg", "Pu_mm")}
+    if not moved:
+        return ""
+    unit = h["unit"]
+    text = ", ".join(f"{k} by {v:+.3g} {'deg' if k.endswith('_deg') else 'mm'}" for k, v in moved.items())
+    return (f"{h['parameter']} held at {h['value']:.4g} {unit}: if it is 1 {unit} off, {text} (the std are conditional "
+            "on it)")
+
+
 def _blocks(psi_residual: np.ndarray, n_blocks: int = 12) -> np.ndarray:
     """Block index of each residual view: its angle modulo 180 deg in ``n_blocks`` ranges (a range and its opposite)."""
     a = np.mod(psi_residual, math.pi)
@@ -461,7 +518,8 @@ def calibrate_object(images: np.ndarray, angles_deg, det: DetectorGrid, start: S
     seconds, consistency, per_level = {}, [], []
     lv = None
     if progress is not None and hasattr(progress, "total"):
-        progress.total = sum(1 + len(search) + 2 * n for n in iterations[:len(levels)])  # a Jacobian, then the steps
+        progress.total = (sum(1 + len(search) + 2 * n for n in iterations[:len(levels)])  # a Jacobian, then the steps
+                          + sum(h in held for h in ("beta_rad", "Pv_mm")))  # what a held tilt or row would move
         progress.refresh()
     for f, n_it in zip(levels, iterations):
         t0 = time.perf_counter()
@@ -473,6 +531,10 @@ def calibrate_object(images: np.ndarray, angles_deg, det: DetectorGrid, start: S
         per_level.append(np.array(x, float))
         consistency.append(info)
         seconds[f"level_{f}"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    held_info = [_held_effect(lv, start_omega, search, x, r, J, h, fixed, fixed_values)
+                 for h in ("beta_rad", "Pv_mm") if h in held]
+    seconds["held_effects"] = time.perf_counter() - t0
     # the search vector's covariance, then that of the free Omega parameters (a linear map near x)
     cov_search = _sandwich(J, r, lv)
     if len(per_level) > 1:  # the change from the coarser level: the discretisation's error, added as a variance
@@ -489,11 +551,13 @@ def calibrate_object(images: np.ndarray, angles_deg, det: DetectorGrid, start: S
     g = ScannerGeometry.from_omega(**om)
     sd_search = np.sqrt(np.clip(np.diag(cov_search), 0, None))
     warnings = _warnings(held, names, corr, consistency, fixed, fixed_values)
+    warnings += [w for w in (_held_warning(h) for h in held_info) if w]
     seconds["total"] = time.perf_counter() - t_all
     res = ObjectCalibration(geometry=g, start=g_start, free=names, fixed=held,
                             std={_REPORTED[n][0]: float(s) for n, s in zip(names, sd)}, covariance=cov,
                             correlation=corr, file_std=file_std, file_covariance=file_cov, file_covariance_order=order,
                             consistency=consistency, warnings=warnings, seconds=seconds, n_views=int(angles.size))
+    res.held = [_held_entry(n, om, fixed, fixed_values) for n in held if n not in ("beta_rad", "Pv_mm")] + held_info
     res.central_ray = {"point_mm": [float(v) for v in _search_start(om, ("uc_mm", "vc_mm"))],
                        "std_mm": [float(sd_search[search.index(n)]) if n in search else None for n in ("uc_mm", "vc_mm")]}
     return res
