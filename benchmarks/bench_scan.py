@@ -39,6 +39,12 @@ SETTINGS = ImageSettings(I0=3e4, blur_px=0.6, supersample=2)
 SHOWN = ("beta_deg", "gamma_deg", "Fx_mm", "Fy_mm", "D_mm", "Pu_mm", "Pv_mm")
 
 
+def _cpu_seconds() -> float:
+    """Processor time (user + system) of this process and of its finished children (the pool's workers)."""
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
+
+
 def run(n_views: int, folder: Path, with_holder: bool, workers: int) -> None:
     det = DetectorGrid.centred((1024, 1024), 0.2)
     spec = helix(12, radius_mm=12.0, height_mm=40.0, ball_radius_mm=0.5)
@@ -49,12 +55,14 @@ def run(n_views: int, folder: Path, with_holder: bool, workers: int) -> None:
     truth = simulate_phantom_scan(scan_dir, TRUTH, det, spec, (0.6, -0.4, 0.3), np.eye(3),
                                   np.arange(n_views) * 360.0 / n_views, settings=SETTINGS, seed=7, workers=workers)
     t_sim = time.perf_counter() - t0
+    c0 = _cpu_seconds()
     t0 = time.perf_counter()
     res = detect_scan(truth["manifest"], workers=workers)
     t_detect = time.perf_counter() - t0
     t0 = time.perf_counter()
     r = calibrate_best(res.measurements)
     t_final = time.perf_counter() - t0
+    cpu = _cpu_seconds() - c0
     n_markers = sum(len(v.markers) for v in res.measurements.views)
     tm = res.timings
     print(f"\n== {n_views} views, 12 balls, 1024 x 1024, {workers} worker(s)"
@@ -68,6 +76,8 @@ def run(n_views: int, folder: Path, with_holder: bool, workers: int) -> None:
     total = t_detect + t_final
     print(f"  {'total':28s} {total:8.2f} s   ({1e3 * total / max(n_markers, 1):.1f} ms per marker, {n_markers} markers;"
           f" localisation {1e3 * tm['localise'] * workers / max(n_markers, 1):.1f} ms per marker per core)")
+    print(f"  {'processor time, all processes':28s} {cpu:8.2f} s   (/ {workers} worker(s): {cpu / workers:.2f} s, the wall "
+          "time of a machine with nothing else to do, if the work spread evenly)")
     # localisation against the truth and the CRLB (a subsample of markers for the bound)
     scan = load_scan(truth["manifest"])
     err_px, crlb_px = [], []
