@@ -192,13 +192,17 @@ class _FittedShape:
         self.pose, self.det, self.marker, self.model, self.idx = pose, det, marker, model, idx
         self.adaptive, self.supersample = adaptive, supersample
 
-    def state(self, x):
-        """The marker's point (mm), radius and height at ``x``."""
+    def sizes(self, x):
+        """The marker's radius and height (mm) at ``x``."""
         idx, marker = self.idx, self.marker
         rs = abs(x[idx["radius_scale"]]) if "radius_scale" in idx else 1.0
         hs = abs(x[idx["height_scale"]]) if "height_scale" in idx else (
             rs if marker.kind == "ball" or self.model.one_scale else 1.0)
-        return point_from_uv(self.pose, self.det, (x[0], x[1]), x[2]), marker.radius_mm * rs, marker.height_mm * hs
+        return marker.radius_mm * rs, marker.height_mm * hs
+
+    def state(self, x):
+        """The marker's point (mm), radius and height at ``x``."""
+        return (point_from_uv(self.pose, self.det, (x[0], x[1]), x[2]),) + self.sizes(x)
 
     def levels(self, x, tol_, grow_px):
         """Sub-pixel rays per side of every pixel at ``x`` (all ``supersample`` when not adaptive)."""
@@ -209,7 +213,7 @@ class _FittedShape:
 
     def size_px(self, x):
         """The shadow's size (radius, or the larger of radius and height) in pixels at ``x``."""
-        _, R, H = self.state(x)
+        R, H = self.sizes(x)
         det = self.det
         return (R if self.marker.kind == "ball" else max(R, H)) / (abs(x[2]) * min(det.pitch_row, det.pitch_col))
 
