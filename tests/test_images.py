@@ -301,6 +301,45 @@ def test_independent_renderer_agrees_with_the_exact_chords():
     assert np.abs(chords(F, d, "ball", apex, 1.0, 0.0) - chord_sphere(F, d, apex, 1.0)).max() < 1e-7
 
 
+
+def test_cone_chord_gradient_against_differences():
+    """The analytic gradient of a cone's chord in its apex (numpy and compiled alike) equals central
+    differences of the exact chord, for rays across the cone and steep rays along its axis."""
+    from conecal.imaging.localise.cone import cone_chord_gradients, k_chord_cone_gradient
+    from conecal.imaging.localise.engine import select_engine
+
+    select_engine("numba")
+    rng = np.random.default_rng(5)
+    apex, R, H = np.array([1.0, 2.0, 3.0]), 2.0, 8.0
+    for F, spread in ((np.array([300.0, 5.0, -1.0]), (3, 3, 11)), (np.array([0.5, 2.2, 60.0]), (1, 1, 9))):
+        d = apex + rng.uniform(-1, 1, (3000, 3)) * spread - np.array([0, 0, spread[2] / 2]) - F
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        L, g = cone_chord_gradients(F, d, apex, R, H, np.full(len(d), 1e-9))  # no cell: the point ray's gradient
+        assert np.abs(L - chord_cone(F, d, apex, R, H)).max() < 1e-12 and (L > 0).mean() > 0.1
+        h = 1e-6
+        fd = np.stack([(chord_cone(F, d, apex + h * e, R, H) - chord_cone(F, d, apex - h * e, R, H)) / (2 * h)
+                       for e in np.eye(3)], 1)
+        assert np.quantile(np.abs(g - fd).max(1), 0.99) < 1e-4
+        gk = np.empty(3)
+        for k in range(0, len(d), 7):  # the compiled kernel, with a cell: the numpy reference's numbers
+            Lk = k_chord_cone_gradient(F, d[k, 0], d[k, 1], d[k, 2], apex, R, H, 0.02, gk)
+            Lr, gr = cone_chord_gradients(F, d[k:k + 1], apex, R, H, np.array([0.02]))
+            assert Lk == pytest.approx(Lr[0], abs=1e-12) and np.allclose(gk, gr[0], atol=1e-9)
+
+
+def test_far_neighbours_do_not_change_the_fit():
+    """Markers whose shadows miss the window are left out of the model: the fit is the same with
+    them; a neighbour whose shadow reaches in is kept (the fit without it differs)."""
+    pt = np.array([2.0, 4.0, -6.0])
+    near = (BALL, pt + np.array([0.0, 0.0, 2.3]))
+    img, rc = _patch_image(pt, 1e4, rng=np.random.default_rng(7), others=[near])
+    far = [(BALL, pt + np.array([0.0, 0.0, z])) for z in (12.0, -15.0, 25.0)]
+    a = fit_marker(img, 1e4, POSE, DET, BALL, rc, _depth(pt, rc), others=[near])
+    b = fit_marker(img, 1e4, POSE, DET, BALL, rc, _depth(pt, rc), others=[near, *far])
+    alone = fit_marker(img, 1e4, POSE, DET, BALL, rc, _depth(pt, rc))
+    assert (a.row, a.col, a.std_px) == (b.row, b.col, b.std_px)
+    assert abs(alone.row - a.row) > 0.1 * a.std_px[0]
+
 def test_balls_on_a_real_radiograph():
     """Ball shadows multiplied onto axitom's flat-corrected Nikon projection (tests/data/axitom:
     real noise, the shadow of a polymer bar behind them, its notch and its edges): within 0.03 px

@@ -9,8 +9,8 @@ with b = exp(-sum_k a_k phi_k(r, c)) a low-order polynomial background in attenu
 ``supersample`` x ``supersample`` sub-pixel rays (the offsets of
 :func:`conecal.imaging.render.patch_rays`) in pixels near an edge of a shadow, one central ray in
 pixels where the transmission is smooth (:mod:`~conecal.imaging.localise.rays`). The derivatives
-of m are analytic for balls (chord of a sphere) and central differences of the chord for cones;
-the blur is linear and is applied to the model and to every derivative column at once.
+of m in the marker's point are analytic for balls and cones (the chord's gradient, averaged over
+a ray's cell at the silhouette), those of a cone's sizes central differences of the chord; the blur is linear and is applied to the model and to every derivative column at once.
 """
 
 from __future__ import annotations
