@@ -19,7 +19,7 @@ from conecal.uncertainty.bounds import paper_bounds
 from conecal.errors import ConecalError
 from conecal.model.parameters import PARAMETERS, parameter_vector, std_vector
 from conecal.model.phantoms import Octahedron
-from conecal.calibration.refine.fit import refine
+from conecal.calibration.pipeline import calibrate_best
 from conecal.uncertainty.crlb import crlb
 from conecal.measurements import simulate_markers
 from conecal.model.section7 import section7_geometry, section7_octahedron_pose
@@ -71,7 +71,7 @@ def main():
                 except ConecalError:
                     fails["two-view"] += 1
                 try:
-                    r = refine(m)
+                    r = calibrate_best(m, "refine")
                     e = parameter_vector(r.geometry, r.phantom_center_mm) - truth
                     err["refined"].append(e)
                     cover.append(np.abs(e) <= r.t95 * std_vector(r.std))

@@ -10,7 +10,7 @@ from conecal.io.formats import save_geometry
 from conecal.model.geometry import ScannerGeometry
 from conecal.model.phantoms import Octahedron
 from conecal.toolkits.reconstruct import nominal_geometry, reconstruction_check, save_slices
-from conecal.calibration.refine.fit import refine
+from conecal.calibration.pipeline import calibrate_best
 from conecal.measurements import simulate_markers
 from conecal.model.section7 import section7_geometry, section7_octahedron_pose
 
@@ -19,7 +19,7 @@ def test_reconstruction_calibrated_matches_perfect(tmp_path):
     g = section7_geometry()
     c, A = section7_octahedron_pose()
     ph = Octahedron(40.0)
-    cal = refine(simulate_markers(g, ph, ph.points_mm(c, A), np.arange(0, 360, 10.0), noise_mm=0.01, rng=3)).geometry
+    cal = calibrate_best(simulate_markers(g, ph, ph.points_mm(c, A), np.arange(0, 360, 10.0), noise_mm=0.01, rng=3), "refine").geometry
     det = DetectorGrid.centred((96, 96), 1.6)
     chk = reconstruction_check(g, det, np.arange(0, 360, 4.0), size=64, calibrated=cal)
     r = chk.rmse

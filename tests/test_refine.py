@@ -9,7 +9,6 @@ from scipy.spatial.transform import Rotation
 from conecal.errors import ConecalError
 from conecal.model.geometry import ScannerGeometry
 from conecal.model.phantoms import Octahedron, PointPhantom, PointSet
-from conecal.calibration.refine.fit import refine
 from conecal.calibration.refine.per_view import refine_per_view
 from conecal.uncertainty.crlb import crlb
 from conecal.measurements import simulate_markers
@@ -42,7 +41,7 @@ def test_noiseless_any_angles(rng):
         g = random_geometry(rng)
         ph, c, A = random_octahedron_pose(rng, g)
         angles = np.sort(rng.uniform(0, 360, rng.integers(3, 12)))
-        r = refine(simulate_markers(g, ph, ph.points_mm(c, A), angles))
+        r = calibrate_best(simulate_markers(g, ph, ph.points_mm(c, A), angles), "refine")
         np.testing.assert_allclose(values(r), truth_values(g, c), atol=1e-7 * g.D_mm)
         assert r.rms_mm < 1e-8 and not r.outliers
 
@@ -54,7 +53,7 @@ def test_noiseless_shift_and_point_set_and_point(rng):
     e = np.array([0.02, -0.03, 1.0]) / np.linalg.norm([0.02, -0.03, 1.0])
     m = simulate_markers(g, ph, ph.points_mm(c, A), [0, 60, 130, 200, 0, 90], shifts_mm=[0, 0, 0, 0, 10, -15],
                          shift_direction=e)
-    r = refine(m)
+    r = calibrate_best(m, "refine")
     np.testing.assert_allclose(r.shift_direction, e, atol=1e-9)
     assert "shift_direction" in r.std
     # a helix of 10 balls, any angles, start from DLT poses (eq. 31)
@@ -66,7 +65,7 @@ def test_noiseless_shift_and_point_set_and_point(rng):
     # the point phantom of section 5, beta held at 0
     g0 = ScannerGeometry.from_deg(beta_deg=0, gamma_deg=3, source_mm=(101, 2), detector_ref_mm=(-50, 1, -3))
     pp = PointPhantom(30.0)
-    r = refine(simulate_markers(g0, pp, pp.points_mm(12.0, 0.4), np.arange(0, 360, 30.0)))
+    r = calibrate_best(simulate_markers(g0, pp, pp.points_mm(12.0, 0.4), np.arange(0, 360, 30.0)), "refine")
     assert r.geometry.isclose(g0, atol_mm=1e-7, atol_rad=1e-9) and "beta_rad" in r.fixed
 
 
@@ -78,13 +77,13 @@ def test_two_balls_at_different_heights_noiseless(rng):
         A = Rotation.from_rotvec(rng.normal(0, 0.1, 3)).as_matrix()
         c = rng.uniform(-0.15, 0.15, 3) * g.source_mm[0]
         pts = ph.points_mm(c, A)
-        r = refine(simulate_markers(g, ph, pts, np.arange(0, 360, 10.0)))
+        r = calibrate_best(simulate_markers(g, ph, pts, np.arange(0, 360, 10.0)), "refine")
         assert r.geometry.isclose(g, atol_mm=1e-6 * g.D_mm, atol_rad=1e-8), (r.geometry, g)
         assert "rot_z" in r.fixed  # the turn about the line through two points is not seen
     # with noise the uncertainty is honest (beta is weakly determined by two balls)
     g = section7_geometry()
     pts = ph.points_mm([20.0, 10.0, 1.0], np.eye(3))
-    r = refine(simulate_markers(g, ph, pts, np.arange(0, 360, 10.0), noise_mm=0.01, rng=4))
+    r = calibrate_best(simulate_markers(g, ph, pts, np.arange(0, 360, 10.0), noise_mm=0.01, rng=4), "refine")
     assert abs(r.geometry.beta_deg - g.beta_deg) < 4 * r.std["beta_deg"]
 
 
@@ -93,7 +92,7 @@ def test_per_view_refinement_noiseless():
     c, A = section7_octahedron_pose()
     ph = Octahedron(40.0)
     out = refine_per_view(simulate_markers(g, ph, ph.points_mm(c, A), [0, 33]))
-    for p, ang in zip(out, (0, 33)):
+    for p, ang in zip(out.poses, (0, 33)):
         assert p["sdd_mm"] == pytest.approx(g.D_mm, rel=1e-9)
         truth = g.pose(math.radians(ang)).transformed(A.T, -A.T @ c)
         np.testing.assert_allclose(p["source_in_phantom_mm"], truth.source_mm, atol=1e-7)
@@ -112,7 +111,7 @@ def test_crlb_efficiency_and_coverage_small_monte_carlo():
     truth = truth_values(g, c)
     errs, inside, inside_D = [], [], []
     for _ in range(120):
-        r = refine(simulate_markers(g, ph, ph.points_mm(c, A), angles, noise_mm=0.01, rng=rng))
+        r = calibrate_best(simulate_markers(g, ph, ph.points_mm(c, A), angles, noise_mm=0.01, rng=rng), "refine")
         err = values(r) - truth
         errs.append(err)
         inside.append(np.abs(err) <= r.t95 * stds(r))
@@ -138,7 +137,7 @@ def test_outliers_are_flagged_and_harmless():
         seed = int(rng.integers(1 << 30))
         m0 = simulate_markers(g, ph, ph.points_mm(c, A), angles, noise_mm=0.01, rng=seed)
         m1 = simulate_markers(g, ph, ph.points_mm(c, A), angles, noise_mm=0.01, rng=seed, outliers=(0.05, 1.0, 5.0))
-        r0, r1 = refine(m0), refine(m1)
+        r0, r1 = calibrate_best(m0, "refine"), calibrate_best(m1, "refine")
         clean.append(values(r0) - truth_values(g, c))
         dirty.append(values(r1) - truth_values(g, c))
         moved = {(k, lab) for k, (v0, v1) in enumerate(zip(m0.views, m1.views)) for lab in v0.markers
@@ -156,7 +155,7 @@ def test_fixed_parameters():
     c, A = section7_octahedron_pose()
     ph = Octahedron(40.0)
     m = simulate_markers(g, ph, ph.points_mm(c, A), np.arange(0, 360, 45.0), noise_mm=0.01, rng=2)
-    r = refine(m, fixed=("beta_rad",), fixed_values={"beta_rad": 0.0})
+    r = calibrate_best(m, "refine", fixed=("beta_rad",), fixed_values={"beta_rad": 0.0})
     assert r.geometry.beta_rad == 0.0 and r.std["beta_deg"] is None  # held, not measured with std 0
     d = r.to_dict()
     assert d["fixed_parameters"] == ["beta_deg"] and d["std"]["beta_deg"] is None and d["ci95_halfwidth"]["beta_deg"] is None
@@ -164,10 +163,10 @@ def test_fixed_parameters():
     assert h["parameter"] == "beta_deg" and h["held_by"] == "caller" and h["testable"] and not h["contradicted"]
     assert abs(h["freed_value"]) < 4 * h["freed_std"]  # the truth is 0: the data agree
     assert not any("beta_deg" in w for w in r.warnings)  # the caller's own hold, not contradicted: nothing to say
-    free = refine(m)
+    free = calibrate_best(m, "refine")
     assert r.std["sdd_mm"] / r.sigma_mm <= free.std["sdd_mm"] / free.sigma_mm * 1.0001  # a constraint only helps
     with pytest.raises(ConecalError, match="cannot hold"):
-        refine(m, fixed=("nonsense",))
+        calibrate_best(m, "refine", fixed=("nonsense",))
 
 
 def test_bundle_adjustment_recovers_phantom_errors():
@@ -182,8 +181,8 @@ def test_bundle_adjustment_recovers_phantom_errors():
     true_q = ph.offsets_mm + err
     pts = {lab: c + A @ q for lab, q in zip(ph.labels, true_q)}
     m = simulate_markers(g, ph, pts, np.arange(0, 360, 5.0), noise_mm=0.005, rng=rng)
-    plain = refine(m)
-    ba = refine(m, bundle=True, known_distance=("+t", "-t", 80.0))
+    plain = calibrate_best(m, "refine")
+    ba = calibrate_best(m, "refine", bundle=True, known_distance=("+t", "-t", 80.0))
     assert ba.phantom_deviation_mm["rms_mm"] == pytest.approx(np.sqrt((err**2).sum(1).mean()), rel=0.35)
     e_plain = abs(plain.geometry.D_mm - g.D_mm) + abs(plain.geometry.Pv_mm - g.Pv_mm)
     e_ba = abs(ba.geometry.D_mm - g.D_mm) + abs(ba.geometry.Pv_mm - g.Pv_mm)
@@ -196,7 +195,7 @@ def test_too_few_observations():
     g0 = ScannerGeometry.from_deg(beta_deg=0, gamma_deg=3, source_mm=(101, 2), detector_ref_mm=(-50, 1, -3))
     m = simulate_markers(g0, ph, ph.points_mm(12.0, 0.4), [0, 90, 180, 270])
     with pytest.raises(ConecalError, match="free parameters"):
-        refine(m, robust=False)
+        calibrate_best(m, "refine", robust=False)
 
 
 def test_held_parameter_contradicted_by_the_data_is_said():
@@ -204,7 +203,7 @@ def test_held_parameter_contradicted_by_the_data_is_said():
     c, A = section7_octahedron_pose()
     ph = Octahedron(40.0)
     m = simulate_markers(section7_geometry(), ph, ph.points_mm(c, A), np.arange(0, 360, 45.0), noise_mm=0.01, rng=2)
-    r = refine(m, fixed=("beta_rad",), fixed_values={"beta_rad": 0.0})
+    r = calibrate_best(m, "refine", fixed=("beta_rad",), fixed_values={"beta_rad": 0.0})
     (h,) = r.held
     assert h["contradicted"] and abs(h["freed_value"] - (-5.0)) < 0.5
     assert any("beta_deg" in w and "contradict" in w for w in r.warnings)

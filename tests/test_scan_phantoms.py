@@ -5,7 +5,8 @@ import math
 import numpy as np
 import pytest
 
-from conecal.calibration.from_images import detect_scan, ideal_tracks, nominal_from_tracks
+from conecal.calibration.from_images import detect_scan
+from conecal.calibration.point_labels import ideal_tracks, nominal_from_tracks
 from conecal.calibration.pipeline import calibrate_best
 from conecal.errors import ConecalError
 from conecal.imaging.simulate import simulate_phantom_scan

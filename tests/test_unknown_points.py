@@ -15,7 +15,6 @@ import numpy as np
 import pytest
 
 from conecal.calibration.pipeline import calibrate_best
-from conecal.calibration.refine.fit import refine
 from conecal.calibration.refine.model import correlation_analysis
 from conecal.calibration.start import start_unknown_points, triangulate
 from conecal.errors import ConecalError, FormatError
@@ -87,7 +86,7 @@ def test_helix_unknown_coordinates_beta_free_is_weak_and_said():
     ph = UnknownPointSet(_scales(pts)[2])
     ph = ph.with_labels(list(pts))
     m = simulate_markers(g, ph, pts, np.arange(0, 360, 5.0), noise_mm=0.005, rng=3)
-    r = refine(m)
+    r = calibrate_best(m, "refine")
     zg, zp = _z_scores(r, g, pts)
     assert max(abs(z) for z in zg.values()) < 3, zg
     assert np.max(np.abs(zp)) < 4
@@ -102,7 +101,7 @@ def test_two_balls_near_degeneracy_warning():
     g = section7_geometry()
     pts = {"a": np.array([15.0, 3.0, -15.0]), "b": np.array([15.0, 3.0, 15.0])}
     m = simulate_markers(g, PointSet(pts), pts, np.arange(0, 360, 2.0), noise_mm=0.005, rng=2)
-    r = refine(m)
+    r = calibrate_best(m, "refine")
     [w] = [w for w in r.warnings if "near-degenerate" in w]
     assert "beta_deg" in w and "Pv_mm" in w and "line" in w and "--fix beta_deg=0" in w
     d = r.to_dict()
@@ -112,7 +111,7 @@ def test_two_balls_near_degeneracy_warning():
     assert abs(C[order.index("beta_deg"), order.index("Pv_mm")]) > 0.9999
     assert group["std"]["Pv_mm"] > 0.05
     json.dumps(d)  # writable as it is
-    held = refine(m, fixed=("beta_rad",), fixed_values={"beta_rad": g.beta_rad})
+    held = calibrate_best(m, "refine", fixed=("beta_rad",), fixed_values={"beta_rad": g.beta_rad})
     assert held.degenerate_parameters == [] and held.std["principal_point_mm"][1] < 0.2 * group["std"]["Pv_mm"]
 
 
@@ -121,7 +120,7 @@ def test_octahedron_is_not_degenerate():
     c, A = section7_octahedron_pose()
     ph = Octahedron(40.0)
     m = simulate_markers(g, ph, ph.points_mm(c, A), np.arange(0, 360, 10.0), noise_mm=0.005, rng=4)
-    r = refine(m)
+    r = calibrate_best(m, "refine")
     assert r.degenerate_parameters == [] and r.to_dict()["degenerate_parameters"] == []
     assert r.to_dict()["correlation"]["order"][:7] == list(SCANNER)
 

@@ -32,6 +32,7 @@ _PUBLIC = {
     "calibrate": "conecal.calibration.analytic", "CalibrationResult": "conecal.calibration.analytic",
     "refine": "conecal.calibration.refine.fit", "RefinementResult": "conecal.calibration.refine.result",
     "calibrate_best": "conecal.calibration.pipeline", "detect_scan": "conecal.calibration.from_images",
+    "calibrate_scan": "conecal.calibration.scan_calibration", "ScanCalibration": "conecal.calibration.scan_calibration",
     "crlb": "conecal.uncertainty.crlb",
 }
 

@@ -1,21 +1,38 @@
-"""Work on every core: images are independent, so per-image work runs in a pool of processes.
+"""Per-image work on any executor: images are independent, so per-image work runs in parallel.
+
+:func:`map_ordered` runs a function over small inputs (paths and a few numbers, never images)
+on any :class:`concurrent.futures.Executor`: conecal's own pool of processes (the default),
+a Dask cluster (``distributed.Client(...).get_executor()``), ``mpi4py.futures.MPIPoolExecutor``.
+The inputs go out in chunks of a few; the results, small records, come back in order. A worker
+keeps no state that assumes it was forked from the caller: what it reads once (a scan's flat
+field) it keeps keyed by the file it came from (:mod:`conecal.imaging.fields`).
 
 Examples
 --------
+>>> from concurrent.futures import ThreadPoolExecutor
 >>> from conecal.parallel import default_workers, map_ordered
 >>> default_workers() >= 1
 True
 >>> list(map_ordered(abs, [-1, -2, 3], workers=1))
 [1, 2, 3]
+>>> with ThreadPoolExecutor(2) as ex:
+...     list(map_ordered(abs, range(-5, 0), executor=ex))
+[5, 4, 3, 2, 1]
 """
 
 from __future__ import annotations
 
 from concurrent.futures import ProcessPoolExecutor
+from contextlib import contextmanager
 import multiprocessing
 import os
 
-__all__ = ["default_workers", "map_ordered"]
+from conecal.errors import ConecalError
+
+__all__ = ["default_workers", "map_ordered", "run_chunk", "process_pool", "dask_executor"]
+
+#: Items per task at most: a task reads a few images (some seconds of work at 4k x 4k).
+MAX_CHUNK = 16
 
 
 def default_workers() -> int:
@@ -26,36 +43,92 @@ def default_workers() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-def map_ordered(fn, items, workers: int, bar=None, chunksize: int | None = None):
-    """``fn`` over ``items``, results in order, on ``workers`` processes (forked), or here for one.
+def process_pool(workers: int) -> ProcessPoolExecutor:
+    """conecal's default executor: ``workers`` processes (forked where the system can, else spawned)."""
+    ctx = multiprocessing.get_context("fork") if "fork" in multiprocessing.get_all_start_methods() else None
+    return ProcessPoolExecutor(max_workers=workers, mp_context=ctx)
+
+
+def run_chunk(fn, chunk) -> list:
+    """``fn`` over one chunk of items, in a worker (module-level: executors pickle it by name)."""
+    return [fn(x) for x in chunk]
+
+
+def map_ordered(fn, items, workers: int | None = None, bar=None, chunksize: int | None = None, *, executor=None):
+    """``fn`` over ``items``, results in order: on ``executor``, else on ``workers`` processes, or here for one.
 
     Parameters
     ----------
     fn : callable
         A module-level function (it is pickled by name).
     items : sequence
-        Small, picklable inputs.
-    workers : int
+        Small, picklable inputs (paths and parameters, not images).
+    workers : int, optional
+        Processes of the default pool (default: :func:`default_workers`); 1 runs here.
     bar : tqdm, optional
         Updated once per item.
     chunksize : int, optional
-        Items per task; default: about eight tasks per worker, at most 16 items each.
+        Items per task; default: about eight tasks per worker, at most :data:`MAX_CHUNK` items each.
+    executor : concurrent.futures.Executor, optional
+        Any executor (a Dask client's, MPI's, a process or thread pool); it is not shut down.
 
     Yields
     ------
     The results of ``fn``, in the order of ``items``.
     """
     items = list(items)
-    if workers <= 1 or len(items) < 4:
+    workers = default_workers() if workers is None else max(1, int(workers))
+    if executor is None and (workers <= 1 or len(items) < 4):
         for it in items:
             yield fn(it)
             if bar is not None:
                 bar.update()
         return
-    ctx = multiprocessing.get_context("fork") if "fork" in multiprocessing.get_all_start_methods() else None
-    chunk = chunksize or max(1, min(16, len(items) // (8 * workers)))
-    with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-        for res in pool.map(fn, items, chunksize=chunk):
-            yield res
+    if executor is None:
+        chunk = chunksize or max(1, min(MAX_CHUNK, len(items) // (8 * workers)))
+        with process_pool(workers) as pool:
+            yield from _submitted(pool, fn, items, chunk, bar)
+        return
+    yield from _submitted(executor, fn, items, chunksize or max(1, min(MAX_CHUNK, len(items) // 32)), bar)
+
+
+def _submitted(executor, fn, items: list, chunk: int, bar):
+    """Submit ``items`` in chunks of ``chunk``; yield the results in order; cancel what is left on an error."""
+    chunks = [items[i:i + chunk] for i in range(0, len(items), chunk)]
+    futures = [executor.submit(run_chunk, fn, c) for c in chunks]
+    try:
+        for f, c in zip(futures, chunks):
+            yield from f.result()
             if bar is not None:
-                bar.update()
+                bar.update(len(c))
+    finally:
+        for f in futures:
+            f.cancel()
+
+
+@contextmanager
+def dask_executor(address: str, timeout_s: float = 20.0):
+    """The executor of a Dask cluster's scheduler at ``address`` (``tcp://host:8786``), closed afterwards.
+
+    Needs the ``distributed`` package (``pip install 'conecal[dask]'``). The cluster's workers
+    run conecal's per-image functions: they need conecal installed and must see the scan's files.
+
+    Raises
+    ------
+    ConecalError
+        Without ``distributed``, or when the scheduler cannot be reached.
+    """
+    try:
+        from distributed import Client  # optional dependency (conecal[dask]), imported lazily
+    except ImportError:
+        raise ConecalError("--scheduler needs the 'distributed' package: pip install 'conecal[dask]'") from None
+    try:
+        client = Client(address, timeout=f"{timeout_s}s")
+    except (OSError, TimeoutError, ValueError) as exc:
+        raise ConecalError(f"--scheduler {address}: cannot reach the Dask scheduler ({type(exc).__name__}: "
+                           f"{str(exc).splitlines()[0] if str(exc) else 'no answer'}); check the address and that "
+                           "the scheduler runs") from None
+    try:
+        yield client.get_executor()
+    finally:
+        client.close()

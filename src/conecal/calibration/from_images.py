@@ -28,28 +28,28 @@ import math
 import time
 
 import numpy as np
-from scipy import ndimage
 from tqdm import tqdm
 
 from conecal.calibration.labelling import label_views
-from conecal.calibration.pipeline import calibrate_best
-from conecal.calibration.section5 import beta_zero_geometry, rational_fit_coefficients
+from conecal.calibration.pipeline import auto_method, calibrate_best, without_duplicate_views
+from conecal.calibration.start import AnalyticStart, analytic_start
+from conecal.calibration.point_labels import label_point_set
 from conecal.errors import ConecalError, InconsistentDataError
-from conecal.imaging.label import label_tracks, provisional_points
-from conecal.imaging.localise import attenuation, ball_centroid, cone_line_fit, find_blobs, fit_marker
+from conecal.imaging.fields import ImageSource, absolute_image, image_source, open_beam
+from conecal.imaging.localise import fit_marker
 from conecal.imaging.projections import check_fields
-from conecal.imaging.track import link_tracks
-from conecal.imaging.triangulate import track_points
+from conecal.imaging.shadows import ShadowSearch, clip_level, find_in_image, shadow_diameter_px
 from conecal.io.formats import geometry_from_dict
 from conecal.io.scan import load_scan, read_image
 from conecal.measurements import Measurements, View, same_angle
 from conecal.model.detector import DetectorGrid
 from conecal.model.geometry import ScannerGeometry
+from conecal.model.markers import Marker
 from conecal.model.phantoms import Octahedron, PointPhantom, UnknownPointSet
-from conecal.parallel import default_workers, map_ordered
+from conecal.parallel import map_ordered
 
-__all__ = ["DetectionResult", "detect_scan", "nominal_from_tracks", "ideal_tracks",
-           "find_shadows", "check_marker_size", "clip_level", "left_out_warnings"]
+__all__ = ["DetectionResult", "ModelFit", "detect_scan", "check_marker_size", "left_out_warnings",
+           "nominal_of_manifest"]
 
 
 @dataclass
@@ -72,6 +72,9 @@ class DetectionResult:
         How tracks were labelled (notes, equivalent labellings, unlabelled tracks), for point sets.
     left_out : list of dict
         Shadows left out: image, reason.
+    start : AnalyticStart or None
+        The analytic start of the first calibration (computed once: every later refinement of
+        the scan starts there).
     """
 
     measurements: Measurements
@@ -81,193 +84,29 @@ class DetectionResult:
     timings: dict = field(default_factory=dict)
     labelling: dict = field(default_factory=dict)
     left_out: list = field(default_factory=list)
+    start: AnalyticStart | None = None
 
 
-# -- per-image work (runs in worker processes: module-level functions, small picklable inputs) -----
-_CACHE: dict = {}
+# -- stage 4 on one image (runs on the executor's workers: small inputs, small records back) ------
+@dataclass(frozen=True)
+class ModelFit:
+    """What a worker needs for the model fit of one image's markers (a few hundred bytes)."""
+
+    source: ImageSource
+    detector: DetectorGrid
+    marker: Marker
+    blur_px: float | None
+    fit_size: bool
 
 
-def _fields(scan):
-    """Flat and dark of a scan, read once per process."""
-    key = str(scan.path)
-    if _CACHE.get("key") != key:
-        det = scan.detector
-        _CACHE.clear()
-        _CACHE["key"] = key
-        _CACHE["flat"] = read_image(scan.flat, det.shape, allow_constant=True) if scan.flat else None
-        _CACHE["dark"] = read_image(scan.dark, det.shape, allow_constant=True) if scan.dark else None
-    return _CACHE["flat"], _CACHE["dark"]
+def _model_fit(scan) -> ModelFit:
+    return ModelFit(source=image_source(scan), detector=scan.detector, marker=scan.marker, blur_px=scan.blur_px,
+                    fit_size=not scan.marker_size_known)
 
 
-def _load(scan, im):
-    """(image, attenuation, I0) of one image, for finding its shadows."""
-    flat, dark = _fields(scan)
-    img = read_image(im.file, scan.detector.shape)
-    if isinstance(scan.phantom, Octahedron):  # as in earlier versions (same results)
-        p, I0 = attenuation(img, flat=flat, dark=dark)
-    else:
-        p, I0 = _attenuation_fast(img, flat, dark, _flat_I0(scan, flat, dark))
-    return img, p, I0
-
-
-def _load_raw(scan, im, img=None):
-    """One image's intensities (``img`` when read already), dark subtracted and flat divided out (times the
-    flat's I0), for the model fit."""
-    flat, dark = _fields(scan)
-    raw = (read_image(im.file, scan.detector.shape) if img is None else img) - (dark if dark is not None else 0.0)
-    if flat is not None:
-        raw = raw / np.maximum(flat - (dark if dark is not None else 0.0), 1e-9) * _flat_I0(scan, flat, dark)
-    return raw
-
-
-def _flat_I0(scan, flat, dark) -> float | None:
-    """The flat field's unattenuated intensity, once per scan and process (None without a flat)."""
-    if flat is None:
-        return None
-    if "I0" not in _CACHE:
-        f = flat - (dark if dark is not None else 0.0)
-        # the octahedron's estimate as in earlier versions; a sample's median for other phantoms
-        _CACHE["I0"] = float(np.median(f if isinstance(scan.phantom, Octahedron) else f.ravel()[:: max(1, f.size // 65_536)]))
-    return _CACHE["I0"]
-
-
-def _attenuation_fast(img, flat, dark, flat_I0):
-    """-log(I / I0) in single precision, I0 the median of a sample (the flat's ``flat_I0`` when given)."""
-    if flat is not None:
-        if "gain" not in _CACHE:
-            _CACHE["gain"] = (1.0 / np.maximum(flat - (dark if dark is not None else 0.0), 1e-9)).astype(np.float32)
-        ratio = (img - (dark if dark is not None else 0.0)).astype(np.float32) * _CACHE["gain"]
-        I0 = flat_I0
-    else:
-        I0 = float(np.median(img.ravel()[:: max(1, img.size // 65_536)]))
-        ratio = img.astype(np.float32) * np.float32(1.0 / max(I0, 1e-9))
-    np.clip(ratio, 1e-6, None, out=ratio)
-    np.log(ratio, out=ratio)
-    np.negative(ratio, out=ratio)
-    return ratio, I0
-
-
-def _reduced_background(p: np.ndarray, shadow_diameter_px: float, f: int) -> np.ndarray:
-    """The smooth background of an attenuation image (a plastic holder) on an ``f``-times reduced grid.
-
-    A grey opening (erosion then dilation) removes every bright feature narrower than its
-    window, here 1.5 shadow diameters, and keeps what is broader: the holder's projection.
-    """
-    nr, nc = p.shape
-    small = p[: nr - nr % f, : nc - nc % f].reshape(nr // f, f, nc // f, f).mean(axis=(1, 3))
-    size = int(math.ceil(1.5 * shadow_diameter_px / f)) + 2
-    return ndimage.uniform_filter(ndimage.grey_opening(small, size=(size, size)), size=3)
-
-
-def _expand(small: np.ndarray, f: int, shape) -> np.ndarray:
-    """Blocks back to full size (edge rows repeated), smoothed over one block."""
-    full = np.repeat(np.repeat(small, f, axis=0), f, axis=1)
-    pad = ((0, shape[0] - full.shape[0]), (0, shape[1] - full.shape[1]))
-    full = np.pad(full, pad, mode="edge")
-    return ndimage.uniform_filter(full, size=f) if f > 1 else full
-
-
-def _shadow_diameter_px(scan, nominal) -> float:
-    """A generous estimate of a marker shadow's diameter: the nominal magnification, else 5."""
-    mag = nominal.D_mm / max(float(np.hypot(*nominal.source_mm[:2])), 1e-9) if nominal else 5.0
-    size = max(scan.marker.radius_mm, scan.marker.height_mm if scan.marker.kind == "cone" else 0.0)
-    return 2.0 * size * mag / min(scan.detector.pitch_row, scan.detector.pitch_col)
-
-
-def find_shadows(p: np.ndarray, I0: float, min_pixels: int = 6) -> list[dict]:
-    """Connected shadows in an attenuation image: bounding box, area, peak, centroid (pixels).
-
-    The blobs of :func:`conecal.imaging.localise.find_blobs` at a fraction of its cost: the
-    noise level from a sample of the pixels, the threshold max(3 noise, 15 % of the peak) on the
-    image (smoothed by a 3 x 3 box only when the threshold is near the noise), components found
-    on a 2 x 2 pooled mask and split again at full resolution inside each component's box.
-    """
-    sample = p.ravel()[:: max(1, p.size // 65_536)]
-    med = float(np.median(sample))
-    noise = 1.4826 * float(np.median(np.abs(sample - med))) or 1.0 / math.sqrt(max(I0, 1.0))
-    peak = float(p.max())
-    sm = p if 0.15 * peak > 8 * noise else ndimage.uniform_filter(p, 3)
-    peak = float(sm.max())
-    thr = max(3 * noise, 0.15 * peak) if peak > 0 else np.inf
-    mask = sm > thr
-    g = 2 if min(mask.shape) >= 64 else 1
-    if g > 1:
-        mm = mask[: mask.shape[0] - mask.shape[0] % 2, : mask.shape[1] - mask.shape[1] % 2]
-        pooled = mm[0::2, 0::2] | mm[1::2, 0::2] | mm[0::2, 1::2] | mm[1::2, 1::2]
-    else:
-        pooled = mask
-    lab, _ = ndimage.label(pooled)
-    blobs = []
-    for idx, sl in enumerate(ndimage.find_objects(lab), 1):
-        if sl is None:
-            continue
-        s0, s1 = max(sl[0].start - 1, 0), min(sl[0].stop + 1, lab.shape[0])
-        t0, t1 = max(sl[1].start - 1, 0), min(sl[1].stop + 1, lab.shape[1])
-        own = np.repeat(np.repeat(lab[s0:s1, t0:t1] == idx, g, axis=0), g, axis=1)  # this component only
-        b0, a0 = s0 * g, t0 * g
-        w_all = p[b0:b0 + own.shape[0], a0:a0 + own.shape[1]]
-        m_all = mask[b0:b0 + own.shape[0], a0:a0 + own.shape[1]] & own[: w_all.shape[0], : w_all.shape[1]]
-        parts, n_parts = ndimage.label(m_all)  # shadows that the pooling joined, apart again
-        for k in range(1, n_parts + 1):
-            m = parts == k
-            if m.sum() < min_pixels:
-                continue
-            rows, cols = np.nonzero(m)
-            ww = w_all[m]
-            blobs.append({"box": (b0 + int(rows.min()), b0 + int(rows.max()), a0 + int(cols.min()), a0 + int(cols.max())),
-                          "area": int(m.sum()), "peak": float(ww.max()),
-                          "centroid": (float(b0 + (rows * ww).sum() / ww.sum()), float(a0 + (cols * ww).sum() / ww.sum()))})
-    blobs.sort(key=lambda b: -b["area"] * b["peak"])
-    return blobs
-
-
-def _plausible(blobs: list[dict], kind: str) -> list[dict]:
-    """The blobs that look like marker shadows: the markers of one phantom are alike, so a blob much
-    fainter than the typical one, or (for balls) a long thin one, is a residue of the background."""
-    if len(blobs) < 2:
-        return blobs
-    typical = float(np.median([b["peak"] for b in blobs]))
-    out = []
-    for b in blobs:
-        h, w = b["box"][1] - b["box"][0] + 1, b["box"][3] - b["box"][2] + 1
-        if b["peak"] < 0.4 * typical or (kind == "ball" and max(h, w) > 4 * min(h, w) and b["area"] < 0.5 * h * w):
-            continue
-        out.append(b)
-    return out
-
-
-def _find_in_image(args):
-    """Stage 1 for one image: blobs and their geometry-free localisations."""
-    scan, im, nominal = args
-    t0 = time.perf_counter()
-    img, p, I0 = _load(scan, im)
-    t_read = time.perf_counter() - t0
-    saturated = clip_level(img)
-    del img
-    diameter = _shadow_diameter_px(scan, nominal)
-    coarse = _reduced_background(p, diameter, 8)  # is there a background at all? (cheap)
-    if float(np.percentile(coarse, 99)) > 0.05:  # a holder's background (5 % of the beam or more): take it away
-        p = p - _expand(_reduced_background(p, diameter, 4), 4, p.shape)
-    base = ball_centroid if scan.marker.kind == "ball" else cone_line_fit
-    # the octahedron scans keep the full-resolution finder of earlier versions (same results)
-    if isinstance(scan.phantom, Octahedron):
-        blobs = find_blobs(p, I0)
-    else:
-        blobs = _plausible(find_shadows(p, I0), scan.marker.kind)
-    locs = []
-    for b in blobs:
-        try:
-            loc = base(p, b)
-        except ConecalError as exc:
-            locs.append(str(exc))
-            continue
-        loc.info["blob_area_px"] = int(b["area"])  # the shadow's size as found: checks the manifest's marker size
-        if (im.marker is None and isinstance(scan.phantom, Octahedron)
-                and len(find_blobs(p[b["box"][0]:b["box"][1] + 1, b["box"][2]:b["box"][3] + 1], I0)) > 1):
-            loc.flags.append("overlapping another shadow")
-        locs.append(loc)
-    return {"I0": I0, "saturated": saturated, "blobs": blobs, "locs": locs, "seconds_read": t_read,
-            "seconds_find": time.perf_counter() - t0 - t_read}
+def _raw(source: ImageSource, file, img=None) -> np.ndarray:
+    """One image's intensities (``img`` when read already) with the open beam divided out, for the model fit."""
+    return open_beam(source).normalised(read_image(file, source.shape) if img is None else img)
 
 
 def _clipped_in_window(img, clip, window) -> str | None:
@@ -281,15 +120,15 @@ def _clipped_in_window(img, clip, window) -> str | None:
 
 def _fit_in_image(args):
     """Stage 4 for one image: the model fit of each of its markers at the given geometry."""
-    scan, im, jobs = args
-    img = read_image(im.file, scan.detector.shape)
+    fit, file, jobs = args
+    img = read_image(file, fit.source.shape)
     clip = clip_level(img)
-    raw = _load_raw(scan, im, img)
+    raw = _raw(fit.source, file, img)
     out = []
     for lab, loc, I0, pose, depth, others in jobs:
         try:
-            f = fit_marker(raw, I0, pose, scan.detector, scan.marker, (loc.row, loc.col), depth, blur_px=scan.blur_px,
-                           others=others, fit_size=not scan.marker_size_known)
+            f = fit_marker(raw, I0, pose, fit.detector, fit.marker, (loc.row, loc.col), depth, blur_px=fit.blur_px,
+                           others=others, fit_size=fit.fit_size)
             f.flags = sorted(set(f.flags) | {x for x in loc.flags if not x.startswith(("poor fit", "the fit moved"))})
             sat = _clipped_in_window(img, clip, f.info.get("window"))
             if sat:
@@ -299,44 +138,6 @@ def _fit_in_image(args):
             loc.flags.append(f"model fit failed: {exc}")
             out.append((lab, loc))
     return out
-
-
-# -- the images and the flat and dark fields --------------------------------------------------------
-#: An image is clipped when this many pixels or more sit at its largest value, and more than this many times
-#: as many as at the next lower value (a plateau, not a tail of the noise).
-CLIP_MIN_PIXELS = 10
-CLIP_PILE_UP = 3.0
-
-
-def clip_level(img: np.ndarray) -> tuple[float, float] | None:
-    """The level at which an image is clipped (saturated) and the fraction of its pixels there, or None.
-
-    A detector or an export that saturates piles pixels up at one value, the image's largest:
-    at least :data:`CLIP_MIN_PIXELS` of them, and :data:`CLIP_PILE_UP` times as many as at the
-    next lower value (the noise's tail thins out instead). A 16-bit image at 65535 is saturated
-    at any count.
-
-    Examples
-    --------
-    >>> import numpy as np
-    >>> from conecal.calibration.from_images import clip_level
-    >>> rng = np.random.default_rng(0)
-    >>> img = rng.poisson(1e4, (64, 64)).astype(float)
-    >>> clip_level(img) is None, clip_level(np.minimum(img, 1e4))[0]
-    (True, 10000.0)
-    """
-    a = np.asarray(img)
-    top = a.max()
-    n_top = int(np.count_nonzero(a == top))
-    if a.dtype == np.uint16 and top == 65535:
-        return 65535.0, n_top / a.size
-    if n_top < CLIP_MIN_PIXELS:
-        return None
-    below = a[a < top]
-    n_next = int(np.count_nonzero(below == below.max())) if below.size else 0
-    if n_top < CLIP_PILE_UP * max(n_next, 1):
-        return None
-    return float(top), n_top / a.size
 
 
 def _usable_views(meas: Measurements, scan, n_images: int, left_out: list) -> None:
@@ -395,7 +196,7 @@ def _fitted_size(scan, im, job, scale: float):
     mk = scan.marker
     start = replace(mk, radius_mm=mk.radius_mm * scale, height_mm=mk.height_mm * scale)
     others = [(replace(o, radius_mm=o.radius_mm * scale, height_mm=o.height_mm * scale), q) for o, q in others]
-    f = fit_marker(_load_raw(scan, im), I0, pose, scan.detector, start, (loc.row, loc.col), depth,
+    f = fit_marker(_raw(image_source(scan), absolute_image(im.file)), I0, pose, scan.detector, start, (loc.row, loc.col), depth,
                    blur_px=scan.blur_px, others=others, fit_size=True)
     if "the fit did not converge" in f.flags:
         return None
@@ -512,137 +313,6 @@ def _to_meas(entries, ph, det, warnings, left_out=()) -> Measurements:
     return Measurements(phantom=ph, views=tuple(views))
 
 
-# -- labelling of point sets ---------------------------------------------------------------------
-def nominal_from_tracks(uv_tracks: np.ndarray, angles_deg) -> ScannerGeometry:
-    """A rough geometry from the tracks alone, for labelling: the circle of the longest track.
-
-    The track of one point over a rotation gives D, P and gamma (section 5, eq. 46, with
-    beta = 0) whatever the point's radius; the returned geometry is that of a point of radius
-    1 mm (the scene scale is fixed later from the design, see :func:`ideal_tracks`).
-
-    Parameters
-    ----------
-    uv_tracks : ndarray, shape (n_tracks, n_views, 2)
-        NaN where a track is absent.
-    angles_deg : array_like, shape (n_views,)
-
-    Returns
-    -------
-    ScannerGeometry
-
-    Raises
-    ------
-    ConecalError
-        When no track is seen in six views or more.
-    """
-    ok = np.all(np.isfinite(uv_tracks), axis=-1)
-    ang = np.radians(np.asarray(angles_deg, dtype=float))
-    last = None
-    for i in np.argsort(-ok.sum(1))[:4]:
-        sel = ok[i]
-        if sel.sum() < 6:
-            break
-        try:
-            coef, _ = rational_fit_coefficients(ang[sel], uv_tracks[i, sel], 1.0)
-            return beta_zero_geometry(coef, 1.0).geometry
-        except ConecalError as exc:
-            last = exc
-    raise ConecalError("no track is long enough (six views or more) to estimate the geometry for labelling"
-                       + (f" ({last})" if last else "") + "; give the scanner's nominal geometry in the manifest")
-
-
-def ideal_tracks(uv_tracks: np.ndarray, geometry: ScannerGeometry) -> tuple[np.ndarray, float]:
-    """Detector positions re-expressed on the ideal detector of ``geometry``'s source.
-
-    Each (u, v) defines a ray from the source; the ray meets the plane perpendicular to the
-    source-to-axis line at distance D from the source at (u', v'), the coordinates of the ideal
-    scanner of :mod:`conecal.imaging.triangulate` (source on +x, u' along +y, v' along +z, the
-    principal point at 0) after a turn of the frame about z that puts the source on x (a
-    constant offset of the stage angle, which the labelling does not see).
-
-    Returns
-    -------
-    uv_ideal : ndarray, the shape of ``uv_tracks``
-    sod_mm : float
-        The source-to-axis distance of ``geometry``.
-    """
-    pose = geometry.pose(0.0)
-    F = np.asarray(pose.source_mm, dtype=float)
-    phi = math.atan2(F[1], F[0])
-    c, s = math.cos(-phi), math.sin(-phi)
-    Rz = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-    uv = np.asarray(uv_tracks, dtype=float)
-    Q = pose.detector_origin_mm + uv[..., :1] * pose.u_axis + uv[..., 1:2] * pose.v_axis
-    d = (Q - F) @ Rz.T
-    sod = float(np.hypot(F[0], F[1]))
-    t = -geometry.D_mm / d[..., 0]  # the ray reaches x = sod - D
-    return np.stack([t * d[..., 1], t * d[..., 2]], -1), sod
-
-
-def _label_point_set(found, images, ph, det, nominal, warnings, left_out):
-    """Track the shadows of a point set over the views and label the tracks; returns entries and a summary."""
-    n = len(images)
-    dets, flags = [], []
-    for r in found:
-        uv, fl = [], []
-        for loc in r["locs"]:
-            if isinstance(loc, str):
-                continue
-            uv.append(det.px_to_uv(loc.row, loc.col))
-            fl.append("edge" if "partly off the detector" in loc.flags else
-                      "merged" if "overlapping another shadow" in loc.flags else None)
-        dets.append(np.array(uv, dtype=float).reshape(-1, 2))
-        flags.append(fl)
-    angles = np.array([im.angle_deg for im in images])
-    t0 = time.perf_counter()
-    tracks = link_tracks(dets, angles, flags=flags)
-    t_track = time.perf_counter() - t0
-    for view, idx, reason in tracks.unassigned:
-        left_out.append({"image": images[view].file.name, "angle_deg": float(angles[view]), "reason": reason})
-    if tracks.n_tracks == 0:
-        raise ConecalError("no marker could be followed over the views; check the angles and the images")
-    # an unknown-coordinate phantom with a rough guess is labelled against the guess
-    known = getattr(ph, "coordinates_known", True) or bool(getattr(ph, "points", None))
-    g_nom = nominal or nominal_from_tracks(tracks.uv_mm, angles)
-    uv_ideal, sod = ideal_tracks(tracks.uv_mm, g_nom)
-    ideal = replace(tracks, uv_mm=uv_ideal)
-    if nominal is None and known and len(ph.labels) > 1:  # the scene scale from the design's spread
-        design = np.array([ph.points[k] for k in ph.labels])
-        X = track_points(ideal, angles, Fx_mm=sod, D_mm=g_nom.D_mm, refine=False)
-        X = X[np.all(np.isfinite(X), axis=1)]
-        spread = float(np.sqrt(((X - X.mean(0)) ** 2).sum(1).mean())) if len(X) > 1 else 0.0
-        if spread > 0:
-            sod *= float(np.sqrt(((design - design.mean(0)) ** 2).sum(1).mean())) / spread
-    nom = {"Fx_mm": sod, "D_mm": float(g_nom.D_mm), "principal_point_mm": [0.0, 0.0]}  # the ideal scanner
-    summary = {"tracks": int(tracks.n_tracks), "nominal": nom, "seconds_track": t_track}
-    if known:
-        # phantoms stand upright on the stage: first the labellings that keep the design's +h up
-        lab = label_tracks(ideal, angles, ph.points, **nom, max_tilt_deg=60.0)
-        if not lab.label_of_track:
-            lab = label_tracks(ideal, angles, ph.points, **nom)
-        label_of_track = dict(lab.label_of_track)
-        summary.update(notes=list(lab.notes), rms_mm=float(lab.rms_mm), equivalent=len(lab.equivalent),
-                       unlabelled_tracks=[int(t) for t in lab.unlabelled_tracks])
-        if len(lab.equivalent) > 1:
-            warnings.append(f"the phantom's design is symmetric for these data: {len(lab.equivalent)} equivalent "
-                            "labellings; one was picked (the geometry is the same; the label names may be shifted)")
-        if lab.unlabelled_tracks:
-            warnings.append(f"{len(lab.unlabelled_tracks)} track(s) match no marker of the phantom; left out")
-    else:
-        pts, track_of_label = provisional_points(ideal, angles, **nom)
-        label_of_track = {t: lab for lab, t in track_of_label.items()}
-        summary.update(notes=["coordinates unknown: tracks named from the top down"], provisional_points_mm=pts)
-    entries = []
-    for t, label in label_of_track.items():
-        for k in range(n):
-            j = int(tracks.detection_index[t, k])
-            if j < 0:
-                continue
-            locs = [loc for loc in found[k]["locs"] if not isinstance(loc, str)]
-            entries.append([images[k].angle_deg, images[k].shift_mm, label, locs[j], found[k]["I0"], images[k]])
-    return entries, summary
-
-
 # -- the pipeline ----------------------------------------------------------------------------------
 def _first_pass_entries(scan, images, found, ph, warnings, left_out, nominal):
     """Stage 2: labelled geometry-free localisations as entries [angle, shift, label, loc, I0, image]."""
@@ -693,7 +363,7 @@ def _first_pass_entries(scan, images, found, ph, warnings, left_out, nominal):
                 entries.append([im.angle_deg, im.shift_mm, name, locs[idx], I0, im])
     if _is_point_set(ph) and any(im.marker is None for im in images):
         sel = [k for k, im in enumerate(images) if im.marker is None]
-        e, summary = _label_point_set([found[k] for k in sel], [images[k] for k in sel], ph, det, nominal,
+        e, summary = label_point_set([found[k] for k in sel], [images[k] for k in sel], ph, det, nominal,
                                       warnings, left_out)
         entries += e
     return entries, summary
@@ -757,8 +427,8 @@ def _points_of(ph, r) -> dict:
 
 
 def detect_scan(path, *, passes: int | None = None, progress: bool = False, localiser: str = "auto",
-                workers: int | None = None, nominal: dict | None = None, refine_options: dict | None = None
-                ) -> DetectionResult:
+                workers: int | None = None, nominal: dict | None = None, refine_options: dict | None = None,
+                executor=None) -> DetectionResult:
     """Find, track, label and localise the markers of a scan (see the module's stages).
 
     Parameters
@@ -774,12 +444,14 @@ def detect_scan(path, *, passes: int | None = None, progress: bool = False, loca
     localiser : {"auto", "baseline", "model"}
         ``baseline`` stops after the geometry-free localisers.
     workers : int, optional
-        Processes for the per-image work; default: every core this process may use.
+        Processes of the default pool for the per-image work; default: every core this process may use.
     nominal : ScannerGeometry, optional
         A rough geometry for labelling a point set's tracks; default: the manifest's
-        ``nominal`` geometry, else one estimated from the tracks (:func:`nominal_from_tracks`).
+        ``nominal`` geometry, else one estimated from the tracks (:func:`conecal.calibration.point_labels.nominal_from_tracks`).
     refine_options : dict, optional
         Passed to :func:`conecal.calibration.pipeline.calibrate_best` between passes (``fixed``, ...).
+    executor : concurrent.futures.Executor, optional
+        Runs the per-image work instead of the default pool (:func:`conecal.parallel.map_ordered`).
 
     Returns
     -------
@@ -799,14 +471,17 @@ def detect_scan(path, *, passes: int | None = None, progress: bool = False, loca
         raise ConecalError(f"unknown localiser {localiser!r}; choose auto, baseline or model")
     scan = load_scan(path)
     det, ph, mk = scan.detector, scan.phantom, scan.marker
-    workers = default_workers() if workers is None else max(1, int(workers))
-    nominal = nominal or _nominal_of_manifest(scan.raw)
+    nominal = nominal or nominal_of_manifest(scan.raw)
     warnings, left_out, timings = [], [], {}
     images = list(scan.images)  # each image once, no flat or dark among them (load_scan)
-    check_fields(scan, images, *_fields(scan))
+    check_fields(scan, images, *(read_image(f, det.shape, allow_constant=True) if f else None
+                                 for f in (scan.flat, scan.dark)))
     t0 = time.perf_counter()
+    search = ShadowSearch(source=image_source(scan), marker=mk, diameter_px=shadow_diameter_px(mk, det, nominal),
+                          check_overlap=isinstance(ph, Octahedron))
+    tasks = [(search, absolute_image(im.file), im.marker is not None) for im in images]  # paths, not images
     with tqdm(total=len(images), desc="finding markers", unit="image", disable=not progress) as bar:
-        found = list(map_ordered(_find_in_image, [(scan, im, nominal) for im in images], workers, bar))
+        found = list(map_ordered(find_in_image, tasks, workers, bar, executor=executor))
     timings["read_find"] = time.perf_counter() - t0
     timings["cpu_read"] = float(sum(r["seconds_read"] for r in found))
     timings["cpu_find"] = float(sum(r["seconds_find"] for r in found))
@@ -828,11 +503,13 @@ def detect_scan(path, *, passes: int | None = None, progress: bool = False, loca
                                geometry_first_pass=None, timings=timings, labelling=summary, left_out=left_out)
     if passes is None:
         passes = 3 if mk.kind == "cone" else 2
-    meas, current, g1 = first, entries, None
+    meas, current, g1, start = first, entries, None, None
     timings["calibrate_first"] = timings["localise"] = 0.0
     for _ in range(passes - 1):
         t0 = time.perf_counter()
-        r = calibrate_best(meas, **(refine_options or {}))
+        if start is None and auto_method(meas) == "refine":  # computed once: the later passes start there too
+            start = analytic_start(without_duplicate_views(meas)[0])
+        r = calibrate_best(meas, start=start, **(refine_options or {}))
         if r.geometry is None:  # one view of an octahedron: its pose, no scanner geometry to fit the shadows at
             raise ConecalError(f"{scan.path}: one view gives the phantom's pose but no scanner geometry, which the "
                                "model fit of the shadows needs; add views at other angles, or use --localiser baseline")
@@ -842,8 +519,10 @@ def detect_scan(path, *, passes: int | None = None, progress: bool = False, loca
         jobs = _model_jobs(current, r, ph, scan, warnings, left_out)
         if g1 is r.geometry:  # the first model fit: does the manifest's marker size fit the shadows?
             scan, jobs = _checked_size(scan, jobs, current, r, ph, warnings, left_out)
+        fit = _model_fit(scan)
         with tqdm(total=len(jobs), desc="localising markers", unit="image", disable=not progress) as bar:
-            fitted = list(map_ordered(_fit_in_image, [(scan, im, todo) for im, todo in jobs], workers, bar))
+            fitted = list(map_ordered(_fit_in_image, [(fit, absolute_image(im.file), todo) for im, todo in jobs],
+                                      workers, bar, executor=executor))
         current = [[im.angle_deg, im.shift_mm, lab, loc, todo[0][2], im]
                    for (im, todo), res in zip(jobs, fitted) for lab, loc in res]
         meas = _to_meas(current, ph, det, warnings, left_out)
@@ -851,7 +530,7 @@ def detect_scan(path, *, passes: int | None = None, progress: bool = False, loca
     meas = _with_report(meas, summary, left_out, timings)
     warnings += left_out_warnings(left_out, images, found)
     return DetectionResult(measurements=meas, first_pass=first, warnings=list(dict.fromkeys(warnings)),
-                           geometry_first_pass=g1, timings=timings, labelling=summary, left_out=left_out)
+                           geometry_first_pass=g1, timings=timings, labelling=summary, left_out=left_out, start=start)
 
 
 def left_out_warnings(left_out: list, images, found) -> list[str]:
@@ -927,7 +606,7 @@ def _is_point_set(ph) -> bool:
     return getattr(ph, "kind", None) == "points"
 
 
-def _nominal_of_manifest(raw: dict) -> ScannerGeometry | None:
+def nominal_of_manifest(raw: dict) -> ScannerGeometry | None:
     """The manifest's ``nominal`` geometry (a ``conecal/geometry@1``-shaped object), if any."""
     nom = raw.get("nominal") if isinstance(raw, dict) else None
     if not isinstance(nom, dict):

@@ -1,6 +1,18 @@
-"""The one place that runs a calibration end to end: analytic start -> refinement.
+"""The one place that runs a calibration from measurements: analytic start -> refinement.
 
-:func:`calibrate_best` is what ``conecal calibrate`` runs on marker measurements.
+:func:`calibrate_best` is what :func:`conecal.calibration.scan_calibration.calibrate_scan`
+(and so ``conecal calibrate``) runs on marker measurements. Each method gives one result type:
+
+=========================================  =============================================
+method                                     result
+=========================================  =============================================
+``two-view``, ``single-view``, ``beta-zero``  :class:`~conecal.calibration.analytic.CalibrationResult`
+``refine``                                 :class:`~conecal.calibration.refine.result.RefinementResult`
+``per-view``                               :class:`~conecal.calibration.refine.per_view.PerViewResult`
+=========================================  =============================================
+
+``auto`` picks one of them (:func:`auto_method`) and returns that method's result. All three
+have ``geometry`` (None for poses alone), ``method``, ``rms_mm``, ``warnings`` and ``to_dict()``.
 """
 
 from __future__ import annotations
@@ -13,12 +25,12 @@ import numpy as np
 from conecal.calibration.analytic import ANALYTIC_METHODS, calibrate
 from conecal.calibration.refine.fit import refine
 from conecal.calibration.refine.per_view import refine_per_view
-from conecal.calibration.start import analytic_start
+from conecal.calibration.start import AnalyticStart, analytic_start
 from conecal.errors import ConecalError, DegenerateConfigurationError, InconsistentDataError, NoRedundancyError
 from conecal.measurements import Measurements, coincident_labels, identical_views, same_angle
-from conecal.model.phantoms import Octahedron
+from conecal.model.phantoms import Octahedron, PointPhantom
 
-__all__ = ["METHODS", "calibrate_best", "without_duplicate_views", "negate_angles", "expected_noise_mm", "diagnose_bad_fit", "BAD_FIT_FACTOR",
+__all__ = ["METHODS", "calibrate_best", "auto_method", "without_duplicate_views", "negate_angles", "expected_noise_mm", "diagnose_bad_fit", "BAD_FIT_FACTOR",
            "DEFAULT_NOISE_MM"]
 
 #: A fit whose RMS reprojection error is more than this many times the expected marker noise has failed.
@@ -34,23 +46,40 @@ REVERSED_ANGLES = ("the stage angles look reversed (the rotation sense differs b
 METHODS = ("auto", "two-view", "single-view", "beta-zero", "refine", "per-view")
 
 
-def calibrate_best(meas: Measurements, method: str = "auto", **refine_options):
+def calibrate_best(meas: Measurements, method: str = "auto", *, start: AnalyticStart | None = None,
+                   **refine_options):
     """The analytic solution, refined by least squares over all views when the data allow it.
 
     Parameters
     ----------
     meas : Measurements
     method : {"auto", "refine", "two-view", "single-view", "beta-zero", "per-view"}
-        ``auto``: one view -> the single-view pose; otherwise the analytic method for the
-        phantom (or per-view poses at any angles) as the start of :func:`conecal.calibration.refine.fit.refine`.
-        ``refine`` forces the refinement; the analytic names return the paper's formulas alone;
-        ``per-view`` refines each view's pose on its own (section 8).
+        ``auto``: the method :func:`auto_method` picks (the refinement, started from the
+        analytic solution, unless there is nothing to refine). ``refine`` forces the
+        refinement; the analytic names return the paper's formulas alone; ``per-view`` refines
+        each view's pose on its own (section 8).
+    start : AnalyticStart, optional
+        The refinement's start (:func:`conecal.calibration.start.analytic_start`), when it is
+        known already (the same scan's earlier pass): it is not computed again.
     **refine_options
         Passed to :func:`conecal.calibration.refine.fit.refine` (``fixed``, ``robust``, ``bundle``, ...).
 
     Returns
     -------
-    CalibrationResult, RefinementResult, or a list of per-view pose dicts for ``per-view``.
+    CalibrationResult, RefinementResult or PerViewResult
+        The result type of the method (see the module's table).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from conecal import Octahedron, section7_geometry, simulate_markers
+    >>> from conecal.calibration.pipeline import calibrate_best
+    >>> from conecal.model.section7 import section7_octahedron_pose
+    >>> c, A = section7_octahedron_pose()
+    >>> ph = Octahedron(40.0)
+    >>> m = simulate_markers(section7_geometry(), ph, ph.points_mm(c, A), np.arange(0, 360, 30.0), noise_mm=0.01, rng=1)
+    >>> type(calibrate_best(m)).__name__, type(calibrate_best(m, "two-view")).__name__
+    ('RefinementResult', 'CalibrationResult')
     """
     if method not in METHODS:
         raise ConecalError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
@@ -61,10 +90,20 @@ def calibrate_best(meas: Measurements, method: str = "auto", **refine_options):
             f"markers {a!r} and {b!r} are at the same place in every view that shows both: one marker under two "
             "labels (two markers cannot share their shadow at every angle); check the labels")
     meas, notes = without_duplicate_views(meas)
-    r = _calibrate(meas, method, **refine_options)
-    if notes and not isinstance(r, list):
-        r.warnings[:0] = notes
+    r = _calibrate(meas, auto_method(meas) if method == "auto" else method, start, method == "auto", refine_options)
+    r.warnings[:0] = notes
     return r
+
+
+def auto_method(meas: Measurements) -> str:
+    """The method ``auto`` runs: the single-view pose for one view of an octahedron, else ``refine``.
+
+    (When the refinement finds no redundancy, ``auto`` returns the analytic start's own
+    solution, section 5 or two-view, with a warning.)
+    """
+    if isinstance(meas.phantom, Octahedron) and len(meas.views) == 1:
+        return "single-view"
+    return "refine"
 
 
 def without_duplicate_views(meas: Measurements) -> tuple[Measurements, list[str]]:
@@ -101,21 +140,21 @@ def without_duplicate_views(meas: Measurements) -> tuple[Measurements, list[str]
     return dataclasses.replace(meas, views=tuple(views)), [note]
 
 
-def _calibrate(meas: Measurements, method: str, **refine_options):
-    """:func:`calibrate_best` after the duplicates are gone."""
+def _calibrate(meas: Measurements, method: str, start, fall_back: bool, refine_options: dict):
+    """:func:`calibrate_best` after the duplicates are gone; ``fall_back``: the analytic answer without redundancy."""
     if method in ANALYTIC_METHODS:
         return calibrate(meas, method)
     if method == "per-view":
         return refine_per_view(meas)
-    if method == "auto" and isinstance(meas.phantom, Octahedron) and len(meas.views) == 1:
-        return calibrate(meas, "single-view")
-    init, start_name, analytic = analytic_start(meas)
+    given = start is not None
+    init, start_name, analytic = start if given else analytic_start(meas)
     try:
         return refine(meas, init=init, start_name=start_name, **refine_options)
     except NoRedundancyError:
-        if method != "auto" or analytic is None:
+        if not fall_back or analytic is None:
             raise
-    r = analytic
+    # the analytic solution is the answer: of these measurements, not of the pass the start came from
+    r = calibrate(meas, "beta-zero" if isinstance(meas.phantom, PointPhantom) else "two-view") if given else analytic
     r.warnings.append("no redundancy for a least-squares refinement (as many marker coordinates as unknowns): "
                       "the analytic solution is exact for these data but has no uncertainty; add views")
     return r

@@ -12,6 +12,8 @@
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import numpy as np
 
 from conecal.calibration.analytic import calibrate, pi_pairs, view_coefficients
@@ -24,10 +26,34 @@ from conecal.model.geometry import ScannerGeometry
 from conecal.model.phantoms import Octahedron, PointPhantom, PointSet, UnknownPointSet
 from conecal.numerics import kabsch
 
-__all__ = ["analytic_start", "start_few_points", "start_unknown_points", "triangulate", "phantom_labels"]
+__all__ = ["AnalyticStart", "analytic_start", "start_few_points", "start_unknown_points", "triangulate", "phantom_labels"]
 
 
-def analytic_start(meas: Measurements) -> tuple[dict, str, object]:
+#: The name of the start of a phantom of a few points.
+FEW_POINTS = "section 5 per point, scale from the phantom's known distances"
+
+
+class AnalyticStart(NamedTuple):
+    """The start of a refinement (:func:`analytic_start`).
+
+    Attributes
+    ----------
+    init : dict
+        ``geometry``, ``center_mm`` and ``R_phantom2scanner`` (``point_mm`` for the point
+        phantom), ``shift_direction``, ``spread`` and ``warnings`` where known.
+    name : str
+        Which start was used.
+    analytic : CalibrationResult or None
+        The paper's analytic solution when the start is one (section 5, two-view), else None;
+        it is the answer when the data have no redundancy for a refinement.
+    """
+
+    init: dict
+    name: str
+    analytic: object
+
+
+def analytic_start(meas: Measurements) -> AnalyticStart:
     """The analytic starting point of the refinement, computed once.
 
     Parameters
@@ -36,14 +62,8 @@ def analytic_start(meas: Measurements) -> tuple[dict, str, object]:
 
     Returns
     -------
-    init : dict
-        ``geometry``, ``center_mm`` and ``R_phantom2scanner`` (``point_mm`` for the point
-        phantom), ``shift_direction``, ``spread`` and ``warnings`` where known.
-    method : str
-        Which start was used.
-    analytic : CalibrationResult or None
-        The paper's analytic solution when the start is one (section 5, two-view), else None;
-        it is the answer when the data have no redundancy for a refinement.
+    AnalyticStart
+        ``(init, name, analytic)``.
 
     Raises
     ------
@@ -52,16 +72,19 @@ def analytic_start(meas: Measurements) -> tuple[dict, str, object]:
     """
     ph = meas.phantom
     if isinstance(ph, UnknownPointSet):
-        return start_unknown_points(meas), "section 5 per point, points triangulated, scale from the phantom's scale", None
+        return AnalyticStart(start_unknown_points(meas),
+                             "section 5 per point, points triangulated, scale from the phantom's scale", None)
     if isinstance(ph, PointPhantom):
         r = calibrate(meas, "beta-zero")
-        return {"geometry": r.geometry, "point_mm": np.asarray(r.extra["point_mm"]), "spread": r.spread}, r.method, r
+        return AnalyticStart({"geometry": r.geometry, "point_mm": np.asarray(r.extra["point_mm"]), "spread": r.spread},
+                             r.method, r)
     if isinstance(ph, Octahedron) and pi_pairs(meas.views):
         r = calibrate(meas, "two-view")
-        return {"geometry": r.geometry, "center_mm": r.phantom_center_mm, "R_phantom2scanner": r.R_phantom2scanner,
-                "shift_direction": r.shift_direction, "spread": r.spread, "warnings": r.warnings}, "two-view", r
+        return AnalyticStart({"geometry": r.geometry, "center_mm": r.phantom_center_mm,
+                              "R_phantom2scanner": r.R_phantom2scanner, "shift_direction": r.shift_direction,
+                              "spread": r.spread, "warnings": r.warnings}, "two-view", r)
     if isinstance(ph, PointSet) and len(ph.labels) < 6:
-        return start_few_points(meas), "section 5 per point, scale from the phantom's known distances", None
+        return AnalyticStart(start_few_points(meas), FEW_POINTS, None)
     views, poses, errors = [], [], []
     for v in meas.views:
         if v.shift_mm != 0:
@@ -74,7 +97,7 @@ def analytic_start(meas: Measurements) -> tuple[dict, str, object]:
     if len(poses) < 2 and errors:
         if isinstance(ph, PointSet):  # e.g. a column of balls: no single-view pose, but each ball's circle
             try:
-                return start_few_points(meas), "section 5 per point, scale from the phantom's known distances", None
+                return AnalyticStart(start_few_points(meas), FEW_POINTS, None)
             except ConecalError:
                 pass
         raise errors[0]
@@ -85,12 +108,12 @@ def analytic_start(meas: Measurements) -> tuple[dict, str, object]:
         # circle over many views is not
         if not isinstance(ph, PointSet):
             raise
-        return start_few_points(meas), "section 5 per point, scale from the phantom's known distances", None
+        return AnalyticStart(start_few_points(meas), FEW_POINTS, None)
     init = {"geometry": g, "center_mm": c, "R_phantom2scanner": A}
     if any(v.shift_mm != 0 for v in meas.views):
         sh = [(v.angle_rad, v.shift_mm, view_coefficients(ph, v)) for v in meas.views if v.shift_mm != 0]
         init["shift_direction"] = shift_direction(g, c, sh)["direction"]
-    return init, "per-view poses", None
+    return AnalyticStart(init, "per-view poses", None)
 
 
 def start_few_points(meas: Measurements) -> dict:

@@ -34,7 +34,7 @@ from conecal.model.phantoms import rotation_h_then_t
 __all__ = ["MAX_VIEWS", "parse_floats", "parse_angles", "float_list", "angles", "int_range", "positive_float",
            "finite_float", "nonnegative_float", "seed", "shape", "add_geometry_options", "add_placement_options",
            "add_detector_options", "geometry_from_args", "detector_from_args", "orientation_matrix",
-           "refuse_overwrite", "warn"]
+           "refuse_overwrite", "warn", "add_executor_options", "executor_of"]
 
 
 
@@ -212,6 +212,28 @@ def detector_from_args(args, required: bool = True) -> DetectorGrid | None:
         raise ConecalError("give the detector with --scan SCAN.json, or --shape ROWS,COLS --pixel-pitch-mm P "
                            "[--reference-px R,C] (default: the reference point at the centre)")
     return None
+
+
+def add_executor_options(s) -> None:
+    """``--workers N`` and ``--scheduler ADDRESS``: who reads and fits a scan's images."""
+    s.add_argument("--workers", type=int_range("--workers", 1, 4096), metavar="N",
+                   help="processes for the per-image work (default: every core this process may use)")
+    s.add_argument("--scheduler", metavar="ADDRESS", help="run the per-image work on a Dask cluster's workers "
+                   "(e.g. tcp://host:8786; pip install 'conecal[dask]'); they read the images from their paths, so "
+                   "they must see the scan's folder")
+
+
+def executor_of(args):
+    """A context giving the executor of ``--scheduler`` (closed afterwards), or None for conecal's own pool."""
+    from contextlib import nullcontext
+
+    from conecal.parallel import dask_executor
+
+    if getattr(args, "scheduler", None):
+        if getattr(args, "workers", None):
+            raise ConecalError("--workers and --scheduler exclude each other: the cluster has its own workers")
+        return dask_executor(args.scheduler)
+    return nullcontext(None)
 
 
 def refuse_overwrite(outputs, inputs) -> None:

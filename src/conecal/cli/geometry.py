@@ -21,7 +21,7 @@ from conecal.measurements import simulate_markers
 from conecal.model.detector import DetectorGrid
 from conecal.model.phantoms import Octahedron
 from conecal.model.section7 import section7_octahedron_pose
-from conecal.calibration.refine.fit import refine
+from conecal.calibration.pipeline import calibrate_best
 from conecal.report.adjust import adjustment_plan, compare_geometries, format_adjustment
 from conecal.toolkits.export import TARGETS, export, import_astra, import_rtk
 from conecal.toolkits.nikon import export_nikon
@@ -237,7 +237,7 @@ def cmd_reconstruct(args) -> int:
     ph = Octahedron(40.0)
     m = simulate_markers(g, ph, ph.points_mm(c, A), np.arange(args.calibration_views) * 360.0 / args.calibration_views,
                          noise_mm=args.noise_mm, rng=args.seed)
-    cal = refine(m)
+    cal = calibrate_best(m, "refine")
     print(f"calibrated from {args.calibration_views} simulated octahedron views with {args.noise_mm:g} mm marker noise: "
           f"RMS residual {cal.rms_mm:.4f} mm")
     det = DetectorGrid.centred((args.detector_pixels, args.detector_pixels), args.detector_size_mm / args.detector_pixels)

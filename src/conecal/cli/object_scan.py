@@ -4,19 +4,15 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from tqdm import tqdm
-
 from conecal.model.parameters import reported_name
-from conecal.calibration.object_scan import calibrate_object
 from conecal.cli.common import warn
 from conecal.errors import ConecalError
-from conecal.imaging.projections import scan_line_integrals
-from conecal.io.formats import GEOMETRY_FORMAT, geometry_from_dict, load_geometry
+from conecal.io.formats import GEOMETRY_FORMAT
 from conecal.io.jsonfile import read_json, to_json_text
 from conecal.io.safe import OutputSet
-from conecal.io.scan import SCAN_FORMAT, load_scan
+from conecal.io.scan import SCAN_FORMAT
 
-__all__ = ["is_object_scan", "cmd_calibrate_object", "start_geometry", "format_object_summary"]
+__all__ = ["is_object_scan", "write_object_calibration", "format_object_summary"]
 
 
 def is_object_scan(path) -> bool:
@@ -34,17 +30,6 @@ def is_object_scan(path) -> bool:
     return obj.get("format") == SCAN_FORMAT and isinstance(ph, dict) and ph.get("kind") == "none"
 
 
-def start_geometry(scan, start_path=None):
-    """The start of an object scan's calibration: ``--start GEOM``, else the manifest's ``nominal``."""
-    if start_path:
-        return load_geometry(start_path)[0]
-    nom = scan.raw.get("nominal")
-    if not isinstance(nom, dict):
-        raise ConecalError(f"{scan.path}: an object scan needs a starting geometry: the manifest's 'nominal' (scan-from "
-                           "writes it from the scanner's file) or --start GEOM (e.g. a phantom calibration)")
-    return geometry_from_dict(nom, f"{scan.path}: nominal")
-
-
 def format_object_summary(res) -> str:
     """The parameters found, their std, the start, and what was held (one line each)."""
     start = res.start.parameters()
@@ -59,16 +44,10 @@ def format_object_summary(res) -> str:
     return "\n".join(lines)
 
 
-def cmd_calibrate_object(args, fix: tuple = (), fix_values=None, free: tuple = ()) -> int:
-    """Run ``conecal calibrate`` on an object scan (see :mod:`conecal.calibration.object_scan`)."""
-    scan = load_scan(args.measurements, allow_outside=args.allow_outside)
-    start = start_geometry(scan, args.start)
-    images, angles = scan_line_integrals(scan, progress=not args.quiet)
-    if args.negate_angles:
-        angles = -angles
-    with tqdm(desc="reconstruct-reproject", unit="step", disable=args.quiet) as bar:
-        res = calibrate_object(images, angles, scan.detector, start, fixed=fix, fixed_values=fix_values, free=free,
-                               progress=bar)
+def write_object_calibration(args, cal) -> int:
+    """Write what :func:`conecal.calibration.scan_calibration.calibrate_scan` found for an object scan (``-o``,
+    ``--report``, ``--history``)."""
+    res = cal.result
     for w in res.warnings:
         warn(w)
     print(format_object_summary(res))
@@ -82,12 +61,12 @@ def cmd_calibrate_object(args, fix: tuple = (), fix_values=None, free: tuple = (
         if args.report:
             from conecal.report.object_scan import object_report_writer
 
-            outs.add(args.report, object_report_writer(args.report, res, scan, angles, command=calibrate_command(args),
-                                                        images=images))
+            outs.add(args.report, object_report_writer(args.report, res, cal.scan, cal.extra["angles_deg"],
+                                                        command=calibrate_command(args)))
     for f in (args.output, args.report):
         if f:
             print(f"wrote {f}")
     if args.history:
         record_calibration(args, d, inputs=[args.measurements], command=calibrate_command(args),
-                           detector=scan.detector)
+                           detector=cal.scan.detector)
     return 0

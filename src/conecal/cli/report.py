@@ -20,7 +20,7 @@ from conecal.cli.common import (
 from conecal.cli.figures import check_figure_name
 from conecal.errors import ConecalError
 from conecal.io.jsonfile import read_json
-from conecal.io.scan import SCAN_FORMAT
+from conecal.io.scan import SCAN_FORMAT, Scan
 from conecal.report.figures import calibration_report, history_figure
 from conecal.report.history import (
     drift_flags,
@@ -110,7 +110,7 @@ def report_writer(path, geometry_dict: dict, *, result=None, measurements=None, 
 
     check_report_name(path, "--report")
     kind = Path(path).suffix.lower()
-    if scan is not None and not _is_scan_path(scan):
+    if scan is not None and not isinstance(scan, Scan) and not _is_scan_path(scan):
         scan = None
 
     def write(tmp):

@@ -21,7 +21,7 @@ from tqdm import tqdm
 
 from conecal.calibration.analytic import calibrate
 from conecal.calibration.from_images import detect_scan
-from conecal.calibration.refine.fit import refine
+from conecal.calibration.pipeline import calibrate_best
 from conecal.imaging.simulate import simulate_scan
 from conecal.measurements import simulate_markers
 from conecal.model.detector import DetectorGrid
@@ -98,7 +98,7 @@ def section7_demo(*, markers_only: bool = False, noise_mm: float = 0.01, i0: flo
         yield "\n2. conecal's default localiser (model fit of the whole cone shadow), the two-view formulas:\n"
     r = calibrate(m, "two-view")
     yield parameter_table(g, r.geometry, extra_rows=_extra(c, r))
-    ref = refine(m)
+    ref = calibrate_best(m, "refine")
     yield ("\n" + ("3" if not markers_only else "2") + ". the same markers, refined by least squares, with one standard "
            "deviation:\n")
     yield parameter_table(g, ref.geometry, std=std_by_parameter(ref.std), extra_rows=_extra(c, ref))

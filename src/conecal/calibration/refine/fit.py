@@ -31,7 +31,6 @@ from conecal.calibration.refine.model import JointModel, correlation_analysis, c
 from conecal.calibration.refine.result import RefinementResult
 from conecal.calibration.refine.views import misfit_views, misfit_warning
 from conecal.calibration.section5 import BETA_ZERO_REASON
-from conecal.calibration.start import analytic_start
 from conecal.errors import DegenerateConfigurationError, NoRedundancyError
 from conecal.io.formats import geometry_to_dict
 from conecal.measurements import Measurements
@@ -46,7 +45,7 @@ __all__ = ["refine", "NOISE_FLOOR_MM"]
 NOISE_FLOOR_MM = 1e-7
 
 
-def refine(meas: Measurements, *, init: dict | None = None, fixed=(), fixed_values: dict | None = None,
+def refine(meas: Measurements, *, init: dict, fixed=(), fixed_values: dict | None = None,
            robust: bool = True, outlier_sigma: float = 4.3, bundle: bool = False, known_distance=None,
            max_nfev: int | None = None, start_name: str = "given") -> RefinementResult:
     """Joint least-squares fit of the geometry and the phantom pose to every marker of every view.
@@ -55,10 +54,12 @@ def refine(meas: Measurements, *, init: dict | None = None, fixed=(), fixed_valu
     ----------
     meas : Measurements
         Octahedron, point-set or point phantom, any stage angles and shifts.
-    init : dict, optional
+    init : dict
         Starting point with keys ``geometry``, ``center_mm``, ``R_phantom2scanner`` (or
-        ``point_mm`` for the point phantom) and ``shift_direction``; by default the analytic
-        solution (two-view pairs, else per-view poses at any angles, else section 5).
+        ``point_mm`` for the point phantom) and ``shift_direction``, e.g. the ``init`` of
+        :func:`conecal.calibration.start.analytic_start`.
+        :func:`conecal.calibration.pipeline.calibrate_best` (``method="refine"``) is the one place
+        that runs the analytic start and then this refinement.
     fixed : sequence of str
         Parameters held at their starting value (or at ``fixed_values``), e.g. ``("beta_rad",)``.
         The point phantom holds ``beta_rad`` fixed at 0 unless told otherwise (section 5: one
@@ -71,7 +72,7 @@ def refine(meas: Measurements, *, init: dict | None = None, fixed=(), fixed_valu
     max_nfev : int, optional
         Cap on the optimiser's function evaluations.
     start_name : str
-        How ``init`` was found, for the result's ``method`` (ignored without ``init``).
+        How ``init`` was found, for the result's ``method``.
 
     Returns
     -------
@@ -81,8 +82,6 @@ def refine(meas: Measurements, *, init: dict | None = None, fixed=(), fixed_valu
         left out, with the angle they fit; :mod:`conecal.calibration.refine.views`), both said in
         ``warnings``.
     """
-    if init is None:
-        init, start_name, _ = analytic_start(meas)
     init = dict(init)
     model, n_par, reasons = _build_model(meas, init, fixed, fixed_values, bundle, known_distance)
     x = model.x_all0[model.idx_free]
@@ -406,7 +405,7 @@ def _degeneracy_warning(groups: list, points) -> str:
     if line and "beta_deg" in names:
         msg += "; the tilt of the markers' line mimics the detector tilt beta"
     if "beta_deg" in names:
-        fix = "hold beta (--fix beta_deg=0, or refine(..., fixed=('beta_rad',), fixed_values={'beta_rad': 0.0}))"
+        fix = "hold beta (--fix beta_deg=0, or calibrate_best(..., fixed=('beta_rad',), fixed_values={'beta_rad': 0.0}))"
     elif "gamma_deg" in names:
         fix = "hold gamma at a known value (--fix gamma_deg=VALUE)"
     else:

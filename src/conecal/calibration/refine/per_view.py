@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
+
 import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
@@ -12,15 +14,57 @@ from conecal.errors import ConecalError, DegenerateConfigurationError
 from conecal.measurements import Measurements
 from conecal.model.phantoms import Octahedron, PointPhantom
 
-__all__ = ["refine_per_view"]
+__all__ = ["refine_per_view", "PerViewResult", "POSES_FORMAT"]
+
+#: The file format of per-view poses.
+POSES_FORMAT = "conecal/poses@1"
 
 
-def refine_per_view(meas: Measurements) -> list[dict]:
+@dataclass(frozen=True)
+class PerViewResult:
+    """The pose of every view on its own (section 8): no scanner geometry, no rotation axis.
+
+    Attributes
+    ----------
+    poses : tuple of dict
+        Per view: ``angle_deg``, ``source_in_phantom_mm``, ``Theta`` (3 x 3), ``sdd_mm``,
+        ``principal_point_mm``, their ``std`` and the view's ``rms_mm``.
+    method : str
+    warnings : list of str
+    """
+
+    poses: tuple
+    method: str = "per-view refined poses"
+    warnings: list = field(default_factory=list)
+
+    @property
+    def geometry(self):
+        """None: the views' poses are not tied to one rotation axis."""
+        return None
+
+    @property
+    def rms_mm(self) -> float:
+        """The RMS reprojection error over the views (mm)."""
+        return float(np.sqrt(np.mean([p["rms_mm"] ** 2 for p in self.poses]))) if self.poses else float("nan")
+
+    def to_dict(self) -> dict:
+        """The ``conecal/poses@1`` object."""
+        d = {"format": POSES_FORMAT, "method": self.method, "per_view_poses": [dict(p) for p in self.poses]}
+        if self.warnings:
+            d["warnings"] = list(self.warnings)
+        return d
+
+
+def refine_per_view(meas: Measurements) -> PerViewResult:
     """Section 8: refine the pose of every view on its own (no rotation axis assumed).
 
     Each view's nine pose parameters (source in the phantom frame, detector orientation, D, Pu,
     Pv) are fitted to its markers, starting from the analytic single-view pose.
-    Returns one dict per view with the pose, its standard deviations and the RMS residual.
+
+    Returns
+    -------
+    PerViewResult
+        One pose per view with its standard deviations and the RMS residual.
     """
     ph = meas.phantom
     if isinstance(ph, PointPhantom):
@@ -68,4 +112,4 @@ def refine_per_view(meas: Measurements) -> list[dict]:
                     "std": {"source_in_phantom_mm": sd[:3].tolist(), "orientation_rad": sd[3:6].tolist(),
                             "sdd_mm": float(sd[6]), "principal_point_mm": sd[7:9].tolist()},
                     "rms_mm": float(np.sqrt((sol.fun**2).reshape(-1, 2).sum(1).mean()))})
-    return out
+    return PerViewResult(poses=tuple(out))

@@ -1,0 +1,109 @@
+"""The per-image stages on any executor: one process, conecal's pool, a Dask cluster of worker processes.
+
+The geometry must be the same, to the last bit, on every executor: each image's work is a
+function of its path and a few parameters, wherever it runs.
+"""
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conecal.calibration.scan_calibration import calibrate_scan
+from conecal.imaging.fields import ImageSource, open_beam
+from conecal.imaging.simulate import simulate_phantom_scan
+from conecal.io.scan import load_scan, write_tiff
+from conecal.model.designs import helix
+from conecal.model.detector import DetectorGrid
+from conecal.model.geometry import ScannerGeometry
+from conecal.parallel import map_ordered
+
+TRUTH = ScannerGeometry.from_deg(beta_deg=0.3, gamma_deg=-0.5, source_mm=(250.0, 0.5), detector_ref_mm=(-450.0, 0.4, -0.3))
+
+
+@pytest.fixture(scope="module")
+def small_scan(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("helix")
+    simulate_phantom_scan(folder, TRUTH, DetectorGrid.centred((128, 128), 1.2),
+                          helix(4, radius_mm=12.0, height_mm=30.0, ball_radius_mm=1.5), (0.5, -0.4, 0.3), np.eye(3),
+                          np.arange(12) * 30.0, seed=3, workers=1)
+    return folder
+
+
+def _omega(cal):
+    return np.asarray(cal.geometry.omega)
+
+
+def test_same_geometry_on_every_executor(small_scan):
+    distributed = pytest.importorskip("distributed")
+    one = calibrate_scan(small_scan, progress=False, workers=1)
+    pool = calibrate_scan(small_scan, progress=False, workers=2)
+    with distributed.LocalCluster(n_workers=2, processes=True, threads_per_worker=1, dashboard_address=None,
+                                  silence_logs=40) as cluster, \
+            distributed.Client(cluster) as client:
+        dask = calibrate_scan(small_scan, progress=False, executor=client.get_executor())
+        ran_on = client.run(lambda: True)
+    assert len(ran_on) == 2  # two worker processes
+    assert np.array_equal(_omega(one), _omega(pool))
+    assert np.array_equal(_omega(one), _omega(dask))
+    assert one.measurements.to_dict()["views"] == dask.measurements.to_dict()["views"]
+    assert abs(one.geometry.D_mm - TRUTH.D_mm) < 5 * one.result.std["sdd_mm"]
+
+
+def test_tasks_carry_paths_not_images(small_scan):
+    """What goes to a worker is small: the search and a path, whatever the image's size."""
+    import pickle
+
+    from conecal.calibration.from_images import detect_scan
+
+    sent = []
+
+    class Recording:
+        def submit(self, fn, *args):
+            from concurrent.futures import Future
+
+            sent.append(len(pickle.dumps((fn, args))))
+            f = Future()
+            f.set_result(fn(*args))
+            return f
+
+    detect_scan(small_scan, executor=Recording())
+    assert len(sent) >= 2 * 12  # both stages went through the executor, an image a task
+    assert max(sent) < 30_000  # paths and parameters; one 128 x 128 image alone is 131 kB
+
+
+def test_open_beam_follows_its_file(tmp_path):
+    """A worker that serves a flat which is then rewritten reads the new one (the cache is keyed by the file)."""
+    flat = tmp_path / "flat.tif"
+    write_tiff(flat, np.full((4, 4), 1000, dtype=np.uint16))
+    src = ImageSource(shape=(4, 4), flat=flat)
+    assert open_beam(src).I0 == 1000.0
+    write_tiff(flat, np.full((4, 4), 2000, dtype=np.uint16))
+    import os
+
+    os.utime(flat, ns=(1, 10**18))  # a new modification time even on a coarse clock
+    assert open_beam(src).I0 == 2000.0
+
+
+def test_map_ordered_keeps_the_order_on_an_executor():
+    from concurrent.futures import ThreadPoolExecutor
+
+    seen = []
+    with ThreadPoolExecutor(3) as ex:
+        out = list(map_ordered(abs, range(-40, 0), executor=ex, chunksize=3, bar=type("B", (), {
+            "update": lambda self, n=1: seen.append(n)})()))
+    assert out == list(range(40, 0, -1))
+    assert sum(seen) == 40
+
+
+def test_scan_read_once(small_scan, monkeypatch):
+    """calibrate_scan takes the scan as read: its manifest is not read again."""
+    import conecal.io.scan as scan_module
+
+    scan = load_scan(small_scan)
+    calls = []
+    real = scan_module.read_json
+    monkeypatch.setattr(scan_module, "read_json", lambda *a, **k: calls.append(a) or real(*a, **k))
+    cal = calibrate_scan(scan, progress=False, workers=1)
+    assert calls == [] and cal.scan is scan
+    assert Path(cal.scan.path).name == "scan.json"
