@@ -4,6 +4,7 @@ The geometry must be the same, to the last bit, on every executor: each image's 
 function of its path and a few parameters, wherever it runs.
 """
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -30,24 +31,42 @@ def small_scan(tmp_path_factory):
     return folder
 
 
-def _omega(cal):
-    return np.asarray(cal.geometry.omega)
+@pytest.fixture(scope="module")
+def one_process(small_scan):
+    return calibrate_scan(small_scan, progress=False, workers=1)
 
 
-def test_same_geometry_on_every_executor(small_scan):
-    distributed = pytest.importorskip("distributed")
-    one = calibrate_scan(small_scan, progress=False, workers=1)
-    pool = calibrate_scan(small_scan, progress=False, workers=2)
+def _same(a, b) -> None:
+    """The same geometry to the last bit, from the same markers."""
+    assert np.array_equal(np.asarray(a.geometry.omega), np.asarray(b.geometry.omega))
+    assert a.measurements.to_dict()["views"] == b.measurements.to_dict()["views"]
+
+
+def test_one_process_finds_the_truth(one_process):
+    assert abs(one_process.geometry.D_mm - TRUTH.D_mm) < 5 * one_process.result.std["sdd_mm"]
+
+
+def test_builtin_pool_same_geometry(small_scan, one_process):
+    _same(one_process, calibrate_scan(small_scan, progress=False, workers=2))
+
+
+def test_dask_cluster_same_geometry(small_scan, one_process):
+    import distributed
+
     with distributed.LocalCluster(n_workers=2, processes=True, threads_per_worker=1, dashboard_address=None,
-                                  silence_logs=40) as cluster, \
-            distributed.Client(cluster) as client:
+                                  silence_logs=40) as cluster, distributed.Client(cluster) as client:
         dask = calibrate_scan(small_scan, progress=False, executor=client.get_executor())
-        ran_on = client.run(lambda: True)
-    assert len(ran_on) == 2  # two worker processes
-    assert np.array_equal(_omega(one), _omega(pool))
-    assert np.array_equal(_omega(one), _omega(dask))
-    assert one.measurements.to_dict()["views"] == dask.measurements.to_dict()["views"]
-    assert abs(one.geometry.D_mm - TRUTH.D_mm) < 5 * one.result.std["sdd_mm"]
+        pids = client.run(os.getpid)
+    assert len(set(pids.values()) | {os.getpid()}) == 3  # two worker processes, neither this one
+    _same(one_process, dask)
+
+
+def test_mpi_pool_same_geometry(small_scan, one_process):
+    from mpi4py.futures import MPIPoolExecutor
+
+    with MPIPoolExecutor(max_workers=2) as ex:
+        mpi = calibrate_scan(small_scan, progress=False, executor=ex)
+    _same(one_process, mpi)
 
 
 def test_tasks_carry_paths_not_images(small_scan):
@@ -79,7 +98,6 @@ def test_open_beam_follows_its_file(tmp_path):
     src = ImageSource(shape=(4, 4), flat=flat)
     assert open_beam(src).I0 == 1000.0
     write_tiff(flat, np.full((4, 4), 2000, dtype=np.uint16))
-    import os
 
     os.utime(flat, ns=(1, 10**18))  # a new modification time even on a coarse clock
     assert open_beam(src).I0 == 2000.0

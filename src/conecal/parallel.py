@@ -33,6 +33,8 @@ __all__ = ["default_workers", "map_ordered", "run_chunk", "process_pool", "dask_
 
 #: Items per task at most: a task reads a few images (some seconds of work at 4k x 4k).
 MAX_CHUNK = 16
+#: Tasks submitted ahead of the one whose results are awaited, on a given executor (a cluster of many workers).
+IN_FLIGHT = 256
 
 
 def default_workers() -> int:
@@ -87,22 +89,26 @@ def map_ordered(fn, items, workers: int | None = None, bar=None, chunksize: int 
     if executor is None:
         chunk = chunksize or max(1, min(MAX_CHUNK, len(items) // (8 * workers)))
         with process_pool(workers) as pool:
-            yield from _submitted(pool, fn, items, chunk, bar)
+            yield from _submitted(pool, fn, items, chunk, bar, 4 * workers)
         return
-    yield from _submitted(executor, fn, items, chunksize or max(1, min(MAX_CHUNK, len(items) // 32)), bar)
+    yield from _submitted(executor, fn, items, chunksize or max(1, min(MAX_CHUNK, len(items) // 32)), bar, IN_FLIGHT)
 
 
-def _submitted(executor, fn, items: list, chunk: int, bar):
-    """Submit ``items`` in chunks of ``chunk``; yield the results in order; cancel what is left on an error."""
+def _submitted(executor, fn, items: list, chunk: int, bar, in_flight: int):
+    """Submit ``items`` in chunks of ``chunk``, at most ``in_flight`` chunks ahead (results wait in memory until
+    their turn); yield the results in order; cancel what is left on an error."""
     chunks = [items[i:i + chunk] for i in range(0, len(items), chunk)]
-    futures = [executor.submit(run_chunk, fn, c) for c in chunks]
+    futures, ahead = {}, 0
     try:
-        for f, c in zip(futures, chunks):
-            yield from f.result()
+        for k, c in enumerate(chunks):
+            while ahead < min(k + in_flight, len(chunks)):
+                futures[ahead] = executor.submit(run_chunk, fn, chunks[ahead])
+                ahead += 1
+            yield from futures.pop(k).result()
             if bar is not None:
                 bar.update(len(c))
     finally:
-        for f in futures:
+        for f in futures.values():
             f.cancel()
 
 
