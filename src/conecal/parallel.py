@@ -23,13 +23,10 @@ True
 from __future__ import annotations
 
 from concurrent.futures import ProcessPoolExecutor
-from contextlib import contextmanager
 import multiprocessing
 import os
 
-from conecal.errors import ConecalError
-
-__all__ = ["default_workers", "map_ordered", "run_chunk", "process_pool", "dask_executor"]
+__all__ = ["default_workers", "map_ordered", "run_chunk", "process_pool"]
 
 #: Items per task at most: a task reads a few images (some seconds of work at 4k x 4k).
 MAX_CHUNK = 16
@@ -111,30 +108,3 @@ def _submitted(executor, fn, items: list, chunk: int, bar, in_flight: int):
         for f in futures.values():
             f.cancel()
 
-
-@contextmanager
-def dask_executor(address: str, timeout_s: float = 20.0):
-    """The executor of a Dask cluster's scheduler at ``address`` (``tcp://host:8786``), closed afterwards.
-
-    Needs the ``distributed`` package (``pip install 'conecal[dask]'``). The cluster's workers
-    run conecal's per-image functions: they need conecal installed and must see the scan's files.
-
-    Raises
-    ------
-    ConecalError
-        Without ``distributed``, or when the scheduler cannot be reached.
-    """
-    try:
-        from distributed import Client  # optional dependency (conecal[dask]), imported lazily
-    except ImportError:
-        raise ConecalError("--scheduler needs the 'distributed' package: pip install 'conecal[dask]'") from None
-    try:
-        client = Client(address, timeout=f"{timeout_s}s")
-    except (OSError, TimeoutError, ValueError) as exc:
-        raise ConecalError(f"--scheduler {address}: cannot reach the Dask scheduler ({type(exc).__name__}: "
-                           f"{str(exc).splitlines()[0] if str(exc) else 'no answer'}); check the address and that "
-                           "the scheduler runs") from None
-    try:
-        yield client.get_executor()
-    finally:
-        client.close()

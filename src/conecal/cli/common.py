@@ -16,6 +16,7 @@ Examples
 from __future__ import annotations
 
 import argparse
+from contextlib import contextmanager, nullcontext
 import math
 import re
 import sys
@@ -34,7 +35,7 @@ from conecal.model.phantoms import rotation_h_then_t
 __all__ = ["MAX_VIEWS", "parse_floats", "parse_angles", "float_list", "angles", "int_range", "positive_float",
            "finite_float", "nonnegative_float", "seed", "shape", "add_geometry_options", "add_placement_options",
            "add_detector_options", "geometry_from_args", "detector_from_args", "orientation_matrix",
-           "refuse_overwrite", "warn", "add_executor_options", "executor_of"]
+           "refuse_overwrite", "warn", "add_executor_options", "executor_of", "dask_executor"]
 
 
 
@@ -225,15 +226,39 @@ def add_executor_options(s) -> None:
 
 def executor_of(args):
     """A context giving the executor of ``--scheduler`` (closed afterwards), or None for conecal's own pool."""
-    from contextlib import nullcontext
-
-    from conecal.parallel import dask_executor
-
     if getattr(args, "scheduler", None):
         if getattr(args, "workers", None):
             raise ConecalError("--workers and --scheduler exclude each other: the cluster has its own workers")
         return dask_executor(args.scheduler)
     return nullcontext(None)
+
+
+@contextmanager
+def dask_executor(address: str, timeout_s: float = 20.0):
+    """The executor of a Dask cluster's scheduler at ``address`` (``tcp://host:8786``), closed afterwards.
+
+    Needs the ``distributed`` package (``pip install 'conecal[dask]'``). The cluster's workers
+    run conecal's per-image functions: they need conecal installed and must see the scan's files.
+
+    Raises
+    ------
+    ConecalError
+        Without ``distributed``, or when the scheduler cannot be reached.
+    """
+    try:
+        from distributed import Client  # optional dependency (conecal[dask]), imported lazily
+    except ImportError:
+        raise ConecalError("--scheduler needs the 'distributed' package: pip install 'conecal[dask]'") from None
+    try:
+        client = Client(address, timeout=f"{timeout_s}s")
+    except (OSError, TimeoutError, ValueError) as exc:
+        raise ConecalError(f"--scheduler {address}: cannot reach the Dask scheduler ({type(exc).__name__}: "
+                           f"{str(exc).splitlines()[0] if str(exc) else 'no answer'}); check the address and that "
+                           "the scheduler runs") from None
+    try:
+        yield client.get_executor()
+    finally:
+        client.close()
 
 
 def refuse_overwrite(outputs, inputs) -> None:
