@@ -347,9 +347,9 @@ ROWS = {
         lambda t, mp: (_raise_in(mp, "conecal.imaging.simulate.write_tiff", KeyboardInterrupt),
                        ["simulate-scan", "-o", str(t / "s"), "--shape", "16,16", "--quiet", "--truth",
                         str(t / "truth.json")])[1], "interrupted", 130),
-    "Ctrl-C": (lambda t, mp: (_raise_in(mp, "conecal.cli.calibrate.load_measurements", KeyboardInterrupt),
+    "Ctrl-C": (lambda t, mp: (_raise_in(mp, "conecal.cli.calibrate.measurements_from_dict", KeyboardInterrupt),
                               ["calibrate", str(_meas(t)), "-o", str(t / "g.json")])[1], "interrupted", 130),
-    "SIGTERM": (lambda t, mp: (mp.setattr("conecal.cli.calibrate.load_measurements", _sigterm),
+    "SIGTERM": (lambda t, mp: (mp.setattr("conecal.cli.calibrate.measurements_from_dict", _sigterm),
                                ["calibrate", str(_meas(t)), "-o", str(t / "g.json")])[1], "terminated", 143),
     # -- denial of service --------------------------------------------------------------------------------
     "XML billion laughs": (lambda t, mp: ["compare", str(_bomb(t)), str(_geom(t)), "--shape", "8,8"], "entities", 2),
@@ -454,7 +454,7 @@ ROWS = {
     "unknown option": (lambda t, mp: ["calibrate", "x.json", "--bogus"], "unrecognized arguments", 2),
     "missing value": (lambda t, mp: ["simulate-markers"], "required", 2),
     "warnings never precede the error": (
-        lambda t, mp: (mp.setattr("conecal.cli.calibrate.load_measurements", _warn_then_fail),
+        lambda t, mp: (mp.setattr("conecal.cli.calibrate.measurements_from_dict", _warn_then_fail),
                        ["calibrate", str(_meas(t))])[1], "meas.json: bad", 2),
     # -- results that cannot be trusted -------------------------------------------------------------------
     "reversed rotation sense": (lambda t, mp: ["calibrate", str(_meas(t, range(0, 360, 45), negate=True, noise=0.01)),

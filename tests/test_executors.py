@@ -125,3 +125,19 @@ def test_scan_read_once(small_scan, monkeypatch):
     cal = calibrate_scan(scan, progress=False, workers=1)
     assert calls == [] and cal.scan is scan
     assert Path(cal.scan.path).name == "scan.json"
+
+
+def test_cli_reads_the_manifest_once(small_scan, tmp_path, monkeypatch, capsys):
+    """``conecal calibrate SCAN --report --history`` parses the manifest once."""
+    import conecal.io.jsonfile as jsonfile
+    from conecal.cli import main
+
+    manifest = str(small_scan / "scan.json")
+    parsed = []
+    real = jsonfile.parse_json_text
+    monkeypatch.setattr(jsonfile, "parse_json_text", lambda text, where="", *a, **k: (parsed.append(str(where)),
+                                                                                     real(text, where, *a, **k))[1])
+    code = main(["calibrate", manifest, "-o", str(tmp_path / "g.json"), "--report", str(tmp_path / "r.html"),
+                 "--history", str(tmp_path / "h.sqlite"), "--scanner", "lab", "--quiet", "--workers", "1"])
+    assert code == 0, capsys.readouterr().err
+    assert parsed.count(manifest) == 1

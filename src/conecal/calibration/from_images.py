@@ -2,21 +2,26 @@
 
 The stages (each timed in :attr:`DetectionResult.timings`):
 
-1. **read and find** (every image on its own, on every core): attenuation with the flat and
-   dark fields, connected shadows, and a geometry-free localiser (attenuation-weighted
-   centroids for balls, the paper's line fit for cones);
+1. **read and find** (every image on its own, on the executor's workers:
+   :func:`conecal.imaging.shadows.find_in_image`): attenuation with the flat and dark fields,
+   connected shadows, and a geometry-free localiser (attenuation-weighted centroids for
+   balls, the paper's line fit for cones);
 2. **track and label**: one marker per image (translation stage) is labelled by the manifest;
    the six shadows of an octahedron by the concurrency of opposite vertices
    (:mod:`conecal.calibration.labelling`); one ball by itself; any other point set by linking
-   the shadows into tracks over the rotation (:func:`conecal.imaging.track.link_tracks`) and
-   assigning tracks to the phantom's labels by the geometry they imply
-   (:func:`conecal.imaging.label.label_tracks`); shadows that cannot be linked or labelled are
-   reported and left out;
-3. **first calibration** from the geometry-free positions;
+   the shadows into tracks over the rotation and assigning tracks to the phantom's labels by
+   the geometry they imply (:func:`conecal.calibration.point_labels.label_point_set`); shadows
+   that cannot be linked or labelled are reported and left out;
+3. **first calibration** from the geometry-free positions (its analytic start computed once:
+   the later passes and :func:`conecal.calibration.scan_calibration.calibrate_scan` start there);
 4. **localise** every marker once more with the model fit of its shadow at that geometry
-   (:func:`conecal.imaging.localise.fit_marker`; on every core), which removes the perspective
+   (:func:`conecal.imaging.localise.fit_marker`; on the executor's workers), which removes the perspective
    bias of centroids and the tip bias of the line fit; markers whose predicted shadows merge
    with another's are flagged and left out of that view, never mislabelled.
+
+The per-image stages run on any :class:`concurrent.futures.Executor` (:func:`conecal.parallel.map_ordered`):
+their tasks carry the images' paths and a few parameters (:class:`~conecal.imaging.shadows.ShadowSearch`,
+:class:`ModelFit`), the workers read the images themselves (docs/executors.md).
 
 This room sits on the calibrate floor because stage 4 needs a calibration.
 """
@@ -33,9 +38,10 @@ from tqdm import tqdm
 from conecal.calibration.labelling import label_views
 from conecal.calibration.pipeline import auto_method, calibrate_best, without_duplicate_views
 from conecal.calibration.start import AnalyticStart, analytic_start
+from conecal.calibration.marker_size import SIZE_TOLERANCE, check_marker_size, size_problem
 from conecal.calibration.point_labels import label_point_set
 from conecal.errors import ConecalError, InconsistentDataError
-from conecal.imaging.fields import ImageSource, absolute_image, image_source, open_beam
+from conecal.imaging.fields import ImageSource, absolute_image, image_source, normalised_image
 from conecal.imaging.localise import fit_marker
 from conecal.imaging.projections import check_fields
 from conecal.imaging.shadows import ShadowSearch, clip_level, find_in_image, shadow_diameter_px
@@ -48,7 +54,7 @@ from conecal.model.markers import Marker
 from conecal.model.phantoms import Octahedron, PointPhantom, UnknownPointSet
 from conecal.parallel import map_ordered
 
-__all__ = ["DetectionResult", "ModelFit", "detect_scan", "check_marker_size", "left_out_warnings",
+__all__ = ["DetectionResult", "ModelFit", "detect_scan", "left_out_warnings",
            "nominal_of_manifest"]
 
 
@@ -104,11 +110,6 @@ def _model_fit(scan) -> ModelFit:
                     fit_size=not scan.marker_size_known)
 
 
-def _raw(source: ImageSource, file, img=None) -> np.ndarray:
-    """One image's intensities (``img`` when read already) with the open beam divided out, for the model fit."""
-    return open_beam(source).normalised(read_image(file, source.shape) if img is None else img)
-
-
 def _clipped_in_window(img, clip, window) -> str | None:
     """A flag when the fitted window holds pixels at the image's clipping level."""
     if clip is None or not window:
@@ -123,7 +124,7 @@ def _fit_in_image(args):
     fit, file, jobs = args
     img = read_image(file, fit.source.shape)
     clip = clip_level(img)
-    raw = _raw(fit.source, file, img)
+    raw = normalised_image(fit.source, file, img)
     out = []
     for lab, loc, I0, pose, depth, others in jobs:
         try:
@@ -153,110 +154,6 @@ def _usable_views(meas: Measurements, scan, n_images: int, left_out: list) -> No
         f"{scan.path}: of {n_images} image(s), the markers were found at {len(angles)} stage angle(s) "
         f"({', '.join(f'{a:g}' for a in angles)} deg); a geometry needs views at two or more angles"
         + (f" (left out: {why})" if why else "") + "; check the images and their angles")
-
-
-# -- the marker's size: the manifest's against the shadows' ------------------------------------------
-#: The manifest's marker size is refused when the shadows' fitted size differs from it by more than this factor.
-SIZE_TOLERANCE = 1.3
-#: Shadows fitted with their size free to check the manifest's marker size.
-SIZE_PROBES = 6
-
-
-def _blob_scale(loc, depth: float, det: DetectorGrid, mk) -> float | None:
-    """How much larger the shadow found is than the one ``mk`` would cast at ``depth`` (1 for the right size).
-
-    A ball casts a disc of radius R / depth (mm on the detector, depth = 1 / magnification); a
-    cone, seen from the side, about a triangle of base 2 R and height H, area R H / depth^2.
-    """
-    area = loc.info.get("blob_area_px")
-    if not area or depth <= 0:
-        return None
-    pitch2 = det.pitch_row * det.pitch_col
-    pred = (math.pi * mk.radius_mm**2 if mk.kind == "ball" else mk.radius_mm * mk.height_mm) / (depth**2 * pitch2)
-    return math.sqrt(area / pred) if pred > 0 else None
-
-
-def _probe_jobs(jobs, n: int):
-    """Up to ``n`` unflagged markers spread over the images, for the size check."""
-    picks = []
-    stride = max(1, len(jobs) // n)
-    for im, todo in jobs[::stride]:
-        for job in todo:
-            if not job[1].flags and job[1].info.get("blob_area_px"):
-                picks.append((im, job))
-                break
-        if len(picks) >= n:
-            break
-    return picks
-
-
-def _fitted_size(scan, im, job, scale: float):
-    """The marker's (radius, height) from the model fit of one shadow with its size free, started at ``scale``."""
-    lab, loc, I0, pose, depth, others = job
-    mk = scan.marker
-    start = replace(mk, radius_mm=mk.radius_mm * scale, height_mm=mk.height_mm * scale)
-    others = [(replace(o, radius_mm=o.radius_mm * scale, height_mm=o.height_mm * scale), q) for o, q in others]
-    f = fit_marker(_raw(image_source(scan), absolute_image(im.file)), I0, pose, scan.detector, start, (loc.row, loc.col), depth,
-                   blur_px=scan.blur_px, others=others, fit_size=True)
-    if "the fit did not converge" in f.flags:
-        return None
-    r = start.radius_mm * f.info.get("radius_scale", 1.0)
-    h = start.height_mm * f.info.get("height_scale", 1.0)
-    return r, h
-
-
-def check_marker_size(scan, jobs) -> tuple[float, float, int] | None:
-    """The marker size the shadows suggest: (radius_mm, height_mm, number of shadows), or None.
-
-    A few shadows are fitted with their size free (:func:`conecal.imaging.localise.fit_marker`,
-    ``fit_size``) at the depth of the first calibration, started at the size of the shadow as
-    found (its area against the area the manifest's marker would cast), so that a wrong size
-    in the manifest does not leave the shadow outside the fitted window.
-
-    Parameters
-    ----------
-    scan : Scan
-    jobs : list of (ScanImage, list of model-fit jobs)
-        As :func:`_model_jobs` returns them.
-    """
-    sizes, scales = [], []
-    for im, job in _probe_jobs(jobs, SIZE_PROBES):
-        s0 = _blob_scale(job[1], job[4], scan.detector, scan.marker)
-        if s0 is None:
-            continue
-        scales.append(s0)
-        try:
-            rh = _fitted_size(scan, im, job, min(max(s0, 0.1), 10.0))
-        except ConecalError:
-            rh = None
-        if rh is not None:
-            sizes.append(rh)
-    if sizes:
-        a = np.median(np.array(sizes), axis=0)
-        return float(a[0]), float(a[1]), len(sizes)
-    if scales:  # no fit converged: the shadows' areas alone (rougher)
-        k = float(np.median(scales))
-        return scan.marker.radius_mm * k, scan.marker.height_mm * k, 0
-    return None
-
-
-def _size_problem(scan, size) -> str | None:
-    """One line when the shadows' size contradicts the manifest's marker size."""
-    if size is None or not scan.marker_size_known:
-        return None
-    mk = scan.marker
-    r, h, n = size
-    tol = SIZE_TOLERANCE if n else 2.0 * SIZE_TOLERANCE
-    how = f"the model fit of {n} shadows with their size free" if n else "the areas of the shadows found"
-    if not 1 / tol <= r / mk.radius_mm <= tol:
-        return (f"{scan.path}: the shadows do not fit the manifest's marker size: phantom.marker_radius_mm = "
-                f"{mk.radius_mm:g} mm, but {how} gives {r:.3g} mm; correct marker_radius_mm (or leave it out and "
-                "conecal fits the size)")
-    if mk.kind == "cone" and not 1 / tol <= h / mk.height_mm <= tol:
-        return (f"{scan.path}: the shadows do not fit the manifest's marker size: phantom.marker_height_mm = "
-                f"{mk.height_mm:g} mm, but {how} gives {h:.3g} mm; correct marker_height_mm (or leave it out and "
-                "conecal fits the size)")
-    return None
 
 
 # -- measurements from entries -------------------------------------------------------------------
@@ -571,7 +468,7 @@ def _checked_size(scan, jobs, current, r, ph, warnings, left_out):
     """The scan and jobs after the size check: refused when the manifest's size is wrong, the shadows' size
     taken when the manifest gives none (and it differs from the default by more than the tolerance)."""
     size = check_marker_size(scan, jobs)
-    problem = _size_problem(scan, size)
+    problem = size_problem(scan, size)
     if problem:
         raise InconsistentDataError(problem)
     if size is None or scan.marker_size_known:

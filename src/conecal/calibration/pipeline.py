@@ -28,7 +28,7 @@ from conecal.calibration.refine.per_view import refine_per_view
 from conecal.calibration.start import AnalyticStart, analytic_start
 from conecal.errors import ConecalError, DegenerateConfigurationError, InconsistentDataError, NoRedundancyError
 from conecal.measurements import Measurements, coincident_labels, identical_views, same_angle
-from conecal.model.phantoms import Octahedron, PointPhantom
+from conecal.model.phantoms import Octahedron
 
 __all__ = ["METHODS", "calibrate_best", "auto_method", "without_duplicate_views", "negate_angles", "expected_noise_mm", "diagnose_bad_fit", "BAD_FIT_FACTOR",
            "DEFAULT_NOISE_MM"]
@@ -154,7 +154,7 @@ def _calibrate(meas: Measurements, method: str, start, fall_back: bool, refine_o
         if not fall_back or analytic is None:
             raise
     # the analytic solution is the answer: of these measurements, not of the pass the start came from
-    r = calibrate(meas, "beta-zero" if isinstance(meas.phantom, PointPhantom) else "two-view") if given else analytic
+    r = calibrate(meas) if given else analytic  # the method of the start (section 5 or two-view)
     r.warnings.append("no redundancy for a least-squares refinement (as many marker coordinates as unknowns): "
                       "the analytic solution is exact for these data but has no uncertainty; add views")
     return r

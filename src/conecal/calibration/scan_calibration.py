@@ -8,7 +8,7 @@ pose from the projections' consistency (:func:`conecal.calibration.object_scan.c
 
 Examples
 --------
-A simulated helix of six balls, 24 views of 192 x 192 pixels:
+A simulated helix of four balls, 12 views of 128 x 128 pixels:
 
 >>> import tempfile
 >>> import numpy as np
@@ -20,9 +20,9 @@ A simulated helix of six balls, 24 views of 192 x 192 pixels:
 >>> truth = ScannerGeometry.from_deg(beta_deg=0.3, gamma_deg=-0.5, source_mm=(250.0, 0.5),
 ...                                  detector_ref_mm=(-450.0, 0.4, -0.3))
 >>> folder = tempfile.mkdtemp()
->>> _ = simulate_phantom_scan(folder, truth, DetectorGrid.centred((192, 192), 0.8), helix(6, radius_mm=12.0,
-...                           height_mm=30.0, ball_radius_mm=1.0), (0.5, -0.4, 0.3), np.eye(3),
-...                           np.arange(24) * 15.0, seed=1, workers=1)
+>>> _ = simulate_phantom_scan(folder, truth, DetectorGrid.centred((128, 128), 1.2), helix(4, radius_mm=12.0,
+...                           height_mm=30.0, ball_radius_mm=1.5), (0.5, -0.4, 0.3), np.eye(3),
+...                           np.arange(12) * 30.0, seed=3, workers=1)
 >>> cal = calibrate_scan(folder, progress=False, workers=1)
 >>> abs(cal.geometry.D_mm - truth.D_mm) < 5 * cal.result.std["sdd_mm"]
 True

@@ -15,7 +15,7 @@ from conecal.calibration.scan_calibration import calibrate_measurements, calibra
 from conecal.cli.common import add_executor_options, executor_of, positive_float, refuse_overwrite, warn
 from conecal.cli.object_scan import write_object_calibration
 from conecal.errors import ConecalError
-from conecal.io.formats import load_measurements
+from conecal.io.formats import measurements_from_dict
 from conecal.io.jsonfile import read_json, to_json_text
 from conecal.io.safe import OutputSet
 from conecal.io.text import read_number
@@ -45,15 +45,15 @@ workers of a Dask cluster (--scheduler ADDRESS; pip install 'conecal[dask]'), wh
 the images from their paths: they must see the scan's folder."""
 
 
-def _is_scan(p: Path) -> bool:
-    if p.is_dir() and (p / "scan.json").is_file():
-        return True
-    if p.is_file() and p.suffix == ".json":
-        try:
-            return read_json(p).get("format") == SCAN_FORMAT
-        except ConecalError:
-            return False
-    return False
+def _read_input(args):
+    """The scan (a manifest or its folder) or the measurements file ``args.measurements``, read once."""
+    p = Path(args.measurements)
+    if p.is_dir():
+        return load_scan(p, allow_outside=args.allow_outside)
+    obj = read_json(p, "measurements file")
+    if obj.get("format") == SCAN_FORMAT:
+        return load_scan(p, allow_outside=args.allow_outside, manifest=obj)
+    return measurements_from_dict(obj, str(p))
 
 
 def _refine_kwargs(args) -> dict:
@@ -107,9 +107,7 @@ def cmd_calibrate(args) -> int:
         raise ConecalError("--history DB and --scanner NAME go together: the history is kept per scanner")
     if args.history:
         check_history(args.history)  # before the calibration runs: a history it cannot record in stops it here
-    p = Path(args.measurements)
-    source = load_scan(p, allow_outside=args.allow_outside) if _is_scan(p) else load_measurements(p)  # read once
-    out = _calibrated(args, source)
+    out = _calibrated(args, _read_input(args))
     if not isinstance(out, tuple):  # an ordinary object: the projections' own consistency
         return write_object_calibration(args, out)
     m, r, d, problem, scan = out

@@ -26,7 +26,7 @@ import numpy as np
 
 from conecal.io.scan import ImageRef, read_image
 
-__all__ = ["ImageSource", "OpenBeam", "open_beam", "image_source", "sampled_median", "absolute_image", "FIELDS_CACHED"]
+__all__ = ["ImageSource", "OpenBeam", "open_beam", "image_source", "sampled_median", "absolute_image", "normalised_image", "FIELDS_CACHED"]
 
 #: Open beams a process keeps (the most recent): two scans' fields at once, bounded memory.
 FIELDS_CACHED = 2
@@ -79,6 +79,11 @@ class OpenBeam:
         if self.dark is not None:
             raw = raw - self.dark
         return raw * self.gain if self.gain is not None else raw
+
+
+def normalised_image(source: ImageSource, file, img=None) -> np.ndarray:
+    """One image of the scan (``img`` when read already) with the open beam divided out (float64)."""
+    return open_beam(source).normalised(read_image(file, source.shape) if img is None else img)
 
 
 def sampled_median(a: np.ndarray, n: int = 65_536) -> float:

@@ -3,9 +3,10 @@
 For each image (:func:`find_in_image`, run by :func:`conecal.parallel.map_ordered` on any
 executor): read it from its path, divide out the open beam (:mod:`conecal.imaging.fields`),
 take the attenuation (:func:`conecal.imaging.localise.attenuation`), take away a holder's
-smooth background, find the connected shadows (:func:`find_shadows`) and localise each
-without a geometry (attenuation-weighted centroids for balls, the paper's line fit for cones).
-A worker gets an :class:`ShadowSearch` and an image's path, and returns a small record.
+smooth background, find the connected shadows (:func:`conecal.imaging.localise.find_blobs`, the
+one finder) and localise each without a geometry (attenuation-weighted centroids for balls, the
+paper's line fit for cones). A worker gets a :class:`ShadowSearch` and an image's path, and
+returns a small record.
 """
 
 from __future__ import annotations
@@ -19,11 +20,11 @@ from scipy import ndimage
 
 from conecal.errors import ConecalError
 from conecal.imaging.fields import ImageSource, open_beam, sampled_median
-from conecal.imaging.localise import attenuation, ball_centroid, cone_line_fit
+from conecal.imaging.localise import attenuation, ball_centroid, cone_line_fit, find_blobs
 from conecal.io.scan import read_image
 from conecal.model.markers import Marker
 
-__all__ = ["ShadowSearch", "find_in_image", "find_shadows", "plausible_shadows", "reduced_background",
+__all__ = ["ShadowSearch", "find_in_image", "plausible_shadows", "reduced_background",
            "expand_blocks", "shadow_diameter_px", "clip_level", "line_integrals", "CLIP_MIN_PIXELS", "CLIP_PILE_UP"]
 
 
@@ -93,7 +94,7 @@ def find_in_image(args) -> dict:
     if float(np.percentile(coarse, 99)) > 0.05:  # a holder's background (5 % of the beam or more): take it away
         p = p - expand_blocks(reduced_background(p, search.diameter_px, 4), 4, p.shape)
     base = ball_centroid if search.marker.kind == "ball" else cone_line_fit
-    blobs = plausible_shadows(find_shadows(p, I0), search.marker.kind)
+    blobs = plausible_shadows(find_blobs(p, I0), search.marker.kind)
     locs = []
     for b in blobs:
         try:
@@ -103,7 +104,7 @@ def find_in_image(args) -> dict:
             continue
         loc.info["blob_area_px"] = int(b["area"])  # the shadow's size as found: checks the manifest's marker size
         if (search.check_overlap and not single
-                and len(find_shadows(p[b["box"][0]:b["box"][1] + 1, b["box"][2]:b["box"][3] + 1], I0)) > 1):
+                and len(find_blobs(p[b["box"][0]:b["box"][1] + 1, b["box"][2]:b["box"][3] + 1], I0)) > 1):
             loc.flags.append("overlapping another shadow")
         locs.append(loc)
     return {"I0": I0, "saturated": saturated, "blobs": blobs, "locs": locs, "seconds_read": t_read,
@@ -128,52 +129,6 @@ def expand_blocks(small: np.ndarray, f: int, shape) -> np.ndarray:
     pad = ((0, shape[0] - full.shape[0]), (0, shape[1] - full.shape[1]))
     full = np.pad(full, pad, mode="edge")
     return ndimage.uniform_filter(full, size=f) if f > 1 else full
-
-
-def find_shadows(p: np.ndarray, I0: float, min_pixels: int = 6) -> list[dict]:
-    """Connected shadows in an attenuation image: bounding box, area, peak, centroid (pixels).
-
-    The noise level from a sample of the pixels, the threshold max(3 noise, 15 % of the peak) on the
-    image (smoothed by a 3 x 3 box only when the threshold is near the noise), components found
-    on a 2 x 2 pooled mask and split again at full resolution inside each component's box.
-    """
-    sample = p.ravel()[:: max(1, p.size // 65_536)]
-    med = float(np.median(sample))
-    noise = 1.4826 * float(np.median(np.abs(sample - med))) or 1.0 / math.sqrt(max(I0, 1.0))
-    peak = float(p.max())
-    sm = p if 0.15 * peak > 8 * noise else ndimage.uniform_filter(p, 3)
-    peak = float(sm.max())
-    thr = max(3 * noise, 0.15 * peak) if peak > 0 else np.inf
-    mask = sm > thr
-    g = 2 if min(mask.shape) >= 64 else 1
-    if g > 1:
-        mm = mask[: mask.shape[0] - mask.shape[0] % 2, : mask.shape[1] - mask.shape[1] % 2]
-        pooled = mm[0::2, 0::2] | mm[1::2, 0::2] | mm[0::2, 1::2] | mm[1::2, 1::2]
-    else:
-        pooled = mask
-    lab, _ = ndimage.label(pooled)
-    blobs = []
-    for idx, sl in enumerate(ndimage.find_objects(lab), 1):
-        if sl is None:
-            continue
-        s0, s1 = max(sl[0].start - 1, 0), min(sl[0].stop + 1, lab.shape[0])
-        t0, t1 = max(sl[1].start - 1, 0), min(sl[1].stop + 1, lab.shape[1])
-        own = np.repeat(np.repeat(lab[s0:s1, t0:t1] == idx, g, axis=0), g, axis=1)  # this component only
-        b0, a0 = s0 * g, t0 * g
-        w_all = p[b0:b0 + own.shape[0], a0:a0 + own.shape[1]]
-        m_all = mask[b0:b0 + own.shape[0], a0:a0 + own.shape[1]] & own[: w_all.shape[0], : w_all.shape[1]]
-        parts, n_parts = ndimage.label(m_all)  # shadows that the pooling joined, apart again
-        for k in range(1, n_parts + 1):
-            m = parts == k
-            if m.sum() < min_pixels:
-                continue
-            rows, cols = np.nonzero(m)
-            ww = w_all[m]
-            blobs.append({"box": (b0 + int(rows.min()), b0 + int(rows.max()), a0 + int(cols.min()), a0 + int(cols.max())),
-                          "area": int(m.sum()), "peak": float(ww.max()),
-                          "centroid": (float(b0 + (rows * ww).sum() / ww.sum()), float(a0 + (cols * ww).sum() / ww.sum()))})
-    blobs.sort(key=lambda b: -b["area"] * b["peak"])
-    return blobs
 
 
 def plausible_shadows(blobs: list[dict], kind: str) -> list[dict]:

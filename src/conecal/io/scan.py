@@ -345,7 +345,7 @@ def _check_distinct(images, flat, dark, src: str) -> None:
                               "projection: remove it from 'images'")
 
 
-def load_scan(path, *, allow_outside: bool = False) -> Scan:
+def load_scan(path, *, allow_outside: bool = False, manifest: dict | None = None) -> Scan:
     """Read and validate a ``conecal/scan@1`` manifest (a JSON file, or a folder holding scan.json).
 
     Parameters
@@ -354,6 +354,8 @@ def load_scan(path, *, allow_outside: bool = False) -> Scan:
         A scan already read is returned as it is.
     allow_outside : bool
         Allow image files outside the manifest's folder (``../``, absolute paths, symlinks out).
+    manifest : dict, optional
+        The manifest file's object when the caller has read it already (it is not read again).
 
     Returns
     -------
@@ -368,17 +370,17 @@ def load_scan(path, *, allow_outside: bool = False) -> Scan:
     if isinstance(path, Scan):
         return path
     try:
-        return _load_scan(Path(path), allow_outside)
+        return _load_scan(Path(path), allow_outside, manifest)
     except FormatError:
         raise
     except ConecalError as exc:
         raise FormatError(f"{path}: {exc}") from None
 
 
-def _load_scan(p: Path, allow_outside: bool) -> Scan:
+def _load_scan(p: Path, allow_outside: bool, obj: dict | None = None) -> Scan:
     if p.is_dir():
         p = p / "scan.json"
-    obj = read_json(p, "scan manifest")
+    obj = read_json(p, "scan manifest") if obj is None else obj
     src = str(p)
     check_format(obj, SCAN_FORMAT, src)
     det = detector_from_spec(obj.get("detector"), src)
