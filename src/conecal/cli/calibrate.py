@@ -48,6 +48,9 @@ the images from their paths: they must see the scan's folder."""
 def _read_input(args):
     """The scan (a manifest or its folder) or the measurements file ``args.measurements``, read once."""
     p = Path(args.measurements)
+    if p.is_dir() and not (p / "scan.json").is_file():
+        raise ConecalError(f"{p}: a directory without scan.json; give a measurements file, a scan manifest or the "
+                           "folder that holds scan.json")
     if p.is_dir():
         return load_scan(p, allow_outside=args.allow_outside)
     obj = read_json(p, "measurements file")
