@@ -13,7 +13,8 @@ import pytest
 from conecal.calibration.scan_calibration import calibrate_scan
 from conecal.imaging.fields import ImageSource, open_beam
 from conecal.imaging.simulate import simulate_phantom_scan
-from conecal.io.scan import load_scan, write_tiff
+from conecal.io.images import write_tiff
+from conecal.io.scan import load_scan
 from conecal.model.designs import helix
 from conecal.model.detector import DetectorGrid
 from conecal.model.geometry import ScannerGeometry

@@ -18,7 +18,7 @@ import pytest
 
 from conecal.errors import ConecalError
 from conecal.io.formats import geometry_from_dict, geometry_to_dict, save_measurements
-from conecal.io.scan import write_tiff
+from conecal.io.images import write_tiff
 from conecal.model.detector import DetectorGrid
 from conecal.model.geometry import ScannerGeometry
 from conecal.model.phantoms import Octahedron

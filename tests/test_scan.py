@@ -125,7 +125,7 @@ def test_marker_partly_off_the_detector_is_flagged(tmp_path):
     # crop the detector: the images keep rows 0-1259 and a ball near the bottom edge is cut
     import tifffile
 
-    from conecal.io.scan import write_tiff as _write_tiff
+    from conecal.io.images import write_tiff as _write_tiff
 
     d = json.loads((tmp_path / "s" / "scan.json").read_text())
     for im in d["images"]:

@@ -496,7 +496,8 @@ def test_physical_geometry_is_what_the_nikon_keys_say(sim):
 
 def test_multipage_tiff_pages_are_read_as_the_images(sim, tmp_path):
     """One multi-page TIFF: {file, page} entries, each page read (with the checks) as its own image."""
-    from conecal.io.scan import ImageRef, load_scan, read_image
+    from conecal.io.images import ImageRef, read_image
+    from conecal.io.scan import load_scan
 
     f = tmp_path / "scan.tif"
     tifffile.imwrite(f, np.stack(sim["images"]))
@@ -517,7 +518,8 @@ def test_multipage_tiff_pages_are_read_as_the_images(sim, tmp_path):
 
 def test_hdf5_frames_are_read_and_bad_entries_refused(sim, tmp_path):
     """{file, dataset, frame} entries: the frame read; flat {frames} averaged; bad entries named in one line."""
-    from conecal.io.scan import ImageRef, load_scan, read_image
+    from conecal.io.images import ImageRef, read_image
+    from conecal.io.scan import load_scan
 
     path = write_nxtomo(tmp_path / "scan.nx", sim)
     m = scan_from(path, phantom=PHANTOM)

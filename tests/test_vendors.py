@@ -21,7 +21,8 @@ from hypothesis import given, settings, strategies as st
 from conecal.io.vendors import VendorFormatError, scan_from, scan_from_bruker, scan_from_nikon, scan_from_tiffs
 from conecal.io.vendors.frames import edge_displacement_px, project_px
 from conecal.errors import FormatError
-from conecal.io.scan import load_scan, read_image
+from conecal.io.images import read_image
+from conecal.io.scan import load_scan
 from conecal.io.vendors.nikon import nikon_geometry, nikon_keys_from_geometry, read_xtekct
 from conecal.io.vendors.tiffs import parse_angles
 from conecal.toolkits.nikon import export_nikon

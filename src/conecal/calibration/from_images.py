@@ -46,7 +46,8 @@ from conecal.imaging.localise import fit_marker
 from conecal.imaging.projections import check_fields
 from conecal.imaging.shadows import ShadowSearch, clip_level, find_in_image, shadow_diameter_px
 from conecal.io.formats import geometry_from_dict
-from conecal.io.scan import load_scan, read_image
+from conecal.io.images import read_image
+from conecal.io.scan import load_scan
 from conecal.measurements import Measurements, View, same_angle
 from conecal.model.detector import DetectorGrid
 from conecal.model.geometry import ScannerGeometry

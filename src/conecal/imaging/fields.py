@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from conecal.io.scan import ImageRef, read_image
+from conecal.io.images import ImageRef, read_image
 
 __all__ = ["ImageSource", "OpenBeam", "open_beam", "image_source", "sampled_median", "absolute_image", "normalised_image", "FIELDS_CACHED"]
 

@@ -227,7 +227,8 @@ def simulate_object_scan(out_dir, geometry: ScannerGeometry, det: DetectorGrid, 
     from conecal.io.formats import geometry_to_dict
     from conecal.io.jsonfile import write_json_atomic
     from conecal.io.safe import staged_folder
-    from conecal.io.scan import SCAN_FORMAT, write_tiff
+    from conecal.io.images import write_tiff
+    from conecal.io.scan import SCAN_FORMAT
     from conecal.parallel import map_ordered
 
     out = Path(out_dir)

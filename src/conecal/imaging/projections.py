@@ -24,7 +24,7 @@ from tqdm import tqdm
 
 from conecal.errors import ConecalError, InconsistentDataError
 from conecal.imaging.localise import attenuation
-from conecal.io.scan import read_image
+from conecal.io.images import read_image
 
 __all__ = ["check_fields", "scan_line_integrals"]
 

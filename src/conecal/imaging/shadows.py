@@ -21,7 +21,7 @@ from scipy import ndimage
 from conecal.errors import ConecalError
 from conecal.imaging.fields import ImageSource, open_beam, sampled_median
 from conecal.imaging.localise import attenuation, ball_centroid, cone_line_fit, find_blobs
-from conecal.io.scan import read_image
+from conecal.io.images import read_image
 from conecal.model.markers import Marker
 
 __all__ = ["ShadowSearch", "find_in_image", "plausible_shadows", "reduced_background",

@@ -11,7 +11,8 @@ from tqdm import tqdm
 from conecal.errors import ConecalError
 from conecal.io.jsonfile import write_json_atomic
 from conecal.io.safe import staged_folder
-from conecal.io.scan import SCAN_FORMAT, write_tiff
+from conecal.io.images import write_tiff
+from conecal.io.scan import SCAN_FORMAT
 from conecal.io.text import MAX_VIEWS
 from conecal.model.detector import DetectorGrid
 from conecal.model.geometry import ScannerGeometry

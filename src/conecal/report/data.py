@@ -33,7 +33,8 @@ import numpy as np
 from conecal.errors import ConecalError
 from conecal.io.formats import geometry_from_dict, geometry_to_dict, load_measurements
 from conecal.io.jsonfile import read_json
-from conecal.io.scan import detector_from_spec, load_scan, read_image
+from conecal.io.images import read_image
+from conecal.io.scan import detector_from_spec, load_scan
 from conecal.model.geometry import ScannerGeometry
 from conecal.model.parameters import PARAMETERS, block_value
 from conecal.numerics import finite_or_none

@@ -23,7 +23,7 @@ import numpy as np
 
 from conecal.io.vendors.common import (VendorFormatError, VendorReader, build_manifest, check_views, data_anchor, number,
                                       register_reader, relative_path)
-from conecal.io.scan import hdf5_outside_links
+from conecal.io.images import hdf5_outside_links
 from conecal.io.vendors.frames import geometry_from_vectors
 
 __all__ = ["scan_from_nxtomo", "nxtomo_entries"]
