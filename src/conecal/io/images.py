@@ -83,11 +83,16 @@ MAX_IMAGE_PIXELS = 16384 * 16384
 def _check_header_values(path, shape, hshape, dtype, n_pages) -> None:
     if n_pages != 1 or len(hshape) != 2:
         raise ConecalError(f"{path}: expected one 2D image, got {n_pages} page(s) of shape {hshape}")
+    _check_shape(path, hshape, shape)
+    _check_dtype(path, dtype)
+
+
+def _check_shape(path, hshape, shape) -> None:
+    """Refuse an image larger than MAX_IMAGE_PIXELS or of another shape than the detector's."""
     if int(np.prod(hshape)) > MAX_IMAGE_PIXELS:
         raise ConecalError(f"{path}: the image is {hshape[0]} x {hshape[1]} pixels; at most {MAX_IMAGE_PIXELS} are read")
     if hshape != tuple(shape):
         raise ConecalError(f"{path}: image shape {hshape} differs from the manifest's detector shape {tuple(shape)}")
-    _check_dtype(path, dtype)
 
 
 def _check_dtype(path, dtype) -> None:
@@ -108,12 +113,7 @@ def _read_page(ref: ImageRef, shape) -> np.ndarray:
             hshape, dtype = tuple(page.shape), np.dtype(page.dtype) if page.dtype is not None else None
             if len(hshape) != 2:
                 raise ConecalError(f"{ref}: expected a 2D image, got a page of shape {hshape}")
-            if int(np.prod(hshape)) > MAX_IMAGE_PIXELS:
-                raise ConecalError(f"{ref}: the image is {hshape[0]} x {hshape[1]} pixels; at most {MAX_IMAGE_PIXELS} "
-                                   "are read")
-            if hshape != tuple(shape):
-                raise ConecalError(f"{ref}: image shape {hshape} differs from the manifest's detector shape "
-                                   f"{tuple(shape)}")
+            _check_shape(ref, hshape, shape)
             _check_dtype(ref, dtype)
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")
@@ -143,12 +143,7 @@ def _read_frames(ref: ImageRef, shape) -> np.ndarray:
             if ds.ndim != 3:
                 raise ConecalError(f"{ref}: {ref.dataset} has shape {ds.shape}; expected (frames, rows, columns)")
             hshape = tuple(int(x) for x in ds.shape[1:])
-            if int(np.prod(hshape)) > MAX_IMAGE_PIXELS:
-                raise ConecalError(f"{ref}: the image is {hshape[0]} x {hshape[1]} pixels; at most {MAX_IMAGE_PIXELS} "
-                                   "are read")
-            if hshape != tuple(shape):
-                raise ConecalError(f"{ref}: image shape {hshape} differs from the manifest's detector shape "
-                                   f"{tuple(shape)}")
+            _check_shape(ref, hshape, shape)
             _check_dtype(ref, ds.dtype)
             bad = [k for k in ref.frames if k >= ds.shape[0]]
             if bad:
