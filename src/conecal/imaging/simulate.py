@@ -56,7 +56,7 @@ def phantom_points(spec: dict, center_mm, R_phantom2scanner) -> tuple[object, di
     (phantom, {label: point}, Marker)
     """
     ph = parse_phantom({k: v for k, v in spec.items() if k not in ("design", "holder")}, "phantom description")
-    if not getattr(ph, "coordinates_known", True) and not ph.points:
+    if not ph.coordinates_known and not ph.points:
         raise ConecalError("a phantom of unknown coordinates cannot be simulated without its points: give points_mm")
     kind = spec.get("marker", "ball")
     defaults = {"ball": (1.0, 8.0), "cone": (2.0, 8.0)}

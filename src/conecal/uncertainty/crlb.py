@@ -48,7 +48,7 @@ def crlb(geometry: ScannerGeometry, phantom, *, angles_deg, noise_mm: float, cen
 
     ang = np.atleast_1d(np.asarray(angles_deg, dtype=float))
     shifts = np.zeros_like(ang) if shifts_mm is None else np.broadcast_to(np.asarray(shifts_mm, float), ang.shape)
-    if not getattr(phantom, "coordinates_known", True):
+    if not phantom.coordinates_known:
         pts = {k: np.asarray(p, dtype=float) for k, p in dict(point_mm).items()}
         init = {"geometry": geometry, "points_mm": pts, "shift_direction": shift_direction}
     elif isinstance(phantom, PointPhantom):
