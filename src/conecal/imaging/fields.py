@@ -48,7 +48,7 @@ def image_source(scan) -> ImageSource:
 
 
 def absolute_image(ref):
-    """An image's file (a path or an :class:`~conecal.io.scan.ImageRef`) with an absolute path; None stays None."""
+    """An image's file (a path or an :class:`~conecal.io.images.ImageRef`) with an absolute path; None stays None."""
     if ref is None:
         return None
     if isinstance(ref, ImageRef):
