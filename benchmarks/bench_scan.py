@@ -39,10 +39,10 @@ SETTINGS = ImageSettings(I0=3e4, blur_px=0.6, supersample=2)
 SHOWN = ("beta_deg", "gamma_deg", "Fx_mm", "Fy_mm", "D_mm", "Pu_mm", "Pv_mm")
 
 
-def _cpu_seconds() -> float:
+def _cpu_seconds() -> np.ndarray:
     """Processor time (user + system) of this process and of its finished children (the pool's workers)."""
     t = os.times()
-    return t.user + t.system + t.children_user + t.children_system
+    return np.array([t.user + t.system, t.children_user + t.children_system])
 
 
 def run(n_views: int, folder: Path, with_holder: bool, workers: int) -> None:
@@ -67,8 +67,8 @@ def run(n_views: int, folder: Path, with_holder: bool, workers: int) -> None:
     tm = res.timings
     print(f"\n== {n_views} views, 12 balls, 1024 x 1024, {workers} worker(s)"
           f"{', plastic holder' if with_holder else ''} (simulation {t_sim:.1f} s, not counted)")
-    rows = [("read + find (wall)", tm["read_find"]), ("  read (cpu, all workers)", tm["cpu_read"]),
-            ("  find (cpu, all workers)", tm["cpu_find"]), ("track", tm.get("track", float("nan"))),
+    rows = [("read + find (wall)", tm["read_find"]), ("  read (summed over workers)", tm["cpu_read"]),
+            ("  find (summed over workers)", tm["cpu_find"]), ("track", tm.get("track", float("nan"))),
             ("label", tm.get("label", float("nan"))), ("first calibration", tm["calibrate_first"]),
             ("localise (model fit)", tm["localise"]), ("final calibration", t_final)]
     for name, sec in rows:
@@ -76,8 +76,9 @@ def run(n_views: int, folder: Path, with_holder: bool, workers: int) -> None:
     total = t_detect + t_final
     print(f"  {'total':28s} {total:8.2f} s   ({1e3 * total / max(n_markers, 1):.1f} ms per marker, {n_markers} markers;"
           f" localisation {1e3 * tm['localise'] * workers / max(n_markers, 1):.1f} ms per marker per core)")
-    print(f"  {'processor time, all processes':28s} {cpu:8.2f} s   (/ {workers} worker(s): {cpu / workers:.2f} s, the wall "
-          "time of a machine with nothing else to do, if the work spread evenly)")
+    print(f"  {'processor time':28s} {cpu.sum():8.2f} s   (this process {cpu[0]:.2f} s, the workers {cpu[1]:.2f} s; "
+          f"this process + workers / {workers} = {cpu[0] + cpu[1] / workers:.2f} s: about the wall time on a machine with "
+          "nothing else to do)")
     # localisation against the truth and the CRLB (a subsample of markers for the bound)
     scan = load_scan(truth["manifest"])
     err_px, crlb_px = [], []
