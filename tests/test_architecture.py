@@ -50,6 +50,7 @@ def test_a_new_phantom_kind_is_one_class(monkeypatch):
         kind = "pair"
         labels = ("a", "b")
         coordinates_known = True
+        labelling = "views"
         spec_hint = "'pair' (with half_mm)"
 
         def placed_points(self, center_mm, R_phantom2scanner):

@@ -52,7 +52,7 @@ from conecal.measurements import Measurements, View, same_angle
 from conecal.model.detector import DetectorGrid
 from conecal.model.geometry import ScannerGeometry
 from conecal.model.markers import Marker
-from conecal.model.phantoms import Octahedron, PointPhantom, UnknownPointSet
+from conecal.model.phantoms import PointPhantom, UnknownPointSet
 from conecal.parallel import map_ordered
 
 __all__ = ["DetectionResult", "ModelFit", "detect_scan", "left_out_warnings",
@@ -238,7 +238,7 @@ def _first_pass_entries(scan, images, found, ph, warnings, left_out, nominal):
             if len(r["blobs"]) > 1:
                 loc.flags.append(f"{len(r['blobs']) - 1} other shadow(s) in the image")
             entries.append([im.angle_deg, im.shift_mm, im.marker, loc, r["I0"], im])
-        elif isinstance(ph, PointPhantom):
+        elif ph.labelling == "single":
             if not locs:
                 warnings.append(f"{im.file.name}: no shadow of the ball found (off the detector?); view left out")
                 left_out.append({"image": im.file.name, "angle_deg": im.angle_deg, "reason": "no shadow found"})
@@ -246,7 +246,7 @@ def _first_pass_entries(scan, images, found, ph, warnings, left_out, nominal):
             entries.append([im.angle_deg, im.shift_mm, "p", locs[0], r["I0"], im])
             if len(locs) > 1:
                 warnings.append(f"{im.file.name}: {len(locs)} shadows for one ball; the largest taken")
-        elif isinstance(ph, Octahedron):
+        elif ph.labelling == "views":
             if len(locs) != len(ph.labels):
                 warnings.append(f"{im.file.name}: {len(locs)} shadows found, {len(ph.labels)} expected; image left out")
                 left_out.append({"image": im.file.name, "angle_deg": im.angle_deg,
@@ -376,7 +376,7 @@ def detect_scan(path, *, passes: int | None = None, progress: bool = False, loca
                                  for f in (scan.flat, scan.dark)))
     t0 = time.perf_counter()
     search = ShadowSearch(source=image_source(scan), marker=mk, diameter_px=shadow_diameter_px(mk, det, nominal),
-                          check_overlap=isinstance(ph, Octahedron))
+                          check_overlap=ph.labelling == "views")
     tasks = [(search, absolute_image(im.file), im.marker is not None) for im in images]  # paths, not images
     with tqdm(total=len(images), desc="finding markers", unit="image", disable=not progress) as bar:
         found = list(map_ordered(find_in_image, tasks, workers, bar, executor=executor))
@@ -501,7 +501,7 @@ def _phantom_for(ph, summary):
 
 
 def _is_point_set(ph) -> bool:
-    return getattr(ph, "kind", None) == "points"
+    return ph.labelling == "tracks"
 
 
 def nominal_of_manifest(raw: dict) -> ScannerGeometry | None:

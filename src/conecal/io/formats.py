@@ -107,7 +107,7 @@ def _measurements_from_dict(obj: dict, src: str) -> Measurements:
                 f"{where}: unknown marker label(s) {unknown} for a {phantom.kind} phantom; allowed: {sorted(labels)}"
             )
         missing = sorted(labels - set(markers))
-        if missing and phantom.kind != "points":
+        if missing and phantom.labelling != "tracks":  # markers followed over the views may be missed in some
             raise FormatError(f"{where}: missing marker(s) {missing}; every view needs all of {sorted(labels)}")
         mk = {}
         for lab, uv in markers.items():

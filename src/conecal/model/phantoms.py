@@ -10,8 +10,9 @@ give (the whole scene, source and points, may be scaled about the rotation axis 
 a single projection).
 
 Every kind follows one protocol, :class:`Phantom`: its ``kind`` and ``labels``, whether its
-coordinates are known, its points placed in the scanner (:meth:`Phantom.placed_points`), and its
-description in files (``to_spec`` / ``from_spec``). The kinds are registered in
+coordinates are known, how a scan's shadows get its labels (``labelling``), its points placed in
+the scanner (:meth:`Phantom.placed_points`), and its description in files (``to_spec`` /
+``from_spec``). The kinds are registered in
 :data:`PHANTOM_KINDS` (:func:`register_phantom`); :func:`phantom_from_spec` reads any of them, so
 that a new kind is one class here.
 
@@ -66,6 +67,12 @@ class Phantom(Protocol):
         The markers' labels.
     coordinates_known : bool
         False when the calibration fits the points too (:class:`UnknownPointSet`).
+    labelling : {"single", "views", "tracks"}
+        How the shadows of a scan get the labels (:mod:`conecal.calibration.from_images`):
+        ``"single"``, the one shadow of an image is the one marker; ``"views"``, every image shows
+        every marker and is labelled on its own (the octahedron, by single-view poses); ``"tracks"``,
+        the shadows are followed over the views and the tracks labelled against the design (or
+        named from the top when the coordinates are unknown), so a view may miss markers.
     spec_hint : str
         How its description starts, for the message that lists the kinds.
     """
@@ -73,6 +80,7 @@ class Phantom(Protocol):
     kind: str
     labels: tuple
     coordinates_known: bool
+    labelling: str
     spec_hint: str
 
     def placed_points(self, center_mm, R_phantom2scanner) -> dict:
@@ -163,6 +171,7 @@ class Octahedron:
     kind = "octahedron"
     labels = OCTAHEDRON_LABELS
     coordinates_known = True
+    labelling = "views"
     spec_hint = "'octahedron' (with delta_mm)"
 
     @property
@@ -206,6 +215,7 @@ class PointPhantom:
     kind = "point"
     labels = ("p",)
     coordinates_known = True
+    labelling = "single"
     spec_hint = "'point' (with radius_mm)"
 
     def points_mm(self, z_mm: float = 10.0, angle0_rad: float = 0.0) -> dict:
@@ -237,6 +247,7 @@ class PointSet:
 
     kind = "points"
     coordinates_known = True
+    labelling = "tracks"
     spec_hint = "'points' (with points_mm)"
 
     def __post_init__(self):
@@ -458,6 +469,7 @@ class UnknownPointSet:
 
     kind = "points"
     coordinates_known = False
+    labelling = "tracks"
 
     def __post_init__(self):
         sc = self.scale if isinstance(self.scale, PhantomScale) else PhantomScale.from_spec(self.scale)
@@ -546,6 +558,7 @@ class NoPhantom:
 
     kind: str = "none"
     labels: tuple = ()
+    labelling = "none"
 
     def to_spec(self) -> dict:
         return {"kind": "none"}

@@ -12,7 +12,7 @@ from conecal.calibration.analytic import view_coefficients
 from conecal.calibration.section3 import single_view_pose
 from conecal.errors import ConecalError, DegenerateConfigurationError
 from conecal.measurements import Measurements
-from conecal.model.phantoms import Octahedron, PointPhantom
+from conecal.model.phantoms import PointPhantom
 
 __all__ = ["refine_per_view", "PerViewResult", "POSES_FORMAT"]
 
@@ -69,16 +69,14 @@ def refine_per_view(meas: Measurements) -> PerViewResult:
     ph = meas.phantom
     if isinstance(ph, PointPhantom):
         raise ConecalError("the per-view pose needs a phantom with six or more points (octahedron or point set)")
-    if not getattr(ph, "coordinates_known", True):
+    if not ph.coordinates_known:
         raise ConecalError("the per-view pose needs the phantom's point coordinates, which a phantom of unknown "
                            "coordinates does not give; calibrate without --method per-view (the points are fitted)")
+    design = ph.placed_points((0.0, 0.0, 0.0), np.eye(3))  # the points in the phantom's own frame
     out = []
     for v in meas.views:
         labels = [k for k in ph.labels if k in v.markers]
-        if isinstance(ph, Octahedron):
-            q = ph.offsets_mm
-        else:
-            q = np.array([ph.points[k] for k in labels])
+        q = np.array([design[k] for k in labels])
         obs = v.uv(labels)
         if obs.size <= 9:
             raise DegenerateConfigurationError(f"view at {v.angle_deg:g} deg: {obs.size} coordinates for 9 pose parameters")
