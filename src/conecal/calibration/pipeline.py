@@ -43,7 +43,8 @@ MIN_LIMIT_MM = 0.1
 REVERSED_ANGLES = ("the stage angles look reversed (the rotation sense differs between vendors): negate them "
                    "(--negate-angles)")
 
-METHODS = ("auto", "two-view", "single-view", "beta-zero", "refine", "per-view")
+#: The methods of :func:`calibrate_best`: the paper's analytic ones (their registry, ``analytic.ANALYTIC``) and the fits.
+METHODS = ("auto", *ANALYTIC_METHODS, "refine", "per-view")
 
 
 def calibrate_best(meas: Measurements, method: str = "auto", *, start: AnalyticStart | None = None,

@@ -9,7 +9,7 @@ import warnings
 import numpy as np
 
 from conecal.calibration.from_images import detect_scan
-from conecal.calibration.pipeline import negate_angles
+from conecal.calibration.pipeline import METHODS, negate_angles
 from conecal.calibration.refine.per_view import PerViewResult
 from conecal.calibration.scan_calibration import calibrate_measurements, calibrate_scan, parse_fix
 from conecal.cli.common import add_executor_options, executor_of, positive_float, refuse_overwrite, warn
@@ -164,7 +164,7 @@ def _add_calibrate(sub) -> None:
     s.add_argument("--report", metavar="FILE", help="also write a report: .html (one self-contained file to share), "
                    ".pdf, or .png (one page: residuals on the detector and per view, parameters with their uncertainty)")
     add_history_options(s)
-    s.add_argument("--method", default="auto", choices=("auto", "refine", "two-view", "single-view", "beta-zero", "per-view"))
+    s.add_argument("--method", default="auto", choices=METHODS)
     s.add_argument("--fix", metavar="NAME[=VALUE],...", help="parameters held fixed, at VALUE in the geometry file's "
                    "units or at their analytic value, e.g. beta_deg=0 or beta_deg=0,gamma_deg=0.5 (names: beta_deg "
                    "gamma_deg Fx_mm Fy_mm D_mm Pu_mm Pv_mm x0_mm y0_mm z0_mm; beta_rad, gamma_rad also accepted)")
