@@ -1,4 +1,5 @@
-"""The floors of docs/architecture.md hold: a module imports only from the floors below it.
+"""The floors of docs/architecture.md hold (a module imports only from the floors below it), and the
+registries let a new phantom kind or scanner reader be added in one place.
 
 The layers contract lives in pyproject.toml (``[tool.importlinter]``); import-linter checks it
 against the import graph of the source, so an import that climbs a floor fails the suite.
@@ -70,3 +71,22 @@ def test_a_new_phantom_kind_is_one_class(monkeypatch):
     ph, pts, marker = phantom_points({"kind": "pair", "half_mm": 5.0, "marker": "ball"}, (0, 0, 3.0), np.eye(3))
     assert ph == Pair(5.0) and marker.kind == "ball"
     assert np.allclose(pts["a"], [5, 0, 3]) and np.allclose(pts["b"], [-5, 0, 3])
+
+
+def test_a_new_scanner_reader_is_one_registration(tmp_path):
+    """scan_from picks a registered reader by its suffix, or by the file's first bytes."""
+    from conecal.io.vendors import scan_from
+    from conecal.io.vendors.common import READERS, VendorReader, register_reader
+
+    def read(path, *, phantom=None, manifest_dir=None):
+        return {"read": path.name, "phantom": phantom}
+
+    reader = register_reader(VendorReader("Fake", read, (".fake",), lambda head: head.startswith(b"fakescan")))
+    try:
+        (tmp_path / "a.fake").write_text("anything")
+        (tmp_path / "b.dat").write_text("FAKESCAN v1")
+        assert scan_from(tmp_path / "a.fake", phantom={"kind": "point"}) == {"read": "a.fake",
+                                                                              "phantom": {"kind": "point"}}
+        assert scan_from(tmp_path / "b.dat")["read"] == "b.dat"
+    finally:
+        READERS.remove(reader)
