@@ -11,7 +11,8 @@ from tqdm import tqdm
 from conecal.errors import ConecalError
 from conecal.io.jsonfile import write_json_atomic
 from conecal.io.safe import staged_folder
-from conecal.io.scan import SCAN_FORMAT, write_tiff
+from conecal.io.images import write_tiff
+from conecal.io.scan import SCAN_FORMAT
 from conecal.io.text import MAX_VIEWS
 from conecal.model.detector import DetectorGrid
 from conecal.model.geometry import ScannerGeometry
@@ -55,7 +56,7 @@ def phantom_points(spec: dict, center_mm, R_phantom2scanner) -> tuple[object, di
     (phantom, {label: point}, Marker)
     """
     ph = parse_phantom({k: v for k, v in spec.items() if k not in ("design", "holder")}, "phantom description")
-    if not getattr(ph, "coordinates_known", True) and not ph.points:
+    if not ph.coordinates_known and not ph.points:
         raise ConecalError("a phantom of unknown coordinates cannot be simulated without its points: give points_mm")
     kind = spec.get("marker", "ball")
     defaults = {"ball": (1.0, 8.0), "cone": (2.0, 8.0)}

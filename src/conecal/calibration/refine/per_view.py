@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field
+
 import numpy as np
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
@@ -10,31 +12,71 @@ from conecal.calibration.analytic import view_coefficients
 from conecal.calibration.section3 import single_view_pose
 from conecal.errors import ConecalError, DegenerateConfigurationError
 from conecal.measurements import Measurements
-from conecal.model.phantoms import Octahedron, PointPhantom
+from conecal.model.phantoms import PointPhantom
 
-__all__ = ["refine_per_view"]
+__all__ = ["refine_per_view", "PerViewResult", "POSES_FORMAT"]
+
+#: The file format of per-view poses.
+POSES_FORMAT = "conecal/poses@1"
 
 
-def refine_per_view(meas: Measurements) -> list[dict]:
+@dataclass(frozen=True)
+class PerViewResult:
+    """The pose of every view on its own (section 8): no scanner geometry, no rotation axis.
+
+    Attributes
+    ----------
+    poses : tuple of dict
+        Per view: ``angle_deg``, ``source_in_phantom_mm``, ``Theta`` (3 x 3), ``sdd_mm``,
+        ``principal_point_mm``, their ``std`` and the view's ``rms_mm``.
+    method : str
+    warnings : list of str
+    """
+
+    poses: tuple
+    method: str = "per-view refined poses"
+    warnings: list = field(default_factory=list)
+
+    @property
+    def geometry(self):
+        """None: the views' poses are not tied to one rotation axis."""
+        return None
+
+    @property
+    def rms_mm(self) -> float:
+        """The RMS reprojection error over the views (mm)."""
+        return float(np.sqrt(np.mean([p["rms_mm"] ** 2 for p in self.poses]))) if self.poses else float("nan")
+
+    def to_dict(self) -> dict:
+        """The ``conecal/poses@1`` object."""
+        d = {"format": POSES_FORMAT, "method": self.method, "per_view_poses": [dict(p) for p in self.poses]}
+        if self.warnings:
+            d["warnings"] = list(self.warnings)
+        return d
+
+
+def refine_per_view(meas: Measurements) -> PerViewResult:
     """Section 8: refine the pose of every view on its own (no rotation axis assumed).
 
     Each view's nine pose parameters (source in the phantom frame, detector orientation, D, Pu,
     Pv) are fitted to its markers, starting from the analytic single-view pose.
-    Returns one dict per view with the pose, its standard deviations and the RMS residual.
+
+    Returns
+    -------
+    PerViewResult
+        One pose per view with its standard deviations and the RMS residual.
     """
     ph = meas.phantom
     if isinstance(ph, PointPhantom):
         raise ConecalError("the per-view pose needs a phantom with six or more points (octahedron or point set)")
-    if not getattr(ph, "coordinates_known", True):
+    if not ph.coordinates_known:
         raise ConecalError("the per-view pose needs the phantom's point coordinates, which a phantom of unknown "
                            "coordinates does not give; calibrate without --method per-view (the points are fitted)")
+    design = ph.placed_points((0.0, 0.0, 0.0), np.eye(3))  # the points in the phantom's own frame
     out = []
     for v in meas.views:
         labels = [k for k in ph.labels if k in v.markers]
-        if isinstance(ph, Octahedron):
-            q = ph.offsets_mm
-        else:
-            q = np.array([ph.points[k] for k in labels])
+        q = np.array([design[k] for k in labels])
         obs = v.uv(labels)
         if obs.size <= 9:
             raise DegenerateConfigurationError(f"view at {v.angle_deg:g} deg: {obs.size} coordinates for 9 pose parameters")
@@ -68,4 +110,4 @@ def refine_per_view(meas: Measurements) -> list[dict]:
                     "std": {"source_in_phantom_mm": sd[:3].tolist(), "orientation_rad": sd[3:6].tolist(),
                             "sdd_mm": float(sd[6]), "principal_point_mm": sd[7:9].tolist()},
                     "rms_mm": float(np.sqrt((sol.fun**2).reshape(-1, 2).sum(1).mean()))})
-    return out
+    return PerViewResult(poses=tuple(out))
