@@ -355,7 +355,10 @@ def _held_entry(name: str, om: dict, fixed, fixed_values) -> dict:
 
 def _held_effect(lv: _Level, start_omega: dict, search, x, r, J, name: str, fixed, fixed_values) -> dict:
     """What a held tilt (beta) or central-plane row (Pv) does: how far the fitted parameters move per unit of it
-    (the others refitted, one more reconstruct-reproject), and what the data say of it when freed for one step."""
+    (the others refitted, one more reconstruct-reproject), and what the data say of it when freed for one step.
+
+    Taken on the coarsest level, after its Gauss-Newton steps: a sensitivity changes little with the resolution
+    and costs a sixteenth there."""
     h_name = "vc_mm" if name == "Pv_mm" else name
     aug = tuple(search) + (h_name,)
     if h_name == "vc_mm":  # the central plane's row as held (or where a caller's Pv puts it)
@@ -528,13 +531,14 @@ def calibrate_object(images: np.ndarray, angles_deg, det: DetectorGrid, start: S
         lv.corrections = int(corrections)
         lv.tick = (lambda: progress.update(1)) if progress is not None else None
         x, r, J, info = _gauss_newton(lv, start_omega, search, x, n_it)
+        seconds[f"level_{f}"] = time.perf_counter() - t0
+        if not per_level:  # what a held tilt or row would move: a sensitivity, taken where it is cheap
+            t0 = time.perf_counter()
+            held_info = [_held_effect(lv, start_omega, search, x, r, J, h, fixed, fixed_values)
+                         for h in ("beta_rad", "Pv_mm") if h in held]
+            seconds["held_effects"] = time.perf_counter() - t0
         per_level.append(np.array(x, float))
         consistency.append(info)
-        seconds[f"level_{f}"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    held_info = [_held_effect(lv, start_omega, search, x, r, J, h, fixed, fixed_values)
-                 for h in ("beta_rad", "Pv_mm") if h in held]
-    seconds["held_effects"] = time.perf_counter() - t0
     # the search vector's covariance, then that of the free Omega parameters (a linear map near x)
     cov_search = _sandwich(J, r, lv)
     if len(per_level) > 1:  # the change from the coarser level: the discretisation's error, added as a variance
