@@ -135,7 +135,7 @@ def fit_marker(image: np.ndarray, I0: float, pose: ViewPose, det: DetectorGrid, 
     adaptive = adaptive and not fit_size
     shape = _FittedShape(pose, det, marker, model, idx, adaptive, supersample)
     x, r, H, nfev, ok = _fit_with_ray_updates(model, shape, lambda x: model.residuals(x, idx, obs), x0, free,
-                                             tol, max_iter, adaptive)
+                                             tol, max_iter, adaptive, coarse=adaptive and marker.kind == "cone")
     dof = max(r.size - int(free.sum()), 1)
     chi2 = float((r @ r) / dof)
     counts = x[4] >= 50  # Poisson counts: chi-square about 1 for a good fit
@@ -219,17 +219,23 @@ class _FittedShape:
         return (R if self.marker.kind == "ball" else max(R, H)) / (abs(x[2]) * min(det.pitch_row, det.pitch_col))
 
 
-def _fit_with_ray_updates(model, shape, fun, x0, free, tol, max_iter, adaptive):
+def _fit_with_ray_updates(model, shape, fun, x0, free, tol, max_iter, adaptive, coarse=False):
     """Levenberg-Marquardt fits, the sub-pixel rays set again (up to twice) when the shadow moved
     or grew out of them; returns x, residuals, H, evaluations, converged.
 
     While the rays may still be set again, a run stops as soon as the shadow has moved out of
     them: a shadow modelled with too few rays near its edges converges slowly or not at all (a
-    cone's start from the line fit is 0.3-2 px off along its axis).
+    cone's start from the line fit is 0.3-2 px off along its axis). ``coarse``: two iterations
+    with one ray per pixel first (for such a start).
     """
-    model.set_rays(shape.levels(x0, tol, _GROW_PX))
-    x = x_rays = x0
-    nfev = 0
+    level = shape.levels(x0, tol, _GROW_PX)
+    x, nfev = x0, 0
+    if coarse:  # near the solution first with one ray per pixel, at a quarter of the rays' cost
+        model.set_rays(np.minimum(level, 1))
+        x, r, H, nfev, ok = levenberg_marquardt(fun, x0, free, max_iter=min(max_iter, 2), tol=_LM_TOL)
+        level = shape.levels(x, tol, _GROW_PX)
+    model.set_rays(level)
+    x_rays = x
 
     def moved(x, x_rays):
         return math.hypot(x[0] - x_rays[0], x[1] - x_rays[1]) + abs(shape.size_px(x) - shape.size_px(x_rays))
