@@ -11,6 +11,7 @@
    cores reads off as ``N * per_image / M + per_scan``.
 
     python benchmarks/bench_executors.py                   # as stored in docs/benchmarks/executors.txt
+                                                           # (3600 views of 128 x 128, 4 balls: a shared 2-core machine)
     python benchmarks/bench_executors.py --views 360       # quicker
 """
 
@@ -113,8 +114,8 @@ def one_core(folder: Path, n_px: int) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--views", type=int, default=3600)
-    ap.add_argument("--pixels", type=int, default=256, help="image side of the many-view scan (default 256)")
-    ap.add_argument("--balls", type=int, default=6)
+    ap.add_argument("--pixels", type=int, default=128, help="image side of the many-view scan (default 128)")
+    ap.add_argument("--balls", type=int, default=4)
     args = ap.parse_args()
     print(describe())
     with tempfile.TemporaryDirectory(prefix="conecal-bench-") as tmp:
