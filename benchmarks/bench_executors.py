@@ -2,9 +2,11 @@
 
 1. A simulated scan of 3600 views (a helix of balls; smaller images than a lab's, see the
    options), written to disk image by image as rendered (never all in memory), is calibrated
-   by :func:`conecal.calibrate_scan` on conecal's pool of two processes and on a Dask
-   ``LocalCluster`` of two worker processes (one thread each): the wall times, their ratio,
-   the peak memory (RSS) of each worker, and whether the geometries agree to the last bit.
+   by :func:`conecal.calibrate_scan` on conecal's pool of two processes, on a Dask
+   ``LocalCluster`` of two worker processes (one thread each), and on the pool again (the pool
+   runs bracket the Dask run: a shared machine's load drifts): the wall times, the ratio of
+   Dask's to the pool's mean, the peak memory (RSS) of each worker, and whether the geometries
+   agree to the last bit.
 2. Scans of 1024 x 1024 and 2048 x 2048 images (12 views, 12 balls) calibrated on one core:
    the time per image of the per-image stages (read and find, model fit) and the time of the
    per-scan stages (track and label, calibrations), so that the cost of N images on M
@@ -68,33 +70,39 @@ def pool_peaks(pool, n_workers: int) -> list[float]:
 
 
 def executors(manifest: str, n_views: int) -> None:
-    """Part 1: the same scan on conecal's pool and on a Dask LocalCluster."""
+    """Part 1: the same scan on conecal's pool, on a Dask LocalCluster, and on the pool again (the two pool runs
+    bracket the Dask run in time: on a shared machine the load drifts)."""
     import distributed
 
-    t0 = time.perf_counter()
     with process_pool(2) as pool:
-        ours = calibrate_scan(manifest, executor=pool, progress=False)
-        t_pool = time.perf_counter() - t0
-        peaks_pool = pool_peaks(pool, 2)
-    t0 = time.perf_counter()
-    with distributed.LocalCluster(n_workers=2, processes=True, threads_per_worker=1, dashboard_address=None,
-                                  silence_logs=40) as cluster, distributed.Client(cluster) as client:
-        t_start = time.perf_counter() - t0
         t0 = time.perf_counter()
-        dask = calibrate_scan(manifest, executor=client.get_executor(), progress=False)
-        t_dask = time.perf_counter() - t0
-        peaks_dask = sorted(client.run(_peak_rss_mb).values())
-    same = np.array_equal(np.asarray(ours.geometry.omega), np.asarray(dask.geometry.omega))
-    print(f"  {'stage':24s} {'pool (s)':>9s} {'Dask (s)':>9s}")
+        ours = calibrate_scan(manifest, executor=pool, progress=False)
+        t_pool = [time.perf_counter() - t0]
+        t0 = time.perf_counter()
+        with distributed.LocalCluster(n_workers=2, processes=True, threads_per_worker=1, dashboard_address=None,
+                                      silence_logs=40) as cluster, distributed.Client(cluster) as client:
+            t_start = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            dask = calibrate_scan(manifest, executor=client.get_executor(), progress=False)
+            t_dask = time.perf_counter() - t0
+            peaks_dask = sorted(client.run(_peak_rss_mb).values())
+        t0 = time.perf_counter()
+        again = calibrate_scan(manifest, executor=pool, progress=False)
+        t_pool.append(time.perf_counter() - t0)
+        peaks_pool = pool_peaks(pool, 2)
+    same = all(np.array_equal(np.asarray(ours.geometry.omega), np.asarray(x.geometry.omega)) for x in (dask, again))
+    print(f"  {'stage':24s} {'pool (s)':>9s} {'Dask (s)':>9s} {'pool (s)':>9s}")
     for k in ours.seconds:
-        print(f"  {k:24s} {ours.seconds[k]:9.2f} {dask.seconds[k]:9.2f}")
-    print(f"  {'total':24s} {t_pool:9.2f} {t_dask:9.2f}   Dask / pool = {t_dask / t_pool:.3f} (goal <= 1.2)")
+        print(f"  {k:24s} {ours.seconds[k]:9.2f} {dask.seconds[k]:9.2f} {again.seconds[k]:9.2f}")
+    mean_pool = sum(t_pool) / 2
+    print(f"  {'total':24s} {t_pool[0]:9.2f} {t_dask:9.2f} {t_pool[1]:9.2f}   Dask / pool = {t_dask / mean_pool:.3f} "
+          "(the pool's mean; goal <= 1.2)")
     print(f"  the cluster's start (not counted): {t_start:.1f} s")
     print(f"  peak memory per worker (RSS): pool {', '.join(f'{x:.0f}' for x in peaks_pool)} MB; "
           f"Dask {', '.join(f'{x:.0f}' for x in peaks_dask)} MB; this process {_peak_rss_mb():.0f} MB")
     n = sum(len(v.markers) for v in ours.measurements.views)
-    print(f"  {n} markers in {len(ours.measurements.views)} of {n_views} views; the same geometry on both "
-          f"executors, to the last bit: {same}; D error {ours.geometry.D_mm - TRUTH.D_mm:+.4f} mm "
+    print(f"  {n} markers in {len(ours.measurements.views)} of {n_views} views; the same geometry from the three runs, "
+          f"to the last bit: {same}; D error {ours.geometry.D_mm - TRUTH.D_mm:+.4f} mm "
           f"(std {ours.result.std['sdd_mm']:.4f} mm)")
 
 
