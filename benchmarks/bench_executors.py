@@ -55,18 +55,24 @@ def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def _pid_and_peak(_):
+def _cpu_s() -> float:
+    """The processor time this process has used (s), user and system: a worker's, run in one."""
+    r = resource.getrusage(resource.RUSAGE_SELF)
+    return r.ru_utime + r.ru_stime
+
+
+def _pid_peak_cpu(_):
     time.sleep(0.05)  # long enough for the other worker to take the next task
-    return os.getpid(), _peak_rss_mb()
+    return os.getpid(), _peak_rss_mb(), _cpu_s()
 
 
-def pool_peaks(pool, n_workers: int) -> list[float]:
-    """The peak RSS of each of a process pool's workers, asked until every worker has answered."""
+def pool_state(pool, n_workers: int) -> dict:
+    """pid -> (peak RSS in MB, processor time in s) of each of a pool's workers, asked until every one answered."""
     seen: dict = {}
     while len(seen) < n_workers:
-        for pid, mb in pool.map(_pid_and_peak, range(4 * n_workers)):
-            seen[pid] = mb
-    return [seen[k] for k in sorted(seen)]
+        for pid, mb, cpu in pool.map(_pid_peak_cpu, range(4 * n_workers)):
+            seen[pid] = (mb, cpu)
+    return seen
 
 
 def executors(manifest: str, n_views: int) -> None:
@@ -75,21 +81,27 @@ def executors(manifest: str, n_views: int) -> None:
     import distributed
 
     with process_pool(2) as pool:
+        cpu0 = sum(c for _, c in pool_state(pool, 2).values())
         t0 = time.perf_counter()
         ours = calibrate_scan(manifest, executor=pool, progress=False)
         t_pool = [time.perf_counter() - t0]
+        cpu1 = sum(c for _, c in pool_state(pool, 2).values())
         t0 = time.perf_counter()
         with distributed.LocalCluster(n_workers=2, processes=True, threads_per_worker=1, dashboard_address=None,
                                       silence_logs=40) as cluster, distributed.Client(cluster) as client:
             t_start = time.perf_counter() - t0
+            dcpu0 = sum(client.run(_cpu_s).values())
             t0 = time.perf_counter()
             dask = calibrate_scan(manifest, executor=client.get_executor(), progress=False)
             t_dask = time.perf_counter() - t0
+            dcpu = sum(client.run(_cpu_s).values()) - dcpu0
             peaks_dask = sorted(client.run(_peak_rss_mb).values())
         t0 = time.perf_counter()
         again = calibrate_scan(manifest, executor=pool, progress=False)
         t_pool.append(time.perf_counter() - t0)
-        peaks_pool = pool_peaks(pool, 2)
+        state = pool_state(pool, 2)
+        cpu2 = sum(c for _, c in state.values())
+        peaks_pool = [mb for mb, _ in state.values()]
     same = all(np.array_equal(np.asarray(ours.geometry.omega), np.asarray(x.geometry.omega)) for x in (dask, again))
     print(f"  {'stage':24s} {'pool (s)':>9s} {'Dask (s)':>9s} {'pool (s)':>9s}")
     for k in ours.seconds:
@@ -97,6 +109,8 @@ def executors(manifest: str, n_views: int) -> None:
     mean_pool = sum(t_pool) / 2
     print(f"  {'total':24s} {t_pool[0]:9.2f} {t_dask:9.2f} {t_pool[1]:9.2f}   Dask / pool = {t_dask / mean_pool:.3f} "
           "(the pool's mean; goal <= 1.2)")
+    print(f"  the workers' processor time: pool {cpu1 - cpu0:.1f} s, Dask {dcpu:.1f} s, pool {cpu2 - cpu1:.1f} s "
+          "(the work done, whatever the machine's load)")
     print(f"  the cluster's start (not counted): {t_start:.1f} s")
     print(f"  peak memory per worker (RSS): pool {', '.join(f'{x:.0f}' for x in peaks_pool)} MB; "
           f"Dask {', '.join(f'{x:.0f}' for x in peaks_dask)} MB; this process {_peak_rss_mb():.0f} MB")

@@ -159,7 +159,7 @@ def calibrate(meas: Measurements, method: str = "auto") -> CalibrationResult:
         if method is None:
             raise ConecalError(
                 "a 'points' phantom has no closed-form two-view solution in the paper; use the refinement "
-                "(conecal calibrate without --method, or conecal.calibration.refine.fit.refine)"
+                "(conecal calibrate without --method, or conecal.calibrate_best)"
             )
     m = ANALYTIC[method]
     if ph.kind not in m.kinds:
