@@ -142,3 +142,12 @@ def test_cli_reads_the_manifest_once(small_scan, tmp_path, monkeypatch, capsys):
                  "--history", str(tmp_path / "h.sqlite"), "--scanner", "lab", "--quiet", "--workers", "1"])
     assert code == 0, capsys.readouterr().err
     assert parsed.count(manifest) == 1
+
+
+def test_workers_and_executor_exclude_each_other(small_scan):
+    from concurrent.futures import ThreadPoolExecutor
+
+    from conecal.errors import ConecalError
+
+    with ThreadPoolExecutor(1) as ex, pytest.raises(ConecalError, match="exclude each other"):
+        calibrate_scan(small_scan, progress=False, executor=ex, workers=2)

@@ -367,6 +367,8 @@ def detect_scan(path, *, passes: int | None = None, progress: bool = False, loca
     """
     if localiser not in ("auto", "baseline", "model"):
         raise ConecalError(f"unknown localiser {localiser!r}; choose auto, baseline or model")
+    if executor is not None and workers is not None:
+        raise ConecalError("workers and an executor exclude each other: the executor has its own workers")
     scan = load_scan(path)
     det, ph, mk = scan.detector, scan.phantom, scan.marker
     nominal = nominal or nominal_of_manifest(scan.raw)
