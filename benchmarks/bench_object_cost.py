@@ -16,7 +16,7 @@ import math
 import numpy as np
 
 from bench_object_scan import simulate
-from conecal.calibration.object_scan import _geometry, _level, _residual, _search_start
+from conecal.calibration.object_scan_cost import build_level, geometry_of_search, residual, search_start
 from conecal.imaging.objects import random_object
 from conecal.model.detector import DetectorGrid
 from conecal.model.geometry import ScannerGeometry
@@ -28,12 +28,12 @@ SEARCH = ("beta_rad", "gamma_rad", "uc_mm", "vc_mm")
 
 def scan_cost(y, angles, det, truth, f, steps, z_oversample, corrections=1, filter_along="canonical", vc_off=0.7):
     om = {k: float(v) for k, v in zip(OMEGA_NAMES, truth.omega)}
-    x0 = _search_start(om, SEARCH)
-    lv = _level(y, det, _geometry(om, SEARCH, x0 + [0, 0, 0, vc_off]), np.radians(angles), f, 60, z_oversample)
+    x0 = search_start(om, SEARCH)
+    lv = build_level(y, det, geometry_of_search(om, SEARCH, x0 + [0, 0, 0, vc_off]), np.radians(angles), f, 60, z_oversample)
     lv.corrections, lv.filter_along = corrections, filter_along
 
     def cost(x):
-        r = _residual(lv, _geometry(om, SEARCH, x))
+        r = residual(lv, geometry_of_search(om, SEARCH, x))
         return float(np.sqrt(np.mean(r[:, lv.mask > 0] ** 2)))
 
     c0 = cost(x0)

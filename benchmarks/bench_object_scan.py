@@ -21,7 +21,8 @@ import time
 
 import numpy as np
 
-from conecal.calibration.object_scan import _omega, _search_start, calibrate_object
+from conecal.calibration.object_scan import calibrate_object
+from conecal.calibration.object_scan_cost import omega_of_search, search_start
 from conecal.imaging.objects import project_object, random_object
 from conecal.model.detector import DetectorGrid
 from conecal.model.geometry import ScannerGeometry
@@ -39,8 +40,8 @@ def truth_and_start(kind: str, det: DetectorGrid, rng):
                                    Pv_mm=rng.uniform(-1, 1) * 5 * det.pitch_row)
     om = {k: float(v) for k, v in zip(OMEGA_NAMES, g.omega)}
     s = rng.choice([-1.0, 1.0], 3)
-    q = _search_start(om, SEARCH) + [math.radians(0.8) * s[0], math.radians(0.6) * s[1], 2.5 * det.pitch_col * s[2], 0.0]
-    return g, ScannerGeometry.from_omega(**_omega(om, SEARCH, q))
+    q = search_start(om, SEARCH) + [math.radians(0.8) * s[0], math.radians(0.6) * s[1], 2.5 * det.pitch_col * s[2], 0.0]
+    return g, ScannerGeometry.from_omega(**omega_of_search(om, SEARCH, q))
 
 
 def simulate(g, det, obj, angles, rng, I0=1e4):
@@ -86,10 +87,10 @@ def baseline(y, angles, det, start):
     cors, centres = np.array(cors), np.array(centres)
     slope, cor0 = np.polyfit(centres - det.reference_px[0], cors, 1)
     om = {k: float(v) for k, v in zip(OMEGA_NAMES, start.omega)}
-    q = _search_start(om, SEARCH)
+    q = search_start(om, SEARCH)
     q[2] = (cor0 - det.reference_px[1]) * det.pitch_col  # where the axis meets the central row
     q[1] = math.atan(-slope * det.pitch_col / det.pitch_row)  # columns per row down: the axis's tilt
-    return ScannerGeometry.from_omega(**_omega(om, SEARCH, q))
+    return ScannerGeometry.from_omega(**omega_of_search(om, SEARCH, q))
 
 
 def kernel_timing(n: int = 128, n_views: int = 180) -> None:
@@ -205,7 +206,7 @@ def main(argv=None):
             gs = res.std.get("gamma_deg", float("nan"))
             # the centre of rotation: where the central ray meets the detector (Pu itself moves with the held beta)
             om = {k: float(v) for k, v in zip(OMEGA_NAMES, g.omega)}
-            pe = res.central_ray["point_mm"][0] - _search_start(om, ("uc_mm",))[0]
+            pe = res.central_ray["point_mm"][0] - search_start(om, ("uc_mm",))[0]
             ps = res.central_ray["std_mm"][0]
             lv = " + ".join(f"{v:.0f}" for k, v in res.seconds.items() if k.startswith("level"))
             print(f"{seed:4d}  {r0[0]:7.2f}   {r1[0]:8.3f} / {r1[1]:6.3f}       {rb[0]:8.3f} / {rb[1]:6.3f}       "

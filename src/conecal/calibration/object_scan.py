@@ -55,14 +55,16 @@ import time
 
 import numpy as np
 
+from conecal.calibration.object_scan_cost import (Level, build_level, geometry_of_search, omega_of_search,
+                                                  pixel_weights, residual, search_start)
 from conecal.errors import ConecalError, InconsistentDataError
-from conecal.imaging.circular import Rig, Volume, fan_weights, fdk, forward_project
+from conecal.imaging.circular import Rig, fdk
 from conecal.io.formats import geometry_to_dict
 from conecal.model.detector import DetectorGrid
-from conecal.model.geometry import R_scanner2det, ScannerGeometry
+from conecal.model.geometry import ScannerGeometry
 from conecal.model.parameters import OMEGA_NAMES, OUTPUT_KEYS, entry_vector, file_values, output_names, reported_name
 
-__all__ = ["FREE_DEFAULT", "FREE_OPTIONAL", "ObjectCalibration", "calibrate_object", "downsample", "preview_slices"]
+__all__ = ["FREE_DEFAULT", "FREE_OPTIONAL", "ObjectCalibration", "calibrate_object", "preview_slices"]
 
 #: The fit parameters an object scan determines by default (``OMEGA_NAMES``), and those it can try.
 FREE_DEFAULT = ("gamma_rad", "Pu_mm")
@@ -151,176 +153,19 @@ class ObjectCalibration:
         return d
 
 
-def downsample(images: np.ndarray, det: DetectorGrid, f: int) -> tuple[np.ndarray, DetectorGrid]:
-    """Block means of ``f`` x ``f`` pixels and the detector grid of the result (same physical frame)."""
-    if f == 1:
-        return np.asarray(images, np.float32), det
-    nv, nr, nc = images.shape
-    r, c = nr // f, nc // f
-    small = images[:, :r * f, :c * f].reshape(nv, r, f, c, f).mean(axis=(2, 4), dtype=np.float32)
-    rr, rc = det.reference_px
-    g = DetectorGrid(shape=(r, c), pixel_pitch_mm=(det.pitch_row * f, det.pitch_col * f),
-                     reference_px=((rr + 0.5) / f - 0.5, (rc + 0.5) / f - 0.5))
-    return small, g
-
-
-def _frame(g: ScannerGeometry):
-    """(F, e_s, e_perp, sod): the source, the unit vector from the axis to the source, the canonical u axis."""
-    F = g.source
-    sod = float(np.hypot(F[0], F[1]))
-    e_s = np.array([F[0], F[1], 0.0]) / sod
-    e_p = np.array([-e_s[1], e_s[0], 0.0])
-    return F, e_s, e_p, sod
-
-
-def _canonical_of_pixels(g: ScannerGeometry, det: DetectorGrid, rows, cols):
-    """Canonical (u, v) of real detector pixel positions (stage angle 0)."""
-    F, e_s, e_p, _ = _frame(g)
-    X = det.pixel_position(g.pose(0.0), rows, cols) - F
-    L = -(X @ e_s)
-    return g.D_mm * (X @ e_p) / L, g.D_mm * X[..., 2] / L
-
-
-def _footprint(g: ScannerGeometry, det: DetectorGrid, margin_px: float = 2.0):
-    """Canonical (u, v) of every pixel, and the ranges of u and v every row and column measures."""
-    r, c = np.mgrid[0:det.shape[0], 0:det.shape[1]].astype(float)
-    u, v = _canonical_of_pixels(g, det, r, c)
-    u_lo = u[:, 0].max() + margin_px * det.pitch_col  # u grows with the column (gamma well below 90 deg)
-    u_hi = u[:, -1].min() - margin_px * det.pitch_col
-    v_hi = v[0, :].min() - margin_px * det.pitch_row
-    v_lo = v[-1, :].max() + margin_px * det.pitch_row
-    if not (u_lo < 0 < u_hi):
-        raise InconsistentDataError("the rotation axis does not project onto the detector with the start geometry; "
-                                    "an object scan needs the axis in the field of view (check the start's Pu)")
-    if not v_lo < v_hi:
-        raise InconsistentDataError("the detector is too small for an object scan")
-    return u, v, (u_lo, u_hi), (v_lo, v_hi)
-
-
-@dataclass
-class _Level:
-    """Everything of one resolution level that does not change with the pose."""
-
-    images: np.ndarray
-    det: DetectorGrid
-    volume: Volume
-    u_range: tuple
-    mask: np.ndarray
-    theta: np.ndarray
-    residual_views: np.ndarray
-    downsample: int
-    corrections: int = 1
-    filter_along: str = "canonical"
-    tick: object = None
-
-
-def _level(images, det, g, angles_rad, f, max_residual_views, z_oversample: int = 2) -> _Level:
-    small, d = downsample(images, det, f)
-    u, v, (u_lo, u_hi), (v_lo, v_hi) = _footprint(g, d)
-    sod = _frame(g)[3]
-    D = g.D_mm
-    s = d.pitch_col * sod / D  # a pixel at the axis
-    radius = sod * math.sin(math.atan(max(-u_lo, u_hi) / D))
-    sz = s / z_oversample
-    nz = int(round((v_hi - v_lo) * sod / D / sz)) + 1
-    z0 = 0.5 * (v_hi + v_lo) * sod / D
-    n_xy = 2 * int(math.ceil(radius / s)) + 1
-    vol = Volume(shape=(nz, n_xy, n_xy), voxel_mm=s, radius_mm=radius, z0_mm=z0, voxel_z_mm=sz)
-    # (voxels half a pixel high: horizontal rays would otherwise see a blur that depends on where
-    # the central plane falls between two slices, enough to mislead the vertical position)
-    # rays that cross only voxels every view sees: |v| shrinks by (sod - R) / (sod + R)
-    shrink = (sod - radius) / (sod + radius)
-    mask = ((v <= v_hi * shrink) & (v >= v_lo * shrink) & (u >= u_lo) & (u <= u_hi)).astype(np.float32)
-    if mask.sum() < 100:
-        raise InconsistentDataError("too few detector rows see the whole object in every view; an object scan "
-                                    "needs a cone angle the object leaves rows for (or a taller detector)")
-    theta = np.asarray(angles_rad, float)
-    step = max(1, int(math.ceil(theta.size / max_residual_views)))
-    return _Level(small, d, vol, (u_lo, u_hi), mask, theta, np.arange(0, theta.size, step), f)
-
-
-def _pixel_weights(lv: _Level, g: ScannerGeometry) -> np.ndarray:
-    """FDK's cosine weight times the redundancy weight of every pixel, for geometry ``g``."""
-    r, c = np.mgrid[0:lv.det.shape[0], 0:lv.det.shape[1]].astype(float)
-    u, v = _canonical_of_pixels(g, lv.det, r, c)
-    D = g.D_mm
-    return (D / np.sqrt(D * D + u * u + v * v) * fan_weights(u, lv.u_range, lv.det.pitch_col)).astype(np.float32)
-
-
-def _central_ray_offset(om: dict) -> np.ndarray:
-    """(u, v) of the central ray's point on the detector minus the principal point (Pu, Pv)."""
-    e_s = np.array([om["Fx_mm"], om["Fy_mm"], 0.0]) / math.hypot(om["Fx_mm"], om["Fy_mm"])
-    d = R_scanner2det(om["beta_rad"], om["gamma_rad"]) @ (-e_s)  # towards the axis, detector components
-    return om["D_mm"] * d[1:] / (-d[0])  # eqs. (5)-(6) for a point on the ray
-
-
-def _search_start(start_omega: dict, names) -> np.ndarray:
-    """The search vector of the start: beta, gamma and the central ray's point (uc, vc) for Pu, Pv."""
-    off = _central_ray_offset(start_omega)
-    val = {"uc_mm": start_omega["Pu_mm"] + off[0], "vc_mm": start_omega["Pv_mm"] + off[1],
-           "beta_rad": start_omega["beta_rad"], "gamma_rad": start_omega["gamma_rad"]}
-    return np.array([val[n] for n in names], float)
-
-
-def _omega(start_omega: dict, names, x) -> dict:
-    """Omega of a search vector (Omega names, or ``uc_mm``/``vc_mm`` for the central ray's point)."""
-    om = dict(start_omega)
-    q = dict(zip(names, (float(v) for v in x)))
-    om.update({n: q[n] for n in OMEGA_NAMES if n in q})  # Omega's own names as they are
-    off = _central_ray_offset(om)
-    if "uc_mm" in q:
-        om["Pu_mm"] = q["uc_mm"] - off[0]
-    if "vc_mm" in q:
-        om["Pv_mm"] = q["vc_mm"] - off[1]
-    elif "vc_hold_mm" in om:  # Pv held by default: the central plane's row stays where the start has it
-        om["Pv_mm"] = om["vc_hold_mm"] - off[1]
-    om.pop("vc_hold_mm", None)
-    return om
-
-
-def _geometry(start_omega: dict, names, x) -> ScannerGeometry:
-    return ScannerGeometry.from_omega(**_omega(start_omega, names, x))
-
-
-def _reconstruct(lv: _Level, g: ScannerGeometry, rig: Rig) -> np.ndarray:
-    """FDK of the level's images with geometry ``g``, then ``lv.corrections`` steps x += F W (y - A x).
-
-    FDK alone is exact only in the central plane; its cone-beam error depends on the geometry
-    tried and moves the cost's optimum (on an offset detector gamma by 0.3 deg). Each step
-    reprojects every view and reconstructs the difference (iterative FDK); one removes most of it.
-    """
-    w = _pixel_weights(lv, g)
-    x = fdk(lv.images, rig, lv.theta, lv.volume, w, lv.filter_along)
-    for _ in range(lv.corrections):
-        x += fdk(lv.images - forward_project(x, lv.volume, rig, lv.det.shape, lv.theta),
-                 rig, lv.theta, lv.volume, w, lv.filter_along)
-    return x
-
-
-def _residual(lv: _Level, g: ScannerGeometry) -> np.ndarray:
-    """m * (y - A x) on the residual views, x the reconstruction: the inconsistency for geometry ``g``."""
-    rig = Rig.of(g, lv.det)
-    x = _reconstruct(lv, g, rig)
-    k = lv.residual_views
-    yh = forward_project(x, lv.volume, rig, lv.det.shape, lv.theta[k])
-    if lv.tick is not None:
-        lv.tick()
-    return (lv.images[k] - yh) * lv.mask
-
-
 def _jacobian(lv, start_omega, names, x, r0):
     cols = []
     for i, n in enumerate(names):
         h = _STEP[n] * (lv.det.pitch_col if n.endswith("_mm") else 1.0)
         xi = np.array(x, float)
         xi[i] += h
-        cols.append(((_residual(lv, _geometry(start_omega, names, xi)) - r0) / h).ravel())
+        cols.append(((residual(lv, geometry_of_search(start_omega, names, xi)) - r0) / h).ravel())
     return np.stack(cols, 1)
 
 
 def _gauss_newton(lv, start_omega, names, x, iterations, tol_px=0.002):
     """Gauss-Newton on one level; the Jacobian at the first step is kept (the pose enters only through a resampling)."""
-    r = _residual(lv, _geometry(start_omega, names, x))
+    r = residual(lv, geometry_of_search(start_omega, names, x))
     rms0 = float(np.sqrt(np.mean(r[:, lv.mask > 0] ** 2)))
     J = _jacobian(lv, start_omega, names, x, r)
     cost = float(np.sum(r * r))
@@ -329,7 +174,7 @@ def _gauss_newton(lv, start_omega, names, x, iterations, tol_px=0.002):
         step = np.linalg.lstsq(J, -r.ravel(), rcond=None)[0]
         for _ in range(6):
             xn = np.asarray(x) + step
-            rn = _residual(lv, _geometry(start_omega, names, xn))
+            rn = residual(lv, geometry_of_search(start_omega, names, xn))
             cn = float(np.sum(rn * rn))
             if cn <= cost:
                 break
@@ -353,7 +198,7 @@ def _held_entry(name: str, om: dict, fixed, fixed_values) -> dict:
             "testable": False, "freed_value": None, "freed_std": None, "contradicted": False, "effect_per_unit": None}
 
 
-def _held_effect(lv: _Level, start_omega: dict, search, x, r, J, name: str, fixed, fixed_values) -> dict:
+def _held_effect(lv: Level, start_omega: dict, search, x, r, J, name: str, fixed, fixed_values) -> dict:
     """What a held tilt (beta) or central-plane row (Pv) does: how far the fitted parameters move per unit of it
     (the others refitted, one more reconstruct-reproject), and what the data say of it when freed for one step.
 
@@ -362,22 +207,22 @@ def _held_effect(lv: _Level, start_omega: dict, search, x, r, J, name: str, fixe
     h_name = "vc_mm" if name == "Pv_mm" else name
     aug = tuple(search) + (h_name,)
     if h_name == "vc_mm":  # the central plane's row as held (or where a caller's Pv puts it)
-        x_h = float(start_omega.get("vc_hold_mm", _search_start(start_omega, ("vc_mm",))[0]))
+        x_h = float(start_omega.get("vc_hold_mm", search_start(start_omega, ("vc_mm",))[0]))
     else:
         x_h = float(start_omega[name])
     xa = np.r_[x, x_h]
     step = _STEP[h_name] * (lv.det.pitch_col if h_name.endswith("_mm") else 1.0)
     xs = xa.copy()
     xs[-1] += step
-    j_h = ((_residual(lv, _geometry(start_omega, aug, xs)) - r) / step).ravel()
+    j_h = ((residual(lv, geometry_of_search(start_omega, aug, xs)) - r) / step).ravel()
     dx = -np.linalg.lstsq(J, j_h, rcond=None)[0]  # the free ones' move per unit of the held one
     Ja = np.column_stack([J, j_h])
     freed = xa + np.linalg.lstsq(Ja, -r.ravel(), rcond=None)[0]
     freed_std = float(np.sqrt(max(_sandwich(Ja, r, lv)[-1, -1], 0.0)))
     rep, scale = _REPORTED[name]
     unit = math.pi / 180 if name.endswith("_rad") else 1.0  # one degree or one mm
-    om0 = _omega(start_omega, aug, xa)
-    om1 = _omega(start_omega, aug, np.r_[x + dx * unit * 1e-3, x_h + unit * 1e-3])
+    om0 = omega_of_search(start_omega, aug, xa)
+    om1 = omega_of_search(start_omega, aug, np.r_[x + dx * unit * 1e-3, x_h + unit * 1e-3])
     effect = {_REPORTED[n][0]: (om1[n] - om0[n]) * _REPORTED[n][1] / 1e-3 for n in OMEGA_NAMES
               if n != name and n in om0 and abs(om1[n] - om0[n]) > 1e-12}
     if name == "Pv_mm":  # the held quantity is the central plane's row; Pv itself is what moves with it
@@ -409,7 +254,7 @@ def _blocks(psi_residual: np.ndarray, n_blocks: int = 12) -> np.ndarray:
     return np.minimum((a / math.pi * n_blocks).astype(int), n_blocks - 1)
 
 
-def _sandwich(J: np.ndarray, r: np.ndarray, lv: _Level) -> np.ndarray:
+def _sandwich(J: np.ndarray, r: np.ndarray, lv: Level) -> np.ndarray:
     """H^-1 B H^-1 with B from blocks of views (see the module's docstring)."""
     nv = r.shape[0]
     Jv = J.reshape(nv, -1, J.shape[1])
@@ -432,13 +277,13 @@ def _file_values(g: ScannerGeometry) -> np.ndarray:
 def _propagate(start_omega, names, x, cov) -> tuple[dict, np.ndarray, list]:
     """Std and covariance of the geometry file's keys from the free parameters' covariance."""
     order = output_names()[:-3]
-    base = _file_values(_geometry(start_omega, names, x))
+    base = _file_values(geometry_of_search(start_omega, names, x))
     G = np.zeros((len(order), len(names)))
     for i in range(len(names)):
         h = 1e-6
         xi = np.array(x, float)
         xi[i] += h
-        G[:, i] = (_file_values(_geometry(start_omega, names, xi)) - base) / h
+        G[:, i] = (_file_values(geometry_of_search(start_omega, names, xi)) - base) / h
     C = G @ cov @ G.T
     sd = np.sqrt(np.clip(np.diag(C), 0, None))
     depends = np.any(np.abs(G) > 1e-5, axis=1)  # numerical noise of the differences is ~1e-8
@@ -515,8 +360,8 @@ def calibrate_object(images: np.ndarray, angles_deg, det: DetectorGrid, start: S
     held = tuple(n for n in OMEGA_NAMES if n not in names)
     search = tuple(_SEARCH_NAME[n] for n in names)
     if "Pv_mm" in held and "Pv_mm" not in fixed and "Pv_mm" not in fixed_values:
-        start_omega["vc_hold_mm"] = float(_search_start(start_omega, ("vc_mm",))[0])
-    x = _search_start(start_omega, search)
+        start_omega["vc_hold_mm"] = float(search_start(start_omega, ("vc_mm",))[0])
+    x = search_start(start_omega, search)
     g_start = ScannerGeometry.from_omega(**{k: v for k, v in start_omega.items() if k in OMEGA_NAMES})
     seconds, consistency, per_level = {}, [], []
     lv = None
@@ -526,7 +371,7 @@ def calibrate_object(images: np.ndarray, angles_deg, det: DetectorGrid, start: S
         progress.refresh()
     for f, n_it in zip(levels, iterations):
         t0 = time.perf_counter()
-        lv = _level(images, det, _geometry(start_omega, search, x), np.radians(angles), f, max_residual_views,
+        lv = build_level(images, det, geometry_of_search(start_omega, search, x), np.radians(angles), f, max_residual_views,
                     z_oversample=2 if "vc_mm" in search else 1)
         lv.corrections = int(corrections)
         lv.tick = (lambda: progress.update(1)) if progress is not None else None
@@ -549,7 +394,7 @@ def calibrate_object(images: np.ndarray, angles_deg, det: DetectorGrid, start: S
     cov = cov_fit * np.outer(scale, scale)
     sd = np.sqrt(np.clip(np.diag(cov), 0, None))
     corr = cov / np.where(np.outer(sd, sd) > 0, np.outer(sd, sd), 1.0)
-    om = _omega(start_omega, search, x)
+    om = omega_of_search(start_omega, search, x)
     x_omega = np.array([om[n] for n in names])
     file_std, file_cov, order = _propagate(om, names, x_omega, cov_fit)
     g = ScannerGeometry.from_omega(**om)
@@ -562,7 +407,7 @@ def calibrate_object(images: np.ndarray, angles_deg, det: DetectorGrid, start: S
                             correlation=corr, file_std=file_std, file_covariance=file_cov, file_covariance_order=order,
                             consistency=consistency, warnings=warnings, seconds=seconds, n_views=int(angles.size))
     res.held = [_held_entry(n, om, fixed, fixed_values) for n in held if n not in ("beta_rad", "Pv_mm")] + held_info
-    res.central_ray = {"point_mm": [float(v) for v in _search_start(om, ("uc_mm", "vc_mm"))],
+    res.central_ray = {"point_mm": [float(v) for v in search_start(om, ("uc_mm", "vc_mm"))],
                        "std_mm": [float(sd_search[search.index(n)]) if n in search else None for n in ("uc_mm", "vc_mm")]}
     return res
 
@@ -570,7 +415,7 @@ def calibrate_object(images: np.ndarray, angles_deg, det: DetectorGrid, start: S
 def _search_to_omega_jacobian(start_omega, search, x, names) -> np.ndarray:
     """d(free Omega values)/d(search vector), by differences."""
     def values(v):
-        om = _omega(start_omega, search, v)
+        om = omega_of_search(start_omega, search, v)
         return np.array([om[n] for n in names])
 
     base = values(x)
@@ -632,8 +477,8 @@ def preview_slices(images: np.ndarray, angles_deg, det: DetectorGrid, geometry: 
     dict with ``axial`` (y, x) at z = 0 (or the nearest slice), ``vertical`` (z, x) at y = 0, and
     ``voxel_mm``.
     """
-    lv = _level(np.asarray(images), det, geometry, np.radians(np.asarray(angles_deg, float)), downsample_by, 1 << 30)
-    x = fdk(lv.images, Rig.of(geometry, lv.det), lv.theta, lv.volume, _pixel_weights(lv, geometry))
+    lv = build_level(np.asarray(images), det, geometry, np.radians(np.asarray(angles_deg, float)), downsample_by, 1 << 30)
+    x = fdk(lv.images, Rig.of(geometry, lv.det), lv.theta, lv.volume, pixel_weights(lv, geometry))
     zs, ys, _ = lv.volume.axes()
     iz = int(np.argmin(np.abs(zs)))
     return {"axial": x[iz], "vertical": x[:, ys.size // 2, :], "voxel_mm": lv.volume.voxel_mm}
