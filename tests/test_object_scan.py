@@ -136,7 +136,7 @@ def test_object_scan_on_an_offset_detector():
     y, angles = _scan(truth, det, obj, 120, seed=7)
     start = _moved(truth, du_mm=-2.5 * 1.6, dgamma_deg=0.6)
     res = calibrate_object(y, angles, det, start)
-    assert res.free == ("gamma_rad", "Pu_mm") and not any("offset" in w for w in res.warnings)
+    assert res.free == ("gamma_rad", "Pu_mm") and res.warnings[0].startswith("offset detector (half fan)")
     assert _projection_rms_px(truth, start, det, 25, 12, angles) > 2.0
     assert _projection_rms_px(truth, res.geometry, det, 25, 12, angles) < 0.15  # 0.036 measured
     t, e = truth.parameters(), res.geometry.parameters()

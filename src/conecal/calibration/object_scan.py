@@ -55,7 +55,7 @@ import time
 
 import numpy as np
 
-from conecal.calibration.object_scan_cost import (Level, build_level, geometry_of_search, omega_of_search,
+from conecal.calibration.object_scan_cost import (Level, build_level, canonical_of_pixels, geometry_of_search, omega_of_search,
                                                   pixel_weights, residual, search_start)
 from conecal.errors import ConecalError, InconsistentDataError
 from conecal.imaging.circular import Rig, fdk
@@ -64,7 +64,7 @@ from conecal.model.detector import DetectorGrid
 from conecal.model.geometry import ScannerGeometry
 from conecal.model.parameters import OMEGA_NAMES, OUTPUT_KEYS, entry_vector, file_values, output_names, reported_name
 
-__all__ = ["FREE_DEFAULT", "FREE_OPTIONAL", "ObjectCalibration", "calibrate_object", "preview_slices"]
+__all__ = ["FREE_DEFAULT", "FREE_OPTIONAL", "OFFSET_CAUTION", "ObjectCalibration", "calibrate_object", "preview_slices"]
 
 #: The fit parameters an object scan determines by default (``OMEGA_NAMES``), and those it can try.
 FREE_DEFAULT = ("gamma_rad", "Pu_mm")
@@ -73,6 +73,10 @@ FREE_OPTIONAL = ("beta_rad", "Pv_mm")
 #: the source, perpendicular to the axis, through it) meets the detector. With it held, beta is a
 #: tilt about that point; with Pu and Pv held, beta would also shift the image by D times the angle.
 _SEARCH_NAME = {"Pu_mm": "uc_mm", "Pv_mm": "vc_mm", "beta_rad": "beta_rad", "gamma_rad": "gamma_rad"}
+#: The warning on an offset detector (half fan), where the method is not robust yet.
+OFFSET_CAUTION = ("offset detector (half fan): on simulated half-fan scans this method's gamma was off by 4 to 9 "
+                  "times its std on 2 scans of 8 and its geometry 0.87 px RMS off on another "
+                  "(docs/object-scans.md): check the result, e.g. with a reconstruction")
 #: Why each held parameter is held.
 _HELD_WHY = {"beta_rad": "seen only through the cone-beam parallax; this method's own error at the resolution it "
                          "works at exceeds what the data give (free it with --free beta_deg)",
@@ -401,6 +405,8 @@ def calibrate_object(images: np.ndarray, angles_deg, det: DetectorGrid, start: S
     sd_search = np.sqrt(np.clip(np.diag(cov_search), 0, None))
     warnings = _warnings(held, names, corr, consistency, fixed, fixed_values)
     warnings += [w for w in (_held_warning(h) for h in held_info) if w]
+    if _is_offset(det, g_start):
+        warnings.insert(0, OFFSET_CAUTION)
     seconds["total"] = time.perf_counter() - t_all
     res = ObjectCalibration(geometry=g, start=g_start, free=names, fixed=held,
                             std={_REPORTED[n][0]: float(s) for n, s in zip(names, sd)}, covariance=cov,
@@ -425,6 +431,14 @@ def _search_to_omega_jacobian(start_omega, search, x, names) -> np.ndarray:
         xj[j] += 1e-7
         T[:, j] = (values(xj) - base) / 1e-7
     return T
+
+
+def _is_offset(det: DetectorGrid, g: ScannerGeometry) -> bool:
+    """Whether the axis projects so far off the detector's centre that one side sees less than half the other's width."""
+    r = np.array([det.center_px[0]])
+    u_left = canonical_of_pixels(g, det, r, np.array([0.0]))[0][0]
+    u_right = canonical_of_pixels(g, det, r, np.array([det.shape[1] - 1.0]))[0][0]
+    return min(-u_left, u_right) < 0.5 * max(-u_left, u_right)
 
 
 def _check_inputs(images, angles, det):
