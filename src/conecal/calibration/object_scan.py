@@ -74,8 +74,8 @@ FREE_OPTIONAL = ("beta_rad", "Pv_mm")
 #: tilt about that point; with Pu and Pv held, beta would also shift the image by D times the angle.
 _SEARCH_NAME = {"Pu_mm": "uc_mm", "Pv_mm": "vc_mm", "beta_rad": "beta_rad", "gamma_rad": "gamma_rad"}
 #: The warning on an offset detector (half fan), where the method is not robust yet.
-OFFSET_CAUTION = ("offset detector (half fan): on simulated half-fan scans this method's gamma was off by 4 to 9 "
-                  "times its std on 2 scans of 8 and its geometry 0.87 px RMS off on another "
+OFFSET_CAUTION = ("offset detector (half fan): on simulated half-fan scans a fitted parameter of this method was "
+                  "off by 3.8 to 9 times its std on 3 scans of 8 and the geometry 0.87 px RMS off on another "
                   "(docs/object-scans.md): check the result, e.g. with a reconstruction")
 #: Why each held parameter is held.
 _HELD_WHY = {"beta_rad": "seen only through the cone-beam parallax; this method's own error at the resolution it "
