@@ -317,6 +317,31 @@ def fdk(images: np.ndarray, rig: Rig, angles_rad, volume: Volume, weights: np.nd
     return out
 
 
+@numba.njit(fastmath=True, cache=True, inline="always")
+def _ray(cos_a, sin_a, F, O, ec, er, k, r, c, radius):
+    """The ray of pixel (r, c) at view k in the object's frame: origin, unit direction, its entry and exit
+    of the reconstructed cylinder (t1 < t0 when it misses)."""
+    ca, sa = cos_a[k], -sin_a[k]  # the scanner turned by minus the stage angle
+    ox = ca * F[0] - sa * F[1]
+    oy = sa * F[0] + ca * F[1]
+    dx0 = O[0] + c * ec[0] + r * er[0] - F[0]
+    dy0 = O[1] + c * ec[1] + r * er[1] - F[1]
+    dz = O[2] + c * ec[2] + r * er[2] - F[2]
+    dx = ca * dx0 - sa * dy0
+    dy = sa * dx0 + ca * dy0
+    norm = math.sqrt(dx * dx + dy * dy + dz * dz)
+    dx /= norm
+    dy /= norm
+    dz /= norm
+    a = dx * dx + dy * dy
+    b = ox * dx + oy * dy
+    disc = b * b - a * (ox * ox + oy * oy - radius * radius)
+    if disc <= 0 or a < 1e-12:
+        return ox, oy, F[2], dx, dy, dz, 0.0, -1.0
+    sq = math.sqrt(disc)
+    return ox, oy, F[2], dx, dy, dz, (-b - sq) / a, (-b + sq) / a
+
+
 @numba.njit(parallel=True, fastmath=True, cache=True)
 def _project(vol, cos_a, sin_a, F, O, ec, er, z_lo, s, sz, radius, step, out):
     nv, nr, nc = out.shape
@@ -326,31 +351,11 @@ def _project(vol, cos_a, sin_a, F, O, ec, er, z_lo, s, sz, radius, step, out):
     for job in numba.prange(nv * nr):
         k = job // nr
         r = job % nr
-        ca, sa = cos_a[k], -sin_a[k]  # the scanner turned by minus the stage angle
-        ox = ca * F[0] - sa * F[1]
-        oy = sa * F[0] + ca * F[1]
-        oz = F[2]
         for c in range(nc):
-            px0 = O[0] + c * ec[0] + r * er[0]
-            py0 = O[1] + c * ec[1] + r * er[1]
-            pz0 = O[2] + c * ec[2] + r * er[2]
-            dx0, dy0, dz = px0 - F[0], py0 - F[1], pz0 - F[2]
-            dx = ca * dx0 - sa * dy0
-            dy = sa * dx0 + ca * dy0
-            norm = math.sqrt(dx * dx + dy * dy + dz * dz)
-            dx /= norm
-            dy /= norm
-            dz /= norm
-            a = dx * dx + dy * dy
-            b = ox * dx + oy * dy
-            cc = ox * ox + oy * oy - radius * radius
-            disc = b * b - a * cc
-            if disc <= 0 or a < 1e-12:
+            ox, oy, oz, dx, dy, dz, t0, t1 = _ray(cos_a, sin_a, F, O, ec, er, k, r, c, radius)
+            if t1 <= t0:
                 out[k, r, c] = 0.0
                 continue
-            sq = math.sqrt(disc)
-            t0 = (-b - sq) / a
-            t1 = (-b + sq) / a
             n = int((t1 - t0) / step) + 1
             acc = 0.0
             for i in range(n):
@@ -383,31 +388,11 @@ def _project_joseph(vol, cos_a, sin_a, F, O, ec, er, z_lo, s, sz, radius, out):
     for job in numba.prange(nv * nr):
         k = job // nr
         r = job % nr
-        ca, sa = cos_a[k], -sin_a[k]  # the scanner turned by minus the stage angle
-        ox = ca * F[0] - sa * F[1]
-        oy = sa * F[0] + ca * F[1]
-        oz = F[2]
         for c in range(nc):
-            px0 = O[0] + c * ec[0] + r * er[0]
-            py0 = O[1] + c * ec[1] + r * er[1]
-            pz0 = O[2] + c * ec[2] + r * er[2]
-            dx0, dy0, dz = px0 - F[0], py0 - F[1], pz0 - F[2]
-            dx = ca * dx0 - sa * dy0
-            dy = sa * dx0 + ca * dy0
-            norm = math.sqrt(dx * dx + dy * dy + dz * dz)
-            dx /= norm
-            dy /= norm
-            dz /= norm
-            a = dx * dx + dy * dy
-            b = ox * dx + oy * dy
-            cc = ox * ox + oy * oy - radius * radius
-            disc = b * b - a * cc
-            if disc <= 0 or a < 1e-12:
+            ox, oy, oz, dx, dy, dz, t0, t1 = _ray(cos_a, sin_a, F, O, ec, er, k, r, c, radius)
+            if t1 <= t0:
                 out[k, r, c] = 0.0
                 continue
-            sq = math.sqrt(disc)
-            t0 = (-b - sq) / a
-            t1 = (-b + sq) / a
             # Joseph: one sample per slice across the dominant direction, bilinear in the other two
             along_x = abs(dx) >= abs(dy)
             d_main = dx if along_x else dy
