@@ -81,6 +81,9 @@ class ScanCalibration:
         The scan as read (and as calibrated: its stage angles negated when they were).
     problem : str or None
         Why the fit cannot be trusted, when ``force`` kept it anyway.
+    extra : dict
+        An object scan's ``angles_deg`` (as calibrated) and ``line_integrals`` (the images as
+        the calibration used them; the report reconstructs them, so they are not read twice).
     """
 
     geometry: ScannerGeometry | None
@@ -350,4 +353,4 @@ def _calibrate_object_scan(scan: Scan, fix, start, free, negate: bool, progress:
     images_scan = scan if not negate else negated_scan(scan)
     return ScanCalibration(geometry=res.geometry, result=res, measurements=None, detection=None,
                            warnings=tuple(res.warnings), seconds=seconds, scan=images_scan,
-                           extra={"angles_deg": np.asarray(angles, dtype=float)})
+                           extra={"angles_deg": np.asarray(angles, dtype=float), "line_integrals": images})

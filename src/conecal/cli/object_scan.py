@@ -62,7 +62,7 @@ def write_object_calibration(args, cal) -> int:
             from conecal.report.object_scan import object_report_writer
 
             outs.add(args.report, object_report_writer(args.report, res, cal.scan, cal.extra["angles_deg"],
-                                                        command=calibrate_command(args)))
+                                                        cal.extra["line_integrals"], command=calibrate_command(args)))
     for f in (args.output, args.report):
         if f:
             print(f"wrote {f}")

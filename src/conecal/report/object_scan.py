@@ -75,15 +75,15 @@ def object_report_html(res, figure_b64: str, *, command: str | None = None) -> s
         written=_dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"))
 
 
-def object_report_writer(path, res, scan, angles_deg, *, command: str | None = None, images=None):
-    """A writer for :class:`~conecal.io.safe.OutputSet`: ``.html`` (self-contained), ``.png`` or ``.pdf``."""
+def object_report_writer(path, res, scan, angles_deg, images, *, command: str | None = None):
+    """A writer for :class:`~conecal.io.safe.OutputSet`: ``.html`` (self-contained), ``.png`` or ``.pdf``.
+
+    ``images`` are the line integrals the calibration used (``ScanCalibration.extra["line_integrals"]``).
+    """
     kind = Path(path).suffix.lower()
 
     def write(tmp):
-        from conecal.imaging.projections import scan_line_integrals
-
-        imgs = images if images is not None else scan_line_integrals(scan)[0]
-        fig = object_report_figure(res, imgs, angles_deg, scan.detector)
+        fig = object_report_figure(res, images, angles_deg, scan.detector)
         if kind in (".png", ".pdf"):
             fig.savefig(tmp, format=kind[1:], dpi=110)
         else:
