@@ -23,6 +23,7 @@ import numpy as np
 from tqdm import tqdm
 
 from conecal.errors import ConecalError, InconsistentDataError
+from conecal.imaging.fields import image_source, open_beam
 from conecal.imaging.localise import attenuation
 from conecal.io.images import read_image
 
@@ -79,7 +80,8 @@ def check_fields(scan, images, flat, dark) -> None:
 def scan_line_integrals(scan, *, progress: bool = False) -> tuple[np.ndarray, np.ndarray]:
     """Every image of a scan as line integrals ``-log(I / I0)``, and the stage angles (deg).
 
-    With a flat field, ``(image - dark) / (flat - dark)`` (:func:`~conecal.imaging.localise.attenuation`);
+    With a flat field, ``(image - dark) / (flat - dark)`` (the fields read once,
+    :func:`~conecal.imaging.fields.open_beam`; :func:`~conecal.imaging.localise.attenuation`);
     without one the open-beam level is the 99.5th percentile of all images (a scan with no open
     beam anywhere, e.g. a half-fan scan of a wide object, needs a flat). The fields are checked
     first (:func:`check_fields`).
@@ -92,14 +94,15 @@ def scan_line_integrals(scan, *, progress: bool = False) -> tuple[np.ndarray, np
     flat = read_image(scan.flat, det.shape, allow_constant=True) if scan.flat is not None else None
     dark = read_image(scan.dark, det.shape, allow_constant=True) if scan.dark is not None else None
     check_fields(scan, scan.images, flat, dark)
+    beam = open_beam(image_source(scan))  # the dark and the flat's gain, computed once for every image
     out = np.empty((len(scan.images),) + tuple(det.shape), np.float32)
     for k, im in enumerate(tqdm(scan.images, desc="read", unit="image", disable=not progress)):
-        out[k] = read_image(im.file, det.shape)
-    I0 = None
-    if flat is None:
-        I0 = float(np.percentile(out[:, ::4, ::4] - (0.0 if dark is None else dark[::4, ::4]), 99.5))
+        out[k] = beam.normalised(read_image(im.file, det.shape))
+    I0 = beam.I0
+    if I0 is None:
+        I0 = float(np.percentile(out[:, ::4, ::4], 99.5))
         if not I0 > 0:
             raise ConecalError("the images are dark everywhere: give a flat field (open-beam image) in the manifest")
     for k in range(out.shape[0]):  # in place, image by image
-        out[k] = attenuation(out[k], I0=I0, flat=flat, dark=dark)[0]
+        out[k] = attenuation(out[k], I0=I0)[0]
     return out, np.array([im.angle_deg for im in scan.images], float)
