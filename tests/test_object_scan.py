@@ -27,7 +27,7 @@ from conecal.model.parameters import OMEGA_NAMES
 SEARCH = ("beta_rad", "gamma_rad", "uc_mm", "vc_mm")
 
 
-def geometry_of_search(Pu_mm=0.6, gamma_deg=0.8, beta_deg=-0.7):
+def _geometry(Pu_mm=0.6, gamma_deg=0.8, beta_deg=-0.7):
     return ScannerGeometry.from_omega(beta_rad=math.radians(beta_deg), gamma_rad=math.radians(gamma_deg), Fx_mm=300.0,
                                       Fy_mm=1.0, D_mm=600.0, Pu_mm=Pu_mm, Pv_mm=-0.9)
 
@@ -63,7 +63,7 @@ def test_chord_of_a_ball_is_exact():
 
 def test_numba_projector_matches_the_chord_formula_on_a_tilted_detector():
     det = DetectorGrid.centred((24, 20), 1.6)
-    g = geometry_of_search(Pu_mm=2.0, gamma_deg=3.0, beta_deg=-4.0)
+    g = _geometry(Pu_mm=2.0, gamma_deg=3.0, beta_deg=-4.0)
     obj = random_object(15.0, 20.0, seed=2)
     img = project_object(obj, g, det, 37.0, supersample=1)
     pose = g.pose(math.radians(37.0))
@@ -76,7 +76,7 @@ def test_numba_projector_matches_the_chord_formula_on_a_tilted_detector():
 
 def test_fdk_gives_the_density_and_its_reprojection_the_data():
     det = DetectorGrid.centred((48, 48), 1.6)
-    g = geometry_of_search(Pu_mm=0.0, gamma_deg=0.0, beta_deg=0.0)
+    g = _geometry(Pu_mm=0.0, gamma_deg=0.0, beta_deg=0.0)
     ball = [Ellipsoid((3.0, -2.0, 1.0), (12.0, 12.0, 12.0), 0.02)]
     angles = np.arange(90) * 4.0
     y = np.stack([-np.log(project_object(ball, g, det, a, 2)) for a in angles]).astype(np.float32)
@@ -98,7 +98,7 @@ def test_fdk_gives_the_density_and_its_reprojection_the_data():
 @pytest.fixture(scope="module")
 def full_fan():
     det = DetectorGrid.centred((64, 64), 1.6)
-    truth = geometry_of_search()
+    truth = _geometry()
     obj = random_object(22.0, 25.0, seed=4)
     y, angles = _scan(truth, det, obj, 90, seed=5)
     return det, truth, y, angles
@@ -131,7 +131,7 @@ def test_object_scan_finds_the_centre_of_rotation_and_the_in_plane_rotation(full
 def test_object_scan_on_an_offset_detector():
     """Half fan: the axis projects near the left edge, the object is cut off there; gamma fitted too."""
     det = DetectorGrid.centred((48, 64), 1.6)
-    truth = geometry_of_search(Pu_mm=-30.0)
+    truth = _geometry(Pu_mm=-30.0)
     obj = random_object(35.0, 18.0, seed=6)
     y, angles = _scan(truth, det, obj, 120, seed=7)
     start = _moved(truth, du_mm=-2.5 * 1.6, dgamma_deg=0.6)
@@ -157,14 +157,14 @@ def test_ramp_filter_follows_the_canonical_rows_of_a_turned_detector():
     along = ramp_filter(img, 1.0, row_slope=np.full(img.shape[1:], s))[0][inner] - exact[inner]
     assert np.abs(along).max() < 0.15 * np.abs(plain).max()
     det = DetectorGrid.centred((64, 96), 1.0)
-    slope = filter_line_slope(Rig.of(geometry_of_search(gamma_deg=3.0, beta_deg=0.0), det), det.shape)
+    slope = filter_line_slope(Rig.of(_geometry(gamma_deg=3.0, beta_deg=0.0), det), det.shape)
     assert abs(slope[32, 48] - s) < 1e-3 * s
 
 
 @pytest.mark.parametrize("method", ["joseph", "trilinear"])
 def test_forward_projectors_give_the_line_integrals_of_a_voxel_gaussian(method):
     det = DetectorGrid.centred((32, 32), 1.6)
-    g = geometry_of_search(Pu_mm=0.0, gamma_deg=1.0, beta_deg=0.5)
+    g = _geometry(Pu_mm=0.0, gamma_deg=1.0, beta_deg=0.5)
     vol = Volume(shape=(50, 51, 51), voxel_mm=0.8, radius_mm=20.0)
     zs, ys, xs = vol.axes()
     Z, Y, X = np.meshgrid(zs, ys, xs, indexing="ij")
@@ -201,7 +201,7 @@ def test_object_scan_refuses_what_it_cannot_use(full_fan):
 def test_object_scan_command_chain(tmp_path, capsys):
     """simulate-scan --object, then calibrate with the output and the report in another folder."""
     geo = tmp_path / "truth_in.json"
-    save_geometry(geo, geometry_of_search())
+    save_geometry(geo, _geometry())
     assert main(["simulate-scan", "--object", "ellipsoids", "--geometry", str(geo), "--shape", "48,48",
                  "--pixel-pitch-mm", "1.6", "--angles-deg", "0:360:5", "--supersample", "1", "--seed", "3",
                  "--nominal-error", "2,0,0,-0.5", "-o", str(tmp_path / "obj"), "--truth", str(tmp_path / "t.json"),
@@ -234,7 +234,7 @@ def test_object_scan_command_chain(tmp_path, capsys):
 def test_scan_from_without_a_phantom_is_an_object_scan(tmp_path):
     """A folder of TIFFs, scan-from into another folder (no --phantom), then calibrate with --start."""
     geo = tmp_path / "truth_in.json"
-    save_geometry(geo, geometry_of_search())
+    save_geometry(geo, _geometry())
     assert main(["simulate-scan", "--object", "ellipsoids", "--geometry", str(geo), "--shape", "40,40",
                  "--pixel-pitch-mm", "1.6", "--angles-deg", "0:360:6", "--supersample", "1", "--seed", "4",
                  "-o", str(tmp_path / "sim"), "--quiet"]) == 0
@@ -254,11 +254,11 @@ def test_scan_from_without_a_phantom_is_an_object_scan(tmp_path):
 def test_offset_detector_object_scan_command_chain(tmp_path):
     """A half-fan scan: calibrate writes the geometry with gamma and the centre of rotation fitted."""
     geo = tmp_path / "g.json"
-    save_geometry(geo, geometry_of_search(Pu_mm=-30.0))
+    save_geometry(geo, _geometry(Pu_mm=-30.0))
     assert main(["simulate-scan", "--object", "ellipsoids", "--geometry", str(geo), "--shape", "40,64",
                  "--pixel-pitch-mm", "1.6", "--angles-deg", "0:360:6", "--supersample", "1", "--seed", "5",
                  "--object-radius-mm", "30", "--nominal-error", "2,0,0,0.5", "-o", str(tmp_path / "half"), "--quiet"]) == 0
     assert main(["calibrate", str(tmp_path / "half"), "-o", str(tmp_path / "out.json"), "--quiet"]) == 0
     d = json.loads((tmp_path / "out.json").read_text())
     assert d["free_parameters"] == ["gamma_deg", "Pu_mm"] and d["std"]["gamma_deg"] > 0
-    assert abs(d["gamma_deg"] - geometry_of_search(Pu_mm=-30.0).parameters()["gamma_deg"]) < 0.3
+    assert abs(d["gamma_deg"] - _geometry(Pu_mm=-30.0).parameters()["gamma_deg"]) < 0.3

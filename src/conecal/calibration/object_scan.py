@@ -149,7 +149,7 @@ class ObjectCalibration:
         d["consistency"] = [dict(c) for c in self.consistency]
         d["central_ray_point_mm"] = self.central_ray.get("point_mm")
         d["central_ray_point_std_mm"] = self.central_ray.get("std_mm")
-        d["converged"] = True
+        d["converged"] = bool(self.consistency[-1]["converged"])
         d["n_views"] = self.n_views
         d["seconds"] = {k: round(v, 3) for k, v in self.seconds.items()}
         if self.warnings:
@@ -168,12 +168,16 @@ def _jacobian(lv, start_omega, names, x, r0):
 
 
 def _gauss_newton(lv, start_omega, names, x, iterations, tol_px=0.002):
-    """Gauss-Newton on one level; the Jacobian at the first step is kept (the pose enters only through a resampling)."""
+    """Gauss-Newton on one level; the Jacobian at the first step is kept (it changes little over one level's steps).
+
+    The level has converged when a step moves no parameter by ``tol_px`` of a pixel, or when no step
+    along the Gauss-Newton direction lowers the cost; not when the steps ran out (the caller then
+    compares the last step with the std). Returns x, r, J, the level's record and the last step taken."""
     r = residual(lv, geometry_of_search(start_omega, names, x))
     rms0 = float(np.sqrt(np.mean(r[:, lv.mask > 0] ** 2)))
     J = _jacobian(lv, start_omega, names, x, r)
     cost = float(np.sum(r * r))
-    it = 0
+    it, converged, last = 0, False, np.full(len(names), np.inf)
     for it in range(1, iterations + 1):
         step = np.linalg.lstsq(J, -r.ravel(), rcond=None)[0]
         for _ in range(6):
@@ -184,14 +188,17 @@ def _gauss_newton(lv, start_omega, names, x, iterations, tol_px=0.002):
                 break
             step = 0.5 * step
         else:
+            converged = True  # no step lowers the cost: the minimum, as far as this Jacobian sees
             break
-        x, r, cost = xn, rn, cn
+        x, r, cost, last = xn, rn, cn, step
         scale = np.array([lv.det.pitch_col if n.endswith("_mm") else lv.det.pitch_col / lv.volume.radius_mm for n in names])
         if np.max(np.abs(step) / scale) < tol_px:
+            converged = True
             break
     rms1 = float(np.sqrt(np.mean(r[:, lv.mask > 0] ** 2)))
     return np.asarray(x, float), r, J, {"downsample": lv.downsample, "rms_start": rms0, "rms_end": rms1,
-                                        "iterations": it, "views_reprojected": int(lv.residual_views.size)}
+                                        "iterations": it, "converged": converged,
+                                        "views_reprojected": int(lv.residual_views.size)}, last
 
 
 def _held_entry(name: str, om: dict, fixed, fixed_values) -> dict:
@@ -379,7 +386,7 @@ def calibrate_object(images: np.ndarray, angles_deg, det: DetectorGrid, start: S
                     z_oversample=2 if "vc_mm" in search else 1)
         lv.corrections = int(corrections)
         lv.tick = (lambda: progress.update(1)) if progress is not None else None
-        x, r, J, info = _gauss_newton(lv, start_omega, search, x, n_it)
+        x, r, J, info, last_step = _gauss_newton(lv, start_omega, search, x, n_it)
         seconds[f"level_{f}"] = time.perf_counter() - t0
         if not per_level:  # what a held tilt or row would move: a sensitivity, taken where it is cheap
             t0 = time.perf_counter()
@@ -403,6 +410,8 @@ def calibrate_object(images: np.ndarray, angles_deg, det: DetectorGrid, start: S
     file_std, file_cov, order = _propagate(om, names, x_omega, cov_fit)
     g = ScannerGeometry.from_omega(**om)
     sd_search = np.sqrt(np.clip(np.diag(cov_search), 0, None))
+    # steps still going but each under a tenth of its std change nothing the data can tell
+    consistency[-1]["converged"] = bool(consistency[-1]["converged"] or np.all(np.abs(last_step) <= 0.1 * sd_search))
     warnings = _warnings(held, names, corr, consistency, fixed, fixed_values)
     warnings += [w for w in (_held_warning(h) for h in held_info) if w]
     if _is_offset(det, g_start):
@@ -472,6 +481,10 @@ def _warnings(held, names, corr, consistency, fixed, fixed_values) -> list[str]:
                 out.append(f"{_REPORTED[names[i]][0]} and {_REPORTED[names[j]][0]} are nearly inseparable here "
                            f"(correlation {corr[i, j]:+.3f}); their combination is well determined, each alone less so")
     last = consistency[-1]
+    if not last["converged"]:
+        out.append(f"the finest level stopped after {last['iterations']} Gauss-Newton steps, still moving: the result "
+                   "may not be the cost's minimum (a start farther off than a few pixels, or a weakly determined "
+                   "parameter)")
     if last["rms_end"] > 0.9 * last["rms_start"] and last["rms_start"] > 0:
         out.append(f"the consistency improved little ({last['rms_start']:.4g} -> {last['rms_end']:.4g}): the start may "
                    "already be right, or the object gives little to go on")
