@@ -128,6 +128,26 @@ def test_object_scan_finds_the_centre_of_rotation_and_the_in_plane_rotation(full
     assert any(w.startswith("beta_deg held at") and "1 deg off" in w for w in d["warnings"])
 
 
+def test_object_scan_std_include_what_the_held_tilt_and_row_may_be_off_by(full_fan):
+    """A held beta and central-plane row are uncertain: the std include their effect times their std."""
+    det, truth, y, angles = full_fan
+    start = _moved(truth, du_mm=2.5 * 1.6, dgamma_deg=-0.6)
+    quick = dict(levels=(2,), iterations=(2,))  # the algebra holds on any level
+    assumed = calibrate_object(y, angles, det, start, held_std={"beta_rad": math.radians(0.4), "Pv_mm": 0.8}, **quick)
+    known = calibrate_object(y, angles, det, start, held_std={"beta_rad": 0.0, "Pv_mm": 0.0}, **quick)
+    assert assumed.geometry.omega == pytest.approx(known.geometry.omega, abs=1e-12)  # the same fit, other std
+    held = {h["parameter"]: h for h in assumed.held}
+    assert held["beta_deg"]["assumed_std"] == pytest.approx(0.4) and held["Pv_mm"]["assumed_std"] == pytest.approx(0.8)
+    assert {h["parameter"]: h["assumed_std"] for h in known.held}["beta_deg"] is None
+    for name in ("gamma_deg", "Pu_mm"):
+        added = (0.4 * held["beta_deg"]["effect_per_unit"][name]) ** 2 + (0.8 * held["Pv_mm"]["effect_per_unit"][name]) ** 2
+        assert assumed.std[name] ** 2 == pytest.approx(known.std[name] ** 2 + added, rel=1e-6)
+    assert any("include an uncertainty of 0.4 deg" in w for w in assumed.warnings)
+    assert any("conditional on it" in w for w in known.warnings)
+    default = calibrate_object(y, angles, det, start, levels=(4,), iterations=(1,))  # a nominal start's default
+    assert {h["parameter"]: h["assumed_std"] for h in default.held}["beta_deg"] == pytest.approx(0.5)
+
+
 def test_object_scan_on_an_offset_detector():
     """Half fan: the axis projects near the left edge, the object is cut off there; gamma fitted too."""
     det = DetectorGrid.centred((48, 64), 1.6)

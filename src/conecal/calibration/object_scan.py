@@ -64,7 +64,7 @@ from conecal.model.detector import DetectorGrid
 from conecal.model.geometry import ScannerGeometry
 from conecal.model.parameters import OMEGA_NAMES, OUTPUT_KEYS, entry_vector, file_values, output_names, reported_name
 
-__all__ = ["FREE_DEFAULT", "FREE_OPTIONAL", "OFFSET_CAUTION", "ObjectCalibration", "calibrate_object", "preview_slices"]
+__all__ = ["FREE_DEFAULT", "FREE_OPTIONAL", "HELD_STD_NOMINAL", "OFFSET_CAUTION", "ObjectCalibration", "calibrate_object", "preview_slices"]
 
 #: The fit parameters an object scan determines by default (``OMEGA_NAMES``), and those it can try.
 FREE_DEFAULT = ("gamma_rad", "Pu_mm")
@@ -85,6 +85,11 @@ _HELD_WHY = {"beta_rad": "seen only through the cone-beam parallax; this method'
              "Fx_mm": "a length: the projections of an object and of the object scaled about the source are the same",
              "D_mm": "a length: the projections of an object and of the object scaled about the source are the same",
              "Fy_mm": "moves the axis's projection as Pu does (Pu is fitted)"}
+#: How far a held tilt or central-plane row of a nominal start may be off (one std, fit units), when
+#: neither the caller nor the start's own std says: a flat panel mounted to about a degree, a
+#: central plane's row to about 5 pixels of 0.2 mm. The fitted parameters' std include what this
+#: uncertainty moves them by (``held_parameters``' ``effect_per_unit``).
+HELD_STD_NOMINAL = {"beta_rad": 0.5 * math.pi / 180, "Pv_mm": 1.0}
 #: Difference steps of the Jacobian, in fit units per detector pixel of the level (angles: rad).
 _STEP = {"uc_mm": 0.5, "vc_mm": 0.5, "beta_rad": 1.0 * math.pi / 180, "gamma_rad": 0.1 * math.pi / 180}
 #: Reported names and scales of the fit parameters (names from the one vocabulary).
@@ -206,7 +211,8 @@ def _held_entry(name: str, om: dict, fixed, fixed_values) -> dict:
     rep, scale = _REPORTED[name]
     return {"parameter": rep, "value": om[name] * scale, "unit": "deg" if name.endswith("_rad") else "mm",
             "held_by": "caller" if name in fixed or name in fixed_values else "method", "reason": _HELD_WHY.get(name, ""),
-            "testable": False, "freed_value": None, "freed_std": None, "contradicted": False, "effect_per_unit": None}
+            "testable": False, "freed_value": None, "freed_std": None, "contradicted": False, "effect_per_unit": None,
+            "assumed_std": None}
 
 
 def _held_effect(lv: Level, start_omega: dict, search, x, r, J, name: str, fixed, fixed_values) -> dict:
@@ -236,6 +242,7 @@ def _held_effect(lv: Level, start_omega: dict, search, x, r, J, name: str, fixed
     om1 = omega_of_search(start_omega, aug, np.r_[x + dx * unit * 1e-3, x_h + unit * 1e-3])
     effect = {_REPORTED[n][0]: (om1[n] - om0[n]) * _REPORTED[n][1] / 1e-3 for n in OMEGA_NAMES
               if n != name and n in om0 and abs(om1[n] - om0[n]) > 1e-12}
+    moves = {"search": dx, "omega": {n: (om1[n] - om0[n]) / (unit * 1e-3) for n in OMEGA_NAMES}}  # per fit unit
     if name == "Pv_mm":  # the held quantity is the central plane's row; Pv itself is what moves with it
         freed_v, held_v, sd = freed[-1] - x_h + om0["Pv_mm"], om0["Pv_mm"], freed_std
     else:
@@ -245,7 +252,20 @@ def _held_effect(lv: Level, start_omega: dict, search, x, r, J, name: str, fixed
             "testable": True, "freed_value": float(freed_v), "freed_std": sd,
             # the noise's std alone: this method's own bias on a tilt or a row exceeds it, so the data
             # cannot say that the held value is wrong (null: not tested)
-            "contradicted": None, "effect_per_unit": {k: float(v) for k, v in effect.items()}}
+            "contradicted": None, "effect_per_unit": {k: float(v) for k, v in effect.items()}, "assumed_std": None}, moves
+
+
+def _held_std(moves: dict, held_std, fixed, fixed_values) -> dict:
+    """One std of each held tilt or central-plane row (fit units): the caller's, else HELD_STD_NOMINAL for what
+    the method held; none for what the caller held without saying how well it is known."""
+    given = dict(held_std or {})
+    out = {}
+    for h in moves:
+        if h in given:
+            out[h] = float(given[h])
+        elif h not in fixed and h not in fixed_values:
+            out[h] = HELD_STD_NOMINAL[h]
+    return {h: v for h, v in out.items() if v > 0}
 
 
 def _held_warning(h: dict) -> str:
@@ -255,8 +275,9 @@ def _held_warning(h: dict) -> str:
         return ""
     unit = h["unit"]
     text = ", ".join(f"{k} by {v:+.3g} {'deg' if k.endswith('_deg') else 'mm'}" for k, v in moved.items())
-    return (f"{h['parameter']} held at {h['value']:.4g} {unit}: if it is 1 {unit} off, {text} (the std are conditional "
-            "on it)")
+    tail = (f"the std include an uncertainty of {h['assumed_std']:.3g} {unit} in it (--held-std to say how well it is "
+            "known)" if h.get("assumed_std") else "the std are conditional on it")
+    return f"{h['parameter']} held at {h['value']:.4g} {unit}: if it is 1 {unit} off, {text}; {tail}"
 
 
 def _blocks(psi_residual: np.ndarray, n_blocks: int = 12) -> np.ndarray:
@@ -310,8 +331,8 @@ def _propagate(start_omega, names, x, cov) -> tuple[dict, np.ndarray, list]:
 
 
 def calibrate_object(images: np.ndarray, angles_deg, det: DetectorGrid, start: ScannerGeometry, *,
-                     fixed=(), fixed_values=None, free=(), levels=None, iterations=(4, 3), max_residual_views: int = 60,
-                     corrections: int = 1, progress=None) -> ObjectCalibration:
+                     fixed=(), fixed_values=None, free=(), held_std=None, levels=None, iterations=(4, 3),
+                     max_residual_views: int = 60, corrections: int = 1, progress=None) -> ObjectCalibration:
     """The detector's pose from the projections of any object over a full turn.
 
     Parameters
@@ -330,6 +351,11 @@ def calibrate_object(images: np.ndarray, angles_deg, det: DetectorGrid, start: S
     free : sequence of str
         Of :data:`FREE_OPTIONAL` (``beta_rad``, ``Pv_mm``): also fitted (by default held: the
         data give them only through the cone-beam parallax, see docs/object-scans.md).
+    held_std : dict, optional
+        How far a held ``beta_rad`` or ``Pv_mm`` (the central plane's row) may be off: one std in
+        fit units (rad, mm), e.g. a phantom calibration's own std when it is the start. The free
+        parameters' std include what it moves them by. Default: :data:`HELD_STD_NOMINAL` for what
+        the method holds; nothing for what the caller holds (the std are then conditional on it).
     levels : sequence of int, optional
         Downsampling factors, coarse to fine (default: the finest about 128 pixels across the
         shorter side, the coarse one half that).
@@ -390,17 +416,29 @@ def calibrate_object(images: np.ndarray, angles_deg, det: DetectorGrid, start: S
         seconds[f"level_{f}"] = time.perf_counter() - t0
         if not per_level:  # what a held tilt or row would move: a sensitivity, taken where it is cheap
             t0 = time.perf_counter()
-            held_info = [_held_effect(lv, start_omega, search, x, r, J, h, fixed, fixed_values)
-                         for h in ("beta_rad", "Pv_mm") if h in held]
+            held_info, held_moves = [], {}
+            for h in ("beta_rad", "Pv_mm"):
+                if h in held:
+                    entry, held_moves[h] = _held_effect(lv, start_omega, search, x, r, J, h, fixed, fixed_values)
+                    held_info.append(entry)
             seconds["held_effects"] = time.perf_counter() - t0
         per_level.append(np.array(x, float))
+        om_level = omega_of_search(start_omega, search, x)
+        info["parameters"] = {_REPORTED[n][0]: float(om_level[n] * _REPORTED[n][1]) for n in names}
         consistency.append(info)
     # the search vector's covariance, then that of the free Omega parameters (a linear map near x)
     cov_search = _sandwich(J, r, lv)
     if len(per_level) > 1:  # the change from the coarser level: the discretisation's error, added as a variance
         cov_search = cov_search + np.diag((per_level[-1] - per_level[-2]) ** 2)
+    sd_noise = np.sqrt(np.clip(np.diag(cov_search), 0, None))  # what the data alone say (for 'converged')
     T = _search_to_omega_jacobian(start_omega, search, x, names)
     cov_fit = T @ cov_search @ T.T
+    for h, sd_h in _held_std(held_moves, held_std, fixed, fixed_values).items():  # what the held ones may be off by
+        cov_search = cov_search + sd_h ** 2 * np.outer(held_moves[h]["search"], held_moves[h]["search"])
+        gh = np.array([held_moves[h]["omega"][n] for n in names])
+        cov_fit = cov_fit + sd_h ** 2 * np.outer(gh, gh)
+        entry = next(e for e in held_info if e["parameter"] == _REPORTED[h][0])
+        entry["assumed_std"] = float(sd_h * _REPORTED[h][1])
     scale = np.array([_REPORTED[n][1] for n in names])
     cov = cov_fit * np.outer(scale, scale)
     sd = np.sqrt(np.clip(np.diag(cov), 0, None))
@@ -411,7 +449,7 @@ def calibrate_object(images: np.ndarray, angles_deg, det: DetectorGrid, start: S
     g = ScannerGeometry.from_omega(**om)
     sd_search = np.sqrt(np.clip(np.diag(cov_search), 0, None))
     # steps still going but each under a tenth of its std change nothing the data can tell
-    consistency[-1]["converged"] = bool(consistency[-1]["converged"] or np.all(np.abs(last_step) <= 0.1 * sd_search))
+    consistency[-1]["converged"] = bool(consistency[-1]["converged"] or np.all(np.abs(last_step) <= 0.1 * sd_noise))
     warnings = _warnings(held, names, corr, consistency, fixed, fixed_values)
     warnings += [w for w in (_held_warning(h) for h in held_info) if w]
     if _is_offset(det, g_start):

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 import dataclasses
+import math
 from dataclasses import dataclass, field
 import time
 
@@ -54,7 +55,7 @@ from conecal.measurements import Measurements
 from conecal.model.geometry import ScannerGeometry
 from conecal.model.parameters import fix_parameter
 
-__all__ = ["ScanCalibration", "calibrate_scan", "calibrate_measurements", "parse_fix", "object_start"]
+__all__ = ["ScanCalibration", "calibrate_scan", "calibrate_measurements", "parse_fix", "parse_held_std", "object_start"]
 
 
 @dataclass(frozen=True)
@@ -209,7 +210,8 @@ def _refine_options(method: str, fix, refine_options: dict) -> dict:
 
 
 def calibrate_scan(scan, *, fix=None, start=None, executor=None, progress: bool = True, method: str = "auto",
-                   workers: int | None = None, free=(), negate_angles: bool = False, max_rms_mm: float | None = None,
+                   workers: int | None = None, free=(), held_std=None, negate_angles: bool = False,
+                   max_rms_mm: float | None = None,
                    force: bool = False, allow_outside: bool = False, **refine_options) -> ScanCalibration:
     """Calibrate a scan: detect its markers and calibrate them, or an object scan's projections.
 
@@ -235,6 +237,11 @@ def calibrate_scan(scan, *, fix=None, start=None, executor=None, progress: bool 
         Processes of the default pool (default: every core this process may use).
     free : sequence of str
         Object scans: also fit ``beta_deg`` and/or ``Pv_mm``.
+    held_std : str or mapping, optional
+        Object scans: how far a held ``beta_deg`` or ``Pv_mm`` may be off, one std in the file's
+        units (``"beta_deg=0.2,Pv_mm=0.5"``); the fitted parameters' std include what it moves them
+        by. Default: the start file's own std where it has them (a phantom calibration), else
+        :data:`conecal.calibration.object_scan.HELD_STD_NOMINAL`.
     negate_angles : bool
         Negate every stage angle (a stage that turns the other way than conecal's convention).
     max_rms_mm : float, optional
@@ -260,9 +267,9 @@ def calibrate_scan(scan, *, fix=None, start=None, executor=None, progress: bool 
         if refine_options or method != "auto":
             raise ConecalError("--method, --no-robust, --bundle and --known-distance apply to phantom scans; an object "
                                "scan's calibration has none of them")
-        return _calibrate_object_scan(scan, fix, start, free, negate_angles, progress)
-    if free:
-        raise ConecalError("--free applies to object scans (a manifest whose phantom is {\"kind\": \"none\"})")
+        return _calibrate_object_scan(scan, fix, start, free, negate_angles, progress, held_std)
+    if free or held_std:
+        raise ConecalError("--free and --held-std apply to object scans (a manifest whose phantom is {\"kind\": \"none\"})")
     _refine_options(method, fix, refine_options)  # refused before the images are read
     nominal = _geometry(start) if start is not None else None
     run = dict(fix=fix, nominal=nominal, executor=executor, workers=workers, progress=progress, method=method,
@@ -334,9 +341,41 @@ def object_start(scan: Scan, start=None) -> ScannerGeometry:
     return geometry_from_dict(nom, f"{scan.path}: nominal")
 
 
-def _calibrate_object_scan(scan: Scan, fix, start, free, negate: bool, progress: bool) -> ScanCalibration:
+def parse_held_std(text, start=None) -> dict:
+    """An object scan's held-parameter std (fit units): ``"beta_deg=0.2,Pv_mm=0.5"``, or a mapping; else those of a
+    start file that has them (a phantom calibration).
+
+    Examples
+    --------
+    >>> from conecal.calibration.scan_calibration import parse_held_std
+    >>> {k: round(v, 6) for k, v in parse_held_std("beta_deg=0.5").items()}
+    {'beta_rad': 0.008727}
+    """
+    if text is not None:
+        names, values = parse_fix(text)
+        bad = [n for n in names if n not in ("beta_rad", "Pv_mm")]
+        if bad or set(names) != set(values):
+            raise ConecalError("--held-std takes beta_deg=STD and/or Pv_mm=STD (one std each, deg and mm), e.g. "
+                               "beta_deg=0.2,Pv_mm=0.5")
+        if any(not v >= 0 for v in values.values()):
+            raise ConecalError("--held-std: a std must be >= 0")
+        return values
+    if start is None or isinstance(start, ScannerGeometry):
+        return {}
+    std = load_geometry(start)[1].get("std") or {}
+    out = {}
+    beta, pp = std.get("beta_deg"), std.get("principal_point_mm")
+    if isinstance(beta, (int, float)) and math.isfinite(beta):
+        out["beta_rad"] = math.radians(beta)
+    if isinstance(pp, list) and len(pp) == 2 and isinstance(pp[1], (int, float)) and math.isfinite(pp[1]):
+        out["Pv_mm"] = float(pp[1])
+    return out
+
+
+def _calibrate_object_scan(scan: Scan, fix, start, free, negate: bool, progress: bool, held_std=None) -> ScanCalibration:
     """An object scan: the line integrals of its images, then the detector's pose from their consistency."""
     fixed, values = parse_fix(fix)
+    held = parse_held_std(held_std, start)
     free_names = tuple(fix_parameter(str(n).strip())[0] for n in (free.split(",") if isinstance(free, str) else free)
                        if str(n).strip())
     g0 = object_start(scan, start)
@@ -348,7 +387,7 @@ def _calibrate_object_scan(scan: Scan, fix, start, free, negate: bool, progress:
     t0 = time.perf_counter()
     with tqdm(desc="reconstruct-reproject", unit="step", disable=not progress) as bar:
         res = calibrate_object(images, angles, scan.detector, g0, fixed=fixed, fixed_values=values, free=free_names,
-                               progress=bar)
+                               held_std=held, progress=bar)
     seconds["calibrate"] = time.perf_counter() - t0
     images_scan = scan if not negate else negated_scan(scan)
     return ScanCalibration(geometry=res.geometry, result=res, measurements=None, detection=None,

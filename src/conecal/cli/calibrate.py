@@ -82,8 +82,8 @@ def _calibrated(args, source):
     :class:`ScanCalibration`, which :func:`write_object_calibration` writes."""
     if isinstance(source, Scan):
         with executor_of(args) as executor:
-            cal = calibrate_scan(source, fix=args.fix, start=args.start, free=args.free or (), executor=executor,
-                                 workers=args.workers, progress=not args.quiet, method=args.method,
+            cal = calibrate_scan(source, fix=args.fix, start=args.start, free=args.free or (), held_std=args.held_std,
+                                 executor=executor, workers=args.workers, progress=not args.quiet, method=args.method,
                                  negate_angles=args.negate_angles, max_rms_mm=args.max_rms_mm, force=args.force,
                                  **_refine_kwargs(args))
         if cal.measurements is None:
@@ -92,9 +92,9 @@ def _calibrated(args, source):
         for w in dict.fromkeys(said):  # shown after a success only (conecal.cli.main): a failure is one line
             warnings.warn(w, RuntimeWarning, stacklevel=1)
         return cal.measurements, cal.result, cal.to_dict(), cal.problem, cal.scan
-    if args.start or args.free or args.scheduler:
-        raise ConecalError("--start, --free and --scheduler apply to scans (a conecal/scan@1 manifest or its folder), "
-                           "not to a measurements file")
+    if args.start or args.free or args.held_std or args.scheduler:
+        raise ConecalError("--start, --free, --held-std and --scheduler apply to scans (a conecal/scan@1 manifest or "
+                           "its folder), not to a measurements file")
     meas = negate_angles(source) if args.negate_angles else source
     m, r, problem = calibrate_measurements(meas, method=args.method, fix=args.fix, max_rms_mm=args.max_rms_mm,
                                            force=args.force, **_refine_kwargs(args))
@@ -187,6 +187,9 @@ def _add_calibrate(sub) -> None:
                    "there; a phantom scan's labels its markers' tracks with it")
     s.add_argument("--free", metavar="NAME,...", help="object scans: also fit beta_deg and/or Pv_mm (held by default: an "
                    "object's projections give them only through the cone-beam parallax; see docs/object-scans.md)")
+    s.add_argument("--held-std", metavar="NAME=STD,...", help="object scans: how far a held beta_deg or Pv_mm may be off "
+                   "(one std, deg or mm), e.g. beta_deg=0.2; the fitted parameters' std include what it moves them by "
+                   "(default: the --start file's own std, else 0.5 deg and 1 mm)")
     add_executor_options(s)
     s.set_defaults(func=cmd_calibrate)
 
