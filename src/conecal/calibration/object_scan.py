@@ -16,8 +16,12 @@ with :math:`W` the cosine and redundancy weights (offset detectors), :math:`F` F
 filter along the lines the rotation plane's parallels cut from the detector), :math:`A` Joseph's
 forward projector and :math:`m` a mask of the rays that pass only through voxels every view sees.
 FDK alone is exact only in the central plane; its cone-beam error depends on :math:`g` and would
-move the optimum, and the correction step removes most of it. Gauss-Newton on :math:`\sum r^2`,
-coarse to fine, with the Jacobian by differences (each column one more reconstruct-reproject).
+move the optimum, and the correction step removes most of it. Newton's method on
+:math:`C = \sum r^2`, coarse to fine, with its gradient and curvature from central differences
+(two reconstruct-reprojects per parameter). Not Gauss-Newton: the residual never vanishes (the
+discrete model leaves a systematic part as large as the noise), so :math:`2 J^T J` is not the
+cost's curvature (along gamma on a half fan it is three times too large: the steps stalled short
+of the minimum by 0.13 deg and the std came out too small).
 
 What the data determine: the detector's horizontal position (``Pu``, the centre of rotation on
 the detector) and its in-plane rotation ``gamma``, strongly: a shift of a pixel moves
@@ -25,7 +29,7 @@ opposite views' shadows apart by two. The vertical position ``Pv`` (the central 
 and the tilt ``beta`` show only through the cone-beam parallax (a shift of the central plane by
 ``d`` moves a point at radius ``r`` by ``d r / R_s`` between opposite views): this method's own
 discretisation biases them by more than their noise (even after the correction step), so they are held
-at the start unless asked for (``free``), see docs/object-scans.md. (The Gauss-Newton steps
+at the start unless asked for (``free``), see docs/object-scans.md. (The Newton steps
 move, instead of ``Pu`` and ``Pv``, the point where the central ray meets the detector, so that
 ``beta`` is a tilt about it.) The data cannot give a length: the
 source-to-axis and source-to-detector distances (``Fx``, ``D``) are held at the start, and so
@@ -33,12 +37,15 @@ is the source's sideways offset ``Fy`` (it moves the axis's projection exactly a
 but for a perspective term the data cannot separate from it). Those are named in
 ``fixed_parameters`` and ``warnings``.
 
-Uncertainty: the covariance is the sandwich :math:`H^{-1} B H^{-1}` with :math:`H = J^T J` and
+Uncertainty: the covariance is the sandwich :math:`H^{-1} B H^{-1}` with :math:`H` the cost's
+Hessian (halved; measured along each parameter, Gauss-Newton's correlations between them) and
 :math:`B` the spread of the gradient contributions of blocks of views (each block a range of
 angles and its opposite range, which share rays): it needs no noise model and holds for the
 correlated residuals a reconstruction makes. The noise is not the only error: the discrete
 reconstruction biases the optimum by a fraction of the level's pixel, so the square of the
-change between the last two levels is added to each variance.
+change between the last two levels is added to each variance; and the held tilt and central-plane
+row are uncertain too, so what they move the free parameters by (per degree or mm) times how far
+they may be off (``held_std``) is added as well.
 
 Examples
 --------
@@ -69,7 +76,7 @@ __all__ = ["FREE_DEFAULT", "FREE_OPTIONAL", "HELD_STD_NOMINAL", "OFFSET_CAUTION"
 #: The fit parameters an object scan determines by default (``OMEGA_NAMES``), and those it can try.
 FREE_DEFAULT = ("gamma_rad", "Pu_mm")
 FREE_OPTIONAL = ("beta_rad", "Pv_mm")
-#: What the Gauss-Newton steps move instead of Pu and Pv: the point where the central ray (from
+#: What the Newton steps move instead of Pu and Pv: the point where the central ray (from
 #: the source, perpendicular to the axis, through it) meets the detector. With it held, beta is a
 #: tilt about that point; with Pu and Pv held, beta would also shift the image by D times the angle.
 _SEARCH_NAME = {"Pu_mm": "uc_mm", "Pv_mm": "vc_mm", "beta_rad": "beta_rad", "gamma_rad": "gamma_rad"}
@@ -90,8 +97,9 @@ _HELD_WHY = {"beta_rad": "seen only through the cone-beam parallax; this method'
 #: central plane's row to about 5 pixels of 0.2 mm. The fitted parameters' std include what this
 #: uncertainty moves them by (``held_parameters``' ``effect_per_unit``).
 HELD_STD_NOMINAL = {"beta_rad": 0.5 * math.pi / 180, "Pv_mm": 1.0}
-#: Difference steps of the Jacobian, in fit units per detector pixel of the level (angles: rad).
-_STEP = {"uc_mm": 0.5, "vc_mm": 0.5, "beta_rad": 1.0 * math.pi / 180, "gamma_rad": 0.1 * math.pi / 180}
+#: Difference steps of the cost model (central differences; a Newton step within them ends a level), in fit
+#: units per detector pixel of the level (angles: rad, whatever the level).
+_STEP = {"uc_mm": 0.5, "vc_mm": 0.5, "beta_rad": 1.0 * math.pi / 180, "gamma_rad": 0.2 * math.pi / 180}
 #: Reported names and scales of the fit parameters (names from the one vocabulary).
 _REPORTED = {n: (reported_name(n), 180 / math.pi if n.endswith("_rad") else 1.0) for n in OMEGA_NAMES}
 
@@ -162,30 +170,61 @@ class ObjectCalibration:
         return d
 
 
-def _jacobian(lv, start_omega, names, x, r0):
-    cols = []
-    for i, n in enumerate(names):
-        h = _STEP[n] * (lv.det.pitch_col if n.endswith("_mm") else 1.0)
-        xi = np.array(x, float)
-        xi[i] += h
-        cols.append(((residual(lv, geometry_of_search(start_omega, names, xi)) - r0) / h).ravel())
-    return np.stack(cols, 1)
+def _cost_model(lv, start_omega, names, x, r0):
+    """The cost ``C = sum r^2`` near ``x``: its gradient and Hessian from central differences (two
+    reconstruct-reprojects per parameter), and the residual's Jacobian.
+
+    The residual never vanishes here: the discrete reconstruct-reproject model leaves a systematic
+    part that is as large as the noise, and the term ``sum r (d^2 r)`` that Gauss-Newton leaves
+    out is not small. Gauss-Newton's ``2 J^T J`` overstates the cost's curvature along gamma
+    threefold on a half-fan scan (its steps then stall short of the minimum, and a std from it is
+    too small). The curvature along each parameter is measured instead; the cross terms are
+    Gauss-Newton's correlations scaled to it.
+    """
+    n = len(names)
+    c0 = float(np.sum(r0 * r0))
+    J = np.empty((r0.size, n))
+    g, d2 = np.empty(n), np.empty(n)
+    for i, name in enumerate(names):
+        h = _STEP[name] * (lv.det.pitch_col if name.endswith("_mm") else 1.0)
+        xp, xm = np.array(x, float), np.array(x, float)
+        xp[i] += h
+        xm[i] -= h
+        rp = residual(lv, geometry_of_search(start_omega, names, xp))
+        rm = residual(lv, geometry_of_search(start_omega, names, xm))
+        J[:, i] = ((rp - rm) / (2 * h)).ravel()
+        cp, cm = float(np.sum(rp * rp)), float(np.sum(rm * rm))
+        g[i] = (cp - cm) / (2 * h)
+        d2[i] = (cp - 2 * c0 + cm) / (h * h)
+    G = 2.0 * (J.T @ J)
+    gn = np.maximum(np.diag(G), 1e-300)
+    curv = np.where(d2 > 0.02 * gn, d2, gn)  # a curvature that is not positive: Gauss-Newton's instead
+    s = np.sqrt(curv / gn)
+    return J, g, G * np.outer(s, s)
 
 
-def _gauss_newton(lv, start_omega, names, x, iterations, tol_px=0.002):
-    """Gauss-Newton on one level; the Jacobian at the first step is kept (it changes little over one level's steps).
+def _steps(lv, names) -> np.ndarray:
+    return np.array([_STEP[n] * (lv.det.pitch_col if n.endswith("_mm") else 1.0) for n in names])
 
-    The level has converged when a step moves no parameter by ``tol_px`` of a pixel, or when no step
-    along the Gauss-Newton direction lowers the cost; not when the steps ran out (the caller then
-    compares the last step with the std). Returns x, r, J, the level's record and the last step taken."""
+
+def _newton(lv, start_omega, names, x, iterations, tol_px=0.002):
+    """Newton's method on one level, on the cost's own gradient and curvature (:func:`_cost_model`).
+
+    A new model is taken only when a step went beyond the differences' stencil (the model was
+    extrapolated) and steps remain. The level has converged when a step moves no parameter by
+    ``tol_px`` of a pixel, stays within the stencil, or when no step along Newton's direction lowers
+    the cost; not when the steps ran out (the caller then compares the last step with the std).
+    Returns x, r, J, the cost's Hessian (halved: that of ``sum r^2 / 2``), the level's record and the
+    last step taken."""
     r = residual(lv, geometry_of_search(start_omega, names, x))
     rms0 = float(np.sqrt(np.mean(r[:, lv.mask > 0] ** 2)))
-    J = _jacobian(lv, start_omega, names, x, r)
     cost = float(np.sum(r * r))
+    scale = np.array([lv.det.pitch_col if n.endswith("_mm") else lv.det.pitch_col / lv.volume.radius_mm for n in names])
     it, converged, last = 0, False, np.full(len(names), np.inf)
     for it in range(1, iterations + 1):
-        step = np.linalg.lstsq(J, -r.ravel(), rcond=None)[0]
-        for _ in range(6):
+        J, g, H = _cost_model(lv, start_omega, names, x, r)
+        step = -np.linalg.solve(H, g)
+        for _ in range(5):
             xn = np.asarray(x) + step
             rn = residual(lv, geometry_of_search(start_omega, names, xn))
             cn = float(np.sum(rn * rn))
@@ -193,17 +232,16 @@ def _gauss_newton(lv, start_omega, names, x, iterations, tol_px=0.002):
                 break
             step = 0.5 * step
         else:
-            converged = True  # no step lowers the cost: the minimum, as far as this Jacobian sees
+            converged = True  # no step lowers the cost: the minimum, as far as the model sees
             break
         x, r, cost, last = xn, rn, cn, step
-        scale = np.array([lv.det.pitch_col if n.endswith("_mm") else lv.det.pitch_col / lv.volume.radius_mm for n in names])
-        if np.max(np.abs(step) / scale) < tol_px:
-            converged = True
+        if np.max(np.abs(step) / scale) < tol_px or np.all(np.abs(step) <= _steps(lv, names)):
+            converged = True  # within the stencil: the quadratic model holds there
             break
     rms1 = float(np.sqrt(np.mean(r[:, lv.mask > 0] ** 2)))
-    return np.asarray(x, float), r, J, {"downsample": lv.downsample, "rms_start": rms0, "rms_end": rms1,
-                                        "iterations": it, "converged": converged,
-                                        "views_reprojected": int(lv.residual_views.size)}, last
+    return np.asarray(x, float), r, J, 0.5 * H, {"downsample": lv.downsample, "rms_start": rms0, "rms_end": rms1,
+                                                  "iterations": it, "converged": converged,
+                                                  "views_reprojected": int(lv.residual_views.size)}, last
 
 
 def _held_entry(name: str, om: dict, fixed, fixed_values) -> dict:
@@ -215,11 +253,11 @@ def _held_entry(name: str, om: dict, fixed, fixed_values) -> dict:
             "assumed_std": None}
 
 
-def _held_effect(lv: Level, start_omega: dict, search, x, r, J, name: str, fixed, fixed_values) -> dict:
+def _held_effect(lv: Level, start_omega: dict, search, x, r, J, H, name: str, fixed, fixed_values) -> dict:
     """What a held tilt (beta) or central-plane row (Pv) does: how far the fitted parameters move per unit of it
     (the others refitted, one more reconstruct-reproject), and what the data say of it when freed for one step.
 
-    Taken on the coarsest level, after its Gauss-Newton steps: a sensitivity changes little with the resolution
+    Taken on the coarsest level, after its Newton steps: a sensitivity changes little with the resolution
     and costs a sixteenth there."""
     h_name = "vc_mm" if name == "Pv_mm" else name
     aug = tuple(search) + (h_name,)
@@ -232,7 +270,7 @@ def _held_effect(lv: Level, start_omega: dict, search, x, r, J, name: str, fixed
     xs = xa.copy()
     xs[-1] += step
     j_h = ((residual(lv, geometry_of_search(start_omega, aug, xs)) - r) / step).ravel()
-    dx = -np.linalg.lstsq(J, j_h, rcond=None)[0]  # the free ones' move per unit of the held one
+    dx = -np.linalg.solve(H, J.T @ j_h)  # the free ones' move per unit of the held one (the cost's own curvature)
     Ja = np.column_stack([J, j_h])
     freed = xa + np.linalg.lstsq(Ja, -r.ravel(), rcond=None)[0]
     freed_std = float(np.sqrt(max(_sandwich(Ja, r, lv)[-1, -1], 0.0)))
@@ -286,8 +324,9 @@ def _blocks(psi_residual: np.ndarray, n_blocks: int = 12) -> np.ndarray:
     return np.minimum((a / math.pi * n_blocks).astype(int), n_blocks - 1)
 
 
-def _sandwich(J: np.ndarray, r: np.ndarray, lv: Level) -> np.ndarray:
-    """H^-1 B H^-1 with B from blocks of views (see the module's docstring)."""
+def _sandwich(J: np.ndarray, r: np.ndarray, lv: Level, H: np.ndarray | None = None) -> np.ndarray:
+    """H^-1 B H^-1 with B from blocks of views (see the module's docstring); ``H`` the Hessian of ``sum r^2 / 2``
+    (default Gauss-Newton's ``J^T J``)."""
     nv = r.shape[0]
     Jv = J.reshape(nv, -1, J.shape[1])
     rv = r.reshape(nv, -1)
@@ -298,7 +337,7 @@ def _sandwich(J: np.ndarray, r: np.ndarray, lv: Level) -> np.ndarray:
         scores[blk[k]] += Jv[k].T @ rv[k]
     scores -= scores.mean(axis=0)
     B = scores.T @ scores * nb / max(nb - 1, 1)
-    Hinv = np.linalg.pinv(J.T @ J)
+    Hinv = np.linalg.pinv(J.T @ J if H is None else H)
     return Hinv @ B @ Hinv
 
 
@@ -360,7 +399,7 @@ def calibrate_object(images: np.ndarray, angles_deg, det: DetectorGrid, start: S
         Downsampling factors, coarse to fine (default: the finest about 128 pixels across the
         shorter side, the coarse one half that).
     iterations : sequence of int
-        Gauss-Newton steps at most per level.
+        Newton steps at most per level (each a model of the cost from differences, then a step).
     max_residual_views : int
         Views reprojected for the residual (all views are reconstructed).
     corrections : int
@@ -403,7 +442,7 @@ def calibrate_object(images: np.ndarray, angles_deg, det: DetectorGrid, start: S
     seconds, consistency, per_level = {}, [], []
     lv = None
     if progress is not None and hasattr(progress, "total"):
-        progress.total = (sum(1 + len(search) + 2 * n for n in iterations[:len(levels)])  # a Jacobian, then the steps
+        progress.total = (sum(1 + n * (2 * len(search) + 1) for n in iterations[:len(levels)])  # models and steps, at most
                           + sum(h in held for h in ("beta_rad", "Pv_mm")))  # what a held tilt or row would move
         progress.refresh()
     for f, n_it in zip(levels, iterations):
@@ -412,14 +451,14 @@ def calibrate_object(images: np.ndarray, angles_deg, det: DetectorGrid, start: S
                     z_oversample=2 if "vc_mm" in search else 1)
         lv.corrections = int(corrections)
         lv.tick = (lambda: progress.update(1)) if progress is not None else None
-        x, r, J, info, last_step = _gauss_newton(lv, start_omega, search, x, n_it)
+        x, r, J, H, info, last_step = _newton(lv, start_omega, search, x, n_it)
         seconds[f"level_{f}"] = time.perf_counter() - t0
         if not per_level:  # what a held tilt or row would move: a sensitivity, taken where it is cheap
             t0 = time.perf_counter()
             held_info, held_moves = [], {}
             for h in ("beta_rad", "Pv_mm"):
                 if h in held:
-                    entry, held_moves[h] = _held_effect(lv, start_omega, search, x, r, J, h, fixed, fixed_values)
+                    entry, held_moves[h] = _held_effect(lv, start_omega, search, x, r, J, H, h, fixed, fixed_values)
                     held_info.append(entry)
             seconds["held_effects"] = time.perf_counter() - t0
         per_level.append(np.array(x, float))
@@ -427,7 +466,7 @@ def calibrate_object(images: np.ndarray, angles_deg, det: DetectorGrid, start: S
         info["parameters"] = {_REPORTED[n][0]: float(om_level[n] * _REPORTED[n][1]) for n in names}
         consistency.append(info)
     # the search vector's covariance, then that of the free Omega parameters (a linear map near x)
-    cov_search = _sandwich(J, r, lv)
+    cov_search = _sandwich(J, r, lv, H)
     if len(per_level) > 1:  # the change from the coarser level: the discretisation's error, added as a variance
         cov_search = cov_search + np.diag((per_level[-1] - per_level[-2]) ** 2)
     sd_noise = np.sqrt(np.clip(np.diag(cov_search), 0, None))  # what the data alone say (for 'converged')
@@ -454,6 +493,9 @@ def calibrate_object(images: np.ndarray, angles_deg, det: DetectorGrid, start: S
     warnings += [w for w in (_held_warning(h) for h in held_info) if w]
     if _is_offset(det, g_start):
         warnings.insert(0, OFFSET_CAUTION)
+    if progress is not None and hasattr(progress, "total"):
+        progress.total = progress.n  # the levels' models and steps were fewer than at most
+        progress.refresh()
     seconds["total"] = time.perf_counter() - t_all
     res = ObjectCalibration(geometry=g, start=g_start, free=names, fixed=held,
                             std={_REPORTED[n][0]: float(s) for n, s in zip(names, sd)}, covariance=cov,
@@ -520,7 +562,7 @@ def _warnings(held, names, corr, consistency, fixed, fixed_values) -> list[str]:
                            f"(correlation {corr[i, j]:+.3f}); their combination is well determined, each alone less so")
     last = consistency[-1]
     if not last["converged"]:
-        out.append(f"the finest level stopped after {last['iterations']} Gauss-Newton steps, still moving: the result "
+        out.append(f"the finest level stopped after {last['iterations']} Newton steps, still moving: the result "
                    "may not be the cost's minimum (a start farther off than a few pixels, or a weakly determined "
                    "parameter)")
     if last["rms_end"] > 0.9 * last["rms_start"] and last["rms_start"] > 0:
