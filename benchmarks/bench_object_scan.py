@@ -169,12 +169,13 @@ def main(argv=None):
     ap.add_argument("--kinds", default="full,half")
     ap.add_argument("--kernels", action="store_true", help="also time the kernels against RTK's")
     ap.add_argument("--free", default="", help="fit parameters to free besides the defaults, e.g. beta_rad")
-    ap.add_argument("--corrections", type=int, default=1, help="iterative-FDK steps per reconstruction (0: FDK alone)")
+    ap.add_argument("--corrections", type=int, default=None, help="iterative-FDK steps per reconstruction (0: FDK alone; "
+                    "default conecal's: 1, on an offset detector 3 on the finest level)")
     ap.add_argument("--levels", default="", help="downsampling factors, coarse to fine, e.g. 8,4 (default: conecal's)")
     args = ap.parse_args(argv)
     print(f"$ python benchmarks/bench_object_scan.py --seeds {args.seeds} --views {args.views} --size {args.size}"
           + (f" --kinds {args.kinds}" if args.kinds != "full,half" else "") + (f" --free {args.free}" if args.free else "") + (f" --levels {args.levels}" if args.levels else "")
-          + (f" --corrections {args.corrections}" if args.corrections != 1 else ""))
+          + (f" --corrections {args.corrections}" if args.corrections is not None else ""))
     print(describe())
     det = DetectorGrid.centred((args.size, args.size), args.pitch_mm)
     angles = np.arange(args.views) * 360.0 / args.views

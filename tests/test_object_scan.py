@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 
 from conecal.calibration.object_scan import calibrate_object
-from conecal.calibration.object_scan_cost import omega_of_search, search_start
+from conecal.calibration.object_scan_cost import build_level, geometry_of_search, omega_of_search, residual, search_start
 from conecal.cli import main
 from conecal.errors import ConecalError, InconsistentDataError
 from conecal.imaging.circular import Rig, Volume, fdk, filter_line_slope, forward_project, ramp_filter
@@ -162,6 +162,14 @@ def test_object_scan_on_an_offset_detector():
     t, e = truth.parameters(), res.geometry.parameters()
     for name in ("gamma_deg", "Pu_mm"):
         assert abs(e[name] - t[name]) < 4 * res.std[name] + 1e-9, (name, e[name] - t[name], res.std[name])
+    # the result is the cost's minimum along gamma on the finest level (Gauss-Newton used to stall short of it)
+    om = {k: float(v) for k, v in zip(OMEGA_NAMES, res.geometry.omega)}
+    lv = build_level(y, det, res.geometry, np.radians(angles), res.consistency[-1]["downsample"], 60)
+    x = search_start(om, ("gamma_rad", "uc_mm"))
+    cost = {d: float(np.sum(residual(lv, geometry_of_search(om, ("gamma_rad", "uc_mm"), x + [math.radians(d), 0.0])) ** 2))
+            for d in (-0.15, 0.0, 0.15)}
+    assert cost[0.0] < cost[-0.15] and cost[0.0] < cost[0.15], cost
+    assert [c["reconstructions"] for c in res.consistency] == [c["reconstructions"] for c in res.to_dict()["consistency"]]
 
 
 def test_ramp_filter_follows_the_canonical_rows_of_a_turned_detector():

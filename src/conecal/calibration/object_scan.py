@@ -100,6 +100,8 @@ HELD_STD_NOMINAL = {"beta_rad": 0.5 * math.pi / 180, "Pv_mm": 1.0}
 #: Difference steps of the cost model (central differences; a Newton step within them ends a level), in fit
 #: units per detector pixel of the level (angles: rad, whatever the level).
 _STEP = {"uc_mm": 0.5, "vc_mm": 0.5, "beta_rad": 1.0 * math.pi / 180, "gamma_rad": 0.2 * math.pi / 180}
+#: Gauss-Newton's forward differences on the coarse levels (the same units).
+_STEP_GN = {"uc_mm": 0.5, "vc_mm": 0.5, "beta_rad": 1.0 * math.pi / 180, "gamma_rad": 0.1 * math.pi / 180}
 #: Reported names and scales of the fit parameters (names from the one vocabulary).
 _REPORTED = {n: (reported_name(n), 180 / math.pi if n.endswith("_rad") else 1.0) for n in OMEGA_NAMES}
 
@@ -170,6 +172,55 @@ class ObjectCalibration:
         return d
 
 
+def _jacobian(lv, start_omega, names, x, r0):
+    cols = []
+    for i, n in enumerate(names):
+        h = _STEP_GN[n] * (lv.det.pitch_col if n.endswith("_mm") else 1.0)
+        xi = np.array(x, float)
+        xi[i] += h
+        cols.append(((residual(lv, geometry_of_search(start_omega, names, xi)) - r0) / h).ravel())
+    return np.stack(cols, 1)
+
+
+def _gauss_newton(lv, start_omega, names, x, iterations, tol_px=0.002):
+    """Gauss-Newton on a coarse level; the Jacobian at the first step is kept (it changes little over one level's steps).
+
+    Far from the minimum its direction is the safer one (on a coarse level the cost's own slope and
+    curvature can point the wrong way several tenths of a degree out); the finest level then takes
+    Newton's steps to the cost's minimum (:func:`_newton`).
+
+    The level has converged when a step moves no parameter by ``tol_px`` of a pixel, or when no step
+    along the Gauss-Newton direction lowers the cost; not when the steps ran out (the caller then
+    compares the last step with the std). Returns x, r, J, ``J^T J``, the level's record and the last step taken."""
+    r = residual(lv, geometry_of_search(start_omega, names, x))
+    rms0 = float(np.sqrt(np.mean(r[:, lv.mask > 0] ** 2)))
+    J = _jacobian(lv, start_omega, names, x, r)
+    cost = float(np.sum(r * r))
+    it, converged, last = 0, False, np.full(len(names), np.inf)
+    for it in range(1, iterations + 1):
+        step = np.linalg.lstsq(J, -r.ravel(), rcond=None)[0]
+        for _ in range(6):
+            xn = np.asarray(x) + step
+            rn = residual(lv, geometry_of_search(start_omega, names, xn))
+            cn = float(np.sum(rn * rn))
+            if cn <= cost:
+                break
+            step = 0.5 * step
+        else:
+            converged = True  # no step lowers the cost: the minimum, as far as this Jacobian sees
+            break
+        x, r, cost, last = xn, rn, cn, step
+        scale = np.array([lv.det.pitch_col if n.endswith("_mm") else lv.det.pitch_col / lv.volume.radius_mm for n in names])
+        if np.max(np.abs(step) / scale) < tol_px:
+            converged = True
+            break
+    rms1 = float(np.sqrt(np.mean(r[:, lv.mask > 0] ** 2)))
+    return np.asarray(x, float), r, J, J.T @ J, {"downsample": lv.downsample, "rms_start": rms0, "rms_end": rms1,
+                                                 "iterations": it, "converged": converged,
+                                                 "views_reprojected": int(lv.residual_views.size),
+                                                 "reconstructions": lv.evaluations}, last
+
+
 def _cost_model(lv, start_omega, names, x, r0):
     """The cost ``C = sum r^2`` near ``x``: its gradient and Hessian from central differences (two
     reconstruct-reprojects per parameter), and the residual's Jacobian.
@@ -185,8 +236,7 @@ def _cost_model(lv, start_omega, names, x, r0):
     c0 = float(np.sum(r0 * r0))
     J = np.empty((r0.size, n))
     g, d2 = np.empty(n), np.empty(n)
-    for i, name in enumerate(names):
-        h = _STEP[name] * (lv.det.pitch_col if name.endswith("_mm") else 1.0)
+    for i, h in enumerate(_stencil(lv, names)):
         xp, xm = np.array(x, float), np.array(x, float)
         xp[i] += h
         xm[i] -= h
@@ -198,22 +248,23 @@ def _cost_model(lv, start_omega, names, x, r0):
         d2[i] = (cp - 2 * c0 + cm) / (h * h)
     G = 2.0 * (J.T @ J)
     gn = np.maximum(np.diag(G), 1e-300)
-    curv = np.where(d2 > 0.02 * gn, d2, gn)  # a curvature that is not positive: Gauss-Newton's instead
+    curv = np.where(d2 > 0.25 * gn, d2, np.where(d2 > 0, 0.25 * gn, gn))  # no flatter than a quarter of Gauss-Newton's
     s = np.sqrt(curv / gn)
     return J, g, G * np.outer(s, s)
 
 
-def _steps(lv, names) -> np.ndarray:
+def _stencil(lv, names) -> np.ndarray:
     return np.array([_STEP[n] * (lv.det.pitch_col if n.endswith("_mm") else 1.0) for n in names])
 
 
 def _newton(lv, start_omega, names, x, iterations, tol_px=0.002):
     """Newton's method on one level, on the cost's own gradient and curvature (:func:`_cost_model`).
 
-    A new model is taken only when a step went beyond the differences' stencil (the model was
-    extrapolated) and steps remain. The level has converged when a step moves no parameter by
-    ``tol_px`` of a pixel, stays within the stencil, or when no step along Newton's direction lowers
-    the cost; not when the steps ran out (the caller then compares the last step with the std).
+    Each step is the model's minimum, moved to the vertex of the parabola along it when the cost
+    there says the model's length was off by more than a quarter (one more reconstruct-reproject).
+    The level has converged when a step moves no parameter by ``tol_px`` of a pixel or by half its
+    std, or when no step along Newton's direction lowers the cost; not when the steps ran out (the
+    caller then compares the last step with the std).
     Returns x, r, J, the cost's Hessian (halved: that of ``sum r^2 / 2``), the level's record and the
     last step taken."""
     r = residual(lv, geometry_of_search(start_omega, names, x))
@@ -224,6 +275,7 @@ def _newton(lv, start_omega, names, x, iterations, tol_px=0.002):
     for it in range(1, iterations + 1):
         J, g, H = _cost_model(lv, start_omega, names, x, r)
         step = -np.linalg.solve(H, g)
+        step *= min(1.0, 4.0 / max(np.max(np.abs(step) / _stencil(lv, names)), 1e-300))  # at most 4 stencils
         for _ in range(5):
             xn = np.asarray(x) + step
             rn = residual(lv, geometry_of_search(start_omega, names, xn))
@@ -234,14 +286,25 @@ def _newton(lv, start_omega, names, x, iterations, tol_px=0.002):
         else:
             converged = True  # no step lowers the cost: the minimum, as far as the model sees
             break
+        # the cost along the step is a parabola through C(x), its slope there and C(x + step): its vertex
+        slope = float(g @ step)
+        bend = 2.0 * (cn - cost - slope)
+        if bend > 0 and not 0.8 < -slope / bend < 1.25 and 0.25 < -slope / bend < 4.0:
+            xt = np.asarray(x) + (-slope / bend) * step
+            rt = residual(lv, geometry_of_search(start_omega, names, xt))
+            ct = float(np.sum(rt * rt))
+            if ct < cn:
+                xn, rn, cn, step = xt, rt, ct, xt - np.asarray(x)
         x, r, cost, last = xn, rn, cn, step
-        if np.max(np.abs(step) / scale) < tol_px or np.all(np.abs(step) <= _steps(lv, names)):
-            converged = True  # within the stencil: the quadratic model holds there
+        sd = np.sqrt(np.clip(np.diag(_sandwich(J, r, lv, 0.5 * H)), 0, None))
+        if np.max(np.abs(step) / scale) < tol_px or np.all(np.abs(step) <= 0.5 * sd):
+            converged = True  # a step within half the noise's std: nothing more the data can tell
             break
     rms1 = float(np.sqrt(np.mean(r[:, lv.mask > 0] ** 2)))
     return np.asarray(x, float), r, J, 0.5 * H, {"downsample": lv.downsample, "rms_start": rms0, "rms_end": rms1,
                                                   "iterations": it, "converged": converged,
-                                                  "views_reprojected": int(lv.residual_views.size)}, last
+                                                  "views_reprojected": int(lv.residual_views.size),
+                                                  "reconstructions": lv.evaluations}, last
 
 
 def _held_entry(name: str, om: dict, fixed, fixed_values) -> dict:
@@ -371,7 +434,7 @@ def _propagate(start_omega, names, x, cov) -> tuple[dict, np.ndarray, list]:
 
 def calibrate_object(images: np.ndarray, angles_deg, det: DetectorGrid, start: ScannerGeometry, *,
                      fixed=(), fixed_values=None, free=(), held_std=None, levels=None, iterations=(4, 3),
-                     max_residual_views: int = 60, corrections: int = 1, progress=None) -> ObjectCalibration:
+                     max_residual_views: int = 60, corrections: int | None = None, progress=None) -> ObjectCalibration:
     """The detector's pose from the projections of any object over a full turn.
 
     Parameters
@@ -402,10 +465,13 @@ def calibrate_object(images: np.ndarray, angles_deg, det: DetectorGrid, start: S
         Newton steps at most per level (each a model of the cost from differences, then a step).
     max_residual_views : int
         Views reprojected for the residual (all views are reconstructed).
-    corrections : int
+    corrections : int, optional
         Iterative-FDK steps after FDK in every reconstruction (0: FDK alone). Each costs a
-        reprojection of every view and one more FDK; one removes most of FDK's cone-beam error,
-        which otherwise biases the optimum (docs/object-scans.md).
+        reprojection of every view and one more FDK. FDK's cone-beam error biases the optimum; on
+        a full fan the two sides of the axis cancel most of it and one step is enough; on an
+        offset detector each step leaves about 0.6 of gamma's bias (0.069, 0.042, 0.023 deg after
+        one, two, three on a half-fan scan, ``docs/benchmarks/object_levels.txt``). Default: one;
+        on an offset detector three on the finest level.
     progress : tqdm-like, optional
         Its ``update(1)`` is called after every reconstruct-reproject (its ``total`` is set to
         the expected number).
@@ -449,9 +515,11 @@ def calibrate_object(images: np.ndarray, angles_deg, det: DetectorGrid, start: S
         t0 = time.perf_counter()
         lv = build_level(images, det, geometry_of_search(start_omega, search, x), np.radians(angles), f, max_residual_views,
                     z_oversample=2 if "vc_mm" in search else 1)
-        lv.corrections = int(corrections)
+        lv.corrections = int(corrections if corrections is not None
+                             else 3 if f == levels[-1] and _is_offset(det, g_start) else 1)
         lv.tick = (lambda: progress.update(1)) if progress is not None else None
-        x, r, J, H, info, last_step = _newton(lv, start_omega, search, x, n_it)
+        fit = _newton if f == levels[-1] else _gauss_newton
+        x, r, J, H, info, last_step = fit(lv, start_omega, search, x, n_it)
         seconds[f"level_{f}"] = time.perf_counter() - t0
         if not per_level:  # what a held tilt or row would move: a sensitivity, taken where it is cheap
             t0 = time.perf_counter()
@@ -463,6 +531,7 @@ def calibrate_object(images: np.ndarray, angles_deg, det: DetectorGrid, start: S
             seconds["held_effects"] = time.perf_counter() - t0
         per_level.append(np.array(x, float))
         om_level = omega_of_search(start_omega, search, x)
+        info["corrections"] = lv.corrections
         info["parameters"] = {_REPORTED[n][0]: float(om_level[n] * _REPORTED[n][1]) for n in names}
         consistency.append(info)
     # the search vector's covariance, then that of the free Omega parameters (a linear map near x)

@@ -98,6 +98,7 @@ class Level:
     corrections: int = 1
     filter_along: str = "canonical"
     tick: object = None
+    evaluations: int = 0
 
 
 def build_level(images, det, g, angles_rad, f, max_residual_views, z_oversample: int = 2) -> Level:
@@ -189,6 +190,7 @@ def residual(lv: Level, g: ScannerGeometry) -> np.ndarray:
     x = reconstruct(lv, g, rig)
     k = lv.residual_views
     yh = forward_project(x, lv.volume, rig, lv.det.shape, lv.theta[k])
+    lv.evaluations += 1
     if lv.tick is not None:
         lv.tick()
     return (lv.images[k] - yh) * lv.mask

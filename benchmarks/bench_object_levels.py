@@ -1,0 +1,79 @@
+"""Object scans on an offset detector: where the cost's minimum along gamma lies, per level, and its curvature.
+
+One of `bench_object_scan.py`'s half-fan scans (seed 2: 180 views of 256 x 256, 0.4 mm pixels, the
+axis 10 % of the width from the left edge), with no noise and with Poisson noise at I0 = 1e4. With
+everything else at the truth, the cost ``C = sum r^2`` is evaluated at gamma = truth and truth +- 0.05
+or 0.1 deg on the levels 1/4, 1/2 and 1 (full resolution); the script prints the parabola's vertex (how
+far the cost's minimum lies from the truth: the method's own bias there), the cost's curvature, and
+Gauss-Newton's curvature ``2 J^T J`` from the same residuals (``J`` by central differences). A second
+table leaves out of the residual the short side and the overlap (u < 15 mm): where the bias comes from.
+
+    python benchmarks/bench_object_levels.py [--seed 2] [--finest 1]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+import numpy as np
+
+from bench_object_scan import SEARCH, simulate, truth_and_start
+from conecal.calibration.object_scan_cost import build_level, canonical_of_pixels, geometry_of_search, residual, search_start
+from conecal.imaging.objects import project_object, random_object
+from conecal.model.detector import DetectorGrid
+from conecal.model.parameters import OMEGA_NAMES
+from provenance import describe
+
+
+def profile(y, angles, det, truth, f, step_deg, u_min_mm=None):
+    """(vertex deg, cost curvature per deg^2, Gauss-Newton's per deg^2) of the cost along gamma at the truth."""
+    om = {k: float(v) for k, v in zip(OMEGA_NAMES, truth.omega)}
+    x0 = search_start(om, SEARCH)
+    lv = build_level(y, det, truth, np.radians(angles), f, 60, 1)
+    if u_min_mm is not None:
+        r, c = np.mgrid[0:lv.det.shape[0], 0:lv.det.shape[1]].astype(float)
+        u, _ = canonical_of_pixels(truth, lv.det, r, c)
+        lv.mask = lv.mask * (u >= u_min_mm)
+    res = {}
+    for d in (-step_deg, 0.0, step_deg):
+        x = x0.copy()
+        x[1] += math.radians(d)
+        res[d] = residual(lv, geometry_of_search(om, SEARCH, x))
+    cm, c0, cp = (float(np.sum(res[d] ** 2)) for d in (-step_deg, 0.0, step_deg))
+    curv = (cp - 2 * c0 + cm) / step_deg ** 2
+    J = (res[step_deg] - res[-step_deg]) / (2 * step_deg)
+    return -(cp - cm) / (2 * step_deg) / curv, curv, 2 * float(np.sum(J * J))
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--seed", type=int, default=2)
+    ap.add_argument("--finest", type=int, default=1, help="the finest level's downsampling factor")
+    args = ap.parse_args(argv)
+    print(f"$ python benchmarks/bench_object_levels.py --seed {args.seed} --finest {args.finest}")
+    print(describe())
+    det = DetectorGrid.centred((256, 256), 0.4)
+    angles = np.arange(180) * 2.0
+    rng = np.random.default_rng(args.seed)
+    g, _ = truth_and_start("half", det, rng)
+    fov = 0.5 * 256 * 0.4 * 300 / g.D_mm
+    obj = random_object(1.6 * fov, 1.2 * fov, seed=args.seed)  # as bench_object_scan.py's half fan
+    noisy = simulate(g, det, obj, angles, rng)
+    clean = np.stack([-np.log(np.maximum(project_object(obj, g, det, a, 2), 1e-4)) for a in angles]).astype(np.float32)
+    print(f"\n== half fan, seed {args.seed}: the cost along gamma at the truth (everything else true)")
+    print("data      level (px mm)  gamma offsets   minimum at (deg)   curvature C''   Gauss-Newton 2 J^T J   ratio")
+    levels = [f for f in (4, 2, 1) if f >= args.finest]
+    for name, y in (("no noise", clean), ("I0 1e4", noisy)):
+        for f in levels if name == "no noise" else levels[:2]:
+            step = 0.1 if f >= 2 else 0.05
+            v, c, gn = profile(y, angles, det, g, f, step)
+            print(f"{name:9s} 1/{f} ({0.4 * f:.1f})     +-{step:.2f} deg      {v:+.4f}            {c:10.4g}     "
+                  f"{gn:12.4g}         {gn / c:5.2f}")
+    print("\n== the same, no noise, level 1/2, without the short side and the overlap (u < 15 mm) in the residual")
+    v, c, gn = profile(clean, angles, det, g, 2, 0.1, u_min_mm=15.0)
+    print(f"  minimum at {v:+.4f} deg, curvature {c:.4g}, Gauss-Newton's {gn:.4g}")
+
+
+if __name__ == "__main__":
+    main()
