@@ -8,7 +8,9 @@ far the cost's minimum lies from the truth: the method's own bias there), the co
 Gauss-Newton's curvature ``2 J^T J`` from the same residuals (``J`` by central differences). A second
 table leaves out of the residual the short side and the overlap (u < 15 mm): where the bias comes from.
 
-    python benchmarks/bench_object_levels.py [--seed 2] [--finest 1]
+    python benchmarks/bench_object_levels.py [--seed 2] [--finest 1] [--corrections]
+
+With ``--corrections`` instead: the profile on the level 1/2 after one, two and three iterative-FDK steps.
 """
 
 from __future__ import annotations
@@ -26,11 +28,12 @@ from conecal.model.parameters import OMEGA_NAMES
 from provenance import describe
 
 
-def profile(y, angles, det, truth, f, step_deg, u_min_mm=None):
+def profile(y, angles, det, truth, f, step_deg, u_min_mm=None, corrections=1):
     """(vertex deg, cost curvature per deg^2, Gauss-Newton's per deg^2) of the cost along gamma at the truth."""
     om = {k: float(v) for k, v in zip(OMEGA_NAMES, truth.omega)}
     x0 = search_start(om, SEARCH)
     lv = build_level(y, det, truth, np.radians(angles), f, 60, 1)
+    lv.corrections = corrections
     if u_min_mm is not None:
         r, c = np.mgrid[0:lv.det.shape[0], 0:lv.det.shape[1]].astype(float)
         u, _ = canonical_of_pixels(truth, lv.det, r, c)
@@ -50,8 +53,11 @@ def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--seed", type=int, default=2)
     ap.add_argument("--finest", type=int, default=1, help="the finest level's downsampling factor")
+    ap.add_argument("--corrections", action="store_true",
+                    help="instead: the same profile on the level 1/2 after 1, 2 and 3 iterative-FDK steps")
     args = ap.parse_args(argv)
-    print(f"$ python benchmarks/bench_object_levels.py --seed {args.seed} --finest {args.finest}")
+    print(f"$ python benchmarks/bench_object_levels.py --seed {args.seed} --finest {args.finest}"
+          + (" --corrections" if args.corrections else ""))
     print(describe())
     det = DetectorGrid.centred((256, 256), 0.4)
     angles = np.arange(180) * 2.0
@@ -61,6 +67,13 @@ def main(argv=None):
     obj = random_object(1.6 * fov, 1.2 * fov, seed=args.seed)  # as bench_object_scan.py's half fan
     noisy = simulate(g, det, obj, angles, rng)
     clean = np.stack([-np.log(np.maximum(project_object(obj, g, det, a, 2), 1e-4)) for a in angles]).astype(np.float32)
+    if args.corrections:
+        print(f"\n== half fan, seed {args.seed}, no noise, level 1/2 (0.8 mm): the cost along gamma at the truth after "
+              "k iterative-FDK steps in every reconstruction")
+        for k in (1, 2, 3):
+            v, c, gn = profile(clean, angles, det, g, 2, 0.1, corrections=k)
+            print(f"  {k} step(s): minimum at {v:+.4f} deg, curvature {c:.4g}, Gauss-Newton's {gn:.4g}")
+        return
     print(f"\n== half fan, seed {args.seed}: the cost along gamma at the truth (everything else true)")
     print("data      level (px mm)  gamma offsets   minimum at (deg)   curvature C''   Gauss-Newton 2 J^T J   ratio")
     levels = [f for f in (4, 2, 1) if f >= args.finest]

@@ -16,12 +16,13 @@ with :math:`W` the cosine and redundancy weights (offset detectors), :math:`F` F
 filter along the lines the rotation plane's parallels cut from the detector), :math:`A` Joseph's
 forward projector and :math:`m` a mask of the rays that pass only through voxels every view sees.
 FDK alone is exact only in the central plane; its cone-beam error depends on :math:`g` and would
-move the optimum, and the correction step removes most of it. Newton's method on
-:math:`C = \sum r^2`, coarse to fine, with its gradient and curvature from central differences
-(two reconstruct-reprojects per parameter). Not Gauss-Newton: the residual never vanishes (the
-discrete model leaves a systematic part as large as the noise), so :math:`2 J^T J` is not the
-cost's curvature (along gamma on a half fan it is three times too large: the steps stalled short
-of the minimum by 0.13 deg and the std came out too small).
+move the optimum, and the correction step removes most of it (on an offset detector three steps
+on the finest level). Gauss-Newton on :math:`C = \sum r^2`, coarse to fine, with the Jacobian by
+differences (each column one more reconstruct-reproject); on an offset detector's finest level
+Newton's method instead, with the cost's gradient and curvature from central differences. There
+the residual never vanishes (the discrete model leaves a systematic part as large as the noise),
+:math:`2 J^T J` is not the cost's curvature, and Gauss-Newton's steps with the level's first
+Jacobian stalled 0.13 deg (gamma) short of the minimum on a half-fan scan.
 
 What the data determine: the detector's horizontal position (``Pu``, the centre of rotation on
 the detector) and its in-plane rotation ``gamma``, strongly: a shift of a pixel moves
@@ -37,8 +38,8 @@ is the source's sideways offset ``Fy`` (it moves the axis's projection exactly a
 but for a perspective term the data cannot separate from it). Those are named in
 ``fixed_parameters`` and ``warnings``.
 
-Uncertainty: the covariance is the sandwich :math:`H^{-1} B H^{-1}` with :math:`H` the cost's
-Hessian (halved; measured along each parameter, Gauss-Newton's correlations between them) and
+Uncertainty: the covariance is the sandwich :math:`H^{-1} B H^{-1}` with :math:`H` the Hessian of
+:math:`C / 2` (:math:`J^T J`, or Newton's measured one) and
 :math:`B` the spread of the gradient contributions of blocks of views (each block a range of
 angles and its opposite range, which share rays): it needs no noise model and holds for the
 correlated residuals a reconstruction makes. The noise is not the only error: the discrete
@@ -182,6 +183,18 @@ def _jacobian(lv, start_omega, names, x, r0):
     return np.stack(cols, 1)
 
 
+def _lower(lv, start_omega, names, x, step, cost, halvings):
+    """The step, halved until the cost is no higher than ``cost``: (x, r, cost, step), or None."""
+    for _ in range(halvings):
+        xn = np.asarray(x) + step
+        rn = residual(lv, geometry_of_search(start_omega, names, xn))
+        cn = float(np.sum(rn * rn))
+        if cn <= cost:
+            return xn, rn, cn, step
+        step = 0.5 * step
+    return None
+
+
 def _gauss_newton(lv, start_omega, names, x, iterations, tol_px=0.002):
     """Gauss-Newton on a coarse level; the Jacobian at the first step is kept (it changes little over one level's steps).
 
@@ -198,17 +211,11 @@ def _gauss_newton(lv, start_omega, names, x, iterations, tol_px=0.002):
     cost = float(np.sum(r * r))
     it, converged, last = 0, False, np.full(len(names), np.inf)
     for it in range(1, iterations + 1):
-        step = np.linalg.lstsq(J, -r.ravel(), rcond=None)[0]
-        for _ in range(6):
-            xn = np.asarray(x) + step
-            rn = residual(lv, geometry_of_search(start_omega, names, xn))
-            cn = float(np.sum(rn * rn))
-            if cn <= cost:
-                break
-            step = 0.5 * step
-        else:
+        found = _lower(lv, start_omega, names, x, np.linalg.lstsq(J, -r.ravel(), rcond=None)[0], cost, 6)
+        if found is None:
             converged = True  # no step lowers the cost: the minimum, as far as this Jacobian sees
             break
+        xn, rn, cn, step = found
         x, r, cost, last = xn, rn, cn, step
         scale = np.array([lv.det.pitch_col if n.endswith("_mm") else lv.det.pitch_col / lv.volume.radius_mm for n in names])
         if np.max(np.abs(step) / scale) < tol_px:
@@ -276,16 +283,11 @@ def _newton(lv, start_omega, names, x, iterations, tol_px=0.002):
         J, g, H = _cost_model(lv, start_omega, names, x, r)
         step = -np.linalg.solve(H, g)
         step *= min(1.0, 4.0 / max(np.max(np.abs(step) / _stencil(lv, names)), 1e-300))  # at most 4 stencils
-        for _ in range(5):
-            xn = np.asarray(x) + step
-            rn = residual(lv, geometry_of_search(start_omega, names, xn))
-            cn = float(np.sum(rn * rn))
-            if cn <= cost:
-                break
-            step = 0.5 * step
-        else:
+        found = _lower(lv, start_omega, names, x, step, cost, 5)
+        if found is None:
             converged = True  # no step lowers the cost: the minimum, as far as the model sees
             break
+        xn, rn, cn, step = found
         # the cost along the step is a parabola through C(x), its slope there and C(x + step): its vertex
         slope = float(g @ step)
         bend = 2.0 * (cn - cost - slope)
@@ -505,6 +507,7 @@ def calibrate_object(images: np.ndarray, angles_deg, det: DetectorGrid, start: S
         start_omega["vc_hold_mm"] = float(search_start(start_omega, ("vc_mm",))[0])
     x = search_start(start_omega, search)
     g_start = ScannerGeometry.from_omega(**{k: v for k, v in start_omega.items() if k in OMEGA_NAMES})
+    offset = _is_offset(det, g_start)
     seconds, consistency, per_level = {}, [], []
     lv = None
     if progress is not None and hasattr(progress, "total"):
@@ -516,9 +519,10 @@ def calibrate_object(images: np.ndarray, angles_deg, det: DetectorGrid, start: S
         lv = build_level(images, det, geometry_of_search(start_omega, search, x), np.radians(angles), f, max_residual_views,
                     z_oversample=2 if "vc_mm" in search else 1)
         lv.corrections = int(corrections if corrections is not None
-                             else 3 if f == levels[-1] and _is_offset(det, g_start) else 1)
+                             else 3 if f == levels[-1] and offset else 1)
         lv.tick = (lambda: progress.update(1)) if progress is not None else None
-        fit = _newton if f == levels[-1] else _gauss_newton
+        # Newton's steps on an offset detector's finest level: there Gauss-Newton stalls short of the minimum
+        fit = _newton if f == levels[-1] and offset else _gauss_newton
         x, r, J, H, info, last_step = fit(lv, start_omega, search, x, n_it)
         seconds[f"level_{f}"] = time.perf_counter() - t0
         if not per_level:  # what a held tilt or row would move: a sensitivity, taken where it is cheap
@@ -560,7 +564,7 @@ def calibrate_object(images: np.ndarray, angles_deg, det: DetectorGrid, start: S
     consistency[-1]["converged"] = bool(consistency[-1]["converged"] or np.all(np.abs(last_step) <= 0.1 * sd_noise))
     warnings = _warnings(held, names, corr, consistency, fixed, fixed_values)
     warnings += [w for w in (_held_warning(h) for h in held_info) if w]
-    if _is_offset(det, g_start):
+    if offset:
         warnings.insert(0, OFFSET_CAUTION)
     if progress is not None and hasattr(progress, "total"):
         progress.total = progress.n  # the levels' models and steps were fewer than at most
