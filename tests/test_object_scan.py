@@ -119,6 +119,7 @@ def test_object_scan_finds_the_centre_of_rotation_and_the_in_plane_rotation(full
     assert d["std"]["sdd_mm"] is None and d["std"]["source_mm"] == [None, None, None]
     assert d["std"]["gamma_deg"] > 0 and "beta_deg" in " ".join(d["warnings"])
     assert d["consistency"][-1]["rms_end"] < d["consistency"][0]["rms_start"]
+    assert [c["corrections"] for c in d["consistency"]] == [1, 1]  # a full fan: one iterative-FDK step
     held = {h["parameter"]: h for h in d["held_parameters"]}
     assert set(held) == {"beta_deg", "Fx_mm", "Fy_mm", "D_mm", "Pv_mm"}
     assert held["D_mm"]["testable"] is False and held["D_mm"]["effect_per_unit"] is None
@@ -170,6 +171,7 @@ def test_object_scan_on_an_offset_detector():
             for d in (-0.15, 0.0, 0.15)}
     assert cost[0.0] < cost[-0.15] and cost[0.0] < cost[0.15], cost
     assert [c["reconstructions"] for c in res.consistency] == [c["reconstructions"] for c in res.to_dict()["consistency"]]
+    assert [c["corrections"] for c in res.consistency] == [1, 3]  # three iterative-FDK steps on the finest level
 
 
 def test_ramp_filter_follows_the_canonical_rows_of_a_turned_detector():
