@@ -287,6 +287,9 @@ ROWS = {
     "manifest blur_px negative": (
         lambda t, mp: ["detect", str(_scan(t, _set(["acquisition"], {"blur_px": -3}))), "-o", str(t / "m.json"), "--quiet"],
         "out of range", 2),
+    "manifest supersample a fraction": (
+        lambda t, mp: ["detect", str(_scan(t, _set(["acquisition"], {"supersample": 2.5}))), "-o", str(t / "m.json"), "--quiet"],
+        "acquisition.supersample must be a whole number", 2),
     "manifest pitch 1e-300": (
         lambda t, mp: ["detect", str(_scan(t, _set(["detector", "pixel_pitch_mm"], 1e-300))), "-o", str(t / "m.json"), "--quiet"],
         "out of range", 2),

@@ -150,3 +150,20 @@ def test_helix_images_with_swapped_angles_are_named(tmp_path):
     said = [w for w in res.warnings if w.startswith("no shadow of")]
     assert said and f"{a['file']} ({a['angle_deg']:g} deg)" in said[0] and f"{b['file']} ({b['angle_deg']:g} deg)" in said[0]
     assert {v.angle_deg for v in res.measurements.views}.isdisjoint({75.0, 90.0})
+
+
+def test_point_sampled_simulation_fitted_as_simulated(tmp_path):
+    """A scan simulated with one ray per pixel (``supersample=1``) is fitted with one ray per pixel (its manifest's
+    ``acquisition.supersample``): before, the model fit averaged 4 x 4 rays and D came out 1.7 mm off at a std of
+    1.8 mm (the misfit 50 times the noise), 3.5 std off in bench_executors' 3600 views."""
+    from conecal.calibration.scan_calibration import calibrate_scan
+
+    g = ScannerGeometry.from_deg(beta_deg=0.3, gamma_deg=-0.6, source_mm=(250.0, 0.8), detector_ref_mm=(-450.0, 0.4, -0.3))
+    truth = simulate_phantom_scan(tmp_path / "s", g, DetectorGrid.centred((128, 128), 1.6),
+                                  helix(4, radius_mm=12.0, height_mm=40.0, ball_radius_mm=3.2), (0.6, -0.4, 0.3), np.eye(3),
+                                  np.arange(24) * 15.0, settings=ImageSettings(I0=1e6, blur_px=0.6, supersample=1), seed=5)
+    cal = calibrate_scan(truth["manifest"], workers=1, progress=False)
+    assert cal.scan.supersample == 1
+    std = cal.result.std["sdd_mm"]
+    assert std < 0.1  # what the noise allows at I0 1e6 (0.03 mm), not a misfit's
+    assert abs(cal.geometry.D_mm - g.D_mm) < 3 * std

@@ -97,18 +97,29 @@ class DetectionResult:
 # -- stage 4 on one image (runs on the executor's workers: small inputs, small records back) ------
 @dataclass(frozen=True)
 class ModelFit:
-    """What a worker needs for the model fit of one image's markers (a few hundred bytes)."""
+    """What a worker needs for the model fit of one image's markers (a few hundred bytes).
+
+    ``supersample``: the sub-pixel rays per side of a simulated scan's pixels (its manifest's
+    ``acquisition.supersample``), so that the model averages each pixel as the images did; None
+    (a real detector, which integrates over its pixels) keeps :func:`fit_marker`'s 4.
+    """
 
     source: ImageSource
     detector: DetectorGrid
     marker: Marker
     blur_px: float | None
     fit_size: bool
+    supersample: int | None = None
+
+    def options(self) -> dict:
+        """The keywords of :func:`fit_marker` that this scan sets."""
+        return {"blur_px": self.blur_px, "fit_size": self.fit_size,
+                **({"supersample": self.supersample} if self.supersample else {})}
 
 
 def _model_fit(scan) -> ModelFit:
     return ModelFit(source=image_source(scan), detector=scan.detector, marker=scan.marker, blur_px=scan.blur_px,
-                    fit_size=not scan.marker_size_known)
+                    fit_size=not scan.marker_size_known, supersample=scan.supersample)
 
 
 def _clipped_in_window(img, clip, window) -> str | None:
@@ -129,8 +140,8 @@ def _fit_in_image(args):
     out = []
     for lab, loc, I0, pose, depth, others in jobs:
         try:
-            f = fit_marker(raw, I0, pose, fit.detector, fit.marker, (loc.row, loc.col), depth, blur_px=fit.blur_px,
-                           others=others, fit_size=fit.fit_size)
+            f = fit_marker(raw, I0, pose, fit.detector, fit.marker, (loc.row, loc.col), depth, others=others,
+                           **fit.options())
             f.flags = sorted(set(f.flags) | {x for x in loc.flags if not x.startswith(("poor fit", "the fit moved"))})
             sat = _clipped_in_window(img, clip, f.info.get("window"))
             if sat:

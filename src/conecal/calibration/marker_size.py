@@ -60,7 +60,8 @@ def _fitted_size(scan, im, job, scale: float):
     start = replace(mk, radius_mm=mk.radius_mm * scale, height_mm=mk.height_mm * scale)
     others = [(replace(o, radius_mm=o.radius_mm * scale, height_mm=o.height_mm * scale), q) for o, q in others]
     f = fit_marker(normalised_image(image_source(scan), im.file), I0, pose, scan.detector, start, (loc.row, loc.col), depth,
-                   blur_px=scan.blur_px, others=others, fit_size=True)
+                   blur_px=scan.blur_px, others=others, fit_size=True,
+                   **({"supersample": scan.supersample} if scan.supersample else {}))
     if "the fit did not converge" in f.flags:
         return None
     r = start.radius_mm * f.info.get("radius_scale", 1.0)

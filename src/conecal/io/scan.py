@@ -102,6 +102,7 @@ class Scan:
     blur_px: float | None = None
     marker_size_known: bool = True
     raw: dict = field(default_factory=dict)
+    supersample: int | None = None
 
 
 #: Largest sizes of a marker (mm) and its attenuation (1/mm).
@@ -109,6 +110,8 @@ MAX_MARKER_MM = 1000.0
 MAX_MU_PER_MM = 1000.0
 #: Largest detector blur recorded in a manifest (pixels).
 MAX_BLUR_PX = 100.0
+#: Largest sub-pixel rays per side recorded in a manifest (a simulation's ``supersample``).
+MAX_SUPERSAMPLE = 32
 
 
 def _relative_file(name, what: str, src: str, folder: Path, allow_outside: bool) -> Path:
@@ -264,6 +267,18 @@ def _blur_of(obj: dict, src: str) -> float | None:
     return number(blur, "acquisition.blur_px", src, lo=0.0, hi=MAX_BLUR_PX)
 
 
+def _supersample_of(obj: dict, src: str) -> int | None:
+    """``acquisition.supersample``: the sub-pixel rays per side a simulation averaged each pixel over, or None."""
+    acq = obj.get("acquisition")
+    k = acq.get("supersample") if isinstance(acq, dict) else None
+    if k is None:
+        return None
+    if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= MAX_SUPERSAMPLE:
+        raise FormatError(f"{src}: acquisition.supersample must be a whole number from 1 to {MAX_SUPERSAMPLE}, "
+                          f"got {k!r}; fix it or leave it out")
+    return k
+
+
 def _image_keys(f) -> list:
     """What identifies an image (the real file, and the page or each frame): equal keys, the same image."""
     if isinstance(f, ImageRef):
@@ -361,7 +376,8 @@ def _load_scan(p: Path, allow_outside: bool, obj: dict | None = None) -> Scan:
     size_known = marker is not None and "marker_radius_mm" in ph_spec and (marker.kind == "ball"
                                                                            or "marker_height_mm" in ph_spec)
     return Scan(path=p, detector=det, phantom=phantom, marker=marker, images=tuple(out), flat=flat, dark=dark,
-                blur_px=_blur_of(obj, src), marker_size_known=size_known, raw=obj)
+                blur_px=_blur_of(obj, src), marker_size_known=size_known, raw=obj,
+                supersample=_supersample_of(obj, src))
 
 
 def negated_scan(scan: Scan) -> Scan:
