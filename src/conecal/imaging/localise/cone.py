@@ -11,61 +11,64 @@ from conecal.imaging.localise.engine import jit
 from conecal.imaging.localise.window import k_ray_direction
 from conecal.imaging.render import chord_cone
 
-__all__ = ["k_cone_quadratic", "k_chord_cone", "k_chord_cone_gradient", "k_model_cone", "cone_chord_gradients",
+__all__ = ["k_cone_quadratic", "k_cone_slab", "k_chord_cone", "k_chord_cone_gradient", "k_model_cone", "cone_chord_gradients",
            "cone_chords_and_derivatives"]
 
 
 @jit
 def k_cone_quadratic(F, d0, d1, d2, A, R, H):
     """The ray F + t d against the cone (apex A, base radius R, height H, axis +z): k^2 = (R/H)^2,
-    w = F - A, the lateral surface's a t^2 + 2 b t + c = 0, its discriminant, and the slab
-    s0 <= t <= s1 between the base and apex planes (NaN: the ray misses the slab)."""
+    w = F - A, the lateral surface's a t^2 + 2 b t + c = 0 and its discriminant (the double cone:
+    a > 0 and a discriminant <= 0 miss it, and the cone, without a division)."""
     k2 = (R / H) ** 2
     w0, w1, w2 = F[0] - A[0], F[1] - A[1], F[2] - A[2]
     a = d0 * d0 + d1 * d1 - k2 * d2 * d2
     b = w0 * d0 + w1 * d1 - k2 * w2 * d2
     c = w0 * w0 + w1 * w1 - k2 * w2 * w2
+    return k2, w0, w1, w2, a, b, b * b - a * c
+
+
+@jit
+def k_cone_slab(d2, w2, H):
+    """The slab s0 <= t <= s1 of the ray F + t d between the cone's base and apex planes (w = F - A;
+    NaN: the ray misses the slab)."""
     if d2 != 0.0:
         t_lo = (-H - w2) / d2
         t_hi = -w2 / d2
-        s0 = min(t_lo, t_hi)
-        s1 = max(t_lo, t_hi)
-    elif w2 >= -H and w2 <= 0.0:
-        s0 = -np.inf
-        s1 = np.inf
-    else:
-        s0 = np.nan
-        s1 = np.nan
-    return k2, w0, w1, w2, a, b, b * b - a * c, s0, s1
+        return min(t_lo, t_hi), max(t_lo, t_hi)
+    if w2 >= -H and w2 <= 0.0:
+        return -np.inf, np.inf
+    return np.nan, np.nan
 
 
 @jit
 def k_chord_cone(F, d0, d1, d2, A, R, H):
     # the scalar form of conecal.imaging.render.chord_cone
-    k2, w0, w1, w2, a, b, disc, s0, s1 = k_cone_quadratic(F, d0, d1, d2, A, R, H)
+    k2, w0, w1, w2, a, b, disc = k_cone_quadratic(F, d0, d1, d2, A, R, H)
+    if a > 0.0:
+        if disc <= 0.0:  # misses the double cone
+            return 0.0
+    elif not a < 0.0:
+        return 0.0
+    s0, s1 = k_cone_slab(d2, w2, H)
     if math.isnan(s0):
         return 0.0
     if a > 0.0:
-        if disc <= 0.0:
-            return 0.0
         sq = math.sqrt(disc)
         r1 = (-b - sq) / a
         r2 = (-b + sq) / a
         L = min(max(r1, r2), s1) - max(min(r1, r2), s0)
         L = L if L > 0.0 else 0.0
-    elif a < 0.0:
-        if disc <= 0.0:
-            L = s1 - s0
-        else:
-            sq = math.sqrt(disc)
-            r1 = (-b - sq) / a
-            r2 = (-b + sq) / a
-            lo, hi = min(r1, r2), max(r1, r2)
-            p1 = min(lo, s1) - s0
-            p2 = s1 - max(hi, s0)
-            L = (p1 if p1 > 0.0 else 0.0) + (p2 if p2 > 0.0 else 0.0)
+    elif disc <= 0.0:
+        L = s1 - s0
     else:
-        return 0.0
+        sq = math.sqrt(disc)
+        r1 = (-b - sq) / a
+        r2 = (-b + sq) / a
+        lo, hi = min(r1, r2), max(r1, r2)
+        p1 = min(lo, s1) - s0
+        p2 = s1 - max(hi, s0)
+        L = (p1 if p1 > 0.0 else 0.0) + (p2 if p2 > 0.0 else 0.0)
     if not math.isfinite(L):
         return 0.0
     return L
@@ -98,12 +101,16 @@ def k_chord_cone_gradient(F, d0, d1, d2, A, R, H, wc, g):
     g[0] = 0.0
     g[1] = 0.0
     g[2] = 0.0
-    k2, w0, w1, w2, a, b, disc, s0, s1 = k_cone_quadratic(F, d0, d1, d2, A, R, H)
-    if math.isnan(s0):
-        return 0.0
+    k2, w0, w1, w2, a, b, disc = k_cone_quadratic(F, d0, d1, d2, A, R, H)
     if a > 0.0:
         gx, gy, gz = b * d0 - a * w0, b * d1 - a * w1, -k2 * (b * d2 - a * w2)
-        inv = k_edge_inverse(disc, 2.0 * math.sqrt(gx * gx + gy * gy + gz * gz), wc)
+        gg = gx * gx + gy * gy + gz * gz
+        if disc <= 0.0 and (gg == 0.0 or disc * disc >= wc * wc * gg):
+            return 0.0  # its cell ends outside the silhouette (k_edge_inverse: 0)
+        s0, s1 = k_cone_slab(d2, w2, H)
+        if math.isnan(s0):
+            return 0.0
+        inv = k_edge_inverse(disc, 2.0 * math.sqrt(gg), wc)
         if disc <= 0.0:  # outside the cone; its cell may straddle the silhouette (both ends there)
             ts = -b / a
             if inv > 0.0 and s0 <= ts <= s1:
@@ -133,6 +140,9 @@ def k_chord_cone_gradient(F, d0, d1, d2, A, R, H, wc, g):
             g[2] -= 1.0 / d2
         return L
     if a < 0.0:  # a ray steeper than the cone's side: inside it outside the roots
+        s0, s1 = k_cone_slab(d2, w2, H)
+        if math.isnan(s0):
+            return 0.0
         if disc <= 0.0:
             L = s1 - s0
             return L if math.isfinite(L) else 0.0
@@ -182,7 +192,7 @@ def k_model_cone(rr, cc, wts, starts, T_oth, Q00, er, ec, F, C, R, H, R0, H0, V,
         for j in range(starts[p], starts[p + 1]):
             d0, d1, d2 = k_ray_direction(Q00, er, ec, F, rr[j], cc[j])
             L = k_chord_cone_gradient(F, d0, d1, d2, C, R, H, cell * math.sqrt(wts[j]), g)
-            T = math.exp(-mu * L) * T_oth[j] * wts[j]
+            T = (math.exp(-mu * L) if L != 0.0 else 1.0) * T_oth[j] * wts[j]
             acc[0] += T
             acc[kmu] -= mu0 * L * T
             if g[0] != 0.0 or g[1] != 0.0 or g[2] != 0.0:

@@ -16,7 +16,7 @@ from conecal.errors import ConecalError
 from conecal.imaging.localise.background import BACKGROUNDS, start_background_from_border
 from conecal.imaging.localise.model import ShadowModel
 from conecal.imaging.localise.result import Localisation, box_flags
-from conecal.imaging.localise.solver import levenberg_marquardt
+from conecal.imaging.localise.solver import levenberg_marquardt, sum_of_squares
 from conecal.imaging.localise.window import fit_window, point_from_uv, window_values
 from conecal.model.detector import DetectorGrid
 from conecal.model.geometry import ViewPose
@@ -137,7 +137,7 @@ def fit_marker(image: np.ndarray, I0: float, pose: ViewPose, det: DetectorGrid, 
     x, r, H, nfev, ok = _fit_with_ray_updates(model, shape, lambda x: model.residuals(x, idx, obs), x0, free,
                                              tol, max_iter, adaptive, coarse=adaptive and marker.kind == "cone")
     dof = max(r.size - int(free.sum()), 1)
-    chi2 = float((r @ r) / dof)
+    chi2 = sum_of_squares(r) / dof
     counts = x[4] >= 50  # Poisson counts: chi-square about 1 for a good fit
     try:
         cov = np.linalg.inv(H) * (max(chi2, 1.0) if counts else chi2)

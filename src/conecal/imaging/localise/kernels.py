@@ -63,8 +63,9 @@ def k_blur(A, kern, m, out):
 
 
 @jit
-def k_residuals(Mc, ci0, cj0, base_box, phi_box, obs, I0, rowcol, colsign, icol_I0, icol_bg, off, icol_off, r, J):
-    """Pearson residuals (o - m) / sqrt(m) of the box and their Jacobian (n_pix, n_params).
+def k_residuals(Mc, ci0, cj0, base_box, phi_box, obs, I0, rowcol, colsign, icol_I0, icol_bg, off, icol_off, r, H, g):
+    """Pearson residuals r = (o - m) / sqrt(m) of the box and the normal equations H = J'J, g = J'r
+    of their Jacobian J (n_pix, n_params), summed pixel by pixel (J itself is never stored).
 
     Mc (k, ., .) is the blurred core of the window at rows ci0.., columns cj0.. of the box (rows of
     k_model_ball; rowcol maps them to parameters, -1 for none); outside it the model is I0 b.
@@ -77,40 +78,53 @@ def k_residuals(Mc, ci0, cj0, base_box, phi_box, obs, I0, rowcol, colsign, icol_
     nbr, nbc = obs.shape
     nk, ncr, ncc = Mc.shape
     nbg = phi_box.shape[1]
-    npar = J.shape[1]
+    npar = g.size
+    Jp = np.empty(npar)
+    for q in range(npar):
+        g[q] = 0.0
+        for s in range(npar):
+            H[q, s] = 0.0
     for i in range(nbr):
         ii = i - ci0
         for j in range(nbc):
             jj = j - cj0
             p = i * nbc + j
             for q in range(npar):
-                J[p, q] = 0.0
+                Jp[q] = 0.0
             if ii >= 0 and ii < ncr and jj >= 0 and jj < ncc:
                 m0 = Mc[0, ii, jj]
                 for k in range(1, nk):
                     c = rowcol[k]
                     if c >= 0:
-                        J[p, c] += Mc[k, ii, jj] * colsign[c]  # += : one scale takes two rows
+                        Jp[c] += Mc[k, ii, jj] * colsign[c]  # += : one scale takes two rows
             else:
                 m0 = base_box[p]
             for k in range(nbg):
-                J[p, icol_bg + k] = -phi_box[p, k] * m0
+                Jp[icol_bg + k] = -phi_box[p, k] * m0
             if icol_off >= 0:
                 m0 += I0 * off[0]
-                J[p, icol_off] = I0
+                Jp[icol_off] = I0
                 if off.size == 3:
                     m0 += I0 * (off[1] * phi_box[p, 0] + off[2] * phi_box[p, 1])
-                    J[p, icol_off + 1] = I0 * phi_box[p, 0]
-                    J[p, icol_off + 2] = I0 * phi_box[p, 1]
-            J[p, icol_I0] = m0 / I0
+                    Jp[icol_off + 1] = I0 * phi_box[p, 0]
+                    Jp[icol_off + 2] = I0 * phi_box[p, 1]
+            Jp[icol_I0] = m0 / I0
             mm = m0 if m0 > 1.0 else 1.0
             sq = math.sqrt(mm)
             o = obs[i, j]
             r[p] = (o - m0) / sq
             # d/dm of (o - m) / sqrt(m) = -(o + m) / (2 m^1.5)
             fac = -(o + m0) / (2.0 * mm * sq) if m0 > 1.0 else -1.0 / sq
+            rp = r[p]
             for q in range(npar):
-                J[p, q] *= fac
+                jq = Jp[q] * fac
+                if jq != 0.0:
+                    g[q] += jq * rp
+                    for s in range(q + 1):
+                        H[q, s] += jq * Jp[s] * fac
+    for q in range(npar):
+        for s in range(q):
+            H[s, q] = H[q, s]
 
 
 def others_chord(F, d, others):

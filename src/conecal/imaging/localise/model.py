@@ -295,7 +295,8 @@ class ShadowModel:
     def _core(self, x, idx):
         """(blurred core (k, ., .), base of the box, blur sigma) at x; core None when no shadow is near."""
         a = x[idx["bg"]]
-        base = x[4] * np.exp(-(self.phi @ a)) if a.size else np.full(self.phi.shape[0], float(x[4]))
+        # phi a by einsum's own loop, not a (multithreaded) BLAS product: see solver.sum_of_squares
+        base = x[4] * np.exp(-np.einsum("ij,j->i", self.phi, a)) if a.size else np.full(self.phi.shape[0], float(x[4]))
         nr, nc = self.shape
         m = self.margin
         base_box = np.ascontiguousarray(base.reshape(nr, nc)[m:nr - m, m:nc - m]).ravel()
@@ -320,7 +321,8 @@ class ShadowModel:
         return rowcol
 
     def residuals(self, x, idx, obs):
-        """Pearson residuals (o - m) / sqrt(m) of the box and their Jacobian (n_pix, n_params)."""
+        """Pearson residuals r = (o - m) / sqrt(m) of the box and the normal equations of their
+        Jacobian J (n_pix, n_params): r, H = J'J and g = J'r (of all parameters)."""
         if self.engine != "numba" or self.blur is None:
             mdl, J = self.evaluate(x, idx)
             o = obs.ravel()
@@ -329,7 +331,8 @@ class ShadowModel:
             r = (o - mdl) / sq
             # d/dm of (o - m) / sqrt(m) = -(o + m) / (2 m^1.5)
             fac = np.where(mdl > 1.0, -(o + mdl) / (2.0 * mm * sq), -1.0 / sq)
-            return r, J * fac[:, None]
+            J = J * fac[:, None]
+            return r, J.T @ J, J.T @ r
         Mc, base_box, _, _ = self._core(x, idx)
         if self._fused is None or self._fused[0] != len(x):
             nr, nc = self.shape
@@ -348,13 +351,14 @@ class ShadowModel:
         else:
             i0, j0 = self.core[0], self.core[2]
         r = np.empty(obs.size)
-        J = np.empty((obs.size, len(x)))
+        H = np.empty((len(x), len(x)))
+        g = np.empty(len(x))
         nbg = phi_box.shape[1]
         io = idx.get("offset")
         off = np.ascontiguousarray(x[io], dtype=float) if io is not None else np.zeros(1)
         k_residuals(Mc, i0, j0, base_box, phi_box, np.ascontiguousarray(obs), float(x[4]), rowcol, colsign, 4,
-                     5 if nbg else 0, off, int(io[0]) if io is not None else -1, r, J)
-        return r, J
+                     5 if nbg else 0, off, int(io[0]) if io is not None else -1, r, H, g)
+        return r, H, g
 
     def _additive(self, x, idx):
         """The additive part (a constant, or a plane in the window's u, v) of each box pixel, in I0."""

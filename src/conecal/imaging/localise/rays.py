@@ -75,14 +75,20 @@ def k_shadow_tests(rr, cc, Q00, er, ec, F, att, cone, C, R, H, mu, grow):
     if cone:
         Cg[2] = C[2] + grow  # the apex up (down) by grow, the base radius and height grown (shrunk)
         Cs[2] = C[2] - grow
+    holds = H + grow >= R  # the grown cone holds the cone (its side is farther out at every height)
     for q in range(n):
         d0, d1, d2 = k_ray_direction(Q00, er, ec, F, rr[q], cc[q])
         oth = att[q] > 0.0
-        if cone:
-            L = k_chord_cone(F, d0, d1, d2, C, R, H)
-            Lg = k_chord_cone(F, d0, d1, d2, Cg, R + grow, H + 2 * grow) if grow > 0 else L
-            Ls = (k_chord_cone(F, d0, d1, d2, Cs, max(R - grow, 1e-9 * R), max(H - 2 * grow, 1e-9 * H))
-                  if grow > 0 and Lg > 0.0 else L)
+        if cone and grow > 0:
+            Lg = k_chord_cone(F, d0, d1, d2, Cg, R + grow, H + 2 * grow)
+            if Lg > 0.0 or not holds:
+                L = k_chord_cone(F, d0, d1, d2, C, R, H)
+                Ls = (k_chord_cone(F, d0, d1, d2, Cs, max(R - grow, 1e-9 * R), max(H - 2 * grow, 1e-9 * H))
+                      if Lg > 0.0 else L)
+            else:  # outside the grown cone, which holds the cone
+                L = Ls = 0.0
+        elif cone:
+            L = Lg = Ls = k_chord_cone(F, d0, d1, d2, C, R, H)
         else:
             # a ball: the ray's distance from the centre against the three radii
             w0, w1, w2 = C[0] - F[0], C[1] - F[1], C[2] - F[2]

@@ -4,11 +4,18 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["levenberg_marquardt"]
+__all__ = ["levenberg_marquardt", "sum_of_squares"]
+
+
+def sum_of_squares(r) -> float:
+    """r' r, summed by numpy's own loop: OpenBLAS runs a dot product of a window's thousands of
+    residuals on several threads, whose waiting costs more CPU time than the sum."""
+    return float(np.square(r).sum())
 
 
 def levenberg_marquardt(fun, x0, free, max_iter=30, tol=1e-2, stop=None):
-    """Solve J' r = 0 over the free parameters; fun(x) -> (r, J) with J of all parameters.
+    """Solve J' r = 0 over the free parameters; fun(x) -> (r, J'J, J'r), the normal equations of
+    the Jacobian J of all parameters.
 
     Far from the solution (a Gauss-Newton step longer than one standard deviation,
     dx' J'J dx > 1) the steps are damped and must lower |r|^2 (Levenberg-Marquardt); near it
@@ -21,15 +28,13 @@ def levenberg_marquardt(fun, x0, free, max_iter=30, tol=1e-2, stop=None):
     Returns (x, r, H, nfev, converged) with H = J'J of the free parameters at the last evaluation.
     """
     x = x0.copy()
-    all_free = bool(free.all())
-    r, J = fun(x)
-    cost = float(r @ r)
+    sel = np.ix_(free, free)
+    r, Ha, ga = fun(x)
+    cost = sum_of_squares(r)
     lam = 1e-3
     nfev = 1
     for _ in range(max_iter):
-        Jf = J if all_free else J[:, free]
-        H = Jf.T @ Jf
-        g = Jf.T @ r
+        H, g = Ha[sel], ga[free]
         try:
             gn = np.linalg.solve(H, -g)
             size_gn = float(-(gn @ g))  # gn' H gn
@@ -42,9 +47,9 @@ def levenberg_marquardt(fun, x0, free, max_iter=30, tol=1e-2, stop=None):
         if size_gn <= 1.0:  # near the solution: Gauss-Newton
             x = x.copy()
             x[free] += gn
-            r, J = fun(x)
+            r, Ha, ga = fun(x)
             nfev += 1
-            cost = float(r @ r)
+            cost = sum_of_squares(r)
             if stop is not None and stop(x):
                 return x, r, H, nfev, False
             continue
@@ -58,18 +63,17 @@ def levenberg_marquardt(fun, x0, free, max_iter=30, tol=1e-2, stop=None):
             if dx is not None:
                 xn = x.copy()
                 xn[free] += dx
-                rn, Jn = fun(xn)
+                rn, Hn, gnew = fun(xn)
                 nfev += 1
-                cn = float(rn @ rn)
+                cn = sum_of_squares(rn)
                 if np.isfinite(cn) and cn <= cost:
                     break
             lam *= 10
             if lam > 1e6:
                 return x, r, H, nfev, False
-        x, r, J, cost = xn, rn, Jn, cn
+        x, r, Ha, ga, cost = xn, rn, Hn, gnew, cn
         lam = max(lam / 10, 1e-6)
         if stop is not None and stop(x):
             return x, r, H, nfev, False
-    Jf = J if all_free else J[:, free]
-    return x, r, Jf.T @ Jf, nfev, False
+    return x, r, Ha[sel], nfev, False
 
