@@ -205,12 +205,13 @@ class _FittedShape:
         """The marker's point (mm), radius and height at ``x``."""
         return (point_from_uv(self.pose, self.det, (x[0], x[1]), x[2]),) + self.sizes(x)
 
-    def levels(self, x, tol_, grow_px):
-        """Sub-pixel rays per side of every pixel at ``x`` (all ``supersample`` when not adaptive)."""
+    def levels(self, x, tol_, grow_px, near_only=False):
+        """Sub-pixel rays per side of every pixel at ``x`` (all ``supersample`` when not adaptive;
+        ``near_only``: 1 near a shadow, else 0)."""
         if not self.adaptive:
-            return np.full(self.model.shape, int(self.supersample))
+            return np.full(self.model.shape, 1 if near_only else int(self.supersample))
         C, R, H = self.state(x)
-        return self.model.levels(C, R, H, tol_, grow_px * self.model.cell)
+        return self.model.levels(C, R, H, tol_, grow_px * self.model.cell, near_only)
 
     def size_px(self, x):
         """The shadow's size (radius, or the larger of radius and height) in pixels at ``x``."""
@@ -228,12 +229,11 @@ def _fit_with_ray_updates(model, shape, fun, x0, free, tol, max_iter, adaptive, 
     cone's start from the line fit is 0.3-2 px off along its axis). ``coarse``: two iterations
     with one ray per pixel first (for such a start).
     """
-    level = shape.levels(x0, tol, _GROW_PX)
     x, nfev = x0, 0
     if coarse:  # near the solution first with one ray per pixel, at a quarter of the rays' cost
-        model.set_rays(np.minimum(level, 1))
+        model.set_rays(shape.levels(x0, tol, _GROW_PX, near_only=True))
         x, r, H, nfev, ok = levenberg_marquardt(fun, x0, free, max_iter=min(max_iter, 2), tol=_LM_TOL)
-        level = shape.levels(x, tol, _GROW_PX)
+    level = shape.levels(x, tol, _GROW_PX)
     model.set_rays(level)
     x_rays = x
 

@@ -20,6 +20,9 @@ __all__ = ["k_attenuation", "k_blur", "k_residuals", "others_chord"]
 @jit
 def k_attenuation(rr, cc, Q00, er, ec, F, kinds, pts, Rs, Hs, mus, out):
     """Sum of mu L over the markers for the rays through detector positions (rr, cc)."""
+    if kinds.size == 0:
+        out[:] = 0.0
+        return
     P = np.empty(3)
     for j in range(rr.size):
         d0, d1, d2 = k_ray_direction(Q00, er, ec, F, rr[j], cc[j])
@@ -45,21 +48,24 @@ def k_blur(A, kern, m, out):
     ncc = nc - 2 * m
     nro = nr - 2 * m
     tmp = np.empty((nr, ncc))
+    # each sum in the kernel's order, the inner loops along a row (vectorised)
     for k in range(nk):
         for i in range(nr):
             for jo in range(ncc):
-                s = 0.0
-                j0 = jo + m - rad
-                for t in range(2 * rad + 1):
-                    s += kern[t] * A[k, i, j0 + t]
-                tmp[i, jo] = s
+                tmp[i, jo] = 0.0
+            for t in range(2 * rad + 1):
+                kt = kern[t]
+                j0 = m - rad + t
+                for jo in range(ncc):
+                    tmp[i, jo] += kt * A[k, i, j0 + jo]
         for io in range(nro):
-            i0 = io + m - rad
             for jo in range(ncc):
-                s = 0.0
-                for t in range(2 * rad + 1):
-                    s += kern[t] * tmp[i0 + t, jo]
-                out[k, io, jo] = s
+                out[k, io, jo] = 0.0
+            for t in range(2 * rad + 1):
+                kt = kern[t]
+                i0 = io + m - rad + t
+                for jo in range(ncc):
+                    out[k, io, jo] += kt * tmp[i0, jo]
 
 
 @jit
@@ -80,6 +86,7 @@ def k_residuals(Mc, ci0, cj0, base_box, phi_box, obs, I0, rowcol, colsign, icol_
     nbg = phi_box.shape[1]
     npar = g.size
     Jp = np.empty(npar)
+    inv_I0 = 1.0 / I0
     for q in range(npar):
         g[q] = 0.0
         for s in range(npar):
@@ -108,23 +115,21 @@ def k_residuals(Mc, ci0, cj0, base_box, phi_box, obs, I0, rowcol, colsign, icol_
                     m0 += I0 * (off[1] * phi_box[p, 0] + off[2] * phi_box[p, 1])
                     Jp[icol_off + 1] = I0 * phi_box[p, 0]
                     Jp[icol_off + 2] = I0 * phi_box[p, 1]
-            Jp[icol_I0] = m0 / I0
-            mm = m0 if m0 > 1.0 else 1.0
-            sq = math.sqrt(mm)
+            Jp[icol_I0] = m0 * inv_I0
+            isq = 1.0 / math.sqrt(m0 if m0 > 1.0 else 1.0)
             o = obs[i, j]
-            r[p] = (o - m0) / sq
+            rp = (o - m0) * isq
+            r[p] = rp
             # d/dm of (o - m) / sqrt(m) = -(o + m) / (2 m^1.5)
-            fac = -(o + m0) / (2.0 * mm * sq) if m0 > 1.0 else -1.0 / sq
-            rp = r[p]
+            fac = -0.5 * (o + m0) * isq * isq * isq if m0 > 1.0 else -isq
             for q in range(npar):
-                jq = Jp[q] * fac
-                if jq != 0.0:
-                    g[q] += jq * rp
-                    for s in range(q + 1):
-                        H[q, s] += jq * Jp[s] * fac
-    for q in range(npar):
-        for s in range(q):
-            H[s, q] = H[q, s]
+                Jp[q] *= fac
+                g[q] += Jp[q] * rp
+            for q in range(npar):
+                jq = Jp[q]
+                if jq != 0.0:  # most columns are zero outside the shadow
+                    for s in range(npar):  # the whole row: a vectorised loop
+                        H[q, s] += jq * Jp[s]
 
 
 def others_chord(F, d, others):

@@ -86,6 +86,7 @@ class ShadowModel:
         half = (max((r1 - r0) / 2, 1.0), max((c1 - c0) / 2, 1.0))
         self.phi = np.ascontiguousarray(
             background_basis(background, rr, cc, centre, half).reshape(rr.size, BACKGROUNDS[background]))
+        self._phi_t = np.ascontiguousarray(self.phi.T)  # its columns, each contiguous
         self.blur = blur_px
         self.size_cols = size_cols
         self.one_scale = size_cols == "scale"  # a cone's radius and height by one factor
@@ -132,15 +133,18 @@ class ShadowModel:
                   zip(kinds, pts, Rs, Hs, mus)]
         return others_chord(self.F, d, others)
 
-    def levels(self, C, R, H, tol, grow):
-        """Sub-pixel rays per side for every pixel at this marker position (see :func:`k_levels`)."""
+    def levels(self, C, R, H, tol, grow, near_only=False):
+        """Sub-pixel rays per side for every pixel at this marker position (see :func:`k_levels`);
+        ``near_only``: 1 for the pixels near a shadow, 0 elsewhere."""
         kinds, pts, Rs, Hs, mus = self._oth
         cone = self.marker.kind == "cone"
         C = np.asarray(C, dtype=float)
         if self.engine == "numba":
             return k_levels(self.rows, self.cols, self.Q00, self.er, self.ec, self.F, kinds, pts, Rs, Hs, mus,
                              cone, C, float(R), float(H), float(self.marker.mu_per_mm), float(grow), float(tol),
-                             self.ss)
+                             1 if near_only else self.ss)
+        if near_only:
+            return np.minimum(self.levels(C, R, H, tol, grow), 1)
         nr, nc = self.shape
         rk = np.concatenate([self.rows - 0.5, [self.rows[-1] + 0.5]])
         ck = np.concatenate([self.cols - 0.5, [self.cols[-1] + 0.5]])
@@ -295,8 +299,11 @@ class ShadowModel:
     def _core(self, x, idx):
         """(blurred core (k, ., .), base of the box, blur sigma) at x; core None when no shadow is near."""
         a = x[idx["bg"]]
-        # phi a by einsum's own loop, not a (multithreaded) BLAS product: see solver.sum_of_squares
-        base = x[4] * np.exp(-np.einsum("ij,j->i", self.phi, a)) if a.size else np.full(self.phi.shape[0], float(x[4]))
+        # phi a column by column, not by a (multithreaded) BLAS product: see solver.sum_of_squares
+        att = np.zeros(self.phi.shape[0])
+        for k in range(a.size):
+            att += a[k] * self._phi_t[k]
+        base = x[4] * np.exp(-att)
         nr, nc = self.shape
         m = self.margin
         base_box = np.ascontiguousarray(base.reshape(nr, nc)[m:nr - m, m:nc - m]).ravel()

@@ -60,9 +60,10 @@ def k_corner_centre_points(rows, cols):
 
 
 @jit
-def k_shadow_tests(rr, cc, Q00, er, ec, F, att, cone, C, R, H, mu, grow):
+def k_shadow_tests(rr, cc, Q00, er, ec, F, att, cone, C, R, H, mu, grow, near_only=False):
     """Per point: the transmission, and whether it is in a shadow with the fitted marker grown
-    by ``grow`` (in_g) and shrunk by it (in_s); ``att`` is the other markers' attenuation."""
+    by ``grow`` (in_g) and shrunk by it (in_s); ``att`` is the other markers' attenuation.
+    ``near_only``: a cone's in_g alone (T and in_s then as if the cone were not there)."""
     n = rr.size
     in_g = np.empty(n, dtype=np.bool_)
     in_s = np.empty(n, dtype=np.bool_)
@@ -81,7 +82,9 @@ def k_shadow_tests(rr, cc, Q00, er, ec, F, att, cone, C, R, H, mu, grow):
         oth = att[q] > 0.0
         if cone and grow > 0:
             Lg = k_chord_cone(F, d0, d1, d2, Cg, R + grow, H + 2 * grow)
-            if Lg > 0.0 or not holds:
+            if near_only:
+                L = Ls = 0.0
+            elif Lg > 0.0 or not holds:
                 L = k_chord_cone(F, d0, d1, d2, C, R, H)
                 Ls = (k_chord_cone(F, d0, d1, d2, Cs, max(R - grow, 1e-9 * R), max(H - 2 * grow, 1e-9 * H))
                       if Lg > 0.0 else L)
@@ -147,12 +150,13 @@ def k_levels(rows, cols, Q00, er, ec, F, kinds, pts, Rs, Hs, mus, cone, C, R, H,
     and its centre disagree on being in a shadow, the fitted marker grown by ``grow`` mm for
     "in" and shrunk by it for "out" (a margin for its motion during the fit); ss where the
     transmission is strongly curved (|T(centre) - mean T(corners)| > 4 tol) and ss // 2 where
-    it is curved (> tol); 1 elsewhere near a shadow; 0 where no shadow is near (T = 1).
+    it is curved (> tol); 1 elsewhere near a shadow; 0 where no shadow is near (T = 1). With ss
+    1 only "near a shadow" is tested.
     """
     rr, cc = k_corner_centre_points(rows, cols)
     att = np.empty(rr.size)
     k_attenuation(rr, cc, Q00, er, ec, F, kinds, pts, Rs, Hs, mus, att)  # the other markers
-    T, in_g, in_s = k_shadow_tests(rr, cc, Q00, er, ec, F, att, cone, C, R, H, mu, grow)
+    T, in_g, in_s = k_shadow_tests(rr, cc, Q00, er, ec, F, att, cone, C, R, H, mu, grow, ss == 1)
     return k_pixel_levels(rows.size, cols.size, T, in_g, in_s, tol, ss)
 
 
