@@ -327,6 +327,71 @@ def test_cone_chord_gradient_against_differences():
             assert Lk == pytest.approx(Lr[0], abs=1e-12) and np.allclose(gk, gr[0], atol=1e-9)
 
 
+def test_cone_chord_size_derivatives_against_differences():
+    """The analytic derivatives of a cone's chord in its base radius and height (numpy and
+    compiled alike) equal central differences of the exact chord, for rays across the cone, rays
+    through its base and steep rays along its axis."""
+    from conecal.imaging.localise.cone import cone_chord_gradients, k_chord_cone_gradient
+    from conecal.imaging.localise.engine import select_engine
+
+    select_engine("numba")
+    rng = np.random.default_rng(11)
+    apex, R, H = np.array([1.0, 2.0, 3.0]), 2.0, 8.0
+    for F, spread in ((np.array([300.0, 5.0, -1.0]), (3, 3, 11)), (np.array([0.5, 2.2, 60.0]), (1, 1, 9)),
+                      (np.array([1.5, 1.0, -60.0]), (1, 1, 9))):
+        d = apex + rng.uniform(-1, 1, (3000, 3)) * spread - np.array([0, 0, spread[2] / 2]) - F
+        d /= np.linalg.norm(d, axis=1, keepdims=True)
+        L, g = cone_chord_gradients(F, d, apex, R, H, np.full(len(d), 1e-9), sizes=True)
+        assert g.shape == (len(d), 5) and (L > 0).mean() > 0.1
+        h = 1e-6
+        fd = np.stack([(chord_cone(F, d, apex, R + h, H) - chord_cone(F, d, apex, R - h, H)) / (2 * h),
+                       (chord_cone(F, d, apex, R, H + h) - chord_cone(F, d, apex, R, H - h)) / (2 * h)], 1)
+        assert np.quantile(np.abs(g[:, 3:] - fd).max(1), 0.99) < 1e-4
+        assert np.abs(fd).max() > 0.1  # the chords do depend on the sizes
+        gk = np.empty(5)
+        for k in range(0, len(d), 7):  # the compiled kernel, with a cell: the numpy reference's numbers
+            Lk = k_chord_cone_gradient(F, d[k, 0], d[k, 1], d[k, 2], apex, R, H, 0.02, gk)
+            Lr, gr = cone_chord_gradients(F, d[k:k + 1], apex, R, H, np.array([0.02]), sizes=True)
+            assert Lk == pytest.approx(Lr[0], abs=1e-12) and np.allclose(gk, gr[0], atol=1e-9)
+
+
+def test_cone_model_jacobian_against_differences():
+    """The Jacobian of a cone's window model, its sizes free, equals central differences of the
+    model: with 12 x 12 rays in every pixel (the model near the pixels' means) each column to 2 %
+    of its norm (the rest is the staircase of point rays); the numpy engine gives the compiled
+    one's columns with 4 x 4 rays."""
+    from conecal.imaging.localise.fit import start_parameters
+    from conecal.imaging.localise.model import ShadowModel
+
+    cone = Marker("cone", 2.0, 8.0, 0.2)
+    rng = np.random.default_rng(17)
+    p = np.array([3.0, -2.0, 4.0]) + rng.uniform(-1, 1, 3)
+    rc = DET.uv_to_px(POSE.project(p[None])[0])
+    s = _depth(p, rc)
+    box = fit_window(POSE, DET, cone, rc, s, fit_size=True)
+    idx, x = start_parameters(rc, s, 1e4, 5, 0.5, True, cone)
+    x[idx["bg"]] = rng.normal(0, 0.02, 5)
+    x[idx["radius_scale"]], x[idx["height_scale"]] = 1.05, 0.97
+
+    def model(engine, level):
+        m = ShadowModel(POSE, DET, cone, box, 3, level, "quadratic", (), 0.5, True, s, engine)
+        m.set_rays(np.full(m.shape, level))
+        return m
+
+    fine = model("numba", 12)
+    J = fine.evaluate(x, idx)[1]
+    for name, h in (("row", 0.05), ("col", 0.05), ("mu_scale", 1e-3), ("radius_scale", 1e-3),
+                    ("height_scale", 1e-3)):
+        i = idx[name]
+        xp, xm = x.copy(), x.copy()
+        xp[i] += h
+        xm[i] -= h
+        fd = (fine.evaluate(xp, idx, want_jac=False)[0] - fine.evaluate(xm, idx, want_jac=False)[0]) / (2 * h)
+        assert np.linalg.norm(J[:, i] - fd) < 0.02 * np.linalg.norm(fd), name
+    Jc, Jn = model("numba", 4).evaluate(x, idx)[1], model("numpy", 4).evaluate(x, idx)[1]
+    assert np.abs(Jc - Jn).max() < 1e-7 * np.abs(Jc).max()
+
+
 def test_far_neighbours_do_not_change_the_fit():
     """Markers whose shadows miss the window are left out of the model: the fit is the same with
     them; a neighbour whose shadow reaches in is kept (the fit without it differs)."""

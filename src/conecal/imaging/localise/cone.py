@@ -9,7 +9,6 @@ import numpy as np
 
 from conecal.imaging.localise.engine import jit
 from conecal.imaging.localise.window import k_ray_direction
-from conecal.imaging.render import chord_cone
 
 __all__ = ["k_cone_quadratic", "k_cone_slab", "k_chord_cone", "k_chord_cone_gradient", "k_model_cone", "cone_chord_gradients",
            "cone_chords_and_derivatives"]
@@ -91,17 +90,20 @@ def k_edge_inverse(disc, G, wc):
 @jit
 def k_chord_cone_gradient(F, d0, d1, d2, A, R, H, wc, g):
     """The chord of a unit ray through the cone (as :func:`k_chord_cone`) and, in ``g``, its
-    gradient in the apex A.
+    gradient in the apex A (g[0:3]) and, when ``g`` has 5 elements, its derivatives in the base
+    radius R (g[3]) and the height H (g[4]).
 
     An end of the chord on the lateral surface, at a root t of a t^2 + 2 b t + c = 0, moves by
-    dt/dA = K q / (a t + b) (q = F + t d - A, K = diag(1, 1, -(R/H)^2)); an end on the base or
-    apex plane by dt/dA = e_z / d_z. Near the silhouette |a t + b| = sqrt(disc) is averaged over
-    the ray's cell ``wc`` (:func:`k_edge_inverse`): the smooth derivative of a pixel's mean.
+    dt/dA = K q / (a t + b) (q = F + t d - A, K = diag(1, 1, -k^2), k = R/H) and by
+    dt/dk^2 = q_z^2 / (2 (a t + b)); an end on the base or apex plane by dt/dA = e_z / d_z, one
+    on the base plane by dt/dH = -1 / d_z. Near the silhouette |a t + b| = sqrt(disc) is averaged
+    over the ray's cell ``wc`` (:func:`k_edge_inverse`): the smooth derivative of a pixel's mean.
     """
-    g[0] = 0.0
-    g[1] = 0.0
-    g[2] = 0.0
+    for i in range(g.size):
+        g[i] = 0.0
     k2, w0, w1, w2, a, b, disc = k_cone_quadratic(F, d0, d1, d2, A, R, H)
+    dk = 0.0  # dL / dk^2
+    dh = 0.0  # dL / dH through the base plane
     if a > 0.0:
         gx, gy, gz = b * d0 - a * w0, b * d1 - a * w1, -k2 * (b * d2 - a * w2)
         gg = gx * gx + gy * gy + gz * gz
@@ -114,9 +116,12 @@ def k_chord_cone_gradient(F, d0, d1, d2, A, R, H, wc, g):
         if disc <= 0.0:  # outside the cone; its cell may straddle the silhouette (both ends there)
             ts = -b / a
             if inv > 0.0 and s0 <= ts <= s1:
+                qz = w2 + ts * d2
                 g[0] = 2.0 * (w0 + ts * d0) * inv
                 g[1] = 2.0 * (w1 + ts * d1) * inv
-                g[2] = -2.0 * k2 * (w2 + ts * d2) * inv
+                g[2] = -2.0 * k2 * qz * inv
+                dk = qz * qz * inv
+                k_size_derivatives(g, dk, 0.0, k2, R, H)
             return 0.0
         sq = math.sqrt(disc)
         r1 = (-b - sq) / a
@@ -127,71 +132,106 @@ def k_chord_cone_gradient(F, d0, d1, d2, A, R, H, wc, g):
         if not (L > 0.0) or not math.isfinite(L):
             return 0.0
         if r2 <= s1:  # leaves through the lateral surface (a r2 + b = +sqrt(disc))
+            qz = w2 + r2 * d2
             g[0] += (w0 + r2 * d0) * inv
             g[1] += (w1 + r2 * d1) * inv
-            g[2] -= k2 * (w2 + r2 * d2) * inv
+            g[2] -= k2 * qz * inv
+            dk += 0.5 * qz * qz * inv
         else:
             g[2] += 1.0 / d2
+            if d2 < 0.0:  # s1 is on the base plane
+                dh -= 1.0 / d2
         if r1 >= s0:  # enters through it (a r1 + b = -sqrt(disc))
+            qz = w2 + r1 * d2
             g[0] += (w0 + r1 * d0) * inv
             g[1] += (w1 + r1 * d1) * inv
-            g[2] -= k2 * (w2 + r1 * d2) * inv
+            g[2] -= k2 * qz * inv
+            dk += 0.5 * qz * qz * inv
         else:
             g[2] -= 1.0 / d2
+            if d2 > 0.0:  # s0 is on the base plane
+                dh += 1.0 / d2
+        k_size_derivatives(g, dk, dh, k2, R, H)
         return L
     if a < 0.0:  # a ray steeper than the cone's side: inside it outside the roots
         s0, s1 = k_cone_slab(d2, w2, H)
         if math.isnan(s0):
             return 0.0
+        hb = -1.0 / d2 if d2 != 0.0 else 0.0  # dt/dH of the base plane, s0 (d_z > 0) or s1
+        h0 = hb if d2 > 0.0 else 0.0
+        h1 = hb if d2 < 0.0 else 0.0
         if disc <= 0.0:
             L = s1 - s0
-            return L if math.isfinite(L) else 0.0
+            if not math.isfinite(L):
+                return 0.0
+            k_size_derivatives(g, 0.0, h1 - h0, k2, R, H)
+            return L
         sq = math.sqrt(disc)
         lo = min((-b - sq) / a, (-b + sq) / a)
         hi = max((-b - sq) / a, (-b + sq) / a)
         L = 0.0
         if min(lo, s1) - s0 > 0.0:  # from s0 to lo (or s1)
             L += min(lo, s1) - s0
+            dh -= h0
             if lo < s1:
                 f = 1.0 / (a * lo + b)
+                qz = w2 + lo * d2
                 g[0] += (w0 + lo * d0) * f
                 g[1] += (w1 + lo * d1) * f
-                g[2] += -k2 * (w2 + lo * d2) * f - 1.0 / d2
+                g[2] += -k2 * qz * f - 1.0 / d2
+                dk += 0.5 * qz * qz * f
+            else:
+                dh += h1
         if s1 - max(hi, s0) > 0.0:  # from hi (or s0) to s1
             L += s1 - max(hi, s0)
+            dh += h1
             if hi > s0:
                 f = 1.0 / (a * hi + b)
+                qz = w2 + hi * d2
                 g[0] -= (w0 + hi * d0) * f
                 g[1] -= (w1 + hi * d1) * f
-                g[2] -= -k2 * (w2 + hi * d2) * f - 1.0 / d2
+                g[2] -= -k2 * qz * f - 1.0 / d2
+                dk -= 0.5 * qz * qz * f
+            else:
+                dh -= h0
         if not math.isfinite(L):
-            g[0] = 0.0
-            g[1] = 0.0
-            g[2] = 0.0
+            for i in range(g.size):
+                g[i] = 0.0
             return 0.0
+        k_size_derivatives(g, dk, dh, k2, R, H)
         return L
     return 0.0
 
 
 @jit
+def k_size_derivatives(g, dk, dh, k2, R, H):
+    """dL/dR and dL/dH into g[3], g[4] (when there) from dL/dk^2 and the base plane's dL/dH
+    (k^2 = (R/H)^2: dk^2/dR = 2 k^2 / R, dk^2/dH = -2 k^2 / H)."""
+    if g.size > 3:
+        g[3] = dk * 2.0 * k2 / R
+        g[4] = dh - dk * 2.0 * k2 / H
+
+
+@jit
 def k_model_cone(rr, cc, wts, starts, T_oth, Q00, er, ec, F, C, R, H, R0, H0, V, mu, mu0, sgn, n_size, cell, base, A):
     """A cone's window before the blur, as :func:`k_model_ball` (n_size 2: radius and height
-    scales): the derivatives along V from the chord's gradient in the apex
-    (:func:`k_chord_cone_gradient`, smoothed over the ray's cell, ``cell`` sqrt(weight) wide in
-    the object), those of the sizes by central differences."""
+    scales): the derivatives along V and in the sizes from the chord's (:func:`k_chord_cone_gradient`,
+    smoothed over the ray's cell, ``cell`` sqrt(weight) wide in the object)."""
     npix = starts.size - 1
     kmu = 4 + n_size
     acc = np.zeros(kmu + 1)
-    g = np.empty(3)
-    e = 1e-4
+    g = np.empty(5 if n_size else 3)
     for p in range(npix):
         for k in range(kmu + 1):
             acc[k] = 0.0
-        if starts[p + 1] == starts[p]:
+        j0, j1 = starts[p], starts[p + 1]
+        if j1 == j0:
             acc[0] = 1.0
-        for j in range(starts[p], starts[p + 1]):
+        else:
+            wc = cell * math.sqrt(wts[j0])  # a pixel's rays share one weight
+        for j in range(j0, j1):
             d0, d1, d2 = k_ray_direction(Q00, er, ec, F, rr[j], cc[j])
-            L = k_chord_cone_gradient(F, d0, d1, d2, C, R, H, cell * math.sqrt(wts[j]), g)
+            L = k_chord_cone_gradient(F, d0, d1, d2, C, R, H, wc, g)
             T = (math.exp(-mu * L) if L != 0.0 else 1.0) * T_oth[j] * wts[j]
             acc[0] += T
             acc[kmu] -= mu0 * L * T
@@ -199,22 +239,19 @@ def k_model_cone(rr, cc, wts, starts, T_oth, Q00, er, ec, F, C, R, H, R0, H0, V,
                 for k in range(3):
                     acc[1 + k] -= mu * T * (g[0] * V[0, k] + g[1] * V[1, k] + g[2] * V[2, k])
             if n_size:
-                dL = (k_chord_cone(F, d0, d1, d2, C, R * (1 + e), H)
-                      - k_chord_cone(F, d0, d1, d2, C, R * (1 - e), H)) / (2 * e * R / R0)
-                acc[4] -= mu * T * dL
-                dL = (k_chord_cone(F, d0, d1, d2, C, R, H * (1 + e))
-                      - k_chord_cone(F, d0, d1, d2, C, R, H * (1 - e))) / (2 * e * H / H0)
-                acc[5] -= mu * T * dL
+                acc[4] -= mu * T * g[3] * R0
+                acc[5] -= mu * T * g[4] * H0
         bp = base[p]
         for k in range(kmu):
             A[k, p] = bp * acc[k]
         A[kmu, p] = bp * acc[kmu] * sgn
 
 
-def cone_chord_gradients(F, d, C, R, H, cell):
+def cone_chord_gradients(F, d, C, R, H, cell, sizes=False):
     """Chords L (N,) of unit rays d (N, 3) from F through the cone (apex C, base radius R, height
-    H) and their gradients (N, 3) in the apex: :func:`k_chord_cone_gradient` for many rays at
-    once (``cell`` (N,) the rays' cells in the object)."""
+    H) and their gradients (N, 3) in the apex, (N, 5) with dL/dR and dL/dH when ``sizes``:
+    :func:`k_chord_cone_gradient` for many rays at once (``cell`` (N,) the rays' cells in the
+    object)."""
     k2 = (R / H) ** 2
     w = np.asarray(F, dtype=float) - np.asarray(C, dtype=float)
     d0, d1, d2 = d[:, 0], d[:, 1], d[:, 2]
@@ -264,18 +301,47 @@ def cone_chord_gradients(F, d, C, R, H, cell):
     L = np.where(a > 0, L_pos, np.where(a < 0, L_neg, 0.0))
     g = np.where((a > 0)[:, None], g_pos, np.where((a < 0)[:, None], g_neg, zero))
     valid = ~np.isnan(s0)
+    if sizes:
+        dk, dh = _cone_size_terms(w, d2, k2, s0, s1, r_lo, r_hi, lo, hi, ts, inv, f_lo, f_hi, p1, p2, disc, ok,
+                                  edge, okn, a)
+        with np.errstate(invalid="ignore"):
+            g = np.hstack([g, (dk * 2.0 * k2 / R)[:, None], (dh - dk * 2.0 * k2 / H)[:, None]])
+        zero = np.zeros((len(d), 5))
     return np.where(valid, L, 0.0), np.where(valid[:, None], g, zero)
+
+
+def _cone_size_terms(w, d2, k2, s0, s1, r_lo, r_hi, lo, hi, ts, inv, f_lo, f_hi, p1, p2, disc, ok, edge, okn, a):
+    """dL/dk^2 and the base plane's dL/dH of every ray (see :func:`k_chord_cone_gradient`)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        qz2 = lambda t: (w[2] + t * d2) ** 2  # noqa: E731
+        hb = np.where(d2 != 0.0, -1.0 / np.where(d2 != 0.0, d2, 1.0), 0.0)
+        h0, h1 = np.where(d2 > 0, hb, 0.0), np.where(d2 < 0, hb, 0.0)
+        # a > 0: the lateral ends, or the base plane's
+        dk_pos = (np.where(r_hi <= s1, 0.5 * qz2(r_hi) * inv, 0.0) + np.where(r_lo >= s0, 0.5 * qz2(r_lo) * inv, 0.0))
+        dh_pos = np.where(r_hi > s1, h1, 0.0) - np.where(r_lo < s0, h0, 0.0)
+        dk_pos, dh_pos = np.where(ok, dk_pos, 0.0), np.where(ok, dh_pos, 0.0)
+        dk_pos = np.where(edge, qz2(ts) * inv, dk_pos)
+        dh_pos = np.where(edge, 0.0, dh_pos)
+        # a < 0: two pieces, each from a plane or to a lateral end
+        one, two = (p1 > 0) & (disc > 0), (p2 > 0) & (disc > 0)
+        dk_neg = (np.where(one & (lo < s1), 0.5 * qz2(lo) * f_lo, 0.0)
+                  - np.where(two & (hi > s0), 0.5 * qz2(hi) * f_hi, 0.0))
+        dh_neg = (np.where(one, -h0 + np.where(lo < s1, 0.0, h1), 0.0)
+                  + np.where(two, h1 - np.where(hi > s0, 0.0, h0), 0.0))
+        dh_neg = np.where(disc <= 0, h1 - h0, dh_neg)
+        dk_neg, dh_neg = np.where(okn, dk_neg, 0.0), np.where(okn, dh_neg, 0.0)
+    dk = np.where(a > 0, dk_pos, np.where(a < 0, dk_neg, 0.0))
+    dh = np.where(a > 0, dh_pos, np.where(a < 0, dh_neg, 0.0))
+    return np.nan_to_num(dk), np.nan_to_num(dh)
 
 
 def cone_chords_and_derivatives(F, d, C, R, H, R0, H0, V, size_cols, cell):
     """Chords L (N,) of unit rays d (N, 3) from F through the cone (apex C, base radius R, height
     H) and dL (N, k): along the 3-vectors of V (3, kv) from the gradient in the apex
     (:func:`cone_chord_gradients`, ``cell`` (N,) the rays' cells), then d/d radius_scale and d/d
-    height_scale (``R0``, ``H0`` the declared sizes) when ``size_cols`` by central differences."""
-    L, g = cone_chord_gradients(F, d, C, R, H, cell)
-    out = [g @ V]
+    height_scale (``R0``, ``H0`` the declared sizes) when ``size_cols``."""
+    L, g = cone_chord_gradients(F, d, C, R, H, cell, sizes=bool(size_cols))
+    out = [g[:, :3] @ V]
     if size_cols:
-        e = 1e-4
-        out.append(((chord_cone(F, d, C, R * (1 + e), H) - chord_cone(F, d, C, R * (1 - e), H)) / (2 * e * R / R0))[:, None])
-        out.append(((chord_cone(F, d, C, R, H * (1 + e)) - chord_cone(F, d, C, R, H * (1 - e))) / (2 * e * H / H0))[:, None])
+        out += [(g[:, 3] * R0)[:, None], (g[:, 4] * H0)[:, None]]
     return L, np.hstack(out)
