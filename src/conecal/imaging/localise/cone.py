@@ -32,8 +32,9 @@ def k_cone_slab(d2, w2, H):
     """The slab s0 <= t <= s1 of the ray F + t d between the cone's base and apex planes (w = F - A;
     NaN: the ray misses the slab)."""
     if d2 != 0.0:
-        t_lo = (-H - w2) / d2
-        t_hi = -w2 / d2
+        i2 = 1.0 / d2
+        t_lo = (-H - w2) * i2
+        t_hi = -w2 * i2
         return min(t_lo, t_hi), max(t_lo, t_hi)
     if w2 >= -H and w2 <= 0.0:
         return -np.inf, np.inf
@@ -54,17 +55,15 @@ def k_chord_cone(F, d0, d1, d2, A, R, H):
         return 0.0
     if a > 0.0:
         sq = math.sqrt(disc)
-        r1 = (-b - sq) / a
-        r2 = (-b + sq) / a
-        L = min(max(r1, r2), s1) - max(min(r1, r2), s0)
+        ia = 1.0 / a
+        L = min((-b + sq) * ia, s1) - max((-b - sq) * ia, s0)
         L = L if L > 0.0 else 0.0
     elif disc <= 0.0:
         L = s1 - s0
     else:
         sq = math.sqrt(disc)
-        r1 = (-b - sq) / a
-        r2 = (-b + sq) / a
-        lo, hi = min(r1, r2), max(r1, r2)
+        ia = 1.0 / a
+        lo, hi = (-b + sq) * ia, (-b - sq) * ia  # a < 0
         p1 = min(lo, s1) - s0
         p2 = s1 - max(hi, s0)
         L = (p1 if p1 > 0.0 else 0.0) + (p2 if p2 > 0.0 else 0.0)
@@ -112,8 +111,8 @@ def k_chord_cone_gradient(F, d0, d1, d2, A, R, H, wc, g):
         s0, s1 = k_cone_slab(d2, w2, H)
         if math.isnan(s0):
             return 0.0
-        inv = k_edge_inverse(disc, 2.0 * math.sqrt(gg), wc)
         if disc <= 0.0:  # outside the cone; its cell may straddle the silhouette (both ends there)
+            inv = k_edge_inverse(disc, 2.0 * math.sqrt(gg), wc)
             ts = -b / a
             if inv > 0.0 and s0 <= ts <= s1:
                 qz = w2 + ts * d2
@@ -124,8 +123,11 @@ def k_chord_cone_gradient(F, d0, d1, d2, A, R, H, wc, g):
                 k_size_derivatives(g, dk, 0.0, k2, R, H)
             return 0.0
         sq = math.sqrt(disc)
-        r1 = (-b - sq) / a
-        r2 = (-b + sq) / a
+        # k_edge_inverse without its divisions where the cell is 2 cells inside (disc >= 2 wc G)
+        inv = 1.0 / sq if disc * disc >= 16.0 * wc * wc * gg else k_edge_inverse(disc, 2.0 * math.sqrt(gg), wc)
+        ia = 1.0 / a
+        r1 = (-b - sq) * ia
+        r2 = (-b + sq) * ia
         t_in = max(r1, s0)
         t_out = min(r2, s1)
         L = t_out - t_in
@@ -167,8 +169,8 @@ def k_chord_cone_gradient(F, d0, d1, d2, A, R, H, wc, g):
             k_size_derivatives(g, 0.0, h1 - h0, k2, R, H)
             return L
         sq = math.sqrt(disc)
-        lo = min((-b - sq) / a, (-b + sq) / a)
-        hi = max((-b - sq) / a, (-b + sq) / a)
+        ia = 1.0 / a
+        lo, hi = (-b + sq) * ia, (-b - sq) * ia  # a < 0
         L = 0.0
         if min(lo, s1) - s0 > 0.0:  # from s0 to lo (or s1)
             L += min(lo, s1) - s0
