@@ -107,9 +107,8 @@ def fit_marker(image: np.ndarray, I0: float, pose: ViewPose, det: DetectorGrid, 
     -----
     The free parameters are the position, the depth (unless ``fit_size``), the attenuation
     scale, I0, the background coefficients, and optionally the blur and the size. Derivatives
-    in the marker's point are analytic for balls and cones (smoothed over a ray's cell at the
-    silhouette), those of a size by central differences; one evaluation of the model gives all
-    columns of the Jacobian. Only the ``others`` whose shadows reach the window are modelled.
+    in the marker's point and sizes are analytic for balls and cones (smoothed over a ray's cell
+    at the silhouette); one evaluation of the model gives all columns of the Jacobian. Only the ``others`` whose shadows reach the window are modelled.
     """
     if background not in BACKGROUNDS:
         raise ConecalError(f"unknown background {background!r}; use one of {sorted(BACKGROUNDS)}")

@@ -10,7 +10,8 @@ with b = exp(-sum_k a_k phi_k(r, c)) a low-order polynomial background in attenu
 :func:`conecal.imaging.render.patch_rays`) in pixels near an edge of a shadow, one central ray in
 pixels where the transmission is smooth (:mod:`~conecal.imaging.localise.rays`). The derivatives
 of m in the marker's point are analytic for balls and cones (the chord's gradient, averaged over
-a ray's cell at the silhouette), those of a cone's sizes central differences of the chord; the blur is linear and is applied to the model and to every derivative column at once.
+a ray's cell at the silhouette), and so are those of a cone's sizes; the blur is linear and is
+applied to the model and to every derivative column at once.
 """
 
 from __future__ import annotations
