@@ -226,12 +226,14 @@ def _fit_with_ray_updates(model, shape, fun, x0, free, tol, max_iter, adaptive, 
     While the rays may still be set again, a run stops as soon as the shadow has moved out of
     them: a shadow modelled with too few rays near its edges converges slowly or not at all (a
     cone's start from the line fit is 0.3-2 px off along its axis). ``coarse``: two iterations
-    with one ray per pixel first (for such a start).
+    with one ray per pixel first (for such a start), the second step taken blind (the sub-pixel
+    rays' first evaluation is there).
     """
     x, nfev = x0, 0
     if coarse:  # near the solution first with one ray per pixel, at a quarter of the rays' cost
         model.set_rays(shape.levels(x0, tol, _GROW_PX, near_only=True))
-        x, r, H, nfev, ok = levenberg_marquardt(fun, x0, free, max_iter=min(max_iter, 2), tol=_LM_TOL)
+        x, r, H, nfev, ok = levenberg_marquardt(fun, x0, free, max_iter=min(max_iter, 2), tol=_LM_TOL,
+                                                last_blind=True)
     level = shape.levels(x, tol, _GROW_PX)
     model.set_rays(level)
     x_rays = x

@@ -13,7 +13,7 @@ def sum_of_squares(r) -> float:
     return float(np.square(r).sum())
 
 
-def levenberg_marquardt(fun, x0, free, max_iter=30, tol=1e-2, stop=None):
+def levenberg_marquardt(fun, x0, free, max_iter=30, tol=1e-2, stop=None, last_blind=False):
     """Solve J' r = 0 over the free parameters; fun(x) -> (r, J'J, J'r), the normal equations of
     the Jacobian J of all parameters.
 
@@ -25,6 +25,8 @@ def levenberg_marquardt(fun, x0, free, max_iter=30, tol=1e-2, stop=None):
     the estimator (an unbiased estimating equation, as E r = 0 at the truth). Converged when the
     step is below sqrt(tol) standard deviations; that last step is taken without a new evaluation.
     ``stop(x)``, when given, is asked after every step; True ends the run there (not converged).
+    ``last_blind``: the last of the ``max_iter`` steps is taken without an evaluation (a run that
+    only comes near, for a caller that evaluates there anyway).
     Returns (x, r, H, nfev, converged) with H = J'J of the free parameters at the last evaluation.
     """
     x = x0.copy()
@@ -33,8 +35,9 @@ def levenberg_marquardt(fun, x0, free, max_iter=30, tol=1e-2, stop=None):
     cost = sum_of_squares(r)
     lam = 1e-3
     nfev = 1
-    for _ in range(max_iter):
+    for it in range(max_iter):
         H, g = Ha[sel], ga[free]
+        blind = last_blind and it == max_iter - 1
         try:
             gn = np.linalg.solve(H, -g)
             size_gn = float(-(gn @ g))  # gn' H gn
@@ -47,6 +50,8 @@ def levenberg_marquardt(fun, x0, free, max_iter=30, tol=1e-2, stop=None):
         if size_gn <= 1.0:  # near the solution: Gauss-Newton
             x = x.copy()
             x[free] += gn
+            if blind:
+                return x, r, H, nfev, False
             r, Ha, ga = fun(x)
             nfev += 1
             cost = sum_of_squares(r)
@@ -63,6 +68,8 @@ def levenberg_marquardt(fun, x0, free, max_iter=30, tol=1e-2, stop=None):
             if dx is not None:
                 xn = x.copy()
                 xn[free] += dx
+                if blind:
+                    return xn, r, H, nfev, False
                 rn, Hn, gnew = fun(xn)
                 nfev += 1
                 cn = sum_of_squares(rn)
