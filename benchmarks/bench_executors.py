@@ -1,18 +1,20 @@
 """The per-image stages on a Dask cluster against conecal's own pool, and the cost of one image on one core.
 
 1. A simulated scan of 3600 views (a helix of balls; smaller images than a lab's, see the
-   options), written to disk image by image as rendered (never all in memory), is calibrated
-   by :func:`conecal.calibrate_scan` on conecal's pool of two processes, on a Dask
-   ``LocalCluster`` of two worker processes (one thread each), and on the pool again (the pool
-   runs bracket the Dask run: a shared machine's load drifts): the wall times, the ratio of
-   Dask's to the pool's mean, the peak memory (RSS) of each worker, and whether the geometries
-   agree to the last bit.
+   options; pixels of 4 x 4 rays, as the model fit assumes), written to disk image by image as
+   rendered (never all in memory), is calibrated by :func:`conecal.calibrate_scan` five times:
+   on conecal's pool of two processes, on a Dask ``LocalCluster`` of two worker processes (one
+   thread each) with :data:`conecal.parallel.DASK_WORKER_CONFIG`, on the pool, on a
+   ``LocalCluster`` with Dask's defaults, and on the pool (each Dask run bracketed by pool runs:
+   a shared machine's load drifts): the wall times per stage, the ratio of each Dask run's to
+   its bracketing pool runs' mean, the workers' processor time and minor page faults, the peak
+   memory (RSS) of each worker, and whether the geometries agree to the last bit.
 2. Scans of 1024 x 1024 and 2048 x 2048 images (12 views, 12 balls) calibrated on one core:
    the time per image of the per-image stages (read and find, model fit) and the time of the
    per-scan stages (track and label, calibrations), so that the cost of N images on M
    cores reads off as ``N * per_image / M + per_scan``.
 
-    python benchmarks/bench_executors.py                   # as stored in docs/benchmarks/executors.txt
+    python benchmarks/bench_executors.py                   # as stored in docs/benchmarks/executors_idle.txt
                                                            # (3600 views of 128 x 128, 4 balls: a shared 2-core machine)
     python benchmarks/bench_executors.py --views 360       # quicker
 """
@@ -35,10 +37,10 @@ from conecal.model.designs import helix
 from conecal.model.detector import DetectorGrid
 from conecal.model.geometry import ScannerGeometry
 from conecal.model.markers import ImageSettings
-from conecal.parallel import process_pool
+from conecal.parallel import DASK_WORKER_CONFIG, process_pool
 
 TRUTH = ScannerGeometry.from_deg(beta_deg=0.3, gamma_deg=-0.6, source_mm=(250.0, 0.8), detector_ref_mm=(-450.0, 0.4, -0.3))
-SETTINGS = ImageSettings(I0=3e4, blur_px=0.6, supersample=1)
+SETTINGS = ImageSettings(I0=3e4, blur_px=0.6, supersample=4)  # as the model fit assumes (a real pixel)
 DETECTOR_MM = 204.8  # the detector's width: the pixels' pitch follows from their number
 
 
@@ -50,73 +52,91 @@ def simulate(folder: Path, n_px: int, n_views: int, n_balls: int) -> str:
                                  np.arange(n_views) * 360.0 / n_views, settings=SETTINGS, seed=7, workers=2)["manifest"]
 
 
-def _peak_rss_mb() -> float:
-    """This process's peak resident memory (MB); run in a worker, the worker's."""
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-
-
-def _cpu_s() -> float:
-    """The processor time this process has used (s), user and system: a worker's, run in one."""
+def _state() -> tuple:
+    """This process's pid, peak resident memory (MB), processor time (s, user and system) and minor page faults;
+    run in a worker, the worker's."""
     r = resource.getrusage(resource.RUSAGE_SELF)
-    return r.ru_utime + r.ru_stime
+    return os.getpid(), r.ru_maxrss / 1024.0, r.ru_utime + r.ru_stime, r.ru_minflt
 
 
-def _pid_peak_cpu(_):
+def _slow_state(_):
     time.sleep(0.05)  # long enough for the other worker to take the next task
-    return os.getpid(), _peak_rss_mb(), _cpu_s()
+    return _state()
 
 
 def pool_state(pool, n_workers: int) -> dict:
-    """pid -> (peak RSS in MB, processor time in s) of each of a pool's workers, asked until every one answered."""
+    """pid -> (peak RSS in MB, processor time in s, minor faults) of each of a pool's workers, asked until every
+    one answered."""
     seen: dict = {}
     while len(seen) < n_workers:
-        for pid, mb, cpu in pool.map(_pid_peak_cpu, range(4 * n_workers)):
-            seen[pid] = (mb, cpu)
+        for pid, *rest in pool.map(_slow_state, range(4 * n_workers)):
+            seen[pid] = rest
     return seen
 
 
-def executors(manifest: str, n_views: int) -> None:
-    """Part 1: the same scan on conecal's pool, on a Dask LocalCluster, and on the pool again (the two pool runs
-    bracket the Dask run in time: on a shared machine the load drifts)."""
+def _run(manifest: str, executor, state) -> dict:
+    """One calibration on ``executor``: its result, wall time, and what its workers used (``state()`` before and
+    after: pid -> (peak MB, processor s, faults))."""
+    before = state()
+    t0 = time.perf_counter()
+    cal = calibrate_scan(manifest, executor=executor, progress=False)
+    wall = time.perf_counter() - t0
+    after = state()
+    return {"cal": cal, "wall": wall, "cpu": sum(after[p][1] - before[p][1] for p in after),
+            "faults": sum(after[p][2] - before[p][2] for p in after), "peak": sorted(v[0] for v in after.values())}
+
+
+def _dask_run(manifest: str, config: dict) -> dict:
+    """One calibration on a fresh LocalCluster of two worker processes (one thread each) under ``config``."""
+    import dask
     import distributed
 
+    t0 = time.perf_counter()
+    with dask.config.set(config), distributed.LocalCluster(
+            n_workers=2, processes=True, threads_per_worker=1, dashboard_address=None, silence_logs=40) as cluster, \
+            distributed.Client(cluster) as client:
+        start = time.perf_counter() - t0
+        out = _run(manifest, client.get_executor(), lambda: {p: rest for p, *rest in client.run(_state).values()})
+    return {**out, "start": start}
+
+
+def executors(manifest: str, n_views: int) -> None:
+    """Part 1: the same scan on conecal's pool, on a LocalCluster with :data:`DASK_WORKER_CONFIG`, on the pool, on a
+    LocalCluster with Dask's defaults, on the pool (each Dask run bracketed by pool runs: on a shared machine the
+    load drifts). The tuned cluster comes first: a cluster's nanny leaves ``MALLOC_TRIM_THRESHOLD_`` in this
+    process's environment, which every later cluster's workers inherit."""
+    runs, names = [], ["pool", "Dask tuned", "pool", "Dask default", "pool"]
     with process_pool(2) as pool:
-        cpu0 = sum(c for _, c in pool_state(pool, 2).values())
-        t0 = time.perf_counter()
-        ours = calibrate_scan(manifest, executor=pool, progress=False)
-        t_pool = [time.perf_counter() - t0]
-        cpu1 = sum(c for _, c in pool_state(pool, 2).values())
-        t0 = time.perf_counter()
-        with distributed.LocalCluster(n_workers=2, processes=True, threads_per_worker=1, dashboard_address=None,
-                                      silence_logs=40) as cluster, distributed.Client(cluster) as client:
-            t_start = time.perf_counter() - t0
-            dcpu0 = sum(client.run(_cpu_s).values())
-            t0 = time.perf_counter()
-            dask = calibrate_scan(manifest, executor=client.get_executor(), progress=False)
-            t_dask = time.perf_counter() - t0
-            dcpu = sum(client.run(_cpu_s).values()) - dcpu0
-            peaks_dask = sorted(client.run(_peak_rss_mb).values())
-        t0 = time.perf_counter()
-        again = calibrate_scan(manifest, executor=pool, progress=False)
-        t_pool.append(time.perf_counter() - t0)
-        state = pool_state(pool, 2)
-        cpu2 = sum(c for _, c in state.values())
-        peaks_pool = [mb for mb, _ in state.values()]
-    same = all(np.array_equal(np.asarray(ours.geometry.omega), np.asarray(x.geometry.omega)) for x in (dask, again))
-    print(f"  {'stage':24s} {'pool (s)':>9s} {'Dask (s)':>9s} {'pool (s)':>9s}")
-    for k in ours.seconds:
-        print(f"  {k:24s} {ours.seconds[k]:9.2f} {dask.seconds[k]:9.2f} {again.seconds[k]:9.2f}")
-    mean_pool = sum(t_pool) / 2
-    print(f"  {'total':24s} {t_pool[0]:9.2f} {t_dask:9.2f} {t_pool[1]:9.2f}   Dask / pool = {t_dask / mean_pool:.3f} "
-          "(the pool's mean; goal <= 1.2)")
-    print(f"  the workers' processor time: pool {cpu1 - cpu0:.1f} s, Dask {dcpu:.1f} s, pool {cpu2 - cpu1:.1f} s "
-          "(the work done, whatever the machine's load)")
-    print(f"  the cluster's start (not counted): {t_start:.1f} s")
-    print(f"  peak memory per worker (RSS): pool {', '.join(f'{x:.0f}' for x in peaks_pool)} MB; "
-          f"Dask {', '.join(f'{x:.0f}' for x in peaks_dask)} MB; this process {_peak_rss_mb():.0f} MB")
+        for name in names:
+            if name == "pool":
+                runs.append(_run(manifest, pool, lambda: pool_state(pool, 2)))
+            else:
+                runs.append(_dask_run(manifest, DASK_WORKER_CONFIG if name == "Dask tuned" else {}))
+    _table(names, runs, n_views)
+
+
+def _table(names: list, runs: list, n_views: int) -> None:
+    """Print the runs: stage times, totals, the ratios, processor time, page faults, memory, the geometry."""
+    print("  " + f"{'stage':24s}" + "".join(f"{n:>13s}" for n in names))
+    for k in runs[0]["cal"].seconds:
+        print("  " + f"{k:24s}" + "".join(f"{r['cal'].seconds[k]:13.2f}" for r in runs))
+    print("  " + f"{'total':24s}" + "".join(f"{r['wall']:13.2f}" for r in runs))
+    print("  " + f"{'workers processor (s)':24s}" + "".join(f"{r['cpu']:13.1f}" for r in runs))
+    print("  " + f"{'workers page faults':24s}" + "".join(f"{r['faults'] / 1e3:12.0f}k" for r in runs))
+    print("  " + f"{'peak RSS per worker (MB)':24s}" + "".join(f"{'/'.join(f'{x:.0f}' for x in r['peak']):>13s}"
+                                                                for r in runs))
+    for k in (1, 3):
+        mean = (runs[k - 1]["wall"] + runs[k + 1]["wall"]) / 2
+        cpu = (runs[k - 1]["cpu"] + runs[k + 1]["cpu"]) / 2
+        print(f"  {names[k]} / pool = {runs[k]['wall'] / mean:.3f} wall (the bracketing pool runs' mean; goal <= 1.2), "
+              f"{runs[k]['cpu'] / cpu:.3f} workers' processor time; the cluster's start (not counted) "
+              f"{runs[k]['start']:.1f} s")
+    print(f"  this process's peak RSS {_state()[1]:.0f} MB")
+    ours = runs[0]["cal"]
+    same = all(np.array_equal(np.asarray(ours.geometry.omega), np.asarray(r["cal"].geometry.omega)) for r in runs)
     n = sum(len(v.markers) for v in ours.measurements.views)
-    print(f"  {n} markers in {len(ours.measurements.views)} of {n_views} views; the same geometry from the three runs, "
-          f"to the last bit: {same}; D error {ours.geometry.D_mm - TRUTH.D_mm:+.4f} mm "
+    print(f"  {n} markers in {len(ours.measurements.views)} of {n_views} views; the same geometry from the "
+          f"{len(runs)} runs, to the last bit: {same}; D error {ours.geometry.D_mm - TRUTH.D_mm:+.4f} mm "
           f"(std {ours.result.std['sdd_mm']:.4f} mm)")
 
 

@@ -18,7 +18,7 @@ from conecal.io.scan import load_scan
 from conecal.model.designs import helix
 from conecal.model.detector import DetectorGrid
 from conecal.model.geometry import ScannerGeometry
-from conecal.parallel import map_ordered
+from conecal.parallel import DASK_WORKER_CONFIG, map_ordered
 
 TRUTH = ScannerGeometry.from_deg(beta_deg=0.3, gamma_deg=-0.5, source_mm=(250.0, 0.5), detector_ref_mm=(-450.0, 0.4, -0.3))
 
@@ -52,14 +52,18 @@ def test_builtin_pool_same_geometry(small_scan, one_process):
 
 
 def test_dask_cluster_same_geometry(small_scan, one_process):
+    import dask
     import distributed
 
-    with distributed.LocalCluster(n_workers=2, processes=True, threads_per_worker=1, dashboard_address=None,
-                                  silence_logs=40) as cluster, distributed.Client(cluster) as client:
-        dask = calibrate_scan(small_scan, progress=False, executor=client.get_executor())
+    with dask.config.set(DASK_WORKER_CONFIG), distributed.LocalCluster(
+            n_workers=2, processes=True, threads_per_worker=1, dashboard_address=None, silence_logs=40) as cluster, \
+            distributed.Client(cluster) as client:
+        result = calibrate_scan(small_scan, progress=False, executor=client.get_executor())
         pids = client.run(os.getpid)
+        profiled = client.run(lambda: dask.config.get("distributed.worker.profile.enabled"))
     assert len(set(pids.values()) | {os.getpid()}) == 3  # two worker processes, neither this one
-    _same(one_process, dask)
+    assert not any(profiled.values())  # conecal's settings reach the workers
+    _same(one_process, result)
 
 
 def test_mpi_pool_same_geometry(small_scan, one_process):

@@ -26,12 +26,21 @@ from concurrent.futures import ProcessPoolExecutor
 import multiprocessing
 import os
 
-__all__ = ["default_workers", "map_ordered", "run_chunk", "process_pool"]
+__all__ = ["default_workers", "map_ordered", "run_chunk", "process_pool", "DASK_WORKER_CONFIG"]
 
 #: Items per task at most: a task reads a few images (some seconds of work at 4k x 4k).
 MAX_CHUNK = 16
 #: Tasks submitted ahead of the one whose results are awaited, on a given executor (a cluster of many workers).
 IN_FLIGHT = 256
+#: Dask settings for the workers of a cluster that runs conecal's per-image work, given to
+#: ``dask.config.set`` before the cluster (or its workers) start (docs/executors.md): no
+#: statistical profiler (a thread that walks the task's stack every 10 ms) and no
+#: ``MALLOC_TRIM_THRESHOLD_`` from the nanny (set, it freezes glibc's mmap threshold at 128 KiB,
+#: so that every image-sized array is mapped, page-faulted and unmapped afresh). A setting already
+#: in the environment wins: a cluster started earlier in the same process leaves
+#: ``MALLOC_TRIM_THRESHOLD_`` there.
+DASK_WORKER_CONFIG = {"distributed.worker.profile.enabled": False,
+                      "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}
 
 
 def default_workers() -> int:
