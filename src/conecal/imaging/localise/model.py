@@ -62,7 +62,8 @@ class ShadowModel:
 
     Each pixel of the window (and of a margin around it for the blur) has ``level`` x ``level``
     sub-pixel rays at the offsets of :func:`conecal.imaging.render.patch_rays`: ``supersample``
-    near an edge, half of it where the transmission is curved, one where it is smooth.
+    near an edge, as many as the pixel's curvature needs where the transmission is curved, one
+    where it is smooth (:func:`~conecal.imaging.localise.rays.k_levels`).
     """
 
     def __init__(self, pose, det, marker, box, margin, supersample, background, others, blur_px, size_cols,
@@ -176,8 +177,8 @@ class ShadowModel:
         any_g = np.any(g5, axis=0)
         crossing = any_g & ~np.all(s5, axis=0)
         e = np.abs(t5[4] - 0.25 * (t5[0] + t5[1] + t5[2] + t5[3]))
-        half = max(self.ss // 2, 1)
-        lev = np.where(crossing | (e > 4 * tol), self.ss, np.where(e > tol, half, 1))
+        curved = np.minimum(np.ceil(np.sqrt(e / tol)), self.ss).astype(np.int64)  # see k_pixel_levels
+        lev = np.where(crossing, self.ss, np.where(e > tol, curved, 1))
         near = ndimage.binary_dilation(any_g, structure=np.ones((3, 3), dtype=bool))
         return np.where(near, lev, 0)
 

@@ -1,8 +1,9 @@
 """The adaptive sub-pixel rays of a window: how many rays each pixel needs, and the rays themselves.
 
-A pixel that an edge of a shadow crosses gets ``supersample`` x ``supersample`` rays, one where
-the transmission is curved gets half of that per side, one ray where it is smooth, none where no
-shadow is near (compiled by numba).
+A pixel that an edge of a shadow crosses gets ``supersample`` x ``supersample`` rays; one where
+the transmission is curved n x n with n the fewest (up to ``supersample``) whose error from the
+pixel's mean, about 1 / n^2 of one ray's, stays within the one-ray pixels' budget; one ray where
+it is smooth; none where no shadow is near (compiled by numba).
 """
 
 from __future__ import annotations
@@ -116,7 +117,6 @@ def k_pixel_levels(nr, nc, T, in_g, in_s, tol, ss):
     nk = (nr + 1) * (nc + 1)
     lev = np.zeros((nr, nc), dtype=np.int64)
     hit = np.zeros((nr, nc), dtype=np.int64)
-    half = max(ss // 2, 1)
     for i in range(nr):
         for j in range(nc):
             q0 = i * (nc + 1) + j
@@ -127,10 +127,10 @@ def k_pixel_levels(nr, nc, T, in_g, in_s, tol, ss):
             any_g = in_g[q0] or in_g[q1] or in_g[q2] or in_g[q3] or in_g[qc]
             all_s = in_s[q0] and in_s[q1] and in_s[q2] and in_s[q3] and in_s[qc]
             e = abs(T[qc] - 0.25 * (T[q0] + T[q1] + T[q2] + T[q3]))
-            if (any_g and not all_s) or e > 4 * tol:
+            if any_g and not all_s:
                 lev[i, j] = ss
-            elif e > tol:
-                lev[i, j] = half
+            elif e > tol:  # n x n midpoints err by about e / (3 n^2): within one ray's tol / 3
+                lev[i, j] = min(int(math.ceil(math.sqrt(e / tol))), ss)
             else:
                 lev[i, j] = 1
             hit[i, j] = 1 if any_g else 0
@@ -148,10 +148,11 @@ def k_levels(rows, cols, Q00, er, ec, F, kinds, pts, Rs, Hs, mus, cone, C, R, H,
 
     ss where the fitted marker's edge (or another marker's) crosses the pixel: its four corners
     and its centre disagree on being in a shadow, the fitted marker grown by ``grow`` mm for
-    "in" and shrunk by it for "out" (a margin for its motion during the fit); ss where the
-    transmission is strongly curved (|T(centre) - mean T(corners)| > 4 tol) and ss // 2 where
-    it is curved (> tol); 1 elsewhere near a shadow; 0 where no shadow is near (T = 1). With ss
-    1 only "near a shadow" is tested.
+    "in" and shrunk by it for "out" (a margin for its motion during the fit); where the
+    transmission is curved, e = |T(centre) - mean T(corners)| > tol (about 3 times a one-ray
+    pixel's error), n = ceil(sqrt(e / tol)) up to ss (n x n midpoints err by about e / (3 n^2),
+    within tol / 3); 1 elsewhere near a shadow; 0 where no shadow is near (T = 1). With ss 1
+    only "near a shadow" is tested.
     """
     rr, cc = k_corner_centre_points(rows, cols)
     att = np.empty(rr.size)
