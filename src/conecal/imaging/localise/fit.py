@@ -25,6 +25,10 @@ from conecal.model.markers import Marker
 __all__ = ["fit_marker", "fit_markers", "size_columns", "start_parameters"]
 
 _LM_TOL = 1e-2  # Gauss-Newton stops at a step below 0.1 std (taken blind): within 0.01 std of the root
+# after a cone's coarse pass (a consistent start) one Gauss-Newton step of up to 7 std, taken
+# blind, reaches the root to 0.01-0.05 std: the size of the step after it on bench_localise's
+# images (a one-step estimator); a step that moves the shadow out of its rays is evaluated
+_ONE_STEP = 50.0
 _GROW_PX = 0.25  # the margin (px) of the fitted marker's edge for its motion during the fit
 _SMOOTH_TOL = {"ball": 0.05, "cone": 0.01}  # a one-ray pixel's error allowed (noise units; see fit_marker)
 
@@ -227,7 +231,7 @@ def _fit_with_ray_updates(model, shape, fun, x0, free, tol, max_iter, adaptive, 
     them: a shadow modelled with too few rays near its edges converges slowly or not at all (a
     cone's start from the line fit is 0.3-2 px off along its axis). ``coarse``: two iterations
     with one ray per pixel first (for such a start), the second step taken blind (the sub-pixel
-    rays' first evaluation is there).
+    rays' first evaluation is there); from there a step below ``_ONE_STEP`` ends the fit.
     """
     x, nfev = x0, 0
     if coarse:  # near the solution first with one ray per pixel, at a quarter of the rays' cost
@@ -244,11 +248,14 @@ def _fit_with_ray_updates(model, shape, fun, x0, free, tol, max_iter, adaptive, 
     for attempt in range(3):
         last = attempt == 2 or adaptive is False
         stop = None if last else (lambda x, x_rays=x_rays: moved(x, x_rays) >= 0.8 * _GROW_PX)
-        x, r, H, n, ok = levenberg_marquardt(fun, x, free, max_iter=max_iter, tol=_LM_TOL, stop=stop)
+        one_step = coarse and attempt == 0
+        x, r, H, n, ok = levenberg_marquardt(fun, x, free, max_iter=max_iter, tol=_ONE_STEP if one_step else _LM_TOL,
+                                             stop=stop)
         nfev += n
         # the shadow may have moved or grown out of its sub-pixel rays (their margin is _GROW_PX):
         # check, refit
         far = moved(x, x_rays) >= 0.8 * _GROW_PX
+        ok = ok and not (one_step and far)  # a long blind step: not converged
         if last or not far or not np.any(shape.levels(x, 2 * tol, 0.0) > model.level):
             if far and not ok and not last:  # stopped, yet the rays hold the shadow: go on
                 x, r, H, n, ok = levenberg_marquardt(fun, x, free, max_iter=max_iter, tol=_LM_TOL)
