@@ -25,9 +25,10 @@ from conecal.model.markers import Marker
 __all__ = ["fit_marker", "fit_markers", "size_columns", "start_parameters"]
 
 _LM_TOL = 1e-2  # Gauss-Newton stops at a step below 0.1 std (taken blind): within 0.01 std of the root
-# after a cone's coarse pass (a consistent start) one Gauss-Newton step of up to 7 std, taken
-# blind, reaches the root to 0.01-0.05 std: the size of the step after it on bench_localise's
-# images (a one-step estimator); a step that moves the shadow out of its rays is evaluated
+# after a cone's coarse pass (a consistent start, a few std from the root) one Gauss-Newton step
+# of up to 7 std (50 in J'J units), taken blind, ends the fit: a one-step estimator, as efficient
+# as the root (the step after it is a few hundredths of a std); a step that moves the shadow out
+# of its rays is not trusted
 _ONE_STEP = 50.0
 _GROW_PX = 0.25  # the margin (px) of the fitted marker's edge for its motion during the fit
 _SMOOTH_TOL = {"ball": 0.05, "cone": 0.01}  # a one-ray pixel's error allowed (noise units; see fit_marker)
