@@ -10,7 +10,7 @@ import numpy as np
 from conecal.imaging.localise.engine import jit
 from conecal.imaging.localise.window import k_ray_direction
 
-__all__ = ["k_cone_quadratic", "k_cone_slab", "k_chord_cone", "k_chord_cone_gradient", "k_model_cone", "cone_chord_gradients",
+__all__ = ["k_cone_quadratic", "k_cone_slab", "k_chord_cone", "k_chord_cone_gradient", "k_cone_ray_gradient", "k_model_cone", "cone_chord_gradients",
            "cone_chords_and_derivatives"]
 
 
@@ -98,9 +98,20 @@ def k_chord_cone_gradient(F, d0, d1, d2, A, R, H, wc, g):
     on the base plane by dt/dH = -1 / d_z. Near the silhouette |a t + b| = sqrt(disc) is averaged
     over the ray's cell ``wc`` (:func:`k_edge_inverse`): the smooth derivative of a pixel's mean.
     """
+    k2 = (R / H) ** 2
+    w0, w1, w2 = F[0] - A[0], F[1] - A[1], F[2] - A[2]
+    return k_cone_ray_gradient(k2, w0, w1, w2, w0 * w0 + w1 * w1 - k2 * w2 * w2, d0, d1, d2, R, H, wc, g)
+
+
+@jit
+def k_cone_ray_gradient(k2, w0, w1, w2, c, d0, d1, d2, R, H, wc, g):
+    """:func:`k_chord_cone_gradient` with what does not depend on the ray given: k^2 = (R/H)^2,
+    w = F - A and c = w_x^2 + w_y^2 - k^2 w_z^2 (the same numbers, for a window's many rays)."""
     for i in range(g.size):
         g[i] = 0.0
-    k2, w0, w1, w2, a, b, disc = k_cone_quadratic(F, d0, d1, d2, A, R, H)
+    a = d0 * d0 + d1 * d1 - k2 * d2 * d2
+    b = w0 * d0 + w1 * d1 - k2 * w2 * d2
+    disc = b * b - a * c
     dk = 0.0  # dL / dk^2
     dh = 0.0  # dL / dH through the base plane
     if a > 0.0:
@@ -223,6 +234,9 @@ def k_model_cone(rr, cc, wts, starts, T_oth, Q00, er, ec, F, C, R, H, R0, H0, V,
     kmu = 4 + n_size
     acc = np.zeros(kmu + 1)
     g = np.empty(5 if n_size else 3)
+    k2 = (R / H) ** 2  # the ray-independent part of k_chord_cone_gradient
+    w0, w1, w2 = F[0] - C[0], F[1] - C[1], F[2] - C[2]
+    cq = w0 * w0 + w1 * w1 - k2 * w2 * w2
     for p in range(npix):
         for k in range(kmu + 1):
             acc[k] = 0.0
@@ -233,7 +247,7 @@ def k_model_cone(rr, cc, wts, starts, T_oth, Q00, er, ec, F, C, R, H, R0, H0, V,
             wc = cell * math.sqrt(wts[j0])  # a pixel's rays share one weight
         for j in range(j0, j1):
             d0, d1, d2 = k_ray_direction(Q00, er, ec, F, rr[j], cc[j])
-            L = k_chord_cone_gradient(F, d0, d1, d2, C, R, H, wc, g)
+            L = k_cone_ray_gradient(k2, w0, w1, w2, cq, d0, d1, d2, R, H, wc, g)
             T = (math.exp(-mu * L) if L != 0.0 else 1.0) * T_oth[j] * wts[j]
             acc[0] += T
             acc[kmu] -= mu0 * L * T
