@@ -10,8 +10,8 @@ import numpy as np
 from conecal.imaging.localise.engine import jit
 from conecal.imaging.localise.window import k_ray_direction
 
-__all__ = ["k_cone_quadratic", "k_cone_slab", "k_chord_cone", "k_chord_cone_gradient", "k_cone_ray_gradient", "k_model_cone", "cone_chord_gradients",
-           "cone_chords_and_derivatives"]
+__all__ = ["k_cone_quadratic", "k_cone_slab", "k_chord_cone", "k_chord_cone_gradient", "k_cone_ray_gradient",
+           "k_model_cone", "cone_chord_gradients", "cone_chords_and_derivatives"]
 
 
 @jit
