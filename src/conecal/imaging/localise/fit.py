@@ -113,7 +113,8 @@ def fit_marker(image: np.ndarray, I0: float, pose: ViewPose, det: DetectorGrid, 
     The free parameters are the position, the depth (unless ``fit_size``), the attenuation
     scale, I0, the background coefficients, and optionally the blur and the size. Derivatives
     in the marker's point and sizes are analytic for balls and cones (smoothed over a ray's cell
-    at the silhouette); one evaluation of the model gives all columns of the Jacobian. Only the ``others`` whose shadows reach the window are modelled.
+    at the silhouette); one evaluation of the model gives all columns of the Jacobian. Only the
+    ``others`` whose shadows reach the window are modelled.
     """
     if background not in BACKGROUNDS:
         raise ConecalError(f"unknown background {background!r}; use one of {sorted(BACKGROUNDS)}")
@@ -250,8 +251,8 @@ def _fit_with_ray_updates(model, shape, fun, x0, free, tol, max_iter, adaptive, 
         last = attempt == 2 or adaptive is False
         stop = None if last else (lambda x, x_rays=x_rays: moved(x, x_rays) >= 0.8 * _GROW_PX)
         one_step = coarse and attempt == 0
-        x, r, H, n, ok = levenberg_marquardt(fun, x, free, max_iter=max_iter, tol=_ONE_STEP if one_step else _LM_TOL,
-                                             stop=stop)
+        x, r, H, n, ok = levenberg_marquardt(fun, x, free, max_iter=max_iter,
+                                             tol=_ONE_STEP if one_step else _LM_TOL, stop=stop)
         nfev += n
         # the shadow may have moved or grown out of its sub-pixel rays (their margin is _GROW_PX):
         # check, refit
