@@ -16,7 +16,7 @@ from conecal.errors import ConecalError
 from conecal.imaging.localise.background import BACKGROUNDS, start_background_from_border
 from conecal.imaging.localise.model import ShadowModel
 from conecal.imaging.localise.result import Localisation, box_flags
-from conecal.imaging.localise.solver import levenberg_marquardt
+from conecal.imaging.localise.solver import levenberg_marquardt, sum_of_squares
 from conecal.imaging.localise.window import fit_window, point_from_uv, window_values
 from conecal.model.detector import DetectorGrid
 from conecal.model.geometry import ViewPose
@@ -25,6 +25,11 @@ from conecal.model.markers import Marker
 __all__ = ["fit_marker", "fit_markers", "size_columns", "start_parameters"]
 
 _LM_TOL = 1e-2  # Gauss-Newton stops at a step below 0.1 std (taken blind): within 0.01 std of the root
+# after a cone's coarse pass (a consistent start, a few std from the root) one Gauss-Newton step
+# of up to 7 std (50 in J'J units), taken blind, ends the fit: a one-step estimator, as efficient
+# as the root (the step after it is a few hundredths of a std); a step that moves the shadow out
+# of its rays is not trusted
+_ONE_STEP = 50.0
 _GROW_PX = 0.25  # the margin (px) of the fitted marker's edge for its motion during the fit
 _SMOOTH_TOL = {"ball": 0.05, "cone": 0.01}  # a one-ray pixel's error allowed (noise units; see fit_marker)
 
@@ -107,9 +112,9 @@ def fit_marker(image: np.ndarray, I0: float, pose: ViewPose, det: DetectorGrid, 
     -----
     The free parameters are the position, the depth (unless ``fit_size``), the attenuation
     scale, I0, the background coefficients, and optionally the blur and the size. Derivatives
-    in the marker's point are analytic for balls and cones (smoothed over a ray's cell at the
-    silhouette), those of a size by central differences; one evaluation of the model gives all
-    columns of the Jacobian. Only the ``others`` whose shadows reach the window are modelled.
+    in the marker's point and sizes are analytic for balls and cones (smoothed over a ray's cell
+    at the silhouette); one evaluation of the model gives all columns of the Jacobian. Only the
+    ``others`` whose shadows reach the window are modelled.
     """
     if background not in BACKGROUNDS:
         raise ConecalError(f"unknown background {background!r}; use one of {sorted(BACKGROUNDS)}")
@@ -137,7 +142,7 @@ def fit_marker(image: np.ndarray, I0: float, pose: ViewPose, det: DetectorGrid, 
     x, r, H, nfev, ok = _fit_with_ray_updates(model, shape, lambda x: model.residuals(x, idx, obs), x0, free,
                                              tol, max_iter, adaptive, coarse=adaptive and marker.kind == "cone")
     dof = max(r.size - int(free.sum()), 1)
-    chi2 = float((r @ r) / dof)
+    chi2 = sum_of_squares(r) / dof
     counts = x[4] >= 50  # Poisson counts: chi-square about 1 for a good fit
     try:
         cov = np.linalg.inv(H) * (max(chi2, 1.0) if counts else chi2)
@@ -205,12 +210,13 @@ class _FittedShape:
         """The marker's point (mm), radius and height at ``x``."""
         return (point_from_uv(self.pose, self.det, (x[0], x[1]), x[2]),) + self.sizes(x)
 
-    def levels(self, x, tol_, grow_px):
-        """Sub-pixel rays per side of every pixel at ``x`` (all ``supersample`` when not adaptive)."""
+    def levels(self, x, tol_, grow_px, near_only=False):
+        """Sub-pixel rays per side of every pixel at ``x`` (all ``supersample`` when not adaptive;
+        ``near_only``: 1 near a shadow, else 0)."""
         if not self.adaptive:
-            return np.full(self.model.shape, int(self.supersample))
+            return np.full(self.model.shape, 1 if near_only else int(self.supersample))
         C, R, H = self.state(x)
-        return self.model.levels(C, R, H, tol_, grow_px * self.model.cell)
+        return self.model.levels(C, R, H, tol_, grow_px * self.model.cell, near_only)
 
     def size_px(self, x):
         """The shadow's size (radius, or the larger of radius and height) in pixels at ``x``."""
@@ -226,14 +232,15 @@ def _fit_with_ray_updates(model, shape, fun, x0, free, tol, max_iter, adaptive, 
     While the rays may still be set again, a run stops as soon as the shadow has moved out of
     them: a shadow modelled with too few rays near its edges converges slowly or not at all (a
     cone's start from the line fit is 0.3-2 px off along its axis). ``coarse``: two iterations
-    with one ray per pixel first (for such a start).
+    with one ray per pixel first (for such a start), the second step taken blind (the sub-pixel
+    rays' first evaluation is there); from there a step below ``_ONE_STEP`` ends the fit.
     """
-    level = shape.levels(x0, tol, _GROW_PX)
     x, nfev = x0, 0
     if coarse:  # near the solution first with one ray per pixel, at a quarter of the rays' cost
-        model.set_rays(np.minimum(level, 1))
-        x, r, H, nfev, ok = levenberg_marquardt(fun, x0, free, max_iter=min(max_iter, 2), tol=_LM_TOL)
-        level = shape.levels(x, tol, _GROW_PX)
+        model.set_rays(shape.levels(x0, tol, _GROW_PX, near_only=True))
+        x, r, H, nfev, ok = levenberg_marquardt(fun, x0, free, max_iter=min(max_iter, 2), tol=_LM_TOL,
+                                                last_blind=True)
+    level = shape.levels(x, tol, _GROW_PX)
     model.set_rays(level)
     x_rays = x
 
@@ -243,11 +250,14 @@ def _fit_with_ray_updates(model, shape, fun, x0, free, tol, max_iter, adaptive, 
     for attempt in range(3):
         last = attempt == 2 or adaptive is False
         stop = None if last else (lambda x, x_rays=x_rays: moved(x, x_rays) >= 0.8 * _GROW_PX)
-        x, r, H, n, ok = levenberg_marquardt(fun, x, free, max_iter=max_iter, tol=_LM_TOL, stop=stop)
+        one_step = coarse and attempt == 0
+        x, r, H, n, ok = levenberg_marquardt(fun, x, free, max_iter=max_iter,
+                                             tol=_ONE_STEP if one_step else _LM_TOL, stop=stop)
         nfev += n
         # the shadow may have moved or grown out of its sub-pixel rays (their margin is _GROW_PX):
         # check, refit
         far = moved(x, x_rays) >= 0.8 * _GROW_PX
+        ok = ok and not (one_step and far)  # a long blind step: not converged
         if last or not far or not np.any(shape.levels(x, 2 * tol, 0.0) > model.level):
             if far and not ok and not last:  # stopped, yet the rays hold the shadow: go on
                 x, r, H, n, ok = levenberg_marquardt(fun, x, free, max_iter=max_iter, tol=_LM_TOL)

@@ -10,7 +10,8 @@ with b = exp(-sum_k a_k phi_k(r, c)) a low-order polynomial background in attenu
 :func:`conecal.imaging.render.patch_rays`) in pixels near an edge of a shadow, one central ray in
 pixels where the transmission is smooth (:mod:`~conecal.imaging.localise.rays`). The derivatives
 of m in the marker's point are analytic for balls and cones (the chord's gradient, averaged over
-a ray's cell at the silhouette), those of a cone's sizes central differences of the chord; the blur is linear and is applied to the model and to every derivative column at once.
+a ray's cell at the silhouette), and so are those of a cone's sizes; the blur is linear and is
+applied to the model and to every derivative column at once.
 """
 
 from __future__ import annotations
@@ -61,7 +62,8 @@ class ShadowModel:
 
     Each pixel of the window (and of a margin around it for the blur) has ``level`` x ``level``
     sub-pixel rays at the offsets of :func:`conecal.imaging.render.patch_rays`: ``supersample``
-    near an edge, half of it where the transmission is curved, one where it is smooth.
+    near an edge, as many as the pixel's curvature needs where the transmission is curved, one
+    where it is smooth (:func:`~conecal.imaging.localise.rays.k_levels`).
     """
 
     def __init__(self, pose, det, marker, box, margin, supersample, background, others, blur_px, size_cols,
@@ -86,6 +88,7 @@ class ShadowModel:
         half = (max((r1 - r0) / 2, 1.0), max((c1 - c0) / 2, 1.0))
         self.phi = np.ascontiguousarray(
             background_basis(background, rr, cc, centre, half).reshape(rr.size, BACKGROUNDS[background]))
+        self._phi_t = np.ascontiguousarray(self.phi.T)  # its columns, each contiguous
         self.blur = blur_px
         self.size_cols = size_cols
         self.one_scale = size_cols == "scale"  # a cone's radius and height by one factor
@@ -132,15 +135,18 @@ class ShadowModel:
                   zip(kinds, pts, Rs, Hs, mus)]
         return others_chord(self.F, d, others)
 
-    def levels(self, C, R, H, tol, grow):
-        """Sub-pixel rays per side for every pixel at this marker position (see :func:`k_levels`)."""
+    def levels(self, C, R, H, tol, grow, near_only=False):
+        """Sub-pixel rays per side for every pixel at this marker position (see :func:`k_levels`);
+        ``near_only``: 1 for the pixels near a shadow, 0 elsewhere."""
         kinds, pts, Rs, Hs, mus = self._oth
         cone = self.marker.kind == "cone"
         C = np.asarray(C, dtype=float)
         if self.engine == "numba":
             return k_levels(self.rows, self.cols, self.Q00, self.er, self.ec, self.F, kinds, pts, Rs, Hs, mus,
                              cone, C, float(R), float(H), float(self.marker.mu_per_mm), float(grow), float(tol),
-                             self.ss)
+                             1 if near_only else self.ss)
+        if near_only:
+            return np.minimum(self.levels(C, R, H, tol, grow), 1)
         nr, nc = self.shape
         rk = np.concatenate([self.rows - 0.5, [self.rows[-1] + 0.5]])
         ck = np.concatenate([self.cols - 0.5, [self.cols[-1] + 0.5]])
@@ -171,8 +177,8 @@ class ShadowModel:
         any_g = np.any(g5, axis=0)
         crossing = any_g & ~np.all(s5, axis=0)
         e = np.abs(t5[4] - 0.25 * (t5[0] + t5[1] + t5[2] + t5[3]))
-        half = max(self.ss // 2, 1)
-        lev = np.where(crossing | (e > 4 * tol), self.ss, np.where(e > tol, half, 1))
+        curved = np.minimum(np.ceil(np.sqrt(e / tol)), self.ss).astype(np.int64)  # see k_pixel_levels
+        lev = np.where(crossing, self.ss, np.where(e > tol, curved, 1))
         near = ndimage.binary_dilation(any_g, structure=np.ones((3, 3), dtype=bool))
         return np.where(near, lev, 0)
 
@@ -295,7 +301,11 @@ class ShadowModel:
     def _core(self, x, idx):
         """(blurred core (k, ., .), base of the box, blur sigma) at x; core None when no shadow is near."""
         a = x[idx["bg"]]
-        base = x[4] * np.exp(-(self.phi @ a)) if a.size else np.full(self.phi.shape[0], float(x[4]))
+        # phi a column by column, not by a (multithreaded) BLAS product: see solver.sum_of_squares
+        att = np.zeros(self.phi.shape[0])
+        for k in range(a.size):
+            att += a[k] * self._phi_t[k]
+        base = x[4] * np.exp(-att)
         nr, nc = self.shape
         m = self.margin
         base_box = np.ascontiguousarray(base.reshape(nr, nc)[m:nr - m, m:nc - m]).ravel()
@@ -320,7 +330,8 @@ class ShadowModel:
         return rowcol
 
     def residuals(self, x, idx, obs):
-        """Pearson residuals (o - m) / sqrt(m) of the box and their Jacobian (n_pix, n_params)."""
+        """Pearson residuals r = (o - m) / sqrt(m) of the box and the normal equations of their
+        Jacobian J (n_pix, n_params): r, H = J'J and g = J'r (of all parameters)."""
         if self.engine != "numba" or self.blur is None:
             mdl, J = self.evaluate(x, idx)
             o = obs.ravel()
@@ -329,7 +340,8 @@ class ShadowModel:
             r = (o - mdl) / sq
             # d/dm of (o - m) / sqrt(m) = -(o + m) / (2 m^1.5)
             fac = np.where(mdl > 1.0, -(o + mdl) / (2.0 * mm * sq), -1.0 / sq)
-            return r, J * fac[:, None]
+            J = J * fac[:, None]
+            return r, J.T @ J, J.T @ r
         Mc, base_box, _, _ = self._core(x, idx)
         if self._fused is None or self._fused[0] != len(x):
             nr, nc = self.shape
@@ -348,13 +360,14 @@ class ShadowModel:
         else:
             i0, j0 = self.core[0], self.core[2]
         r = np.empty(obs.size)
-        J = np.empty((obs.size, len(x)))
+        H = np.empty((len(x), len(x)))
+        g = np.empty(len(x))
         nbg = phi_box.shape[1]
         io = idx.get("offset")
         off = np.ascontiguousarray(x[io], dtype=float) if io is not None else np.zeros(1)
         k_residuals(Mc, i0, j0, base_box, phi_box, np.ascontiguousarray(obs), float(x[4]), rowcol, colsign, 4,
-                     5 if nbg else 0, off, int(io[0]) if io is not None else -1, r, J)
-        return r, J
+                     5 if nbg else 0, off, int(io[0]) if io is not None else -1, r, H, g)
+        return r, H, g
 
     def _additive(self, x, idx):
         """The additive part (a constant, or a plane in the window's u, v) of each box pixel, in I0."""

@@ -1,8 +1,9 @@
 """The adaptive sub-pixel rays of a window: how many rays each pixel needs, and the rays themselves.
 
-A pixel that an edge of a shadow crosses gets ``supersample`` x ``supersample`` rays, one where
-the transmission is curved gets half of that per side, one ray where it is smooth, none where no
-shadow is near (compiled by numba).
+A pixel that an edge of a shadow crosses gets ``supersample`` x ``supersample`` rays; one where
+the transmission is curved n x n with n the fewest (up to ``supersample``) whose error from the
+pixel's mean, about 1 / n^2 of one ray's, stays within the one-ray pixels' budget; one ray where
+it is smooth; none where no shadow is near (compiled by numba).
 """
 
 from __future__ import annotations
@@ -60,9 +61,10 @@ def k_corner_centre_points(rows, cols):
 
 
 @jit
-def k_shadow_tests(rr, cc, Q00, er, ec, F, att, cone, C, R, H, mu, grow):
+def k_shadow_tests(rr, cc, Q00, er, ec, F, att, cone, C, R, H, mu, grow, near_only=False):
     """Per point: the transmission, and whether it is in a shadow with the fitted marker grown
-    by ``grow`` (in_g) and shrunk by it (in_s); ``att`` is the other markers' attenuation."""
+    by ``grow`` (in_g) and shrunk by it (in_s); ``att`` is the other markers' attenuation.
+    ``near_only``: a cone's in_g alone (T and in_s then as if the cone were not there)."""
     n = rr.size
     in_g = np.empty(n, dtype=np.bool_)
     in_s = np.empty(n, dtype=np.bool_)
@@ -75,14 +77,22 @@ def k_shadow_tests(rr, cc, Q00, er, ec, F, att, cone, C, R, H, mu, grow):
     if cone:
         Cg[2] = C[2] + grow  # the apex up (down) by grow, the base radius and height grown (shrunk)
         Cs[2] = C[2] - grow
+    holds = H + grow >= R  # the grown cone holds the cone (its side is farther out at every height)
     for q in range(n):
         d0, d1, d2 = k_ray_direction(Q00, er, ec, F, rr[q], cc[q])
         oth = att[q] > 0.0
-        if cone:
-            L = k_chord_cone(F, d0, d1, d2, C, R, H)
-            Lg = k_chord_cone(F, d0, d1, d2, Cg, R + grow, H + 2 * grow) if grow > 0 else L
-            Ls = (k_chord_cone(F, d0, d1, d2, Cs, max(R - grow, 1e-9 * R), max(H - 2 * grow, 1e-9 * H))
-                  if grow > 0 and Lg > 0.0 else L)
+        if cone and grow > 0:
+            Lg = k_chord_cone(F, d0, d1, d2, Cg, R + grow, H + 2 * grow)
+            if near_only:
+                L = Ls = 0.0
+            elif Lg > 0.0 or not holds:
+                L = k_chord_cone(F, d0, d1, d2, C, R, H)
+                Ls = (k_chord_cone(F, d0, d1, d2, Cs, max(R - grow, 1e-9 * R), max(H - 2 * grow, 1e-9 * H))
+                      if Lg > 0.0 else L)
+            else:  # outside the grown cone, which holds the cone
+                L = Ls = 0.0
+        elif cone:
+            L = Lg = Ls = k_chord_cone(F, d0, d1, d2, C, R, H)
         else:
             # a ball: the ray's distance from the centre against the three radii
             w0, w1, w2 = C[0] - F[0], C[1] - F[1], C[2] - F[2]
@@ -107,7 +117,6 @@ def k_pixel_levels(nr, nc, T, in_g, in_s, tol, ss):
     nk = (nr + 1) * (nc + 1)
     lev = np.zeros((nr, nc), dtype=np.int64)
     hit = np.zeros((nr, nc), dtype=np.int64)
-    half = max(ss // 2, 1)
     for i in range(nr):
         for j in range(nc):
             q0 = i * (nc + 1) + j
@@ -118,10 +127,10 @@ def k_pixel_levels(nr, nc, T, in_g, in_s, tol, ss):
             any_g = in_g[q0] or in_g[q1] or in_g[q2] or in_g[q3] or in_g[qc]
             all_s = in_s[q0] and in_s[q1] and in_s[q2] and in_s[q3] and in_s[qc]
             e = abs(T[qc] - 0.25 * (T[q0] + T[q1] + T[q2] + T[q3]))
-            if (any_g and not all_s) or e > 4 * tol:
+            if any_g and not all_s:
                 lev[i, j] = ss
-            elif e > tol:
-                lev[i, j] = half
+            elif e > tol:  # n x n midpoints err by about e / (3 n^2): within one ray's tol / 3
+                lev[i, j] = min(int(math.ceil(math.sqrt(e / tol))), ss)
             else:
                 lev[i, j] = 1
             hit[i, j] = 1 if any_g else 0
@@ -139,14 +148,16 @@ def k_levels(rows, cols, Q00, er, ec, F, kinds, pts, Rs, Hs, mus, cone, C, R, H,
 
     ss where the fitted marker's edge (or another marker's) crosses the pixel: its four corners
     and its centre disagree on being in a shadow, the fitted marker grown by ``grow`` mm for
-    "in" and shrunk by it for "out" (a margin for its motion during the fit); ss where the
-    transmission is strongly curved (|T(centre) - mean T(corners)| > 4 tol) and ss // 2 where
-    it is curved (> tol); 1 elsewhere near a shadow; 0 where no shadow is near (T = 1).
+    "in" and shrunk by it for "out" (a margin for its motion during the fit); where the
+    transmission is curved, e = |T(centre) - mean T(corners)| > tol (about 3 times a one-ray
+    pixel's error), n = ceil(sqrt(e / tol)) up to ss (n x n midpoints err by about e / (3 n^2),
+    within tol / 3); 1 elsewhere near a shadow; 0 where no shadow is near (T = 1). With ss 1
+    only "near a shadow" is tested.
     """
     rr, cc = k_corner_centre_points(rows, cols)
     att = np.empty(rr.size)
     k_attenuation(rr, cc, Q00, er, ec, F, kinds, pts, Rs, Hs, mus, att)  # the other markers
-    T, in_g, in_s = k_shadow_tests(rr, cc, Q00, er, ec, F, att, cone, C, R, H, mu, grow)
+    T, in_g, in_s = k_shadow_tests(rr, cc, Q00, er, ec, F, att, cone, C, R, H, mu, grow, ss == 1)
     return k_pixel_levels(rows.size, cols.size, T, in_g, in_s, tol, ss)
 
 
