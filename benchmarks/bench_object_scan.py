@@ -10,7 +10,7 @@ std, and the time per stage; then the same for the baseline users have today: th
 rotation from the registration of each view with its opposite view mirrored (phase
 correlation, rows near the central plane), and gamma from how that centre changes with the row.
 
-    python benchmarks/bench_object_scan.py [--seeds 3] [--views 180] [--size 256] [--pitch-mm 0.4] [--kernels]
+    python benchmarks/bench_object_scan.py [--seeds 3] [--first-seed 0] [--views 180] [--size 256] [--pitch-mm 0.4] [--kernels]
 """
 
 from __future__ import annotations
@@ -163,6 +163,7 @@ def kernel_timing(n: int = 128, n_views: int = 180) -> None:
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--seeds", type=int, default=3)
+    ap.add_argument("--first-seed", type=int, default=0)
     ap.add_argument("--views", type=int, default=180)
     ap.add_argument("--size", type=int, default=256)
     ap.add_argument("--pitch-mm", type=float, default=0.4)
@@ -174,6 +175,7 @@ def main(argv=None):
     ap.add_argument("--levels", default="", help="downsampling factors, coarse to fine, e.g. 8,4 (default: conecal's)")
     args = ap.parse_args(argv)
     print(f"$ python benchmarks/bench_object_scan.py --seeds {args.seeds} --views {args.views} --size {args.size}"
+          + (f" --first-seed {args.first_seed}" if args.first_seed else "")
           + (f" --kinds {args.kinds}" if args.kinds != "full,half" else "") + (f" --free {args.free}" if args.free else "") + (f" --levels {args.levels}" if args.levels else "")
           + (f" --corrections {args.corrections}" if args.corrections is not None else ""))
     print(describe())
@@ -186,7 +188,7 @@ def main(argv=None):
         print(f"\n== {kind} fan, {args.views} views of {args.size} x {args.size}, {args.pitch_mm} mm pixels")
         print("seed  start px   conecal RMS / max px   baseline RMS / max px   ratio   gamma err/std    COR err/std mm"
               "  time s (levels)")
-        for seed in range(args.seeds):
+        for seed in range(args.first_seed, args.first_seed + args.seeds):
             rng = np.random.default_rng(seed)
             g, start = truth_and_start(kind, det, rng)
             sod = 300.0
