@@ -472,7 +472,7 @@ def calibrate_object(images: np.ndarray, angles_deg, det: DetectorGrid, start: S
         reprojection of every view and one more FDK. FDK's cone-beam error biases the optimum; on
         a full fan the two sides of the axis cancel most of it and one step is enough; on an
         offset detector each step leaves about 0.6 of gamma's bias (0.069, 0.042, 0.023 deg after
-        one, two, three on a half-fan scan, ``docs/benchmarks/object_levels.txt``). Default: one;
+        one, two, three on a half-fan scan, ``docs/benchmarks/object_corrections.txt``). Default: one;
         on an offset detector three on the finest level.
     progress : tqdm-like, optional
         Its ``update(1)`` is called after every reconstruct-reproject (its ``total`` is set to
