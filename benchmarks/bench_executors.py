@@ -53,10 +53,11 @@ def simulate(folder: Path, n_px: int, n_views: int, n_balls: int) -> str:
 
 
 def _state() -> tuple:
-    """This process's pid, peak resident memory (MB), processor time (s, user and system) and minor page faults;
-    run in a worker, the worker's."""
+    """This process's pid, peak resident memory (MB), processor time (s, user and system), minor page faults and
+    resident memory now (MB); run in a worker, the worker's."""
     r = resource.getrusage(resource.RUSAGE_SELF)
-    return os.getpid(), r.ru_maxrss / 1024.0, r.ru_utime + r.ru_stime, r.ru_minflt
+    now = int(Path("/proc/self/statm").read_text().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+    return os.getpid(), r.ru_maxrss / 1024.0, r.ru_utime + r.ru_stime, r.ru_minflt, now
 
 
 def _slow_state(_):
@@ -65,8 +66,8 @@ def _slow_state(_):
 
 
 def pool_state(pool, n_workers: int) -> dict:
-    """pid -> (peak RSS in MB, processor time in s, minor faults) of each of a pool's workers, asked until every
-    one answered."""
+    """pid -> (peak RSS in MB, processor time in s, minor faults, RSS now in MB) of each of a pool's workers, asked
+    until every one answered."""
     seen: dict = {}
     while len(seen) < n_workers:
         for pid, *rest in pool.map(_slow_state, range(4 * n_workers)):
@@ -83,7 +84,8 @@ def _run(manifest: str, executor, state) -> dict:
     wall = time.perf_counter() - t0
     after = state()
     return {"cal": cal, "wall": wall, "cpu": sum(after[p][1] - before[p][1] for p in after),
-            "faults": sum(after[p][2] - before[p][2] for p in after), "peak": sorted(v[0] for v in after.values())}
+            "faults": sum(after[p][2] - before[p][2] for p in after), "peak": sorted(v[0] for v in after.values()),
+            "now": sorted(v[3] for v in after.values())}
 
 
 def _dask_run(manifest: str, config: dict) -> dict:
@@ -123,8 +125,8 @@ def _table(names: list, runs: list, n_views: int) -> None:
     print("  " + f"{'total':24s}" + "".join(f"{r['wall']:13.2f}" for r in runs))
     print("  " + f"{'workers processor (s)':24s}" + "".join(f"{r['cpu']:13.1f}" for r in runs))
     print("  " + f"{'workers page faults':24s}" + "".join(f"{r['faults'] / 1e3:12.0f}k" for r in runs))
-    print("  " + f"{'peak RSS per worker (MB)':24s}" + "".join(f"{'/'.join(f'{x:.0f}' for x in r['peak']):>13s}"
-                                                                for r in runs))
+    for key, what in (("peak", "peak RSS per worker (MB)"), ("now", "RSS after, per worker")):
+        print("  " + f"{what:24s}" + "".join(f"{'/'.join(f'{x:.0f}' for x in r[key]):>13s}" for r in runs))
     for k in (1, 3):
         mean = (runs[k - 1]["wall"] + runs[k + 1]["wall"]) / 2
         cpu = (runs[k - 1]["cpu"] + runs[k + 1]["cpu"]) / 2
