@@ -54,10 +54,15 @@ def simulate(folder: Path, n_px: int, n_views: int, n_balls: int) -> str:
 
 def _state() -> tuple:
     """This process's pid, peak resident memory (MB), processor time (s, user and system), minor page faults and
-    resident memory now (MB); run in a worker, the worker's."""
+    resident memory now (MB); run in a worker, the worker's.
+
+    The peak is the kernel's high-water mark of this process image (``VmHWM``), not ``ru_maxrss``: a
+    spawned worker (a Dask nanny's: fork, then exec) inherits in ``ru_maxrss`` the resident memory
+    of the process it was forked from, here this benchmark's (400-600 MB by then)."""
     r = resource.getrusage(resource.RUSAGE_SELF)
-    now = int(Path("/proc/self/statm").read_text().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
-    return os.getpid(), r.ru_maxrss / 1024.0, r.ru_utime + r.ru_stime, r.ru_minflt, now
+    status = dict(line.split(":", 1) for line in Path("/proc/self/status").read_text().splitlines() if ":" in line)
+    mb = {k: int(status[k].split()[0]) / 1024.0 for k in ("VmHWM", "VmRSS")}
+    return os.getpid(), mb["VmHWM"], r.ru_utime + r.ru_stime, r.ru_minflt, mb["VmRSS"]
 
 
 def _slow_state(_):
