@@ -14,7 +14,7 @@
    per-scan stages (track and label, calibrations), so that the cost of N images on M
    cores reads off as ``N * per_image / M + per_scan``.
 
-    python benchmarks/bench_executors.py                   # as stored in docs/benchmarks/executors_idle.txt
+    python benchmarks/bench_executors.py                   # as stored in docs/benchmarks/executors.txt
                                                            # (3600 views of 128 x 128, 4 balls: a shared 2-core machine)
     python benchmarks/bench_executors.py --views 360       # quicker
 """
