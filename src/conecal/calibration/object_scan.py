@@ -82,9 +82,9 @@ FREE_OPTIONAL = ("beta_rad", "Pv_mm")
 #: tilt about that point; with Pu and Pv held, beta would also shift the image by D times the angle.
 _SEARCH_NAME = {"Pu_mm": "uc_mm", "Pv_mm": "vc_mm", "beta_rad": "beta_rad", "gamma_rad": "gamma_rad"}
 #: The warning on an offset detector (half fan), where the method is not robust yet.
-OFFSET_CAUTION = ("offset detector (half fan): on simulated half-fan scans a fitted parameter of this method was "
-                  "off by 3.8 to 9 times its std on 3 scans of 8 and the geometry 0.87 px RMS off on another "
-                  "(docs/object-scans.md): check the result, e.g. with a reconstruction")
+OFFSET_CAUTION = ("offset detector (half fan): this method is checked on few simulated half-fan scans so far (earlier versions were "
+                  "off by up to 9 std there; docs/object-scans.md), and gamma's std there is dominated by the held central "
+                  "plane's row (--held-std Pv_mm=STD if you know it): check the result, e.g. with a reconstruction")
 #: Why each held parameter is held.
 _HELD_WHY = {"beta_rad": "seen only through the cone-beam parallax; this method's own error at the resolution it "
                          "works at exceeds what the data give (free it with --free beta_deg)",
