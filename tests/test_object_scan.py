@@ -292,3 +292,16 @@ def test_offset_detector_object_scan_command_chain(tmp_path):
     d = json.loads((tmp_path / "out.json").read_text())
     assert d["free_parameters"] == ["gamma_deg", "Pu_mm"] and d["std"]["gamma_deg"] > 0
     assert abs(d["gamma_deg"] - _geometry(Pu_mm=-30.0).parameters()["gamma_deg"]) < 0.3
+
+
+def test_held_std_from_the_option_or_the_start_files_std():
+    """--held-std in file units -> fit units; else a phantom calibration's own std; bad input refused."""
+    from conecal.calibration.scan_calibration import parse_held_std
+    assert parse_held_std("beta_deg=0.2,Pv_mm=0.5") == pytest.approx({"beta_rad": math.radians(0.2), "Pv_mm": 0.5})
+    phantom_std = {"beta_deg": 0.01, "principal_point_mm": [0.02, 0.03], "sdd_mm": 0.5}
+    assert parse_held_std(None, phantom_std) == pytest.approx({"beta_rad": math.radians(0.01), "Pv_mm": 0.03})
+    assert parse_held_std(None, {"beta_deg": None, "principal_point_mm": [0.02, None]}) == {}  # an object scan's file
+    assert parse_held_std(None, None) == {}
+    for bad in ("gamma_deg=0.1", "beta_deg", "beta_deg=-1"):
+        with pytest.raises(ConecalError):
+            parse_held_std(bad)

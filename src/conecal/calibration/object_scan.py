@@ -21,8 +21,9 @@ on the finest level). Gauss-Newton on :math:`C = \sum r^2`, coarse to fine, with
 differences (each column one more reconstruct-reproject); on an offset detector's finest level
 Newton's method instead, with the cost's gradient and curvature from central differences. There
 the residual never vanishes (the discrete model leaves a systematic part as large as the noise),
-:math:`2 J^T J` is not the cost's curvature, and Gauss-Newton's steps with the level's first
-Jacobian stalled 0.13 deg (gamma) short of the minimum on a half-fan scan.
+:math:`2 J^T J` is not the cost's curvature (1.2 to 4 times it along gamma on a half fan), and
+Gauss-Newton's steps with the level's first Jacobian stopped on the wrong side of the truth there
+(gamma +0.056 deg on a half-fan scan whose cost has its minimum at -0.077 deg).
 
 What the data determine: the detector's horizontal position (``Pu``, the centre of rotation on
 the detector) and its in-plane rotation ``gamma``, strongly: a shift of a pixel moves
@@ -30,7 +31,7 @@ opposite views' shadows apart by two. The vertical position ``Pv`` (the central 
 and the tilt ``beta`` show only through the cone-beam parallax (a shift of the central plane by
 ``d`` moves a point at radius ``r`` by ``d r / R_s`` between opposite views): this method's own
 discretisation biases them by more than their noise (even after the correction step), so they are held
-at the start unless asked for (``free``), see docs/object-scans.md. (The Newton steps
+at the start unless asked for (``free``), see docs/object-scans.md. (The steps
 move, instead of ``Pu`` and ``Pv``, the point where the central ray meets the detector, so that
 ``beta`` is a tilt about it.) The data cannot give a length: the
 source-to-axis and source-to-detector distances (``Fx``, ``D``) are held at the start, and so
@@ -77,14 +78,14 @@ __all__ = ["FREE_DEFAULT", "FREE_OPTIONAL", "HELD_STD_NOMINAL", "OFFSET_CAUTION"
 #: The fit parameters an object scan determines by default (``OMEGA_NAMES``), and those it can try.
 FREE_DEFAULT = ("gamma_rad", "Pu_mm")
 FREE_OPTIONAL = ("beta_rad", "Pv_mm")
-#: What the Newton steps move instead of Pu and Pv: the point where the central ray (from
+#: What the steps move instead of Pu and Pv: the point where the central ray (from
 #: the source, perpendicular to the axis, through it) meets the detector. With it held, beta is a
 #: tilt about that point; with Pu and Pv held, beta would also shift the image by D times the angle.
 _SEARCH_NAME = {"Pu_mm": "uc_mm", "Pv_mm": "vc_mm", "beta_rad": "beta_rad", "gamma_rad": "gamma_rad"}
 #: The warning on an offset detector (half fan), where the method is not robust yet.
 OFFSET_CAUTION = ("offset detector (half fan): this method is checked on few simulated half-fan scans so far (earlier versions were "
-                  "off by up to 9 std there; docs/object-scans.md), and gamma's std there is dominated by the held central "
-                  "plane's row (--held-std Pv_mm=STD if you know it): check the result, e.g. with a reconstruction")
+                  "off by up to 9 std there; docs/object-scans.md), and gamma's std there includes what the held central "
+                  "plane's row may move it by (--held-std Pv_mm=STD if you know it): check the result, e.g. with a reconstruction")
 #: Why each held parameter is held.
 _HELD_WHY = {"beta_rad": "seen only through the cone-beam parallax; this method's own error at the resolution it "
                          "works at exceeds what the data give (free it with --free beta_deg)",
@@ -101,8 +102,8 @@ HELD_STD_NOMINAL = {"beta_rad": 0.5 * math.pi / 180, "Pv_mm": 1.0}
 #: Difference steps of the cost model (central differences; a Newton step within them ends a level), in fit
 #: units per detector pixel of the level (angles: rad, whatever the level).
 _STEP = {"uc_mm": 0.5, "vc_mm": 0.5, "beta_rad": 1.0 * math.pi / 180, "gamma_rad": 0.2 * math.pi / 180}
-#: Gauss-Newton's forward differences on the coarse levels (the same units).
-_STEP_GN = {"uc_mm": 0.5, "vc_mm": 0.5, "beta_rad": 1.0 * math.pi / 180, "gamma_rad": 0.1 * math.pi / 180}
+#: Gauss-Newton's forward differences on the coarse levels (the same units; gamma's half as large).
+_STEP_GN = {**_STEP, "gamma_rad": 0.1 * math.pi / 180}
 #: Reported names and scales of the fit parameters (names from the one vocabulary).
 _REPORTED = {n: (reported_name(n), 180 / math.pi if n.endswith("_rad") else 1.0) for n in OMEGA_NAMES}
 
@@ -173,10 +174,19 @@ class ObjectCalibration:
         return d
 
 
+def _stencil(lv, names, steps=_STEP) -> np.ndarray:
+    """The difference step of each search parameter on this level (lengths scale with its pixel)."""
+    return np.array([steps[n] * (lv.det.pitch_col if n.endswith("_mm") else 1.0) for n in names])
+
+
+def _pixel_scale(lv, names) -> np.ndarray:
+    """What moves the projection by one pixel of the level: a pixel of the lengths, a pixel over the radius of angles."""
+    return np.array([lv.det.pitch_col if n.endswith("_mm") else lv.det.pitch_col / lv.volume.radius_mm for n in names])
+
+
 def _jacobian(lv, start_omega, names, x, r0):
     cols = []
-    for i, n in enumerate(names):
-        h = _STEP_GN[n] * (lv.det.pitch_col if n.endswith("_mm") else 1.0)
+    for i, h in enumerate(_stencil(lv, names, _STEP_GN)):
         xi = np.array(x, float)
         xi[i] += h
         cols.append(((residual(lv, geometry_of_search(start_omega, names, xi)) - r0) / h).ravel())
@@ -217,8 +227,7 @@ def _gauss_newton(lv, start_omega, names, x, iterations, tol_px=0.002):
             break
         xn, rn, cn, step = found
         x, r, cost, last = xn, rn, cn, step
-        scale = np.array([lv.det.pitch_col if n.endswith("_mm") else lv.det.pitch_col / lv.volume.radius_mm for n in names])
-        if np.max(np.abs(step) / scale) < tol_px:
+        if np.max(np.abs(step) / _pixel_scale(lv, names)) < tol_px:
             converged = True
             break
     rms1 = float(np.sqrt(np.mean(r[:, lv.mask > 0] ** 2)))
@@ -234,9 +243,9 @@ def _cost_model(lv, start_omega, names, x, r0):
 
     The residual never vanishes here: the discrete reconstruct-reproject model leaves a systematic
     part that is as large as the noise, and the term ``sum r (d^2 r)`` that Gauss-Newton leaves
-    out is not small. Gauss-Newton's ``2 J^T J`` overstates the cost's curvature along gamma
-    threefold on a half-fan scan (its steps then stall short of the minimum, and a std from it is
-    too small). The curvature along each parameter is measured instead; the cross terms are
+    out is not small. Gauss-Newton's ``2 J^T J`` overstates the cost's curvature along gamma 1.2 to
+    4 times on a half-fan scan (``docs/benchmarks/object_levels.txt``; its steps then stall short of
+    the minimum, and a std from it is too small). The curvature along each parameter is measured instead; the cross terms are
     Gauss-Newton's correlations scaled to it.
     """
     n = len(names)
@@ -260,10 +269,6 @@ def _cost_model(lv, start_omega, names, x, r0):
     return J, g, G * np.outer(s, s)
 
 
-def _stencil(lv, names) -> np.ndarray:
-    return np.array([_STEP[n] * (lv.det.pitch_col if n.endswith("_mm") else 1.0) for n in names])
-
-
 def _newton(lv, start_omega, names, x, iterations, tol_px=0.002):
     """Newton's method on one level, on the cost's own gradient and curvature (:func:`_cost_model`).
 
@@ -277,7 +282,7 @@ def _newton(lv, start_omega, names, x, iterations, tol_px=0.002):
     r = residual(lv, geometry_of_search(start_omega, names, x))
     rms0 = float(np.sqrt(np.mean(r[:, lv.mask > 0] ** 2)))
     cost = float(np.sum(r * r))
-    scale = np.array([lv.det.pitch_col if n.endswith("_mm") else lv.det.pitch_col / lv.volume.radius_mm for n in names])
+    scale = _pixel_scale(lv, names)
     it, converged, last = 0, False, np.full(len(names), np.inf)
     for it in range(1, iterations + 1):
         J, g, H = _cost_model(lv, start_omega, names, x, r)
@@ -331,7 +336,7 @@ def _held_effect(lv: Level, start_omega: dict, search, x, r, J, H, name: str, fi
     else:
         x_h = float(start_omega[name])
     xa = np.r_[x, x_h]
-    step = _STEP[h_name] * (lv.det.pitch_col if h_name.endswith("_mm") else 1.0)
+    step = float(_stencil(lv, (h_name,))[0])
     xs = xa.copy()
     xs[-1] += step
     j_h = ((residual(lv, geometry_of_search(start_omega, aug, xs)) - r) / step).ravel()
@@ -542,7 +547,7 @@ def calibrate_object(images: np.ndarray, angles_deg, det: DetectorGrid, start: S
     cov_search = _sandwich(J, r, lv, H)
     if len(per_level) > 1:  # the change from the coarser level: the discretisation's error, added as a variance
         cov_search = cov_search + np.diag((per_level[-1] - per_level[-2]) ** 2)
-    sd_noise = np.sqrt(np.clip(np.diag(cov_search), 0, None))  # what the data alone say (for 'converged')
+    sd_noise = np.sqrt(np.clip(np.diag(cov_search), 0, None))  # the data's and the levels' (for 'converged')
     T = _search_to_omega_jacobian(start_omega, search, x, names)
     cov_fit = T @ cov_search @ T.T
     for h, sd_h in _held_std(held_moves, held_std, fixed, fixed_values).items():  # what the held ones may be off by

@@ -341,9 +341,9 @@ def object_start(scan: Scan, start=None) -> ScannerGeometry:
     return geometry_from_dict(nom, f"{scan.path}: nominal")
 
 
-def parse_held_std(text, start=None) -> dict:
-    """An object scan's held-parameter std (fit units): ``"beta_deg=0.2,Pv_mm=0.5"``, or a mapping; else those of a
-    start file that has them (a phantom calibration).
+def parse_held_std(text, start_std=None) -> dict:
+    """An object scan's held-parameter std (fit units): ``"beta_deg=0.2,Pv_mm=0.5"``, or a mapping; else those in a
+    start file's ``std`` (``start_std``; a phantom calibration has them).
 
     Examples
     --------
@@ -360,9 +360,7 @@ def parse_held_std(text, start=None) -> dict:
         if any(not v >= 0 for v in values.values()):
             raise ConecalError("--held-std: a std must be >= 0")
         return values
-    if start is None or isinstance(start, ScannerGeometry):
-        return {}
-    std = load_geometry(start)[1].get("std") or {}
+    std = start_std if isinstance(start_std, Mapping) else {}
     out = {}
     beta, pp = std.get("beta_deg"), std.get("principal_point_mm")
     if isinstance(beta, (int, float)) and math.isfinite(beta):
@@ -375,7 +373,10 @@ def parse_held_std(text, start=None) -> dict:
 def _calibrate_object_scan(scan: Scan, fix, start, free, negate: bool, progress: bool, held_std=None) -> ScanCalibration:
     """An object scan: the line integrals of its images, then the detector's pose from their consistency."""
     fixed, values = parse_fix(fix)
-    held = parse_held_std(held_std, start)
+    start_file = {}
+    if start is not None and not isinstance(start, ScannerGeometry):
+        start, start_file = load_geometry(start)  # read once: the geometry and its std
+    held = parse_held_std(held_std, start_file.get("std"))
     free_names = tuple(fix_parameter(str(n).strip())[0] for n in (free.split(",") if isinstance(free, str) else free)
                        if str(n).strip())
     g0 = object_start(scan, start)
