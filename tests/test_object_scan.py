@@ -166,6 +166,7 @@ def test_object_scan_on_an_offset_detector():
     # the result is the cost's minimum along gamma on the finest level (Gauss-Newton used to stall short of it)
     om = {k: float(v) for k, v in zip(OMEGA_NAMES, res.geometry.omega)}
     lv = build_level(y, det, res.geometry, np.radians(angles), res.consistency[-1]["downsample"], 60)
+    lv.corrections = res.consistency[-1]["corrections"]  # the cost the fit minimised
     x = search_start(om, ("gamma_rad", "uc_mm"))
     cost = {d: float(np.sum(residual(lv, geometry_of_search(om, ("gamma_rad", "uc_mm"), x + [math.radians(d), 0.0])) ** 2))
             for d in (-0.15, 0.0, 0.15)}

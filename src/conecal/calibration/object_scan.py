@@ -64,8 +64,8 @@ import time
 
 import numpy as np
 
-from conecal.calibration.object_scan_cost import (Level, build_level, canonical_of_pixels, geometry_of_search, omega_of_search,
-                                                  pixel_weights, residual, search_start)
+from conecal.calibration.object_scan_cost import (Level, build_level, canonical_of_pixels, freeze_correction, geometry_of_search,
+                                                  omega_of_search, pixel_weights, residual, search_start)
 from conecal.errors import ConecalError, InconsistentDataError
 from conecal.imaging.circular import Rig, fdk
 from conecal.io.formats import geometry_to_dict
@@ -102,6 +102,8 @@ HELD_STD_NOMINAL = {"beta_rad": 0.5 * math.pi / 180, "Pv_mm": 1.0}
 #: Difference steps of the cost model (central differences; a Newton step within them ends a level), in fit
 #: units per detector pixel of the level (angles: rad, whatever the level).
 _STEP = {"uc_mm": 0.5, "vc_mm": 0.5, "beta_rad": 1.0 * math.pi / 180, "gamma_rad": 0.2 * math.pi / 180}
+#: The frozen iterative-FDK sum is smoothed over this many voxels (a Gaussian's sigma) for the curvature.
+_SMOOTH_VOXELS = 2.0
 #: Gauss-Newton's forward differences on the coarse levels (the same units; gamma's half as large).
 _STEP_GN = {**_STEP, "gamma_rad": 0.1 * math.pi / 180}
 #: Reported names and scales of the fit parameters (names from the one vocabulary).
@@ -193,11 +195,11 @@ def _jacobian(lv, start_omega, names, x, r0):
     return np.stack(cols, 1)
 
 
-def _lower(lv, start_omega, names, x, step, cost, halvings):
+def _lower(lv, start_omega, names, x, step, cost, halvings, evaluate=residual):
     """The step, halved until the cost is no higher than ``cost``: (x, r, cost, step), or None."""
     for _ in range(halvings):
         xn = np.asarray(x) + step
-        rn = residual(lv, geometry_of_search(start_omega, names, xn))
+        rn = evaluate(lv, geometry_of_search(start_omega, names, xn))
         cn = float(np.sum(rn * rn))
         if cn <= cost:
             return xn, rn, cn, step
@@ -237,7 +239,7 @@ def _gauss_newton(lv, start_omega, names, x, iterations, tol_px=0.002):
                                                  "reconstructions": lv.evaluations}, last
 
 
-def _cost_model(lv, start_omega, names, x, r0):
+def _cost_model(lv, start_omega, names, x, r0, d2=None):
     """The cost ``C = sum r^2`` near ``x``: its gradient and Hessian from central differences (two
     reconstruct-reprojects per parameter), and the residual's Jacobian.
 
@@ -246,12 +248,13 @@ def _cost_model(lv, start_omega, names, x, r0):
     out is not small. Gauss-Newton's ``2 J^T J`` overstates the cost's curvature along gamma 1.2 to
     4 times on a half-fan scan (``docs/benchmarks/object_levels.txt``; its steps then stall short of
     the minimum, and a std from it is too small). The curvature along each parameter is measured instead; the cross terms are
-    Gauss-Newton's correlations scaled to it.
+    Gauss-Newton's correlations scaled to it. ``d2``: the curvature along each parameter, if measured
+    already (:func:`_frozen_curvature`).
     """
     n = len(names)
     c0 = float(np.sum(r0 * r0))
     J = np.empty((r0.size, n))
-    g, d2 = np.empty(n), np.empty(n)
+    g, d2_own = np.empty(n), np.empty(n)
     for i, h in enumerate(_stencil(lv, names)):
         xp, xm = np.array(x, float), np.array(x, float)
         xp[i] += h
@@ -261,7 +264,8 @@ def _cost_model(lv, start_omega, names, x, r0):
         J[:, i] = ((rp - rm) / (2 * h)).ravel()
         cp, cm = float(np.sum(rp * rp)), float(np.sum(rm * rm))
         g[i] = (cp - cm) / (2 * h)
-        d2[i] = (cp - 2 * c0 + cm) / (h * h)
+        d2_own[i] = (cp - 2 * c0 + cm) / (h * h)
+    d2 = d2_own if d2 is None else np.asarray(d2, float)
     G = 2.0 * (J.T @ J)
     gn = np.maximum(np.diag(G), 1e-300)
     curv = np.where(d2 > 0.25 * gn, d2, np.where(d2 > 0, 0.25 * gn, gn))  # no flatter than a quarter of Gauss-Newton's
@@ -269,44 +273,73 @@ def _cost_model(lv, start_omega, names, x, r0):
     return J, g, G * np.outer(s, s)
 
 
+def _frozen_curvature(lv, start_omega, names, x) -> np.ndarray:
+    """The cost's curvature along each parameter at ``x`` with the frozen iterative-FDK sum smoothed.
+
+    The sum taken at the centre also fits part of the data's noise there, so the frozen cost has a
+    dip at the centre: its curvature along gamma was 4.6 times the full cost's on a half fan with
+    Poisson noise (1.5 times along the centre of rotation). Smoothed over :data:`_SMOOTH_VOXELS`
+    voxels the sum keeps the smooth cone-beam correction and loses that fit: the curvatures came
+    within 5 % of the full cost's (``docs/benchmarks/object_frozen.txt``). One reconstruction per
+    point, 1 + 2 per parameter."""
+    from scipy.ndimage import gaussian_filter
+
+    raw = lv.frozen
+    lv.frozen = gaussian_filter(raw, _SMOOTH_VOXELS)
+    try:
+        c0 = float(np.sum(residual(lv, geometry_of_search(start_omega, names, x)) ** 2))
+        d2 = np.empty(len(names))
+        for i, h in enumerate(_stencil(lv, names)):
+            cs = []
+            for sign in (1.0, -1.0):
+                xi = np.array(x, float)
+                xi[i] += sign * h
+                cs.append(float(np.sum(residual(lv, geometry_of_search(start_omega, names, xi)) ** 2)))
+            d2[i] = (cs[0] - 2 * c0 + cs[1]) / (h * h)
+    finally:
+        lv.frozen = raw
+    return d2
+
+
 def _newton(lv, start_omega, names, x, iterations, tol_px=0.002):
     """Newton's method on one level, on the cost's own gradient and curvature (:func:`_cost_model`).
 
-    Each step is the model's minimum, moved to the vertex of the parabola along it when the cost
-    there says the model's length was off by more than a quarter (one more reconstruct-reproject).
+    Every reconstruction takes ``lv.corrections`` iterative-FDK steps, and they are what is dear
+    (on the half fan's finest level four FDKs and three reprojections of every view). So the
+    model's points around its centre reuse the steps' sum taken at the centre
+    (:func:`~conecal.calibration.object_scan_cost.freeze_correction`: one FDK each), while the centre
+    and each trial step are reconstructed in full: the cost the steps lower is the full one, and the
+    trial a step lands on is the next model's centre. The gradient comes from the frozen sum as it is
+    (within 15 % of the full cost's on a half fan, ``docs/benchmarks/object_frozen.txt``); the
+    curvature, once per level, from the sum smoothed (:func:`_frozen_curvature`).
+
     The level has converged when a step moves no parameter by ``tol_px`` of a pixel or by half its
-    std, or when no step along Newton's direction lowers the cost; not when the steps ran out (the
+    std, or when neither the step nor half of it lowers the cost (each a full reconstruction; a
+    smaller step lowers it by less than its float32 rounding); not when the steps ran out (the
     caller then compares the last step with the std).
     Returns x, r, J, the cost's Hessian (halved: that of ``sum r^2 / 2``), the level's record and the
     last step taken."""
-    r = residual(lv, geometry_of_search(start_omega, names, x))
+    scale = _pixel_scale(lv, names)
+    stencil = _stencil(lv, names)
+    r = freeze_correction(lv, geometry_of_search(start_omega, names, x))
     rms0 = float(np.sqrt(np.mean(r[:, lv.mask > 0] ** 2)))
     cost = float(np.sum(r * r))
-    scale = _pixel_scale(lv, names)
+    d2 = _frozen_curvature(lv, start_omega, names, x)
     it, converged, last = 0, False, np.full(len(names), np.inf)
     for it in range(1, iterations + 1):
-        J, g, H = _cost_model(lv, start_omega, names, x, r)
+        J, g, H = _cost_model(lv, start_omega, names, x, r, d2)  # lv.frozen: the centre's sum
         step = -np.linalg.solve(H, g)
-        step *= min(1.0, 4.0 / max(np.max(np.abs(step) / _stencil(lv, names)), 1e-300))  # at most 4 stencils
-        found = _lower(lv, start_omega, names, x, step, cost, 5)
+        step *= min(1.0, 4.0 / max(np.max(np.abs(step) / stencil), 1e-300))  # at most 4 stencils
+        found = _lower(lv, start_omega, names, x, step, cost, 2, evaluate=freeze_correction)  # the step, then half
         if found is None:
             converged = True  # no step lowers the cost: the minimum, as far as the model sees
             break
-        xn, rn, cn, step = found
-        # the cost along the step is a parabola through C(x), its slope there and C(x + step): its vertex
-        slope = float(g @ step)
-        bend = 2.0 * (cn - cost - slope)
-        if bend > 0 and not 0.8 < -slope / bend < 1.25 and 0.25 < -slope / bend < 4.0:
-            xt = np.asarray(x) + (-slope / bend) * step
-            rt = residual(lv, geometry_of_search(start_omega, names, xt))
-            ct = float(np.sum(rt * rt))
-            if ct < cn:
-                xn, rn, cn, step = xt, rt, ct, xt - np.asarray(x)
-        x, r, cost, last = xn, rn, cn, step
+        x, r, cost, last = found
         sd = np.sqrt(np.clip(np.diag(_sandwich(J, r, lv, 0.5 * H)), 0, None))
-        if np.max(np.abs(step) / scale) < tol_px or np.all(np.abs(step) <= 0.5 * sd):
+        if np.max(np.abs(last) / scale) < tol_px or np.all(np.abs(last) <= 0.5 * sd):
             converged = True  # a step within half the noise's std: nothing more the data can tell
             break
+    lv.frozen = None
     rms1 = float(np.sqrt(np.mean(r[:, lv.mask > 0] ** 2)))
     return np.asarray(x, float), r, J, 0.5 * H, {"downsample": lv.downsample, "rms_start": rms0, "rms_end": rms1,
                                                   "iterations": it, "converged": converged,
@@ -516,7 +549,7 @@ def calibrate_object(images: np.ndarray, angles_deg, det: DetectorGrid, start: S
     seconds, consistency, per_level = {}, [], []
     lv = None
     if progress is not None and hasattr(progress, "total"):
-        progress.total = (sum(1 + n * (2 * len(search) + 1) for n in iterations[:len(levels)])  # models and steps, at most
+        progress.total = (sum(3 + 2 * len(search) + n * (2 * len(search) + 2) for n in iterations[:len(levels)])  # at most
                           + sum(h in held for h in ("beta_rad", "Pv_mm")))  # what a held tilt or row would move
         progress.refresh()
     for f, n_it in zip(levels, iterations):

@@ -34,7 +34,7 @@ from conecal.model.geometry import R_scanner2det, ScannerGeometry
 from conecal.model.parameters import OMEGA_NAMES
 
 __all__ = ["Level", "build_level", "canonical_of_pixels", "central_ray_offset", "downsample", "footprint", "frame",
-           "geometry_of_search", "omega_of_search", "pixel_weights", "reconstruct", "residual", "search_start"]
+           "freeze_correction", "geometry_of_search", "omega_of_search", "pixel_weights", "reconstruct", "residual", "search_start"]
 
 
 def downsample(images: np.ndarray, det: DetectorGrid, f: int) -> tuple[np.ndarray, DetectorGrid]:
@@ -99,6 +99,9 @@ class Level:
     filter_along: str = "canonical"
     tick: object = None
     evaluations: int = 0
+    #: The iterative-FDK steps' sum (a volume) taken at one geometry and reused at nearby ones
+    #: (:func:`freeze_correction`); None: every reconstruction takes its own steps.
+    frozen: np.ndarray | None = None
 
 
 def build_level(images, det, g, angles_rad, f, max_residual_views, z_oversample: int = 2) -> Level:
@@ -175,22 +178,51 @@ def reconstruct(lv: Level, g: ScannerGeometry, rig: Rig) -> np.ndarray:
     FDK alone is exact only in the central plane; its cone-beam error depends on the geometry
     tried and moves the cost's optimum (on an offset detector gamma by 0.3 deg). Each step
     reprojects every view and reconstructs the difference (iterative FDK); one removes most of it.
+    With ``lv.frozen`` set (:func:`freeze_correction`) the steps' sum is that volume instead: FDK
+    and one addition.
     """
     w = pixel_weights(lv, g)
     x = fdk(lv.images, rig, lv.theta, lv.volume, w, lv.filter_along)
+    if lv.frozen is not None:
+        return x + lv.frozen
     for _ in range(lv.corrections):
         x += fdk(lv.images - forward_project(x, lv.volume, rig, lv.det.shape, lv.theta),
                  rig, lv.theta, lv.volume, w, lv.filter_along)
     return x
 
 
-def residual(lv: Level, g: ScannerGeometry) -> np.ndarray:
-    """m * (y - A x) on the residual views, x the reconstruction: the inconsistency for geometry ``g``."""
+def freeze_correction(lv: Level, g: ScannerGeometry) -> np.ndarray:
+    """The residual at ``g`` with every iterative-FDK step taken, and the steps' sum kept in ``lv.frozen``.
+
+    The steps remove FDK's cone-beam error, a smooth volume that changes little over a difference
+    stencil: the reconstructions near ``g`` then reuse it (one FDK each instead of ``1 +
+    corrections`` FDKs and ``corrections`` reprojections of every view). At ``g`` itself the residual
+    is exact; the cost's minimum is that of the full reconstruction where the frozen sum is taken at
+    the minimum (:mod:`conecal.calibration.object_scan` takes it afresh at every Newton step).
+    """
+    lv.frozen = None
     rig = Rig.of(g, lv.det)
-    x = reconstruct(lv, g, rig)
+    w = pixel_weights(lv, g)
+    x0 = fdk(lv.images, rig, lv.theta, lv.volume, w, lv.filter_along)
+    x = x0.copy()
+    for _ in range(lv.corrections):
+        x += fdk(lv.images - forward_project(x, lv.volume, rig, lv.det.shape, lv.theta),
+                 rig, lv.theta, lv.volume, w, lv.filter_along)
+    r = _reproject(lv, x, rig)
+    lv.frozen = x - x0
+    return r
+
+
+def _reproject(lv: Level, x: np.ndarray, rig: Rig) -> np.ndarray:
     k = lv.residual_views
     yh = forward_project(x, lv.volume, rig, lv.det.shape, lv.theta[k])
     lv.evaluations += 1
     if lv.tick is not None:
         lv.tick()
     return (lv.images[k] - yh) * lv.mask
+
+
+def residual(lv: Level, g: ScannerGeometry) -> np.ndarray:
+    """m * (y - A x) on the residual views, x the reconstruction: the inconsistency for geometry ``g``."""
+    rig = Rig.of(g, lv.det)
+    return _reproject(lv, reconstruct(lv, g, rig), rig)
