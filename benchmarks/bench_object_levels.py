@@ -67,7 +67,7 @@ def noisy_model(y, angles, det, truth, start, f=2, corrections=3):
     that sum smoothed over 1 and 2 voxels."""
     from scipy.ndimage import gaussian_filter
 
-    from conecal.calibration.object_scan import _STEP
+    from conecal.calibration.object_scan_steps import STEP
 
     names = ("gamma_rad", "uc_mm")
     om = {k: float(v) for k, v in zip(OMEGA_NAMES, start.omega)}
@@ -75,7 +75,7 @@ def noisy_model(y, angles, det, truth, start, f=2, corrections=3):
     x = search_start({k: float(v) for k, v in zip(OMEGA_NAMES, truth.omega)}, names) + [math.radians(0.06), 0.2]
     lv = build_level(y, det, geometry_of_search(om, names, x), np.radians(angles), f, 60, 1)
     lv.corrections = corrections
-    h = np.array([_STEP["gamma_rad"], _STEP["uc_mm"] * lv.det.pitch_col])
+    h = np.array([STEP["gamma_rad"], STEP["uc_mm"] * lv.det.pitch_col])
 
     def model():
         c0 = float(np.sum(residual(lv, geometry_of_search(om, names, x)) ** 2))

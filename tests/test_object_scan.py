@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 
 from conecal.calibration.object_scan import calibrate_object
-from conecal.calibration.object_scan_cost import build_level, geometry_of_search, omega_of_search, residual, search_start
+from conecal.calibration.object_scan_cost import (build_level, freeze_correction, geometry_of_search, omega_of_search,
+                                                  pixel_weights, reconstruct, residual, search_start)
 from conecal.cli import main
 from conecal.errors import ConecalError, InconsistentDataError
 from conecal.imaging.circular import Rig, Volume, fdk, filter_line_slope, forward_project, ramp_filter
@@ -173,6 +174,25 @@ def test_object_scan_on_an_offset_detector():
     assert cost[0.0] < cost[-0.15] and cost[0.0] < cost[0.15], cost
     assert [c["reconstructions"] for c in res.consistency] == [c["reconstructions"] for c in res.to_dict()["consistency"]]
     assert [c["corrections"] for c in res.consistency] == [1, 3]  # three iterative-FDK steps on the finest level
+
+
+def test_frozen_correction_is_exact_at_its_geometry_and_one_fdk_elsewhere(full_fan):
+    """The iterative-FDK steps taken once and reused: exact where they were taken, FDK plus that sum elsewhere."""
+    det, truth, y, angles = full_fan
+    lv = build_level(y, det, truth, np.radians(angles), 2, 30, 1)
+    lv.corrections = 2
+    full = residual(lv, truth)
+    frozen = freeze_correction(lv, truth)
+    assert lv.frozen is not None and lv.frozen.shape == lv.volume.shape and np.any(lv.frozen != 0)
+    np.testing.assert_allclose(frozen, full, atol=1e-5)
+    np.testing.assert_allclose(residual(lv, truth), full, atol=1e-5)  # the frozen sum at its own geometry
+    other = _moved(truth, du_mm=0.8, dgamma_deg=0.3)
+    rig = Rig.of(other, lv.det)
+    with_sum = reconstruct(lv, other, rig)
+    np.testing.assert_allclose(with_sum, fdk(lv.images, rig, lv.theta, lv.volume, pixel_weights(lv, other)) + lv.frozen,
+                               atol=1e-6)
+    lv.frozen = None
+    assert not np.allclose(reconstruct(lv, other, rig), with_sum, atol=1e-4)  # its own steps differ
 
 
 def test_ramp_filter_follows_the_canonical_rows_of_a_turned_detector():

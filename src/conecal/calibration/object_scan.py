@@ -64,8 +64,9 @@ import time
 
 import numpy as np
 
-from conecal.calibration.object_scan_cost import (Level, build_level, canonical_of_pixels, freeze_correction, geometry_of_search,
-                                                  omega_of_search, pixel_weights, residual, search_start)
+from conecal.calibration.object_scan_cost import (Level, build_level, canonical_of_pixels, geometry_of_search, omega_of_search,
+                                                  pixel_weights, residual, search_start)
+from conecal.calibration.object_scan_steps import gauss_newton, newton, sandwich, stencil
 from conecal.errors import ConecalError, InconsistentDataError
 from conecal.imaging.circular import Rig, fdk
 from conecal.io.formats import geometry_to_dict
@@ -99,13 +100,6 @@ _HELD_WHY = {"beta_rad": "seen only through the cone-beam parallax; this method'
 #: central plane's row to about 5 pixels of 0.2 mm. The fitted parameters' std include what this
 #: uncertainty moves them by (``held_parameters``' ``effect_per_unit``).
 HELD_STD_NOMINAL = {"beta_rad": 0.5 * math.pi / 180, "Pv_mm": 1.0}
-#: Difference steps of the cost model (central differences; a Newton step within them ends a level), in fit
-#: units per detector pixel of the level (angles: rad, whatever the level).
-_STEP = {"uc_mm": 0.5, "vc_mm": 0.5, "beta_rad": 1.0 * math.pi / 180, "gamma_rad": 0.2 * math.pi / 180}
-#: The frozen iterative-FDK sum is smoothed over this many voxels (a Gaussian's sigma) for the curvature.
-_SMOOTH_VOXELS = 2.0
-#: Gauss-Newton's forward differences on the coarse levels (the same units; gamma's half as large).
-_STEP_GN = {**_STEP, "gamma_rad": 0.1 * math.pi / 180}
 #: Reported names and scales of the fit parameters (names from the one vocabulary).
 _REPORTED = {n: (reported_name(n), 180 / math.pi if n.endswith("_rad") else 1.0) for n in OMEGA_NAMES}
 
@@ -176,177 +170,6 @@ class ObjectCalibration:
         return d
 
 
-def _stencil(lv, names, steps=_STEP) -> np.ndarray:
-    """The difference step of each search parameter on this level (lengths scale with its pixel)."""
-    return np.array([steps[n] * (lv.det.pitch_col if n.endswith("_mm") else 1.0) for n in names])
-
-
-def _pixel_scale(lv, names) -> np.ndarray:
-    """What moves the projection by one pixel of the level: a pixel of the lengths, a pixel over the radius of angles."""
-    return np.array([lv.det.pitch_col if n.endswith("_mm") else lv.det.pitch_col / lv.volume.radius_mm for n in names])
-
-
-def _jacobian(lv, start_omega, names, x, r0):
-    cols = []
-    for i, h in enumerate(_stencil(lv, names, _STEP_GN)):
-        xi = np.array(x, float)
-        xi[i] += h
-        cols.append(((residual(lv, geometry_of_search(start_omega, names, xi)) - r0) / h).ravel())
-    return np.stack(cols, 1)
-
-
-def _lower(lv, start_omega, names, x, step, cost, halvings, evaluate=residual):
-    """The step, halved until the cost is no higher than ``cost``: (x, r, cost, step), or None."""
-    for _ in range(halvings):
-        xn = np.asarray(x) + step
-        rn = evaluate(lv, geometry_of_search(start_omega, names, xn))
-        cn = float(np.sum(rn * rn))
-        if cn <= cost:
-            return xn, rn, cn, step
-        step = 0.5 * step
-    return None
-
-
-def _gauss_newton(lv, start_omega, names, x, iterations, tol_px=0.002):
-    """Gauss-Newton on a coarse level; the Jacobian at the first step is kept (it changes little over one level's steps).
-
-    Far from the minimum its direction is the safer one (on a coarse level the cost's own slope and
-    curvature can point the wrong way several tenths of a degree out); the finest level then takes
-    Newton's steps to the cost's minimum (:func:`_newton`).
-
-    The level has converged when a step moves no parameter by ``tol_px`` of a pixel, or when no step
-    along the Gauss-Newton direction lowers the cost; not when the steps ran out (the caller then
-    compares the last step with the std). Returns x, r, J, ``J^T J``, the level's record and the last step taken."""
-    r = residual(lv, geometry_of_search(start_omega, names, x))
-    rms0 = float(np.sqrt(np.mean(r[:, lv.mask > 0] ** 2)))
-    J = _jacobian(lv, start_omega, names, x, r)
-    cost = float(np.sum(r * r))
-    it, converged, last = 0, False, np.full(len(names), np.inf)
-    for it in range(1, iterations + 1):
-        found = _lower(lv, start_omega, names, x, np.linalg.lstsq(J, -r.ravel(), rcond=None)[0], cost, 6)
-        if found is None:
-            converged = True  # no step lowers the cost: the minimum, as far as this Jacobian sees
-            break
-        xn, rn, cn, step = found
-        x, r, cost, last = xn, rn, cn, step
-        if np.max(np.abs(step) / _pixel_scale(lv, names)) < tol_px:
-            converged = True
-            break
-    rms1 = float(np.sqrt(np.mean(r[:, lv.mask > 0] ** 2)))
-    return np.asarray(x, float), r, J, J.T @ J, {"downsample": lv.downsample, "rms_start": rms0, "rms_end": rms1,
-                                                 "iterations": it, "converged": converged,
-                                                 "views_reprojected": int(lv.residual_views.size),
-                                                 "reconstructions": lv.evaluations}, last
-
-
-def _cost_model(lv, start_omega, names, x, r0, d2=None):
-    """The cost ``C = sum r^2`` near ``x``: its gradient and Hessian from central differences (two
-    reconstruct-reprojects per parameter), and the residual's Jacobian.
-
-    The residual never vanishes here: the discrete reconstruct-reproject model leaves a systematic
-    part that is as large as the noise, and the term ``sum r (d^2 r)`` that Gauss-Newton leaves
-    out is not small. Gauss-Newton's ``2 J^T J`` overstates the cost's curvature along gamma 1.2 to
-    4 times on a half-fan scan (``docs/benchmarks/object_levels.txt``; its steps then stall short of
-    the minimum, and a std from it is too small). The curvature along each parameter is measured instead; the cross terms are
-    Gauss-Newton's correlations scaled to it. ``d2``: the curvature along each parameter, if measured
-    already (:func:`_frozen_curvature`).
-    """
-    n = len(names)
-    c0 = float(np.sum(r0 * r0))
-    J = np.empty((r0.size, n))
-    g, d2_own = np.empty(n), np.empty(n)
-    for i, h in enumerate(_stencil(lv, names)):
-        xp, xm = np.array(x, float), np.array(x, float)
-        xp[i] += h
-        xm[i] -= h
-        rp = residual(lv, geometry_of_search(start_omega, names, xp))
-        rm = residual(lv, geometry_of_search(start_omega, names, xm))
-        J[:, i] = ((rp - rm) / (2 * h)).ravel()
-        cp, cm = float(np.sum(rp * rp)), float(np.sum(rm * rm))
-        g[i] = (cp - cm) / (2 * h)
-        d2_own[i] = (cp - 2 * c0 + cm) / (h * h)
-    d2 = d2_own if d2 is None else np.asarray(d2, float)
-    G = 2.0 * (J.T @ J)
-    gn = np.maximum(np.diag(G), 1e-300)
-    curv = np.where(d2 > 0.25 * gn, d2, np.where(d2 > 0, 0.25 * gn, gn))  # no flatter than a quarter of Gauss-Newton's
-    s = np.sqrt(curv / gn)
-    return J, g, G * np.outer(s, s)
-
-
-def _frozen_curvature(lv, start_omega, names, x) -> np.ndarray:
-    """The cost's curvature along each parameter at ``x`` with the frozen iterative-FDK sum smoothed.
-
-    The sum taken at the centre also fits part of the data's noise there, so the frozen cost has a
-    dip at the centre: its curvature along gamma was 4.6 times the full cost's on a half fan with
-    Poisson noise (1.5 times along the centre of rotation). Smoothed over :data:`_SMOOTH_VOXELS`
-    voxels the sum keeps the smooth cone-beam correction and loses that fit: the curvatures came
-    within 5 % of the full cost's (``docs/benchmarks/object_frozen.txt``). One reconstruction per
-    point, 1 + 2 per parameter."""
-    from scipy.ndimage import gaussian_filter
-
-    raw = lv.frozen
-    lv.frozen = gaussian_filter(raw, _SMOOTH_VOXELS)
-    try:
-        c0 = float(np.sum(residual(lv, geometry_of_search(start_omega, names, x)) ** 2))
-        d2 = np.empty(len(names))
-        for i, h in enumerate(_stencil(lv, names)):
-            cs = []
-            for sign in (1.0, -1.0):
-                xi = np.array(x, float)
-                xi[i] += sign * h
-                cs.append(float(np.sum(residual(lv, geometry_of_search(start_omega, names, xi)) ** 2)))
-            d2[i] = (cs[0] - 2 * c0 + cs[1]) / (h * h)
-    finally:
-        lv.frozen = raw
-    return d2
-
-
-def _newton(lv, start_omega, names, x, iterations, tol_px=0.002):
-    """Newton's method on one level, on the cost's own gradient and curvature (:func:`_cost_model`).
-
-    Every reconstruction takes ``lv.corrections`` iterative-FDK steps, and they are what is dear
-    (on the half fan's finest level four FDKs and three reprojections of every view). So the
-    model's points around its centre reuse the steps' sum taken at the centre
-    (:func:`~conecal.calibration.object_scan_cost.freeze_correction`: one FDK each), while the centre
-    and each trial step are reconstructed in full: the cost the steps lower is the full one, and the
-    trial a step lands on is the next model's centre. The gradient comes from the frozen sum as it is
-    (within 15 % of the full cost's on a half fan, ``docs/benchmarks/object_frozen.txt``); the
-    curvature, once per level, from the sum smoothed (:func:`_frozen_curvature`).
-
-    The level has converged when a step moves no parameter by ``tol_px`` of a pixel or by half its
-    std, or when neither the step nor half of it lowers the cost (each a full reconstruction; a
-    smaller step lowers it by less than its float32 rounding); not when the steps ran out (the
-    caller then compares the last step with the std).
-    Returns x, r, J, the cost's Hessian (halved: that of ``sum r^2 / 2``), the level's record and the
-    last step taken."""
-    scale = _pixel_scale(lv, names)
-    stencil = _stencil(lv, names)
-    r = freeze_correction(lv, geometry_of_search(start_omega, names, x))
-    rms0 = float(np.sqrt(np.mean(r[:, lv.mask > 0] ** 2)))
-    cost = float(np.sum(r * r))
-    d2 = _frozen_curvature(lv, start_omega, names, x)
-    it, converged, last = 0, False, np.full(len(names), np.inf)
-    for it in range(1, iterations + 1):
-        J, g, H = _cost_model(lv, start_omega, names, x, r, d2)  # lv.frozen: the centre's sum
-        step = -np.linalg.solve(H, g)
-        step *= min(1.0, 4.0 / max(np.max(np.abs(step) / stencil), 1e-300))  # at most 4 stencils
-        found = _lower(lv, start_omega, names, x, step, cost, 2, evaluate=freeze_correction)  # the step, then half
-        if found is None:
-            converged = True  # no step lowers the cost: the minimum, as far as the model sees
-            break
-        x, r, cost, last = found
-        sd = np.sqrt(np.clip(np.diag(_sandwich(J, r, lv, 0.5 * H)), 0, None))
-        if np.max(np.abs(last) / scale) < tol_px or np.all(np.abs(last) <= 0.5 * sd):
-            converged = True  # a step within half the noise's std: nothing more the data can tell
-            break
-    lv.frozen = None
-    rms1 = float(np.sqrt(np.mean(r[:, lv.mask > 0] ** 2)))
-    return np.asarray(x, float), r, J, 0.5 * H, {"downsample": lv.downsample, "rms_start": rms0, "rms_end": rms1,
-                                                  "iterations": it, "converged": converged,
-                                                  "views_reprojected": int(lv.residual_views.size),
-                                                  "reconstructions": lv.evaluations}, last
-
-
 def _held_entry(name: str, om: dict, fixed, fixed_values) -> dict:
     """The ``held_parameters`` entry of a parameter the data cannot test (a length, or Fy)."""
     rep, scale = _REPORTED[name]
@@ -369,14 +192,14 @@ def _held_effect(lv: Level, start_omega: dict, search, x, r, J, H, name: str, fi
     else:
         x_h = float(start_omega[name])
     xa = np.r_[x, x_h]
-    step = float(_stencil(lv, (h_name,))[0])
+    step = float(stencil(lv, (h_name,))[0])
     xs = xa.copy()
     xs[-1] += step
     j_h = ((residual(lv, geometry_of_search(start_omega, aug, xs)) - r) / step).ravel()
     dx = -np.linalg.solve(H, J.T @ j_h)  # the free ones' move per unit of the held one (the cost's own curvature)
     Ja = np.column_stack([J, j_h])
     freed = xa + np.linalg.lstsq(Ja, -r.ravel(), rcond=None)[0]
-    freed_std = float(np.sqrt(max(_sandwich(Ja, r, lv)[-1, -1], 0.0)))
+    freed_std = float(np.sqrt(max(sandwich(Ja, r, lv)[-1, -1], 0.0)))
     rep, scale = _REPORTED[name]
     unit = math.pi / 180 if name.endswith("_rad") else 1.0  # one degree or one mm
     om0 = omega_of_search(start_omega, aug, xa)
@@ -419,29 +242,6 @@ def _held_warning(h: dict) -> str:
     tail = (f"the std include an uncertainty of {h['assumed_std']:.3g} {unit} in it (--held-std to say how well it is "
             "known)" if h.get("assumed_std") else "the std are conditional on it")
     return f"{h['parameter']} held at {h['value']:.4g} {unit}: if it is 1 {unit} off, {text}; {tail}"
-
-
-def _blocks(psi_residual: np.ndarray, n_blocks: int = 12) -> np.ndarray:
-    """Block index of each residual view: its angle modulo 180 deg in ``n_blocks`` ranges (a range and its opposite)."""
-    a = np.mod(psi_residual, math.pi)
-    return np.minimum((a / math.pi * n_blocks).astype(int), n_blocks - 1)
-
-
-def _sandwich(J: np.ndarray, r: np.ndarray, lv: Level, H: np.ndarray | None = None) -> np.ndarray:
-    """H^-1 B H^-1 with B from blocks of views (see the module's docstring); ``H`` the Hessian of ``sum r^2 / 2``
-    (default Gauss-Newton's ``J^T J``)."""
-    nv = r.shape[0]
-    Jv = J.reshape(nv, -1, J.shape[1])
-    rv = r.reshape(nv, -1)
-    blk = _blocks(lv.theta[lv.residual_views])
-    nb = int(blk.max()) + 1
-    scores = np.zeros((nb, J.shape[1]))
-    for k in range(nv):
-        scores[blk[k]] += Jv[k].T @ rv[k]
-    scores -= scores.mean(axis=0)
-    B = scores.T @ scores * nb / max(nb - 1, 1)
-    Hinv = np.linalg.pinv(J.T @ J if H is None else H)
-    return Hinv @ B @ Hinv
 
 
 def _file_values(g: ScannerGeometry) -> np.ndarray:
@@ -560,7 +360,7 @@ def calibrate_object(images: np.ndarray, angles_deg, det: DetectorGrid, start: S
                              else 3 if f == levels[-1] and offset else 1)
         lv.tick = (lambda: progress.update(1)) if progress is not None else None
         # Newton's steps on an offset detector's finest level: there Gauss-Newton stalls short of the minimum
-        fit = _newton if f == levels[-1] and offset else _gauss_newton
+        fit = newton if f == levels[-1] and offset else gauss_newton
         x, r, J, H, info, last_step = fit(lv, start_omega, search, x, n_it)
         seconds[f"level_{f}"] = time.perf_counter() - t0
         if not per_level:  # what a held tilt or row would move: a sensitivity, taken where it is cheap
@@ -577,7 +377,7 @@ def calibrate_object(images: np.ndarray, angles_deg, det: DetectorGrid, start: S
         info["parameters"] = {_REPORTED[n][0]: float(om_level[n] * _REPORTED[n][1]) for n in names}
         consistency.append(info)
     # the search vector's covariance, then that of the free Omega parameters (a linear map near x)
-    cov_search = _sandwich(J, r, lv, H)
+    cov_search = sandwich(J, r, lv, H)
     if len(per_level) > 1:  # the change from the coarser level: the discretisation's error, added as a variance
         cov_search = cov_search + np.diag((per_level[-1] - per_level[-2]) ** 2)
     sd_noise = np.sqrt(np.clip(np.diag(cov_search), 0, None))  # the data's and the levels' (for 'converged')
