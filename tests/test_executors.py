@@ -119,6 +119,24 @@ def test_map_ordered_keeps_the_order_on_an_executor():
     assert sum(seen) == 40
 
 
+def test_a_task_is_named_without_walking_its_items():
+    """A Dask client names a task by a hash of its arguments unless they name themselves: a chunk does, afresh
+    each time (a task reads files: no two are the same computation), and never looks at its items."""
+    import pickle
+
+    from dask.base import tokenize
+
+    from conecal.parallel import Chunk, run_chunk
+
+    class Costly:
+        def __dask_tokenize__(self):
+            raise AssertionError("the items were walked")
+
+    chunk = Chunk([Costly(), Costly()])
+    assert tokenize(run_chunk, abs, chunk) != tokenize(run_chunk, abs, chunk)
+    assert run_chunk(abs, pickle.loads(pickle.dumps(Chunk([-1, 2, -3])))) == [1, 2, 3]
+
+
 def test_scan_read_once(small_scan, monkeypatch):
     """calibrate_scan takes the scan as read: its manifest is not read again."""
     import conecal.io.scan as scan_module

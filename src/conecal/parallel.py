@@ -25,8 +25,9 @@ from __future__ import annotations
 from concurrent.futures import ProcessPoolExecutor
 import multiprocessing
 import os
+import uuid
 
-__all__ = ["default_workers", "map_ordered", "run_chunk", "process_pool", "DASK_WORKER_CONFIG"]
+__all__ = ["default_workers", "map_ordered", "run_chunk", "Chunk", "process_pool", "DASK_WORKER_CONFIG"]
 
 #: Items per task at most: a task reads a few images (some seconds of work at 4k x 4k).
 MAX_CHUNK = 16
@@ -55,6 +56,33 @@ def process_pool(workers: int) -> ProcessPoolExecutor:
     """conecal's default executor: ``workers`` processes (forked where the system can, else spawned)."""
     ctx = multiprocessing.get_context("fork") if "fork" in multiprocessing.get_all_start_methods() else None
     return ProcessPoolExecutor(max_workers=workers, mp_context=ctx)
+
+
+class Chunk:
+    """The items of one task, with a name for Dask that costs nothing to make.
+
+    A Dask client's ``submit`` (which ``Client.get_executor()``'s ``submit`` calls, pure by
+    default) names each task by a hash of its arguments, walking every dataclass, array and path
+    of every item: for the model fit about 25 ms a task of 16 images (80 times the cost of
+    pickling them), in the caller's process, on the cores that a local cluster's workers run
+    on. A task reads files, so its result is no function of its arguments alone: each chunk
+    names itself afresh (``__dask_tokenize__``), as ``pure=False`` would. Other executors pickle
+    it as they would a list of its items.
+    """
+
+    __slots__ = ("items",)
+
+    def __init__(self, items):
+        self.items = list(items)
+
+    def __iter__(self):
+        return iter(self.items)
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def __dask_tokenize__(self) -> str:
+        return uuid.uuid4().hex
 
 
 def run_chunk(fn, chunk) -> list:
@@ -103,7 +131,7 @@ def map_ordered(fn, items, workers: int | None = None, bar=None, chunksize: int 
 def _submitted(executor, fn, items: list, chunk: int, bar, in_flight: int):
     """Submit ``items`` in chunks of ``chunk``, at most ``in_flight`` chunks ahead (results wait in memory until
     their turn); yield the results in order; cancel what is left on an error."""
-    chunks = [items[i:i + chunk] for i in range(0, len(items), chunk)]
+    chunks = [Chunk(items[i:i + chunk]) for i in range(0, len(items), chunk)]
     futures, ahead = {}, 0
     try:
         for k, c in enumerate(chunks):
