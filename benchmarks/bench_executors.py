@@ -6,9 +6,14 @@
    on conecal's pool of two processes, on a Dask ``LocalCluster`` of two worker processes (one
    thread each) with :data:`conecal.parallel.DASK_WORKER_CONFIG`, on the pool, on a
    ``LocalCluster`` with Dask's defaults, and on the pool (each Dask run bracketed by pool runs:
-   a shared machine's load drifts): the wall times per stage, the ratio of each Dask run's to
-   its bracketing pool runs' mean, the workers' processor time and minor page faults, the peak
-   memory (RSS) of each worker, and whether the geometries agree to the last bit.
+   a shared machine's load drifts), after a warm-up run on the pool that is not counted (at
+   commit 5eb1de6 the pool's first run read and found the markers in 11.6 s, its later runs in
+   6.1 and 5.3 s, which flattered Dask); each Dask run starts a fresh cluster, whose workers
+   import conecal and load numba's kernels within the run (counted): the wall times per stage,
+   the ratio of each Dask run's to its bracketing pool runs' mean, the processor time of the
+   workers and of this process (the caller, and a ``LocalCluster``'s scheduler), the workers'
+   minor page faults, the peak memory (RSS) of each worker, and whether the geometries agree to
+   the last bit.
 2. Scans of 1024 x 1024 and 2048 x 2048 images (12 views, 12 balls) calibrated on one core:
    the time per image of the per-image stages (read and find, model fit) and the time of the
    per-scan stages (track and label, calibrations), so that the cost of N images on M
@@ -81,14 +86,14 @@ def pool_state(pool, n_workers: int) -> dict:
 
 
 def _run(manifest: str, executor, state) -> dict:
-    """One calibration on ``executor``: its result, wall time, and what its workers used (``state()`` before and
-    after: pid -> (peak MB, processor s, faults))."""
+    """One calibration on ``executor``: its result, wall time, this process's processor time, and what its
+    workers used (``state()`` before and after: pid -> (peak MB, processor s, faults))."""
     before = state()
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     cal = calibrate_scan(manifest, executor=executor, progress=False)
-    wall = time.perf_counter() - t0
+    wall, caller = time.perf_counter() - t0, time.process_time() - c0
     after = state()
-    return {"cal": cal, "wall": wall, "cpu": sum(after[p][1] - before[p][1] for p in after),
+    return {"cal": cal, "wall": wall, "caller": caller, "cpu": sum(after[p][1] - before[p][1] for p in after),
             "faults": sum(after[p][2] - before[p][2] for p in after), "peak": sorted(v[0] for v in after.values()),
             "now": sorted(v[3] for v in after.values())}
 
@@ -110,10 +115,14 @@ def _dask_run(manifest: str, config: dict) -> dict:
 def executors(manifest: str, n_views: int) -> None:
     """Part 1: the same scan on conecal's pool, on a LocalCluster with :data:`DASK_WORKER_CONFIG`, on the pool, on a
     LocalCluster with Dask's defaults, on the pool (each Dask run bracketed by pool runs: on a shared machine the
-    load drifts). The tuned cluster comes first: a cluster's nanny leaves ``MALLOC_TRIM_THRESHOLD_`` in this
-    process's environment, which every later cluster's workers inherit."""
+    load drifts), after a warm-up run on the pool, not counted. The tuned cluster comes first: a cluster's nanny
+    leaves ``MALLOC_TRIM_THRESHOLD_`` in this process's environment, which every later cluster's workers inherit."""
     runs, names = [], ["pool", "Dask tuned", "pool", "Dask default", "pool"]
     with process_pool(2) as pool:
+        warm = _run(manifest, pool, lambda: pool_state(pool, 2))
+        print(f"  a warm-up run on the pool first, not counted: {warm['wall']:.2f} s (read_find "
+              f"{warm['cal'].seconds['read_find']:.2f} s, localise {warm['cal'].seconds['localise']:.2f} s); each "
+              "Dask run below on a fresh cluster, whose workers' imports and numba kernels are in the run")
         for name in names:
             if name == "pool":
                 runs.append(_run(manifest, pool, lambda: pool_state(pool, 2)))
@@ -129,6 +138,7 @@ def _table(names: list, runs: list, n_views: int) -> None:
         print("  " + f"{k:24s}" + "".join(f"{r['cal'].seconds[k]:13.2f}" for r in runs))
     print("  " + f"{'total':24s}" + "".join(f"{r['wall']:13.2f}" for r in runs))
     print("  " + f"{'workers processor (s)':24s}" + "".join(f"{r['cpu']:13.1f}" for r in runs))
+    print("  " + f"{'caller processor (s)':24s}" + "".join(f"{r['caller']:13.1f}" for r in runs))
     print("  " + f"{'workers page faults':24s}" + "".join(f"{r['faults'] / 1e3:12.0f}k" for r in runs))
     for key, what in (("peak", "peak RSS per worker (MB)"), ("now", "RSS after, per worker")):
         print("  " + f"{what:24s}" + "".join(f"{'/'.join(f'{x:.0f}' for x in r[key]):>13s}" for r in runs))
