@@ -23,13 +23,13 @@ import numpy as np
 
 from conecal.calibration.object_scan_cost import Level, freeze_correction, geometry_of_search, residual
 
-__all__ = ["STEP", "STEP_GN", "gauss_newton", "lower", "newton", "pixel_scale", "sandwich", "stencil"]
+__all__ = ["SMOOTH_VOXELS", "STEP", "STEP_GN", "gauss_newton", "lower", "newton", "pixel_scale", "sandwich", "stencil"]
 
 #: Difference steps of the cost model (central differences; a Newton step within them ends a level), in fit
 #: units per detector pixel of the level (angles: rad, whatever the level).
 STEP = {"uc_mm": 0.5, "vc_mm": 0.5, "beta_rad": 1.0 * math.pi / 180, "gamma_rad": 0.2 * math.pi / 180}
 #: The frozen iterative-FDK sum is smoothed over this many voxels (a Gaussian's sigma) for the curvature.
-_SMOOTH_VOXELS = 2.0
+SMOOTH_VOXELS = 2.0
 #: Gauss-Newton's forward differences on the coarse levels (the same units; gamma's half as large).
 STEP_GN = {**STEP, "gamma_rad": 0.1 * math.pi / 180}
 
@@ -134,16 +134,16 @@ def _cost_model(lv, start_omega, names, x, r0, d2=None):
 def _frozen_curvature(lv, start_omega, names, x) -> np.ndarray:
     """The cost's curvature along each parameter at ``x`` with the frozen iterative-FDK sum smoothed.
 
-    The sum taken at the centre also fits part of the data's noise there, so the frozen cost has a
-    dip at the centre: its curvature along gamma was 4.6 times the full cost's on a half fan with
-    Poisson noise (1.5 times along the centre of rotation). Smoothed over :data:`_SMOOTH_VOXELS`
-    voxels the sum keeps the smooth cone-beam correction and loses that fit: the curvatures came
-    within 5 % of the full cost's (``docs/benchmarks/object_frozen.txt``). One reconstruction per
-    point, 1 + 2 per parameter."""
+    The sum taken at the centre also fits part of the data's noise and inconsistency there, so the
+    frozen cost has a dip at the centre: on a half fan with Poisson noise its curvature was 4.0 times
+    the full cost's along gamma, 1.4 times along the centre of rotation (without noise 1.6 times along
+    gamma). Smoothed over ``SMOOTH_VOXELS`` voxels the sum keeps the smooth cone-beam correction and
+    loses that fit: the curvatures came to 1.04 and 0.98 of the full cost's
+    (``docs/benchmarks/object_frozen.txt``). One reconstruction per point, 1 + 2 per parameter."""
     from scipy.ndimage import gaussian_filter
 
     raw = lv.frozen
-    lv.frozen = gaussian_filter(raw, _SMOOTH_VOXELS)
+    lv.frozen = gaussian_filter(raw, SMOOTH_VOXELS)
     try:
         c0 = float(np.sum(residual(lv, geometry_of_search(start_omega, names, x)) ** 2))
         d2 = np.empty(len(names))
@@ -168,8 +168,10 @@ def newton(lv, start_omega, names, x, iterations, tol_px=0.002):
     (:func:`~conecal.calibration.object_scan_cost.freeze_correction`: one FDK each), while the centre
     and each trial step are reconstructed in full: the cost the steps lower is the full one, and the
     trial a step lands on is the next model's centre. The gradient comes from the frozen sum as it is
-    (within 15 % of the full cost's on a half fan, ``docs/benchmarks/object_frozen.txt``); the
-    curvature, once per level, from the sum smoothed (:func:`_frozen_curvature`).
+    (1.01 and 0.98 of the full cost's along gamma and the centre of rotation on a noisy half fan,
+    ``docs/benchmarks/object_frozen.txt``); the curvature, once per level, from the sum smoothed
+    (:func:`_frozen_curvature`). A model costs ``2 n`` FDKs, each with a reprojection of the residual's
+    views (``n`` parameters), instead of ``2 n`` full reconstructions; a step, one full reconstruction.
 
     The level has converged when a step moves no parameter by ``tol_px`` of a pixel or by half its
     std, or when neither the step nor half of it lowers the cost (each a full reconstruction; a
