@@ -83,10 +83,11 @@ FREE_OPTIONAL = ("beta_rad", "Pv_mm")
 #: the source, perpendicular to the axis, through it) meets the detector. With it held, beta is a
 #: tilt about that point; with Pu and Pv held, beta would also shift the image by D times the angle.
 _SEARCH_NAME = {"Pu_mm": "uc_mm", "Pv_mm": "vc_mm", "beta_rad": "beta_rad", "gamma_rad": "gamma_rad"}
-#: The warning on an offset detector (half fan), where the method is not robust yet.
-OFFSET_CAUTION = ("offset detector (half fan): this method is checked on few simulated half-fan scans so far (earlier versions were "
-                  "off by up to 9 std there; docs/object-scans.md), and gamma's std there includes what the held central "
-                  "plane's row may move it by (--held-std Pv_mm=STD if you know it): check the result, e.g. with a reconstruction")
+#: The warning on an offset detector (half fan), where the method is less accurate than on a full fan.
+OFFSET_CAUTION = ("offset detector (half fan): on ten simulated half-fan scans this method's geometry projected the object's "
+                  "points within 0.10-0.22 px RMS of the truth's, every free parameter within 3 std (docs/object-scans.md); "
+                  "gamma's std here includes what the held central plane's row may move it by (--held-std Pv_mm=STD if you "
+                  "know it): check the result, e.g. with a reconstruction")
 #: Why each held parameter is held.
 _HELD_WHY = {"beta_rad": "seen only through the cone-beam parallax; this method's own error at the resolution it "
                          "works at exceeds what the data give (free it with --free beta_deg)",
