@@ -8,8 +8,10 @@
    ``LocalCluster`` with Dask's defaults, and on the pool (each Dask run bracketed by pool runs:
    a shared machine's load drifts), after a warm-up run on the pool that is not counted (at
    commit 5eb1de6 the pool's first run read and found the markers in 11.6 s, its later runs in
-   6.1 and 5.3 s, which flattered Dask); each Dask run starts a fresh cluster, whose workers
-   import conecal and load numba's kernels within the run (counted): the wall times per stage,
+   6.1 and 5.3 s, which flattered Dask); each Dask run starts a fresh cluster and warms it with a
+   calibration of a 36-view scan, not counted (its workers import conecal and load numba's
+   kernels, as a long-lived cluster has and the pool's forked workers inherit; the output gives
+   its time, the fresh cluster's extra cost): the wall times per stage,
    the ratio of each Dask run's to its bracketing pool runs' mean, the processor time of the
    workers and of this process (the caller, and a ``LocalCluster``'s scheduler), the workers'
    minor page faults, the peak memory (RSS) of each worker, and whether the geometries agree to
@@ -98,8 +100,10 @@ def _run(manifest: str, executor, state) -> dict:
             "now": sorted(v[3] for v in after.values())}
 
 
-def _dask_run(manifest: str, config: dict) -> dict:
-    """One calibration on a fresh LocalCluster of two worker processes (one thread each) under ``config``."""
+def _dask_run(manifest: str, config: dict, warm_manifest: str) -> dict:
+    """One calibration on a fresh LocalCluster of two worker processes (one thread each) under ``config``, after
+    a warm-up calibration of the small scan ``warm_manifest`` on it (not counted: the workers' imports and numba's
+    kernels, which a long-lived cluster has, and the pool's forked workers inherit)."""
     import dask
     import distributed
 
@@ -108,11 +112,14 @@ def _dask_run(manifest: str, config: dict) -> dict:
             n_workers=2, processes=True, threads_per_worker=1, dashboard_address=None, silence_logs=40) as cluster, \
             distributed.Client(cluster) as client:
         start = time.perf_counter() - t0
+        t1 = time.perf_counter()
+        calibrate_scan(warm_manifest, executor=client.get_executor(), progress=False)
+        warm = time.perf_counter() - t1
         out = _run(manifest, client.get_executor(), lambda: {p: rest for p, *rest in client.run(_state).values()})
-    return {**out, "start": start}
+    return {**out, "start": start, "warm": warm}
 
 
-def executors(manifest: str, n_views: int) -> None:
+def executors(manifest: str, n_views: int, warm_manifest: str) -> None:
     """Part 1: the same scan on conecal's pool, on a LocalCluster with :data:`DASK_WORKER_CONFIG`, on the pool, on a
     LocalCluster with Dask's defaults, on the pool (each Dask run bracketed by pool runs: on a shared machine the
     load drifts), after a warm-up run on the pool, not counted. The tuned cluster comes first: a cluster's nanny
@@ -122,12 +129,12 @@ def executors(manifest: str, n_views: int) -> None:
         warm = _run(manifest, pool, lambda: pool_state(pool, 2))
         print(f"  a warm-up run on the pool first, not counted: {warm['wall']:.2f} s (read_find "
               f"{warm['cal'].seconds['read_find']:.2f} s, localise {warm['cal'].seconds['localise']:.2f} s); each "
-              "Dask run below on a fresh cluster, whose workers' imports and numba kernels are in the run")
+              "Dask run below on a fresh cluster, warmed by a calibration of a 36-view scan (not counted)")
         for name in names:
             if name == "pool":
                 runs.append(_run(manifest, pool, lambda: pool_state(pool, 2)))
             else:
-                runs.append(_dask_run(manifest, DASK_WORKER_CONFIG if name == "Dask tuned" else {}))
+                runs.append(_dask_run(manifest, DASK_WORKER_CONFIG if name == "Dask tuned" else {}, warm_manifest))
     _table(names, runs, n_views)
 
 
@@ -147,7 +154,7 @@ def _table(names: list, runs: list, n_views: int) -> None:
         cpu = (runs[k - 1]["cpu"] + runs[k + 1]["cpu"]) / 2
         print(f"  {names[k]} / pool = {runs[k]['wall'] / mean:.3f} wall (the bracketing pool runs' mean; goal <= 1.2), "
               f"{runs[k]['cpu'] / cpu:.3f} workers' processor time; the cluster's start (not counted) "
-              f"{runs[k]['start']:.1f} s")
+              f"{runs[k]['start']:.1f} s, its warm-up calibration of 36 views (not counted) {runs[k]['warm']:.1f} s")
     print(f"  this process's peak RSS {_state()[1]:.0f} MB")
     ours = runs[0]["cal"]
     same = all(np.array_equal(np.asarray(ours.geometry.omega), np.asarray(r["cal"].geometry.omega)) for r in runs)
@@ -182,7 +189,7 @@ def main() -> None:
         manifest = simulate(Path(tmp) / "many", args.pixels, args.views, args.balls)
         print(f"\n== {args.views} views of {args.pixels} x {args.pixels} pixels, {args.balls} balls, two workers "
               f"(simulation {time.perf_counter() - t0:.0f} s, not counted)")
-        executors(manifest, args.views)
+        executors(manifest, args.views, simulate(Path(tmp) / "warm_cluster", args.pixels, 36, args.balls))
         print("\n== one core, per image (so N images on M cores: N x per image / M + per scan)")
         calibrate_scan(simulate(Path(tmp) / "warm", 256, 12, 12), workers=1, progress=False)  # numba's kernels loaded
         for n_px in (1024, 2048):

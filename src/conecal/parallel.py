@@ -27,10 +27,24 @@ import multiprocessing
 import os
 import uuid
 
-__all__ = ["default_workers", "map_ordered", "run_chunk", "Chunk", "process_pool", "DASK_WORKER_CONFIG"]
+__all__ = ["chunk_limit", "default_workers", "map_ordered", "run_chunk", "Chunk", "process_pool", "DASK_WORKER_CONFIG"]
 
-#: Items per task at most: a task reads a few images (some seconds of work at 4k x 4k).
+#: Items per task at most, when nothing says how large an item is.
 MAX_CHUNK = 16
+#: Pixels a task reads at most (:func:`chunk_limit`): 16 images of 1024 x 1024, about half a
+#: second of work; a task of small images then holds more of them, so that what an executor spends
+#: on each task (a Dask client and scheduler about 10 ms) stays small beside its work.
+PIXELS_PER_TASK = 16 * 1024 * 1024
+
+
+def chunk_limit(pixels_per_item: int) -> int:
+    """Items per task at most for items of ``pixels_per_item`` pixels each: :data:`PIXELS_PER_TASK` of them,
+    one image at least and 1024 at most.
+
+    >>> chunk_limit(1024 * 1024), chunk_limit(128 * 128), chunk_limit(4096 * 4096)
+    (16, 1024, 1)
+    """
+    return int(max(1, min(1024, PIXELS_PER_TASK // max(1, int(pixels_per_item)))))
 #: Tasks submitted ahead of the one whose results are awaited, on a given executor (a cluster of many workers).
 IN_FLIGHT = 256
 #: Dask settings for the workers of a cluster that runs conecal's per-image work, given to
@@ -90,7 +104,8 @@ def run_chunk(fn, chunk) -> list:
     return [fn(x) for x in chunk]
 
 
-def map_ordered(fn, items, workers: int | None = None, bar=None, chunksize: int | None = None, *, executor=None):
+def map_ordered(fn, items, workers: int | None = None, bar=None, chunksize: int | None = None, *, executor=None,
+                max_chunk: int = MAX_CHUNK):
     """``fn`` over ``items``, results in order: on ``executor``, else on ``workers`` processes, or here for one.
 
     Parameters
@@ -104,9 +119,12 @@ def map_ordered(fn, items, workers: int | None = None, bar=None, chunksize: int 
     bar : tqdm, optional
         Updated once per item.
     chunksize : int, optional
-        Items per task; default: about eight tasks per worker, at most :data:`MAX_CHUNK` items each.
+        Items per task; default: about eight tasks per worker of the default pool (32 tasks in all on a
+        given executor), at most ``max_chunk`` items each.
     executor : concurrent.futures.Executor, optional
         Any executor (a Dask client's, MPI's, a process or thread pool); it is not shut down.
+    max_chunk : int
+        Items per task at most (:func:`chunk_limit` of an image's size; default :data:`MAX_CHUNK`).
 
     Yields
     ------
@@ -121,11 +139,11 @@ def map_ordered(fn, items, workers: int | None = None, bar=None, chunksize: int 
                 bar.update()
         return
     if executor is None:
-        chunk = chunksize or max(1, min(MAX_CHUNK, len(items) // (8 * workers)))
+        chunk = chunksize or max(1, min(max_chunk, len(items) // (8 * workers)))
         with process_pool(workers) as pool:
             yield from _submitted(pool, fn, items, chunk, bar, 4 * workers)
         return
-    yield from _submitted(executor, fn, items, chunksize or max(1, min(MAX_CHUNK, len(items) // 32)), bar, IN_FLIGHT)
+    yield from _submitted(executor, fn, items, chunksize or max(1, min(max_chunk, len(items) // 32)), bar, IN_FLIGHT)
 
 
 def _submitted(executor, fn, items: list, chunk: int, bar, in_flight: int):
