@@ -175,6 +175,7 @@ def main(argv=None):
     ap.add_argument("--levels", default="", help="downsampling factors, coarse to fine, e.g. 8,4 (default: conecal's)")
     args = ap.parse_args(argv)
     print(f"$ python benchmarks/bench_object_scan.py --seeds {args.seeds} --views {args.views} --size {args.size}"
+          + (f" --pitch-mm {args.pitch_mm}" if args.pitch_mm != 0.4 else "")
           + (f" --first-seed {args.first_seed}" if args.first_seed else "")
           + (f" --kinds {args.kinds}" if args.kinds != "full,half" else "") + (f" --free {args.free}" if args.free else "") + (f" --levels {args.levels}" if args.levels else "")
           + (f" --corrections {args.corrections}" if args.corrections is not None else ""))
