@@ -19,7 +19,9 @@ FDK alone is exact only in the central plane; its cone-beam error depends on :ma
 move the optimum, and the correction step removes most of it (on an offset detector three steps
 on the finest level). Gauss-Newton on :math:`C = \sum r^2`, coarse to fine, with the Jacobian by
 differences (each column one more reconstruct-reproject); on an offset detector's finest level
-Newton's method instead, with the cost's gradient and curvature from central differences. There
+Newton's method instead, with the cost's gradient and curvature from central differences (around
+reconstructions that reuse the iterative-FDK steps of the model's centre:
+:mod:`conecal.calibration.object_scan_steps`). There
 the residual never vanishes (the discrete model leaves a systematic part as large as the noise),
 :math:`2 J^T J` is not the cost's curvature (1.2 to 4 times it along gamma on a half fan), and
 Gauss-Newton's steps with the level's first Jacobian stopped on the wrong side of the truth there
