@@ -66,11 +66,11 @@ import time
 
 import numpy as np
 
-from conecal.calibration.object_scan_cost import (Level, build_level, canonical_of_pixels, geometry_of_search, omega_of_search,
-                                                  pixel_weights, residual, search_start)
+from conecal.calibration.object_scan_cost import (Level, build_level, footprint, geometry_of_search, omega_of_search, pixel_weights,
+                                                  residual, search_start)
 from conecal.calibration.object_scan_steps import gauss_newton, newton, sandwich, stencil
 from conecal.errors import ConecalError, InconsistentDataError
-from conecal.imaging.circular import Rig, fdk
+from conecal.imaging.circular import Rig, fdk, is_offset
 from conecal.io.formats import geometry_to_dict
 from conecal.model.detector import DetectorGrid
 from conecal.model.geometry import ScannerGeometry
@@ -437,11 +437,9 @@ def _search_to_omega_jacobian(start_omega, search, x, names) -> np.ndarray:
 
 
 def _is_offset(det: DetectorGrid, g: ScannerGeometry) -> bool:
-    """Whether the axis projects so far off the detector's centre that one side sees less than half the other's width."""
-    r = np.array([det.center_px[0]])
-    u_left = canonical_of_pixels(g, det, r, np.array([0.0]))[0][0]
-    u_right = canonical_of_pixels(g, det, r, np.array([det.shape[1] - 1.0]))[0][0]
-    return min(-u_left, u_right) < 0.5 * max(-u_left, u_right)
+    """Whether the axis projects so far off the detector's centre that one side sees less than half the other's width
+    (the rule the redundancy weights follow: :func:`conecal.imaging.circular.is_offset`)."""
+    return is_offset(footprint(g, det)[2])
 
 
 def _check_inputs(images, angles, det):

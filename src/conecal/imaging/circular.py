@@ -34,7 +34,7 @@ import math
 import numba
 import numpy as np
 
-__all__ = ["Volume", "Rig", "fan_weights", "filter_line_slope", "ramp_filter", "fdk", "forward_project"]
+__all__ = ["Volume", "Rig", "fan_weights", "is_offset", "filter_line_slope", "ramp_filter", "fdk", "forward_project"]
 
 
 @dataclass(frozen=True)
@@ -71,6 +71,16 @@ class Volume:
                 (np.arange(nx) - (nx - 1) / 2) * s)
 
 
+def is_offset(measured_u_mm: tuple[float, float]) -> bool:
+    """Whether a detector is offset (a half-fan scan): the side of the axis it sees less of is under half the other.
+
+    >>> is_offset((-20.0, 100.0)), is_offset((-80.0, 100.0))
+    (True, False)
+    """
+    lo, hi = measured_u_mm
+    return bool(min(-lo, hi) < 0.5 * max(-lo, hi))
+
+
 def fan_weights(u_mm: np.ndarray, measured_u_mm: tuple[float, float], pitch_mm: float) -> np.ndarray:
     """Redundancy weights of a 360 deg scan (they sum to 2 over each pair of conjugate rays).
 
@@ -96,7 +106,7 @@ def fan_weights(u_mm: np.ndarray, measured_u_mm: tuple[float, float], pitch_mm: 
     lo, hi = measured_u_mm
     a = min(-lo, hi)  # the half-width seen on both sides
     long_side = 1.0 if hi >= -lo else -1.0
-    t = a if a < 0.5 * max(-lo, hi) else max(0.1 * a, 4 * pitch_mm)
+    t = a if is_offset(measured_u_mm) else max(0.1 * a, 4 * pitch_mm)
     s = long_side * u
     w = np.ones_like(u)
     ramp = (np.abs(s) > a - t) & (np.abs(s) <= a)
