@@ -186,7 +186,7 @@ def newton(lv, start_omega, names, x, iterations, tol_px=0.002):
     cost = float(np.sum(r * r))
     d2 = _frozen_curvature(lv, start_omega, names, x)
     it, converged, last = 0, False, np.full(len(names), np.inf)
-    for it in range(1, iterations + 1):
+    for it in range(1, max(1, iterations) + 1):  # one model at least: the std need it
         J, g, H = _cost_model(lv, start_omega, names, x, r, d2)  # lv.frozen: the centre's sum
         step = -np.linalg.solve(H, g)
         step *= min(1.0, 4.0 / max(np.max(np.abs(step) / steps_h), 1e-300))  # at most 4 stencils
