@@ -477,9 +477,10 @@ def _warnings(held, names, corr, consistency, fixed, fixed_values) -> list[str]:
         out.append(f"the finest level stopped after {last['iterations']} Newton steps, still moving: the result "
                    "may not be the cost's minimum (a start farther off than a few pixels, or a weakly determined "
                    "parameter)")
-    if last["rms_end"] > 0.9 * last["rms_start"] and last["rms_start"] > 0:
-        out.append(f"the consistency improved little ({last['rms_start']:.4g} -> {last['rms_end']:.4g}): the start may "
-                   "already be right, or the object gives little to go on")
+    first = consistency[0]  # from the start (a finer level starts where the coarser one ended, its noise another)
+    if first["rms_end"] > 0.9 * first["rms_start"] and first["rms_start"] > 0:
+        out.append(f"the consistency improved little from the start ({first['rms_start']:.4g} -> {first['rms_end']:.4g} "
+                   "on the coarsest level): the start may already be right, or the object gives little to go on")
     return out
 
 
