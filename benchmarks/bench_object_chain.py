@@ -8,11 +8,14 @@ plane's row of the nominal lies D tan(0.5 deg), about 5 mm, from the truth's: a 
 since it holds that row). Prints the projection error over the object's volume (start and result), the errors
 of the fitted parameters with their std, the held parameters' effects, the warnings and the time.
 
-    python benchmarks/bench_object_chain.py
+    python benchmarks/bench_object_chain.py [--free Pv_mm]
+
+``--free`` is passed to ``conecal calibrate`` (e.g. ``Pv_mm``: the central plane's row fitted too).
 """
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
 import os
@@ -38,7 +41,10 @@ def _geometry(x):
 
 
 def main() -> None:
-    print("$ python benchmarks/bench_object_chain.py")
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--free", default="", help="passed to conecal calibrate --free")
+    args = ap.parse_args()
+    print("$ python benchmarks/bench_object_chain.py" + (f" --free {args.free}" if args.free else ""))
     print(describe())
     truth = ScannerGeometry.from_omega(beta_rad=math.radians(-0.4), gamma_rad=math.radians(0.5), Fx_mm=300.0,
                                        Fy_mm=0.7, D_mm=600.0, Pu_mm=-0.3 * 256 * 0.4, Pv_mm=0.6)
@@ -55,7 +61,8 @@ def main() -> None:
         (tmp / "out").mkdir()
         t0 = time.perf_counter()
         run = subprocess.run(["conecal", "calibrate", str(tmp / "scan"), "-o", str(tmp / "out" / "geometry.json"),
-                              "--report", str(tmp / "out" / "report.html"), "--quiet"], capture_output=True, text=True)
+                              "--report", str(tmp / "out" / "report.html"), "--quiet"] + (["--free", args.free] if args.free else []),
+                             capture_output=True, text=True)
         wall = time.perf_counter() - t0
         os.chmod(tmp / "scan", stat.S_IRWXU)
         print(f"\nconecal calibrate: exit {run.returncode}, {wall:.0f} s (the whole command)")
