@@ -61,8 +61,10 @@ def test_dask_cluster_same_geometry(small_scan, one_process):
         result = calibrate_scan(small_scan, progress=False, executor=client.get_executor())
         pids = client.run(os.getpid)
         profiled = client.run(lambda: dask.config.get("distributed.worker.profile.enabled"))
+        ticks = client.run(lambda: dask.config.get("distributed.admin.tick.interval"))
     assert len(set(pids.values()) | {os.getpid()}) == 3  # two worker processes, neither this one
     assert not any(profiled.values())  # conecal's settings reach the workers
+    assert set(ticks.values()) == {DASK_WORKER_CONFIG["distributed.admin.tick.interval"]}
     _same(one_process, result)
 
 

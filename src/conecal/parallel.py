@@ -51,11 +51,16 @@ IN_FLIGHT = 256
 #: ``dask.config.set`` before the cluster (or its workers) start (docs/executors.md): no
 #: statistical profiler (a thread that walks the task's stack every 10 ms) and no
 #: ``MALLOC_TRIM_THRESHOLD_`` from the nanny (set, it freezes glibc's mmap threshold at 128 KiB,
-#: so that every image-sized array is mapped, page-faulted and unmapped afresh). A setting already
-#: in the environment wins: a cluster started earlier in the same process leaves
-#: ``MALLOC_TRIM_THRESHOLD_`` there.
+#: so that every image-sized array is mapped, page-faulted and unmapped afresh); and an event loop's
+#: health check every 100 ms instead of every 20 ms (``distributed.admin.tick.interval``; it still
+#: warns of a loop blocked for 3 s): with 20 ms the ticks of the scheduler, the nannies and the
+#: workers were about half of an idle cluster's processor time (a ``LocalCluster`` of two workers:
+#: 0.042 s a second in the caller's process and 0.040 s in the workers, 0.021 and 0.015 s with
+#: 100 ms). A setting already in the environment wins: a cluster started earlier in the same process
+#: leaves ``MALLOC_TRIM_THRESHOLD_`` there.
 DASK_WORKER_CONFIG = {"distributed.worker.profile.enabled": False,
-                      "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}
+                      "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
+                      "distributed.admin.tick.interval": "100ms"}
 
 
 def default_workers() -> int:
