@@ -16,6 +16,7 @@ from conecal.parallel import DASK_WORKER_CONFIG, process_pool
 
 HERE = Path(tempfile.gettempdir()) / "conecal-dask-overhead"
 def manifests():
+    HERE.mkdir(exist_ok=True)
     out = []
     for name, n in (("scan", 3600), ("warm", 36)):
         f = HERE / name / "done"
