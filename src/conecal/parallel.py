@@ -35,16 +35,6 @@ MAX_CHUNK = 16
 #: second of work; a task of small images then holds more of them, so that what an executor spends
 #: on each task (a Dask client and scheduler about 10 ms) stays small beside its work.
 PIXELS_PER_TASK = 16 * 1024 * 1024
-
-
-def chunk_limit(pixels_per_item: int) -> int:
-    """Items per task at most for items of ``pixels_per_item`` pixels each: :data:`PIXELS_PER_TASK` of them,
-    one image at least and 1024 at most.
-
-    >>> chunk_limit(1024 * 1024), chunk_limit(128 * 128), chunk_limit(4096 * 4096)
-    (16, 1024, 1)
-    """
-    return int(max(1, min(1024, PIXELS_PER_TASK // max(1, int(pixels_per_item)))))
 #: Tasks submitted ahead of the one whose results are awaited, on a given executor (a cluster of many workers).
 IN_FLIGHT = 256
 #: Dask settings for the workers of a cluster that runs conecal's per-image work, given to
@@ -61,6 +51,16 @@ IN_FLIGHT = 256
 DASK_WORKER_CONFIG = {"distributed.worker.profile.enabled": False,
                       "distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None,
                       "distributed.admin.tick.interval": "100ms"}
+
+
+def chunk_limit(pixels_per_item: int) -> int:
+    """Items per task at most for items of ``pixels_per_item`` pixels each: :data:`PIXELS_PER_TASK` of them,
+    one image at least and 1024 at most.
+
+    >>> chunk_limit(1024 * 1024), chunk_limit(128 * 128), chunk_limit(4096 * 4096)
+    (16, 1024, 1)
+    """
+    return int(max(1, min(1024, PIXELS_PER_TASK // max(1, int(pixels_per_item)))))
 
 
 def default_workers() -> int:
