@@ -391,9 +391,9 @@ def detect_scan(path, *, passes: int | None = None, progress: bool = False, loca
     search = ShadowSearch(source=image_source(scan), marker=mk, diameter_px=shadow_diameter_px(mk, det, nominal),
                           check_overlap=ph.labelling == "views")
     tasks = [(search, absolute_image(im.file), im.marker is not None) for im in images]  # paths, not images
+    max_chunk = chunk_limit(det.shape[0] * det.shape[1])  # images per task, by their size
     with tqdm(total=len(images), desc="finding markers", unit="image", disable=not progress) as bar:
-        found = list(map_ordered(find_in_image, tasks, workers, bar, executor=executor,
-                                 max_chunk=chunk_limit(det.shape[0] * det.shape[1])))
+        found = list(map_ordered(find_in_image, tasks, workers, bar, executor=executor, max_chunk=max_chunk))
     timings["read_find"] = time.perf_counter() - t0
     timings["cpu_read"] = float(sum(r["seconds_read"] for r in found))
     timings["cpu_find"] = float(sum(r["seconds_find"] for r in found))
@@ -434,7 +434,7 @@ def detect_scan(path, *, passes: int | None = None, progress: bool = False, loca
         fit = _model_fit(scan)
         with tqdm(total=len(jobs), desc="localising markers", unit="image", disable=not progress) as bar:
             fitted = list(map_ordered(_fit_in_image, [(fit, absolute_image(im.file), todo) for im, todo in jobs],
-                                      workers, bar, executor=executor, max_chunk=chunk_limit(det.shape[0] * det.shape[1])))
+                                      workers, bar, executor=executor, max_chunk=max_chunk))
         current = [[im.angle_deg, im.shift_mm, lab, loc, todo[0][2], im]
                    for (im, todo), res in zip(jobs, fitted) for lab, loc in res]
         meas = _to_meas(current, ph, det, warnings, left_out)

@@ -185,6 +185,11 @@ def reconstruct(lv: Level, g: ScannerGeometry, rig: Rig) -> np.ndarray:
     x = fdk(lv.images, rig, lv.theta, lv.volume, w, lv.filter_along)
     if lv.frozen is not None:
         return x + lv.frozen
+    return _corrected(lv, rig, w, x)
+
+
+def _corrected(lv: Level, rig: Rig, w: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """``x`` after ``lv.corrections`` iterative-FDK steps x += F W (y - A x), in place."""
     for _ in range(lv.corrections):
         x += fdk(lv.images - forward_project(x, lv.volume, rig, lv.det.shape, lv.theta),
                  rig, lv.theta, lv.volume, w, lv.filter_along)
@@ -204,10 +209,7 @@ def freeze_correction(lv: Level, g: ScannerGeometry) -> np.ndarray:
     rig = Rig.of(g, lv.det)
     w = pixel_weights(lv, g)
     x0 = fdk(lv.images, rig, lv.theta, lv.volume, w, lv.filter_along)
-    x = x0.copy()
-    for _ in range(lv.corrections):
-        x += fdk(lv.images - forward_project(x, lv.volume, rig, lv.det.shape, lv.theta),
-                 rig, lv.theta, lv.volume, w, lv.filter_along)
+    x = _corrected(lv, rig, w, x0.copy())
     r = _reproject(lv, x, rig)
     lv.frozen = x - x0
     return r

@@ -109,10 +109,21 @@ def _cost_model(lv, start_omega, names, x, r0, d2=None):
     Gauss-Newton's correlations scaled to it. ``d2``: the curvature along each parameter, if measured
     already (:func:`_frozen_curvature`).
     """
+    J, g, d2_own = _central_differences(lv, start_omega, names, x, r0.size, float(np.sum(r0 * r0)))
+    d2 = d2_own if d2 is None else np.asarray(d2, float)
+    G = 2.0 * (J.T @ J)
+    gn = np.maximum(np.diag(G), 1e-300)
+    curv = np.where(d2 > 0.25 * gn, d2, np.where(d2 > 0, 0.25 * gn, gn))  # no flatter than a quarter of Gauss-Newton's
+    s = np.sqrt(curv / gn)
+    return J, g, G * np.outer(s, s)
+
+
+def _central_differences(lv, start_omega, names, x, size, c0):
+    """The residual's Jacobian and the cost's gradient and curvature along each parameter, from central differences
+    about ``x`` (two reconstruct-reprojects per parameter; ``c0`` the cost at ``x``, ``size`` the residual's)."""
     n = len(names)
-    c0 = float(np.sum(r0 * r0))
-    J = np.empty((r0.size, n))
-    g, d2_own = np.empty(n), np.empty(n)
+    J = np.empty((size, n))
+    g, d2 = np.empty(n), np.empty(n)
     for i, h in enumerate(stencil(lv, names)):
         xp, xm = np.array(x, float), np.array(x, float)
         xp[i] += h
@@ -122,13 +133,8 @@ def _cost_model(lv, start_omega, names, x, r0, d2=None):
         J[:, i] = ((rp - rm) / (2 * h)).ravel()
         cp, cm = float(np.sum(rp * rp)), float(np.sum(rm * rm))
         g[i] = (cp - cm) / (2 * h)
-        d2_own[i] = (cp - 2 * c0 + cm) / (h * h)
-    d2 = d2_own if d2 is None else np.asarray(d2, float)
-    G = 2.0 * (J.T @ J)
-    gn = np.maximum(np.diag(G), 1e-300)
-    curv = np.where(d2 > 0.25 * gn, d2, np.where(d2 > 0, 0.25 * gn, gn))  # no flatter than a quarter of Gauss-Newton's
-    s = np.sqrt(curv / gn)
-    return J, g, G * np.outer(s, s)
+        d2[i] = (cp - 2 * c0 + cm) / (h * h)
+    return J, g, d2
 
 
 def _frozen_curvature(lv, start_omega, names, x) -> np.ndarray:
@@ -145,18 +151,10 @@ def _frozen_curvature(lv, start_omega, names, x) -> np.ndarray:
     raw = lv.frozen
     lv.frozen = gaussian_filter(raw, SMOOTH_VOXELS)
     try:
-        c0 = float(np.sum(residual(lv, geometry_of_search(start_omega, names, x)) ** 2))
-        d2 = np.empty(len(names))
-        for i, h in enumerate(stencil(lv, names)):
-            cs = []
-            for sign in (1.0, -1.0):
-                xi = np.array(x, float)
-                xi[i] += sign * h
-                cs.append(float(np.sum(residual(lv, geometry_of_search(start_omega, names, xi)) ** 2)))
-            d2[i] = (cs[0] - 2 * c0 + cs[1]) / (h * h)
+        r0 = residual(lv, geometry_of_search(start_omega, names, x))
+        return _central_differences(lv, start_omega, names, x, r0.size, float(np.sum(r0 * r0)))[2]
     finally:
         lv.frozen = raw
-    return d2
 
 
 def newton(lv, start_omega, names, x, iterations, tol_px=0.002):
