@@ -9,7 +9,7 @@
 The settings are applied on top of :data:`conecal.parallel.DASK_WORKER_CONFIG` (its values then, as stored in
 docs/benchmarks/dask_overhead.txt; give the old tick, ``"20ms"``, to compare with the new default).
 """
-import json, os, sys, threading, time, resource
+import json, os, sys, threading, time
 from pathlib import Path
 import dask, distributed
 from conecal.parallel import DASK_WORKER_CONFIG, map_ordered
@@ -28,9 +28,6 @@ def threads():
         out[f"{names.get(int(d.name), '?')}:{d.name}"] = (int(f[11]) + int(f[12])) / os.sysconf("SC_CLK_TCK")
     return out
 
-def wstate():
-    t = os.times(); return t.user + t.system
-
 def busy(x):
     # about 0.2 s of Python work, like a chunk of images
     t = time.process_time()
@@ -46,6 +43,17 @@ def main_thread_work(seconds):
         sum(range(1000)); n += 1
     return n
 
+def workload(mode, secs, executor):
+    """What the caller does over the measured period: sleep (idle), Python work of its own (main; returns how
+    much), or 100 tasks of 0.2 s on the executor (load: 10 s of work for two workers)."""
+    if mode == "idle":
+        time.sleep(secs)
+    elif mode == "main":
+        return main_thread_work(secs)
+    elif mode == "load":
+        list(map_ordered(busy, range(100), executor=executor, chunksize=1))
+    return None
+
 def run(cfg, mode, secs):
     with dask.config.set({**DASK_WORKER_CONFIG, **cfg}), distributed.LocalCluster(
             n_workers=2, processes=True, threads_per_worker=1, dashboard_address=None, silence_logs=40) as cluster, \
@@ -53,17 +61,10 @@ def run(cfg, mode, secs):
         ex = client.get_executor()
         list(map_ordered(busy, range(8), executor=ex, chunksize=1))  # warm
         time.sleep(1)
-        wt0 = client.run(threads); w0 = client.run(wstate); c0 = cpu_self(); th0 = threads(); t0 = time.perf_counter()
-        extra = None
-        if mode == "idle":
-            time.sleep(secs)
-        elif mode == "main":
-            extra = main_thread_work(secs)
-        elif mode == "load":
-            # 100 tasks of 0.2 s on 2 workers = 10 s of work; spread over secs
-            list(map_ordered(busy, range(100), executor=ex, chunksize=1))
+        wt0 = client.run(threads); w0 = client.run(cpu_self); c0 = cpu_self(); th0 = threads(); t0 = time.perf_counter()
+        extra = workload(mode, secs, ex)
         wall = time.perf_counter() - t0
-        c1 = cpu_self(); th1 = threads(); w1 = client.run(wstate); wt1 = client.run(threads)
+        c1 = cpu_self(); th1 = threads(); w1 = client.run(cpu_self); wt1 = client.run(threads)
         wth = {}
         for a in wt1:
             for k in wt1[a]:
@@ -79,13 +80,8 @@ def nocluster(mode, secs):
     from conecal.parallel import process_pool
     with process_pool(2) as pool:
         list(map_ordered(busy, range(8), executor=pool, chunksize=1))
-        c0 = cpu_self(); t0 = time.perf_counter(); extra = None
-        if mode == "idle":
-            time.sleep(secs)
-        elif mode == "main":
-            extra = main_thread_work(secs)
-        elif mode == "load":
-            list(map_ordered(busy, range(100), executor=pool, chunksize=1))
+        c0 = cpu_self(); t0 = time.perf_counter()
+        extra = workload(mode, secs, pool)
         return {"wall": round(time.perf_counter() - t0, 2), "caller": round(cpu_self() - c0, 2), "main_work": extra}
 
 if __name__ == "__main__":

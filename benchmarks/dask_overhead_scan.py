@@ -6,11 +6,11 @@ time per thread and the workers' processor time.
     python benchmarks/dask_overhead_scan.py dask '{"distributed.admin.tick.interval": "20ms"}'
     py-spy record --rate 100 --format raw --threads --nonblocking -o dask.raw -- python benchmarks/dask_overhead_scan.py dask
 """
-import json, os, sys, tempfile, time
+import json, sys, tempfile, time
 from pathlib import Path
 sys.path.insert(0, str(Path(__file__).parent))
 import bench_executors as B
-from dask_overhead import threads, cpu_self, wstate
+from dask_overhead import threads, cpu_self
 from conecal.calibration.scan_calibration import calibrate_scan
 from conecal.parallel import DASK_WORKER_CONFIG, process_pool
 
@@ -49,5 +49,5 @@ if __name__ == "__main__":
                 n_workers=2, processes=True, threads_per_worker=1, dashboard_address=None, silence_logs=40) as cluster, \
                 distributed.Client(cluster) as client:
             calibrate_scan(warm, executor=client.get_executor(), progress=False)
-            r = one(client.get_executor(), man, lambda: sum(client.run(wstate).values()))
+            r = one(client.get_executor(), man, lambda: sum(client.run(cpu_self).values()))
     print(json.dumps({"run": sys.argv[1], "cfg": cfg, **r}), flush=True)
