@@ -3,14 +3,16 @@ folder made read-only, then `conecal calibrate` into another folder; the result 
 
 The scan: 180 views of 256 x 256, 0.4 mm pixels, the axis 30 % of the width from the left edge, Poisson noise
 at I0 = 1e4; the manifest's nominal is the truth moved by `--nominal-error 2.5,0,0.5,0.6` (the centre of
-rotation 2.5 px, beta 0.5 deg and gamma 0.6 deg; simulate-scan tilts about the principal point, so the central
-plane's row of the nominal lies D tan(0.5 deg), about 5 mm, from the truth's: a start the method cannot mend,
-since it holds that row). Prints the projection error over the object's volume (start and result), the errors
-of the fitted parameters with their std, the held parameters' effects, the warnings and the time.
+rotation 2.5 px, beta 0.5 deg and gamma 0.6 deg, tilted and turned about the central ray's point, so the
+central plane's row stays the truth's). Prints the projection error over the object's volume (start and result),
+the errors of the fitted parameters with their std, the held parameters' effects and what the data say of
+them, the warnings and the time.
 
-    python benchmarks/bench_object_chain.py [--free Pv_mm]
+    python benchmarks/bench_object_chain.py [--free Pv_mm] [--nominal-error 2.5,13,0.5,0.6]
 
-``--free`` is passed to ``conecal calibrate`` (e.g. ``Pv_mm``: the central plane's row fitted too).
+``--free`` is passed to ``conecal calibrate`` (e.g. ``Pv_mm``: the central plane's row fitted too);
+``--nominal-error`` to ``conecal simulate-scan`` (a second number of 13 puts the nominal's central-plane
+row 13 px, 5.2 mm, from the truth's: what a nominal tilted about its principal point by 0.5 deg would do).
 """
 
 from __future__ import annotations
@@ -43,8 +45,10 @@ def _geometry(x):
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--free", default="", help="passed to conecal calibrate --free")
+    ap.add_argument("--nominal-error", default="2.5,0,0.5,0.6", help="passed to conecal simulate-scan")
     args = ap.parse_args()
-    print("$ python benchmarks/bench_object_chain.py" + (f" --free {args.free}" if args.free else ""))
+    print("$ python benchmarks/bench_object_chain.py" + (f" --free {args.free}" if args.free else "")
+          + f" --nominal-error {args.nominal_error}")
     print(describe())
     truth = ScannerGeometry.from_omega(beta_rad=math.radians(-0.4), gamma_rad=math.radians(0.5), Fx_mm=300.0,
                                        Fy_mm=0.7, D_mm=600.0, Pu_mm=-0.3 * 256 * 0.4, Pv_mm=0.6)
@@ -53,7 +57,7 @@ def main() -> None:
         save_geometry(tmp / "truth.json", truth)
         subprocess.run(["conecal", "simulate-scan", "--object", "shepp-logan", "--geometry", str(tmp / "truth.json"),
                         "--shape", "256,256", "--pixel-pitch-mm", "0.4", "--angles-deg", "0:360:2", "--supersample", "2",
-                        "--seed", "11", "--nominal-error", "2.5,0,0.5,0.6", "-o", str(tmp / "scan"), "--quiet"], check=True)
+                        "--seed", "11", "--nominal-error", args.nominal_error, "-o", str(tmp / "scan"), "--quiet"], check=True)
         for root, _, files in os.walk(tmp / "scan"):
             for f in files:
                 os.chmod(os.path.join(root, f), stat.S_IRUSR | stat.S_IRGRP)
@@ -84,7 +88,9 @@ def main() -> None:
     for h in out["held_parameters"]:
         if h.get("effect_per_unit"):
             print(f"  held {h['parameter']}: per {h['unit']} off, " + ", ".join(
-                f"{k} {v:+.4g}" for k, v in h["effect_per_unit"].items()) + f"; assumed std {h['assumed_std']}")
+                f"{k} {v:+.4g}" for k, v in h["effect_per_unit"].items()) + f"; assumed std {h['assumed_std']}; the data "
+                  f"(one step, coarsest level) say {h['freed_value']:+.4g} +- {h['freed_std']:.3g}, contradicted: "
+                  f"{h['contradicted']} (the truth {t.get(h['parameter'], float('nan')):+.4g})")
     for w in out.get("warnings", []):
         print(f"  warning: {w[:200]}")
     print(f"  seconds: {out['seconds']}")

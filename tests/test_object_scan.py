@@ -282,6 +282,19 @@ def test_object_scan_command_chain(tmp_path, capsys):
     assert "gamma_deg" in d3["fixed_parameters"] and d3["free_parameters"] == ["Pu_mm"]
 
 
+def test_simulated_nominal_tilts_about_the_central_ray_point():
+    """simulate-scan's --nominal-error tilts and turns the detector about where the central ray meets it:
+    the nominal's central-plane row is the truth's unless DPV says otherwise."""
+    from conecal.calibration.object_scan_cost import search_start
+    from conecal.cli.simulate import _nominal_with_error
+    g = _geometry(Pu_mm=-30.0)
+    det = DetectorGrid.centred((64, 64), 0.4)
+    names = ("uc_mm", "vc_mm", "beta_rad", "gamma_rad")
+    point = lambda x: search_start({k: float(v) for k, v in zip(OMEGA_NAMES, x.omega)}, names)
+    moved = point(_nominal_with_error(g, det, (2.5, -3.0, 0.5, 0.6))) - point(g)
+    assert moved == pytest.approx([1.0, -1.2, math.radians(0.5), math.radians(0.6)], abs=1e-9)
+
+
 def test_scan_from_without_a_phantom_is_an_object_scan(tmp_path):
     """A folder of TIFFs, scan-from into another folder (no --phantom), then calibrate with --start."""
     geo = tmp_path / "truth_in.json"

@@ -177,14 +177,19 @@ def cmd_simulate_scan(args) -> int:
 
 
 def _nominal_with_error(g, det, err) -> ScannerGeometry:
-    """The truth moved by (dPu px, dPv px, dbeta deg, dgamma deg): what a user would start from."""
+    """The truth moved by (dPu px, dPv px, dbeta deg, dgamma deg): what a user would start from.
+
+    The detector is tilted (beta) and turned (gamma) about the point where the central ray meets it,
+    as a flat panel tilts about its mount, so that a tilt leaves the central plane's row where it was; then
+    that point moves by dPu columns and dPv rows. (A tilt about the principal point would also move the
+    central plane's row by D tan(dbeta): 5 mm for 0.5 deg at D = 600 mm.)"""
+    from conecal.calibration.object_scan_cost import omega_of_search, search_start
+
     du, dv, db, dg = err
     om = dict(zip(OMEGA_NAMES, map(float, g.omega)))
-    om["Pu_mm"] += du * det.pitch_col
-    om["Pv_mm"] += dv * det.pitch_row
-    om["beta_rad"] += math.radians(db)
-    om["gamma_rad"] += math.radians(dg)
-    return ScannerGeometry.from_omega(**om)
+    names = ("uc_mm", "vc_mm", "beta_rad", "gamma_rad")
+    x = search_start(om, names) + [du * det.pitch_col, dv * det.pitch_row, math.radians(db), math.radians(dg)]
+    return ScannerGeometry.from_omega(**omega_of_search(om, names, x))
 
 
 def _simulate_object(args, g, det) -> int:
@@ -254,7 +259,9 @@ def _add_simulate_scan(sub) -> None:
                    help="the object's radius (default: 0.7 of what the detector sees at the axis)")
     o.add_argument("--nominal-error", type=float_list(4, "--nominal-error"), default="0,0,0,0",
                    metavar="DPU_PX,DPV_PX,DBETA_DEG,DGAMMA_DEG",
-                   help="the manifest's nominal geometry: the truth moved by this much (default 0,0,0,0)")
+                   help="the manifest's nominal geometry: the truth's detector tilted by DBETA and turned by DGAMMA about "
+                   "the point where the central ray meets it, that point then moved by DPU and DPV pixels "
+                   "(default 0,0,0,0)")
     s.set_defaults(func=cmd_simulate_scan)
 
 
