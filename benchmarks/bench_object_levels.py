@@ -31,14 +31,14 @@ from conecal.model.parameters import OMEGA_NAMES
 from provenance import describe
 
 
-def profile(y, angles, det, truth, f, step_deg, u_min_mm=None, corrections=1, frozen_at=None):
+def profile(y, angles, det, truth, f, step_deg, u_min_mm=None, corrections=1, frozen_at=None, z_oversample=1):
     """(vertex deg, cost curvature per deg^2, Gauss-Newton's per deg^2) of the cost along gamma at the truth.
 
     ``frozen_at``: (gamma offset deg, uc offset mm) of the geometry where the iterative-FDK steps are
     taken once and reused (``freeze_correction``); None: every reconstruction takes its own."""
     om = {k: float(v) for k, v in zip(OMEGA_NAMES, truth.omega)}
     x0 = search_start(om, SEARCH)
-    lv = build_level(y, det, truth, np.radians(angles), f, 60, 1)
+    lv = build_level(y, det, truth, np.radians(angles), f, 60, z_oversample)
     lv.corrections = corrections
     if frozen_at is not None:
         xf = x0.copy()
@@ -114,9 +114,12 @@ def main(argv=None):
     ap.add_argument("--frozen", action="store_true",
                     help="instead: the profile on the level 1/2 with the iterative-FDK steps taken once, at the truth "
                          "or off it, and reused for every point")
+    ap.add_argument("--z-oversample", type=int, default=1, help="slices per pixel at the axis (with --corrections; "
+                    "conecal takes 2 on an offset detector)")
     args = ap.parse_args(argv)
     print(f"$ python benchmarks/bench_object_levels.py --seed {args.seed} --finest {args.finest}"
-          + (" --corrections" if args.corrections else "") + (" --frozen" if args.frozen else ""))
+          + (" --corrections" if args.corrections else "") + (" --frozen" if args.frozen else "")
+          + (f" --z-oversample {args.z_oversample}" if args.z_oversample != 1 else ""))
     print(describe())
     det = DetectorGrid.centred((256, 256), 0.4)
     angles = np.arange(180) * 2.0
@@ -139,9 +142,9 @@ def main(argv=None):
         return
     if args.corrections:
         print(f"\n== half fan, seed {args.seed}, no noise, level 1/2 (0.8 mm): the cost along gamma at the truth after "
-              "k iterative-FDK steps in every reconstruction")
+              f"k iterative-FDK steps in every reconstruction, {args.z_oversample} slice(s) per pixel at the axis")
         for k in (1, 2, 3):
-            v, c, gn = profile(clean, angles, det, g, 2, 0.1, corrections=k)
+            v, c, gn = profile(clean, angles, det, g, 2, 0.1, corrections=k, z_oversample=args.z_oversample)
             print(f"  {k} step(s): minimum at {v:+.4f} deg, curvature {c:.4g}, Gauss-Newton's {gn:.4g}")
         return
     print(f"\n== half fan, seed {args.seed}: the cost along gamma at the truth (everything else true)")

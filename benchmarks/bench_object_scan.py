@@ -216,6 +216,10 @@ def main(argv=None):
             print(f"{seed:4d}  {r0[0]:7.2f}   {r1[0]:8.3f} / {r1[1]:6.3f}       {rb[0]:8.3f} / {rb[1]:6.3f}       "
                   f"{r1[0] / rb[0]:5.2f}   {ge:+.4f}/{gs:.4f}  {pe:+.4f}/{ps:.4f}   {res.seconds['total']:5.1f} ({lv}); "
                   f"simulation {t_sim:.0f} s not counted")
+            pv = next((h for h in res.held if h["parameter"] == "Pv_mm" and h.get("freed_value") is not None), None)
+            if pv is not None:  # the start's central-plane row is the truth's here: what the data say of it
+                print(f"      held row: the data (one step, coarsest level) put it {pv['freed_value'] - pv['value']:+.3f} "
+                      f"+- {pv['freed_std']:.3f} mm from the start's (the truth's)")
             rows.append((kind, r1[0], r1[1], rb[0], not abs(ge) > 3 * gs, abs(pe) < 3 * ps, abs(ge) if ge == ge else 0.0,
                          res.seconds["total"]))
     print("\nsummary")

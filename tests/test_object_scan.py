@@ -166,14 +166,16 @@ def test_object_scan_on_an_offset_detector():
         assert abs(e[name] - t[name]) < 4 * res.std[name] + 1e-9, (name, e[name] - t[name], res.std[name])
     # the result is the cost's minimum along gamma on the finest level (Gauss-Newton used to stall short of it)
     om = {k: float(v) for k, v in zip(OMEGA_NAMES, res.geometry.omega)}
-    lv = build_level(y, det, res.geometry, np.radians(angles), res.consistency[-1]["downsample"], 60)
-    lv.corrections = res.consistency[-1]["corrections"]  # the cost the fit minimised
+    lv = build_level(y, det, res.geometry, np.radians(angles), res.consistency[-1]["downsample"], 60, z_oversample=2)
+    lv.corrections = res.consistency[-1]["corrections"]  # the cost the fit minimised (slices half a pixel high)
     x = search_start(om, ("gamma_rad", "uc_mm"))
     cost = {d: float(np.sum(residual(lv, geometry_of_search(om, ("gamma_rad", "uc_mm"), x + [math.radians(d), 0.0])) ** 2))
             for d in (-0.15, 0.0, 0.15)}
     assert cost[0.0] < cost[-0.15] and cost[0.0] < cost[0.15], cost
     assert [c["reconstructions"] for c in res.consistency] == [c["reconstructions"] for c in res.to_dict()["consistency"]]
     assert [c["corrections"] for c in res.consistency] == [1, 3]  # three iterative-FDK steps on the finest level
+    # the coarse level fits the centre of rotation alone (its gamma is the start's)
+    assert res.consistency[0]["parameters"]["gamma_deg"] == pytest.approx(start.parameters()["gamma_deg"], abs=1e-9)
 
 
 def test_frozen_correction_is_exact_at_its_geometry_and_one_fdk_elsewhere(full_fan):
@@ -199,11 +201,9 @@ def test_newton_steps_where_the_cost_is_concave_and_where_the_gradient_changed_s
     """Where the measured curvature is not positive the step goes to the trust region's edge; the secant over a
     step then gives the curvature (a parameter the step crossed the minimum of gets its own secant, one whose
     gradient flipped only through another's move does not)."""
-    from conecal.calibration.object_scan_steps import GN_FLOOR, TRUST_STENCILS, _secant, _usable_curvature
-    G = np.diag([100.0, 10.0])
-    c = _usable_curvature(np.array([-5.0, 0.1]), np.array([3.0, 1.0]), G, np.array([0.5, 0.2]))
-    assert c == pytest.approx([3.0 / (TRUST_STENCILS * 0.5), GN_FLOOR * 10.0])
-    assert _usable_curvature(np.array([50.0, 2.0]), np.zeros(2), G, np.ones(2)) == pytest.approx([50.0, 2.0])
+    from conecal.calibration.object_scan_steps import TRUST_STENCILS, _secant, _usable_curvature
+    c = _usable_curvature(np.array([-5.0, 0.1]), np.array([3.0, 1.0]), np.array([0.5, 0.2]))
+    assert c == pytest.approx([3.0 / (TRUST_STENCILS * 0.5), 0.1])
     # a quadratic with curvatures 8 and 2 and no cross term: the secants are exact
     grad = lambda x: np.array([8.0 * (x[0] - 1.0), 2.0 * (x[1] + 1.0)])
     x0, x1 = np.array([0.0, 0.0]), np.array([1.5, -1.2])
