@@ -174,8 +174,6 @@ def test_object_scan_on_an_offset_detector():
     assert cost[0.0] < cost[-0.15] and cost[0.0] < cost[0.15], cost
     assert [c["reconstructions"] for c in res.consistency] == [c["reconstructions"] for c in res.to_dict()["consistency"]]
     assert [c["corrections"] for c in res.consistency] == [1, 3]  # three iterative-FDK steps on the finest level
-    # the coarse level fits the centre of rotation alone (its gamma is the start's)
-    assert res.consistency[0]["parameters"]["gamma_deg"] == pytest.approx(start.parameters()["gamma_deg"], abs=1e-9)
 
 
 def test_frozen_correction_is_exact_at_its_geometry_and_one_fdk_elsewhere(full_fan):

@@ -68,7 +68,7 @@ import numpy as np
 
 from conecal.calibration.object_scan_cost import (Level, build_level, footprint, geometry_of_search, omega_of_search, pixel_weights,
                                                   residual, search_start)
-from conecal.calibration.object_scan_steps import gauss_newton, jacobian, newton, sandwich, stencil
+from conecal.calibration.object_scan_steps import gauss_newton, newton, sandwich, stencil
 from conecal.errors import ConecalError, InconsistentDataError
 from conecal.imaging.circular import Rig, fdk, is_offset
 from conecal.io.formats import geometry_to_dict
@@ -359,29 +359,17 @@ def calibrate_object(images: np.ndarray, angles_deg, det: DetectorGrid, start: S
         t0 = time.perf_counter()
         # On an offset detector the slices are half a pixel high: a pixel high, the rows of a turned detector
         # cross them at an angle and alias less than rows along them; on a Shepp-Logan half fan the cost along
-        # gamma had a second minimum 0.4 deg from the truth and none on the coarse level, half a pixel high
-        # one minimum, 0.03 deg from the truth. Its finest level takes three iterative-FDK steps: on a half fan of
-        # ellipsoids FDK's cone-beam error put the minimum 0.076 deg off with one, 0.027 with three, whatever the
-        # slices (docs/object-scans.md).
+        # gamma had a second minimum 0.4 deg from the truth on the finest level and none on the coarse one, half a
+        # pixel high one minimum, 0.03 deg from the truth (bench_object_slices.py). Its finest level takes three
+        # iterative-FDK steps: on a half fan of ellipsoids FDK's cone-beam error put the minimum 0.076 deg off
+        # with one, 0.027 with three, whatever the slices (docs/benchmarks/object_corrections_z2.txt).
         lv = build_level(images, det, geometry_of_search(start_omega, search, x), np.radians(angles), f, max_residual_views,
                          z_oversample=2 if "vc_mm" in search or offset else 1)
         lv.corrections = int(corrections if corrections is not None else 3 if offset and f == levels[-1] else 1)
         lv.tick = (lambda: progress.update(1)) if progress is not None else None
         # Newton's steps on an offset detector's finest level: there Gauss-Newton stalls short of the minimum
         fit = newton if f == levels[-1] and offset else gauss_newton
-        # An offset detector's coarser levels fit the centre of rotation alone: at their pixels gamma's minimum
-        # lay 0.8 deg from the truth on a Shepp-Logan half fan (thin shells a voxel thick), worse than the start
-        level_search = (tuple(n for n in search if n != "gamma_rad") if offset and f != levels[-1] and len(search) > 1
-                        else search)
-        idx = [search.index(n) for n in level_search]
-        x_level, r, J, H, info, step_level = fit(lv, start_omega, level_search, x[idx], n_it)
-        x = np.array(x, float)
-        x[idx] = x_level
-        last_step = np.zeros(len(search))
-        last_step[idx] = step_level
-        if level_search != search:  # the whole search's Jacobian there, for what the held parameters move
-            J = jacobian(lv, start_omega, search, x, r)
-            H = J.T @ J
+        x, r, J, H, info, last_step = fit(lv, start_omega, search, x, n_it)
         seconds[f"level_{f}"] = time.perf_counter() - t0
         if not per_level:  # what a held tilt or row would move: a sensitivity, taken where it is cheap
             t0 = time.perf_counter()
@@ -391,7 +379,7 @@ def calibrate_object(images: np.ndarray, angles_deg, det: DetectorGrid, start: S
                     entry, held_moves[h] = _held_effect(lv, start_omega, search, x, r, J, H, h, fixed, fixed_values)
                     held_info.append(entry)
             seconds["held_effects"] = time.perf_counter() - t0
-        per_level.append((np.array(x, float), np.isin(search, level_search)))
+        per_level.append(np.array(x, float))
         om_level = omega_of_search(start_omega, search, x)
         info["corrections"] = lv.corrections
         info["parameters"] = {_REPORTED[n][0]: float(om_level[n] * _REPORTED[n][1]) for n in names}
@@ -399,8 +387,7 @@ def calibrate_object(images: np.ndarray, angles_deg, det: DetectorGrid, start: S
     # the search vector's covariance, then that of the free Omega parameters (a linear map near x)
     cov_search = sandwich(J, r, lv, H)
     if len(per_level) > 1:  # the change from the coarser level: the discretisation's error, added as a variance
-        (x1, fit1), (x0, fit0) = per_level[-1], per_level[-2]
-        cov_search = cov_search + np.diag(np.where(fit1 & fit0, x1 - x0, 0.0) ** 2)
+        cov_search = cov_search + np.diag((per_level[-1] - per_level[-2]) ** 2)
     sd_noise = np.sqrt(np.clip(np.diag(cov_search), 0, None))  # the data's and the levels' (for 'converged')
     T = _search_to_omega_jacobian(start_omega, search, x, names)
     cov_fit = T @ cov_search @ T.T
