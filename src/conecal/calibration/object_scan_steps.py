@@ -60,8 +60,8 @@ def lower(lv, start_omega, names, x, step, cost, halvings, evaluate=residual, do
     """The step, halved until the cost is no higher than ``cost``: (x, r, cost, step), or None.
 
     With ``doublings``, a full step that lowers the cost is doubled while that lowers it further (at most
-    so many times): Gauss-Newton's curvature can overstate the cost's (11 times along gamma on a
-    Shepp-Logan half fan), and its steps then fall short."""
+    so many times): Gauss-Newton's curvature can overstate the cost's many times, and its steps then fall
+    short."""
     for _ in range(halvings):
         xn = np.asarray(x) + step
         rn = evaluate(lv, geometry_of_search(start_omega, names, xn))
@@ -129,8 +129,8 @@ def _model_hessian(G, curv):
     The residual never vanishes here: the discrete reconstruct-reproject model leaves a systematic
     part that is as large as the noise, and the term ``sum r (d^2 r)`` that Gauss-Newton leaves
     out is not small. Gauss-Newton's ``2 J^T J`` overstates the cost's curvature along gamma 1.2 to
-    4 times on the half-fan scans of ``docs/benchmarks/object_levels.txt``, 11 times on a Shepp-Logan
-    half fan (its steps then stall short of the minimum, and a std from it is too small)."""
+    4 times on the half-fan scans of ``docs/benchmarks/object_levels.txt`` (its steps then stall short of the
+    minimum, and a std from it is too small)."""
     gn = np.maximum(np.diag(G), 1e-300)
     s = np.sqrt(np.asarray(curv, float) / gn)
     return G * np.outer(s, s)
@@ -138,10 +138,10 @@ def _model_hessian(G, curv):
 
 def _usable_curvature(d2, g, h):
     """The curvature along each parameter for the next step: the measured one where it is positive (a flat one
-    gives a long step, cut to four stencils and halved until it lowers the cost; on a Shepp-Logan half fan the
-    cost's curvature along gamma was 0.015 to 0.09 of Gauss-Newton's, and a floor at a quarter of it made the
-    steps a quarter as long as they should be); where the cost is concave (``d2 <= 0``: on a Shepp-Logan half fan 0.2 deg
-    from gamma's minimum) the one that puts the step on a trust region's edge, two stencils ``h`` away."""
+    gives a long step, cut to four stencils and halved until it lowers the cost; a floor at a quarter of
+    Gauss-Newton's made the steps too short where that overstates the cost's many times); where the cost is
+    concave (``d2 <= 0``) the one that puts the step on a trust region's edge, ``TRUST_STENCILS`` stencils
+    ``h`` away."""
     edge = np.maximum(np.abs(g), 1e-300) / (TRUST_STENCILS * np.asarray(h, float))
     return np.where(d2 > 0, d2, edge)
 
@@ -200,11 +200,11 @@ def newton(lv, start_omega, names, x, iterations, tol_px=0.002):
     views (``n`` parameters), instead of ``2 n`` full reconstructions; a step, one full reconstruction.
 
     The cost is only locally convex: on a Shepp-Logan half fan its curvature along gamma was negative
-    0.2 deg from the minimum, where the coarse level had left it. There the step goes to a trust region's
-    edge (``TRUST_STENCILS`` stencils along the descent), and the gradients at the two ends give the
-    curvature (a secant, :func:`_secant`); the secant also replaces the level's one measured curvature
-    along a parameter whose minimum a step crossed. (With Gauss-Newton's curvature instead, 11 times the
-    cost's there, the steps took gamma 0.03 deg of the 0.2 in three; now 0.2 deg, then the minimum.)
+    where the coarse level had left it (``docs/benchmarks/object_slices.txt``). There the step goes to a
+    trust region's edge (``TRUST_STENCILS`` stencils along the descent), and the gradients at the two ends
+    give the curvature (a secant, :func:`_secant`); the secant also replaces the level's one measured
+    curvature along a parameter whose minimum a step crossed. (With Gauss-Newton's curvature instead, many
+    times the cost's there, the steps barely moved.)
 
     The level has converged when a step moves no parameter by ``tol_px`` of a pixel or by half its
     std, or when neither the step nor half of it lowers the cost (each a full reconstruction; a
