@@ -357,14 +357,8 @@ def calibrate_object(images: np.ndarray, angles_deg, det: DetectorGrid, start: S
         progress.refresh()
     for f, n_it in zip(levels, iterations):
         t0 = time.perf_counter()
-        # On an offset detector the slices are half a pixel high: a pixel high, the rows of a turned detector
-        # cross them at an angle and alias less than rows along them; on a Shepp-Logan half fan the cost along
-        # gamma had a second minimum 0.4 deg from the truth on the finest level and none on the coarse one, half a
-        # pixel high one minimum, 0.03 deg from the truth (bench_object_slices.py). Its finest level takes three
-        # iterative-FDK steps: on a half fan of ellipsoids FDK's cone-beam error put the minimum 0.076 deg off
-        # with one, 0.027 with three, whatever the slices (docs/benchmarks/object_corrections_z2.txt).
         lv = build_level(images, det, geometry_of_search(start_omega, search, x), np.radians(angles), f, max_residual_views,
-                         z_oversample=2 if "vc_mm" in search or offset else 1)
+                         z_oversample=2 if "vc_mm" in search else 1)
         lv.corrections = int(corrections if corrections is not None else 3 if offset and f == levels[-1] else 1)
         lv.tick = (lambda: progress.update(1)) if progress is not None else None
         # Newton's steps on an offset detector's finest level: there Gauss-Newton stalls short of the minimum

@@ -23,13 +23,15 @@ import numpy as np
 
 from conecal.calibration.object_scan_cost import Level, freeze_correction, geometry_of_search, residual
 
-__all__ = ["SMOOTH_VOXELS", "STEP", "STEP_GN", "TRUST_STENCILS", "gauss_newton", "jacobian", "lower", "newton", "pixel_scale", "sandwich", "stencil"]
+__all__ = ["SMOOTH_VOXELS", "STEP", "STEP_GN", "gauss_newton", "lower", "newton", "pixel_scale", "sandwich", "stencil"]
 
 #: Difference steps of the cost model (central differences; a Newton step within them ends a level), in fit
 #: units per detector pixel of the level (angles: rad, whatever the level).
 STEP = {"uc_mm": 0.5, "vc_mm": 0.5, "beta_rad": 1.0 * math.pi / 180, "gamma_rad": 0.2 * math.pi / 180}
 #: The frozen iterative-FDK sum is smoothed over this many voxels (a Gaussian's sigma) for the curvature.
 SMOOTH_VOXELS = 2.0
+#: The measured curvature is used down to this fraction of Gauss-Newton's (a guard against a flat estimate).
+GN_FLOOR = 0.05
 #: Where the cost is concave along a parameter, Newton's step goes this many stencils along its descent.
 TRUST_STENCILS = 2.0
 #: Gauss-Newton's forward differences on the coarse levels (the same units; gamma's half as large).
@@ -46,8 +48,7 @@ def pixel_scale(lv, names) -> np.ndarray:
     return np.array([lv.det.pitch_col if n.endswith("_mm") else lv.det.pitch_col / lv.volume.radius_mm for n in names])
 
 
-def jacobian(lv, start_omega, names, x, r0):
-    """The residual's Jacobian at ``x`` by forward differences (``STEP_GN``), ``r0`` the residual there."""
+def _jacobian(lv, start_omega, names, x, r0):
     cols = []
     for i, h in enumerate(stencil(lv, names, STEP_GN)):
         xi = np.array(x, float)
@@ -56,29 +57,15 @@ def jacobian(lv, start_omega, names, x, r0):
     return np.stack(cols, 1)
 
 
-def lower(lv, start_omega, names, x, step, cost, halvings, evaluate=residual, doublings=0):
-    """The step, halved until the cost is no higher than ``cost``: (x, r, cost, step), or None.
-
-    With ``doublings``, a full step that lowers the cost is doubled while that lowers it further (at most
-    so many times): Gauss-Newton's curvature can overstate the cost's many times, and its steps then fall
-    short."""
+def lower(lv, start_omega, names, x, step, cost, halvings, evaluate=residual):
+    """The step, halved until the cost is no higher than ``cost``: (x, r, cost, step), or None."""
     for _ in range(halvings):
         xn = np.asarray(x) + step
         rn = evaluate(lv, geometry_of_search(start_omega, names, xn))
         cn = float(np.sum(rn * rn))
         if cn <= cost:
-            best = (xn, rn, cn, step)
-            for _ in range(doublings):
-                step = 2.0 * step
-                xd = np.asarray(x) + step
-                rd = evaluate(lv, geometry_of_search(start_omega, names, xd))
-                cd = float(np.sum(rd * rd))
-                if cd >= best[2]:
-                    break
-                best = (xd, rd, cd, step)
-            return best
+            return xn, rn, cn, step
         step = 0.5 * step
-        doublings = 0  # a halved step that lowers the cost is not doubled back
     return None
 
 
@@ -94,11 +81,11 @@ def gauss_newton(lv, start_omega, names, x, iterations, tol_px=0.002):
     compares the last step with the std). Returns x, r, J, ``J^T J``, the level's record and the last step taken."""
     r = residual(lv, geometry_of_search(start_omega, names, x))
     rms0 = float(np.sqrt(np.mean(r[:, lv.mask > 0] ** 2)))
-    J = jacobian(lv, start_omega, names, x, r)
+    J = _jacobian(lv, start_omega, names, x, r)
     cost = float(np.sum(r * r))
     it, converged, last = 0, False, np.full(len(names), np.inf)
     for it in range(1, iterations + 1):
-        found = lower(lv, start_omega, names, x, np.linalg.lstsq(J, -r.ravel(), rcond=None)[0], cost, 6, doublings=3)
+        found = lower(lv, start_omega, names, x, np.linalg.lstsq(J, -r.ravel(), rcond=None)[0], cost, 6)
         if found is None:
             converged = True  # no step lowers the cost: the minimum, as far as this Jacobian sees
             break
@@ -129,21 +116,21 @@ def _model_hessian(G, curv):
     The residual never vanishes here: the discrete reconstruct-reproject model leaves a systematic
     part that is as large as the noise, and the term ``sum r (d^2 r)`` that Gauss-Newton leaves
     out is not small. Gauss-Newton's ``2 J^T J`` overstates the cost's curvature along gamma 1.2 to
-    4 times on the half-fan scans of ``docs/benchmarks/object_levels.txt`` (its steps then stall short of the
-    minimum, and a std from it is too small)."""
+    4 times on the half-fan scans of ``docs/benchmarks/object_levels.txt``, more on a Shepp-Logan half fan
+    (its steps then stall short of the minimum, and a std from it is too small)."""
     gn = np.maximum(np.diag(G), 1e-300)
     s = np.sqrt(np.asarray(curv, float) / gn)
     return G * np.outer(s, s)
 
 
-def _usable_curvature(d2, g, h):
-    """The curvature along each parameter for the next step: the measured one where it is positive (a flat one
-    gives a long step, cut to four stencils and halved until it lowers the cost; a floor at a quarter of
-    Gauss-Newton's made the steps too short where that overstates the cost's many times); where the cost is
-    concave (``d2 <= 0``) the one that puts the step on a trust region's edge, ``TRUST_STENCILS`` stencils
-    ``h`` away."""
+def _usable_curvature(d2, g, G, h):
+    """The curvature along each parameter for the next step: the measured one where it is positive (no flatter
+    than ``GN_FLOOR`` of Gauss-Newton's: a floor at a quarter of it made the steps too short on a Shepp-Logan
+    half fan, where Gauss-Newton's overstates the cost's many times); where the cost is concave (``d2 <= 0``)
+    the one that puts the step on a trust region's edge, ``TRUST_STENCILS`` stencils ``h`` away."""
+    gn = np.maximum(np.diag(G), 1e-300)
     edge = np.maximum(np.abs(g), 1e-300) / (TRUST_STENCILS * np.asarray(h, float))
-    return np.where(d2 > 0, d2, edge)
+    return np.where(d2 > GN_FLOOR * gn, d2, np.where(d2 > 0, GN_FLOOR * gn, edge))
 
 
 def _central_differences(lv, start_omega, names, x, size, c0):
@@ -224,7 +211,7 @@ def newton(lv, start_omega, names, x, iterations, tol_px=0.002):
         J, g, G = _cost_model(lv, start_omega, names, x, r)  # lv.frozen: the centre's sum
         if before is not None:
             d2, concave = _secant(d2, concave, g, *before)
-        H = _model_hessian(G, _usable_curvature(d2, g, steps_h))
+        H = _model_hessian(G, _usable_curvature(d2, g, G, steps_h))
         step = -np.linalg.solve(H, g)
         step *= min(1.0, 4.0 / max(np.max(np.abs(step) / steps_h), 1e-300))  # at most 4 stencils
         found = lower(lv, start_omega, names, x, step, cost, 2, evaluate=freeze_correction)  # the step, then half
