@@ -166,7 +166,7 @@ def test_object_scan_on_an_offset_detector():
         assert abs(e[name] - t[name]) < 4 * res.std[name] + 1e-9, (name, e[name] - t[name], res.std[name])
     # the result is the cost's minimum along gamma on the finest level (Gauss-Newton used to stall short of it)
     om = {k: float(v) for k, v in zip(OMEGA_NAMES, res.geometry.omega)}
-    lv = build_level(y, det, res.geometry, np.radians(angles), res.consistency[-1]["downsample"], 60, z_oversample=1)
+    lv = build_level(y, det, res.geometry, np.radians(angles), res.consistency[-1]["downsample"], 60)
     lv.corrections = res.consistency[-1]["corrections"]  # the cost the fit minimised
     x = search_start(om, ("gamma_rad", "uc_mm"))
     cost = {d: float(np.sum(residual(lv, geometry_of_search(om, ("gamma_rad", "uc_mm"), x + [math.radians(d), 0.0])) ** 2))
@@ -193,28 +193,6 @@ def test_frozen_correction_is_exact_at_its_geometry_and_one_fdk_elsewhere(full_f
                                atol=1e-6)
     lv.frozen = None
     assert not np.allclose(reconstruct(lv, other, rig), with_sum, atol=1e-4)  # its own steps differ
-
-
-def test_newton_steps_where_the_cost_is_concave_and_where_the_gradient_changed_sign():
-    """Where the measured curvature is not positive the step goes to the trust region's edge; the secant over a
-    step then gives the curvature (a parameter the step crossed the minimum of gets its own secant, one whose
-    gradient flipped only through another's move does not)."""
-    from conecal.calibration.object_scan_steps import GN_FLOOR, TRUST_STENCILS, _secant, _usable_curvature
-    G = np.diag([100.0, 10.0])
-    c = _usable_curvature(np.array([-5.0, 0.1]), np.array([3.0, 1.0]), G, np.array([0.5, 0.2]))
-    assert c == pytest.approx([3.0 / (TRUST_STENCILS * 0.5), GN_FLOOR * 10.0])
-    assert _usable_curvature(np.array([50.0, 2.0]), np.zeros(2), G, np.ones(2)) == pytest.approx([50.0, 2.0])
-    # a quadratic with curvatures 8 and 2 and no cross term: the secants are exact
-    grad = lambda x: np.array([8.0 * (x[0] - 1.0), 2.0 * (x[1] + 1.0)])
-    x0, x1 = np.array([0.0, 0.0]), np.array([1.5, -1.2])
-    d2, concave = _secant(np.array([-1.0, 0.5]), np.array([True, False]), grad(x1), grad(x0), np.diag([4.0, 0.5]),
-                          x1 - x0)
-    assert d2 == pytest.approx([8.0, 2.0]) and not concave.any()
-    # a gradient that changed sign through the other parameter's move keeps its curvature
-    H = np.array([[4.0, 3.0], [3.0, 4.0]])
-    d2, _ = _secant(np.array([4.0, 4.0]), np.array([False, False]), np.array([1.0, 0.5]), np.array([-1.0, 1.0]), H,
-                    np.array([0.01, -0.5]))
-    assert d2[0] == 4.0
 
 
 def test_ramp_filter_follows_the_canonical_rows_of_a_turned_detector():

@@ -358,8 +358,9 @@ def calibrate_object(images: np.ndarray, angles_deg, det: DetectorGrid, start: S
     for f, n_it in zip(levels, iterations):
         t0 = time.perf_counter()
         lv = build_level(images, det, geometry_of_search(start_omega, search, x), np.radians(angles), f, max_residual_views,
-                         z_oversample=2 if "vc_mm" in search else 1)
-        lv.corrections = int(corrections if corrections is not None else 3 if offset and f == levels[-1] else 1)
+                    z_oversample=2 if "vc_mm" in search else 1)
+        lv.corrections = int(corrections if corrections is not None
+                             else 3 if f == levels[-1] and offset else 1)
         lv.tick = (lambda: progress.update(1)) if progress is not None else None
         # Newton's steps on an offset detector's finest level: there Gauss-Newton stalls short of the minimum
         fit = newton if f == levels[-1] and offset else gauss_newton

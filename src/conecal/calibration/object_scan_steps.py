@@ -30,10 +30,6 @@ __all__ = ["SMOOTH_VOXELS", "STEP", "STEP_GN", "gauss_newton", "lower", "newton"
 STEP = {"uc_mm": 0.5, "vc_mm": 0.5, "beta_rad": 1.0 * math.pi / 180, "gamma_rad": 0.2 * math.pi / 180}
 #: The frozen iterative-FDK sum is smoothed over this many voxels (a Gaussian's sigma) for the curvature.
 SMOOTH_VOXELS = 2.0
-#: The measured curvature is used down to this fraction of Gauss-Newton's (a guard against a flat estimate).
-GN_FLOOR = 0.05
-#: Where the cost is concave along a parameter, Newton's step goes this many stencils along its descent.
-TRUST_STENCILS = 2.0
 #: Gauss-Newton's forward differences on the coarse levels (the same units; gamma's half as large).
 STEP_GN = {**STEP, "gamma_rad": 0.1 * math.pi / 180}
 
@@ -101,36 +97,25 @@ def gauss_newton(lv, start_omega, names, x, iterations, tol_px=0.002):
                                                  "reconstructions": lv.evaluations}, last
 
 
-def _cost_model(lv, start_omega, names, x, r0):
-    """The cost ``C = sum r^2`` near ``x``: its gradient from central differences (two reconstruct-reprojects
-    per parameter), the residual's Jacobian, and Gauss-Newton's ``2 J^T J`` (whose correlations the model
-    keeps; the curvature along each parameter is measured, :func:`_model_hessian`)."""
-    J, g, _ = _central_differences(lv, start_omega, names, x, r0.size, float(np.sum(r0 * r0)))
-    return J, g, 2.0 * (J.T @ J)
-
-
-def _model_hessian(G, curv):
-    """Gauss-Newton's ``G = 2 J^T J`` with its diagonal replaced by the cost's curvature ``curv`` (the
-    correlations kept).
+def _cost_model(lv, start_omega, names, x, r0, d2=None):
+    """The cost ``C = sum r^2`` near ``x``: its gradient and Hessian from central differences (two
+    reconstruct-reprojects per parameter), and the residual's Jacobian.
 
     The residual never vanishes here: the discrete reconstruct-reproject model leaves a systematic
     part that is as large as the noise, and the term ``sum r (d^2 r)`` that Gauss-Newton leaves
     out is not small. Gauss-Newton's ``2 J^T J`` overstates the cost's curvature along gamma 1.2 to
-    4 times on the half-fan scans of ``docs/benchmarks/object_levels.txt``, more on a Shepp-Logan half fan
-    (its steps then stall short of the minimum, and a std from it is too small)."""
+    4 times on a half-fan scan (``docs/benchmarks/object_levels.txt``; its steps then stall short of
+    the minimum, and a std from it is too small). The curvature along each parameter is measured instead; the cross terms are
+    Gauss-Newton's correlations scaled to it. ``d2``: the curvature along each parameter, if measured
+    already (:func:`_frozen_curvature`).
+    """
+    J, g, d2_own = _central_differences(lv, start_omega, names, x, r0.size, float(np.sum(r0 * r0)))
+    d2 = d2_own if d2 is None else np.asarray(d2, float)
+    G = 2.0 * (J.T @ J)
     gn = np.maximum(np.diag(G), 1e-300)
-    s = np.sqrt(np.asarray(curv, float) / gn)
-    return G * np.outer(s, s)
-
-
-def _usable_curvature(d2, g, G, h):
-    """The curvature along each parameter for the next step: the measured one where it is positive (no flatter
-    than ``GN_FLOOR`` of Gauss-Newton's: a floor at a quarter of it made the steps too short on a Shepp-Logan
-    half fan, where Gauss-Newton's overstates the cost's many times); where the cost is concave (``d2 <= 0``)
-    the one that puts the step on a trust region's edge, ``TRUST_STENCILS`` stencils ``h`` away."""
-    gn = np.maximum(np.diag(G), 1e-300)
-    edge = np.maximum(np.abs(g), 1e-300) / (TRUST_STENCILS * np.asarray(h, float))
-    return np.where(d2 > GN_FLOOR * gn, d2, np.where(d2 > 0, GN_FLOOR * gn, edge))
+    curv = np.where(d2 > 0.25 * gn, d2, np.where(d2 > 0, 0.25 * gn, gn))  # no flatter than a quarter of Gauss-Newton's
+    s = np.sqrt(curv / gn)
+    return J, g, G * np.outer(s, s)
 
 
 def _central_differences(lv, start_omega, names, x, size, c0):
@@ -186,13 +171,6 @@ def newton(lv, start_omega, names, x, iterations, tol_px=0.002):
     (:func:`_frozen_curvature`). A model costs ``2 n`` FDKs, each with a reprojection of the residual's
     views (``n`` parameters), instead of ``2 n`` full reconstructions; a step, one full reconstruction.
 
-    The cost is only locally convex: on a Shepp-Logan half fan its curvature along gamma was negative
-    where the coarse level had left it (``docs/benchmarks/object_slices.txt``). There the step goes to a
-    trust region's edge (``TRUST_STENCILS`` stencils along the descent), and the gradients at the two ends
-    give the curvature (a secant, :func:`_secant`); the secant also replaces the level's one measured
-    curvature along a parameter whose minimum a step crossed. (With Gauss-Newton's curvature instead, many
-    times the cost's there, the steps barely moved.)
-
     The level has converged when a step moves no parameter by ``tol_px`` of a pixel or by half its
     std, or when neither the step nor half of it lowers the cost (each a full reconstruction; a
     smaller step lowers it by less than its float32 rounding); not when the steps ran out (the
@@ -205,13 +183,9 @@ def newton(lv, start_omega, names, x, iterations, tol_px=0.002):
     rms0 = float(np.sqrt(np.mean(r[:, lv.mask > 0] ** 2)))
     cost = float(np.sum(r * r))
     d2 = _frozen_curvature(lv, start_omega, names, x)
-    concave = d2 <= 0  # measured once; along these the curvature comes from the steps' gradients (a secant)
-    it, converged, last, before = 0, False, np.full(len(names), np.inf), None
+    it, converged, last = 0, False, np.full(len(names), np.inf)
     for it in range(1, max(1, iterations) + 1):  # one model at least: the std need it
-        J, g, G = _cost_model(lv, start_omega, names, x, r)  # lv.frozen: the centre's sum
-        if before is not None:
-            d2, concave = _secant(d2, concave, g, *before)
-        H = _model_hessian(G, _usable_curvature(d2, g, G, steps_h))
+        J, g, H = _cost_model(lv, start_omega, names, x, r, d2)  # lv.frozen: the centre's sum
         step = -np.linalg.solve(H, g)
         step *= min(1.0, 4.0 / max(np.max(np.abs(step) / steps_h), 1e-300))  # at most 4 stencils
         found = lower(lv, start_omega, names, x, step, cost, 2, evaluate=freeze_correction)  # the step, then half
@@ -219,7 +193,6 @@ def newton(lv, start_omega, names, x, iterations, tol_px=0.002):
             converged = True  # no step lowers the cost: the minimum, as far as the model sees
             break
         x, r, cost, last = found
-        before = (g, H, last)
         sd = np.sqrt(np.clip(np.diag(sandwich(J, r, lv, 0.5 * H)), 0, None))
         if np.max(np.abs(last) / scale) < tol_px or np.all(np.abs(last) <= 0.5 * sd):
             converged = True  # a step within half the noise's std: nothing more the data can tell
@@ -230,25 +203,6 @@ def newton(lv, start_omega, names, x, iterations, tol_px=0.002):
                                                   "iterations": it, "converged": converged,
                                                   "views_reprojected": int(lv.residual_views.size),
                                                   "reconstructions": lv.evaluations}, last
-
-
-def _secant(d2, concave, g, g_before, H_before, step):
-    """The curvature along a parameter from the gradient's change over the last step (the other parameters'
-    share of it, through the last model's cross terms, taken out): where the cost was concave (it stays marked
-    while the secant is not positive), and where the gradient changed sign over a step that moved mostly along
-    it (the minimum lies between, and the curvature measured once per level is stale there)."""
-    d2, concave = np.array(d2, float), np.array(concave, bool)
-    for i in range(d2.size):
-        if step[i] == 0:
-            continue
-        own = H_before[i, i] * step[i]
-        others = H_before[i] @ step - own
-        sec = (g[i] - g_before[i] - others) / step[i]
-        if concave[i]:
-            d2[i], concave[i] = sec, sec <= 0
-        elif g[i] * g_before[i] < 0 and sec > 0 and abs(own) > abs(others):
-            d2[i] = sec
-    return d2, concave
 
 
 def _blocks(psi_residual: np.ndarray, n_blocks: int = 12) -> np.ndarray:
