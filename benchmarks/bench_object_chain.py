@@ -38,6 +38,21 @@ from conecal.model.parameters import OMEGA_NAMES
 from provenance import describe
 
 
+#: The chain's scanner: the axis 30 % of the detector's width from its left edge (a half fan).
+TRUTH = ScannerGeometry.from_omega(beta_rad=math.radians(-0.4), gamma_rad=math.radians(0.5), Fx_mm=300.0, Fy_mm=0.7,
+                                   D_mm=600.0, Pu_mm=-0.3 * 256 * 0.4, Pv_mm=0.6)
+
+
+def simulate_chain_scan(folder: Path, nominal_error: str = "0,0,0,0") -> Path:
+    """``conecal simulate-scan`` of the Shepp-Logan phantom through :data:`TRUTH` into ``folder / "scan"``
+    (the truth's file beside it); the images do not depend on ``nominal_error``, only the manifest's nominal."""
+    save_geometry(folder / "truth.json", TRUTH)
+    subprocess.run(["conecal", "simulate-scan", "--object", "shepp-logan", "--geometry", str(folder / "truth.json"),
+                    "--shape", "256,256", "--pixel-pitch-mm", "0.4", "--angles-deg", "0:360:2", "--supersample", "2",
+                    "--seed", "11", "--nominal-error", nominal_error, "-o", str(folder / "scan"), "--quiet"], check=True)
+    return folder / "scan"
+
+
 def _geometry(x):
     return x[0] if isinstance(x, tuple) else x
 
@@ -50,14 +65,10 @@ def main() -> None:
     print("$ python benchmarks/bench_object_chain.py" + (f" --free {args.free}" if args.free else "")
           + f" --nominal-error {args.nominal_error}")
     print(describe())
-    truth = ScannerGeometry.from_omega(beta_rad=math.radians(-0.4), gamma_rad=math.radians(0.5), Fx_mm=300.0,
-                                       Fy_mm=0.7, D_mm=600.0, Pu_mm=-0.3 * 256 * 0.4, Pv_mm=0.6)
+    truth = TRUTH
     with tempfile.TemporaryDirectory(prefix="conecal-chain-") as tmp:
         tmp = Path(tmp)
-        save_geometry(tmp / "truth.json", truth)
-        subprocess.run(["conecal", "simulate-scan", "--object", "shepp-logan", "--geometry", str(tmp / "truth.json"),
-                        "--shape", "256,256", "--pixel-pitch-mm", "0.4", "--angles-deg", "0:360:2", "--supersample", "2",
-                        "--seed", "11", "--nominal-error", args.nominal_error, "-o", str(tmp / "scan"), "--quiet"], check=True)
+        simulate_chain_scan(tmp, args.nominal_error)
         for root, _, files in os.walk(tmp / "scan"):
             for f in files:
                 os.chmod(os.path.join(root, f), stat.S_IRUSR | stat.S_IRGRP)

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-import subprocess
 import tempfile
 import time
 
@@ -21,10 +20,9 @@ import numpy as np
 
 from conecal.calibration.object_scan_cost import build_level, geometry_of_search, residual, search_start
 from conecal.imaging.projections import scan_line_integrals
-from conecal.io.formats import save_geometry
 from conecal.io.scan import load_scan
-from conecal.model.geometry import ScannerGeometry
 from conecal.model.parameters import OMEGA_NAMES
+from bench_object_chain import TRUTH, simulate_chain_scan
 from provenance import describe
 
 NAMES = ("gamma_rad", "uc_mm", "vc_mm", "beta_rad")
@@ -56,15 +54,9 @@ def profile(images, angles, det, truth, f, corrections, z_oversample, offsets_de
 def main() -> None:
     print("$ python benchmarks/bench_object_slices.py")
     print(describe())
-    truth = ScannerGeometry.from_omega(beta_rad=math.radians(-0.4), gamma_rad=math.radians(0.5), Fx_mm=300.0,
-                                       Fy_mm=0.7, D_mm=600.0, Pu_mm=-0.3 * 256 * 0.4, Pv_mm=0.6)
+    truth = TRUTH
     with tempfile.TemporaryDirectory(prefix="conecal-slices-") as tmp:
-        tmp = Path(tmp)
-        save_geometry(tmp / "truth.json", truth)
-        subprocess.run(["conecal", "simulate-scan", "--object", "shepp-logan", "--geometry", str(tmp / "truth.json"),
-                        "--shape", "256,256", "--pixel-pitch-mm", "0.4", "--angles-deg", "0:360:2", "--supersample", "2",
-                        "--seed", "11", "-o", str(tmp / "scan"), "--quiet"], check=True)
-        scan = load_scan(tmp / "scan")
+        scan = load_scan(simulate_chain_scan(Path(tmp)))
         images, angles = scan_line_integrals(scan)
     det = scan.detector
     coarse = [-1.2, -0.9, -0.6, -0.3, 0.0, 0.3, 0.6]
